@@ -1,0 +1,3 @@
+from swarmctl.cli.app import main
+
+main()

@@ -1,0 +1,1 @@
+"""The ``swarmctl`` command line: one thin module per command group, one error boundary."""

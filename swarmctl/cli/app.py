@@ -1,0 +1,43 @@
+"""The ``swarmctl`` Typer app. Each command group lives in its own module and registers itself here.
+
+Heavy imports (torch, mavsdk, aiomqtt) happen inside commands, so ``swarmctl --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import typer
+
+from swarmctl import __version__
+
+app = typer.Typer(
+    name="swarmctl",
+    help="Train, check and fly drone formations from one mission file: MADDPG on a fast surrogate sim, "
+    "ArduPilot SITL swarms, real copters over MAVSDK, telemetry over MQTT.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"swarmctl {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
+) -> None:
+    """swarmctl: mission file -> trained policy -> SITL check -> real flight."""
+
+
+# Command groups register themselves; keep one line per module.
+from swarmctl.cli import mission_cmd  # noqa: E402
+
+mission_cmd.register(app)
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()

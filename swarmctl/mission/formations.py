@@ -1,0 +1,102 @@
+"""Formation shapes and slot assignment.
+
+Pure numpy. Shapes are generated about the origin, rotated, then shifted to the centre; slot i of a
+regular polygon sits at angle -90 deg + rotation + i * 360/n (so slot 0 of an unrotated triangle is due south,
+as the paper's (0, -5)).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+if TYPE_CHECKING:
+    from swarmctl.mission.models import FormationSpec
+
+
+def polygon_slots(n: int, circumradius_m: float) -> np.ndarray:
+    """Vertices of a regular n-gon about the origin, slot 0 due south, counter-clockwise.
+
+    Shapes:
+        Returns (n, 2).
+    """
+    ang = -math.pi / 2 + 2 * math.pi * np.arange(n) / n
+    return circumradius_m * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+
+
+def line_slots(n: int, spacing_m: float) -> np.ndarray:
+    """n slots on the x axis, centred on the origin.
+
+    Shapes:
+        Returns (n, 2).
+    """
+    x = (np.arange(n) - (n - 1) / 2) * spacing_m
+    return np.stack([x, np.zeros(n)], axis=-1)
+
+
+def grid_slots(n: int, spacing_m: float, columns: int | None) -> np.ndarray:
+    """n slots on a row-major grid, centred on the origin.
+
+    Shapes:
+        Returns (n, 2).
+    """
+    cols = columns or math.ceil(math.sqrt(n))
+    rows = math.ceil(n / cols)
+    idx = np.arange(n)
+    x = (idx % cols - (cols - 1) / 2) * spacing_m
+    y = ((rows - 1) / 2 - idx // cols) * spacing_m
+    return np.stack([x, y], axis=-1)
+
+
+def shape_slots(spec: FormationSpec, n: int) -> np.ndarray:
+    """The formation's slots in the mission frame, before assignment.
+
+    Shapes:
+        Returns (n, 2) float64.
+    """
+    if spec.targets_m is not None:
+        return np.asarray(spec.targets_m, dtype=np.float64).reshape(n, 2)
+    if spec.shape in ("triangle", "circle"):
+        r = spec.circumradius_m
+        if r is None:
+            # side = 2 R sin(pi / n) for a regular n-gon.
+            r = spec.side_m / (2 * math.sin(math.pi / n)) if n > 1 else 0.0
+        base = polygon_slots(n, r)
+    elif spec.shape == "line":
+        base = line_slots(n, spec.spacing_m)
+    elif spec.shape == "grid":
+        base = grid_slots(n, spec.spacing_m, spec.columns)
+    else:  # pragma: no cover - the model validator rules this out
+        raise ValueError(f"unknown shape {spec.shape!r}")
+    th = math.radians(spec.rotation_deg)
+    rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    return base @ rot.T + np.asarray(spec.center_m, dtype=np.float64)
+
+
+def assign_slots(starts_m: np.ndarray, slots_m: np.ndarray) -> np.ndarray:
+    """Minimum-total-distance assignment of slots to drones (Hungarian algorithm).
+
+    Shapes:
+        starts_m, slots_m: (A, 2). Returns the reordered slots, (A, 2): row i is drone i's target.
+    """
+    cost = np.linalg.norm(starts_m[:, None, :] - slots_m[None, :, :], axis=-1)
+    rows, cols = linear_sum_assignment(cost)
+    out = np.empty_like(slots_m)
+    out[rows] = slots_m[cols]
+    return out
+
+
+def resolve_targets(spec: FormationSpec, starts_m: np.ndarray) -> np.ndarray:
+    """Each drone's target: the shape's slots, assigned fixed or optimally.
+
+    Shapes:
+        starts_m: (A, 2). Returns (A, 2) float64.
+    """
+    n = starts_m.shape[0]
+    slots = shape_slots(spec, n)
+    if spec.assignment == "optimal":
+        return assign_slots(starts_m, slots)
+    return slots.copy()

@@ -1,0 +1,388 @@
+"""Typed, frozen mission models: the one shape every part of swarmctl reads a mission in.
+
+A mission file (YAML) becomes a ``Mission`` in exactly one function, ``swarmctl.mission.load.load_mission``.
+Nothing past it sees a dict. Every field carries its unit in its name; the mission frame is ENU metres
+(x east, y north) about ``origin``. The reference for every field is ``docs/missions.md``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from functools import cached_property
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+Vec2 = tuple[float, float]
+ObservationMode = Literal["joint", "local", "relative"]
+StartMode = Literal["fixed", "jitter", "random"]
+
+
+class Frozen(BaseModel):
+    """Base for every mission model: immutable, unknown keys are errors, docstrings become descriptions."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True)
+
+
+class Origin(Frozen):
+    """The geodetic origin of the mission frame (WGS-84)."""
+
+    lat_deg: Annotated[float, Field(ge=-90, le=90)]
+    """Latitude of the mission frame's origin, degrees north."""
+    lon_deg: Annotated[float, Field(ge=-180, le=180)]
+    """Longitude of the mission frame's origin, degrees east."""
+    alt_m: float = 0.0
+    """Altitude of the origin above the WGS-84 ellipsoid (AMSL in SITL's --home), metres."""
+
+
+class DroneSpec(Frozen):
+    """One drone of the swarm."""
+
+    start_m: Vec2
+    """Start position [x, y] in the mission frame (ENU metres: x east, y north)."""
+    connect: str | None = None
+    """MAVSDK connection URL for real flight, e.g. ``serial:///dev/ttyAMA0:921600`` or
+    ``udpin://0.0.0.0:14541``. Unused on the surrogate; SITL links come from ``sitl-up``'s state file."""
+
+
+class FormationSpec(Frozen):
+    """Where the drones should end up: explicit target points, or a generated shape."""
+
+    targets_m: list[Vec2] | None = None
+    """Explicit target points [x, y] (mission frame, metres), one per drone. Excludes ``shape``."""
+    shape: Literal["triangle", "line", "circle", "grid"] | None = None
+    """A generated shape instead of ``targets_m``: triangle (3 drones), line, circle (regular polygon), grid."""
+    circumradius_m: float | None = Field(default=None, gt=0)
+    """triangle/circle: distance from the centre to every slot, metres."""
+    side_m: float | None = Field(default=None, gt=0)
+    """triangle/circle: side length of the regular polygon, metres (alternative to ``circumradius_m``)."""
+    spacing_m: float | None = Field(default=None, gt=0)
+    """line/grid: distance between neighbouring slots, metres."""
+    columns: int | None = Field(default=None, ge=1)
+    """grid: number of columns (default: ceil(sqrt(n)))."""
+    center_m: Vec2 = (0.0, 0.0)
+    """Centre of the generated shape in the mission frame, metres."""
+    rotation_deg: float = 0.0
+    """Counter-clockwise rotation of the generated shape about its centre, degrees. At 0 a triangle or
+    circle has a vertex due south of the centre (the paper's (0, -5))."""
+    assignment: Literal["fixed", "optimal"] = "fixed"
+    """How drones get slots: ``fixed`` (drone i gets slot i) or ``optimal`` (minimum total start-to-slot
+    distance, Hungarian algorithm)."""
+
+    @model_validator(mode="after")
+    def _one_source(self) -> FormationSpec:
+        if (self.targets_m is None) == (self.shape is None):
+            raise ValueError("give exactly one of targets_m or shape")
+        if self.shape in ("triangle", "circle"):
+            if (self.circumradius_m is None) == (self.side_m is None):
+                raise ValueError(f"shape {self.shape!r} needs exactly one of circumradius_m or side_m")
+        if self.shape in ("line", "grid") and self.spacing_m is None:
+            raise ValueError(f"shape {self.shape!r} needs spacing_m")
+        return self
+
+
+class Bounds(Frozen):
+    """An axis-aligned rectangle in the mission frame."""
+
+    x_min_m: float = -10.0
+    """West edge, metres."""
+    x_max_m: float = 10.0
+    """East edge, metres."""
+    y_min_m: float = -10.0
+    """South edge, metres."""
+    y_max_m: float = 10.0
+    """North edge, metres."""
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Bounds:
+        if not (self.x_min_m < self.x_max_m and self.y_min_m < self.y_max_m):
+            raise ValueError("need x_min_m < x_max_m and y_min_m < y_max_m")
+        return self
+
+    def contains(self, xy_m: Vec2, margin_m: float = 0.0) -> bool:
+        """Whether a point lies inside the rectangle shrunk by ``margin_m``."""
+        x, y = xy_m
+        return (
+            self.x_min_m + margin_m <= x <= self.x_max_m - margin_m
+            and self.y_min_m + margin_m <= y <= self.y_max_m - margin_m
+        )
+
+    def as_array(self) -> np.ndarray:
+        """``[[x_min, y_min], [x_max, y_max]]`` as float64, shape (2, 2)."""
+        return np.array([[self.x_min_m, self.y_min_m], [self.x_max_m, self.y_max_m]], dtype=np.float64)
+
+
+class ArenaSpec(Bounds):
+    """The area the drones may use: the boundary penalty, and the default geofence."""
+
+    terminate_on_exit: bool = False
+    """End the episode (as terminated) when a drone leaves the arena, besides the penalty."""
+
+
+class DynamicsSpec(Frozen):
+    """The surrogate's model of ArduCopter's GUIDED velocity loop (fitted by ``swarmctl sitl-identify``)."""
+
+    max_speed_m_s: float = Field(default=2.0, gt=0)
+    """Horizontal speed at action magnitude 1 per axis (the action is scaled by this), and the speed cap."""
+    max_accel_m_s2: float = Field(default=3.0, gt=0)
+    """Acceleration limit of the velocity loop, m/s^2."""
+    time_constant_s: float = Field(default=0.35, gt=0)
+    """Time constant of the first-order lag from commanded to actual velocity, seconds."""
+    substeps: int = Field(default=4, ge=1, le=100)
+    """Integration substeps per control period."""
+
+
+class RewardSpec(Frozen):
+    """Coefficients of the paper's shaped reward table. The paper gives no values; these are swarmctl's own."""
+
+    c1: float = Field(default=0.1, ge=0)
+    """Target distance term: reward -c1 * (|dx| + |dy|) per step (metres)."""
+    c2: float = Field(default=2.0, ge=0)
+    """Collision term slope (a magnitude): for s2 < d_ij < s1 each drone of the pair gets -c2 * (s1 - d_ij).
+    The paper's Eq. 1 writes c2 * (s1 - d_ij); with c2 >= 0 that is a penalty only if applied with a minus."""
+    s1_m: float = Field(default=1.5, gt=0)
+    """Distance at which pairwise repulsion starts, metres."""
+    s2_m: float = Field(default=0.5, gt=0)
+    """Collision distance, metres: d_ij <= s2 is a crash and terminates the episode."""
+    r_crash: float = Field(default=50.0, ge=0)
+    """Crash penalty (subtracted), per drone of the colliding pair."""
+    r_done: float = Field(default=20.0, ge=0)
+    """Formation success bonus, per drone inside d_done (d_done is the curriculum stage's threshold)."""
+    r_bound: float = Field(default=5.0, ge=0)
+    """Boundary penalty (subtracted) per step a drone is outside the arena."""
+    near_radius_m: float | None = Field(default=None, gt=0)
+    """Radius of the 'near target' zone for the near term; None means the stage's d_done."""
+    near_enter: float = 1.0
+    """Near term: reward on the step a drone enters the near zone."""
+    near_stay: float = 0.2
+    """Near term: reward per step a drone stays inside the near zone."""
+    near_leave: float = -1.0
+    """Near term: reward on the step a drone leaves the near zone (negative)."""
+    progress_improving: float = 0.05
+    """Progress term: reward when the distance to target shrank this step."""
+    progress_worsening: float = -0.05
+    """Progress term: reward when the distance to target grew this step (negative)."""
+
+    @model_validator(mode="after")
+    def _distances(self) -> RewardSpec:
+        if not self.s2_m < self.s1_m:
+            raise ValueError(f"need s2_m < s1_m (collision inside repulsion), got s2_m={self.s2_m}, s1_m={self.s1_m}")
+        return self
+
+
+class StageSpec(Frozen):
+    """One curriculum stage."""
+
+    threshold_m: float = Field(gt=0)
+    """Success radius d_done of this stage, metres: every drone within it at once is a success."""
+    max_episodes: int = Field(default=600, ge=1)
+    """Episodes after which the stage ends even if it has not converged (recorded as not converged)."""
+    success_window: int = Field(default=20, ge=1)
+    """Episodes in the sliding window the promotion rule looks at."""
+    promote_success_rate: float = Field(default=0.9, gt=0, le=1)
+    """Promote when the success rate over the window reaches this."""
+
+
+class CurriculumSpec(Frozen):
+    """Algorithm 1's curriculum: stages of shrinking success radius, each warm-started from the last."""
+
+    stages: list[StageSpec] = Field(
+        default_factory=lambda: [StageSpec(threshold_m=3.0), StageSpec(threshold_m=2.0), StageSpec(threshold_m=1.0)],
+        min_length=1,
+    )
+    """The stages, loosest first. The last stage's threshold is the mission's final success radius."""
+    warmup_episodes: int = Field(default=10, ge=0)
+    """Episodes at the start of every stage with exploration noise and no network updates."""
+
+    @model_validator(mode="after")
+    def _decreasing(self) -> CurriculumSpec:
+        t = [s.threshold_m for s in self.stages]
+        if any(b >= a for a, b in zip(t, t[1:], strict=False)):
+            raise ValueError(f"stage thresholds must strictly decrease, got {t}")
+        return self
+
+    @property
+    def thresholds_m(self) -> list[float]:
+        """Every stage's success radius, loosest first."""
+        return [s.threshold_m for s in self.stages]
+
+
+class NoiseSpec(Frozen):
+    """Exploration noise on the actions during training."""
+
+    kind: Literal["gaussian", "ou"] = "gaussian"
+    """Gaussian (independent per step) or Ornstein-Uhlenbeck (correlated) noise."""
+    sigma_start: float = Field(default=0.3, ge=0)
+    """Noise standard deviation at the start of each stage (action units, actions are in [-1, 1])."""
+    sigma_end: float = Field(default=0.05, ge=0)
+    """Noise standard deviation at the end of the decay."""
+    decay_episodes: int = Field(default=200, ge=1)
+    """Episodes over which sigma decays linearly from sigma_start to sigma_end, per stage."""
+    ou_theta: float = Field(default=0.15, ge=0)
+    """OU mean-reversion rate (per step), ``kind: ou`` only."""
+
+
+class TrainingSpec(Frozen):
+    """MADDPG hyperparameters (the paper's table as defaults), network sizes and collection."""
+
+    batch_size: int = Field(default=64, ge=1)
+    """Minibatch size per update."""
+    lr_actor: float = Field(default=5e-4, gt=0)
+    """Actor learning rate (Adam)."""
+    lr_critic: float = Field(default=1e-3, gt=0)
+    """Critic learning rate (Adam)."""
+    gamma: float = Field(default=0.85, gt=0, lt=1)
+    """Discount factor."""
+    buffer_size: int = Field(default=15000, ge=1)
+    """Replay buffer capacity, in joint transitions."""
+    tau: float = Field(default=0.005, gt=0, le=1)
+    """Soft target-network update rate."""
+    actor_hidden: list[int] = Field(default_factory=lambda: [64, 32, 16], min_length=1)
+    """Actor hidden layer widths (the paper: [obs, 64, 32, 16, 2])."""
+    critic_hidden: list[int] = Field(default_factory=lambda: [64, 32, 32], min_length=1)
+    """Critic hidden layer widths (the paper: [joint obs + joint action, 64, 32, 32, 1])."""
+    noise: NoiseSpec = Field(default_factory=NoiseSpec)
+    """Exploration noise."""
+    max_steps_per_episode: int = Field(default=100, ge=1)
+    """Time limit: an episode is truncated after this many control periods."""
+    seed: int = 0
+    """Seed for networks, noise, starts and sampling."""
+    num_envs: int = Field(default=1, ge=1)
+    """Surrogate envs collected from in parallel."""
+    updates_per_step: float = Field(default=1.0, gt=0)
+    """Update-to-data ratio: gradient updates per batched env step (fractions allowed)."""
+    learning_starts: int = Field(default=256, ge=0)
+    """Transitions in the buffer before the first update."""
+    starts: StartMode = "fixed"
+    """Episode start positions: the mission's ``start_m`` (fixed), those plus uniform jitter, or random."""
+    start_jitter_m: float = Field(default=0.5, ge=0)
+    """Half-width of the uniform jitter added to each start, metres (``starts: jitter``)."""
+
+
+class SafetySpec(Frozen):
+    """Limits the flight runtime's safety monitor enforces (see docs/safety.md)."""
+
+    min_separation_m: float = Field(default=1.0, gt=0)
+    """The separation shield slows or stops any pair predicted to come closer than this, metres."""
+    max_speed_m_s: float = Field(default=2.0, gt=0)
+    """Commanded horizontal speed is clamped to this, m/s."""
+    geofence: Bounds | None = None
+    """Horizontal geofence in the mission frame; None means the arena."""
+    telemetry_timeout_s: float = Field(default=1.0, gt=0)
+    """Telemetry older than this (any drone) makes all drones hold, seconds."""
+    hold_grace_s: float = Field(default=5.0, ge=0)
+    """After a hold caused by stale telemetry or a lost link, land after this many seconds, seconds."""
+
+
+class Mission(Frozen):
+    """A formation mission: the swarm, where it must go, and how to train and fly it."""
+
+    name: str = Field(min_length=1)
+    """Short name, used for run directories and logs."""
+    origin: Origin = Field(default_factory=lambda: Origin(lat_deg=-35.363262, lon_deg=149.165237, alt_m=584.0))
+    """Geodetic origin of the mission frame (default: ArduPilot's SITL home at CMAC, Canberra)."""
+    altitude_m: float = Field(default=5.0, gt=0)
+    """Fixed flight altitude of the 2-D formation plane, metres above the origin."""
+    control_period_s: float = Field(default=0.3, gt=0)
+    """One policy step, seconds of vehicle time (the paper: 0.3 s)."""
+    drones: list[DroneSpec] = Field(min_length=1)
+    """The drones, one entry each; drone i has MAVLink sysid i+1 and agent name uav_i."""
+    formation: FormationSpec
+    """The target formation."""
+    arena: ArenaSpec = Field(default_factory=ArenaSpec)
+    """The allowed area (boundary penalty, default geofence)."""
+    dynamics: DynamicsSpec = Field(default_factory=DynamicsSpec)
+    """The surrogate's velocity-loop model."""
+    reward: RewardSpec = Field(default_factory=RewardSpec)
+    """Reward coefficients."""
+    curriculum: CurriculumSpec = Field(default_factory=CurriculumSpec)
+    """Curriculum stages."""
+    training: TrainingSpec = Field(default_factory=TrainingSpec)
+    """MADDPG hyperparameters."""
+    observation: ObservationMode = "joint"
+    """What each actor sees: ``joint`` (all drones' [dx, dy, vx, vy], the paper), ``local`` (own 4-D only;
+    such a drone cannot see the others, so it cannot learn avoidance), or ``relative`` (own 4-D plus the
+    other drones' relative positions and velocities)."""
+    safety: SafetySpec = Field(default_factory=SafetySpec)
+    """Flight safety limits."""
+
+    @model_validator(mode="after")
+    def _cross_checks(self) -> Mission:
+        from swarmctl.mission.formations import resolve_targets
+
+        n = len(self.drones)
+        f = self.formation
+        if f.targets_m is not None and len(f.targets_m) != n:
+            raise ValueError(f"formation.targets_m has {len(f.targets_m)} points but there are {n} drones")
+        if f.shape == "triangle" and n != 3:
+            raise ValueError(f"formation.shape 'triangle' needs 3 drones, the mission has {n}")
+        for i, d in enumerate(self.drones):
+            if not self.arena.contains(d.start_m):
+                raise ValueError(f"drones[{i}].start_m {list(d.start_m)} is outside the arena")
+        targets = resolve_targets(f, np.asarray([d.start_m for d in self.drones], dtype=np.float64))
+        for i, t in enumerate(targets):
+            if not self.arena.contains((float(t[0]), float(t[1]))):
+                raise ValueError(f"formation target {i} {t.round(3).tolist()} is outside the arena")
+        if n > 1:
+            d = np.linalg.norm(targets[:, None] - targets[None], axis=-1)
+            d[np.diag_indices(n)] = np.inf
+            if d.min() <= self.reward.s2_m:
+                i, j = np.unravel_index(np.argmin(d), d.shape)
+                raise ValueError(
+                    f"formation slots {i} and {j} are {d.min():.3f} m apart, not farther than "
+                    f"reward.s2_m={self.reward.s2_m} (the collision distance)"
+                )
+            s = np.linalg.norm(
+                np.asarray([d.start_m for d in self.drones])[:, None] - np.asarray([d.start_m for d in self.drones])[None],
+                axis=-1,
+            )
+            s[np.diag_indices(n)] = np.inf
+            if s.min() <= self.reward.s2_m:
+                i, j = np.unravel_index(np.argmin(s), s.shape)
+                raise ValueError(f"drones[{i}] and drones[{j}] start {s.min():.3f} m apart, inside reward.s2_m")
+        return self
+
+    @property
+    def n_drones(self) -> int:
+        """Number of drones A."""
+        return len(self.drones)
+
+    @property
+    def agent_names(self) -> list[str]:
+        """``uav_0 .. uav_{A-1}``."""
+        return [f"uav_{i}" for i in range(self.n_drones)]
+
+    @cached_property
+    def starts_m(self) -> np.ndarray:
+        """Start positions, float64, shape (A, 2)."""
+        a = np.asarray([d.start_m for d in self.drones], dtype=np.float64)
+        a.setflags(write=False)
+        return a
+
+    @cached_property
+    def targets_m(self) -> np.ndarray:
+        """Target of each drone after slot assignment, float64, shape (A, 2)."""
+        from swarmctl.mission.formations import resolve_targets
+
+        a = resolve_targets(self.formation, self.starts_m)
+        a.setflags(write=False)
+        return a
+
+    @property
+    def final_threshold_m(self) -> float:
+        """The last curriculum stage's success radius: the mission's definition of success."""
+        return self.curriculum.stages[-1].threshold_m
+
+    @property
+    def geofence(self) -> Bounds:
+        """The safety geofence: ``safety.geofence``, or the arena."""
+        return self.safety.geofence or Bounds(**self.arena.model_dump(exclude={"terminate_on_exit"}))
+
+    def fingerprint(self) -> str:
+        """SHA-256 (hex, 16 chars) of the whole resolved mission, defaults included. Runs and checkpoints
+        record it; compatibility checks use the observation layout, not this."""
+        payload = self.model_dump(mode="json")
+        blob = json.dumps(payload, sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]

@@ -1,0 +1,1 @@
+"""Telemetry sinks (MQTT) and flight logs."""
