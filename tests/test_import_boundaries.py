@@ -1,0 +1,44 @@
+"""Dependency direction (docs/architecture.md): the sim, the learner and the mission code never import the
+vehicle or broker libraries, and `swarmctl --help` does not pay for torch."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+
+import pytest
+
+FORBIDDEN = ("mavsdk", "pymavlink", "aiomqtt", "paho")
+PURE_MODULES = [
+    "swarmctl.mission",
+    "swarmctl.sim.dynamics",
+    "swarmctl.sim.observations",
+    "swarmctl.sim.rewards",
+    "swarmctl.sim.greedy",
+    "swarmctl.envs.formation",
+    "swarmctl.learn.maddpg",
+    "swarmctl.learn.trainer",
+    "swarmctl.fly.safety",
+]
+
+
+def loaded_after_import(module: str) -> set[str]:
+    code = f"import json, sys; import {module}; print(json.dumps(sorted(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    return {name.split(".")[0] for name in json.loads(out.stdout)}
+
+
+@pytest.mark.parametrize("module", PURE_MODULES)
+def test_pure_modules_do_not_import_vehicle_or_broker_libraries(module: str) -> None:
+    if importlib.util.find_spec(module) is None:
+        pytest.skip(f"{module} does not exist")
+    bad = loaded_after_import(module) & set(FORBIDDEN)
+    assert not bad, f"{module} pulls in {sorted(bad)}"
+
+
+def test_cli_app_import_is_light() -> None:
+    loaded = loaded_after_import("swarmctl.cli.app")
+    heavy = loaded & {"torch", "mavsdk", "pymavlink", "aiomqtt", "matplotlib"}
+    assert not heavy, f"`swarmctl --help` imports {sorted(heavy)}; import them inside the commands"
