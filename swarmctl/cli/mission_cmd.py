@@ -112,6 +112,14 @@ def new(
     typer.echo(text, nl=False)
 
 
+@mission_app.command()
+def reference() -> None:
+    """Print the mission field reference (the tables in docs/missions.md), rendered from the models."""
+    from swarmctl.mission.reference import render_reference
+
+    typer.echo(render_reference(), nl=False)
+
+
 def register(app: typer.Typer) -> None:
     """Add the ``mission`` group to the root app."""
     app.add_typer(mission_app, name="mission")
