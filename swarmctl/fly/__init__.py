@@ -1,0 +1,1 @@
+"""Flying: the torch-free policy, the safety monitor and the flight runtime."""

@@ -1,0 +1,428 @@
+"""The flight safety monitor: pure functions from (state, telemetry, commands, now_s) to a ``Verdict``.
+
+Nothing here sleeps, reads a clock or touches a vehicle: time is the ``now_s`` argument and the monitor's
+memory is an immutable ``MonitorState`` passed in and returned, so every rule is deterministic and
+property-tested (tests/fly/test_safety.py). The runtime (``swarmctl.fly.runtime``) calls ``evaluate`` once per
+control period *after* the policy proposed its commands, and sends only what the verdict allows. The watchdog
+(``swarmctl.fly.runtime.Watchdog``, deciding with ``watchdog_stalled`` here) runs outside the control loop, in
+a thread, because MAVSDK re-sends the last setpoint at 20 Hz:
+a hung controller would otherwise keep a copter flying its last velocity and GUID_TIMEOUT would never fire.
+
+The monitors, in the order ``evaluate`` applies them (docs/safety.md has the table):
+
+1. operator commands (hold / resume / land / rtl / abort);
+2. lost link and stale telemetry -> all hold, then land after ``hold_grace_s``;
+3. geofence breach (a drone outside the fence) -> all land;
+4. speed clamp: every command is clipped to ``max_speed_m_s``;
+5. geofence shield: a command that would leave the fence within one control period loses its outward part;
+6. separation shield: a pair predicted to come within ``min_separation_m`` (plus a braking margin) during the
+   next control period is slowed, or stopped;
+7. a final check: a pair still predicted too close after the shield is stopped (both commands zero).
+
+Actions are ordered FLY < HOLD < LAND/RTL; LAND and RTL latch (a flight never resumes after them).
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from swarmctl.sim.dynamics import clip_norm
+
+
+class Action(enum.IntEnum):
+    """What the swarm does this control period; a larger value is more severe."""
+
+    FLY = 0
+    """Send the (shielded) commands."""
+    HOLD = 1
+    """Stay in GUIDED with zero velocity."""
+    LAND = 2
+    """Land every drone where it is."""
+    RTL = 3
+    """Return every drone to launch."""
+
+
+OPERATOR_KINDS = ("hold", "resume", "land", "rtl", "abort")
+
+
+@dataclass(frozen=True, slots=True)
+class Trip:
+    """One monitor firing: which monitor, why, and which drones (0-based ids)."""
+
+    monitor: str
+    """``operator``, ``link``, ``telemetry``, ``geofence``, ``speed``, ``separation``, ``watchdog``."""
+    reason: str
+    """Plain words with the numbers, e.g. ``uav_1 telemetry 1.42 s old > 1.00 s``."""
+    drone_ids: tuple[int, ...] = ()
+    action: Action = Action.FLY
+    """The action this trip asks for (FLY for a shield that only changed a command)."""
+
+    def to_json(self) -> dict:
+        return {"monitor": self.monitor, "reason": self.reason, "drones": list(self.drone_ids), "action": self.action.name}
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The monitor's decision for one control period."""
+
+    action: Action
+    cmd_m_s: np.ndarray
+    """Commanded horizontal velocity per drone in the mission frame, (A, 2); zeros unless ``action`` is FLY."""
+    trips: tuple[Trip, ...] = ()
+    aborted: bool = False
+    """The flight is ending because of a monitor or an operator abort (the CLI exits 4)."""
+
+    @property
+    def reasons(self) -> list[str]:
+        return [f"{t.monitor}: {t.reason}" for t in self.trips]
+
+    @property
+    def ends_flight(self) -> bool:
+        return self.action >= Action.LAND
+
+    def to_json(self) -> dict:
+        return {"action": self.action.name, "aborted": self.aborted, "trips": [t.to_json() for t in self.trips]}
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyParams:
+    """Plain numbers the monitor needs (built from the mission by ``from_mission``)."""
+
+    max_speed_m_s: float
+    min_separation_m: float
+    control_period_s: float
+    fence_min_m: tuple[float, float]
+    """Geofence south-west corner (x_min, y_min), mission frame metres."""
+    fence_max_m: tuple[float, float]
+    """Geofence north-east corner (x_max, y_max)."""
+    telemetry_timeout_s: float
+    hold_grace_s: float
+    max_accel_m_s2: float = 3.0
+    """Used for the braking margin of the separation shield."""
+    time_constant_s: float = 0.35
+    """The velocity loop's lag (the mission's ``dynamics``), also part of the braking margin."""
+    fence_margin_m: float = 0.5
+    """The fence shield keeps predicted positions this far inside the fence."""
+
+    @classmethod
+    def from_mission(cls, mission) -> SafetyParams:  # noqa: ANN001 - keeps pydantic out of the hot path
+        s = mission.safety
+        g = mission.geofence
+        return cls(
+            max_speed_m_s=min(s.max_speed_m_s, mission.dynamics.max_speed_m_s),
+            min_separation_m=s.min_separation_m,
+            control_period_s=mission.control_period_s,
+            fence_min_m=(g.x_min_m, g.y_min_m),
+            fence_max_m=(g.x_max_m, g.y_max_m),
+            telemetry_timeout_s=s.telemetry_timeout_s,
+            hold_grace_s=s.hold_grace_s,
+            max_accel_m_s2=mission.dynamics.max_accel_m_s2,
+            time_constant_s=mission.dynamics.time_constant_s,
+        )
+
+
+@dataclass(frozen=True)
+class MonitorState:
+    """What the monitor remembers between control periods (immutable; ``evaluate`` returns the next one)."""
+
+    hold_since_s: float | None = None
+    """When the current link/telemetry hold began (None: not holding for that)."""
+    operator_hold: bool = False
+    latched: Action | None = None
+    """LAND or RTL once decided: it never goes back."""
+    latched_aborted: bool = False
+    latched_trips: tuple[Trip, ...] = field(default_factory=tuple)
+
+
+@dataclass(frozen=True)
+class SwarmSnapshot:
+    """What the monitor sees of the swarm at ``now_s`` (mission frame).
+
+    Shapes:
+        pos_m, vel_m_s: (A, 2); stamp_s: (A,) time each drone's telemetry was received; connected: (A,) bool.
+    """
+
+    pos_m: np.ndarray
+    vel_m_s: np.ndarray
+    stamp_s: np.ndarray
+    connected: np.ndarray
+
+
+# ----------------------------------------------------------------------------------------------- shields
+
+
+def clamp_speed(cmd_m_s: np.ndarray, max_speed_m_s: float) -> np.ndarray:
+    """Clip every horizontal command to ``max_speed_m_s`` (direction kept; NaN/inf commands become zero).
+
+    Shapes:
+        cmd_m_s: (A, 2). Returns (A, 2).
+    """
+    cmd = np.where(np.isfinite(cmd_m_s), cmd_m_s, 0.0).astype(np.float64)
+    cmd[~np.isfinite(cmd_m_s).all(axis=-1)] = 0.0
+    return clip_norm(cmd, max_speed_m_s)
+
+
+def segment_min_distance(r0: np.ndarray, w: np.ndarray, horizon_s: float) -> np.ndarray:
+    """Smallest ``|r0 + w t|`` over ``t`` in [0, horizon_s] (closest approach of a pair moving at constant
+    relative velocity ``w`` from relative position ``r0``).
+
+    Shapes:
+        r0, w: (..., 2). Returns (...).
+    """
+    ww = np.einsum("...i,...i->...", w, w)
+    t = np.where(ww > 1e-18, -np.einsum("...i,...i->...", r0, w) / np.maximum(ww, 1e-18), 0.0)
+    t = np.clip(t, 0.0, horizon_s)
+    closest = r0 + w * t[..., None]
+    return np.sqrt(np.einsum("...i,...i->...", closest, closest))
+
+
+def _pair_required_m(pos_m: np.ndarray, vel_m_s: np.ndarray, i: int, j: int, p: SafetyParams) -> float:
+    """min_separation plus the distance the pair needs to brake from its current closing speed."""
+    r = pos_m[i] - pos_m[j]
+    d = float(np.hypot(*r))
+    n = r / d if d > 1e-9 else np.zeros(2)
+    closing_m_s = max(0.0, -float(np.dot(vel_m_s[i] - vel_m_s[j], n)))
+    # A copter told to stop keeps closing for a while: the velocity loop lags (about closing * tau) and then
+    # decelerates at most at max_accel (closing^2 / 2a; one drone's worth, although both brake). Without this
+    # margin a head-on pair at 2 m/s each ends up ~0.85 m apart with min_separation_m = 1 (see the closed-loop
+    # test in tests/fly/test_safety.py).
+    return p.min_separation_m + closing_m_s * p.time_constant_s + closing_m_s**2 / (2.0 * p.max_accel_m_s2)
+
+
+def _pair_violates(r0: np.ndarray, w: np.ndarray, required_m: float, horizon_s: float) -> bool:
+    """Predicted to end up closer than ``required_m`` and closer than now (so moving apart is always allowed)."""
+    d_now = float(np.hypot(*r0))
+    d_min = float(segment_min_distance(r0, w, horizon_s))
+    return d_min < min(required_m, d_now) - 1e-9
+
+
+def _pair_scale(r0: np.ndarray, w: np.ndarray, required_m: float, horizon_s: float) -> float:
+    """Largest s in [0, 1] such that the pair moving at ``s * w`` does not violate (bisection; the closest
+    approach is non-increasing in s because scaling w only lengthens the same segment)."""
+    if not _pair_violates(r0, w, required_m, horizon_s):
+        return 1.0
+    lo, hi = 0.0, 1.0
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        if _pair_violates(r0, w * mid, required_m, horizon_s):
+            hi = mid
+        else:
+            lo = mid
+    return lo
+
+
+def separation_shield(
+    pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray, p: SafetyParams
+) -> tuple[np.ndarray, tuple[Trip, ...]]:
+    """Slow or stop every pair predicted to come within the minimum separation during the next period.
+
+    A pair (i, j) is predicted by moving both drones at their commands for one control period; it violates if
+    its closest approach is below ``min_separation_m`` plus a braking margin (from the current closing speed)
+    and below the distance it has now. Both commands of a violating pair are scaled by the largest factor that
+    clears it; a drone in several pairs takes the smallest factor. A pair still violating after three passes
+    is stopped (both commands zero, which cannot bring it closer).
+
+    Shapes:
+        pos_m, vel_m_s, cmd_m_s: (A, 2). Returns the shielded commands (A, 2) and the trips.
+    """
+    a = pos_m.shape[0]
+    cmd = np.array(cmd_m_s, dtype=np.float64, copy=True)
+    horizon_s = p.control_period_s
+    required = {(i, j): _pair_required_m(pos_m, vel_m_s, i, j, p) for i in range(a) for j in range(i + 1, a)}
+    trips: list[Trip] = []
+    slowed: dict[tuple[int, int], float] = {}
+    for _ in range(3):
+        scale = np.ones(a)
+        for (i, j), req in required.items():
+            s = _pair_scale(pos_m[i] - pos_m[j], cmd[i] - cmd[j], req, horizon_s)
+            if s < 1.0:
+                scale[i] = min(scale[i], s)
+                scale[j] = min(scale[j], s)
+                slowed[(i, j)] = min(slowed.get((i, j), 1.0), s)
+        if np.all(scale >= 1.0):
+            break
+        cmd *= scale[:, None]
+    # Stopping one drone can make another pair (one that was following it) violate, so repeat to a fixed
+    # point; every pass zeroes at least one more drone, so this ends within A passes.
+    stopped: set[tuple[int, int]] = set()
+    changed = True
+    while changed:
+        changed = False
+        for (i, j), req in required.items():
+            if _pair_violates(pos_m[i] - pos_m[j], cmd[i] - cmd[j], req, horizon_s):
+                cmd[i] = 0.0
+                cmd[j] = 0.0
+                stopped.add((i, j))
+                changed = True
+    for (i, j), s in sorted(slowed.items()):
+        d = float(np.hypot(*(pos_m[i] - pos_m[j])))
+        what = "stopped" if (i, j) in stopped or s <= 1e-6 else f"slowed to {s:.2f}x"
+        trips.append(
+            Trip(
+                "separation",
+                f"uav_{i}-uav_{j} {d:.2f} m apart, predicted inside {required[(i, j)]:.2f} m within "
+                f"{horizon_s:.2f} s: {what}",
+                (i, j),
+            )
+        )
+    for i, j in sorted(stopped - set(slowed)):
+        trips.append(Trip("separation", f"uav_{i}-uav_{j} stopped (final check)", (i, j)))
+    return cmd, tuple(trips)
+
+
+def geofence_shield(pos_m: np.ndarray, cmd_m_s: np.ndarray, p: SafetyParams) -> tuple[np.ndarray, tuple[Trip, ...]]:
+    """Remove the outward part of any command that would take a drone past the fence (less a margin) within
+    one control period. Motion back inside is always allowed.
+
+    Shapes:
+        pos_m, cmd_m_s: (A, 2). Returns the shielded commands (A, 2) and the trips.
+    """
+    lo = np.asarray(p.fence_min_m) + p.fence_margin_m
+    hi = np.asarray(p.fence_max_m) - p.fence_margin_m
+    pred = pos_m + cmd_m_s * p.control_period_s
+    cmd = np.array(cmd_m_s, dtype=np.float64, copy=True)
+    out_lo = (pred < lo) & (cmd < 0)
+    out_hi = (pred > hi) & (cmd > 0)
+    cmd[out_lo | out_hi] = 0.0
+    trips = tuple(
+        Trip("geofence", f"uav_{i} would leave the fence (margin {p.fence_margin_m:g} m): outward command removed", (i,))
+        for i in np.flatnonzero((out_lo | out_hi).any(axis=-1))
+    )
+    return cmd, trips
+
+
+def fence_breaches(pos_m: np.ndarray, p: SafetyParams) -> np.ndarray:
+    """Which drones are outside the geofence now.
+
+    Shapes:
+        pos_m: (A, 2). Returns (A,) bool.
+    """
+    lo = np.asarray(p.fence_min_m)
+    hi = np.asarray(p.fence_max_m)
+    return ((pos_m < lo) | (pos_m > hi)).any(axis=-1) | ~np.isfinite(pos_m).all(axis=-1)
+
+
+def min_separation_m(pos_m: np.ndarray) -> float:
+    """Smallest pairwise distance (inf for one drone).
+
+    Shapes:
+        pos_m: (A, 2).
+    """
+    a = pos_m.shape[0]
+    if a < 2:
+        return float("inf")
+    d = np.linalg.norm(pos_m[:, None, :] - pos_m[None, :, :], axis=-1)
+    d[np.diag_indices(a)] = np.inf
+    return float(d.min())
+
+
+# ----------------------------------------------------------------------------------------------- evaluate
+
+
+def _end(state: MonitorState, action: Action, trips: tuple[Trip, ...], aborted: bool, a: int) -> tuple[Verdict, MonitorState]:
+    new = replace(state, latched=action, latched_aborted=aborted, latched_trips=trips)
+    return Verdict(action, np.zeros((a, 2)), trips, aborted), new
+
+
+def evaluate(
+    state: MonitorState,
+    snapshot: SwarmSnapshot,
+    cmd_m_s: np.ndarray,
+    now_s: float,
+    p: SafetyParams,
+    operator: tuple[str, ...] = (),
+) -> tuple[Verdict, MonitorState]:
+    """Run every monitor on one control period's proposed commands.
+
+    Args:
+        state: the previous ``MonitorState`` (``MonitorState()`` at the start of a flight).
+        snapshot: the swarm's latest telemetry, mission frame.
+        cmd_m_s: the policy's proposed velocity commands, mission frame.
+        now_s: the current time on the same clock as ``snapshot.stamp_s``.
+        p: the limits.
+        operator: operator commands accepted since the last call, oldest first.
+
+    Returns:
+        The verdict and the next state.
+
+    Shapes:
+        cmd_m_s: (A, 2).
+    """
+    a = snapshot.pos_m.shape[0]
+    if state.latched is not None:
+        return Verdict(state.latched, np.zeros((a, 2)), state.latched_trips, state.latched_aborted), state
+
+    # 1. operator commands
+    for kind in operator:
+        if kind == "hold":
+            state = replace(state, operator_hold=True)
+        elif kind == "resume":
+            state = replace(state, operator_hold=False)
+        elif kind == "land":
+            return _end(state, Action.LAND, (Trip("operator", "operator commanded land", (), Action.LAND),), False, a)
+        elif kind == "rtl":
+            return _end(state, Action.RTL, (Trip("operator", "operator commanded RTL", (), Action.RTL),), False, a)
+        elif kind == "abort":
+            return _end(state, Action.LAND, (Trip("operator", "operator abort: landing all", (), Action.LAND),), True, a)
+        else:
+            raise ValueError(f"unknown operator command {kind!r}; expected one of {OPERATOR_KINDS}")
+
+    # 2. lost link / stale telemetry
+    trips: list[Trip] = []
+    age_s = now_s - np.asarray(snapshot.stamp_s, dtype=np.float64)
+    lost = ~np.asarray(snapshot.connected, dtype=bool)
+    stale = ~(age_s <= p.telemetry_timeout_s)  # NaN stamps count as stale
+    for i in np.flatnonzero(lost):
+        trips.append(Trip("link", f"uav_{i} link lost", (int(i),), Action.HOLD))
+    for i in np.flatnonzero(stale & ~lost):
+        trips.append(
+            Trip("telemetry", f"uav_{i} telemetry {age_s[i]:.2f} s old > {p.telemetry_timeout_s:.2f} s", (int(i),), Action.HOLD)
+        )
+    if trips:
+        since = state.hold_since_s if state.hold_since_s is not None else now_s
+        state = replace(state, hold_since_s=since)
+        if now_s - since >= p.hold_grace_s:
+            trips.append(
+                Trip("telemetry" if not lost.any() else "link",
+                     f"no recovery within hold_grace_s={p.hold_grace_s:g} s: landing all", (), Action.LAND)
+            )
+            return _end(state, Action.LAND, tuple(trips), True, a)
+        return Verdict(Action.HOLD, np.zeros((a, 2)), tuple(trips), False), state
+    state = replace(state, hold_since_s=None)
+
+    # 3. geofence breach: a drone is outside the fence now
+    breach = fence_breaches(np.asarray(snapshot.pos_m, dtype=np.float64), p)
+    if breach.any():
+        bt = tuple(
+            Trip("geofence", f"uav_{i} at ({snapshot.pos_m[i][0]:.2f}, {snapshot.pos_m[i][1]:.2f}) is outside the fence: "
+                 "landing all", (int(i),), Action.LAND)
+            for i in np.flatnonzero(breach)
+        )
+        return _end(state, Action.LAND, bt, True, a)
+
+    if state.operator_hold:
+        return Verdict(Action.HOLD, np.zeros((a, 2)), (Trip("operator", "operator hold", (), Action.HOLD),)), state
+
+    # 4-7. shields
+    proposed = np.asarray(cmd_m_s, dtype=np.float64)
+    cmd = clamp_speed(proposed, p.max_speed_m_s)
+    over = np.linalg.norm(np.where(np.isfinite(proposed), proposed, np.inf), axis=-1) > p.max_speed_m_s + 1e-9
+    for i in np.flatnonzero(over):
+        trips.append(Trip("speed", f"uav_{i} command clamped to {p.max_speed_m_s:g} m/s", (int(i),)))
+    pos = np.asarray(snapshot.pos_m, dtype=np.float64)
+    vel = np.asarray(snapshot.vel_m_s, dtype=np.float64)
+    cmd, gt = geofence_shield(pos, cmd, p)
+    trips.extend(gt)
+    cmd, st = separation_shield(pos, vel, cmd, p)
+    trips.extend(st)
+    # The shields only ever shrink commands, but re-clamp so the bound holds by construction.
+    cmd = clamp_speed(cmd, p.max_speed_m_s)
+    return Verdict(Action.FLY, cmd, tuple(trips)), state
+
+
+def watchdog_stalled(last_beat_s: float, now_s: float, timeout_s: float) -> bool:
+    """Whether the control loop missed its heartbeat for longer than ``timeout_s``."""
+    return not (now_s - last_beat_s <= timeout_s)

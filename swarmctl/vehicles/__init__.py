@@ -1,0 +1,1 @@
+"""Vehicle links (MAVSDK) and the live World over them. Only mavsdk_link.py imports mavsdk."""

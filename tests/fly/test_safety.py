@@ -1,0 +1,229 @@
+"""The safety monitor: pure functions, property-tested."""
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from swarmctl.fly.safety import (
+    Action,
+    MonitorState,
+    SafetyParams,
+    SwarmSnapshot,
+    evaluate,
+    min_separation_m,
+    segment_min_distance,
+    separation_shield,
+    watchdog_stalled,
+)
+from swarmctl.mission import load_mission
+from swarmctl.sim.dynamics import DynamicsParams, step_dynamics
+
+P = SafetyParams(
+    max_speed_m_s=2.0,
+    min_separation_m=1.0,
+    control_period_s=0.3,
+    fence_min_m=(-10.0, -10.0),
+    fence_max_m=(10.0, 10.0),
+    telemetry_timeout_s=1.0,
+    hold_grace_s=5.0,
+    max_accel_m_s2=3.0,
+)
+
+xy = st.floats(-6.0, 6.0, allow_nan=False)
+speed = st.floats(-4.0, 4.0, allow_nan=False)
+
+
+def snap(pos, vel=None, stamp=None, connected=None, now=10.0):
+    pos = np.asarray(pos, dtype=float)
+    a = pos.shape[0]
+    return SwarmSnapshot(
+        pos_m=pos,
+        vel_m_s=np.zeros((a, 2)) if vel is None else np.asarray(vel, float),
+        stamp_s=np.full(a, now) if stamp is None else np.asarray(stamp, float),
+        connected=np.ones(a, bool) if connected is None else np.asarray(connected, bool),
+    )
+
+
+def arrays(a):
+    return st.lists(st.tuples(xy, xy), min_size=a, max_size=a).map(np.array)
+
+
+def cmds(a, lo=-4.0, hi=4.0):
+    return st.lists(st.tuples(st.floats(lo, hi), st.floats(lo, hi)), min_size=a, max_size=a).map(np.array)
+
+
+@given(a=st.integers(1, 5), data=st.data())
+def test_never_outputs_speed_above_max(a, data):
+    pos = data.draw(arrays(a))
+    vel = data.draw(cmds(a, -2, 2))
+    cmd = data.draw(cmds(a, -50, 50))
+    verdict, _ = evaluate(MonitorState(), snap(pos, vel), cmd, 10.0, P)
+    assert np.linalg.norm(verdict.cmd_m_s, axis=-1).max() <= P.max_speed_m_s + 1e-9
+
+
+def test_nan_and_inf_commands_become_zero():
+    verdict, _ = evaluate(MonitorState(), snap([[0, 0], [5, 5]]), np.array([[np.nan, 1.0], [np.inf, 0.0]]), 10.0, P)
+    np.testing.assert_array_equal(verdict.cmd_m_s, 0.0)
+
+
+@given(a=st.integers(2, 5), data=st.data())
+def test_after_shield_no_pair_is_predicted_to_close_in(a, data):
+    pos = data.draw(arrays(a))
+    vel = data.draw(cmds(a, -2, 2))
+    cmd = data.draw(cmds(a, -2, 2))
+    out, _ = separation_shield(pos, vel, cmd, P)
+    for i in range(a):
+        for j in range(i + 1, a):
+            r0 = pos[i] - pos[j]
+            d_now = np.hypot(*r0)
+            d_min = segment_min_distance(r0, out[i] - out[j], P.control_period_s)
+            assert d_min >= min(P.min_separation_m, d_now) - 1e-6
+
+
+@given(p0=st.tuples(xy, xy), p1=st.tuples(xy, xy), k=st.floats(0.05, 1.0), data=st.data())
+def test_pulling_two_drones_closer_never_relaxes_the_verdict(p0, p1, k, data):
+    vel = data.draw(cmds(2, -2, 2))
+    cmd = data.draw(cmds(2, -2, 2))
+    far = np.array([p0, p1], dtype=float)
+    near = far.copy()
+    near[1] = far[0] + k * (far[1] - far[0])
+    v_far, _ = evaluate(MonitorState(), snap(far, vel), cmd, 10.0, P)
+    v_near, _ = evaluate(MonitorState(), snap(near, vel), cmd, 10.0, P)
+    assert v_near.action >= v_far.action
+    sep_far = any(t.monitor == "separation" for t in v_far.trips)
+    sep_near = any(t.monitor == "separation" for t in v_near.trips)
+    assert sep_near or not sep_far
+    assert np.all(np.linalg.norm(v_near.cmd_m_s, axis=-1) <= np.linalg.norm(v_far.cmd_m_s, axis=-1) + 1e-6)
+
+
+@given(a=st.integers(3, 4), k=st.floats(0.1, 1.0), data=st.data())
+def test_pulling_a_swarm_together_never_removes_a_separation_trip(a, k, data):
+    pos = data.draw(arrays(a))
+    vel = data.draw(cmds(a, -2, 2))
+    cmd = data.draw(cmds(a, -2, 2))
+    near = pos[0] + k * (pos - pos[0])
+    _, t_far = separation_shield(pos, vel, cmd, P)
+    _, t_near = separation_shield(near, vel, cmd, P)
+    assert {t.drone_ids for t in t_far} <= {t.drone_ids for t in t_near}
+
+
+def test_head_on_pair_is_stopped_before_min_separation_in_closed_loop():
+    """Two drones flown at each other at full speed through the shield and the surrogate dynamics."""
+    pos = np.array([[-3.0, 0.0], [3.0, 0.0]])
+    vel = np.zeros((2, 2))
+    state = MonitorState()
+    closest = np.inf
+    trips = 0
+    for step in range(60):
+        cmd = np.array([[2.0, 0.0], [-2.0, 0.0]])  # straight at each other
+        verdict, state = evaluate(state, snap(pos, vel, now=step * 0.3), cmd, step * 0.3, P)
+        trips += sum(t.monitor == "separation" for t in verdict.trips)
+        # Fine integration so the closest approach between control steps is seen too.
+        for _ in range(6):
+            pos, vel = step_dynamics(pos[None], vel[None], verdict.cmd_m_s[None], DynamicsParams(2.0, 3.0, 0.35, 2, 0.05))
+            pos, vel = pos[0], vel[0]
+            closest = min(closest, min_separation_m(pos))
+    assert trips > 0
+    assert closest >= P.min_separation_m - 1e-6, closest
+    assert closest < 3.0  # they did approach: the shield slowed them, it did not freeze them at the start
+
+
+def test_moving_apart_is_allowed_inside_min_separation():
+    pos = np.array([[0.0, 0.0], [0.5, 0.0]])
+    cmd = np.array([[-1.0, 0.0], [1.0, 0.0]])
+    verdict, _ = evaluate(MonitorState(), snap(pos), cmd, 10.0, P)
+    np.testing.assert_allclose(verdict.cmd_m_s, cmd)
+
+
+def test_stale_telemetry_holds_then_lands_after_grace():
+    pos = [[0.0, 0.0], [5.0, 0.0]]
+    cmd = np.ones((2, 2))
+    state = MonitorState()
+    v, state = evaluate(state, snap(pos, stamp=[10.0, 8.5]), cmd, 10.0, P)
+    assert v.action is Action.HOLD and not v.aborted
+    np.testing.assert_array_equal(v.cmd_m_s, 0.0)
+    assert "uav_1 telemetry 1.50 s old" in v.reasons[0]
+    v, state = evaluate(state, snap(pos, stamp=[14.9, 8.5]), cmd, 14.9, P)
+    assert v.action is Action.HOLD
+    v, state = evaluate(state, snap(pos, stamp=[15.0, 8.5]), cmd, 15.0, P)
+    assert v.action is Action.LAND and v.aborted
+    assert any("hold_grace_s=5" in r for r in v.reasons)
+    # latched: fresh telemetry never brings it back
+    v, state = evaluate(state, snap(pos, now=20.0), cmd, 20.0, P)
+    assert v.action is Action.LAND
+
+
+def test_telemetry_recovering_within_grace_resumes():
+    pos = [[0.0, 0.0], [5.0, 0.0]]
+    cmd = np.full((2, 2), 0.1)
+    v, s = evaluate(MonitorState(), snap(pos, stamp=[10.0, 7.0]), cmd, 10.0, P)
+    assert v.action is Action.HOLD
+    v, s = evaluate(s, snap(pos, now=11.0), cmd, 11.0, P)
+    assert v.action is Action.FLY and s.hold_since_s is None
+    np.testing.assert_allclose(v.cmd_m_s, cmd)
+
+
+def test_lost_link_holds_then_lands():
+    pos = [[0.0, 0.0], [5.0, 0.0], [0.0, 5.0]]
+    v, s = evaluate(MonitorState(), snap(pos, connected=[True, False, True]), np.zeros((3, 2)), 10.0, P)
+    assert v.action is Action.HOLD and v.trips[0].monitor == "link" and v.trips[0].drone_ids == (1,)
+    v, s = evaluate(s, snap(pos, connected=[True, False, True], now=16.0), np.zeros((3, 2)), 16.0, P)
+    assert v.action is Action.LAND and v.aborted
+
+
+def test_nan_stamp_counts_as_stale():
+    v, _ = evaluate(MonitorState(), snap([[0, 0], [5, 0]], stamp=[10.0, np.nan]), np.zeros((2, 2)), 10.0, P)
+    assert v.action is Action.HOLD
+
+
+def test_geofence_breach_lands_all_and_aborts():
+    v, _ = evaluate(MonitorState(), snap([[0.0, 0.0], [10.5, 0.0]]), np.zeros((2, 2)), 10.0, P)
+    assert v.action is Action.LAND and v.aborted
+    assert "uav_1 at (10.50, 0.00) is outside the fence" in v.reasons[0]
+
+
+def test_geofence_shield_removes_outward_command_only():
+    v, _ = evaluate(MonitorState(), snap([[9.3, 0.0], [0.0, 0.0]]), np.array([[1.0, 1.0], [1.0, 0.0]]), 10.0, P)
+    assert v.action is Action.FLY
+    np.testing.assert_allclose(v.cmd_m_s, [[0.0, 1.0], [1.0, 0.0]])
+    assert v.trips[0].monitor == "geofence" and v.trips[0].drone_ids == (0,)
+
+
+def test_operator_commands():
+    pos = [[0.0, 0.0], [5.0, 0.0]]
+    cmd = np.full((2, 2), 0.5)
+    v, s = evaluate(MonitorState(), snap(pos), cmd, 10.0, P, operator=("hold",))
+    assert v.action is Action.HOLD and s.operator_hold
+    v, s = evaluate(s, snap(pos), cmd, 10.3, P)
+    assert v.action is Action.HOLD
+    v, s = evaluate(s, snap(pos), cmd, 10.6, P, operator=("resume",))
+    assert v.action is Action.FLY
+    v, _ = evaluate(s, snap(pos), cmd, 10.9, P, operator=("rtl",))
+    assert v.action is Action.RTL and not v.aborted
+    v, _ = evaluate(s, snap(pos), cmd, 10.9, P, operator=("land",))
+    assert v.action is Action.LAND and not v.aborted
+    v, _ = evaluate(s, snap(pos), cmd, 10.9, P, operator=("abort",))
+    assert v.action is Action.LAND and v.aborted
+    with pytest.raises(ValueError, match="unknown operator command 'explode'"):
+        evaluate(s, snap(pos), cmd, 10.9, P, operator=("explode",))
+
+
+def test_speed_clamp_is_reported():
+    v, _ = evaluate(MonitorState(), snap([[0.0, 0.0], [5.0, 5.0]]), np.array([[3.0, 4.0], [0.0, 0.0]]), 10.0, P)
+    np.testing.assert_allclose(v.cmd_m_s[0], [1.2, 1.6])
+    assert v.trips[0].monitor == "speed"
+
+
+def test_params_from_mission_take_the_tighter_speed():
+    m = load_mission("missions/triangle.yaml")
+    p = SafetyParams.from_mission(m)
+    assert p.max_speed_m_s == min(m.safety.max_speed_m_s, m.dynamics.max_speed_m_s)
+    assert p.fence_min_m == (m.geofence.x_min_m, m.geofence.y_min_m)
+    assert p.control_period_s == m.control_period_s
+
+
+def test_watchdog_stalled():
+    assert not watchdog_stalled(10.0, 10.5, 1.0)
+    assert watchdog_stalled(10.0, 11.01, 1.0)
+    assert watchdog_stalled(float("nan"), 11.0, 1.0)
