@@ -1,0 +1,308 @@
+"""The batched formation env: E swarms stepped at once over any ``World``, with masked auto-reset.
+
+Semantics (docs/surrogate.md):
+- ``actions`` (E, A, 2) are clipped to [-1, 1] and scaled by ``mission.dynamics.max_speed_m_s`` to the
+  commanded horizontal velocity (m/s); the world tracks it for one control period.
+- rewards are ``swarmctl.sim.rewards.compute_rewards`` (the paper's six terms), observations
+  ``swarmctl.sim.observations`` (layout ``mission.observation``), both from the world's state.
+- ``terminated``: a crash (some pair at or within s2), a success (every drone within the stage's d_done at
+  once), or, if ``arena.terminate_on_exit``, a drone outside the arena. ``truncated``: the time limit
+  ``training.max_steps_per_episode`` reached without termination. Never both.
+- envs that ended are reset inside ``step``: the returned obs is the new episode's first obs and
+  ``info["final_obs"]`` / ``info["final_joint_obs"]`` hold the ended episode's last obs (equal to obs for envs
+  that did not end), so a learner can bootstrap truncated episodes correctly.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from swarmctl.envs.surrogate import SurrogateWorld
+from swarmctl.envs.world import World
+from swarmctl.errors import MissionError
+from swarmctl.sim.dynamics import DynamicsParams
+from swarmctl.sim.observations import actor_obs, drone_features, joint_obs, obs_dim
+from swarmctl.sim.rewards import (
+    TERM_NAMES,
+    RewardParams,
+    compute_rewards,
+    distances_to_targets,
+    near_radius,
+    pairwise_distances,
+)
+
+START_MODES = ("fixed", "jitter", "random")
+_MAX_START_ROUNDS = 200
+
+
+def sample_starts(
+    mode: str,
+    base_starts_m: np.ndarray,
+    num: int,
+    rng: np.random.Generator,
+    *,
+    jitter_m: float,
+    bounds_min_m: tuple[float, float],
+    bounds_max_m: tuple[float, float],
+    s1_m: float,
+    s2_m: float,
+) -> np.ndarray:
+    """Start positions for ``num`` episodes.
+
+    - ``fixed``: the mission's starts.
+    - ``jitter``: the mission's starts plus uniform noise in [-jitter_m, jitter_m] per axis, resampled until
+      every drone is inside the arena and every pair is farther apart than s1 (than s2 if the mission's own
+      starts are closer than s1).
+    - ``random``: uniform in the arena shrunk by a margin (1 m, or a quarter of the smaller side if that is
+      less), resampled until every pair is farther apart than s1.
+
+    Resampling redraws only the invalid rows, a bounded number of rounds; a mission where no valid start can
+    be found raises ``MissionError``.
+
+    Shapes:
+        base_starts_m: (A, 2). Returns (num, A, 2).
+    """
+    num_drones = base_starts_m.shape[0]
+    if mode == "fixed":
+        return np.broadcast_to(base_starts_m, (num, num_drones, 2)).copy()
+    lo = np.asarray(bounds_min_m, dtype=np.float64)
+    hi = np.asarray(bounds_max_m, dtype=np.float64)
+    if mode == "jitter":
+        base_sep = pairwise_distances(base_starts_m[None]).min() if num_drones > 1 else np.inf
+        spacing_m = s1_m if base_sep > s1_m else s2_m
+
+        def draw(n: int) -> np.ndarray:
+            return base_starts_m + rng.uniform(-jitter_m, jitter_m, size=(n, num_drones, 2))
+
+        box_lo, box_hi = lo, hi
+    elif mode == "random":
+        margin_m = min(1.0, 0.25 * float((hi - lo).min()))
+        box_lo, box_hi = lo + margin_m, hi - margin_m
+        spacing_m = s1_m
+
+        def draw(n: int) -> np.ndarray:
+            return rng.uniform(box_lo, box_hi, size=(n, num_drones, 2))
+
+    else:
+        raise MissionError(f"unknown start mode {mode!r}", hint=f"use one of {', '.join(START_MODES)}")
+
+    def invalid(s: np.ndarray) -> np.ndarray:
+        bad = ((s < box_lo) | (s > box_hi)).any(axis=(1, 2))
+        if num_drones > 1:
+            bad |= pairwise_distances(s).min(axis=(1, 2)) <= spacing_m
+        return bad
+
+    starts = draw(num)
+    bad = invalid(starts)
+    for _ in range(_MAX_START_ROUNDS):
+        if not bad.any():
+            return starts
+        idx = np.flatnonzero(bad)
+        starts[idx] = draw(idx.size)
+        bad[idx] = invalid(starts[idx])
+    raise MissionError(
+        f"could not place {num_drones} drones with '{mode}' starts at least {spacing_m:g} m apart inside the "
+        f"arena after {_MAX_START_ROUNDS} tries",
+        hint="enlarge the arena, reduce training.start_jitter_m or reward.s1_m, or use starts: fixed",
+    )
+
+
+class FormationEnv:
+    """E formation episodes over one ``World`` (default: the vectorized surrogate), stepped at once.
+
+    Args:
+        mission: the mission (targets, arena, dynamics, reward, observation layout, time limit).
+        num_envs: E; defaults to the world's, or 1.
+        world: what moves the drones; defaults to ``SurrogateWorld``.
+        threshold_m: the success radius d_done; defaults to ``mission.final_threshold_m``.
+        starts: ``fixed`` | ``jitter`` | ``random``; defaults to ``mission.training.starts``.
+        seed: seeds the start sampler; defaults to ``mission.training.seed``.
+
+    Shapes:
+        reset() -> obs (E, A, obs_dim), info. step(actions (E, A, 2)) -> obs (E, A, obs_dim), rewards (E, A),
+        terminated (E,), truncated (E,), info. Every returned array is fresh (never overwritten later).
+    """
+
+    def __init__(
+        self,
+        mission,  # noqa: ANN001 - a swarmctl.mission.Mission
+        num_envs: int | None = None,
+        world: World | None = None,
+        threshold_m: float | None = None,
+        starts: str | None = None,
+        seed: int | None = None,
+    ) -> None:
+        self.mission = mission
+        self.num_agents = mission.n_drones
+        self.agent_names = list(mission.agent_names)
+        if world is None:
+            world = SurrogateWorld(DynamicsParams.from_mission(mission), num_envs or 1, self.num_agents)
+        elif num_envs is not None and num_envs != world.num_envs:
+            raise ValueError(f"num_envs={num_envs} but the world has {world.num_envs} envs")
+        if world.num_drones != self.num_agents:
+            raise MissionError(
+                f"the world has {world.num_drones} drones but mission {mission.name!r} has {self.num_agents}"
+            )
+        self.world = world
+        self.num_envs = world.num_envs
+        self.reward_params = RewardParams.from_mission(mission)
+        self.max_speed_m_s = float(mission.dynamics.max_speed_m_s)
+        self.max_steps = int(mission.training.max_steps_per_episode)
+        self.control_period_s = float(mission.control_period_s)
+        self.observation_mode = mission.observation
+        self.obs_dim = obs_dim(self.observation_mode, self.num_agents)
+        self.joint_obs_dim = 4 * self.num_agents
+        self.action_dim = 2
+        self.term_names = TERM_NAMES
+        self.terminate_on_exit = bool(mission.arena.terminate_on_exit)
+        self.start_mode = starts if starts is not None else mission.training.starts
+        if self.start_mode not in START_MODES:
+            raise MissionError(f"unknown start mode {self.start_mode!r}", hint=f"use one of {', '.join(START_MODES)}")
+        self.start_jitter_m = float(mission.training.start_jitter_m)
+        self.base_starts_m = np.array(mission.starts_m, dtype=np.float64)
+        self.targets_m = np.broadcast_to(np.asarray(mission.targets_m, dtype=np.float64),
+                                         (self.num_envs, self.num_agents, 2)).copy()
+        self.seed = mission.training.seed if seed is None else seed
+        self.rng = np.random.default_rng(self.seed)
+
+        shape = (self.num_envs, self.num_agents)
+        self._cmd = np.empty(shape + (2,), dtype=np.float64)
+        self._prev_dist = np.full(shape, np.inf)
+        self._prev_near = np.zeros(shape, dtype=bool)
+        self._steps = np.zeros(self.num_envs, dtype=np.int64)
+        self._return = np.zeros(shape)
+        self._joint: np.ndarray | None = None
+        self._all = np.ones(self.num_envs, dtype=bool)
+        self._threshold_m = 0.0
+        self.set_threshold(mission.final_threshold_m if threshold_m is None else threshold_m)
+
+    # -- configuration -------------------------------------------------------------------------------------
+    @property
+    def threshold_m(self) -> float:
+        """The current success radius d_done, metres."""
+        return self._threshold_m
+
+    def set_threshold(self, threshold_m: float) -> None:
+        """Set the success radius d_done (the curriculum stage). Takes effect from the next step."""
+        t = float(threshold_m)
+        if not t > 0:
+            raise MissionError(f"the success threshold must be > 0 m, got {threshold_m}",
+                               hint="pass a positive --threshold-m")
+        self._threshold_m = t
+        self._near_r = near_radius(self.reward_params, t)
+        # Re-evaluate "was near" against the new zone so the change itself earns no enter/leave reward.
+        self._prev_near = self._prev_dist < self._near_r
+
+    # -- episode API ---------------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start a new episode in every env. ``seed`` re-seeds the start sampler (same seed, same rollout)."""
+        if seed is not None:
+            self.seed = seed
+            self.rng = np.random.default_rng(seed)
+        self._reset_envs(self._all)
+        obs = self._observe()
+        pos = self.world.pos_m
+        info = {
+            "pos_m": pos.copy(),
+            "dist_m": self._prev_dist.copy(),
+            "min_separation_m": self._min_separation(pos),
+        }
+        return obs, info
+
+    def step(
+        self, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """Apply normalized actions in [-1, 1] to every drone of every env and advance one control period."""
+        if self._joint is None:
+            raise RuntimeError("FormationEnv.step() called before reset()")
+        cmd = self._cmd
+        np.maximum(actions, -1.0, out=cmd)
+        np.minimum(cmd, 1.0, out=cmd)
+        cmd *= self.max_speed_m_s
+        world = self.world
+        world.step(cmd)
+        pos, vel = world.pos_m, world.vel_m_s
+
+        r = compute_rewards(pos, self.targets_m, self._prev_dist, self._prev_near, self._threshold_m,
+                            self.reward_params)
+        self._prev_dist = r.dist_m
+        self._prev_near = r.near
+        steps = self._steps
+        steps += 1
+        self._return += r.total
+        oob = r.out_of_bounds.any(axis=-1)
+        terminated = r.crashed | r.success
+        if self.terminate_on_exit:
+            terminated |= oob
+        truncated = steps >= self.max_steps
+        truncated &= ~terminated
+        ended = terminated | truncated
+
+        info: dict[str, Any] = {
+            "success": r.success,
+            "crashed": r.crashed,
+            "out_of_bounds": oob,
+            "min_separation_m": r.min_separation_m,
+            "dist_m": r.dist_m,
+            "pos_m": pos.copy(),
+            "vel_m_s": vel.copy(),
+            "reward_terms": r.terms,
+            "ended": ended,
+        }
+        obs = self._observe()
+        if ended.any():
+            info["final_obs"] = obs
+            info["final_joint_obs"] = self._joint
+            info["episode_return"] = np.where(ended[:, None], self._return, np.nan)
+            info["episode_length"] = np.where(ended, steps, 0)
+            self._reset_envs(ended)
+            obs = self._observe()
+        else:
+            info["final_obs"] = obs
+            info["final_joint_obs"] = self._joint
+        return obs, r.total, terminated, truncated, info
+
+    def joint_obs(self) -> np.ndarray:
+        """The current joint observation (the critic's x), (E, 4A)."""
+        if self._joint is None:
+            raise RuntimeError("FormationEnv.joint_obs() called before reset()")
+        return self._joint
+
+    @property
+    def episode_steps(self) -> np.ndarray:
+        """Steps taken so far in each env's current episode, (E,)."""
+        return self._steps.copy()
+
+    # -- internals -----------------------------------------------------------------------------------------
+    def _observe(self) -> np.ndarray:
+        pos, vel = self.world.pos_m, self.world.vel_m_s
+        feats = drone_features(pos, vel, self.targets_m)
+        self._joint = joint_obs(feats)
+        return actor_obs(feats, self.observation_mode, pos, vel)
+
+    def _min_separation(self, pos: np.ndarray) -> np.ndarray:
+        if self.num_agents < 2:
+            return np.full(self.num_envs, np.inf)
+        return pairwise_distances(pos).min(axis=(1, 2))
+
+    def _reset_envs(self, mask: np.ndarray) -> None:
+        p = self.reward_params
+        n = int(mask.sum())
+        new = sample_starts(
+            self.start_mode, self.base_starts_m, n, self.rng,
+            jitter_m=self.start_jitter_m, bounds_min_m=p.bounds_min_m, bounds_max_m=p.bounds_max_m,
+            s1_m=p.s1_m, s2_m=p.s2_m,
+        )
+        if n == self.num_envs:
+            starts = new
+        else:
+            starts = np.zeros((self.num_envs, self.num_agents, 2))
+            starts[mask] = new
+        self.world.reset(mask, starts)
+        # Unmasked envs get bit-identical values back (same state, same computation).
+        self._prev_dist = distances_to_targets(self.world.pos_m, self.targets_m)
+        self._prev_near = self._prev_dist < self._near_r
+        self._steps[mask] = 0
+        self._return[mask] = 0.0

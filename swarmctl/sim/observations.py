@@ -1,0 +1,125 @@
+"""Observations, computed from world state only (any World: surrogate, SITL, real copters).
+
+Every drone's feature vector is the paper's ``o_i = [dx, dy, vx, vy]`` with ``dx = x - x_target`` (metres) and
+``vx`` its velocity (m/s), both in the mission frame (ENU: x east, y north). Values are raw SI units; nothing is
+normalised here (a learner may scale them). Three actor layouts exist (``Mission.observation``):
+
+- ``joint``: the paper's ``x = [o_1, ..., o_N]`` in agent order, identical for every agent (4A values).
+- ``local``: the drone's own ``o_i`` only (4 values). Such a drone cannot see the others.
+- ``relative``: own ``o_i``, then for every other drone j in agent order (self skipped)
+  ``[x_j - x_i, y_j - y_i, vx_j - vx_i, vy_j - vy_i]`` (4 + 4(A-1) values).
+
+The critic's input is always the joint vector (``joint_obs``).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+OBSERVATION_MODES = ("joint", "local", "relative")
+FEATURES_PER_DRONE = 4
+
+
+def obs_dim(mode: str, num_drones: int) -> int:
+    """Length of one actor observation for ``mode`` and ``num_drones`` drones."""
+    if mode == "joint":
+        return FEATURES_PER_DRONE * num_drones
+    if mode == "local":
+        return FEATURES_PER_DRONE
+    if mode == "relative":
+        return FEATURES_PER_DRONE * num_drones
+    raise ValueError(f"unknown observation mode {mode!r}; expected one of {OBSERVATION_MODES}")
+
+
+def drone_features(
+    pos_m: np.ndarray, vel_m_s: np.ndarray, targets_m: np.ndarray, out: np.ndarray | None = None
+) -> np.ndarray:
+    """Per-drone features ``[dx, dy, vx, vy]`` with ``dx = x - x_target``.
+
+    Args:
+        pos_m: positions, metres.
+        vel_m_s: velocities, m/s.
+        targets_m: each drone's target; broadcasts against ``pos_m`` (e.g. (A, 2) or (E, A, 2)).
+        out: optional float64 buffer to write into.
+
+    Shapes:
+        pos_m, vel_m_s: (E, A, 2); targets_m: (A, 2) or (E, A, 2). Returns (E, A, 4).
+    """
+    if out is None:
+        out = np.empty(pos_m.shape[:-1] + (FEATURES_PER_DRONE,), dtype=np.float64)
+    np.subtract(pos_m, targets_m, out=out[..., 0:2])
+    out[..., 2:4] = vel_m_s
+    return out
+
+
+def joint_obs(features: np.ndarray) -> np.ndarray:
+    """The joint observation ``[o_1, ..., o_N]`` (the critic's x), a view when ``features`` is contiguous.
+
+    Shapes:
+        features: (E, A, 4). Returns (E, 4A).
+    """
+    return features.reshape(features.shape[0], -1)
+
+
+@lru_cache(maxsize=64)
+def _others_index(num_drones: int) -> np.ndarray:
+    """For each drone i, the other drones' indices in agent order, self skipped. Shape (A, A-1)."""
+    idx = np.array([[j for j in range(num_drones) if j != i] for i in range(num_drones)], dtype=np.intp)
+    idx = idx.reshape(num_drones, max(num_drones - 1, 0))
+    idx.setflags(write=False)
+    return idx
+
+
+def actor_obs(
+    features: np.ndarray,
+    mode: str,
+    pos_m: np.ndarray | None = None,
+    vel_m_s: np.ndarray | None = None,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """Every agent's actor observation in the layout ``mode`` (see the module docstring).
+
+    Args:
+        features: ``drone_features`` output.
+        mode: ``joint``, ``local`` or ``relative``.
+        pos_m, vel_m_s: needed by ``relative`` only (relative positions are not recoverable from ``dx``
+            when targets differ); defaults to None.
+        out: optional float64 buffer to write into.
+
+    Shapes:
+        features: (E, A, 4); pos_m, vel_m_s: (E, A, 2). Returns (E, A, obs_dim(mode, A)).
+    """
+    num_envs, num_drones = features.shape[0], features.shape[1]
+    dim = obs_dim(mode, num_drones)
+    if out is None:
+        out = np.empty((num_envs, num_drones, dim), dtype=np.float64)
+    if mode == "joint":
+        out[...] = features.reshape(num_envs, 1, dim)
+    elif mode == "local":
+        out[...] = features
+    else:  # relative (obs_dim already rejected unknown modes)
+        if pos_m is None or vel_m_s is None:
+            raise ValueError("observation mode 'relative' needs pos_m and vel_m_s")
+        out[..., 0:4] = features
+        if num_drones > 1:
+            others = _others_index(num_drones)
+            rel = out[..., 4:].reshape(num_envs, num_drones, num_drones - 1, 4)
+            # rel[e, i, k] = state[e, others[i, k]] - state[e, i]
+            np.subtract(pos_m[:, others], pos_m[:, :, None, :], out=rel[..., 0:2])
+            np.subtract(vel_m_s[:, others], vel_m_s[:, :, None, :], out=rel[..., 2:4])
+    return out
+
+
+def observe(
+    pos_m: np.ndarray, vel_m_s: np.ndarray, targets_m: np.ndarray, mode: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Actor observations and the joint (critic) observation straight from world state.
+
+    Shapes:
+        pos_m, vel_m_s: (E, A, 2); targets_m: (A, 2) or (E, A, 2).
+        Returns obs (E, A, obs_dim(mode, A)) and joint (E, 4A).
+    """
+    feats = drone_features(pos_m, vel_m_s, targets_m)
+    return actor_obs(feats, mode, pos_m, vel_m_s), joint_obs(feats).copy()
