@@ -109,7 +109,7 @@ def _diag_inf(num_drones: int) -> np.ndarray:
     return d
 
 
-def _as_complex(xy: np.ndarray) -> np.ndarray:
+def as_complex(xy: np.ndarray) -> np.ndarray:
     """View a float64 (..., 2) array as complex128 (...) without copying when possible."""
     xy = np.ascontiguousarray(xy, dtype=np.float64)
     return xy.view(np.complex128)[..., 0]
@@ -121,7 +121,7 @@ def pairwise_distances(pos_m: np.ndarray) -> np.ndarray:
     Shapes:
         pos_m: (E, A, 2). Returns (E, A, A).
     """
-    pc = _as_complex(pos_m)
+    pc = as_complex(pos_m)
     d = np.abs(pc[:, :, None] - pc[:, None, :])
     d += _diag_inf(pos_m.shape[1])
     return d
@@ -133,7 +133,7 @@ def distances_to_targets(pos_m: np.ndarray, targets_m: np.ndarray) -> np.ndarray
     Shapes:
         pos_m: (E, A, 2); targets_m: (A, 2) or (E, A, 2). Returns (E, A).
     """
-    return np.abs(_as_complex(pos_m - targets_m))
+    return np.abs(as_complex(pos_m - targets_m))
 
 
 def near_radius(p: RewardParams, threshold_m: float) -> float:
