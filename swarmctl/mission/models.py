@@ -276,6 +276,28 @@ class SafetySpec(Frozen):
     """After a hold caused by stale telemetry or a lost link, land after this many seconds, seconds."""
 
 
+class TelemetrySpec(Frozen):
+    """MQTT telemetry and operator commands (see docs/mqtt.md). ``--mqtt`` and ``$SWARMCTL_MQTT_URL`` win
+    over ``mqtt_url``."""
+
+    mqtt_url: str | None = None
+    """Broker URL, ``mqtt://user@host:1883/prefix`` or ``mqtts://...``; None means no telemetry unless
+    ``--mqtt`` or ``$SWARMCTL_MQTT_URL`` is given. Keep passwords out of mission files: a URL with a user
+    and no password takes ``$SWARMCTL_MQTT_PASSWORD``."""
+    rate_hz: float = Field(default=5.0, gt=0, le=100)
+    """Per-drone state and swarm status are published at most this often, messages per second."""
+    queue_size: int = Field(default=1000, ge=1)
+    """Publisher queue bound; when full the oldest message is dropped (and counted)."""
+    command_window_s: float = Field(default=10.0, gt=0)
+    """Operator commands signed longer ago than this (or this far in the future) are refused, seconds."""
+
+    @model_validator(mode="after")
+    def _url_scheme(self) -> TelemetrySpec:
+        if self.mqtt_url is not None and not self.mqtt_url.startswith(("mqtt://", "mqtts://")):
+            raise ValueError("mqtt_url must start with mqtt:// or mqtts://")
+        return self
+
+
 class Mission(Frozen):
     """A formation mission: the swarm, where it must go, and how to train and fly it."""
 
@@ -307,6 +329,8 @@ class Mission(Frozen):
     other drones' relative positions and velocities)."""
     safety: SafetySpec = Field(default_factory=SafetySpec)
     """Flight safety limits."""
+    telemetry: TelemetrySpec = Field(default_factory=TelemetrySpec)
+    """MQTT telemetry and operator commands."""
 
     @model_validator(mode="after")
     def _cross_checks(self) -> Mission:
