@@ -40,6 +40,7 @@ class RichDownloadProgress:
             TimeRemainingColumn(),
             console=self._console,
             disable=not self._console.is_terminal,
+            transient=True,
         )
         self._task: TaskID | None = None
 
@@ -92,8 +93,12 @@ def sitl_fetch(
             show_default=False,
         ),
     ] = None,
-    force: Annotated[bool, typer.Option("--force", help="Download again even if the cache holds this version.")] = False,
-    timeout_s: Annotated[float, typer.Option("--timeout-s", help="Network timeout per connect and read.")] = 30.0,
+    force: Annotated[
+        bool, typer.Option("--force", help="Download again even if the cache holds this version.")
+    ] = False,
+    timeout_s: Annotated[
+        float, typer.Option("--timeout-s", help="Network timeout per connect and read.")
+    ] = 30.0,
 ) -> None:
     """Download ArduPilot's publicly built ArduCopter SITL and its default parameters into the cache.
 

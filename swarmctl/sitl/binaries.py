@@ -628,9 +628,9 @@ def fetch_binary(
             finally:
                 if staging.exists():
                     shutil.rmtree(staging, ignore_errors=True)
-    except PermissionError as err:
+    except OSError as err:  # permissions, a full disk, a file where a folder should be
         raise VehicleError(
-            f"cannot write the SITL cache {cache_root}: {err.strerror} ({err.filename})",
+            f"cannot write the SITL cache {cache_root}: {err.strerror or err} ({err.filename})",
             hint=f"pass --cache-dir DIR or set {ENV_CACHE_DIR} to a writable folder",
         ) from None
     entry = load_cache_entry(entry_dir, version, board)
