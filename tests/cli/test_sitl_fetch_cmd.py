@@ -147,3 +147,27 @@ def test_help() -> None:
     assert r.exit_code == 0
     for flag in ("--version", "--base-url", "--params-base-url", "--cache-dir", "--force"):
         assert flag in r.stdout
+
+
+def test_rich_progress_bar_draws_each_file(server, tmp_path: Path) -> None:
+    import io
+
+    from rich.console import Console
+
+    from swarmctl.cli.sitl_fetch_cmd import RichDownloadProgress
+    from swarmctl.sitl.binaries import fetch_binary
+
+    out = io.StringIO()
+    console = Console(file=out, force_terminal=True, width=120)
+    with RichDownloadProgress(console) as progress:
+        fetch_binary(
+            base_url=server.base_url,
+            params_base_url=server.params_base_url,
+            cache_dir=tmp_path,
+            progress=progress,
+            env={},
+        )
+    drawn = out.getvalue()
+    for label in ("git-version.txt", "firmware-version.txt", "arducopter stable", "copter.parm"):
+        assert label in drawn
+    assert "200.0/200.0 kB" in drawn  # the fake binary's size, as rich's DownloadColumn writes it
