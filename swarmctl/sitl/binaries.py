@@ -428,6 +428,8 @@ def _locked(version_dir: Path) -> Iterator[None]:
     try:
         lock_file = (version_dir / ".lock").open("a")
     except PermissionError:
+        lock_file = None
+    if lock_file is None:
         # A read-only shared cache: reading needs no lock, and a download fails later with a clear message.
         yield
         return
@@ -459,6 +461,8 @@ def load_cache_entry(entry_dir: Path, version: str, board: str) -> ResolvedBinar
             raise ValueError(f"schema {manifest['schema']!r}, board {manifest['board']!r}")
         records = {name: str(files[name]["sha256"]) for name in (BINARY_NAME, PARAMS_NAME)}
         records.update({name: str(rec["sha256"]) for name, rec in files.items()})
+        if any("/" in name or name.startswith(".") for name in records):
+            raise ValueError("a file name with a path in it")
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise VehicleError(
             f"the SITL cache manifest {manifest_path} is unreadable or not swarmctl's ({type(err).__name__}: {err})",

@@ -275,6 +275,29 @@ def test_a_missing_cache_file_or_bad_manifest_is_refused(server, tmp_path: Path)
     with pytest.raises(VehicleError, match=r"manifest .*manifest\.json is unreadable") as exc:
         fetch(server, tmp_path)
     assert "--force" in exc.value.hint
+    fetch(server, tmp_path, force=True)
+    manifest_path = tmp_path / ENTRY / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    manifest["files"]["../../../etc/hostname"] = {"sha256": "0" * 64, "url": "x", "size_bytes": 1}
+    manifest_path.write_text(json.dumps(manifest))
+    with pytest.raises(
+        VehicleError, match=r"unreadable or not swarmctl's \(ValueError: a file name with a path"
+    ):
+        fetch(server, tmp_path)
+
+
+def test_arm_machines_get_the_armhf_build(server, tmp_path: Path) -> None:
+    served = server.publish(board=BOARD_ARMHF, binary=fs.fake_elf(BOARD_ARMHF))
+    r = fetch_binary(
+        "stable",
+        base_url=server.base_url,
+        params_base_url=server.params_base_url,
+        cache_dir=tmp_path,
+        machine="aarch64",
+        env={},
+    )
+    assert r.path == tmp_path / "sitl" / "stable" / BOARD_ARMHF / "arducopter"
+    assert r.path.read_bytes() == served
 
 
 def test_verified_binary_that_lost_its_exec_bit_gets_it_back(server, tmp_path: Path) -> None:
