@@ -286,14 +286,13 @@ def mqtt_command(
     kind: Annotated[str, typer.Argument(help="hold, resume, land, rtl or abort.", show_default=False)],
     mqtt: MqttRequired = None,
     mission: Annotated[str, typer.Option(help="Mission name, or a mission file to take the name from.")] = "",
-    drone: Annotated[list[int] | None, typer.Option(help="Only this drone id (repeatable); default: all.")] = None,
     operator: Annotated[str, typer.Option(help="Operator name recorded in the command.")] = "operator",
     wait_s: Annotated[float, typer.Option("--wait", help="Seconds to wait for the acknowledgement (0: don't).")] = 5.0,
     mqtt_ca: MqttCaOption = None,
     mqtt_cert: MqttCertOption = None,
     mqtt_key: MqttKeyOption = None,
 ) -> None:
-    """Send a signed operator command (HMAC with $SWARMCTL_CMD_SECRET) and wait for the vehicle's answer."""
+    """Send a signed operator command to the whole swarm (HMAC with $SWARMCTL_CMD_SECRET); wait for the answer."""
     from swarmctl.telemetry.commands import load_secret, sign_command
 
     name = _mission_name(mission) if mission else None
@@ -301,7 +300,7 @@ def mqtt_command(
         raise MissionError("--mission is required", hint="give the mission name or its file")
     cfg = _require_config(mqtt, mqtt_ca, mqtt_cert, mqtt_key)
     secret = load_secret()
-    payload = sign_command(kind, name, secret, now_s=time.time(), operator=operator, drones=drone or None)
+    payload = sign_command(kind, name, secret, now_s=time.time(), operator=operator)
     nonce = json.loads(payload)["nonce"]
     ack = asyncio.run(_send(cfg, name, payload, nonce, wait_s))
     if ack is None:

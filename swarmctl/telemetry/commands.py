@@ -25,7 +25,7 @@ import os
 import re
 import secrets
 import time
-from collections.abc import AsyncIterator, Callable, Mapping, Sequence
+from collections.abc import AsyncIterator, Callable, Mapping
 from typing import Any, Literal
 
 from swarmctl.errors import MissionError
@@ -42,7 +42,7 @@ CommandKind = Literal["hold", "resume", "land", "rtl", "abort"]
 _NONCE = re.compile(r"^[0-9a-f]{16,64}$")
 _HMAC = re.compile(r"^[0-9a-f]{64}$")
 _OPERATOR = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
-_FIELDS = {"v", "kind", "mission", "drones", "operator", "issued_ms", "nonce", "hmac"}
+_FIELDS = {"v", "kind", "mission", "operator", "issued_ms", "nonce", "hmac"}
 
 
 class CommandRejected(Exception):
@@ -65,8 +65,6 @@ class OperatorCommand:
     and end the flight with FlightAborted)."""
     mission: str
     """Mission name the command was signed for."""
-    drones: tuple[int, ...] | None
-    """Drone ids it is for; None means every drone."""
     operator: str
     """Who signed it (free text from the message, authenticated by the HMAC)."""
     issued_unix_s: float
@@ -75,10 +73,6 @@ class OperatorCommand:
     """The command's unique nonce."""
     received_unix_s: float
     """When the verifier accepted it (its ``now_s``)."""
-
-    def applies_to(self, drone_id: int) -> bool:
-        """Whether this command is for ``drone_id``."""
-        return self.drones is None or drone_id in self.drones
 
 
 def load_secret(env: Mapping[str, str] | None = None) -> bytes:
@@ -119,26 +113,21 @@ def sign_command(
     *,
     now_s: float,
     operator: str = "operator",
-    drones: Sequence[int] | None = None,
     nonce: str | None = None,
 ) -> bytes:
-    """Build a signed command message (JSON bytes) for ``.../cmd``.
+    """Build a signed command message (JSON bytes) for ``.../cmd``. Commands apply to the whole swarm.
 
     Raises:
-        MissionError: an unknown kind, a bad operator name or bad drone ids.
+        MissionError: an unknown kind or a bad operator name.
     """
     if kind not in COMMAND_KINDS:
         raise MissionError(f"unknown command {kind!r}", hint=f"use one of {', '.join(COMMAND_KINDS)}")
     if not _OPERATOR.match(operator):
         raise MissionError(f"--operator {operator!r} must be 1-64 of A-Z a-z 0-9 _ . -")
-    ids = None if drones is None else sorted({int(d) for d in drones})
-    if ids is not None and (not ids or ids[0] < 0):
-        raise MissionError(f"--drone ids must be 0 or more, got {list(drones or [])}")
     fields: dict[str, Any] = {
         "v": SCHEMA_VERSION,
         "kind": kind,
         "mission": mission,
-        "drones": ids,
         "operator": operator,
         "issued_ms": int(round(now_s * 1000)),
         "nonce": nonce if nonce is not None else secrets.token_hex(16),
@@ -176,6 +165,8 @@ class CommandVerifier:
         (``stale``/``future``), nonce (``replayed``). A nonce is remembered only after the HMAC checked out,
         so forged messages cannot fill the nonce store.
         """
+        now_ms = int(round(now_s * 1000))
+        self._forget_before(now_ms - int(self.window_s * 1000) - 1)
         try:
             fields = json.loads(payload)
         except (ValueError, UnicodeDecodeError) as err:
@@ -191,7 +182,6 @@ class CommandVerifier:
             )
         if not hmac.compare_digest(_mac(self._secret, fields), fields["hmac"]):
             raise CommandRejected("bad-signature", "the HMAC does not match", nonce=nonce, kind=kind)
-        now_ms = int(round(now_s * 1000))
         age_s = (now_ms - fields["issued_ms"]) / 1000.0
         if age_s > self.window_s:
             raise CommandRejected("stale", f"issued {age_s:.1f} s ago (window {self.window_s:g} s)", nonce=nonce, kind=kind)
@@ -199,7 +189,6 @@ class CommandVerifier:
             raise CommandRejected(
                 "future", f"issued {-age_s:.1f} s in the future (window {self.window_s:g} s)", nonce=nonce, kind=kind
             )
-        self._forget_before(now_ms - int(self.window_s * 1000) - 1)
         if fields["nonce"] in self._seen:
             raise CommandRejected("replayed", "this nonce was already accepted", nonce=nonce, kind=kind)
         if len(self._seen) >= self._max_nonces:
@@ -208,7 +197,6 @@ class CommandVerifier:
         return OperatorCommand(
             kind=fields["kind"],
             mission=fields["mission"],
-            drones=None if fields["drones"] is None else tuple(fields["drones"]),
             operator=fields["operator"],
             issued_unix_s=fields["issued_ms"] / 1000.0,
             nonce=fields["nonce"],
@@ -237,13 +225,6 @@ class CommandVerifier:
             raise bad(f"unknown command kind {fields['kind']!r}", reason="unknown-kind")
         if not isinstance(fields["mission"], str) or not fields["mission"]:
             raise bad("mission must be a non-empty string")
-        d = fields["drones"]
-        if d is not None and (
-            not isinstance(d, list)
-            or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in d)
-            or len(set(d)) != len(d)
-        ):
-            raise bad("drones must be null or a list of distinct drone ids >= 0")
         if not isinstance(fields["operator"], str) or not _OPERATOR.match(fields["operator"]):
             raise bad("operator must be 1-64 of A-Z a-z 0-9 _ . -")
         t = fields["issued_ms"]

@@ -268,15 +268,21 @@ def client_kwargs(cfg: MqttConfig) -> dict[str, Any]:
 
 def describe_connect_error(err: BaseException, cfg: MqttConfig) -> str:
     """A one-line description of why connecting failed, for logs and ``BrokerError``."""
+    from aiomqtt.exceptions import MqttConnectError
+
+    if isinstance(err, MqttConnectError):
+        rc = getattr(err.rc, "value", err.rc)
+        why = str(getattr(err, "rc", "")) if hasattr(err.rc, "value") else str(err)
+        return f"MQTT broker {cfg.redacted_url()} refused the connection: {why} (reason code {rc})"
     text = str(err) or type(err).__name__
     return f"MQTT broker {cfg.redacted_url()}: {text}"
 
 
 def is_refusal(err: BaseException) -> bool:
     """Whether a connect error is the broker refusing us (bad credentials, not authorised): retrying won't help."""
-    import aiomqtt
+    from aiomqtt.exceptions import MqttConnectError  # not re-exported by aiomqtt 2.5's top level
 
-    return isinstance(err, aiomqtt.MqttConnectError)
+    return isinstance(err, MqttConnectError)
 
 
 # ---------------------------------------------------------------------------------------------------------

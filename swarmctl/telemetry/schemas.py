@@ -126,25 +126,19 @@ COMMAND_KINDS = ("hold", "resume", "land", "rtl", "abort")
 COMMAND_SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": "operator command",
-    "description": "Published by an operator to .../cmd. hmac = hex HMAC-SHA256(secret, canonical JSON of every "
+    "description": "Published by an operator to .../cmd; it applies to the whole swarm. hmac = hex HMAC-SHA256(secret, canonical JSON of every "
     "other field: keys sorted, separators ',' and ':', ASCII only).",
     "type": "object",
     "properties": {
         "v": {"const": SCHEMA_VERSION},
         "kind": {"enum": list(COMMAND_KINDS)},
         "mission": {"type": "string", "minLength": 1},
-        "drones": {
-            "type": ["array", "null"],
-            "items": {"type": "integer", "minimum": 0},
-            "uniqueItems": True,
-            "description": "Drone ids the command is for; null means every drone.",
-        },
         "operator": {"type": "string", "pattern": "^[A-Za-z0-9_.-]{1,64}$"},
         "issued_ms": {"type": "integer", "minimum": 0, "description": "When it was signed, Unix milliseconds."},
         "nonce": {"type": "string", "pattern": "^[0-9a-f]{16,64}$", "description": "Random, never reused."},
         "hmac": {"type": "string", "pattern": "^[0-9a-f]{64}$"},
     },
-    "required": ["v", "kind", "mission", "drones", "operator", "issued_ms", "nonce", "hmac"],
+    "required": ["v", "kind", "mission", "operator", "issued_ms", "nonce", "hmac"],
     "additionalProperties": False,
 }
 
