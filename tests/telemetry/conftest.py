@@ -210,3 +210,137 @@ async def subscribe() -> AsyncIterator[Callable[..., Any]]:
     for t in tasks:
         t.cancel()
     await asyncio.gather(*tasks, return_exceptions=True)
+
+
+class PahoCollector:
+    """A subscriber on paho's own network thread that reconnects (and resubscribes) by itself, so it keeps
+    collecting across a broker restart while the test's main thread runs a timed loop."""
+
+    def __init__(self, cfg: MqttConfig, topic: str) -> None:
+        import threading
+
+        import paho.mqtt.client as paho
+        from paho.mqtt.enums import CallbackAPIVersion
+
+        self.lock = threading.Lock()
+        self.messages: list[tuple[float, str, Any]] = []
+        self.connects = 0
+        self._topic = topic
+        self.client = paho.Client(callback_api_version=CallbackAPIVersion.VERSION2)
+        self.client.username_pw_set(cfg.username, cfg.password)
+        self.client.reconnect_delay_set(0.05, 0.2)
+        self.client.on_connect = self._on_connect
+        self.client.on_message = self._on_message
+        self._subscribed = threading.Event()
+        self.client.connect(cfg.host, cfg.port, keepalive=5)
+        self.client.loop_start()
+        assert self._subscribed.wait(5.0), "paho subscriber did not connect"
+
+    def _on_connect(self, client: Any, userdata: Any, flags: Any, reason_code: Any, properties: Any) -> None:
+        if not reason_code.is_failure:
+            self.connects += 1
+            client.subscribe(self._topic, qos=0)
+            self._subscribed.set()
+
+    def _on_message(self, client: Any, userdata: Any, msg: Any) -> None:
+        try:
+            body = json.loads(msg.payload)
+        except ValueError:
+            body = msg.payload
+        with self.lock:
+            self.messages.append((time.monotonic(), msg.topic, body))
+
+    def snapshot(self) -> list[tuple[float, str, Any]]:
+        with self.lock:
+            return list(self.messages)
+
+    def close(self) -> None:
+        self.client.loop_stop()
+        self.client.disconnect()
+
+
+@dataclass
+class LoopRecord:
+    """What a timed surrogate loop did: per-step work durations and when each step started."""
+
+    durations_s: list[float]
+    started_s: list[float]
+    period_s: float
+
+
+def surrogate_loop(
+    sink: Any,
+    *,
+    steps: int,
+    period_s: float,
+    mission_file: str = "triangle.yaml",
+    on_start: Callable[[float], None] | None = None,
+) -> LoopRecord:
+    """Step FormationEnv (greedy policy) in real time, publishing every drone's state and the swarm status
+    each step, as a flight loop would. Measures the work of each step (env step + sink calls).
+    ``on_start(t0)`` is called with the loop's ``perf_counter`` start, once everything is set up."""
+    import numpy as np
+
+    from swarmctl.envs import FormationEnv
+    from swarmctl.mission import load_mission
+    from swarmctl.sim.greedy import GreedyParams, greedy_actions
+
+    m = load_mission(Path(__file__).resolve().parents[2] / "missions" / mission_file)
+    env = FormationEnv(m, num_envs=1)
+    gp = GreedyParams.from_mission(m)
+    env.reset()
+    rec = LoopRecord([], [], period_s)
+    t_start = time.perf_counter()
+    if on_start is not None:
+        on_start(t_start)
+    for k in range(steps):
+        tick = t_start + k * period_s
+        while (now := time.perf_counter()) < tick:
+            time.sleep(min(tick - now, 0.005))
+        t0 = time.perf_counter()
+        actions = greedy_actions(env.world.pos_m, env.world.vel_m_s, env.targets_m, gp)
+        _, _, _, _, info = env.step(actions)
+        pos, vel = env.world.pos_m[0], env.world.vel_m_s[0]
+        t_mission = k * period_s
+        for i in range(m.n_drones):
+            sink.drone_state(
+                i,
+                {
+                    "time_s": t_mission,
+                    "pos_m": [pos[i, 0], pos[i, 1], m.altitude_m],
+                    "vel_m_s": vel[i],
+                    "mode": "surrogate",
+                    "armed": True,
+                    "battery": None,
+                    "link_age_s": 0.0,
+                },
+            )
+        err = float(np.linalg.norm(pos - env.targets_m[0], axis=-1).mean())
+        sink.swarm_status(
+            {"time_s": t_mission, "formation_error_m": err, "min_separation_m": info["min_separation_m"][0],
+             "verdict": "ok"}
+        )
+        rec.durations_s.append(time.perf_counter() - t0)
+        rec.started_s.append(t0 - t_start)
+    return rec
+
+
+@pytest.fixture
+def sim_loop() -> Callable[..., LoopRecord]:
+    """``surrogate_loop`` (a fixture, so test modules need not import conftest)."""
+    return surrogate_loop
+
+
+@pytest.fixture
+def paho_subscriber() -> Iterator[Callable[[MqttConfig, str], PahoCollector]]:
+    """``paho_subscriber(cfg, topic)`` -> a self-reconnecting PahoCollector, closed after the test."""
+    made: list[PahoCollector] = []
+
+    def make(cfg: MqttConfig, topic: str) -> PahoCollector:
+        c = PahoCollector(cfg, topic)
+        made.append(c)
+        return c
+
+    yield make
+    for c in made:
+        c.close()
