@@ -23,11 +23,11 @@ from swarmctl.envs.surrogate import SurrogateWorld
 from swarmctl.envs.world import World
 from swarmctl.errors import MissionError
 from swarmctl.sim.dynamics import DynamicsParams
-from swarmctl.sim.observations import actor_obs, drone_features, joint_obs, obs_dim
+from swarmctl.sim.observations import obs_dim, observe
 from swarmctl.sim.rewards import (
     TERM_NAMES,
+    RewardKernel,
     RewardParams,
-    compute_rewards,
     distances_to_targets,
     near_radius,
     pairwise_distances,
@@ -175,6 +175,10 @@ class FormationEnv:
         self._return = np.zeros(shape)
         self._joint: np.ndarray | None = None
         self._all = np.ones(self.num_envs, dtype=bool)
+        self._rewards = RewardKernel(self.reward_params, self.num_envs, self.num_agents)
+        self._lo, self._hi = np.array(-1.0), np.array(1.0)
+        self._vmax = np.array(self.max_speed_m_s)
+        self._max_steps = np.array(self.max_steps)
         self._threshold_m = 0.0
         self.set_threshold(mission.final_threshold_m if threshold_m is None else threshold_m)
 
@@ -218,27 +222,26 @@ class FormationEnv:
         if self._joint is None:
             raise RuntimeError("FormationEnv.step() called before reset()")
         cmd = self._cmd
-        np.maximum(actions, -1.0, out=cmd)
-        np.minimum(cmd, 1.0, out=cmd)
-        cmd *= self.max_speed_m_s
+        np.maximum(actions, self._lo, out=cmd)
+        np.minimum(cmd, self._hi, out=cmd)
+        np.multiply(cmd, self._vmax, out=cmd)
         world = self.world
         world.step(cmd)
         pos, vel = world.pos_m, world.vel_m_s
 
-        r = compute_rewards(pos, self.targets_m, self._prev_dist, self._prev_near, self._threshold_m,
-                            self.reward_params)
+        r = self._rewards(pos, self.targets_m, self._prev_dist, self._prev_near, self._threshold_m)
         self._prev_dist = r.dist_m
         self._prev_near = r.near
         steps = self._steps
-        steps += 1
-        self._return += r.total
-        oob = r.out_of_bounds.any(axis=-1)
-        terminated = r.crashed | r.success
+        np.add(steps, 1, out=steps)
+        np.add(self._return, r.total, out=self._return)
+        oob = np.logical_or.reduce(r.out_of_bounds, axis=-1)
+        terminated = np.logical_or(r.crashed, r.success)
         if self.terminate_on_exit:
-            terminated |= oob
-        truncated = steps >= self.max_steps
-        truncated &= ~terminated
-        ended = terminated | truncated
+            np.logical_or(terminated, oob, out=terminated)
+        truncated = np.greater_equal(steps, self._max_steps)
+        ended = np.logical_or(terminated, truncated)
+        np.logical_xor(ended, terminated, out=truncated)  # truncated and not terminated
 
         info: dict[str, Any] = {
             "success": r.success,
@@ -251,7 +254,7 @@ class FormationEnv:
             "reward_terms": r.terms,
             "ended": ended,
         }
-        obs = self._observe()
+        obs, self._joint = observe(pos, vel, self.targets_m, self.observation_mode, r.delta_m)
         if ended.any():
             info["final_obs"] = obs
             info["final_joint_obs"] = self._joint
@@ -277,10 +280,8 @@ class FormationEnv:
 
     # -- internals -----------------------------------------------------------------------------------------
     def _observe(self) -> np.ndarray:
-        pos, vel = self.world.pos_m, self.world.vel_m_s
-        feats = drone_features(pos, vel, self.targets_m)
-        self._joint = joint_obs(feats)
-        return actor_obs(feats, self.observation_mode, pos, vel)
+        obs, self._joint = observe(self.world.pos_m, self.world.vel_m_s, self.targets_m, self.observation_mode)
+        return obs
 
     def _min_separation(self, pos: np.ndarray) -> np.ndarray:
         if self.num_agents < 2:

@@ -55,13 +55,17 @@ def step_dynamics(
 class DynamicsStepper:
     """In-place, allocation-free ``step_dynamics`` for a fixed batch shape.
 
-    2-vectors are handled as complex numbers (a zero-copy view of the float (..., 2) arrays), which makes
-    every norm one ``abs`` and keeps the op count per substep at seven; at small batch sizes numpy's
-    per-call overhead, not arithmetic, is the cost.
+    Within one control period the command is constant, so the velocity error ``e = cmd - vel`` keeps its
+    direction ``u`` and only its magnitude evolves: one substep maps ``|e|`` to
+    ``max((1 - gain) * |e|, |e| - max_dv)`` (the lag step, or the acceleration-limited step when that one
+    is shorter). The substep loop therefore runs on a real (E, A) array with four ufuncs per substep, and
+    ``vel = cmd - |e| u``, ``pos += dt * sum_k vel_k`` close it. 2-vectors are handled as complex numbers
+    (zero-copy views of the float (..., 2) arrays), so a norm is one ``abs``. At small batch sizes numpy's
+    per-call overhead, not arithmetic, is the cost, hence the low op count.
 
     Shapes:
-        batch_shape: e.g. (E, A). ``step`` takes pos_m, vel_m_s, cmd_m_s of batch_shape + (2,), C-contiguous
-        float64 for pos/vel (updated in place).
+        batch_shape: e.g. (E, A). ``step`` takes pos_m, vel_m_s, cmd_m_s of batch_shape + (2,), float64;
+        pos_m and vel_m_s C-contiguous (updated in place).
     """
 
     def __init__(self, p: DynamicsParams, batch_shape: tuple[int, ...]) -> None:
@@ -69,34 +73,63 @@ class DynamicsStepper:
         self.dt_s = p.control_period_s / p.substeps
         # dt / tau > 1 would overshoot the command; cap the lag gain at 1 (reach the command in one substep).
         gain = min(1.0, self.dt_s / p.time_constant_s)
-        self._max_dv = p.max_accel_m_s2 * self.dt_s
-        # clip_norm(gain * e, max_dv) == e * max_dv / max(|e|, max_dv / gain)
-        self._knee = self._max_dv / gain
+        f = np.float64
+        self._keep = np.array(f(1.0 - gain))
+        self._max_dv = np.array(f(p.max_accel_m_s2 * self.dt_s))
+        self._vmax = np.array(f(p.max_speed_m_s))
+        self._period = np.array(f(p.control_period_s))
+        self._neg_dt = np.array(f(-self.dt_s))
+        self._tiny = np.array(f(1e-300))
         self._cmd = np.empty(batch_shape, dtype=np.complex128)
-        self._err = np.empty(batch_shape, dtype=np.complex128)
-        self._vsum = np.empty(batch_shape, dtype=np.complex128)
-        self._mag = np.empty(batch_shape, dtype=np.float64)
+        self._dir = np.empty(batch_shape, dtype=np.complex128)
+        self._tmp_c = np.empty(batch_shape, dtype=np.complex128)
+        self._e = np.empty(batch_shape, dtype=np.float64)
+        self._e_lag = np.empty(batch_shape, dtype=np.float64)
+        self._esum = np.empty(batch_shape, dtype=np.float64)
+        self._views: tuple[object, object, object, np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def _complex_views(self, pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray) -> tuple:
+        # The world passes the same arrays every step: build their complex views once.
+        v = self._views
+        if v is None or v[0] is not pos_m or v[1] is not vel_m_s or v[2] is not cmd_m_s:
+            cmd = cmd_m_s if cmd_m_s.flags.c_contiguous and cmd_m_s.dtype == np.float64 else None
+            cmd_c = cmd.view(np.complex128)[..., 0] if cmd is not None else None
+            v = (pos_m, vel_m_s, cmd_m_s, pos_m.view(np.complex128)[..., 0],
+                 vel_m_s.view(np.complex128)[..., 0], cmd_c)
+            if cmd_c is not None:
+                self._views = v
+        return v[3], v[4], v[5]
 
     def step(self, pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray) -> None:
         """Advance ``pos_m`` and ``vel_m_s`` in place by one control period under command ``cmd_m_s``."""
-        pos = pos_m.view(np.complex128)[..., 0]
-        vel = vel_m_s.view(np.complex128)[..., 0]
-        cmd, err, vsum, mag = self._cmd, self._err, self._vsum, self._mag
-        vmax = self.p.max_speed_m_s
-        cmd.real = cmd_m_s[..., 0]
-        cmd.imag = cmd_m_s[..., 1]
-        np.abs(cmd, out=mag)
-        np.maximum(mag, vmax, out=mag)
-        np.divide(vmax, mag, out=mag)
-        cmd *= mag
-        vsum.fill(0.0)
+        pos, vel, cmd_in = self._complex_views(pos_m, vel_m_s, cmd_m_s)
+        cmd, u, tmp, e, e_lag, esum = self._cmd, self._dir, self._tmp_c, self._e, self._e_lag, self._esum
+        if cmd_in is None:
+            cmd.real = cmd_m_s[..., 0]
+            cmd.imag = cmd_m_s[..., 1]
+            cmd_in = cmd
+        # clip the command to max speed (direction kept): cmd *= vmax / max(|cmd|, vmax)
+        np.abs(cmd_in, out=e)
+        np.maximum(e, self._vmax, out=e)
+        np.divide(self._vmax, e, out=e)
+        np.multiply(cmd_in, e, out=cmd)
+        # error magnitude and (constant) direction
+        np.subtract(cmd, vel, out=u)
+        np.abs(u, out=e)
+        np.maximum(e, self._tiny, out=e_lag)
+        np.divide(u, e_lag, out=u)
+        esum.fill(0.0)
+        keep, max_dv = self._keep, self._max_dv
         for _ in range(self.p.substeps):
-            np.subtract(cmd, vel, out=err)
-            np.abs(err, out=mag)
-            np.maximum(mag, self._knee, out=mag)
-            np.divide(self._max_dv, mag, out=mag)
-            err *= mag
-            vel += err
-            vsum += vel
-        vsum *= self.dt_s
-        pos += vsum
+            np.multiply(e, keep, out=e_lag)
+            np.subtract(e, max_dv, out=e)
+            np.maximum(e, e_lag, out=e)
+            np.add(esum, e, out=esum)
+        # vel = cmd - |e| u ;  pos += sum_k dt * vel_k = period * cmd - dt * esum * u
+        np.multiply(u, e, out=tmp)
+        np.subtract(cmd, tmp, out=vel)
+        np.multiply(esum, self._neg_dt, out=esum)
+        np.multiply(u, esum, out=tmp)
+        np.add(pos, tmp, out=pos)
+        np.multiply(cmd, self._period, out=tmp)
+        np.add(pos, tmp, out=pos)

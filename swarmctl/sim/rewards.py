@@ -77,12 +77,14 @@ class RewardResult:
     """Rewards and the per-step events they are built from.
 
     Shapes:
-        total (E, A); terms (E, A, 6) in ``TERM_NAMES`` order; dist_m, near, inside, out_of_bounds (E, A);
+        total (E, A); delta_m (E, A, 2); terms (E, A, 6) in ``TERM_NAMES`` order; dist_m, near, inside, out_of_bounds (E, A);
         min_separation_m, crashed, success (E,).
     """
 
     total: np.ndarray
     """Sum of the six terms per agent."""
+    delta_m: np.ndarray
+    """``pos_m - targets_m`` (the observations' dx, dy), (E, A, 2)."""
     terms: np.ndarray
     """Per-term breakdown, last axis in ``TERM_NAMES`` order."""
     dist_m: np.ndarray
@@ -151,6 +153,8 @@ def compute_rewards(
 ) -> RewardResult:
     """The paper's reward for every agent of every env after one step, and the step's events.
 
+    A one-off ``RewardKernel`` call (the env keeps a kernel and calls it every step).
+
     Args:
         pos_m: positions after the step, metres.
         targets_m: each drone's target, metres.
@@ -163,58 +167,139 @@ def compute_rewards(
         pos_m: (E, A, 2); targets_m: (A, 2) or (E, A, 2); prev_dist_m, prev_near: (E, A).
         Returns a ``RewardResult`` (see its shapes).
     """
-    num_envs, num_drones = pos_m.shape[0], pos_m.shape[1]
-    terms = np.empty((num_envs, num_drones, len(TERM_NAMES)), dtype=np.float64)
-
-    delta = pos_m - targets_m
-    # target: -c1 * L1 distance
-    np.multiply(np.abs(delta).sum(axis=-1), -p.c1, out=terms[..., 0])
-    dist = np.abs(delta.view(np.complex128)[..., 0])
-
-    # danger: the APF, summed over the other drones (diagonal is +inf, so it contributes 0)
-    d = pairwise_distances(pos_m)
-    g = np.subtract(p.s1_m, d)
-    np.maximum(g, 0.0, out=g)
-    g *= -p.c2
-    crash_pair = d <= p.s2_m
-    np.copyto(g, -p.r_crash, where=crash_pair)
-    np.sum(g, axis=-1, out=terms[..., 1])
-    min_sep = d.min(axis=(1, 2)) if num_drones > 1 else np.full(num_envs, np.inf)
-
-    # done: bonus inside the stage's success radius
-    inside = dist < threshold_m
-    np.multiply(inside, p.r_done, out=terms[..., 2])
-
-    # bound: penalty outside the arena
-    oob = ((pos_m < p.bounds_min_m) | (pos_m > p.bounds_max_m)).any(axis=-1)
-    np.multiply(oob, -p.r_bound, out=terms[..., 3])
-
-    # near: enter / stay / leave, a table lookup on (near now, near before)
-    near = inside if p.near_radius_m is None else dist < p.near_radius_m
-    code = near * 2
-    code += prev_near
-    np.take(_near_table(p.near_enter, p.near_stay, p.near_leave), code, out=terms[..., 4])
-
-    # progress: improving / worsening distance to target
-    np.multiply(dist < prev_dist_m, p.progress_improving, out=terms[..., 5])
-    terms[..., 5] += (dist > prev_dist_m) * p.progress_worsening
-
-    return RewardResult(
-        total=terms.sum(axis=-1),
-        terms=terms,
-        dist_m=dist,
-        near=near,
-        inside=inside,
-        out_of_bounds=oob,
-        min_separation_m=min_sep,
-        crashed=min_sep <= p.s2_m,
-        success=inside.all(axis=-1),
-    )
+    return RewardKernel(p, pos_m.shape[0], pos_m.shape[1])(pos_m, targets_m, prev_dist_m, prev_near, threshold_m)
 
 
-@lru_cache(maxsize=64)
-def _near_table(enter: float, stay: float, leave: float) -> np.ndarray:
-    # index = 2 * near_now + near_before: 0 outside, 1 left, 2 entered, 3 stayed
-    t = np.array([0.0, leave, enter, stay])
-    t.setflags(write=False)
-    return t
+class RewardKernel:
+    """``compute_rewards`` for a fixed (E, A), with scratch buffers and views built once.
+
+    At E = 1 numpy's per-call overhead dominates, so the kernel uses only ufuncs with ``out=`` on cached views
+    and as few reductions as it can; every array in the returned ``RewardResult`` is fresh.
+
+    Shapes:
+        as ``compute_rewards``; ``pos_m`` must be float64 (E, A, 2).
+    """
+
+    def __init__(self, p: RewardParams, num_envs: int, num_drones: int) -> None:
+        self.p = p
+        self.num_envs, self.num_drones = num_envs, num_drones
+        e, a = num_envs, num_drones
+        self._delta = np.empty((e, a, 2))
+        self._delta_c = self._delta.view(np.complex128)[..., 0]
+        self._abs = np.empty((e, a, 2))
+        # Term-major (6, E, A) so every term is a contiguous (E, A) block; returned as an (E, A, 6) view.
+        self._terms = np.empty((len(TERM_NAMES), e, a))
+        self._t = list(self._terms)  # cached contiguous (E, A) views, one per term
+        self._diff = np.empty((e, a, a), dtype=np.complex128)
+        self._d = np.empty((e, a, a))
+        self._d_flat = self._d.reshape(e, a * a)
+        self._g = np.empty((e, a, a))
+        self._crash_pair = np.empty((e, a, a), dtype=bool)
+        self._diag_inf = np.broadcast_to(_diag_inf(a), (e, a, a)).copy()
+        self._lo = np.asarray(p.bounds_min_m, dtype=np.float64)
+        self._hi = np.asarray(p.bounds_max_m, dtype=np.float64)
+        self._b1 = np.empty((e, a, 2), dtype=bool)
+        self._b2 = np.empty((e, a, 2), dtype=bool)
+        self._b1_x, self._b1_y = self._b1[..., 0], self._b1[..., 1]
+        self._less = np.empty((e, a), dtype=bool)
+        self._greater = np.empty((e, a), dtype=bool)
+        # intp, not uint8: numpy's fancy indexing casts any other index type first (5x slower at E = 1)
+        self._code = np.empty((e, a), dtype=np.intp)
+        self._code2 = np.empty((e, a), dtype=np.intp)
+        # Constants as 0-d arrays and bool -> value tables indexed by a uint8 view of the mask: at E = 1 this
+        # avoids numpy's slower scalar conversion and mixed-type casting loops.
+        f = np.float64
+        self._neg_c1, self._neg_c2 = np.array(-f(p.c1)), np.array(-f(p.c2))
+        self._s1, self._s2, self._zero = np.array(f(p.s1_m)), np.array(f(p.s2_m)), np.array(0.0)
+        self._neg_r_crash = np.array(-f(p.r_crash))
+        self._r_done, self._neg_r_bound = np.array(f(p.r_done)), np.array(-f(p.r_bound))
+        # index 2 * near_now + near_before: outside, left, entered, stayed
+        self._near_table = np.array([0.0, p.near_leave, p.near_enter, p.near_stay])
+        # index 2 * closer + farther (never both)
+        self._progress_table = np.array([0.0, p.progress_worsening, p.progress_improving, 0.0])
+        self._pos_obj: np.ndarray | None = None
+        self._pos_i: np.ndarray | None = None
+        self._pos_j: np.ndarray | None = None
+
+    def _pair_views(self, pos_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # A World hands back the same position array every step: build its complex views once.
+        if pos_m is not self._pos_obj:
+            pc = as_complex(pos_m)
+            self._pos_obj = pos_m
+            self._pos_i, self._pos_j = pc[:, :, None], pc[:, None, :]
+        return self._pos_i, self._pos_j
+
+    def __call__(
+        self,
+        pos_m: np.ndarray,
+        targets_m: np.ndarray,
+        prev_dist_m: np.ndarray,
+        prev_near: np.ndarray,
+        threshold_m: float,
+    ) -> RewardResult:
+        p, t = self.p, self._t
+        # target: -c1 * L1 distance
+        np.subtract(pos_m, targets_m, out=self._delta)
+        np.abs(self._delta, out=self._abs)
+        np.add.reduce(self._abs, axis=-1, out=t[0])
+        np.multiply(t[0], self._neg_c1, out=t[0])
+        dist = np.abs(self._delta_c)
+
+        # danger: the APF, summed over the other drones (the diagonal is +inf, so it contributes 0)
+        pi, pj = self._pair_views(pos_m)
+        np.subtract(pi, pj, out=self._diff)
+        d = self._d
+        np.abs(self._diff, out=d)
+        np.add(d, self._diag_inf, out=d)
+        g = self._g
+        np.subtract(self._s1, d, out=g)
+        np.maximum(g, self._zero, out=g)
+        np.multiply(g, self._neg_c2, out=g)
+        np.less_equal(d, self._s2, out=self._crash_pair)
+        np.copyto(g, self._neg_r_crash, where=self._crash_pair)
+        np.add.reduce(g, axis=-1, out=t[1])
+        min_sep = np.minimum.reduce(self._d_flat, axis=1)
+
+        # done: bonus inside the stage's success radius
+        inside = dist < threshold_m
+        np.copyto(t[2], inside)
+        np.multiply(t[2], self._r_done, out=t[2])
+
+        # bound: penalty outside the arena
+        np.less(pos_m, self._lo, out=self._b1)
+        np.greater(pos_m, self._hi, out=self._b2)
+        np.logical_or(self._b1, self._b2, out=self._b1)
+        oob = np.logical_or(self._b1_x, self._b1_y)
+        np.copyto(t[3], oob)
+        np.multiply(t[3], self._neg_r_bound, out=t[3])
+
+        # near: enter / stay / leave, a table lookup on (near now, near before)
+        near = inside if p.near_radius_m is None else dist < p.near_radius_m
+        code, code2 = self._code, self._code2
+        np.copyto(code, near)
+        np.add(code, code, out=code)
+        np.copyto(code2, prev_near)
+        np.add(code, code2, out=code)
+        np.copyto(t[4], self._near_table[code])
+
+        # progress: improving / worsening distance to target
+        np.less(dist, prev_dist_m, out=self._less)
+        np.greater(dist, prev_dist_m, out=self._greater)
+        np.copyto(code, self._less)
+        np.add(code, code, out=code)
+        np.copyto(code2, self._greater)
+        np.add(code, code2, out=code)
+        np.copyto(t[5], self._progress_table[code])
+
+        return RewardResult(
+            total=np.add.reduce(self._terms, axis=0),
+            delta_m=self._delta.copy(),
+            terms=self._terms.copy().transpose(1, 2, 0),
+            dist_m=dist,
+            near=near,
+            inside=inside,
+            out_of_bounds=oob,
+            min_separation_m=min_sep,
+            crashed=min_sep <= self._s2,
+            success=np.logical_and.reduce(inside, axis=-1),
+        )

@@ -1,0 +1,332 @@
+"""Fit the surrogate's velocity-loop constants to recorded step tests (``swarmctl sitl-identify``).
+
+A step test records, per drone, the horizontal velocity commands it was sent (with the time each was sent) and
+the horizontal velocity it reported (with the time each sample arrived). ``simulate_records`` replays the
+commands through ``swarmctl.sim.dynamics`` -- the very model the surrogate World trains on, integrated with
+the same step (``control_period_s / substeps``) -- and reads the simulated velocity at the sample times.
+``fit_dynamics`` then chooses ``max_speed_m_s``, ``max_accel_m_s2`` and ``time_constant_s`` by bounded least
+squares (``scipy.optimize.least_squares``, in log-parameters) to minimise the velocity residual, and reports
+the RMS velocity error before (the mission's current constants) and after.
+
+Pure numpy/scipy: no I/O, no asyncio, no MAVLink. All times are vehicle seconds on one clock.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from swarmctl.sim.dynamics import DynamicsParams, DynamicsStepper
+
+PARAM_NAMES = ("max_speed_m_s", "max_accel_m_s2", "time_constant_s")
+"""The fitted fields of ``DynamicsParams`` / the mission's ``dynamics:`` block, in vector order."""
+
+DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
+    "max_speed_m_s": (0.05, 50.0),
+    "max_accel_m_s2": (0.05, 100.0),
+    "time_constant_s": (0.005, 20.0),
+}
+"""Search bounds of the fit, per parameter (the mission model requires each to be > 0)."""
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """One drone's recorded step test.
+
+    ``cmd_m_s[j]`` is in force from ``cmd_t_s[j]`` until the next command; before the first command the drone is
+    taken to hold its first measured velocity.
+
+    Shapes:
+        cmd_t_s: (C,) increasing; cmd_m_s: (C, 2); t_s: (K,) increasing; vel_m_s: (K, 2). K >= 2, C >= 1.
+    """
+
+    drone_id: int
+    cmd_t_s: np.ndarray
+    cmd_m_s: np.ndarray
+    t_s: np.ndarray
+    vel_m_s: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name, ndim in (("cmd_t_s", 1), ("cmd_m_s", 2), ("t_s", 1), ("vel_m_s", 2)):
+            arr = np.asarray(getattr(self, name), dtype=np.float64)
+            if arr.ndim != ndim or (ndim == 2 and arr.shape[1] != 2):
+                raise ValueError(f"uav_{self.drone_id}: {name} has shape {arr.shape}")
+            if not np.isfinite(arr).all():
+                raise ValueError(f"uav_{self.drone_id}: {name} has non-finite values")
+            object.__setattr__(self, name, arr)
+        if len(self.cmd_t_s) != len(self.cmd_m_s) or len(self.cmd_t_s) < 1:
+            raise ValueError(f"uav_{self.drone_id}: {len(self.cmd_t_s)} command times, {len(self.cmd_m_s)} commands")
+        if len(self.t_s) != len(self.vel_m_s) or len(self.t_s) < 2:
+            raise ValueError(f"uav_{self.drone_id}: {len(self.t_s)} sample times, {len(self.vel_m_s)} samples")
+        if (np.diff(self.t_s) <= 0).any() or (np.diff(self.cmd_t_s) < 0).any():
+            raise ValueError(f"uav_{self.drone_id}: sample times must increase and command times must not decrease")
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """What ``fit_dynamics`` found.
+
+    Shapes:
+        rms_before_m_s, rms_after_m_s, n_samples: (R,) per record, in the order of the records passed in.
+    """
+
+    start: DynamicsParams
+    fitted: DynamicsParams
+    drone_ids: tuple[int, ...]
+    rms_before_m_s: np.ndarray
+    rms_after_m_s: np.ndarray
+    n_samples: np.ndarray
+    overall_before_m_s: float
+    overall_after_m_s: float
+    stderr: dict[str, float]
+    """Approximate 1-sigma uncertainty of each fitted value (Gauss-Newton, from the Jacobian): inf where the
+    data does not constrain that parameter (e.g. the commands never exceeded the speed cap)."""
+    excited: dict[str, bool]
+    """Whether the fitted model actually used each constant: the speed cap clipped some command, the
+    acceleration limit was active during some step, the lag shaped some response."""
+    nfev: int
+    message: str
+    kept_start: bool = False
+    """True when no candidate beat the starting constants, so they were returned unchanged."""
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    def as_dict(self) -> dict[str, float]:
+        """The fitted ``dynamics:`` fields, rounded for a mission file."""
+        return {name: float(f"{getattr(self.fitted, name):.4g}") for name in PARAM_NAMES}
+
+
+def params_vector(p: DynamicsParams) -> np.ndarray:
+    """``(max_speed_m_s, max_accel_m_s2, time_constant_s)`` of ``p``.
+
+    Shapes:
+        returns (3,).
+    """
+    return np.array([getattr(p, n) for n in PARAM_NAMES], dtype=np.float64)
+
+
+def with_vector(p: DynamicsParams, x: np.ndarray) -> DynamicsParams:
+    """``p`` with its three fitted fields replaced by ``x`` (same order as ``PARAM_NAMES``)."""
+    return replace(p, **{n: float(v) for n, v in zip(PARAM_NAMES, x, strict=True)})
+
+
+def _grid(records: Sequence[StepRecord], h_s: float) -> tuple[float, int]:
+    t0 = min(min(r.t_s[0], r.cmd_t_s[0]) for r in records)
+    t_end = max(r.t_s[-1] for r in records)
+    return t0, int(math.ceil((t_end - t0) / h_s)) + 1
+
+
+def _command_grid(records: Sequence[StepRecord], t0: float, n: int, h_s: float) -> np.ndarray:
+    """The command in force at the middle of each integration step, per record: (n, R, 2)."""
+    mid = t0 + (np.arange(n) + 0.5) * h_s
+    out = np.empty((n, len(records), 2))
+    for k, r in enumerate(records):
+        idx = np.searchsorted(r.cmd_t_s, mid, side="right") - 1
+        out[:, k] = np.where((idx >= 0)[:, None], r.cmd_m_s[np.maximum(idx, 0)], r.vel_m_s[0])
+    return out
+
+
+def simulate_records(records: Sequence[StepRecord], p: DynamicsParams) -> list[np.ndarray]:
+    """Replay each record's commands through the surrogate dynamics; the velocity at its sample times.
+
+    Every record is integrated on one grid from the earliest time of any record, with the step the surrogate
+    World uses (``p.control_period_s / p.substeps``), starting from its first measured velocity; the command
+    of a step is the one in force at the step's midpoint, and the velocity between grid points is linear.
+
+    Shapes:
+        records: R of them. Returns R arrays, the r-th of shape (K_r, 2) like ``records[r].vel_m_s``.
+    """
+    h_s = p.control_period_s / p.substeps
+    t0, n = _grid(records, h_s)
+    cmd = _command_grid(records, t0, n, h_s)
+    return _simulate_on_grid(records, p, t0, h_s, cmd)[0]
+
+
+def _simulate_on_grid(
+    records: Sequence[StepRecord], p: DynamicsParams, t0: float, h_s: float, cmd: np.ndarray
+) -> tuple[list[np.ndarray], dict[str, bool]]:
+    n, r_count = cmd.shape[0], cmd.shape[1]
+    step_p = DynamicsParams(p.max_speed_m_s, p.max_accel_m_s2, p.time_constant_s, 1, h_s)
+    stepper = DynamicsStepper(step_p, (r_count,))
+    pos = np.zeros((r_count, 2))
+    vel = np.ascontiguousarray([r.vel_m_s[0] for r in records], dtype=np.float64)
+    vel_grid = np.empty((n + 1, r_count, 2))
+    vel_grid[0] = vel
+    for i in range(n):
+        stepper.step(pos, vel, cmd[i])
+        vel_grid[i + 1] = vel
+    grid_t = t0 + np.arange(n + 1) * h_s
+    out = []
+    for k, r in enumerate(records):
+        out.append(np.stack([np.interp(r.t_s, grid_t, vel_grid[:, k, c]) for c in range(2)], axis=-1))
+    # Which constants shaped the simulated response (for ``FitResult.excited``).
+    speed = np.linalg.norm(cmd, axis=-1)
+    clipped = np.minimum(1.0, p.max_speed_m_s / np.maximum(speed, 1e-12))[..., None] * cmd
+    err = np.linalg.norm(clipped - vel_grid[:-1], axis=-1)
+    gain = min(1.0, h_s / p.time_constant_s)
+    knee = p.max_accel_m_s2 * h_s / gain
+    excited = {
+        "max_speed_m_s": bool((speed > 1.02 * p.max_speed_m_s).any()),
+        "max_accel_m_s2": bool((err > 1.02 * knee).any()),
+        "time_constant_s": bool(((err > 0.02) & (err < 0.98 * knee)).any()) and gain < 1.0,
+    }
+    return out, excited
+
+
+def rms_errors(records: Sequence[StepRecord], sims: Sequence[np.ndarray]) -> tuple[np.ndarray, float]:
+    """Per-record and overall RMS of the velocity error vector (m/s), over every sample.
+
+    Shapes:
+        returns ((R,), float).
+    """
+    sq = [np.sum((s - r.vel_m_s) ** 2, axis=-1) for r, s in zip(records, sims, strict=True)]
+    per = np.array([math.sqrt(float(np.mean(e))) for e in sq])
+    overall = math.sqrt(float(np.mean(np.concatenate(sq))))
+    return per, overall
+
+
+def initial_guess(records: Sequence[StepRecord], p: DynamicsParams) -> DynamicsParams:
+    """A data-driven starting point: the top measured speed, the steepest measured acceleration, and the
+    lag that acceleration implies for the largest commanded jump."""
+    speeds = np.concatenate([np.linalg.norm(r.vel_m_s, axis=-1) for r in records])
+    accels = [
+        np.linalg.norm(np.diff(r.vel_m_s, axis=0), axis=-1) / np.diff(r.t_s) for r in records if len(r.t_s) > 2
+    ]
+    vmax = max(float(np.percentile(speeds, 99)), 1e-3)
+    amax = max(float(np.percentile(np.concatenate(accels), 95)), 1e-3) if accels else p.max_accel_m_s2
+    jumps = [np.linalg.norm(np.diff(r.cmd_m_s, axis=0), axis=-1) for r in records if len(r.cmd_m_s) > 1]
+    jump = min(vmax, max((float(j.max()) for j in jumps if j.size), default=vmax))
+    tau = jump / amax if amax > 0 else p.time_constant_s
+    return with_vector(p, _clip_to_bounds(np.array([vmax, amax, tau]), DEFAULT_BOUNDS))
+
+
+def _clip_to_bounds(x: np.ndarray, bounds: dict[str, tuple[float, float]]) -> np.ndarray:
+    lo = np.array([bounds[n][0] for n in PARAM_NAMES])
+    hi = np.array([bounds[n][1] for n in PARAM_NAMES])
+    return np.clip(x, lo, hi)
+
+
+def fit_dynamics(
+    records: Sequence[StepRecord],
+    start: DynamicsParams,
+    *,
+    bounds: dict[str, tuple[float, float]] | None = None,
+    max_nfev: int = 400,
+) -> FitResult:
+    """Fit ``max_speed_m_s``, ``max_accel_m_s2`` and ``time_constant_s`` to the recorded velocities.
+
+    Bounded least squares (trust-region reflective) on the log of the three constants, from two starting points:
+    ``start`` (the mission's constants) and ``initial_guess(records)``; the better end point wins. The result is
+    never worse than ``start``: if no candidate lowers the error, ``start`` is returned with ``kept_start``.
+    ``substeps`` and ``control_period_s`` are taken from ``start`` and not fitted.
+
+    Args:
+        records: one ``StepRecord`` per drone (at least one).
+        start: the constants in use (``DynamicsParams.from_mission``); their error is the "before" figure.
+        bounds: per-parameter (low, high) search bounds; defaults to ``DEFAULT_BOUNDS``.
+        max_nfev: residual evaluations per starting point.
+
+    Shapes:
+        records[r]: see ``StepRecord``. Errors are per record, (R,).
+    """
+    from scipy.optimize import least_squares
+
+    if not records:
+        raise ValueError("fit_dynamics needs at least one record")
+    b = {**DEFAULT_BOUNDS, **(bounds or {})}
+    lo = np.log([b[n][0] for n in PARAM_NAMES])
+    hi = np.log([b[n][1] for n in PARAM_NAMES])
+    h_s = start.control_period_s / start.substeps
+    t0, n = _grid(records, h_s)
+    cmd = _command_grid(records, t0, n, h_s)
+    measured = np.concatenate([r.vel_m_s.ravel() for r in records])
+
+    def simulate(x_log: np.ndarray) -> tuple[list[np.ndarray], dict[str, bool]]:
+        return _simulate_on_grid(records, with_vector(start, np.exp(x_log)), t0, h_s, cmd)
+
+    def residual(x_log: np.ndarray) -> np.ndarray:
+        sims, _ = simulate(x_log)
+        return np.concatenate([s.ravel() for s in sims]) - measured
+
+    before_sims, _ = simulate(np.log(params_vector(start)))
+    per_before, overall_before = rms_errors(records, before_sims)
+
+    best = None
+    nfev = 0
+    for guess in (start, initial_guess(records, start)):
+        x0 = np.clip(np.log(params_vector(guess)), lo + 1e-9, hi - 1e-9)
+        sol = least_squares(residual, x0, bounds=(lo, hi), method="trf", x_scale=1.0, max_nfev=max_nfev,
+                            diff_step=1e-4)
+        nfev += int(sol.nfev)
+        if best is None or sol.cost < best.cost:
+            best = sol
+    assert best is not None
+
+    fitted_sims, excited = simulate(best.x)
+    per_after, overall_after = rms_errors(records, fitted_sims)
+    kept_start = not overall_after < overall_before
+    if kept_start:
+        fitted_x, per_after, overall_after = np.log(params_vector(start)), per_before, overall_before
+        _, excited = simulate(fitted_x)
+    else:
+        fitted_x = best.x
+    fitted = with_vector(start, np.exp(fitted_x))
+    stderr = _stderr(best.jac, best.fun, np.exp(fitted_x)) if not kept_start else dict.fromkeys(PARAM_NAMES, math.inf)
+    notes = []
+    for name in PARAM_NAMES:
+        if not excited[name]:
+            notes.append(f"{name} is not constrained by this test ({_why_unexcited(name)})")
+    return FitResult(
+        start=start,
+        fitted=fitted,
+        drone_ids=tuple(r.drone_id for r in records),
+        rms_before_m_s=per_before,
+        rms_after_m_s=per_after,
+        n_samples=np.array([len(r.t_s) for r in records]),
+        overall_before_m_s=overall_before,
+        overall_after_m_s=overall_after,
+        stderr=stderr,
+        excited=excited,
+        nfev=nfev,
+        message=str(best.message),
+        kept_start=kept_start,
+        notes=tuple(notes),
+    )
+
+
+def _why_unexcited(name: str) -> str:
+    return {
+        "max_speed_m_s": "no command exceeded the fitted speed cap; command a faster step (--speed-m-s)",
+        "max_accel_m_s2": "no step was large enough to hit the acceleration limit",
+        "time_constant_s": "every response was acceleration-limited or instant",
+    }[name]
+
+
+def _stderr(jac: np.ndarray, fun: np.ndarray, x: np.ndarray) -> dict[str, float]:
+    """Gauss-Newton 1-sigma errors of the constants (not their logs) from the Jacobian at the optimum."""
+    dof = max(1, fun.size - jac.shape[1])
+    s2 = float(fun @ fun) / dof
+    jtj = jac.T @ jac
+    out = {}
+    for i, name in enumerate(PARAM_NAMES):
+        if not np.linalg.norm(jac[:, i]) > 1e-9 * max(1.0, float(np.linalg.norm(jac))):
+            out[name] = math.inf
+            continue
+        try:
+            cov = np.linalg.inv(jtj) * s2
+            var = float(cov[i, i])
+        except np.linalg.LinAlgError:
+            var = math.inf
+        out[name] = math.sqrt(var) * float(x[i]) if var >= 0 and math.isfinite(var) else math.inf
+    return out
+
+
+def dynamics_yaml(p: DynamicsParams) -> str:
+    """The ``dynamics:`` block of a mission file for ``p`` (4 significant digits; substeps kept)."""
+    lines = ["dynamics:"]
+    for name in PARAM_NAMES:
+        lines.append(f"  {name}: {float(f'{getattr(p, name):.4g}')}")
+    lines.append(f"  substeps: {p.substeps}")
+    return "\n".join(lines) + "\n"
