@@ -1,0 +1,1 @@
+"""MADDPG with curriculum learning (torch): networks, replay buffer, updates, curriculum, trainer, checkpoints."""

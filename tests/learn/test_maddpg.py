@@ -1,0 +1,189 @@
+"""The fast MADDPG update against the per-agent-loop reference, TD-target semantics, Adam, noise."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from swarmctl.learn.buffer import ReplayBuffer
+from swarmctl.learn.maddpg import (
+    MADDPG,
+    ExplorationNoise,
+    FlatAdam,
+    MADDPGConfig,
+    NoiseSchedule,
+    _fused_adam_available,
+    noisy_actions,
+)
+
+_REF_PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "reference_maddpg.py"
+
+
+def _reference_module():
+    spec = importlib.util.spec_from_file_location("reference_maddpg", _REF_PATH)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["reference_maddpg"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _filled(cfg: MADDPGConfig, n: int = 400, seed: int = 0, term_rate: float = 0.2) -> ReplayBuffer:
+    rng = np.random.default_rng(seed)
+    a, j = cfg.num_agents, cfg.joint_obs_dim
+    shares = cfg.obs_dim == j
+    buf = ReplayBuffer(n, a, j, cfg.obs_dim, shares_joint_obs=shares)
+    obs = None if shares else rng.normal(size=(n, a, cfg.obs_dim))
+    nobs = None if shares else rng.normal(size=(n, a, cfg.obs_dim))
+    buf.add(
+        rng.normal(size=(n, j)),
+        rng.uniform(-1, 1, (n, a, 2)),
+        rng.normal(size=(n, a)),
+        rng.random(n) < term_rate,
+        rng.normal(size=(n, j)),
+        obs,
+        nobs,
+    )
+    return buf
+
+
+def _max_diff(xs, ys) -> float:
+    return max(
+        max(float((a - b).abs().max()) for a, b in zip(p, q, strict=True))
+        for p, q in zip(xs, ys, strict=True)
+    )
+
+
+@pytest.mark.parametrize("fused", [False, True])
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        MADDPGConfig(num_agents=3, obs_dim=12, joint_obs_dim=12),  # the paper: joint observations
+        MADDPGConfig(
+            num_agents=2, obs_dim=6, joint_obs_dim=8, actor_hidden=(16,), critic_hidden=(16, 8), batch_size=32
+        ),
+    ],
+    ids=["paper-joint", "relative-2-agents"],
+)
+def test_fast_update_matches_per_agent_reference(cfg: MADDPGConfig, fused: bool) -> None:
+    if fused and not _fused_adam_available():
+        pytest.skip("this torch has no CPU fused Adam")
+    ref_mod = _reference_module()
+    fast = MADDPG(cfg, seed=7, fused_adam=fused)
+    ref = ref_mod.ReferenceMADDPG(fast)
+    buf = _filled(cfg)
+    gen = torch.Generator().manual_seed(1)
+    slot = buf.new_batch(cfg.batch_size)
+    for _ in range(15):
+        buf.sample_into(slot, gen)
+        closs, aloss = fast.update(slot)
+        rc, ra = ref.update(slot)
+        assert float(closs) == pytest.approx(np.mean(rc), rel=1e-4, abs=1e-6)
+        assert float(aloss) == pytest.approx(np.mean(ra), rel=1e-4, abs=1e-6)
+    pairs = [
+        (fast.actor.views(fast.actor_params), ref.stacked("actors")),
+        (fast.critic.views(fast.critic_params), ref.stacked("critics")),
+        (fast.actor.views(fast.actor_target), ref.stacked("target_actors")),
+        (fast.critic.views(fast.critic_target), ref.stacked("target_critics")),
+    ]
+    for mine, theirs in pairs:
+        assert _max_diff(mine, theirs) < 2e-5
+    # The weights really moved (the comparison is not of two untouched copies).
+    init = MADDPG(cfg, seed=7)
+    assert float((init.actor_params - fast.actor_params).abs().max()) > 1e-3
+    assert float((init.critic_params - fast.critic_params).abs().max()) > 1e-3
+
+
+def test_td_target_bootstraps_through_truncation_not_termination() -> None:
+    cfg = MADDPGConfig(num_agents=3, obs_dim=12, joint_obs_dim=12, gamma=0.85)
+    m = MADDPG(cfg, seed=0)
+    buf = ReplayBuffer(4, 3, 12, 12, shares_joint_obs=True)
+    rng = np.random.default_rng(0)
+    x2 = rng.normal(size=(2, 12))
+    # Row 0: terminated (crash/success). Row 1: same next state, not terminated (a time-limit truncation).
+    buf.add(np.zeros((2, 12)), np.zeros((2, 3, 2)), np.full((2, 3), 1.5), np.array([True, False]), x2)
+    batch = buf.new_batch(64)
+    buf.gather_into(batch, torch.tensor([0, 1] * 32))
+    y = m.target_values(batch)  # (A, B, 1)
+    np.testing.assert_allclose(y[:, 0, 0].numpy(), 1.5)  # y = r exactly
+    # y = r + gamma * Q'(x', mu'(x')), computed independently with the target nets:
+    x2t = torch.as_tensor(x2[1:2], dtype=torch.float32)
+    a2, _ = m.actor.forward(m.actor.views(m.actor_target), x2t.unsqueeze(0).expand(3, 1, 12))
+    cin = torch.cat([x2t, a2.transpose(0, 1).reshape(1, 6)], dim=1).unsqueeze(0).expand(3, 1, 18)
+    q2, _ = m.critic.forward(m.critic.views(m.critic_target), cin)
+    np.testing.assert_allclose(y[:, 1, 0].numpy(), 1.5 + 0.85 * q2[:, 0, 0].numpy(), rtol=1e-5, atol=1e-6)
+    assert np.all(np.abs(q2.numpy()) > 1e-4)  # the two cases really differ
+
+
+@pytest.mark.parametrize("fused", [False, True])
+def test_flat_adam_matches_torch_adam(fused: bool) -> None:
+    if fused and not _fused_adam_available():
+        pytest.skip("this torch has no CPU fused Adam")
+    gen = torch.Generator().manual_seed(0)
+    p = torch.randn(100, generator=gen)
+    ref = torch.nn.Parameter(p.clone())
+    opt = torch.optim.Adam([ref], lr=3e-3)
+    mine = FlatAdam(p, 3e-3, (0.9, 0.999), 1e-8, fused=fused)
+    for _ in range(50):
+        g = torch.randn(100, generator=gen)
+        ref.grad = g.clone()
+        opt.step()
+        mine.step(g)
+    torch.testing.assert_close(p, ref.detach(), atol=1e-6, rtol=1e-5)
+    assert mine.step_count == 50
+
+
+def test_state_dict_round_trip_continues_identically() -> None:
+    cfg = MADDPGConfig(num_agents=3, obs_dim=12, joint_obs_dim=12)
+    a = MADDPG(cfg, seed=1)
+    buf = _filled(cfg)
+    slot = buf.new_batch(64)
+    for _ in range(5):
+        a.update(buf.sample_into(slot, torch.Generator().manual_seed(2)))
+    b = MADDPG(cfg, seed=99)
+    b.load_state_dict(a.state_dict())
+    idx = torch.arange(64) % len(buf)
+    for m in (a, b):
+        m.update(buf.gather_into(slot, idx))
+    assert torch.equal(a.params, b.params) and torch.equal(a.targets, b.targets)
+    with pytest.raises(ValueError, match="actor_params has shape"):
+        MADDPG(MADDPGConfig(num_agents=2, obs_dim=8, joint_obs_dim=8)).load_state_dict(a.state_dict())
+
+
+def test_act_is_deterministic_and_bounded() -> None:
+    m = MADDPG(MADDPGConfig(num_agents=3, obs_dim=12, joint_obs_dim=12), seed=0)
+    obs = np.random.default_rng(0).normal(size=(5, 3, 12)) * 10
+    out = m.act(obs)
+    assert out.shape == (5, 3, 2) and np.all(np.abs(out) <= 1.0)
+    np.testing.assert_array_equal(out, m.act(obs))
+    # agent i's action depends on actor i only: changing actor 2's weights leaves agents 0, 1 alone
+    m.actor.views(m.actor_params)[-1][1][2] += 1.0
+    out2 = m.act(obs)
+    np.testing.assert_array_equal(out[:, :2], out2[:, :2])
+    assert not np.allclose(out[:, 2], out2[:, 2])
+
+
+def test_noise_schedule_and_kinds() -> None:
+    s = NoiseSchedule(0.3, 0.05, 100)
+    assert (
+        s.sigma(0) == pytest.approx(0.3)
+        and s.sigma(50) == pytest.approx(0.175)
+        and s.sigma(500) == pytest.approx(0.05)
+    )
+    g = ExplorationNoise("gaussian", (400, 3, 2), 0.15, np.random.default_rng(0))
+    assert np.std(g.sample(0.2)) == pytest.approx(0.2, rel=0.05)
+    ou = ExplorationNoise("ou", (400, 3, 2), 0.15, np.random.default_rng(0))
+    for _ in range(30):  # reach the stationary regime: lag-1 correlation 1 - theta = 0.85
+        n1 = ou.sample(0.2)
+    n2 = ou.sample(0.2)
+    assert np.corrcoef(n1.ravel(), n2.ravel())[0, 1] > 0.7  # correlated in time
+    ou.reset(np.arange(400) < 200)
+    assert np.all(ou.state[:200] == 0) and np.any(ou.state[200:] != 0)
+    with pytest.raises(ValueError, match="unknown noise"):
+        ExplorationNoise("pink", (1, 1, 2), 0.1, np.random.default_rng(0))
+    a = noisy_actions(np.full((2, 3, 2), 0.9), np.full((2, 3, 2), 0.5))
+    assert np.all(a == 1.0)
