@@ -1,0 +1,158 @@
+"""``swarmctl sitl-identify``: fly velocity step tests on a SITL swarm and fit the surrogate's dynamics to them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from swarmctl.cli.boundary import reports_user_errors
+from swarmctl.errors import Interrupted, MissionError, SwarmctlError, VehicleError
+
+MissionArg = Annotated[Path, typer.Argument(help="Mission YAML file (its dynamics: block is the starting point).",
+                                            show_default=False)]
+
+
+@reports_user_errors
+def sitl_identify(
+    mission: MissionArg,
+    run_dir: Annotated[Path | None, typer.Option(
+        "--run-dir", help="The sitl-up run directory of the swarm (default: sitl-up's default).")] = None,
+    speed_m_s: Annotated[float | None, typer.Option(
+        "--speed-m-s", help="Step speed, m/s; above the speed cap so the cap is measured "
+        "(default: 1.25 x the mission's dynamics.max_speed_m_s).")] = None,
+    step_s: Annotated[float, typer.Option("--step-s", help="How long each step is held, vehicle seconds.")] = 2.0,
+    yes: Annotated[bool, typer.Option("--yes", help="Arm and fly without asking.")] = False,
+    out: Annotated[Path | None, typer.Option(
+        "--out", help="Write a copy of the mission with the fitted dynamics here (YAML).")] = None,
+    log: Annotated[Path | None, typer.Option(
+        "--log", help="Write every setpoint and velocity sample here (JSONL), to fit again with --from-log.")] = None,
+    from_log: Annotated[Path | None, typer.Option(
+        "--from-log", help="Fit a step log written by --log instead of flying.")] = None,
+    connect_timeout_s: Annotated[float, typer.Option(help="Per-drone connection timeout, wall seconds.")] = 15.0,
+    ready_timeout_s: Annotated[float, typer.Option(help="Per-drone readiness timeout, wall seconds.")] = 120.0,
+) -> None:
+    """Fly velocity step tests on the SITL swarm, fit the surrogate's max speed, acceleration limit and time
+    constant by least squares, and print the fitted dynamics: block with the fit error before and after."""
+    from rich.console import Console
+
+    from swarmctl.mission import load_mission
+    from swarmctl.sim.dynamics import DynamicsParams
+    from swarmctl.sim.identify import fit_dynamics
+
+    console = Console(width=120)
+    m = load_mission(mission)
+    start = DynamicsParams.from_mission(m)
+    if out is not None and not out.parent.exists():
+        raise MissionError(f"cannot write {str(out)!r}: folder {str(out.parent)!r} does not exist",
+                           hint="create the folder or pick another --out path")
+    if from_log is not None:
+        from swarmctl.vehicles.step_test import read_step_log
+
+        header, records = read_step_log(from_log)
+        if len(records) != m.n_drones:
+            raise MissionError(f"step log {from_log} has {len(records)} drones but mission {m.name!r} has "
+                               f"{m.n_drones}", hint="fit it with the mission it was flown with")
+        source = f"step log {from_log}"
+    else:
+        records, source = _fly(m, mission, run_dir, speed_m_s, step_s, yes, log, connect_timeout_s,
+                               ready_timeout_s, console)
+    with console.status("fitting"):
+        fit = fit_dynamics(records, start)
+    render_fit(fit, m, source, console)
+    if out is not None:
+        from swarmctl.mission.load import dump_mission
+
+        fitted = m.model_copy(update={"dynamics": m.dynamics.model_copy(update=fit.as_dict())})
+        out.write_text(f"# {m.name} with dynamics fitted by swarmctl sitl-identify from {source}\n"
+                       + dump_mission(fitted))
+        console.print(f"mission with the fitted dynamics written to {out}")
+
+
+def _fly(m, mission_path: Path, run_dir: Path | None, speed_m_s: float | None, step_s: float, yes: bool,  # noqa: ANN001
+         log: Path | None, connect_timeout_s: float, ready_timeout_s: float, console):  # noqa: ANN001, ANN202
+    import asyncio
+
+    from swarmctl.vehicles.step_test import plan_for_mission
+
+    speed = 1.25 * m.dynamics.max_speed_m_s if speed_m_s is None else speed_m_s
+    plan = plan_for_mission(m, speed, step_s)  # a plan that cannot fit the geofence fails before connecting
+    eps = _sitl_endpoints(m, mission_path, run_dir)
+    console.print(f"swarm: {len(eps.drones)} drones from {eps.source} (speedup {eps.speedup:g}"
+                  f"{', surrogate copters' if eps.surrogate else ''})")
+    console.print(f"plan: take off to {m.altitude_m:g} m, fly to the starts, then {len(plan.steps_m_s)} steps of "
+                  f"{plan.periods_per_step * m.control_period_s:g} s at up to {speed:g} m/s (every drone the same, "
+                  f"so the formation only translates), about {plan.duration_s:.0f} s of vehicle time, then land")
+    if not yes:
+        if not typer.confirm(f"arm and fly {m.n_drones} drones?", default=False):
+            raise SwarmctlError("not confirmed: nothing armed", hint="pass --yes to skip the question")
+    meta = {"mission": m.name, "source": eps.source, "speedup": eps.speedup, "surrogate": eps.surrogate}
+    try:
+        records = asyncio.run(_fly_async(m, eps, plan, log, meta, connect_timeout_s, ready_timeout_s))
+    except KeyboardInterrupt:
+        raise Interrupted("interrupted: the step test was stopped and the drones told to land") from None
+    if log is not None:
+        console.print(f"step log written to {log}")
+    return records, eps.source
+
+
+async def _fly_async(m, eps, plan, log, meta, connect_timeout_s, ready_timeout_s):  # noqa: ANN001, ANN202
+    from swarmctl.vehicles.step_test import run_step_test
+    from swarmctl.vehicles.swarm import open_swarm
+
+    async with open_swarm(m, eps, connect_timeout_s=connect_timeout_s, ready_timeout_s=ready_timeout_s) as swarm:
+        return await run_step_test(swarm, plan, log_path=log, meta=meta)
+
+
+def _sitl_endpoints(m, mission_path: Path, run_dir: Path | None):  # noqa: ANN001, ANN202
+    from swarmctl.sitl import launcher
+    from swarmctl.vehicles.swarm import endpoints
+
+    rd = Path(run_dir) if run_dir is not None else launcher.default_run_dir()
+    hint = f"start one with `swarmctl sitl-up {mission_path} --surrogate --detach" + (
+        f" --run-dir {rd}`" if run_dir is not None else "`")
+    try:
+        return endpoints(m, rd, prefer="sitl")
+    except FileNotFoundError:
+        raise VehicleError(f"no SITL swarm is running in {rd}", hint=hint) from None
+    except VehicleError as err:
+        raise VehicleError(f"no usable SITL swarm in {rd}: {err.message}", hint=err.hint or hint) from None
+
+
+def render_fit(fit, m, source: str, console) -> None:  # noqa: ANN001
+    """The before/after table, per drone and overall, the fitted constants and the dynamics: block."""
+    from rich.table import Table
+
+    from swarmctl.sim.identify import PARAM_NAMES, dynamics_yaml
+
+    table = Table(title=f"{m.name}: velocity fit error (RMS, m/s) from {source}")
+    for col in ("drone", "samples", "before", "after"):
+        table.add_column(col, justify="right")
+    for i, d in enumerate(fit.drone_ids):
+        table.add_row(f"uav_{d}", str(int(fit.n_samples[i])), f"{fit.rms_before_m_s[i]:.3f}",
+                      f"{fit.rms_after_m_s[i]:.3f}")
+    table.add_row("all", str(int(fit.n_samples.sum())), f"{fit.overall_before_m_s:.3f}",
+                  f"{fit.overall_after_m_s:.3f}", style="bold")
+    console.print(table)
+
+    params = Table(title="dynamics")
+    for col in ("parameter", "mission", "fitted", "+/- (1 sigma)", "constrained"):
+        params.add_column(col, justify="right")
+    for name in PARAM_NAMES:
+        err = fit.stderr[name]
+        params.add_row(name, f"{getattr(fit.start, name):.4g}", f"{getattr(fit.fitted, name):.4g}",
+                       f"{err:.2g}" if err < float("inf") else "-", "yes" if fit.excited[name] else "no")
+    console.print(params)
+    for note in fit.notes:
+        console.print(f"note: {note}")
+    if fit.kept_start:
+        console.print("note: no fit beat the mission's constants; they are kept")
+    console.print(f"# fitted by swarmctl sitl-identify: RMS velocity error {fit.overall_before_m_s:.3f} -> "
+                  f"{fit.overall_after_m_s:.3f} m/s", markup=False, highlight=False)
+    console.print(dynamics_yaml(fit.fitted), end="", markup=False, highlight=False)
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``sitl-identify`` to the root app."""
+    app.command("sitl-identify")(sitl_identify)
