@@ -54,10 +54,10 @@ class FlightLog:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = self.path.open("w", encoding="utf-8")
 
-    def write(self, kind: str, **fields: Any) -> None:
+    def write(self, line_type: str, **fields: Any) -> None:
         if self._f.closed:
             return
-        self._f.write(json.dumps(_clean({"type": kind, **fields}), allow_nan=False) + "\n")
+        self._f.write(json.dumps(_clean({"type": line_type, **fields}), allow_nan=False) + "\n")
         self._f.flush()
 
     def header(self, **fields: Any) -> None:

@@ -1,0 +1,149 @@
+"""``swarmctl fly``: preflight, then fly a formation on SITL or real copters with the safety monitor on."""
+
+from __future__ import annotations
+
+import json
+from datetime import UTC, datetime
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from swarmctl.cli.boundary import reports_user_errors
+from swarmctl.errors import MissionError, SwarmctlError
+
+
+class EndAction(StrEnum):
+    land = "land"
+    rtl = "rtl"
+
+
+def _default_log(mission_name: str, run_dir: Path | None) -> Path:
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+    base = run_dir if run_dir is not None else Path("runs")
+    return base / "flights" / f"{mission_name}-{stamp}.jsonl"
+
+
+def render_preflight(pre, console) -> None:  # noqa: ANN001
+    from rich.table import Table
+
+    table = Table(title="preflight", show_lines=False)
+    for col in ("drone", "check", "value", "status"):
+        table.add_column(col)
+    style = {"ok": "green", "warn": "yellow", "fail": "bold red"}
+    for r in pre.rows:
+        table.add_row(r.drone, r.check, r.value, f"[{style[r.status]}]{r.status}[/]")
+    console.print(table)
+
+
+def render_plan(mission, swarm, policy_label: str, opts, console) -> None:  # noqa: ANN001
+    import numpy as np
+
+    layers = swarm.layer_altitudes_m()
+    console.print(f"plan: {mission.n_drones} drones, policy {policy_label}, control period {mission.control_period_s:g} s, "
+                  f"at most {opts.max_steps} steps, hold {opts.hold_s:g} s, then {opts.end}")
+    for i in range(mission.n_drones):
+        s = np.asarray(mission.starts_m[i])
+        t = np.asarray(mission.targets_m[i])
+        console.print(f"  uav_{i}: take off to {mission.altitude_m:g} m, transit layer {layers[i]:g} m, "
+                      f"start ({s[0]:.2f}, {s[1]:.2f}) -> target ({t[0]:.2f}, {t[1]:.2f})")
+    sp = mission.safety
+    g = mission.geofence
+    console.print(f"  safety: max speed {min(sp.max_speed_m_s, mission.dynamics.max_speed_m_s):g} m/s, min separation "
+                  f"{sp.min_separation_m:g} m, fence x [{g.x_min_m:g}, {g.x_max_m:g}] y [{g.y_min_m:g}, {g.y_max_m:g}], "
+                  f"telemetry timeout {sp.telemetry_timeout_s:g} s, hold grace {sp.hold_grace_s:g} s")
+
+
+async def _fly_async(
+    mission_path: Path, policy: str | None, checkpoint: str | None, dry_run: bool, yes: bool, opts,  # noqa: ANN001
+    run_dir: Path | None, log_path: Path | None, start_tolerance_m: float, connect_timeout_s: float,
+    ready_timeout_s: float, console,  # noqa: ANN001
+) -> dict:
+    import asyncio
+
+    from swarmctl.fly.runtime import fly, load_policy, preflight
+    from swarmctl.mission import load_mission
+    from swarmctl.telemetry.flightlog import FlightLog
+    from swarmctl.vehicles.swarm import endpoints, open_swarm
+
+    m = load_mission(mission_path)
+    pol = load_policy(m, policy, checkpoint)  # before connecting: a bad policy never touches a vehicle
+    eps = endpoints(m, run_dir)
+    console.print(f"swarm: {len(eps.drones)} drones from {eps.source} (speedup {eps.speedup:g})")
+    async with open_swarm(m, eps, connect_timeout_s=connect_timeout_s, ready_timeout_s=ready_timeout_s) as swarm:
+        pre = await preflight(swarm, start_tolerance_m=start_tolerance_m)
+        render_preflight(pre, console)
+        render_plan(m, swarm, pol.label, opts, console)
+        if dry_run:
+            return {"outcome": "dry-run", "preflight_ok": pre.ok, "failures": [f"{r.drone} {r.check}: {r.value}"
+                                                                                for r in pre.failures()]}
+        if not pre.ok:
+            from swarmctl.errors import VehicleError
+
+            bad = "; ".join(f"{r.drone} {r.check}: {r.value}" for r in pre.failures())
+            raise VehicleError(f"preflight failed, nothing armed: {bad}",
+                               hint="fix the vehicles or parameters (see docs/flying.md), or --dry-run to re-check")
+        if not yes:
+            ok = await asyncio.to_thread(typer.confirm, f"arm and fly {m.n_drones} drones?", default=False)
+            if not ok:
+                raise SwarmctlError("not confirmed: nothing armed", hint="pass --yes to skip the question")
+        if log_path is None:
+            log_path = _default_log(m.name, run_dir if eps.source.startswith("sitl") else None)
+        log = FlightLog(log_path)
+        result = await fly(swarm, pol, opts, log, header={"backend": eps.source})
+        return {"result": result}
+
+
+@reports_user_errors
+def fly_command(
+    mission: Annotated[Path, typer.Argument(help="Mission YAML file.", show_default=False)],
+    policy: Annotated[str | None, typer.Option("--policy", help="'greedy', or a torch-free policy.npz "
+                                                "(swarmctl export).", show_default=False)] = None,
+    checkpoint: Annotated[str | None, typer.Option("--checkpoint", help="A training checkpoint (its policy.npz "
+                                                    "export is used).", show_default=False)] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Connect, run the preflight, print the plan, stop.")] = False,
+    yes: Annotated[bool, typer.Option("--yes", "-y", help="Do not ask before arming.")] = False,
+    hold_s: Annotated[float, typer.Option("--hold-s", help="Hold the formation this long (vehicle seconds).")] = 10.0,
+    end: Annotated[EndAction, typer.Option("--end", help="How the flight ends: land where they are, or RTL.")] = EndAction.land,
+    max_steps: Annotated[int, typer.Option("--max-steps", help="Control periods allowed to reach the formation.")] = 200,
+    run_dir: Annotated[Path | None, typer.Option("--run-dir", help="The sitl-up run directory to find a detached "
+                                                  "fleet in (default: sitl-up's).", show_default=False)] = None,
+    log: Annotated[Path | None, typer.Option("--log", help="Flight log path (default: RUN_DIR/flights/ or "
+                                              "runs/flights/).", show_default=False)] = None,
+    start_tolerance_m: Annotated[float, typer.Option(help="Preflight: each drone within this of its mission start.")] = 2.0,
+    connect_timeout_s: Annotated[float, typer.Option(help="Per-drone connection timeout, wall seconds.")] = 15.0,
+    ready_timeout_s: Annotated[float, typer.Option(help="Health (GPS, EKF, armable) timeout, wall seconds.")] = 120.0,
+) -> None:
+    """Fly a formation: preflight, take off, fly to the starts, run the policy through the safety monitor until
+    the formation is reached, hold, land. The last stdout line is a JSON summary. Exit codes: 0 formed,
+    1 formation not reached, 2 bad mission/policy, 3 vehicle/preflight problem, 4 a safety monitor ended the
+    flight (drones landed), 130 interrupted (drones landed)."""
+    import asyncio
+
+    from rich.console import Console
+
+    from swarmctl.fly.runtime import FlyOptions
+
+    if hold_s < 0:
+        raise MissionError(f"--hold-s must be >= 0, got {hold_s}")
+    if max_steps < 1:
+        raise MissionError(f"--max-steps must be >= 1, got {max_steps}")
+    console = Console(highlight=False, soft_wrap=True)
+    opts = FlyOptions(hold_s=hold_s, end=end.value, max_steps=max_steps)
+    out = asyncio.run(_fly_async(mission, policy, checkpoint, dry_run, yes, opts, run_dir, log, start_tolerance_m,
+                                 connect_timeout_s, ready_timeout_s, console))
+    if "result" not in out:
+        typer.echo(json.dumps(out))
+        if not out["preflight_ok"]:
+            raise typer.Exit(3)
+        return
+    result = out["result"]
+    typer.echo(json.dumps(result.summary()))
+    if result.error is not None:
+        raise result.error
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``fly`` to the root app."""
+    app.command("fly")(fly_command)

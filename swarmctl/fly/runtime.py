@@ -1,0 +1,585 @@
+"""The flight runtime: preflight, take off, fly to the starts, run the policy through the safety monitor, hold,
+land. Async, at the vehicle edge; every decision about safety is ``swarmctl.fly.safety``'s.
+
+Shape of a flight (``fly``)::
+
+    try:
+        async with TaskGroup():            # the flying: control loop (+ operator command listener)
+            takeoff -> fly_to(starts) -> control loop -> hold
+    finally:                               # outside the task group: always runs
+        land (or RTL) every drone, wait until they are down
+
+Ctrl-C and SIGTERM cancel the flying task (the ``finally`` lands). The ``Watchdog`` thread watches the control
+loop's heartbeat; when it stalls (a hung policy, a blocked event loop) it zeroes every setpoint through the
+blocking MAVSDK calls, and lands after ``hold_grace_s`` if the loop does not come back. MAVSDK re-sends the last
+setpoint at 20 Hz, so without this a hung controller would keep a copter flying its last velocity.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+
+from swarmctl.errors import (
+    CheckpointError,
+    FlightAborted,
+    Interrupted,
+    MissionError,
+    SwarmctlError,
+    VehicleError,
+)
+from swarmctl.fly.safety import (
+    Action,
+    MonitorState,
+    SafetyParams,
+    evaluate,
+    min_separation_m,
+    watchdog_stalled,
+)
+from swarmctl.telemetry.flightlog import FlightLog
+from swarmctl.telemetry.sink import NullSink, TelemetrySink
+from swarmctl.vehicles.swarm import Swarm, rms
+
+PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""(pos_m (A, 2), vel_m_s (A, 2)) -> normalized actions (A, 2) in [-1, 1]."""
+
+
+# --------------------------------------------------------------------------------------------------- policies
+@dataclass
+class LoadedPolicy:
+    """A policy ready for the control loop, and a label for logs."""
+
+    act: PolicyFn
+    label: str
+    observation_mode: str | None = None
+
+
+def load_policy(mission, policy: str | None, checkpoint: str | None) -> LoadedPolicy:  # noqa: ANN001
+    """``--policy greedy``, ``--policy file.npz`` (C's torch-free export) or ``--checkpoint C``.
+
+    Raises:
+        MissionError: neither or both given. CheckpointError: the file does not fit the mission.
+    """
+    from swarmctl.sim.observations import actor_obs, drone_features
+
+    if (policy is None) == (checkpoint is None):
+        raise MissionError("give exactly one of --policy (greedy or a policy.npz) or --checkpoint",
+                           hint="e.g. --policy greedy, or --policy runs/x/policy.npz")
+    targets = np.asarray(mission.targets_m, dtype=np.float64)
+    if policy == "greedy":
+        from swarmctl.sim.greedy import GreedyParams, greedy_actions
+
+        gp = GreedyParams.from_mission(mission)
+
+        def act_greedy(pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
+            return greedy_actions(pos[None], vel[None], targets, gp)[0]
+
+        return LoadedPolicy(act_greedy, "greedy")
+    from swarmctl.fly.policy import NumpyPolicy
+
+    if checkpoint is not None:
+        npz = _npz_from_checkpoint(checkpoint)
+        label = f"checkpoint {checkpoint}"
+    else:
+        npz = policy
+        label = f"policy {policy}"
+    try:
+        pol = NumpyPolicy.load(npz)
+    except FileNotFoundError:
+        raise CheckpointError(f"policy file {npz} does not exist", hint="export one with swarmctl export") from None
+    pol.check_mission(mission)
+    mode = pol.observation_mode
+
+    def act_numpy(pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
+        feats = drone_features(pos[None], vel[None], targets)
+        return pol.act(actor_obs(feats, mode, pos[None], vel[None]))[0]
+
+    return LoadedPolicy(act_numpy, label, mode)
+
+
+def _npz_from_checkpoint(checkpoint: str) -> str:
+    """A checkpoint directory or file -> the numpy export next to it (or made from it, with torch)."""
+    from pathlib import Path
+
+    p = Path(checkpoint)
+    for cand in (p / "policy.npz", p.with_suffix(".npz"), p.parent / "policy.npz"):
+        if cand.is_file():
+            return str(cand)
+    try:
+        from swarmctl.learn import export as export_mod
+    except ImportError:
+        raise CheckpointError(f"no policy.npz next to checkpoint {checkpoint}",
+                              hint="export it first: swarmctl export CHECKPOINT") from None
+    out = (p if p.is_dir() else p.parent) / "policy.npz"
+    export_mod.export_policy(p, out)
+    return str(out)
+
+
+# --------------------------------------------------------------------------------------------------- watchdog
+class Watchdog:
+    """A thread that checks the control loop's heartbeat (wall clock) and acts without the event loop.
+
+    ``on_stall`` runs once when the heartbeat is older than ``timeout_s``; ``on_grace`` once if it stays stalled
+    ``grace_s`` longer. ``tripped`` then holds the reason; the control loop ends the flight when it sees it.
+    """
+
+    def __init__(self, timeout_s: float, grace_s: float, on_stall: Callable[[], Any], on_grace: Callable[[], Any],
+                 poll_s: float = 0.05) -> None:
+        self.timeout_s = timeout_s
+        self.grace_s = grace_s
+        self._on_stall = on_stall
+        self._on_grace = on_grace
+        self._poll_s = poll_s
+        self._last = math.nan
+        self._armed = False
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self.tripped: str | None = None
+        self.landed_by_watchdog = False
+        self._thread = threading.Thread(target=self._run, name="swarmctl-watchdog", daemon=True)
+
+    def start(self) -> Watchdog:
+        self._thread.start()
+        return self
+
+    def beat(self) -> None:
+        with self._lock:
+            self._last = time.monotonic()
+            self._armed = True
+
+    def disarm(self) -> None:
+        with self._lock:
+            self._armed = False
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+
+    def _run(self) -> None:
+        stalled_at: float | None = None
+        while not self._stop.wait(self._poll_s):
+            with self._lock:
+                armed, last = self._armed, self._last
+            now = time.monotonic()
+            if not armed or not watchdog_stalled(last, now, self.timeout_s):
+                stalled_at = None
+                continue
+            if stalled_at is None:
+                stalled_at = now
+                self.tripped = f"control loop silent for {now - last:.2f} s (> {self.timeout_s:.2f} s wall): setpoints zeroed"
+                self._on_stall()
+            elif not self.landed_by_watchdog and now - stalled_at >= self.grace_s:
+                self.tripped += f"; still silent after {self.grace_s:.2f} s: landing all"
+                self.landed_by_watchdog = True
+                self._on_grace()
+
+
+# --------------------------------------------------------------------------------------------------- preflight
+@dataclass
+class CheckRow:
+    drone: str
+    check: str
+    value: str
+    status: str  # ok | warn | fail
+
+
+@dataclass
+class Preflight:
+    rows: list[CheckRow]
+    param_family: list[str]
+
+    @property
+    def ok(self) -> bool:
+        return all(r.status != "fail" for r in self.rows)
+
+    def failures(self) -> list[CheckRow]:
+        return [r for r in self.rows if r.status == "fail"]
+
+
+MAVSDK_GCS_SYSID = 245
+"""The sysid MAVSDK's ground-station configuration sends heartbeats as."""
+
+
+async def preflight(swarm: Swarm, start_tolerance_m: float = 2.0, max_guid_timeout_s: float = 3.0) -> Preflight:
+    """Per drone: connected, armable, GPS fix, battery, distance to its mission start, and the parameters
+    swarmctl relies on (GUID_TIMEOUT, fence, GCS failsafe), reading either parameter family (4.5 or 4.7)."""
+    mission = swarm.mission
+    snap, _ = swarm.state()
+    rows: list[CheckRow] = []
+    families: list[str] = []
+
+    async def params(link):  # noqa: ANN001, ANN202
+        names = ["MAV_SYSID", "SYSID_THISMAV", "MAV_GCS_SYSID", "SYSID_MYGCS", "GUID_TIMEOUT", "FENCE_ENABLE",
+                 "FS_GCS_ENABLE"]
+        # One at a time per vehicle: concurrent reads on one system came back with wrong values (mavsdk 4.1
+        # against the surrogate: MAV_SYSID read as 0), so only different vehicles are read in parallel.
+        return {n: await link.get_param(n) for n in names}
+
+    all_params = await asyncio.gather(*(params(link) for link in swarm.links))
+    for i, link in enumerate(swarm.links):
+        s = link.snapshot()
+        name = f"uav_{i}"
+        p = all_params[i]
+        rows.append(CheckRow(name, "connected", link.url, "ok" if s.connected else "fail"))
+        rows.append(CheckRow(name, "armable", str(s.health.get("armable", False)), "ok" if s.health.get("armable") else "fail"))
+        fix_ok = s.gps_fix in ("FIX_3D", "FIX_DGPS", "RTK_FLOAT", "RTK_FIXED")
+        rows.append(CheckRow(name, "GPS fix", f"{s.gps_fix} ({s.num_satellites} sats)", "ok" if fix_ok else "fail"))
+        if math.isfinite(s.battery_percent):
+            pct = s.battery_percent * (100.0 if s.battery_percent <= 1.0 else 1.0)
+            rows.append(CheckRow(name, "battery", f"{pct:.0f} %", "ok" if pct >= 30 else "fail"))
+        else:
+            rows.append(CheckRow(name, "battery", "not reported", "warn"))
+        d = float(np.linalg.norm(snap.pos_m[i] - mission.starts_m[i]))
+        rows.append(CheckRow(name, "distance to start", f"{d:.2f} m (max {start_tolerance_m:g})",
+                             "ok" if d <= start_tolerance_m else "fail"))
+        if p["MAV_SYSID"] is not None:
+            fam, gcs = "4.7+", p["MAV_GCS_SYSID"]
+        elif p["SYSID_THISMAV"] is not None:
+            fam, gcs = "4.5/4.6", p["SYSID_MYGCS"]
+        else:
+            fam, gcs = "unknown (no MAV_SYSID or SYSID_THISMAV)", None
+        families.append(fam)
+        rows.append(CheckRow(name, "param family", fam, "warn" if fam.startswith("unknown") else "ok"))
+        hb_sysid = await link.heartbeat_sysid()
+        rows.append(CheckRow(name, "sysid (heartbeat)", str(hb_sysid), "ok" if hb_sysid == i + 1 else "fail"))
+        gt = p["GUID_TIMEOUT"]
+        rows.append(CheckRow(name, "GUID_TIMEOUT", "missing" if gt is None else f"{gt:g} s",
+                             "warn" if gt is None else ("ok" if gt <= max_guid_timeout_s else "fail")))
+        fe = p["FENCE_ENABLE"]
+        rows.append(CheckRow(name, "FENCE_ENABLE", "missing" if fe is None else f"{fe:g}",
+                             "ok" if fe else "warn"))
+        fs = p["FS_GCS_ENABLE"]
+        if fs is None:
+            rows.append(CheckRow(name, "FS_GCS_ENABLE", "missing", "warn"))
+        elif fs and gcs is not None and int(gcs) != MAVSDK_GCS_SYSID:
+            rows.append(CheckRow(name, "FS_GCS_ENABLE", f"{fs:g} but GCS sysid {gcs:g} != swarmctl's {MAVSDK_GCS_SYSID}",
+                                 "fail"))
+        else:
+            rows.append(CheckRow(name, "FS_GCS_ENABLE", f"{fs:g}", "ok" if fs else "warn"))
+    return Preflight(rows, families)
+
+
+# --------------------------------------------------------------------------------------------------- the flight
+@dataclass
+class FlyOptions:
+    hold_s: float = 10.0
+    end: str = "land"  # land | rtl
+    max_steps: int = 200
+    land_timeout_s: float = 90.0
+    watchdog_timeout_wall_s: float | None = None
+    """None: three control periods of vehicle time in wall seconds, at least 1 s."""
+
+
+@dataclass
+class FlightResult:
+    outcome: str = "failed"  # formed | aborted | failed
+    formation_reached: bool = False
+    time_to_formation_s: float | None = None
+    steps: int = 0
+    min_separation_m: float = math.inf
+    final_rms_error_m: float = math.nan
+    landed: bool = False
+    landed_per_drone: list[bool] = field(default_factory=list)
+    log: str = ""
+    trips: list[str] = field(default_factory=list)
+    """Reasons of the trips that ended or held the flight (shield interventions are only in the log)."""
+    shield_interventions: int = 0
+    error: SwarmctlError | None = None
+    interrupted: str | None = None
+    policy_ms_per_step: dict[str, float] = field(default_factory=dict)
+    trajectory_m: list = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "outcome": self.outcome,
+            "formation_reached": self.formation_reached,
+            "time_to_formation_s": self.time_to_formation_s,
+            "steps": self.steps,
+            "min_separation_m": None if not math.isfinite(self.min_separation_m) else round(self.min_separation_m, 4),
+            "final_rms_error_m": None if not math.isfinite(self.final_rms_error_m) else round(self.final_rms_error_m, 4),
+            "landed": self.landed,
+            "landed_per_drone": self.landed_per_drone,
+            "log": self.log,
+            "trips": self.trips,
+            "shield_interventions": self.shield_interventions,
+            "interrupted": self.interrupted,
+            "error": None if self.error is None else str(self.error),
+            "exit_code": self.exit_code,
+            "policy_ms_per_step": self.policy_ms_per_step,
+        }
+
+    @property
+    def exit_code(self) -> int:
+        if self.error is not None:
+            return self.error.exit_code
+        return 0 if self.outcome == "formed" else 1
+
+
+class _Flight:
+    """One flight's mutable state; ``fly`` is the entry point."""
+
+    def __init__(self, swarm: Swarm, policy: LoadedPolicy, opts: FlyOptions, log: FlightLog, sink: TelemetrySink,
+                 operator: asyncio.Queue | None) -> None:
+        self.swarm = swarm
+        self.mission = swarm.mission
+        self.policy = policy
+        self.opts = opts
+        self.log = log
+        self.sink = sink
+        self.operator = operator
+        self.clock = swarm.clock
+        self.params = SafetyParams.from_mission(self.mission)
+        self.state = MonitorState()
+        self.result = FlightResult(log=str(log.path))
+        self.targets = np.asarray(self.mission.targets_m, dtype=np.float64)
+        self.threshold_m = float(self.mission.final_threshold_m)
+        self.t0 = self.clock.now_s()
+        wd_s = opts.watchdog_timeout_wall_s
+        if wd_s is None:
+            wd_s = max(1.0, self.clock.wall_s(3 * self.mission.control_period_s))
+        self.watchdog = Watchdog(wd_s, self.clock.wall_s(self.params.hold_grace_s),
+                                 on_stall=self._watchdog_hold, on_grace=self._watchdog_land)
+        self.policy_ms: list[float] = []
+
+    def t(self) -> float:
+        return self.clock.now_s() - self.t0
+
+    def _watchdog_hold(self) -> None:
+        errors = self.swarm.emergency_hold_blocking()
+        self.log.event(self.t(), "trip", f"watchdog: {self.watchdog.tripped}", errors=errors)
+
+    def _watchdog_land(self) -> None:
+        errors = self.swarm.emergency_land_blocking()
+        self.log.event(self.t(), "trip", f"watchdog: {self.watchdog.tripped}", errors=errors)
+
+    def _operator_commands(self) -> tuple[str, ...]:
+        if self.operator is None:
+            return ()
+        out = []
+        while True:
+            try:
+                cmd = self.operator.get_nowait()
+            except asyncio.QueueEmpty:
+                break
+            kind = getattr(cmd, "kind", cmd)
+            out.append(str(kind))
+            self.log.event(self.t(), "operator", f"operator command {kind}")
+        return tuple(out)
+
+    async def _wait_until(self, deadline_s: float) -> None:
+        delay = self.clock.wall_s(deadline_s - self.clock.now_s())
+        if delay > 0:
+            await asyncio.sleep(delay)
+
+    def _record(self, step: int, phase: str, snap, alt, proposed, verdict) -> float:  # noqa: ANN001
+        dist = np.linalg.norm(snap.pos_m - self.targets, axis=-1)
+        sep = min_separation_m(snap.pos_m)
+        if np.isfinite(sep):
+            self.result.min_separation_m = min(self.result.min_separation_m, sep)
+        err = rms(dist)
+        ages = self.clock.now_s() - snap.stamp_s
+        self.log.step(
+            t_s=self.t(), step=step, phase=phase, pos_m=snap.pos_m, vel_m_s=snap.vel_m_s, alt_m=alt,
+            proposed_m_s=proposed, cmd_m_s=verdict.cmd_m_s, verdict=verdict.to_json(), dist_m=dist,
+            formation_error_m=err, min_separation_m=sep, telemetry_age_s=ages,
+        )
+        self.result.trajectory_m.append(snap.pos_m.copy())
+        for i in range(self.swarm.num_drones):
+            self.sink.drone_state(i, {"time_s": self.t(), "pos_m": [*snap.pos_m[i], alt[i]], "vel_m_s": snap.vel_m_s[i],
+                                      "link_age_s": ages[i]})
+        self.sink.swarm_status({"time_s": self.t(), "formation_error_m": err, "min_separation_m": sep,
+                                "verdict": verdict.to_json()})
+        self.result.final_rms_error_m = err
+        return float(dist.max()) if dist.size else math.inf
+
+    async def _apply(self, verdict) -> None:  # noqa: ANN001
+        if verdict.action == Action.FLY:
+            await self.swarm.send_velocities(verdict.cmd_m_s)
+        elif verdict.action == Action.HOLD:
+            await self.swarm.hold_all()
+
+    def _end_by_verdict(self, verdict) -> None:  # noqa: ANN001
+        reasons = verdict.reasons
+        self.result.trips.extend(reasons)
+        for r in reasons:
+            self.log.event(self.t(), "trip", r)
+        if verdict.aborted:
+            self.result.outcome = "aborted"
+            self.result.error = FlightAborted("; ".join(reasons) or "safety monitor ended the flight",
+                                              hint=f"the flight log has every step: {self.log.path}")
+
+    async def control(self) -> None:
+        """Take off, fly to the starts, run the policy until the formation is reached, hold."""
+        swarm = self.swarm
+        self.log.event(self.t(), "takeoff", f"arming and taking off to {self.mission.altitude_m:g} m")
+        await swarm.takeoff()
+        self.log.event(self.t(), "transit", "flying to the starts (layered)")
+        await swarm.fly_to(np.asarray(self.mission.starts_m))
+        self.log.event(self.t(), "starts", "at the starts; policy on")
+        period = float(self.mission.control_period_s)
+        self.watchdog.beat()
+        t_policy0 = self.clock.now_s()
+        next_s = t_policy0
+        held_since: float | None = None
+        for step in itertools.count():
+            self.watchdog.beat()
+            if self.watchdog.tripped:
+                raise FlightAborted(f"watchdog: {self.watchdog.tripped}")
+            now = self.clock.now_s()
+            snap, alt = swarm.state()
+            holding = held_since is not None
+            if holding:
+                proposed = np.zeros((swarm.num_drones, 2))
+            else:
+                pos = np.nan_to_num(snap.pos_m)
+                c0 = time.perf_counter()
+                actions = self.policy.act(pos, snap.vel_m_s)
+                self.policy_ms.append((time.perf_counter() - c0) * 1e3)
+                proposed = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0) * self.mission.dynamics.max_speed_m_s
+            verdict, self.state = evaluate(self.state, snap, proposed, now, self.params, self._operator_commands())
+            if verdict.action == Action.FLY and verdict.trips:
+                self.result.shield_interventions += 1
+            elif verdict.action == Action.HOLD and verdict.trips:
+                for r in verdict.reasons:
+                    if r not in self.result.trips:
+                        self.result.trips.append(r)
+                        self.log.event(self.t(), "hold", r)
+            worst = self._record(step, "hold" if holding else "policy", snap, alt, proposed, verdict)
+            self.result.steps = step + 1
+            if verdict.ends_flight:
+                self._end_by_verdict(verdict)
+                if verdict.action == Action.RTL:
+                    self.opts.end = "rtl"
+                return
+            await self._apply(verdict)
+            if not holding and worst < self.threshold_m and verdict.action == Action.FLY:
+                self.result.formation_reached = True
+                self.result.time_to_formation_s = round(self.clock.now_s() - t_policy0, 3)
+                self.log.event(self.t(), "formed", f"every drone within {self.threshold_m:g} m of its target; "
+                               f"holding {self.opts.hold_s:g} s")
+                held_since = self.clock.now_s()
+                await swarm.hold_all()
+            if holding and self.clock.now_s() - held_since >= self.opts.hold_s:
+                self.result.outcome = "formed"
+                return
+            if not holding and step + 1 >= self.opts.max_steps:
+                self.result.outcome = "failed"
+                self.result.error = SwarmctlError(
+                    f"formation not reached within {self.opts.max_steps} control periods "
+                    f"(worst drone {worst:.2f} m from its target, threshold {self.threshold_m:g} m)",
+                    hint="raise --max-steps, or train the policy further",
+                )
+                return
+            next_s += period
+            if self.clock.now_s() > next_s + period:  # overran by more than a period: don't try to catch up
+                self.log.event(self.t(), "overrun", f"control step {step} overran by {self.clock.now_s() - next_s:.3f} s")
+                next_s = self.clock.now_s()
+            await self._wait_until(next_s)
+
+    async def land(self) -> None:
+        """Land (or RTL) every drone and wait for them (runs in ``finally``; never raises)."""
+        self.watchdog.disarm()
+        swarm = self.swarm
+        what = "rtl" if self.opts.end == "rtl" else "land"
+        self.log.event(self.t(), what, f"{what} all")
+        try:
+            errors = await (swarm.rtl_all() if what == "rtl" else swarm.land_all())
+            for e in errors:
+                self.log.event(self.t(), "error", e)
+            landed = await swarm.wait_landed(self.opts.land_timeout_s)
+        except SwarmctlError as err:  # a broken link must not stop the others from landing
+            self.log.event(self.t(), "error", str(err))
+            landed = swarm.landed()
+        self.result.landed_per_drone = [bool(x) for x in landed]
+        self.result.landed = bool(np.all(landed))
+        self.log.event(self.t(), "landed", f"landed: {self.result.landed_per_drone}")
+
+
+async def fly(
+    swarm: Swarm,
+    policy: LoadedPolicy,
+    opts: FlyOptions,
+    log: FlightLog,
+    sink: TelemetrySink | None = None,
+    operator: asyncio.Queue | None = None,
+    header: dict[str, Any] | None = None,
+) -> FlightResult:
+    """Fly one formation flight on ``swarm``; always lands (or RTLs) before returning.
+
+    ``operator`` is an optional queue of accepted operator commands (``hold|resume|land|rtl|abort`` strings, or
+    objects with a ``kind``). Returns the result; ``result.error`` holds the ``SwarmctlError`` that ended the
+    flight (FlightAborted for a monitor trip, Interrupted for a signal, VehicleError for a broken link),
+    which the CLI raises after printing the summary.
+    """
+    flight = _Flight(swarm, policy, opts, log, sink or NullSink(), operator)
+    m = swarm.mission
+    log.header(
+        mission=m.name, fingerprint=m.fingerprint(), agent_names=m.agent_names, starts_m=m.starts_m,
+        targets_m=m.targets_m, threshold_m=m.final_threshold_m, min_separation_m=m.safety.min_separation_m,
+        control_period_s=m.control_period_s, altitude_m=m.altitude_m, policy=policy.label,
+        speedup=swarm.clock.speedup, started_utc=datetime.now(UTC).isoformat(timespec="seconds"),
+        geofence=m.geofence.as_array(), **(header or {}),
+    )
+    loop = asyncio.get_running_loop()
+    flight.watchdog.start()
+    task = asyncio.current_task()
+    fly_task: asyncio.Task | None = None
+    landing = False
+
+    def on_signal(name: str) -> None:
+        if landing:
+            log.event(flight.t(), "signal", f"{name} while landing: ignored, landing continues")
+            return
+        flight.result.interrupted = name
+        log.event(flight.t(), "signal", f"{name}: landing all")
+        if fly_task is not None:
+            fly_task.cancel()
+
+    installed = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.add_signal_handler(sig, on_signal, sig.name)
+            installed.append(sig)
+    try:
+        async with asyncio.TaskGroup() as tg:
+            fly_task = tg.create_task(flight.control(), name="swarmctl-fly")
+    except* SwarmctlError as group:
+        err = group.exceptions[0]
+        flight.result.error = err
+        flight.result.outcome = "aborted" if isinstance(err, FlightAborted) else "failed"
+        flight.result.trips.append(str(err))
+        log.event(flight.t(), "error", f"{type(err).__name__}: {err}")
+    finally:
+        landing = True
+        if task is not None and task.cancelling():
+            task.uncancel()
+        await asyncio.shield(flight.land())
+        flight.watchdog.stop()
+        for sig in installed:
+            loop.remove_signal_handler(sig)
+    if flight.result.interrupted:
+        flight.result.outcome = "aborted"
+        flight.result.error = Interrupted(f"{flight.result.interrupted}: flight stopped, drones landed",
+                                          hint=f"flight log: {log.path}")
+    if flight.policy_ms:
+        a = np.asarray(flight.policy_ms)
+        flight.result.policy_ms_per_step = {"mean": round(float(a.mean()), 4), "p95": round(float(np.percentile(a, 95)), 4),
+                                            "max": round(float(a.max()), 4)}
+    if flight.result.error is not None and not isinstance(flight.result.error, (FlightAborted, Interrupted)):
+        if isinstance(flight.result.error, VehicleError):
+            flight.result.outcome = "failed"
+    log.summary(flight.result.summary())
+    log.close()
+    return flight.result

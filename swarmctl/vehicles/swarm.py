@@ -1,0 +1,349 @@
+"""The swarm: every drone's link, in the mission frame, with swarm-wide actions.
+
+``Swarm`` converts between the mission frame (ENU metres about ``mission.origin``) and each vehicle's NED about
+its own EKF origin (``swarmctl.geo``), builds the ``SwarmSnapshot`` the safety monitor reads, and runs the
+phases of a flight that are not the policy: take off, fly to the starts (layered, so no two drones' paths come
+within the safety distance), hold, land, RTL.
+
+Where the links come from (``endpoints``): a running ``sitl-up`` fleet's state file (its ``mavsdk_url`` per
+instance and its speedup), or the mission's ``drones[i].connect`` URLs for real copters.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+from collections.abc import AsyncIterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from swarmctl.errors import FlightAborted, MissionError, VehicleError
+from swarmctl.fly.safety import SwarmSnapshot
+from swarmctl.geo import (
+    mission_to_vehicle_ned,
+    mission_vel_to_vehicle_ned,
+    vehicle_ned_to_mission,
+    vehicle_vel_ned_to_mission,
+)
+from swarmctl.vehicles.link import VehicleClock, VehicleLink
+
+POSITION_TOLERANCE_M = 0.35
+"""A drone counts as at its waypoint within this distance (horizontal and vertical)."""
+SETTLED_SPEED_M_S = 0.35
+ALT_GAIN_PER_S = 1.0
+"""Proportional gain of the altitude hold during velocity control, (m/s) per metre of error."""
+MAX_CLIMB_M_S = 0.7
+
+
+@dataclass(frozen=True, slots=True)
+class Endpoint:
+    """How to reach one drone."""
+
+    drone_id: int
+    url: str
+
+
+@dataclass(frozen=True, slots=True)
+class Endpoints:
+    """Every drone's endpoint, plus the vehicle-time speedup (1 for real copters) and where they came from."""
+
+    drones: tuple[Endpoint, ...]
+    speedup: float
+    source: str
+    surrogate: bool = False
+
+
+def endpoints(mission, run_dir: Path | None, *, prefer: str = "auto") -> Endpoints:  # noqa: ANN001
+    """Find the swarm: ``sitl-up``'s state file in ``run_dir`` (default: its default run dir), or the
+    mission's ``drones[i].connect`` URLs.
+
+    Args:
+        prefer: ``auto`` (a state file if one exists, else the mission's URLs), ``sitl`` or ``mission``.
+
+    Raises:
+        MissionError: neither source gives a URL for every drone, or the fleet has another drone count.
+    """
+    try:
+        from swarmctl.sitl import launcher
+    except ImportError:  # TRANSITIONAL: until sitl/launcher.py lands
+        launcher = None
+    rd = Path(run_dir) if run_dir is not None else (launcher.default_run_dir() if launcher else Path("runs/sitl"))
+    if prefer in ("auto", "sitl") and launcher is not None:
+        state = None
+        try:
+            state = launcher.read_state(rd)
+        except (FileNotFoundError, VehicleError, MissionError):
+            if prefer == "sitl":
+                raise
+        if state is not None:
+            if len(state.instances) != mission.n_drones:
+                raise MissionError(
+                    f"the SITL fleet in {rd} has {len(state.instances)} drones but mission {mission.name!r} has "
+                    f"{mission.n_drones}",
+                    hint="start the fleet from the same mission: swarmctl sitl-up MISSION --detach",
+                )
+            drones = tuple(Endpoint(i.drone_id, i.mavsdk_url) for i in sorted(state.instances, key=lambda i: i.drone_id))
+            return Endpoints(drones, float(state.speedup), f"sitl-up state in {rd}", bool(state.surrogate))
+    urls = [d.connect for d in mission.drones]
+    missing = [i for i, u in enumerate(urls) if not u]
+    if missing:
+        raise MissionError(
+            f"no running SITL fleet in {rd} and drones[{missing[0]}].connect is not set in mission {mission.name!r}",
+            hint="start one with `swarmctl sitl-up MISSION --detach` (or pass its --run-dir), or give every drone a "
+            "connect: URL for real copters",
+        )
+    return Endpoints(tuple(Endpoint(i, u) for i, u in enumerate(urls)), 1.0, "mission drones[i].connect")
+
+
+class Swarm:
+    """Every drone's link plus the mission-frame view. Open with ``Swarm.connect`` (an async context manager).
+
+    Shapes:
+        every ``*_m`` / ``*_m_s`` array is (A, 2) in the mission frame unless it says otherwise.
+    """
+
+    def __init__(self, mission, links: Sequence[VehicleLink], clock: VehicleClock) -> None:  # noqa: ANN001
+        self.mission = mission
+        self.links = list(links)
+        self.clock = clock
+        self.num_drones = len(self.links)
+        self.altitude_m = float(mission.altitude_m)
+        self._guided = False
+
+    # ----------------------------------------------------------------------------------------- frames
+    def _origin(self, i: int):  # noqa: ANN202
+        o = self.links[i].snapshot().origin
+        if o is None:
+            raise VehicleError(f"uav_{i}: EKF origin unknown", hint="wait_ready() must succeed before flying")
+        return o
+
+    def state(self) -> tuple[SwarmSnapshot, np.ndarray]:
+        """The monitor's view (mission frame) and each drone's altitude in the mission frame (A,)."""
+        a = self.num_drones
+        pos = np.full((a, 2), np.nan)
+        vel = np.zeros((a, 2))
+        alt = np.full(a, np.nan)
+        stamp = np.full(a, np.nan)
+        connected = np.zeros(a, dtype=bool)
+        for i, link in enumerate(self.links):
+            s = link.snapshot()
+            connected[i] = s.connected
+            stamp[i] = s.stamp_s
+            if s.origin is None or not np.isfinite(s.pos_ned_m).all():
+                continue
+            enu = vehicle_ned_to_mission(np.asarray(s.pos_ned_m), s.origin, self.mission.origin)
+            venu = vehicle_vel_ned_to_mission(np.asarray(s.vel_ned_m_s), s.origin, self.mission.origin)
+            pos[i] = enu[:2]
+            alt[i] = enu[2]
+            vel[i] = venu[:2]
+        return SwarmSnapshot(pos, vel, stamp, connected), alt
+
+    def telemetry_ages_s(self) -> np.ndarray:
+        now = self.clock.now_s()
+        return np.asarray([now - link.snapshot().stamp_s for link in self.links])
+
+    # ----------------------------------------------------------------------------------------- commands
+    async def _all(self, what: str, coros) -> None:  # noqa: ANN001
+        results = await asyncio.gather(*coros, return_exceptions=True)
+        errors = [r for r in results if isinstance(r, BaseException)]
+        for r in errors:
+            if not isinstance(r, VehicleError | asyncio.CancelledError):
+                raise r
+        if errors:
+            raise VehicleError(f"{what}: " + "; ".join(str(e) for e in errors))
+
+    async def send_velocities(self, cmd_m_s: np.ndarray, alt_target_m: float | None = None) -> None:
+        """Horizontal velocity per drone (mission frame) with an altitude hold at ``alt_target_m``."""
+        state, alt = self.state()
+        target = self.altitude_m if alt_target_m is None else alt_target_m
+        coros = []
+        for i, link in enumerate(self.links):
+            err_m = (alt[i] - target) if np.isfinite(alt[i]) else 0.0
+            vd = float(np.clip(ALT_GAIN_PER_S * err_m, -MAX_CLIMB_M_S, MAX_CLIMB_M_S))  # above target: descend
+            v = mission_vel_to_vehicle_ned(np.array([cmd_m_s[i, 0], cmd_m_s[i, 1], 0.0]), self.mission.origin, self._origin(i))
+            coros.append(link.set_velocity_ned(float(v[0]), float(v[1]), vd))
+        await self._all("velocity setpoints", coros)
+
+    async def hold_all(self) -> None:
+        await self._all("hold", [link.hold() for link in self.links])
+
+    async def land_all(self, only: Sequence[int] | None = None) -> list[str]:
+        """Command LAND on every drone (or ``only`` these); returns the errors instead of raising, since this
+        runs while something already went wrong."""
+        return await self._best_effort([link.land() for i, link in enumerate(self.links) if only is None or i in only])
+
+    async def rtl_all(self) -> list[str]:
+        return await self._best_effort([link.return_to_launch() for link in self.links])
+
+    async def _best_effort(self, coros) -> list[str]:  # noqa: ANN001
+        results = await asyncio.gather(*coros, return_exceptions=True)
+        out = []
+        for r in results:
+            if isinstance(r, VehicleError):
+                out.append(str(r))
+            elif isinstance(r, BaseException) and not isinstance(r, asyncio.CancelledError):
+                out.append(f"{type(r).__name__}: {r}")
+        return out
+
+    def emergency_hold_blocking(self) -> list[str]:
+        """Zero every setpoint without the event loop (watchdog thread)."""
+        return self._blocking([link.emergency_hold_blocking for link in self.links])
+
+    def emergency_land_blocking(self) -> list[str]:
+        return self._blocking([link.emergency_land_blocking for link in self.links])
+
+    @staticmethod
+    def _blocking(calls) -> list[str]:  # noqa: ANN001
+        errors = []
+        for call in calls:
+            try:
+                call()
+            except Exception as err:  # noqa: BLE001 - the watchdog must reach every drone even if one fails
+                errors.append(f"{type(err).__name__}: {err}")
+        return errors
+
+    # ----------------------------------------------------------------------------------------- phases
+    async def wait_ready(self, timeout_s: float) -> None:
+        await self._all("readiness", [link.wait_ready(timeout_s) for link in self.links])
+
+    def in_air(self) -> np.ndarray:
+        return np.asarray([link.snapshot().in_air and link.snapshot().armed for link in self.links])
+
+    def landed(self) -> np.ndarray:
+        """Per drone: disarmed, or reporting ON_GROUND (A,) bool."""
+        out = []
+        for link in self.links:
+            s = link.snapshot()
+            out.append((not s.armed) or s.landed_state == "ON_GROUND")
+        return np.asarray(out, dtype=bool)
+
+    async def takeoff(self, timeout_s: float = 60.0) -> None:
+        """Arm and take off every drone that is not flying, to the mission altitude, and start guided control."""
+        flying = self.in_air()
+        todo = [i for i in range(self.num_drones) if not flying[i]]
+        if todo:
+            await self._all("arm", [self.links[i].arm() for i in todo])
+            # Take off to the mission altitude above each vehicle's home; the transit corrects the rest.
+            await self._all("takeoff", [self.links[i].takeoff(self.altitude_m) for i in todo])
+            await self._wait(
+                "takeoff",
+                lambda: np.asarray([
+                    (s := self.links[i].snapshot()).relative_alt_m >= 0.8 * self.altitude_m if i in todo else True
+                    for i in range(self.num_drones)
+                ]),
+                timeout_s,
+            )
+        await self._all("guided control", [link.start_guided_control() for link in self.links])
+        self._guided = True
+
+    async def goto(self, xy_m: np.ndarray, alt_m: np.ndarray, timeout_s: float = 90.0, what: str = "transit") -> None:
+        """Send every drone a position target (mission frame) and wait until all are there and settled."""
+        coros = []
+        for i, link in enumerate(self.links):
+            ned = mission_to_vehicle_ned(np.array([xy_m[i, 0], xy_m[i, 1], alt_m[i]]), self.mission.origin, self._origin(i))
+            coros.append(link.goto_ned(float(ned[0]), float(ned[1]), float(ned[2])))
+        await self._all(what, coros)
+
+        def arrived() -> np.ndarray:
+            snap, alt = self.state()
+            d = np.linalg.norm(snap.pos_m - xy_m, axis=-1)
+            speed = np.linalg.norm(snap.vel_m_s, axis=-1)
+            return (d < POSITION_TOLERANCE_M) & (np.abs(alt - alt_m) < POSITION_TOLERANCE_M) & (speed < SETTLED_SPEED_M_S)
+
+        await self._wait(what, arrived, timeout_s)
+
+    def layer_altitudes_m(self) -> np.ndarray:
+        """Transit altitude per drone: the mission altitude plus one layer per drone, layers at least the
+        safety distance (and 2 m) apart, so horizontal transits never cross within it."""
+        spacing = max(2.0, self.mission.safety.min_separation_m + 1.0)
+        return self.altitude_m + spacing * np.arange(self.num_drones, dtype=np.float64)
+
+    async def fly_to(self, starts_m: np.ndarray, timeout_s: float = 90.0) -> None:
+        """Fly every drone to ``starts_m`` at the mission altitude: climb (vertical only) to its own layer,
+        cross (horizontal only, each in its own layer), descend (vertical only) onto the start. Starts closer
+        than the safety distance are refused. Skips the layers when every drone is already there."""
+        starts_m = np.asarray(starts_m, dtype=np.float64)
+        a = self.num_drones
+        if a > 1:
+            d = np.linalg.norm(starts_m[:, None] - starts_m[None], axis=-1) + np.eye(a) * 1e9
+            if d.min() < self.mission.safety.min_separation_m:
+                i, j = np.unravel_index(np.argmin(d), d.shape)
+                raise MissionError(
+                    f"starts of uav_{i} and uav_{j} are {d.min():.2f} m apart, inside safety.min_separation_m="
+                    f"{self.mission.safety.min_separation_m:g}"
+                )
+        snap, alt = self.state()
+        plane = np.full(a, self.altitude_m)
+        here = np.linalg.norm(snap.pos_m - starts_m, axis=-1) < POSITION_TOLERANCE_M
+        if here.all():
+            await self.goto(starts_m, plane, timeout_s, "settle at the starts")
+            return
+        layers = self.layer_altitudes_m()
+        await self.goto(snap.pos_m.copy(), layers, timeout_s, "climb to transit layers")
+        await self.goto(starts_m, layers, timeout_s, "transit to the starts")
+        await self.goto(starts_m, plane, timeout_s, "descend onto the starts")
+
+    async def _wait(self, what: str, done, timeout_s: float) -> None:  # noqa: ANN001
+        """Poll ``done()`` (A,) bool until all True; vehicle-time timeout; aborts on a lost or stale drone."""
+        start = self.clock.now_s()
+        timeout_tel = self.mission.safety.telemetry_timeout_s + self.mission.safety.hold_grace_s
+        while True:
+            ok = done()
+            if ok.all():
+                return
+            now = self.clock.now_s()
+            ages = self.telemetry_ages_s()
+            for i, link in enumerate(self.links):
+                s = link.snapshot()
+                if not s.connected or not (ages[i] <= timeout_tel):
+                    raise FlightAborted(
+                        f"uav_{i}: link lost or telemetry {ages[i]:.1f} s old during {what}; landing all",
+                        hint=f"check {link.url}",
+                    )
+            if now - start > timeout_s:
+                late = ", ".join(f"uav_{i}" for i in np.flatnonzero(~ok))
+                raise VehicleError(f"{what}: {late} not there after {timeout_s:g} s (vehicle time)")
+            await asyncio.sleep(self.clock.wall_s(0.1))
+
+    async def wait_landed(self, timeout_s: float) -> np.ndarray:
+        """Wait (vehicle seconds) until every connected drone is on the ground; returns who is (A,) bool."""
+        start = self.clock.now_s()
+        while True:
+            landed = self.landed()
+            live = np.asarray([link.snapshot().connected for link in self.links])
+            if landed[live].all() or self.clock.now_s() - start > timeout_s:
+                return landed & live
+            await asyncio.sleep(self.clock.wall_s(0.2))
+
+
+def rms(x: np.ndarray) -> float:
+    x = np.asarray(x, dtype=np.float64)
+    return float(math.sqrt(np.mean(x * x))) if x.size else float("nan")
+
+
+@contextlib.asynccontextmanager
+async def open_swarm(
+    mission,  # noqa: ANN001
+    eps: Endpoints,
+    *,
+    connect_timeout_s: float = 15.0,
+    ready_timeout_s: float = 120.0,
+) -> AsyncIterator[Swarm]:
+    """Connect every drone over one MAVSDK instance, check sysids, wait for health; yields the ``Swarm``.
+
+    Timeouts are wall seconds. Closing stops the telemetry pumps and destroys the MAVSDK instance; it does not
+    land anything (the flight runtime does that in its own ``finally``).
+    """
+    from swarmctl.vehicles.mavsdk_link import MavsdkHub
+
+    clock = VehicleClock(eps.speedup)
+    async with MavsdkHub(clock) as hub:
+        links = []
+        for ep in eps.drones:
+            links.append(await hub.connect(ep.drone_id, ep.url, connect_timeout_s))
+        swarm = Swarm(mission, links, clock)
+        await swarm.wait_ready(ready_timeout_s)
+        yield swarm
