@@ -1049,8 +1049,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _join_values(argv: Sequence[str]) -> list[str]:
+    """``--home -35.3,149.1,...`` -> ``--home=-35.3,...``: arducopter's getopt takes a value starting with '-',
+    argparse would read it as an option."""
+    out: list[str] = []
+    it = iter(argv)
+    for a in it:
+        if a in ("--home", "--defaults") or (a.startswith("--serial") and "=" not in a):
+            nxt = next(it, None)
+            out.append(a if nxt is None else f"{a}={nxt}")
+        else:
+            out.append(a)
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(_join_values(sys.argv[1:] if argv is None else argv))
     logging.basicConfig(stream=sys.stdout, level=logging.INFO, format="%(asctime)s %(message)s")
     try:
         home_parts = [float(x) for x in args.home.split(",")]

@@ -1,0 +1,807 @@
+"""Launch a swarm of ArduCopter SITL instances (or surrogate copters) from one mission, and the state file.
+
+- ``build_argv`` / ``surrogate_argv`` are pure: the command line of instance i.
+- ``plan_fleet`` decides every instance's directory, ports, home and sysid; ``write_param_files`` writes
+  the per-instance parameter file; ``check_ports`` finds ports in use before anything starts.
+- ``SitlFleet`` is the async context manager that starts the processes (each in its own session and
+  process group), waits until every instance is ready, writes the state file, and tears everything down on
+  exit unless ``detach()`` was called.
+- ``read_state`` / ``stop_fleet`` serve ``sitl-status`` and ``sitl-down`` in later processes.
+
+Links (docs/sitl.md): instance i sends MAVLink to ``udpclient:127.0.0.1:<flight port>`` on SERIAL0 (flight
+clients: ``udpin://127.0.0.1:<flight port>``) and to ``udpclient:127.0.0.1:<status port>`` on SERIAL1
+(swarmctl's readiness watch and ``sitl-status``); ``--gcs`` adds SERIAL2. Client-mode links never block the
+boot and never listen on all interfaces.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import errno
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from urllib.parse import urlparse
+
+from swarmctl.errors import VehicleError
+from swarmctl.sitl.params import instance_params, write_param_file
+
+STATE_NAME = "state.json"
+STATE_SCHEMA = 1
+DEFAULT_FLIGHT_BASE_PORT = 14540
+STATUS_PORT_OFFSET = 100  # status port of drone i = flight base + 100 + i
+DEFAULT_SPEEDUP = 1.0
+DEFAULT_TIMEOUT_S = 120.0
+DEFAULT_SURROGATE_BOOT_DELAY_S = 20.0
+TERM_GRACE_S = 5.0
+REPO_SWARM_PARM = Path(__file__).resolve().parents[2] / "sitl" / "swarm.parm"
+
+COPTER_GUIDED = 4
+COPTER_STABILIZE = 0
+
+
+def swarm_parm_path() -> Path:
+    """``sitl/swarm.parm`` (shipped with swarmctl)."""
+    if not REPO_SWARM_PARM.is_file():
+        raise VehicleError(f"swarmctl's parameter file {REPO_SWARM_PARM} is missing", hint="reinstall swarmctl")
+    return REPO_SWARM_PARM
+
+
+def default_run_dir(env: Mapping[str, str] | None = None) -> Path:
+    """``$XDG_STATE_HOME/swarmctl/sitl``, default ``~/.local/state/swarmctl/sitl``."""
+    env = os.environ if env is None else env
+    base = env.get("XDG_STATE_HOME") or str(Path(env.get("HOME", str(Path.home()))) / ".local" / "state")
+    return Path(base) / "swarmctl" / "sitl"
+
+
+def state_path(run_dir: Path) -> Path:
+    """Where the state file of a swarm in ``run_dir`` lives."""
+    return Path(run_dir) / STATE_NAME
+
+
+# ---------------------------------------------------------------------------------------------- planning
+def home_of(mission, drone_id: int, yaw_deg: float = 0.0) -> tuple[float, float, float, float]:  # noqa: ANN001
+    """Drone ``drone_id``'s SITL home: the mission origin offset by its ``start_m`` (ENU -> WGS-84).
+
+    Returns (lat_deg, lon_deg, alt_m, yaw_deg), rounded to 1e-7 deg / 1 mm (SITL's --home precision).
+    """
+    import pymap3d
+
+    o = mission.origin
+    x, y = (float(v) for v in mission.starts_m[drone_id])
+    lat, lon, alt = pymap3d.enu2geodetic(x, y, 0.0, o.lat_deg, o.lon_deg, o.alt_m)
+    return round(float(lat), 7), round(float(lon), 7), round(float(alt), 3), float(yaw_deg)
+
+
+def mission_frame_xy(mission, lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float]:  # noqa: ANN001
+    """A geodetic position in the mission frame (x east, y north, metres about the origin)."""
+    import pymap3d
+
+    o = mission.origin
+    e, n, _ = pymap3d.geodetic2enu(lat_deg, lon_deg, alt_m, o.lat_deg, o.lon_deg, o.alt_m)
+    return float(e), float(n)
+
+
+def gcs_serial_spec(url: str) -> str:
+    """``udp://127.0.0.1:14550`` (or ``udpout://``, ``udpclient:``) -> ``udpclient:127.0.0.1:14550``.
+
+    Raises:
+        VehicleError: not a UDP URL with a host and port.
+    """
+    if url.startswith("udpclient:"):
+        rest = url[len("udpclient:"):]
+        host, _, port = rest.partition(":")
+    else:
+        u = urlparse(url)
+        if u.scheme not in ("udp", "udpout") or not u.hostname or not u.port:
+            raise VehicleError(
+                f"--gcs {url!r} is not a UDP address", hint="use udp://127.0.0.1:14550 (QGroundControl's default)"
+            )
+        host, port = u.hostname, str(u.port)
+    if not port.isdigit():
+        raise VehicleError(f"--gcs {url!r} has no port", hint="use udp://127.0.0.1:14550")
+    return f"udpclient:{host}:{int(port)}"
+
+
+def build_argv(
+    binary: str | Path,
+    *,
+    instance: int,
+    home: tuple[float, float, float, float],
+    sysid: int,
+    speedup: float,
+    defaults: Sequence[str | Path],
+    flight_port: int,
+    status_port: int,
+    gcs_spec: str | None = None,
+    model: str = "quad",
+) -> list[str]:
+    """The command line of one real ``arducopter`` SITL instance (ArduPilot 4.5+ flags).
+
+    ``--serial0``/``--serial1`` are UDP client links to 127.0.0.1 (no TCP listener that blocks the boot, nothing
+    on all interfaces); ``gcs_spec`` adds ``--serial2``. ``-w`` wipes the instance's eeprom.bin so the defaults
+    files are what counts. ``--sysid`` and the per-instance file both set the sysid (SYSID_THISMAV / MAV_SYSID).
+    """
+    lat, lon, alt, yaw = home
+    argv = [
+        str(binary),
+        "-I", str(instance),
+        "--model", model,
+        "--speedup", f"{speedup:g}",
+        "--home", f"{lat:.7f},{lon:.7f},{alt:.3f},{yaw:g}",
+        "--sysid", str(sysid),
+        "--defaults", ",".join(str(p) for p in defaults),
+        "--serial0", f"udpclient:127.0.0.1:{flight_port}",
+        "--serial1", f"udpclient:127.0.0.1:{status_port}",
+    ]
+    if gcs_spec is not None:
+        argv += ["--serial2", gcs_spec]
+    argv.append("-w")
+    return argv
+
+
+def surrogate_argv(
+    python: str | Path,
+    *,
+    mission_path: Path | None,
+    boot_delay_s: float,
+    **kwargs,  # noqa: ANN003 - build_argv's keywords
+) -> list[str]:
+    """The surrogate copter's command line: ``build_argv``'s flags after ``python -m swarmctl.sitl.surrogate_copter``."""
+    argv = [str(python), "-m", "swarmctl.sitl.surrogate_copter", *build_argv("x", **kwargs)[1:]]
+    argv += ["--boot-delay-s", f"{boot_delay_s:g}"]
+    if mission_path is not None:
+        argv += ["--mission", str(mission_path)]
+    return argv
+
+
+@dataclass(frozen=True)
+class InstancePlan:
+    """Everything decided about instance ``drone_id`` before it starts."""
+
+    drone_id: int
+    sysid: int
+    instance: int
+    home: tuple[float, float, float, float]
+    workdir: Path
+    log_path: Path
+    parm_path: Path
+    flight_port: int
+    status_port: int
+    argv: tuple[str, ...]
+
+    @property
+    def label(self) -> str:
+        return f"uav_{self.drone_id}"
+
+    @property
+    def mavsdk_url(self) -> str:
+        return f"udpin://127.0.0.1:{self.flight_port}"
+
+    @property
+    def pymavlink_url(self) -> str:
+        return f"udpin:127.0.0.1:{self.flight_port}"
+
+
+def plan_fleet(
+    mission,  # noqa: ANN001 - Mission
+    run_dir: Path,
+    *,
+    binary: Path | None,
+    copter_defaults: Path | None = None,
+    speedup: float = DEFAULT_SPEEDUP,
+    flight_base_port: int = DEFAULT_FLIGHT_BASE_PORT,
+    status_base_port: int | None = None,
+    instance_base: int = 0,
+    gcs: str | None = None,
+    mission_path: Path | None = None,
+    boot_delay_s: float = DEFAULT_SURROGATE_BOOT_DELAY_S,
+    python: str = sys.executable,
+) -> list[InstancePlan]:
+    """Plan every instance (pure: writes nothing). ``binary=None`` plans surrogate copters.
+
+    Drone i: workdir ``run_dir/uav_i``, ``-I instance_base + i``, sysid i + 1, flight port
+    ``flight_base_port + i``, status port ``status_base_port + i`` (default ``flight_base_port + 100``).
+    Defaults files: ``copter_defaults`` (ArduPilot's copter.parm, real binaries), ``sitl/swarm.parm``, then
+    ``uav_i/swarmctl.parm``.
+    """
+    if not speedup > 0:
+        raise VehicleError(f"--speedup must be positive, got {speedup:g}")
+    status_base = flight_base_port + STATUS_PORT_OFFSET if status_base_port is None else status_base_port
+    gcs_spec = gcs_serial_spec(gcs) if gcs else None
+    run_dir = Path(run_dir).absolute()
+    plans: list[InstancePlan] = []
+    for i in range(mission.n_drones):
+        workdir = run_dir / f"uav_{i}"
+        parm = workdir / "swarmctl.parm"
+        defaults = [*([copter_defaults] if copter_defaults and binary is not None else []), swarm_parm_path(), parm]
+        home = home_of(mission, i)
+        common = dict(
+            instance=instance_base + i, home=home, sysid=i + 1, speedup=speedup, defaults=defaults,
+            flight_port=flight_base_port + i, status_port=status_base + i, gcs_spec=gcs_spec,
+        )
+        if binary is None:
+            argv = surrogate_argv(python, mission_path=mission_path, boot_delay_s=boot_delay_s, **common)
+        else:
+            argv = build_argv(binary, **common)
+        plans.append(InstancePlan(
+            drone_id=i, sysid=i + 1, instance=instance_base + i, home=home, workdir=workdir,
+            log_path=workdir / "sitl.log", parm_path=parm, flight_port=flight_base_port + i,
+            status_port=status_base + i, argv=tuple(argv),
+        ))
+    return plans
+
+
+def write_param_files(mission, plans: Sequence[InstancePlan], speedup: float) -> None:  # noqa: ANN001
+    """Create each workdir and write its ``swarmctl.parm`` (sysid, fence radius, scaled timeouts)."""
+    for p in plans:
+        p.workdir.mkdir(parents=True, exist_ok=True)
+        write_param_file(
+            p.parm_path,
+            instance_params(mission, p.drone_id, speedup),
+            header=f"swarmctl: {p.label} (sysid {p.sysid}) of mission {mission.name!r}, speedup {speedup:g}.\n"
+            "Written by sitl-up; both ArduPilot parameter-name families (< 4.7 and 4.7+).",
+        )
+
+
+def _port_free(kind: int, port: int, host: str) -> bool:
+    s = socket.socket(socket.AF_INET, kind)
+    try:
+        s.bind((host, port))
+    except OSError as err:
+        if err.errno in (errno.EADDRINUSE, errno.EACCES):
+            return False
+        raise
+    finally:
+        s.close()
+    return True
+
+
+def check_ports(plans: Sequence[InstancePlan], *, real_binary: bool) -> None:
+    """Find every port the swarm needs that is already taken, before anything starts.
+
+    Checks each drone's flight and status UDP ports on 127.0.0.1, and for real binaries the ports a stock
+    arducopter opens itself with ``-I n``: RC input UDP 5501 + 10n and the SERIAL2 TCP listener 5763 + 10n
+    (both on all interfaces).
+
+    Raises:
+        VehicleError: one message listing every drone and port in use (exit 3).
+    """
+    problems: list[str] = []
+    has_gcs = any("--serial2" in p.argv for p in plans)
+    for p in plans:
+        for port, what in ((p.flight_port, "flight link"), (p.status_port, "status link")):
+            if not _port_free(socket.SOCK_DGRAM, port, "127.0.0.1"):
+                problems.append(f"{p.label}: udp 127.0.0.1:{port} ({what}) is in use")
+        if real_binary:
+            rc_port = 5501 + 10 * p.instance
+            if not _port_free(socket.SOCK_DGRAM, rc_port, "0.0.0.0"):
+                problems.append(f"{p.label}: udp {rc_port} (arducopter -I {p.instance} RC input) is in use")
+            if not has_gcs:
+                tcp = 5763 + 10 * p.instance
+                if not _port_free(socket.SOCK_STREAM, tcp, "0.0.0.0"):
+                    problems.append(f"{p.label}: tcp {tcp} (arducopter -I {p.instance} SERIAL2) is in use")
+    if problems:
+        raise VehicleError(
+            "ports in use, nothing was started:\n  " + "\n  ".join(problems),
+            hint="stop the other swarm (`swarmctl sitl-down`), or pick other ports with --base-port "
+            "(and --instance-base for a second real-SITL swarm)",
+        )
+
+
+# ---------------------------------------------------------------------------------------------- state file
+@dataclass
+class InstanceState:
+    """One running instance, as the state file records it."""
+
+    drone_id: int
+    sysid: int
+    pid: int
+    pgid: int
+    pid_start_ticks: int | None
+    instance: int
+    workdir: str
+    log_path: str
+    flight_port: int
+    status_port: int
+    mavsdk_url: str
+    pymavlink_url: str
+    status_url: str
+    home: tuple[float, float, float]
+    argv: list[str] = field(default_factory=list)
+
+
+@dataclass
+class FleetState:
+    """A launched swarm: what ``sitl-status``, ``sitl-down`` and ``fly`` read from ``run_dir/state.json``."""
+
+    run_dir: str
+    binary: str
+    version: str
+    speedup: float
+    surrogate: bool
+    mission_path: str | None
+    mission_name: str
+    detached: bool
+    owner_pid: int
+    created_unix: float
+    instances: list[InstanceState]
+    schema: int = STATE_SCHEMA
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> FleetState:
+        inst = [InstanceState(**{**i, "home": tuple(i["home"])}) for i in d["instances"]]
+        return cls(**{**d, "instances": inst})
+
+
+def write_state(run_dir: Path, state: FleetState) -> Path:
+    """Write the state file atomically (temp file + rename)."""
+    path = state_path(run_dir)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(state.to_json())
+    os.replace(tmp, path)
+    return path
+
+
+def read_state(run_dir: Path) -> FleetState:
+    """Read ``run_dir/state.json``.
+
+    Raises:
+        VehicleError: no swarm there, or an unreadable state file (names the path, exit 3).
+    """
+    path = state_path(run_dir)
+    try:
+        raw = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise VehicleError(
+            f"no SITL swarm state in {Path(run_dir)}",
+            hint="start one with `swarmctl sitl-up MISSION --detach` (pass the same --run-dir)",
+        ) from None
+    except (OSError, json.JSONDecodeError) as err:
+        raise VehicleError(f"cannot read the SITL state file {path}: {err}", hint="remove it by hand") from None
+    try:
+        return FleetState.from_dict(raw)
+    except (KeyError, TypeError) as err:
+        raise VehicleError(f"the SITL state file {path} is not one this swarmctl wrote: {err}",
+                           hint="stop those processes by hand and remove the file") from None
+
+
+def remove_state(run_dir: Path) -> None:
+    """Remove the state file if it is there."""
+    with contextlib.suppress(FileNotFoundError):
+        state_path(run_dir).unlink()
+
+
+# ---------------------------------------------------------------------------------------------- processes
+def proc_start_ticks(pid: int) -> int | None:
+    """The start time of ``pid`` (clock ticks since boot, /proc/PID/stat field 22), None if it is gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat.rsplit(")", 1)[1].split()
+    return int(fields[19])
+
+
+def pid_alive(pid: int, start_ticks: int | None = None) -> bool:
+    """Whether ``pid`` is a live (not zombie) process, and the same one if ``start_ticks`` is given."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    fields = stat.rsplit(")", 1)[1].split()
+    if fields[0] in ("Z", "X"):
+        return False
+    return start_ticks is None or int(fields[19]) == start_ticks
+
+
+def group_alive(pgid: int) -> bool:
+    """Whether any live (not zombie) process is in process group ``pgid``."""
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        fields = stat.rsplit(")", 1)[1].split()
+        if int(fields[2]) == pgid and fields[0] not in ("Z", "X"):
+            return True
+    return False
+
+
+def _ours(inst: InstanceState) -> bool:
+    """Whether the process group recorded for ``inst`` is still the one swarmctl started.
+
+    The leader present with the recorded start time: ours. The leader gone: a group with that id can only be
+    what is left of ours (the id of a live group is never reused). Another process under the pid: not ours.
+    """
+    ticks = proc_start_ticks(inst.pid)
+    if ticks is None:
+        return True
+    return inst.pid_start_ticks is None or ticks == inst.pid_start_ticks
+
+
+def stop_instances(instances: Sequence[InstanceState], grace_s: float = TERM_GRACE_S) -> list[str]:
+    """SIGTERM each instance's process group, SIGKILL what is left after ``grace_s``; returns what was done."""
+    notes: list[str] = []
+    targets = [i for i in instances if _ours(i) and group_alive(i.pgid)]
+    for inst in targets:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(inst.pgid, signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    pending = list(targets)
+    while pending and time.monotonic() < deadline:
+        time.sleep(0.05)
+        pending = [i for i in pending if group_alive(i.pgid)]
+    for inst in pending:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(inst.pgid, signal.SIGKILL)
+        notes.append(f"uav_{inst.drone_id}: pid {inst.pid} ignored SIGTERM for {grace_s:g} s, killed")
+    kill_deadline = time.monotonic() + 2.0
+    while any(group_alive(i.pgid) for i in pending) and time.monotonic() < kill_deadline:
+        time.sleep(0.05)
+    for inst in targets:
+        if inst not in pending:
+            notes.append(f"uav_{inst.drone_id}: pid {inst.pid} stopped")
+    return notes
+
+
+def stop_fleet(run_dir: Path, grace_s: float = TERM_GRACE_S) -> tuple[FleetState, list[str]]:
+    """``sitl-down``: stop every process group in the state file, then remove the state file."""
+    state = read_state(run_dir)
+    notes = stop_instances(state.instances, grace_s)
+    still = [i for i in state.instances if _ours(i) and group_alive(i.pgid)]
+    if still:
+        raise VehicleError(
+            "could not stop " + ", ".join(f"uav_{i.drone_id} (pgid {i.pgid})" for i in still),
+            hint="they may belong to another user; the state file was kept",
+        )
+    remove_state(run_dir)
+    return state, notes
+
+
+def tail_lines(path: Path, n: int = 12) -> list[str]:
+    """The last ``n`` lines of a log file (empty if unreadable)."""
+    try:
+        data = Path(path).read_bytes()[-16384:]
+    except OSError:
+        return []
+    return data.decode(errors="replace").splitlines()[-n:]
+
+
+# ---------------------------------------------------------------------------------------------- the fleet
+@dataclass
+class InstanceStatus:
+    """What the launcher knows about one instance while it boots (rendered by the CLI's live table)."""
+
+    drone_id: int
+    sysid: int
+    pid: int | None = None
+    stage: str = "starting"
+    ready: bool = False
+    exit_code: int | None = None
+    last_text: str | None = None
+    mode: str | None = None
+    pos_m: tuple[float, float] | None = None
+
+
+ProgressFn = Callable[[list[InstanceStatus]], None]
+
+
+class SitlFleet:
+    """Start a swarm, wait for readiness, and tear it down on exit (unless ``detach()`` was called).
+
+    Usage::
+
+        async with SitlFleet(mission, run_dir=tmp, surrogate=True, speedup=10) as fleet:
+            fleet.state.instances[0].mavsdk_url  # 'udpin://127.0.0.1:14540'
+
+    ``close()`` is idempotent; leaving the block (also by an exception or cancellation) closes.
+    """
+
+    def __init__(
+        self,
+        mission,  # noqa: ANN001 - Mission
+        *,
+        run_dir: Path,
+        surrogate: bool = False,
+        binary: Path | None = None,
+        mission_path: Path | None = None,
+        speedup: float = DEFAULT_SPEEDUP,
+        gcs: str | None = None,
+        flight_base_port: int = DEFAULT_FLIGHT_BASE_PORT,
+        status_base_port: int | None = None,
+        instance_base: int = 0,
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+        boot_delay_s: float = DEFAULT_SURROGATE_BOOT_DELAY_S,
+        on_progress: ProgressFn | None = None,
+        resolve=None,  # noqa: ANN001 - binaries.resolve_binary, replaceable in tests
+    ) -> None:
+        self.mission = mission
+        self.run_dir = Path(run_dir).absolute()
+        self.surrogate = surrogate
+        self.binary = binary
+        self.mission_path = Path(mission_path).absolute() if mission_path else None
+        self.speedup = speedup
+        self.gcs = gcs
+        self.flight_base_port = flight_base_port
+        self.status_base_port = status_base_port
+        self.instance_base = instance_base
+        self.timeout_s = timeout_s
+        self.boot_delay_s = boot_delay_s
+        self.on_progress = on_progress
+        self._resolve = resolve
+        self.plans: list[InstancePlan] = []
+        self.procs: list[subprocess.Popen] = []
+        self.status: list[InstanceStatus] = []
+        self.state: FleetState | None = None
+        self._links: list = []
+        self._detached = False
+        self._closed = False
+
+    # -------------------------------------------------------------- lifecycle
+    async def __aenter__(self) -> SitlFleet:
+        try:
+            await self.start()
+        except BaseException:
+            await self.close()
+            raise
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        if self._detached:
+            self._release_links()
+        else:
+            await self.close()
+
+    def detach(self) -> None:
+        """Leave the instances running when the context exits; the state file stays for sitl-status/down."""
+        self._detached = True
+        if self.state is not None:
+            self.state.detached = True
+            write_state(self.run_dir, self.state)
+
+    async def start(self) -> FleetState:
+        """Plan, check ports, write parameter files, start every instance, wait until all are ready."""
+        if state_path(self.run_dir).exists():
+            old = read_state(self.run_dir)
+            if any(_ours(i) and group_alive(i.pgid) for i in old.instances):
+                raise VehicleError(
+                    f"a swarm from {self.run_dir} is still running ({len(old.instances)} instances)",
+                    hint="stop it with `swarmctl sitl-down` (same --run-dir), or use another --run-dir",
+                )
+            remove_state(self.run_dir)
+        binary_path, version, copter_defaults = None, "surrogate copter (swarmctl)", None
+        if not self.surrogate:
+            resolve = self._resolve
+            if resolve is None:
+                from swarmctl.sitl.binaries import resolve_binary as resolve
+            resolved = resolve(self.binary)
+            binary_path, version, copter_defaults = resolved.path, resolved.describe(), resolved.defaults_parm_path
+        self.plans = plan_fleet(
+            self.mission, self.run_dir, binary=binary_path, copter_defaults=copter_defaults, speedup=self.speedup,
+            flight_base_port=self.flight_base_port, status_base_port=self.status_base_port,
+            instance_base=self.instance_base, gcs=self.gcs, mission_path=self.mission_path,
+            boot_delay_s=self.boot_delay_s,
+        )
+        check_ports(self.plans, real_binary=not self.surrogate)
+        write_param_files(self.mission, self.plans, self.speedup)
+        self.status = [InstanceStatus(p.drone_id, p.sysid) for p in self.plans]
+        # Bind the status ports before the instances start, so no early message is lost.
+        from swarmctl.sitl.probe import StatusLink
+
+        for p in self.plans:
+            self._links.append(await StatusLink.open(p.status_port, p.label))
+        for p, st in zip(self.plans, self.status, strict=True):
+            p.workdir.mkdir(parents=True, exist_ok=True)
+            with open(p.log_path, "ab") as log:
+                proc = subprocess.Popen(
+                    list(p.argv), cwd=p.workdir, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                )
+            self.procs.append(proc)
+            st.pid = proc.pid
+        self.state = FleetState(
+            run_dir=str(self.run_dir), binary=str(binary_path or sys.executable), version=version,
+            speedup=self.speedup, surrogate=self.surrogate,
+            mission_path=str(self.mission_path) if self.mission_path else None, mission_name=self.mission.name,
+            detached=False, owner_pid=os.getpid(), created_unix=time.time(),
+            instances=[
+                InstanceState(
+                    drone_id=p.drone_id, sysid=p.sysid, pid=proc.pid, pgid=proc.pid,
+                    pid_start_ticks=proc_start_ticks(proc.pid), instance=p.instance, workdir=str(p.workdir),
+                    log_path=str(p.log_path), flight_port=p.flight_port, status_port=p.status_port,
+                    mavsdk_url=p.mavsdk_url, pymavlink_url=p.pymavlink_url,
+                    status_url=f"udpin:127.0.0.1:{p.status_port}", home=p.home[:3], argv=list(p.argv),
+                )
+                for p, proc in zip(self.plans, self.procs, strict=True)
+            ],
+        )
+        write_state(self.run_dir, self.state)
+        await self.wait_ready()
+        return self.state
+
+    def _release_links(self) -> None:
+        for link in self._links:
+            link.close()
+        self._links = []
+
+    async def close(self) -> None:
+        """Stop every instance this fleet started (SIGTERM, then SIGKILL), remove the state file. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._release_links()
+        if self.state is not None:
+            await asyncio.to_thread(stop_instances, self.state.instances)
+        for proc in self.procs:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(timeout=2.0)
+        if self.state is not None:
+            remove_state(self.run_dir)
+
+    # -------------------------------------------------------------- readiness and watching
+    def crashed(self) -> list[tuple[InstancePlan, int]]:
+        """Instances whose process has exited, with the exit code (negative: killed by that signal)."""
+        out = []
+        for p, proc, st in zip(self.plans, self.procs, self.status, strict=True):
+            rc = proc.poll()
+            if rc is not None:
+                st.exit_code = rc
+                st.stage = f"exited ({rc})"
+                out.append((p, rc))
+        return out
+
+    def crash_error(self, crashed: list[tuple[InstancePlan, int]], when: str) -> VehicleError:
+        parts = []
+        for p, rc in crashed:
+            how = f"was killed by signal {-rc}" if rc < 0 else f"exited with code {rc}"
+            lines = "\n    ".join(tail_lines(p.log_path)) or "(empty log)"
+            parts.append(f"{p.label} (sysid {p.sysid}, pid {self.procs[p.drone_id].pid}) {how} {when}; "
+                         f"last lines of {p.log_path}:\n    {lines}")
+        return VehicleError("\n".join(parts), hint="the other instances were stopped; the logs stay in the run dir")
+
+    def _report(self) -> None:
+        for st, link in zip(self.status, self._links, strict=False):
+            snap = link.snapshot
+            if st.exit_code is None and not st.ready:
+                st.stage = snap.stage()
+            st.last_text = snap.last_text
+            st.mode = snap.mode
+            if snap.lat_deg is not None:
+                st.pos_m = mission_frame_xy(self.mission, snap.lat_deg, snap.lon_deg, snap.alt_m)
+        if self.on_progress is not None:
+            self.on_progress(self.status)
+
+    async def wait_ready(self) -> None:
+        """Until every instance has a heartbeat, the pre-arm bit, a 3D fix, the EKF's position, and accepts GUIDED.
+
+        Raises:
+            VehicleError: an instance exited (drone, exit code, last log lines), or the timeout passed (names
+                each drone that was not ready and the last thing it reported).
+        """
+        from pymavlink.dialects.v20 import ardupilotmega as mav
+
+        deadline = time.monotonic() + self.timeout_s
+        next_guided_try = [0.0] * len(self.plans)
+        while True:
+            crashed = self.crashed()
+            if crashed:
+                self._report()
+                raise self.crash_error(crashed, "while starting")
+            for i, (st, link) in enumerate(zip(self.status, self._links, strict=True)):
+                if st.ready or not link.snapshot.ready_without_guided or time.monotonic() < next_guided_try[i]:
+                    continue
+                st.stage = "position ok, trying GUIDED"
+                next_guided_try[i] = time.monotonic() + 2.0
+                result = await link.set_mode(COPTER_GUIDED)
+                if result == mav.MAV_RESULT_ACCEPTED:
+                    # Back to the boot mode, so the first client finds the vehicle as ArduCopter leaves it.
+                    await link.set_mode(COPTER_STABILIZE)
+                    st.ready = True
+                    st.stage = "ready"
+                else:
+                    st.stage = "GUIDED refused" + (f": {link.snapshot.last_text}" if link.snapshot.last_text else "")
+            self._report()
+            if all(st.ready for st in self.status):
+                return
+            if time.monotonic() > deadline:
+                waiting = [
+                    f"{self.plans[st.drone_id].label} (sysid {st.sysid}): {st.stage}"
+                    + (f"; last message {st.last_text!r}" if st.last_text else "")
+                    for st in self.status if not st.ready
+                ]
+                raise VehicleError(
+                    f"not ready after {self.timeout_s:g} s:\n  " + "\n  ".join(waiting),
+                    hint="raise --timeout-s (real SITL needs ~42 s of vehicle time at speedup 1), or read the "
+                    f"instance logs in {self.run_dir}",
+                )
+            await asyncio.sleep(0.1)
+
+    async def watch(self, poll_s: float = 0.5) -> None:
+        """Return when the swarm was stopped from outside (sitl-down); raise when an instance dies.
+
+        Raises:
+            VehicleError: an instance exited while the swarm was up (drone, exit code, last log lines).
+        """
+        self._release_links()  # free the status ports for sitl-status while we only watch processes
+        while True:
+            crashed = self.crashed()
+            if crashed:
+                if not state_path(self.run_dir).exists():
+                    return  # sitl-down stopped it
+                raise self.crash_error(crashed, "while the swarm was up")
+            await asyncio.sleep(poll_s)
+
+
+# ---------------------------------------------------------------------------------------------- status
+@dataclass
+class InstanceReport:
+    """One row of ``sitl-status``."""
+
+    drone_id: int
+    sysid: int
+    pid: int
+    alive: bool
+    ready: bool
+    link: str
+    mode: str | None
+    armed: bool | None
+    pos_m: list[float] | None
+    alt_m: float | None
+    stage: str
+    mavsdk_url: str
+    log_path: str
+
+
+async def query_fleet(state: FleetState, mission=None, timeout_s: float = 3.0) -> list[InstanceReport]:  # noqa: ANN001
+    """Listen on every live instance's status port until it reported position (or ``timeout_s`` passed)."""
+    from swarmctl.sitl.probe import StatusLink
+
+    async def one(inst: InstanceState) -> InstanceReport:
+        alive = pid_alive(inst.pid, inst.pid_start_ticks)
+        base = dict(drone_id=inst.drone_id, sysid=inst.sysid, pid=inst.pid, alive=alive,
+                    mavsdk_url=inst.mavsdk_url, log_path=inst.log_path)
+        if not alive:
+            return InstanceReport(**base, ready=False, link="down", mode=None, armed=None, pos_m=None, alt_m=None,
+                                  stage="process not running")
+        try:
+            link = await StatusLink.open(inst.status_port, f"uav_{inst.drone_id}")
+        except VehicleError:
+            return InstanceReport(**base, ready=False, link=f"busy (127.0.0.1:{inst.status_port})", mode=None,
+                                  armed=None, pos_m=None, alt_m=None, stage="status port held by another client")
+        try:
+            end = time.monotonic() + timeout_s
+            while time.monotonic() < end:
+                s = link.snapshot
+                if s.ready_without_guided and s.lat_deg is not None:
+                    break
+                link.changed.clear()
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(link.changed.wait(), 0.2)
+        finally:
+            link.close()
+        s = link.snapshot
+        pos = None
+        if s.lat_deg is not None and mission is not None:
+            pos = [round(v, 3) for v in mission_frame_xy(mission, s.lat_deg, s.lon_deg, s.alt_m)]
+        return InstanceReport(
+            **base, ready=s.ready_without_guided, link="ok" if s.heartbeat_at is not None else "silent",
+            mode=s.mode, armed=s.armed if s.heartbeat_at is not None else None, pos_m=pos,
+            alt_m=round(s.relative_alt_m, 3) if s.relative_alt_m is not None else None, stage=s.stage(),
+        )
+
+    return list(await asyncio.gather(*(one(i) for i in state.instances)))
