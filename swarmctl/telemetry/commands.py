@@ -145,9 +145,20 @@ class CommandVerifier:
         window_s: Accept commands issued at most this long before (or after, for clock skew) ``now_s``.
         max_nonces: Bound on remembered nonces; they are forgotten once outside the window (a replay of an
             older command is then refused as stale).
+        not_before_s: Refuse commands signed before this Unix time (reason ``before-start``). Pass the time
+            the listener starts: the nonce memory does not survive a restart of the process, and this stops a
+            command captured just before a restart from being replayed after it.
     """
 
-    def __init__(self, secret: bytes, mission: str, *, window_s: float = 10.0, max_nonces: int = 100_000) -> None:
+    def __init__(
+        self,
+        secret: bytes,
+        mission: str,
+        *,
+        window_s: float = 10.0,
+        max_nonces: int = 100_000,
+        not_before_s: float | None = None,
+    ) -> None:
         if len(secret) < MIN_SECRET_CHARS:
             raise MissionError(f"the command secret must have at least {MIN_SECRET_CHARS} characters")
         if not window_s > 0:
@@ -156,13 +167,14 @@ class CommandVerifier:
         self.mission = mission
         self.window_s = window_s
         self._max_nonces = max_nonces
+        self._not_before_ms = None if not_before_s is None else int(round(not_before_s * 1000))
         self._seen: dict[str, int] = {}  # nonce -> issued_ms, for accepted commands inside the window
 
     def verify(self, payload: bytes | str, now_s: float) -> OperatorCommand:
         """Return the command if it is authentic, fresh and new; raise ``CommandRejected`` otherwise.
 
         Order: parse and shape (``malformed``), mission (``wrong-mission``), HMAC (``bad-signature``), time
-        (``stale``/``future``), nonce (``replayed``). A nonce is remembered only after the HMAC checked out,
+        (``stale``/``future``/``before-start``), nonce (``replayed``). A nonce is remembered only after the HMAC checked out,
         so forged messages cannot fill the nonce store.
         """
         now_ms = int(round(now_s * 1000))
@@ -189,6 +201,8 @@ class CommandVerifier:
             raise CommandRejected(
                 "future", f"issued {-age_s:.1f} s in the future (window {self.window_s:g} s)", nonce=nonce, kind=kind
             )
+        if self._not_before_ms is not None and fields["issued_ms"] < self._not_before_ms:
+            raise CommandRejected("before-start", "signed before this listener started", nonce=nonce, kind=kind)
         if fields["nonce"] in self._seen:
             raise CommandRejected("replayed", "this nonce was already accepted", nonce=nonce, kind=kind)
         if len(self._seen) >= self._max_nonces:
@@ -269,7 +283,8 @@ async def command_stream(
     acknowledged with their reason, and skipped. Run it in the flight runtime's loop and feed each command to
     the safety monitor::
 
-        async for cmd in command_stream(cfg, CommandVerifier(load_secret(), mission.name)):
+        verifier = CommandVerifier(load_secret(), mission.name, not_before_s=time.time())
+        async for cmd in command_stream(cfg, verifier):
             monitor.operator_command(cmd, now_s=time.monotonic())
 
     Args:

@@ -80,6 +80,13 @@ def test_time_window() -> None:
     v.verify(sign_command("hold", "tri", SECRET, now_s=NOW_S + 4.9), now_s=NOW_S)
 
 
+def test_commands_signed_before_the_listener_started_are_refused() -> None:
+    # The nonce memory dies with the process; not_before_s closes the replay-after-restart gap.
+    old = sign_command("land", "tri", SECRET, now_s=NOW_S - 1.0)
+    assert _reject(_verifier(not_before_s=NOW_S), old, now_s=NOW_S + 0.5) == "before-start"
+    _verifier(not_before_s=NOW_S).verify(sign_command("land", "tri", SECRET, now_s=NOW_S + 0.1), now_s=NOW_S + 0.5)
+
+
 def test_wrong_mission() -> None:
     assert _reject(_verifier(), sign_command("hold", "other", SECRET, now_s=NOW_S)) == "wrong-mission"
 
