@@ -81,13 +81,20 @@ def home_of(mission, drone_id: int, yaw_deg: float = 0.0) -> tuple[float, float,
     return round(float(lat), 7), round(float(lon), 7), round(float(alt), 3), float(yaw_deg)
 
 
-def mission_frame_xy(mission, lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float]:  # noqa: ANN001
-    """A geodetic position in the mission frame (x east, y north, metres about the origin)."""
+def mission_frame_xy(
+    origin: tuple[float, float, float], lat_deg: float, lon_deg: float, alt_m: float
+) -> tuple[float, float]:
+    """A geodetic position in the mission frame (x east, y north, metres about ``origin`` = (lat, lon, alt))."""
     import pymap3d
 
-    o = mission.origin
-    e, n, _ = pymap3d.geodetic2enu(lat_deg, lon_deg, alt_m, o.lat_deg, o.lon_deg, o.alt_m)
+    e, n, _ = pymap3d.geodetic2enu(lat_deg, lon_deg, alt_m, *origin)
     return float(e), float(n)
+
+
+def mission_origin(mission) -> tuple[float, float, float]:  # noqa: ANN001
+    """The mission frame's geodetic origin as (lat_deg, lon_deg, alt_m)."""
+    o = mission.origin
+    return float(o.lat_deg), float(o.lon_deg), float(o.alt_m)
 
 
 def gcs_serial_spec(url: str) -> str:
@@ -330,6 +337,7 @@ class FleetState:
     surrogate: bool
     mission_path: str | None
     mission_name: str
+    origin: tuple[float, float, float]
     detached: bool
     owner_pid: int
     created_unix: float
@@ -342,7 +350,7 @@ class FleetState:
     @classmethod
     def from_dict(cls, d: dict) -> FleetState:
         inst = [InstanceState(**{**i, "home": tuple(i["home"])}) for i in d["instances"]]
-        return cls(**{**d, "instances": inst})
+        return cls(**{**d, "instances": inst, "origin": tuple(d["origin"])})
 
 
 def write_state(run_dir: Path, state: FleetState) -> Path:
@@ -618,7 +626,7 @@ class SitlFleet:
             run_dir=str(self.run_dir), binary=str(binary_path or sys.executable), version=version,
             speedup=self.speedup, surrogate=self.surrogate,
             mission_path=str(self.mission_path) if self.mission_path else None, mission_name=self.mission.name,
-            detached=False, owner_pid=os.getpid(), created_unix=time.time(),
+            origin=mission_origin(self.mission), detached=False, owner_pid=os.getpid(), created_unix=time.time(),
             instances=[
                 InstanceState(
                     drone_id=p.drone_id, sysid=p.sysid, pid=proc.pid, pgid=proc.pid,
@@ -682,7 +690,7 @@ class SitlFleet:
             st.last_text = snap.last_text
             st.mode = snap.mode
             if snap.lat_deg is not None:
-                st.pos_m = mission_frame_xy(self.mission, snap.lat_deg, snap.lon_deg, snap.alt_m)
+                st.pos_m = mission_frame_xy(mission_origin(self.mission), snap.lat_deg, snap.lon_deg, snap.alt_m)
         if self.on_progress is not None:
             self.on_progress(self.status)
 
@@ -767,7 +775,7 @@ class InstanceReport:
     log_path: str
 
 
-async def query_fleet(state: FleetState, mission=None, timeout_s: float = 3.0) -> list[InstanceReport]:  # noqa: ANN001
+async def query_fleet(state: FleetState, timeout_s: float = 3.0) -> list[InstanceReport]:
     """Listen on every live instance's status port until it reported position (or ``timeout_s`` passed)."""
     from swarmctl.sitl.probe import StatusLink
 
@@ -796,8 +804,8 @@ async def query_fleet(state: FleetState, mission=None, timeout_s: float = 3.0) -
             link.close()
         s = link.snapshot
         pos = None
-        if s.lat_deg is not None and mission is not None:
-            pos = [round(v, 3) for v in mission_frame_xy(mission, s.lat_deg, s.lon_deg, s.alt_m)]
+        if s.lat_deg is not None:
+            pos = [round(v, 3) for v in mission_frame_xy(state.origin, s.lat_deg, s.lon_deg, s.alt_m)]
         return InstanceReport(
             **base, ready=s.ready_without_guided, link="ok" if s.heartbeat_at is not None else "silent",
             mode=s.mode, armed=s.armed if s.heartbeat_at is not None else None, pos_m=pos,

@@ -1,0 +1,217 @@
+"""``swarmctl sitl-up | sitl-status | sitl-down``: a swarm of ArduCopter SITL instances (or surrogate copters)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from swarmctl.cli.boundary import reports_user_errors
+from swarmctl.errors import Interrupted
+
+RunDir = Annotated[
+    Path | None,
+    typer.Option(
+        "--run-dir",
+        help="Where the instances' directories, logs and state file live "
+        "(default: $XDG_STATE_HOME/swarmctl/sitl, i.e. ~/.local/state/swarmctl/sitl).",
+        show_default=False,
+    ),
+]
+
+
+def _run_dir(run_dir: Path | None) -> Path:
+    from swarmctl.sitl.launcher import default_run_dir
+
+    return (run_dir or default_run_dir()).absolute()
+
+
+def _status_table(statuses, title: str):  # noqa: ANN001, ANN202 - rich objects imported lazily
+    from rich.table import Table
+
+    t = Table(title=title)
+    for col in ("drone", "sysid", "pid", "state", "mode", "pos_m (x, y)", "last message"):
+        t.add_column(col)
+    for st in statuses:
+        pos = f"({st.pos_m[0]:.2f}, {st.pos_m[1]:.2f})" if st.pos_m else "-"
+        state = f"[green]{st.stage}[/]" if st.ready else (f"[red]{st.stage}[/]" if st.exit_code is not None else st.stage)
+        t.add_row(f"uav_{st.drone_id}", str(st.sysid), str(st.pid or "-"), state, st.mode or "-", pos,
+                  (st.last_text or "")[:50])
+    return t
+
+
+def sitl_up(
+    mission: Annotated[Path, typer.Argument(help="Mission YAML file: one instance per drone.", show_default=False)],
+    speedup: Annotated[float, typer.Option(help="Vehicle time per wall time (SITL --speedup).")] = 1.0,
+    binary: Annotated[
+        Path | None,
+        typer.Option(help="arducopter SITL binary (default: $SWARMCTL_SITL_BINARY, the cache, or a download).",
+                     show_default=False),
+    ] = None,
+    surrogate: Annotated[
+        bool, typer.Option("--surrogate", help="Launch swarmctl's MAVLink surrogate copters instead of ArduPilot.")
+    ] = False,
+    detach: Annotated[
+        bool, typer.Option("--detach", help="Return once every instance is ready; stop it later with sitl-down.")
+    ] = False,
+    gcs: Annotated[
+        str | None,
+        typer.Option(help="Extra MAVLink output for a ground station, e.g. udp://127.0.0.1:14550 (QGroundControl).",
+                     show_default=False),
+    ] = None,
+    run_dir: RunDir = None,
+    timeout_s: Annotated[float, typer.Option(help="Wall seconds to wait for every instance to be ready.")] = 120.0,
+    base_port: Annotated[
+        int, typer.Option(help="Flight link of drone i: UDP 127.0.0.1:BASE+i; status link: BASE+100+i.")
+    ] = 14540,
+    instance_base: Annotated[
+        int, typer.Option(help="arducopter -I of drone i is INSTANCE_BASE+i (its own ports move by 10 per -I).")
+    ] = 0,
+    boot_delay_s: Annotated[
+        float, typer.Option(help="--surrogate only: vehicle seconds until the position is available.")
+    ] = 20.0,
+) -> None:
+    """Start one SITL copter per drone at the mission's start positions and wait until all are ready.
+
+    Ready: heartbeat, pre-arm bit, 3D GPS fix, the EKF using GPS, and GUIDED accepted.
+
+    In the foreground Ctrl-C stops every instance. With --detach the swarm keeps running;
+    sitl-status and sitl-down find it through the state file in the run dir.
+
+    Flight clients connect to each drone's mavsdk_url, udpin://127.0.0.1:BASE+i. See docs/sitl.md.
+    """
+    _sitl_up(mission, speedup, binary, surrogate, detach, gcs, run_dir, timeout_s, base_port, instance_base,
+             boot_delay_s)
+
+
+@reports_user_errors
+def _sitl_up(mission, speedup, binary, surrogate, detach, gcs, run_dir, timeout_s, base_port, instance_base,  # noqa: ANN001
+             boot_delay_s) -> None:
+    import asyncio
+    import signal
+
+    from rich.console import Console
+    from rich.live import Live
+
+    from swarmctl.errors import MissionError
+    from swarmctl.mission import load_mission
+    from swarmctl.sitl.launcher import SitlFleet
+
+    if surrogate and binary is not None:
+        raise MissionError("--surrogate and --binary exclude each other", hint="pick one")
+    m = load_mission(mission)
+    rd = _run_dir(run_dir)
+    err_console = Console(stderr=True)
+    kind = "surrogate copters" if surrogate else "ArduCopter SITL instances"
+    title = f"{m.name}: {m.n_drones} {kind}, speedup {speedup:g}"
+
+    async def main() -> None:
+        task = asyncio.current_task()
+        loop = asyncio.get_running_loop()
+        loop.add_signal_handler(signal.SIGTERM, task.cancel)
+        live = Live(console=err_console, refresh_per_second=4, transient=False)
+        with live:
+            fleet = SitlFleet(
+                m, run_dir=rd, surrogate=surrogate, binary=binary, mission_path=mission, speedup=speedup, gcs=gcs,
+                flight_base_port=base_port, instance_base=instance_base, timeout_s=timeout_s,
+                boot_delay_s=boot_delay_s, on_progress=lambda st: live.update(_status_table(st, title)),
+            )
+            async with fleet:
+                live.stop()
+                state = fleet.state
+                for inst in state.instances:
+                    typer.echo(f"uav_{inst.drone_id}  sysid {inst.sysid}  pid {inst.pid}  {inst.mavsdk_url}  "
+                               f"log {inst.log_path}")
+                if detach:
+                    fleet.detach()
+                    typer.echo(f"ready: {m.n_drones} {kind} detached; state file {rd / 'state.json'}. "
+                               "`swarmctl sitl-status` / `swarmctl sitl-down` find them.")
+                    return
+                typer.echo(f"ready: {m.n_drones} {kind}. Ctrl-C stops them.")
+                await fleet.watch()
+                typer.echo("the swarm was stopped by sitl-down")
+
+    try:
+        asyncio.run(main())
+    except (KeyboardInterrupt, asyncio.CancelledError):
+        raise Interrupted(f"sitl-up interrupted: every instance in {rd} was stopped") from None
+
+
+def sitl_status(
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+    run_dir: RunDir = None,
+    timeout_s: Annotated[float, typer.Option(help="Wall seconds to listen to each instance.")] = 3.0,
+) -> None:
+    """One row per instance of the swarm in the run dir: pid, alive, sysid, link, mode, armed, position.
+
+    Positions are in the mission frame (x east, y north, metres).
+
+    It listens on each instance's status link (UDP 127.0.0.1:BASE+100+i), not on the flight links.
+    """
+    _sitl_status(as_json, run_dir, timeout_s)
+
+
+@reports_user_errors
+def _sitl_status(as_json: bool, run_dir: Path | None, timeout_s: float) -> None:
+    import asyncio
+    from dataclasses import asdict
+
+    from swarmctl.sitl.launcher import query_fleet, read_state
+
+    rd = _run_dir(run_dir)
+    state = read_state(rd)
+    reports = asyncio.run(query_fleet(state, timeout_s=timeout_s))
+    if as_json:
+        typer.echo(json.dumps({
+            "run_dir": str(rd), "mission": state.mission_name, "surrogate": state.surrogate,
+            "version": state.version, "speedup": state.speedup, "detached": state.detached,
+            "all_ready": all(r.ready and r.alive for r in reports),
+            "instances": [asdict(r) for r in reports],
+        }, indent=2))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"{state.mission_name}: {state.version}, speedup {state.speedup:g} ({rd})")
+    for col in ("drone", "pid", "alive", "sysid", "link", "mode", "armed", "ready", "pos_m (x, y)", "alt_m"):
+        t.add_column(col)
+    for r in reports:
+        pos = f"({r.pos_m[0]:.2f}, {r.pos_m[1]:.2f})" if r.pos_m else "-"
+        t.add_row(f"uav_{r.drone_id}", str(r.pid), "yes" if r.alive else "[red]no[/]", str(r.sysid), r.link,
+                  r.mode or "-", "-" if r.armed is None else ("yes" if r.armed else "no"),
+                  "yes" if r.ready else r.stage, pos, "-" if r.alt_m is None else f"{r.alt_m:.2f}")
+    Console(width=max(120, Console().width)).print(t)
+
+
+def sitl_down(
+    run_dir: RunDir = None,
+    grace_s: Annotated[float, typer.Option(help="Seconds between SIGTERM and SIGKILL.")] = 5.0,
+) -> None:
+    """Stop the swarm in the run dir and remove its state file.
+
+    Each process group sitl-up started (and nothing else) gets SIGTERM, then SIGKILL after the grace period.
+    """
+    _sitl_down(run_dir, grace_s)
+
+
+@reports_user_errors
+def _sitl_down(run_dir: Path | None, grace_s: float) -> None:
+    from swarmctl.sitl.launcher import state_path, stop_fleet
+
+    rd = _run_dir(run_dir)
+    if not state_path(rd).exists():
+        typer.echo(f"no SITL swarm in {rd}; nothing to stop")
+        return
+    state, notes = stop_fleet(rd, grace_s)
+    for note in notes:
+        typer.echo(note)
+    typer.echo(f"stopped {len(state.instances)} instances of {state.mission_name}; removed {state_path(rd)}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``sitl-up``, ``sitl-status`` and ``sitl-down`` to the root app."""
+    app.command("sitl-up")(sitl_up)
+    app.command("sitl-status")(sitl_status)
+    app.command("sitl-down")(sitl_down)
