@@ -36,11 +36,13 @@ def _root(
 from swarmctl.cli import mission_cmd  # noqa: E402
 from swarmctl.cli import monitor_cmd  # noqa: E402
 from swarmctl.cli import sim_cmd  # noqa: E402
+from swarmctl.cli import sitl_cmd  # noqa: E402
 from swarmctl.cli import sitl_fetch_cmd  # noqa: E402
 
 mission_cmd.register(app)
 monitor_cmd.register(app)
 sim_cmd.register(app)
+sitl_cmd.register(app)
 sitl_fetch_cmd.register(app)
 
 
