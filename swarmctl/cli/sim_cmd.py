@@ -108,12 +108,12 @@ def sim(
         PolicyName.greedy
     ),
     plot: Annotated[Path | None, typer.Option(help="Write a trajectory plot here (PNG, SVG, PDF).")] = None,
-    seed: Annotated[int | None, typer.Option(help="Seed for the start positions [default: training.seed].")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed for the start positions (default: training.seed).")] = None,
     starts: Annotated[
-        StartsName | None, typer.Option(help="Start positions [default: training.starts].")
+        StartsName | None, typer.Option(help="Start positions (default: training.starts).")
     ] = None,
     threshold_m: Annotated[
-        float | None, typer.Option("--threshold-m", help="Success radius, m [default: the last stage's].")
+        float | None, typer.Option("--threshold-m", help="Success radius, m (default: the last stage's).")
     ] = None,
 ) -> None:
     """Run one episode of a classical policy on the surrogate; print the outcome, optionally plot it."""

@@ -1,0 +1,61 @@
+"""The env checker catches broken envs (so a passing check means something)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from swarmctl.envs import FormationEnv
+from swarmctl.envs.checks import EnvContractError, check_env
+from swarmctl.mission import load_mission
+
+TRIANGLE = load_mission(Path(__file__).resolve().parents[2] / "missions" / "triangle.yaml")
+
+
+class BothFlags(FormationEnv):
+    def step(self, actions):
+        obs, rew, term, trunc, info = super().step(actions)
+        return obs, rew, term, trunc | term, info
+
+
+class NoClip(FormationEnv):
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._lo, self._hi = np.array(-np.inf), np.array(np.inf)  # only the world's speed clip remains
+
+
+class ReusedBuffer(FormationEnv):
+    _buf = None
+
+    def step(self, actions):
+        obs, rew, term, trunc, info = super().step(actions)
+        if self._buf is None:
+            self._buf = np.empty_like(rew)
+        self._buf[...] = rew
+        return obs, self._buf, term, trunc, info
+
+
+class StaleObs(FormationEnv):
+    def step(self, actions):
+        obs, rew, term, trunc, info = super().step(actions)
+        return obs + 1e-3, rew, term, trunc, info
+
+
+@pytest.mark.parametrize(
+    ("cls", "message"),
+    [
+        (BothFlags, "terminated and truncated"),
+        (NoClip, r"actions outside \[-1, 1\] are not clipped"),
+        (ReusedBuffer, "overwritten by a later step"),
+        (StaleObs, "final_obs must equal obs|obs differs from observations of the world's state"),
+    ],
+)
+def test_broken_envs_are_caught(cls, message):
+    with pytest.raises(EnvContractError, match=message):
+        check_env(lambda: cls(TRIANGLE, num_envs=4, starts="random", seed=0), num_steps=150)
+
+
+def test_the_real_env_passes():
+    check_env(lambda: FormationEnv(TRIANGLE, num_envs=4, starts="random", seed=0), num_steps=150)
