@@ -112,17 +112,20 @@ def with_vector(p: DynamicsParams, x: np.ndarray) -> DynamicsParams:
     return replace(p, **{n: float(v) for n, v in zip(PARAM_NAMES, x, strict=True)})
 
 
-def _grid(records: Sequence[StepRecord], h_s: float) -> tuple[float, int]:
-    t0 = min(min(r.t_s[0], r.cmd_t_s[0]) for r in records)
-    t_end = max(r.t_s[-1] for r in records)
-    return t0, int(math.ceil((t_end - t0) / h_s)) + 1
+def _grid(records: Sequence[StepRecord], h_s: float) -> tuple[np.ndarray, int]:
+    """Each record's grid start (R,) -- aligned to its first command, at or before its first sample -- and the
+    number of steps that covers the longest record."""
+    t0 = np.array([r.cmd_t_s[0] - h_s * math.ceil(max(0.0, r.cmd_t_s[0] - r.t_s[0]) / h_s - 1e-9)
+                   for r in records])
+    n = max(int(math.ceil((r.t_s[-1] - t) / h_s)) + 1 for r, t in zip(records, t0, strict=True))
+    return t0, n
 
 
-def _command_grid(records: Sequence[StepRecord], t0: float, n: int, h_s: float) -> np.ndarray:
+def _command_grid(records: Sequence[StepRecord], t0: np.ndarray, n: int, h_s: float) -> np.ndarray:
     """The command in force at the middle of each integration step, per record: (n, R, 2)."""
-    mid = t0 + (np.arange(n) + 0.5) * h_s
     out = np.empty((n, len(records), 2))
     for k, r in enumerate(records):
+        mid = t0[k] + (np.arange(n) + 0.5) * h_s
         idx = np.searchsorted(r.cmd_t_s, mid, side="right") - 1
         out[:, k] = np.where((idx >= 0)[:, None], r.cmd_m_s[np.maximum(idx, 0)], r.vel_m_s[0])
     return out
@@ -131,9 +134,10 @@ def _command_grid(records: Sequence[StepRecord], t0: float, n: int, h_s: float) 
 def simulate_records(records: Sequence[StepRecord], p: DynamicsParams) -> list[np.ndarray]:
     """Replay each record's commands through the surrogate dynamics; the velocity at its sample times.
 
-    Every record is integrated on one grid from the earliest time of any record, with the step the surrogate
+    Every record is integrated on its own grid, aligned to its first command, with the step the surrogate
     World uses (``p.control_period_s / p.substeps``), starting from its first measured velocity; the command
     of a step is the one in force at the step's midpoint, and the velocity between grid points is linear.
+    (All records are stepped together as one batch; a shorter record just runs past its last sample.)
 
     Shapes:
         records: R of them. Returns R arrays, the r-th of shape (K_r, 2) like ``records[r].vel_m_s``.
@@ -145,7 +149,7 @@ def simulate_records(records: Sequence[StepRecord], p: DynamicsParams) -> list[n
 
 
 def _simulate_on_grid(
-    records: Sequence[StepRecord], p: DynamicsParams, t0: float, h_s: float, cmd: np.ndarray
+    records: Sequence[StepRecord], p: DynamicsParams, t0: np.ndarray, h_s: float, cmd: np.ndarray
 ) -> tuple[list[np.ndarray], dict[str, bool]]:
     n, r_count = cmd.shape[0], cmd.shape[1]
     step_p = DynamicsParams(p.max_speed_m_s, p.max_accel_m_s2, p.time_constant_s, 1, h_s)
@@ -157,9 +161,10 @@ def _simulate_on_grid(
     for i in range(n):
         stepper.step(pos, vel, cmd[i])
         vel_grid[i + 1] = vel
-    grid_t = t0 + np.arange(n + 1) * h_s
+    steps = np.arange(n + 1) * h_s
     out = []
     for k, r in enumerate(records):
+        grid_t = t0[k] + steps
         out.append(np.stack([np.interp(r.t_s, grid_t, vel_grid[:, k, c]) for c in range(2)], axis=-1))
     # Which constants shaped the simulated response (for ``FitResult.excited``).
     speed = np.linalg.norm(cmd, axis=-1)

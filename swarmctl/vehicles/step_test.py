@@ -111,7 +111,8 @@ def plan_for_mission(mission, speed_m_s: float, step_s: float, starts_m: np.ndar
         else:
             i = int(np.argmin(np.minimum(hi[axis] - starts[:, axis], starts[:, axis] - lo[axis])))
             raise MissionError(
-                f"the step test reaches {reach:.1f} m {name} of the starts, but uav_{i} has only "
+                f"the step test reaches {reach:.1f} m {name} of the starts ({speed_m_s:g} m/s for "
+                f"{probe.periods_per_step * mission.control_period_s:g} s), but uav_{i} has only "
                 f"{max(room_plus, room_minus):.1f} m to the geofence (with a {GEOFENCE_MARGIN_M:g} m margin)",
                 hint="lower --speed-m-s or --step-s (the reach is speed x step time)",
             )
