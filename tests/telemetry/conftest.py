@@ -61,11 +61,13 @@ class Broker:
     def conf(self) -> Path:
         return self.workdir / "mosquitto.conf"
 
-    def url(self, user: str | None = "vehicle", password: str | None = None, prefix: str = "swarmctl") -> str:
+    def url(
+        self, user: str | None = "vehicle", password: str | None = None, prefix: str = "swarmctl", scheme: str = "mqtt"
+    ) -> str:
         if user is None:
-            return f"mqtt://127.0.0.1:{self.port}/{prefix}"
+            return f"{scheme}://127.0.0.1:{self.port}/{prefix}"
         pw = USERS.get(user, "") if password is None else password
-        return f"mqtt://{user}:{pw}@127.0.0.1:{self.port}/{prefix}"
+        return f"{scheme}://{user}:{pw}@127.0.0.1:{self.port}/{prefix}"
 
     def cfg(self, user: str | None = "vehicle", password: str | None = None, prefix: str = "swarmctl") -> MqttConfig:
         return parse_mqtt_url(self.url(user, password, prefix), env={})
@@ -119,12 +121,9 @@ def mosquitto_binaries() -> tuple[str, str]:
     return broker, passwd
 
 
-@pytest.fixture
-def broker(mosquitto_binaries: tuple[str, str], tmp_path: Path) -> Iterator[Broker]:
-    """A running broker with users vehicle/operator/monitor (see USERS) and ``example_acl()``."""
-    binary, passwd_bin = mosquitto_binaries
-    workdir = tmp_path / "mosquitto"
-    workdir.mkdir()
+def _make_broker(binaries: tuple[str, str], workdir: Path, extra: list[str]) -> Broker:
+    binary, passwd_bin = binaries
+    workdir.mkdir(parents=True, exist_ok=True)
     passwd = workdir / "passwd"
     for i, (user, pw) in enumerate(USERS.items()):
         args = [passwd_bin, "-b"] + (["-c"] if i == 0 else []) + [str(passwd), user, pw]
@@ -134,6 +133,7 @@ def broker(mosquitto_binaries: tuple[str, str], tmp_path: Path) -> Iterator[Brok
     port = free_port()
     lines = [
         f"listener {port} 127.0.0.1",
+        *extra,
         "allow_anonymous false",
         f"password_file {passwd}",
         f"acl_file {acl}",
@@ -148,6 +148,63 @@ def broker(mosquitto_binaries: tuple[str, str], tmp_path: Path) -> Iterator[Brok
     (workdir / "mosquitto.conf").write_text("\n".join(lines) + "\n")
     b = Broker(binary=binary, workdir=workdir, port=port)
     b.start()
+    return b
+
+
+@pytest.fixture
+def broker(mosquitto_binaries: tuple[str, str], tmp_path: Path) -> Iterator[Broker]:
+    """A running broker with users vehicle/operator/monitor (see USERS) and ``example_acl()``."""
+    b = _make_broker(mosquitto_binaries, tmp_path / "mosquitto", [])
+    try:
+        yield b
+    finally:
+        b.stop()
+
+
+@dataclass(frozen=True)
+class Pki:
+    """A throw-away CA with a server certificate for 127.0.0.1 and a client certificate."""
+
+    ca: Path
+    server_cert: Path
+    server_key: Path
+    client_cert: Path
+    client_key: Path
+    other_ca: Path
+
+
+@pytest.fixture(scope="session")
+def pki(tmp_path_factory: pytest.TempPathFactory) -> Pki:
+    openssl = _find("openssl")
+    if openssl is None:
+        pytest.skip("openssl is not installed: cannot make test certificates")
+    d = tmp_path_factory.mktemp("pki")
+
+    def run(*args: str) -> None:
+        subprocess.run([openssl, *args], check=True, capture_output=True, timeout=30, cwd=d)
+
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
+    for ca in ("ca", "other-ca"):
+        run("req", "-x509", *ec, "-keyout", f"{ca}.key", "-out", f"{ca}.crt", "-days", "2", "-subj", f"/CN={ca}")
+    (d / "server.ext").write_text("subjectAltName=IP:127.0.0.1\n")
+    for name, ext in (("server", ["-extfile", "server.ext"]), ("client", [])):
+        run("req", *ec, "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={name}")
+        run("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.crt", "-CAkey", "ca.key", "-CAcreateserial",
+            "-out", f"{name}.crt", "-days", "2", *ext)
+    return Pki(d / "ca.crt", d / "server.crt", d / "server.key", d / "client.crt", d / "client.key",
+               d / "other-ca.crt")
+
+
+@pytest.fixture
+def tls_broker(mosquitto_binaries: tuple[str, str], tmp_path: Path, pki: Pki) -> Iterator[Broker]:
+    """Like ``broker``, but TLS only, and clients must present a certificate signed by ``pki.ca``."""
+    extra = [
+        f"cafile {pki.ca}",
+        f"certfile {pki.server_cert}",
+        f"keyfile {pki.server_key}",
+        "require_certificate true",
+    ]
+    b = _make_broker(mosquitto_binaries, tmp_path / "mosquitto-tls", extra)
     try:
         yield b
     finally:
