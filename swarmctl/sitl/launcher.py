@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from urllib.parse import urlparse
 
-from swarmctl.errors import VehicleError
+from swarmctl.errors import MissionError, VehicleError
 from swarmctl.sitl.params import instance_params, write_param_file
 
 STATE_NAME = "state.json"
@@ -101,7 +101,7 @@ def gcs_serial_spec(url: str) -> str:
     """``udp://127.0.0.1:14550`` (or ``udpout://``, ``udpclient:``) -> ``udpclient:127.0.0.1:14550``.
 
     Raises:
-        VehicleError: not a UDP URL with a host and port.
+        MissionError: not a UDP URL with a host and port (exit 2).
     """
     if url.startswith("udpclient:"):
         rest = url[len("udpclient:"):]
@@ -109,12 +109,12 @@ def gcs_serial_spec(url: str) -> str:
     else:
         u = urlparse(url)
         if u.scheme not in ("udp", "udpout") or not u.hostname or not u.port:
-            raise VehicleError(
+            raise MissionError(
                 f"--gcs {url!r} is not a UDP address", hint="use udp://127.0.0.1:14550 (QGroundControl's default)"
             )
         host, port = u.hostname, str(u.port)
     if not port.isdigit():
-        raise VehicleError(f"--gcs {url!r} has no port", hint="use udp://127.0.0.1:14550")
+        raise MissionError(f"--gcs {url!r} has no port", hint="use udp://127.0.0.1:14550")
     return f"udpclient:{host}:{int(port)}"
 
 
@@ -221,7 +221,7 @@ def plan_fleet(
     ``uav_i/swarmctl.parm``.
     """
     if not speedup > 0:
-        raise VehicleError(f"--speedup must be positive, got {speedup:g}")
+        raise MissionError(f"--speedup must be positive, got {speedup:g}")
     status_base = flight_base_port + STATUS_PORT_OFFSET if status_base_port is None else status_base_port
     gcs_spec = gcs_serial_spec(gcs) if gcs else None
     run_dir = Path(run_dir).absolute()
