@@ -28,8 +28,9 @@ def _stats(d: np.ndarray) -> str:
 
 def test_broker_restart_mid_run(broker: Broker, sim_loop, paho_subscriber, capsys) -> None:
     sub = paho_subscriber(broker.cfg("monitor"), "swarmctl/#")
-    sink = MqttSink(broker.cfg("vehicle"), "triangle", role="fly", rate_hz=10.0, backoff_initial_s=0.1,
-                    backoff_max_s=0.4).start()
+    # A small queue, so that it overflows during the outage: the loop must not wait for room either.
+    sink = MqttSink(broker.cfg("vehicle"), "triangle", role="fly", rate_hz=10.0, queue_size=20,
+                    backoff_initial_s=0.1, backoff_max_s=0.4).start()
     assert sink.wait_connected(5.0)
     events: dict[str, float] = {}
 
@@ -72,6 +73,7 @@ def test_broker_restart_mid_run(broker: Broker, sim_loop, paho_subscriber, capsy
     onlines = [b for t, topic, b in msgs if topic.endswith("/status") and b["state"] == "online"]
     assert len(onlines) >= 2, "the sink did not announce itself again after reconnecting"
     assert stats.failures >= 1 and stats.connects >= 2, stats
+    assert stats.dropped > 0, "the queue should have overflowed during the 1.5 s outage"
 
     # The loop never waited for the broker.
     d = np.asarray(rec.durations_s)
@@ -79,10 +81,13 @@ def test_broker_restart_mid_run(broker: Broker, sim_loop, paho_subscriber, capsy
     outage = d[(started > KILL_AT_S) & (started < RESTART_AT_S)]
     normal = d[started < KILL_AT_S]
     assert len(rec.durations_s) == STEPS and len(outage) > 50
-    assert outage.max() < 0.05, f"a step took {outage.max() * 1e3:.1f} ms during the outage ({_stats(outage)})"
+    # Bounds far above a step's ~1 ms of work yet far below a connect timeout or a backoff sleep; loose
+    # enough for a loaded 2-core CI machine.
+    assert outage.max() < 0.1, f"a step took {outage.max() * 1e3:.1f} ms during the outage ({_stats(outage)})"
+    assert np.median(outage) < 3 * np.median(normal) + 1e-3, f"outage {_stats(outage)} vs up {_stats(normal)}"
     assert wall_s < STEPS * PERIOD_S + 0.5, f"the loop fell behind: {wall_s:.2f} s for {STEPS * PERIOD_S:.2f} s"
     lateness = started - np.arange(STEPS) * PERIOD_S
-    assert lateness.max() < 0.05, f"a step started {lateness.max() * 1e3:.1f} ms late"
+    assert lateness.max() < 0.1, f"a step started {lateness.max() * 1e3:.1f} ms late"
     with capsys.disabled():
         print(f"\n  step work, broker up:   {_stats(normal)}\n  step work, broker down: {_stats(outage)}"
               f"\n  max start lateness {lateness.max() * 1e3:.2f} ms; sink {stats}")

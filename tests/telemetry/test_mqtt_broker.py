@@ -168,3 +168,18 @@ async def test_acl_monitor_cannot_publish_telemetry(broker: Broker, subscribe) -
         real.close()
     assert [b["stage"] for b in col.on("/training")] == [1]
     assert {b["role"] for b in col.on("/status")} == {"real"}
+
+
+async def test_sink_as_a_task_in_an_existing_loop(broker: Broker, subscribe) -> None:
+    col = await subscribe(broker.cfg("monitor"), "swarmctl/swarm/tri/#")
+    sink = MqttSink(broker.cfg("vehicle"), "tri", role="fly")
+    task = asyncio.create_task(sink.run())
+    async with asyncio.timeout(5.0):
+        while not sink.stats().connected:
+            await asyncio.sleep(0.01)
+    sink.swarm_status({"time_s": 1.0, "verdict": "hold"})
+    sink.close()
+    await asyncio.wait_for(task, 5.0)
+    await col.wait_for(lambda ms: any(t.endswith("/status") and b["state"] == "offline" for t, b, _ in ms))
+    assert [b["verdict"] for b in col.on("/swarm")] == ["hold"]  # flushed before the offline status
+    assert [t.rsplit("/", 1)[1] for t, _, _ in col.messages] == ["status", "swarm", "status"]

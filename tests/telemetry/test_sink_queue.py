@@ -9,6 +9,8 @@ import time
 import jsonschema
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from swarmctl.telemetry.mqtt import MqttSink, parse_mqtt_url
 from swarmctl.telemetry.schemas import DRONE_STATE_SCHEMA, SWARM_STATUS_SCHEMA, TRAINING_SCHEMA
@@ -121,3 +123,40 @@ def test_caller_side_is_fast_with_no_broker() -> None:
         durations.append(time.perf_counter() - t0)
     assert sink.stats().dropped == 2000 - 100
     assert float(np.median(durations)) < 1e-3  # typically ~10 us; the bound only catches blocking
+
+
+@given(st.integers(min_value=1, max_value=20), st.integers(min_value=0, max_value=60))
+def test_queue_keeps_the_newest_and_counts_every_drop(queue_size: int, n: int) -> None:
+    sink = _sink(queue_size=queue_size)
+    for episode in range(n):
+        sink.training_progress({"episode": episode})
+    assert [p["episode"] for p in _queued(sink)] == list(range(max(0, n - queue_size), n))
+    assert sink.stats().dropped == max(0, n - queue_size)
+
+
+def test_close_returns_quickly_when_the_broker_is_unreachable() -> None:
+    sink = _sink(backoff_initial_s=5.0).start()  # 127.0.0.1:1 refuses at once; then a long backoff sleep
+    for i in range(10):
+        sink.drone_state(0, {"time_s": float(i)})
+    deadline = time.monotonic() + 5.0
+    while sink.stats().failures == 0 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    t0 = time.perf_counter()
+    sink.close()
+    assert time.perf_counter() - t0 < 1.0
+    assert sink._thread is not None and not sink._thread.is_alive()
+    assert not sink.stats().connected and "Connection refused" in (sink.stats().last_error or "")
+
+
+def test_importing_telemetry_does_not_import_the_mqtt_client() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "import swarmctl.telemetry.mqtt, swarmctl.telemetry.commands, swarmctl.telemetry.schemas\n"
+        "import swarmctl.cli.monitor_cmd, swarmctl.cli.mqtt_options, swarmctl.cli.app\n"
+        "print(sorted(m for m in ('aiomqtt', 'paho', 'paho.mqtt') if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60)
+    assert out.stdout.strip() == "[]"
