@@ -1,0 +1,365 @@
+"""The launcher: pinned argv builders and parameter files, port checks, the state file, process handling, and a
+real launch of three surrogate copters flown with pymavlink and mavsdk."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pymap3d
+import pytest
+
+from swarmctl.errors import MissionError, VehicleError
+from swarmctl.mission import load_mission
+from swarmctl.sitl import launcher as L
+from swarmctl.sitl.binaries import ResolvedBinary
+from swarmctl.sitl.params import read_param_file
+
+REPO = Path(__file__).resolve().parents[2]
+TRIANGLE = REPO / "missions" / "triangle.yaml"
+SWARM_PARM = REPO / "sitl" / "swarm.parm"
+
+
+@pytest.fixture(scope="module")
+def triangle():  # noqa: ANN201
+    return load_mission(TRIANGLE)
+
+
+def free_base_port(n: int = 3) -> int:
+    """A base port whose flight (base+i) and status (base+100+i) UDP ports are all free on 127.0.0.1."""
+    for _ in range(200):
+        base = random.randrange(20000, 60000)
+        socks = []
+        try:
+            for port in [*range(base, base + n), *range(base + 100, base + 100 + n)]:
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", port))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free port range")
+
+
+# ------------------------------------------------------------------------------------------ pure builders
+def test_build_argv_pinned() -> None:
+    argv = L.build_argv(
+        "/opt/ardupilot/arducopter", instance=2, home=(-35.3632620, 149.1652370, 584.0, 0.0), sysid=3, speedup=5,
+        defaults=["/c/copter.parm", "/s/swarm.parm", "/run/uav_2/swarmctl.parm"], flight_port=14542,
+        status_port=14642, gcs_spec="udpclient:127.0.0.1:14550",
+    )
+    assert argv == [
+        "/opt/ardupilot/arducopter", "-I", "2", "--model", "quad", "--speedup", "5",
+        "--home", "-35.3632620,149.1652370,584.000,0", "--sysid", "3",
+        "--defaults", "/c/copter.parm,/s/swarm.parm,/run/uav_2/swarmctl.parm",
+        "--serial0", "udpclient:127.0.0.1:14542", "--serial1", "udpclient:127.0.0.1:14642",
+        "--serial2", "udpclient:127.0.0.1:14550", "-w",
+    ]
+    no_gcs = L.build_argv("a", instance=0, home=(1, 2, 3, 0), sysid=1, speedup=1.5, defaults=["d"], flight_port=1,
+                          status_port=2)
+    assert "--serial2" not in no_gcs and no_gcs[no_gcs.index("--speedup") + 1] == "1.5"
+    assert not any(a.startswith("tcp:") for a in no_gcs), "no TCP listener that would block the boot"
+
+
+def test_plan_fleet_homes_sysids_ports_and_defaults(triangle, tmp_path: Path) -> None:  # noqa: ANN001
+    plans = L.plan_fleet(triangle, tmp_path, binary=Path("/opt/arducopter"), copter_defaults=Path("/c/copter.parm"),
+                         speedup=5, flight_base_port=15000)
+    assert [p.sysid for p in plans] == [1, 2, 3]
+    assert [(p.flight_port, p.status_port) for p in plans] == [(15000, 15100), (15001, 15101), (15002, 15102)]
+    assert plans[1].mavsdk_url == "udpin://127.0.0.1:15001"
+    assert [p.workdir for p in plans] == [tmp_path.absolute() / f"uav_{i}" for i in range(3)]
+    o = triangle.origin
+    for p, start in zip(plans, triangle.starts_m, strict=True):
+        e, n, _ = pymap3d.geodetic2enu(p.home[0], p.home[1], p.home[2], o.lat_deg, o.lon_deg, o.alt_m)
+        assert abs(e - start[0]) < 0.01 and abs(n - start[1]) < 0.01, "each home is the drone's mission start"
+    argv = list(plans[1].argv)
+    assert argv[:3] == ["/opt/arducopter", "-I", "1"]
+    assert argv[argv.index("--defaults") + 1] == f"/c/copter.parm,{SWARM_PARM},{tmp_path.absolute()}/uav_1/swarmctl.parm"
+    assert argv[argv.index("--sysid") + 1] == "2"
+    # the surrogate gets the same flags, plus its own
+    sur = L.plan_fleet(triangle, tmp_path, binary=None, speedup=5, flight_base_port=15000, mission_path=TRIANGLE,
+                       boot_delay_s=3)
+    s_argv = list(sur[1].argv)
+    assert s_argv[1:3] == ["-m", "swarmctl.sitl.surrogate_copter"]
+    surrogate_defaults = f"{SWARM_PARM},{tmp_path.absolute()}/uav_1/swarmctl.parm"  # no copter.parm needed
+    expected = [surrogate_defaults if a.startswith("/c/copter.parm,") else a for a in argv[1:]]
+    assert s_argv[3:-4] == expected, "the surrogate takes arducopter's flags"
+    assert s_argv[-4:] == ["--boot-delay-s", "3", "--mission", str(TRIANGLE)]
+    assert L.plan_fleet(triangle, tmp_path, binary=None, instance_base=4)[2].argv[4] == "6"
+
+
+def test_instance_params_pinned_with_47_names(triangle, tmp_path: Path) -> None:  # noqa: ANN001
+    assert L.instance_params(triangle, 1, 10.0) == {
+        "SYSID_THISMAV": 2, "MAV_SYSID": 2.0,
+        "WPNAV_SPEED": 200.0, "WP_SPD": 2.0,
+        "FENCE_RADIUS": 30.0, "FENCE_ALT_MAX": 15.0,
+        "GUID_TIMEOUT": 2.0, "FS_GCS_TIMEOUT": 30.0,
+    }
+    fast = L.instance_params(triangle, 0, 50.0)
+    assert fast["FS_GCS_ENABLE"] == 0 and "FS_GCS_TIMEOUT" not in fast, "above 40x the GCS failsafe is off"
+    assert fast["GUID_TIMEOUT"] == 5.0
+    plans = L.plan_fleet(triangle, tmp_path, binary=None)
+    L.write_param_files(triangle, plans, 10.0)
+    lines = {ln.name: ln.value for ln in read_param_file(plans[2].parm_path)}
+    assert lines["SYSID_THISMAV"] == 3 and lines["MAV_SYSID"] == 3
+    assert "SYSID_THISMAV 3\nMAV_SYSID 3\n" in plans[2].parm_path.read_text()
+
+
+def test_swarm_parm_lists_both_name_families() -> None:
+    params = {ln.name: ln.value for ln in read_param_file(SWARM_PARM)}
+    for name, value in params.items():
+        if name.startswith("SR"):
+            n, group = int(name[2]), name[4:]
+            assert params[f"MAV{n + 1}_{group}"] == value, name
+    assert params["SYSID_MYGCS"] == params["MAV_GCS_SYSID"] == 245, "MAVSDK's own sysid is the GCS"
+    assert params["SR0_POSITION"] >= 5, "position fast enough for a 0.3 s control period"
+    assert params["FS_GCS_ENABLE"] == 5 and params["FENCE_ENABLE"] == 1
+    assert 0.1 <= params["GUID_TIMEOUT"] <= 5
+
+
+def test_gcs_url() -> None:
+    assert L.gcs_serial_spec("udp://127.0.0.1:14550") == "udpclient:127.0.0.1:14550"
+    assert L.gcs_serial_spec("udpout://10.0.0.2:14551") == "udpclient:10.0.0.2:14551"
+    with pytest.raises(MissionError, match="not a UDP address"):
+        L.gcs_serial_spec("tcp://127.0.0.1:5760")
+
+
+def test_default_run_dir() -> None:
+    assert L.default_run_dir({"XDG_STATE_HOME": "/x"}) == Path("/x/swarmctl/sitl")
+    assert L.default_run_dir({"HOME": "/home/u"}) == Path("/home/u/.local/state/swarmctl/sitl")
+
+
+# ------------------------------------------------------------------------------------------ ports, state, pids
+def test_ports_in_use_are_reported_before_launch(triangle, tmp_path: Path) -> None:  # noqa: ANN001
+    base = free_base_port()
+    blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    blocker.bind(("127.0.0.1", base + 101))
+    try:
+        fleet = L.SitlFleet(triangle, run_dir=tmp_path, surrogate=True, flight_base_port=base)
+        with pytest.raises(VehicleError, match=rf"uav_1: udp 127\.0\.0\.1:{base + 101} \(status link\) is in use"):
+            asyncio.run(fleet.start())
+        assert fleet.procs == [] and not L.state_path(tmp_path).exists(), "nothing was started"
+    finally:
+        blocker.close()
+
+
+def test_state_round_trip_and_errors(tmp_path: Path) -> None:
+    inst = L.InstanceState(drone_id=0, sysid=1, pid=123, pgid=123, pid_start_ticks=5, instance=0, workdir="/w",
+                           log_path="/w/sitl.log", flight_port=1, status_port=2, mavsdk_url="udpin://127.0.0.1:1",
+                           pymavlink_url="udpin:127.0.0.1:1", status_url="udpin:127.0.0.1:2", home=(1.0, 2.0, 3.0))
+    state = L.FleetState(run_dir=str(tmp_path), binary="b", version="v", speedup=2.0, surrogate=True,
+                         mission_path=None, mission_name="m", origin=(1.0, 2.0, 3.0), detached=True, owner_pid=1,
+                         created_unix=0.0, instances=[inst])
+    L.write_state(tmp_path, state)
+    assert L.read_state(tmp_path) == state
+    assert json.loads(L.state_path(tmp_path).read_text())["instances"][0]["mavsdk_url"] == "udpin://127.0.0.1:1"
+    with pytest.raises(VehicleError, match="no SITL swarm state in"):
+        L.read_state(tmp_path / "nothing")
+    L.state_path(tmp_path).write_text("{not json")
+    with pytest.raises(VehicleError, match="cannot read the SITL state file"):
+        L.read_state(tmp_path)
+
+
+def test_zombie_is_not_alive_and_reused_pid_is_left_alone() -> None:
+    z = subprocess.Popen(["true"])
+    time.sleep(0.3)  # exited, not reaped: a zombie, which os.kill(pid, 0) still finds
+    os.kill(z.pid, 0)
+    assert not L.pid_alive(z.pid)
+    z.wait()
+    other = subprocess.Popen(["sleep", "30"], start_new_session=True)
+    try:
+        ticks = L.proc_start_ticks(other.pid)
+        assert L.pid_alive(other.pid, ticks)
+        impostor = L.InstanceState(drone_id=0, sysid=1, pid=other.pid, pgid=other.pid, pid_start_ticks=ticks - 1,
+                                   instance=0, workdir="", log_path="", flight_port=0, status_port=0, mavsdk_url="",
+                                   pymavlink_url="", status_url="", home=(0, 0, 0))
+        assert L.stop_instances([impostor], grace_s=0.2) == []
+        assert L.pid_alive(other.pid), "a process that is not the one recorded is never signalled"
+        mine = L.InstanceState(**{**impostor.__dict__, "pid_start_ticks": ticks})
+        assert L.stop_instances([mine], grace_s=2) == [f"uav_0: pid {other.pid} stopped"]
+        other.wait(2)
+    finally:
+        if other.poll() is None:
+            other.kill()
+            other.wait()
+
+
+# ------------------------------------------------------------------------------------------ failures while starting
+def _fake_binary(tmp_path: Path, script: str):  # noqa: ANN202
+    exe = tmp_path / "arducopter"
+    exe.write_text("#!/bin/sh\n" + script)
+    exe.chmod(0o755)
+    return lambda _binary: ResolvedBinary(path=exe, defaults_parm_path=None, version="custom", firmware_version=None,
+                                          git_sha=None, sha256="0" * 64, source="flag")
+
+
+def test_crashed_instance_reported_with_exit_code_and_log(triangle, tmp_path: Path) -> None:  # noqa: ANN001
+    resolve = _fake_binary(tmp_path, 'echo "fake arducopter $*"\necho "AP: no such frame"\nexit 7\n')
+    fleet = L.SitlFleet(triangle, run_dir=tmp_path / "run", binary=Path("x"), resolve=resolve,
+                        flight_base_port=free_base_port(), timeout_s=10)
+
+    async def go() -> None:
+        async with fleet:
+            pass
+
+    with pytest.raises(VehicleError, match=r"uav_0 \(sysid 1, pid \d+\) exited with code 7 while starting") as e:
+        asyncio.run(go())
+    assert "AP: no such frame" in str(e.value) and "--serial0 udpclient:127.0.0.1:" in str(e.value)
+    assert not L.state_path(tmp_path / "run").exists()
+
+
+def test_readiness_timeout_names_the_drone_and_last_report(triangle, tmp_path: Path) -> None:  # noqa: ANN001
+    fleet = L.SitlFleet(triangle, run_dir=tmp_path, surrogate=True, speedup=1, boot_delay_s=1000, timeout_s=2.5,
+                        flight_base_port=free_base_port())
+
+    async def go() -> None:
+        async with fleet:
+            pass
+
+    with pytest.raises(VehicleError, match=r"not ready after 2\.5 s:\n  uav_0 \(sysid 1\): ") as e:
+        asyncio.run(go())
+    assert "uav_2 (sysid 3)" in str(e.value) and "waiting for" in str(e.value)
+    assert all(not L.pid_alive(p.pid) for p in fleet.procs), "everything was stopped"
+
+
+# ------------------------------------------------------------------------------------------ a real launch
+def _pymavlink_fly(url: str, sysid: int) -> tuple[float, float]:
+    """GUIDED, arm, take off to 3 m, fly 2 m/s east for 5 s of vehicle time; returns (east_m moved, alt_m)."""
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    c = mavutil.mavlink_connection(url, source_system=255, source_component=190)
+    try:
+        assert c.wait_heartbeat(timeout=5) is not None
+
+        def cmd(command: int, *p: float) -> int | None:
+            c.mav.command_long_send(sysid, 1, command, 0, *[*p, 0, 0, 0, 0, 0, 0, 0][:7])
+            end = time.monotonic() + 3
+            while time.monotonic() < end:
+                m = c.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.2)
+                if m is not None and m.command == command:
+                    return m.result
+            return None
+
+        def local(wall_s: float = 0.3):  # noqa: ANN202
+            last, end = None, time.monotonic() + wall_s
+            while time.monotonic() < end:
+                m = c.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=0.05)
+                last = m or last
+            return last
+
+        assert cmd(mav.MAV_CMD_DO_SET_MODE, 1, 4) == mav.MAV_RESULT_ACCEPTED
+        assert cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+        assert cmd(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0) == mav.MAV_RESULT_ACCEPTED
+        end = time.monotonic() + 5
+        while time.monotonic() < end and (m := local(0.1)) is not None and m.z > -2.8:
+            pass
+        start = local(0.1)
+        for _ in range(10):
+            c.mav.set_position_target_local_ned_send(0, sysid, 1, 1, 3527, 0, 0, 0, 0.0, 2.0, 0, 0, 0, 0, 0, 0)
+            time.sleep(0.05)
+        end_pos = local(0.05)
+        return end_pos.y - start.y, -end_pos.z
+    finally:
+        c.close()
+
+
+async def _mavsdk_fly(urls: dict[int, str]) -> dict[int, float]:
+    """One Mavsdk, several connections: health, arm, take off, offboard velocity 1 m/s north; returns north moved."""
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.offboard import OffboardAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+    from mavsdk.plugins.offboard import VelocityNedYaw
+
+    moved: dict[int, float] = {}
+    async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as sdk:
+        for url in urls.values():
+            await sdk.add_any_connection(url)
+        systems = {}
+        async with asyncio.timeout(10):
+            while len(systems) < len(urls):
+                for s in await sdk.get_systems():
+                    if await s.has_autopilot():
+                        systems[await s.get_system_id()] = s
+                await asyncio.sleep(0.1)
+        assert set(systems) == set(urls)
+
+        async def fly(sysid: int) -> None:
+            s = systems[sysid]
+            tel, act, off = TelemetryAsync(s), ActionAsync(s), OffboardAsync(s)
+            async with asyncio.timeout(10):
+                async for ok in tel.subscribe_health_all_ok():
+                    if ok:
+                        break
+            await act.set_takeoff_altitude(3.0)
+            await act.arm()
+            await act.takeoff()
+            async with asyncio.timeout(10):
+                async for pos in tel.subscribe_position():
+                    if pos.relative_altitude_m > 2.8:
+                        break
+            start = await tel.position_velocity_ned()
+            await off.set_velocity_ned(VelocityNedYaw(1.0, 0.0, 0.0, 0.0))
+            await off.start()
+            await asyncio.sleep(0.6)  # 6 s of vehicle time at 10x
+            now = await tel.position_velocity_ned()
+            moved[sysid] = now.position.north_m - start.position.north_m
+            await off.stop()
+            await act.land()
+
+        await asyncio.gather(*(fly(sysid) for sysid in urls))
+    return moved
+
+
+async def test_three_surrogates_fly_with_pymavlink_and_mavsdk_then_crash_and_teardown(triangle, tmp_path) -> None:  # noqa: ANN001
+    progress: list[list[str]] = []
+    fleet = L.SitlFleet(
+        triangle, run_dir=tmp_path, surrogate=True, speedup=10, boot_delay_s=3, timeout_s=30,
+        mission_path=TRIANGLE, flight_base_port=free_base_port(),
+        on_progress=lambda st: progress.append([s.stage for s in st]),
+    )
+    async with fleet:
+        state = L.read_state(tmp_path)
+        assert [i.sysid for i in state.instances] == [1, 2, 3] and state.surrogate
+        assert all(s.ready for s in fleet.status) and progress[-1] == ["ready"] * 3
+        assert any("ready" not in stages for stages in progress), "the live table saw the boot stages"
+        for st, start in zip(fleet.status, triangle.starts_m, strict=True):
+            assert abs(st.pos_m[0] - start[0]) < 0.05 and abs(st.pos_m[1] - start[1]) < 0.05
+        # status while up: every copter at its start in the mission frame
+        fleet._release_links()
+        reports = await L.query_fleet(state)
+        assert [r.ready and r.alive for r in reports] == [True] * 3
+        for r, start in zip(reports, triangle.starts_m, strict=True):
+            assert abs(r.pos_m[0] - start[0]) < 0.05 and abs(r.pos_m[1] - start[1]) < 0.05
+        # drone 0 with pymavlink, drones 1 and 2 with mavsdk
+        east_m, alt_m = await asyncio.to_thread(_pymavlink_fly, state.instances[0].pymavlink_url, 1)
+        assert 5.0 < east_m < 15.0 and abs(alt_m - 3.0) < 0.3  # ~0.5 s wall = ~5 s of vehicle time at 2 m/s
+        moved = await _mavsdk_fly({i.sysid: i.mavsdk_url for i in state.instances[1:]})
+        assert all(3.0 < m < 9.0 for m in moved.values()), moved  # ~6 s of vehicle time at 1 m/s
+        # SIGKILL one copter: reported with the drone and the signal
+        os.kill(state.instances[2].pid, signal.SIGKILL)
+        with pytest.raises(VehicleError, match=r"uav_2 \(sysid 3, pid \d+\) was killed by signal 9"):
+            await asyncio.wait_for(fleet.watch(poll_s=0.1), 5)
+        pids = [i.pid for i in state.instances]
+    assert not any(L.pid_alive(p) for p in pids), "no process is left"
+    assert not L.state_path(tmp_path).exists()
+    assert "EKF3 IMU0 is using GPS" in Path(state.instances[0].log_path).read_text()
+
+
+def test_surrogate_module_runs_without_the_repo_on_sys_path(tmp_path: Path) -> None:
+    r = subprocess.run([sys.executable, "-m", "swarmctl.sitl.surrogate_copter", "--help"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "--serial0" in r.stdout
