@@ -14,11 +14,20 @@ Adding telemetry to a command::
 
 TLS files come from ``--mqtt-ca/--mqtt-cert/--mqtt-key`` (add ``MqttCaOption`` etc. and pass them), from the
 URL's query (``?ca=...``), or from ``$SWARMCTL_MQTT_CA/CERT/KEY``.
+
+Operator commands for a flight (inside the flight's event loop)::
+
+    async with operator_commands(sink_config(sink), m) as operator:   # None: no broker or no secret
+        result = await fly(swarm, pol, opts, log, sink=sink, operator=operator)
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import os
 import sys
+from collections.abc import AsyncIterator, Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -138,3 +147,61 @@ def sink_summary(sink: TelemetrySink) -> str | None:
         f"telemetry: {s.sent} messages sent, {s.dropped} dropped (queue full), {s.queued} unsent, "
         f"{max(s.connects - 1, 0)} reconnects"
     )
+
+
+def sink_config(sink: TelemetrySink) -> MqttConfig | None:
+    """The broker config an ``MqttSink`` publishes to (None for other sinks)."""
+    return getattr(sink, "cfg", None)
+
+
+@contextlib.asynccontextmanager
+async def operator_commands(
+    cfg: MqttConfig | None,
+    mission: Mission,
+    *,
+    env: Mapping[str, str] | None = None,
+    maxsize: int = 100,
+    on_subscribed: Callable[[], None] | None = None,
+) -> AsyncIterator[asyncio.Queue | None]:
+    """An ``asyncio.Queue`` of accepted ``OperatorCommand``s from ``<prefix>/swarm/<mission>/cmd``, fed by a
+    ``command_stream`` task for the duration of the block; the flight runtime passes each through its safety
+    monitor. Yields None (and says why on stderr) when there is no broker or ``$SWARMCTL_CMD_SECRET`` is unset:
+    then nobody can command the flight over MQTT. Commands signed before the block began are refused.
+
+    Raises:
+        MissionError: the secret is set but too short.
+    """
+    import time
+
+    from swarmctl.telemetry.commands import ENV_SECRET, CommandVerifier, command_stream, load_secret
+
+    env = os.environ if env is None else env
+    if cfg is None:
+        yield None
+        return
+    if not env.get(ENV_SECRET):
+        print(
+            f"note: operator commands over MQTT are off: {ENV_SECRET} is not set (telemetry still publishes)",
+            file=sys.stderr,
+        )
+        yield None
+        return
+    verifier = CommandVerifier(
+        load_secret(env), mission.name, window_s=mission.telemetry.command_window_s, not_before_s=time.time()
+    )
+    queue: asyncio.Queue = asyncio.Queue(maxsize=maxsize)
+
+    async def pump() -> None:
+        async for cmd in command_stream(cfg, verifier, on_subscribed=on_subscribed):
+            if queue.full():  # the runtime drains it every control period, so this means it is not running
+                dropped = queue.get_nowait()
+                print(f"warning: operator command queue full: dropped the oldest ({dropped.kind})", file=sys.stderr)
+            queue.put_nowait(cmd)
+
+    task = asyncio.create_task(pump(), name="swarmctl-operator-commands")
+    try:
+        yield queue
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task

@@ -154,3 +154,28 @@ async def test_mqtt_command_cli(broker: Broker) -> None:
     finally:
         await listener.stop()
     assert [c.kind for c in listener.accepted] == ["hold"]
+
+
+async def test_operator_commands_queue_for_the_flight_runtime(broker: Broker, capsys) -> None:
+    from swarmctl.cli.mqtt_options import operator_commands
+    from swarmctl.mission import mission_from_dict
+
+    m = mission_from_dict(
+        {"name": "tri", "drones": [{"start_m": [0, 0]}, {"start_m": [0, 3]}], "formation": {"targets_m": [[2, 2], [4, 4]]}},
+        source="t",
+    )
+    async with operator_commands(None, m) as none:
+        assert none is None
+    async with operator_commands(broker.cfg("vehicle"), m, env={}) as none:
+        assert none is None
+    assert "operator commands over MQTT are off: SWARMCTL_CMD_SECRET is not set" in capsys.readouterr().err
+    subscribed = asyncio.Event()
+    env = {"SWARMCTL_CMD_SECRET": SECRET.decode()}
+    async with operator_commands(broker.cfg("vehicle"), m, env=env, on_subscribed=subscribed.set) as queue:
+        assert queue is not None
+        await asyncio.wait_for(subscribed.wait(), 5.0)
+        before_start = sign_command("land", "tri", SECRET, now_s=time.time() - 3.0)
+        await _publish(broker, before_start, sign_command("abort", "tri", SECRET, now_s=time.time(), operator="op"))
+        cmd = await asyncio.wait_for(queue.get(), 5.0)
+    assert (cmd.kind, cmd.operator) == ("abort", "op")  # the one signed before the listener started was refused
+    assert queue.empty()
