@@ -342,6 +342,7 @@ class FleetState:
     owner_pid: int
     created_unix: float
     instances: list[InstanceState]
+    stopping: bool = False
     schema: int = STATE_SCHEMA
 
     def to_json(self) -> str:
@@ -470,6 +471,8 @@ def stop_instances(instances: Sequence[InstanceState], grace_s: float = TERM_GRA
 def stop_fleet(run_dir: Path, grace_s: float = TERM_GRACE_S) -> tuple[FleetState, list[str]]:
     """``sitl-down``: stop every process group in the state file, then remove the state file."""
     state = read_state(run_dir)
+    state.stopping = True  # a foreground sitl-up watching this swarm then ends quietly
+    write_state(run_dir, state)
     notes = stop_instances(state.instances, grace_s)
     still = [i for i in state.instances if _ours(i) and group_alive(i.pgid)]
     if still:
@@ -739,6 +742,12 @@ class SitlFleet:
                 )
             await asyncio.sleep(0.1)
 
+    def _stopped_from_outside(self) -> bool:
+        try:
+            return read_state(self.run_dir).stopping
+        except VehicleError:
+            return True  # the state file is gone: sitl-down removed it
+
     async def watch(self, poll_s: float = 0.5) -> None:
         """Return when the swarm was stopped from outside (sitl-down); raise when an instance dies.
 
@@ -749,8 +758,8 @@ class SitlFleet:
         while True:
             crashed = self.crashed()
             if crashed:
-                if not state_path(self.run_dir).exists():
-                    return  # sitl-down stopped it
+                if self._stopped_from_outside():
+                    return
                 raise self.crash_error(crashed, "while the swarm was up")
             await asyncio.sleep(poll_s)
 
