@@ -11,6 +11,7 @@ from typing import Annotated
 import typer
 
 from swarmctl.cli.boundary import reports_user_errors
+from swarmctl.cli.mqtt_options import MqttCaOption, MqttCertOption, MqttKeyOption, MqttUrlOption
 from swarmctl.errors import MissionError, SwarmctlError
 
 
@@ -58,7 +59,7 @@ def render_plan(mission, swarm, policy_label: str, opts, console) -> None:  # no
 async def _fly_async(
     mission_path: Path, policy: str | None, checkpoint: str | None, dry_run: bool, yes: bool, opts,  # noqa: ANN001
     run_dir: Path | None, log_path: Path | None, start_tolerance_m: float, connect_timeout_s: float,
-    ready_timeout_s: float, console,  # noqa: ANN001
+    ready_timeout_s: float, console, sink=None,  # noqa: ANN001
 ) -> dict:
     import asyncio
 
@@ -91,7 +92,10 @@ async def _fly_async(
         if log_path is None:
             log_path = _default_log(m.name, run_dir if eps.source.startswith("sitl") else None)
         log = FlightLog(log_path)
-        result = await fly(swarm, pol, opts, log, header={"backend": eps.source})
+        from swarmctl.cli.mqtt_options import operator_commands, sink_config
+
+        async with operator_commands(sink_config(sink), m) as operator:  # None without a broker or a secret
+            result = await fly(swarm, pol, opts, log, sink=sink, operator=operator, header={"backend": eps.source})
         return {"result": result}
 
 
@@ -114,6 +118,10 @@ def fly_command(
     start_tolerance_m: Annotated[float, typer.Option(help="Preflight: each drone within this of its mission start.")] = 2.0,
     connect_timeout_s: Annotated[float, typer.Option(help="Per-drone connection timeout, wall seconds.")] = 15.0,
     ready_timeout_s: Annotated[float, typer.Option(help="Health (GPS, EKF, armable) timeout, wall seconds.")] = 120.0,
+    mqtt: MqttUrlOption = None,
+    mqtt_ca: MqttCaOption = None,
+    mqtt_cert: MqttCertOption = None,
+    mqtt_key: MqttKeyOption = None,
 ) -> None:
     """Fly a formation: preflight, take off, fly to the starts, run the policy through the safety monitor until
     the formation is reached, hold, land. The last stdout line is a JSON summary. Exit codes: 0 formed,
@@ -131,8 +139,18 @@ def fly_command(
         raise MissionError(f"--max-steps must be >= 1, got {max_steps}")
     console = Console(highlight=False, soft_wrap=True)
     opts = FlyOptions(hold_s=hold_s, end=end.value, max_steps=max_steps)
-    out = asyncio.run(_fly_async(mission, policy, checkpoint, dry_run, yes, opts, run_dir, log, start_tolerance_m,
-                                 connect_timeout_s, ready_timeout_s, console))
+    from swarmctl.cli.mqtt_options import open_sink_from_options, sink_summary
+    from swarmctl.mission import load_mission
+
+    sink = open_sink_from_options(mqtt, mission=load_mission(mission), role="fly", ca=mqtt_ca, cert=mqtt_cert,
+                                  key=mqtt_key)
+    try:
+        out = asyncio.run(_fly_async(mission, policy, checkpoint, dry_run, yes, opts, run_dir, log,
+                                     start_tolerance_m, connect_timeout_s, ready_timeout_s, console, sink=sink))
+    finally:
+        sink.close()
+        if (line := sink_summary(sink)) is not None:
+            typer.echo(line, err=True)
     if "result" not in out:
         typer.echo(json.dumps(out))
         if not out["preflight_ok"]:

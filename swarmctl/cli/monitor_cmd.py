@@ -114,7 +114,7 @@ class MonitorState:
                 items.append(
                     Text(
                         f"  swarm: formation error {_num(s.get('formation_error_m'), 2)} m, "
-                        f"min separation {_num(s.get('min_separation_m'), 2)} m, verdict {s.get('verdict') or '-'}"
+                        f"min separation {_num(s.get('min_separation_m'), 2)} m, verdict {_verdict(s.get('verdict'))}"
                     )
                 )
             if view.training:
@@ -131,6 +131,17 @@ class MonitorState:
                 verdict = "accepted" if a.get("accepted") else f"REJECTED ({a.get('reason')})"
                 items.append(Text(f"  last command: {a.get('kind') or '?'} {verdict}"))
         return Group(*items)
+
+
+def _verdict(v: Any) -> str:
+    """The monitor's verdict in a few words: the action, and why when a monitor tripped."""
+    if isinstance(v, dict):
+        text = str(v.get("action", "?"))
+        reasons = [str(t.get("reason")) for t in v.get("trips") or [] if isinstance(t, dict)]
+        if v.get("aborted"):
+            text += " (aborted)"
+        return text + (f": {'; '.join(reasons)}" if reasons else "")
+    return str(v) if v else "-"
 
 
 def _age(d: dict[str, Any], now_unix_s: float) -> float | None:

@@ -333,6 +333,14 @@ def _str(v: Any) -> str | None:
     return None if v is None else str(v)
 
 
+def _verdict(v: Any) -> Any:
+    if v is None or isinstance(v, str):
+        return v
+    if isinstance(v, Mapping):
+        return _jsonable(v)
+    return str(v)
+
+
 def _vec(v: Any) -> list[float] | None:
     v = _jsonable(v)
     if not isinstance(v, list) or not 2 <= len(v) <= 3:
@@ -364,7 +372,7 @@ SWARM_FIELDS: dict[str, Callable[[Any], Any]] = {
     "time_s": _num,
     "formation_error_m": _num,
     "min_separation_m": _num,
-    "verdict": _str,
+    "verdict": _verdict,
 }
 TRAINING_FIELDS: dict[str, Callable[[Any], Any]] = {
     "stage": _int,

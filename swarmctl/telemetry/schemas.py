@@ -79,7 +79,26 @@ SWARM_STATUS_SCHEMA: dict[str, Any] = _message_schema(
         "time_s": {**_NUM_OR_NULL, "description": "Mission time, seconds."},
         "formation_error_m": {**_NUM_OR_NULL, "description": "Mean distance of the drones to their slots, m."},
         "min_separation_m": {**_NUM_OR_NULL, "description": "Smallest pairwise distance between drones, m."},
-        "verdict": {"type": ["string", "null"], "description": "The safety monitor's current verdict."},
+        "verdict": {
+            "type": ["object", "string", "null"],
+            "description": "The safety monitor's verdict: its to_json() object (action, aborted, trips), or a word.",
+            "properties": {
+                "action": {"type": "string", "description": "FLY, HOLD, LAND, RTL, ..."},
+                "aborted": {"type": "boolean"},
+                "trips": {
+                    "type": "array",
+                    "items": {
+                        "type": "object",
+                        "properties": {
+                            "monitor": {"type": "string"},
+                            "reason": {"type": "string"},
+                            "drones": {"type": "array", "items": {"type": "integer"}},
+                            "action": {"type": "string"},
+                        },
+                    },
+                },
+            },
+        },
     },
 )
 

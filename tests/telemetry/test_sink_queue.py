@@ -66,7 +66,7 @@ def test_rate_limit_per_drone() -> None:
 
 
 def test_messages_are_normalised_to_the_schemas() -> None:
-    sink = _sink(rate_hz=1000.0)
+    sink = _sink(rate_hz=1e9)
     pos = np.array([1.5, -2.0, 5.0], dtype=np.float32)
     sink.drone_state(
         np.int64(1),
@@ -84,9 +84,14 @@ def test_messages_are_normalised_to_the_schemas() -> None:
     )
     pos[:] = 99.0  # the caller reuses its array: the queued message must not change
     sink.swarm_status({"formation_error_m": np.float32(0.25), "verdict": "ok", "pairs": np.ones((2, 2))})
+    verdict = {"action": "HOLD", "aborted": False,
+               "trips": [{"monitor": "operator", "reason": "operator hold", "drones": (), "action": "HOLD"}]}
+    sink.swarm_status({"verdict": verdict})  # the flight runtime's Verdict.to_json()
     sink.training_progress({"stage": 1, "episode": 40, "success_rate": 1.5, "mean_reward": -3.0})
-    drone, swarm, training = _queued(sink)
-    for payload, schema in ((drone, DRONE_STATE_SCHEMA), (swarm, SWARM_STATUS_SCHEMA), (training, TRAINING_SCHEMA)):
+    drone, swarm, swarm2, training = _queued(sink)
+    assert swarm2["verdict"]["trips"][0]["drones"] == [] and swarm2["verdict"]["action"] == "HOLD"
+    for payload, schema in ((drone, DRONE_STATE_SCHEMA), (swarm, SWARM_STATUS_SCHEMA), (swarm2, SWARM_STATUS_SCHEMA),
+                            (training, TRAINING_SCHEMA)):
         jsonschema.validate(json.loads(json.dumps(payload, allow_nan=False)), schema)
     assert drone["drone_id"] == 1 and drone["agent"] == "uav_1"
     assert drone["pos_m"] == [1.5, -2.0, 5.0] and drone["armed"] is True and drone["battery"] == 87.0
