@@ -3,9 +3,9 @@ subprocesses for detach -> status -> down and for Ctrl-C in the foreground."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
-import random
 import signal
 import socket
 import subprocess
@@ -20,27 +20,13 @@ from swarmctl.cli.app import app
 from swarmctl.sitl.launcher import pid_alive, read_state, state_path
 
 REPO = Path(__file__).resolve().parents[2]
+_spec = importlib.util.spec_from_file_location("sitl_flying", REPO / "tests" / "sitl" / "flying.py")
+assert _spec is not None and _spec.loader is not None
+flying = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(flying)
+free_base_port = flying.free_base_port
 TRIANGLE = REPO / "missions" / "triangle.yaml"
 runner = CliRunner()
-
-
-def free_base_port(n: int = 3) -> int:
-    """A base port whose flight (base+i) and status (base+100+i) UDP ports are all free on 127.0.0.1."""
-    for _ in range(200):
-        base = random.randrange(20000, 60000)
-        socks = []
-        try:
-            for port in [*range(base, base + n), *range(base + 100, base + 100 + n)]:
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", port))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range")
 
 
 def swarmctl() -> list[str]:

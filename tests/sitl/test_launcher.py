@@ -4,9 +4,9 @@ real launch of three surrogate copters flown with pymavlink and mavsdk."""
 from __future__ import annotations
 
 import asyncio
+import importlib.util
 import json
 import os
-import random
 import signal
 import socket
 import subprocess
@@ -23,6 +23,12 @@ from swarmctl.sitl import launcher as L
 from swarmctl.sitl.binaries import ResolvedBinary
 from swarmctl.sitl.params import read_param_file
 
+_spec = importlib.util.spec_from_file_location("sitl_flying", Path(__file__).with_name("flying.py"))
+assert _spec is not None and _spec.loader is not None
+flying = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(flying)
+free_base_port = flying.free_base_port
+
 REPO = Path(__file__).resolve().parents[2]
 TRIANGLE = REPO / "missions" / "triangle.yaml"
 SWARM_PARM = REPO / "sitl" / "swarm.parm"
@@ -31,25 +37,6 @@ SWARM_PARM = REPO / "sitl" / "swarm.parm"
 @pytest.fixture(scope="module")
 def triangle():  # noqa: ANN201
     return load_mission(TRIANGLE)
-
-
-def free_base_port(n: int = 3) -> int:
-    """A base port whose flight (base+i) and status (base+100+i) UDP ports are all free on 127.0.0.1."""
-    for _ in range(200):
-        base = random.randrange(20000, 60000)
-        socks = []
-        try:
-            for port in [*range(base, base + n), *range(base + 100, base + 100 + n)]:
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", port))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range")
 
 
 # ------------------------------------------------------------------------------------------ pure builders
@@ -234,96 +221,6 @@ def test_readiness_timeout_names_the_drone_and_last_report(triangle, tmp_path: P
 
 
 # ------------------------------------------------------------------------------------------ a real launch
-def _pymavlink_fly(url: str, sysid: int) -> tuple[float, float]:
-    """GUIDED, arm, take off to 3 m, fly 2 m/s east for 5 s of vehicle time; returns (east_m moved, alt_m)."""
-    os.environ.setdefault("MAVLINK20", "1")
-    from pymavlink import mavutil
-    from pymavlink.dialects.v20 import ardupilotmega as mav
-
-    c = mavutil.mavlink_connection(url, source_system=255, source_component=190)
-    try:
-        assert c.wait_heartbeat(timeout=5) is not None
-
-        def cmd(command: int, *p: float) -> int | None:
-            c.mav.command_long_send(sysid, 1, command, 0, *[*p, 0, 0, 0, 0, 0, 0, 0][:7])
-            end = time.monotonic() + 3
-            while time.monotonic() < end:
-                m = c.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.2)
-                if m is not None and m.command == command:
-                    return m.result
-            return None
-
-        def local(wall_s: float = 0.3):  # noqa: ANN202
-            last, end = None, time.monotonic() + wall_s
-            while time.monotonic() < end:
-                m = c.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=0.05)
-                last = m or last
-            return last
-
-        assert cmd(mav.MAV_CMD_DO_SET_MODE, 1, 4) == mav.MAV_RESULT_ACCEPTED
-        assert cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
-        assert cmd(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0) == mav.MAV_RESULT_ACCEPTED
-        end = time.monotonic() + 5
-        while time.monotonic() < end and (m := local(0.1)) is not None and m.z > -2.8:
-            pass
-        start = local(0.1)
-        for _ in range(10):
-            c.mav.set_position_target_local_ned_send(0, sysid, 1, 1, 3527, 0, 0, 0, 0.0, 2.0, 0, 0, 0, 0, 0, 0)
-            time.sleep(0.05)
-        end_pos = local(0.05)
-        return end_pos.y - start.y, -end_pos.z
-    finally:
-        c.close()
-
-
-async def _mavsdk_fly(urls: dict[int, str]) -> dict[int, float]:
-    """One Mavsdk, several connections: health, arm, take off, offboard velocity 1 m/s north; returns north moved."""
-    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
-    from mavsdk.asyncio.plugins.action import ActionAsync
-    from mavsdk.asyncio.plugins.offboard import OffboardAsync
-    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
-    from mavsdk.plugins.offboard import VelocityNedYaw
-
-    moved: dict[int, float] = {}
-    async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as sdk:
-        for url in urls.values():
-            await sdk.add_any_connection(url)
-        systems = {}
-        async with asyncio.timeout(10):
-            while len(systems) < len(urls):
-                for s in await sdk.get_systems():
-                    if await s.has_autopilot():
-                        systems[await s.get_system_id()] = s
-                await asyncio.sleep(0.1)
-        assert set(systems) == set(urls)
-
-        async def fly(sysid: int) -> None:
-            s = systems[sysid]
-            tel, act, off = TelemetryAsync(s), ActionAsync(s), OffboardAsync(s)
-            async with asyncio.timeout(10):
-                async for ok in tel.subscribe_health_all_ok():
-                    if ok:
-                        break
-            await act.set_takeoff_altitude(3.0)
-            await act.arm()
-            await act.takeoff()
-            async with asyncio.timeout(10):
-                async for pos in tel.subscribe_position():
-                    if pos.relative_altitude_m > 2.8:
-                        break
-            start = await tel.position_velocity_ned()
-            await off.set_velocity_ned(VelocityNedYaw(1.0, 0.0, 0.0, 0.0))
-            await off.start()
-            await asyncio.sleep(0.6)  # 6 s of vehicle time at 10x
-            now = await tel.position_velocity_ned()
-            moved[sysid] = now.position.north_m - start.position.north_m
-            await off.stop()
-            await act.land()
-
-        await asyncio.gather(*(fly(sysid) for sysid in urls))
-    return moved
-
-
 async def test_three_surrogates_fly_with_pymavlink_and_mavsdk_then_crash_and_teardown(triangle, tmp_path) -> None:  # noqa: ANN001
     progress: list[list[str]] = []
     fleet = L.SitlFleet(
@@ -345,9 +242,9 @@ async def test_three_surrogates_fly_with_pymavlink_and_mavsdk_then_crash_and_tea
         for r, start in zip(reports, triangle.starts_m, strict=True):
             assert abs(r.pos_m[0] - start[0]) < 0.05 and abs(r.pos_m[1] - start[1]) < 0.05
         # drone 0 with pymavlink, drones 1 and 2 with mavsdk
-        east_m, alt_m = await asyncio.to_thread(_pymavlink_fly, state.instances[0].pymavlink_url, 1)
+        east_m, alt_m = await asyncio.to_thread(flying.pymavlink_fly, state.instances[0].pymavlink_url, 1)
         assert 5.0 < east_m < 15.0 and abs(alt_m - 3.0) < 0.3  # ~0.5 s wall = ~5 s of vehicle time at 2 m/s
-        moved = await _mavsdk_fly({i.sysid: i.mavsdk_url for i in state.instances[1:]})
+        moved = await flying.mavsdk_fly({i.sysid: i.mavsdk_url for i in state.instances[1:]})
         assert all(3.0 < m < 9.0 for m in moved.values()), moved  # ~6 s of vehicle time at 1 m/s
         # SIGKILL one copter: reported with the drone and the signal
         os.kill(state.instances[2].pid, signal.SIGKILL)
