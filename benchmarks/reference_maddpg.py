@@ -79,8 +79,10 @@ class ReferenceMADDPG:
             critic_losses.append(float(critic_loss.detach()))
 
             acts = [actions[:, j] for j in range(n)]
-            acts[i] = self.actors[i](batch.obs[i])
+            pre = self.actors[i][:-1](batch.obs[i])  # everything but the final Tanh
+            acts[i] = torch.tanh(pre)
             actor_loss = -self.critics[i](torch.cat([x, *acts], dim=1)).mean()
+            actor_loss = actor_loss + self.cfg.actor_preact_l2 * pre.square().mean()
             self.actor_opts[i].zero_grad()
             actor_loss.backward()
             self.actor_opts[i].step()

@@ -6,8 +6,10 @@ One ``MADDPG.update(batch)`` is, for all agents i at once:
    mu'_N(o'_N))``. ``terminated`` is true termination only (crash, success, boundary if the arena ends
    episodes); a time-limit truncation is stored as 0 and bootstrapped through.
 2. Critic step: minimise ``mean_B (Q_i(x, a_1..a_N) - y_i)^2`` over the stored joint action (Adam).
-3. Actor step, through the *updated* critic: minimise ``-mean_B Q_i(x, a_1..mu_i(o_i)..a_N)``, with agent i's
-   action from its actor and the other agents' actions from the buffer (Adam). Only actor i's weights move.
+3. Actor step, through the *updated* critic: minimise ``-mean_B Q_i(x, a_1..mu_i(o_i)..a_N)
+   + actor_preact_l2 * mean(z_i^2)``, with agent i's action ``mu_i = tanh(z_i)`` from its actor and the other
+   agents' actions from the buffer (Adam). Only actor i's weights move. The small penalty on the pre-tanh output
+   ``z`` (as in OpenAI's MADDPG code) keeps the tanh out of saturation, where its gradient vanishes.
 4. Soft target updates: ``theta' <- (1 - tau) theta' + tau theta``.
 
 Per agent this is exactly the update of a straightforward per-agent loop (``benchmarks/reference_maddpg.py``,
@@ -43,6 +45,7 @@ class MADDPGConfig:
     tau: float = 0.005
     batch_size: int = 64
     act_dim: int = 2
+    actor_preact_l2: float = 1e-3
     adam_betas: tuple[float, float] = (0.9, 0.999)
     adam_eps: float = 1e-8
 
@@ -61,6 +64,7 @@ class MADDPGConfig:
             gamma=t.gamma,
             tau=t.tau,
             batch_size=t.batch_size,
+            actor_preact_l2=t.actor_preact_l2,
         )
 
 
@@ -217,6 +221,8 @@ class MADDPG:
         own = torch.diagonal(w0[:, j:, :].view(a, a, k, w0.shape[2]), dim1=0, dim2=1)  # (k, h0, A)
         self._own_action_w_t = own.permute(2, 1, 0)
         self._grad_q_actor = torch.full((a, b, 1), -1.0 / b)
+        # d/d(pre) of actor_preact_l2 * mean_{B, k}(pre^2), per agent
+        self._preact_coef = 2.0 * self.cfg.actor_preact_l2 / (b * k)
         # Workspaces: one per forward pass whose activations are used later in the same update.
         self._ws_actor_target = self.actor.workspace(b)
         self._ws_actor = self.actor.workspace(b)
@@ -285,8 +291,12 @@ class MADDPG:
         self._pi_own_actions.copy_(mu)
         qa, qacts = self.critic.forward(self._critic_l, self._pi_input, self._ws_critic_pi)
         actor_loss = qa.mean().neg() if with_losses else None
+        if with_losses and self.cfg.actor_preact_l2:
+            actor_loss = actor_loss + self.cfg.actor_preact_l2 * self._ws_actor.outs[-1].square().mean()
         grad_a = self.critic.backward(self._critic_wt, qacts, self._grad_q_actor, None, self._own_action_w_t)
         grad_pre = torch.addcmul(grad_a, grad_a, mu.square(), value=-1.0)  # tanh' = 1 - mu^2
+        if self._preact_coef:
+            grad_pre.add_(self._ws_actor.outs[-1], alpha=self._preact_coef)
         acts_t = [batch.obs_t, *self._ws_actor.acts_t[1:]]
         self.actor.backward(self._actor_wt, aacts, grad_pre, self._actor_g, acts_t=acts_t)
         self.actor_opt.step(self.actor_grad)

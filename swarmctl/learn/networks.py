@@ -106,6 +106,7 @@ class StackedMLP:
             x: the input of every network.
             ws: if given, every layer's output is written into it (no allocation); the returned tensors are
                 then views of ``ws`` and are overwritten by the next forward pass into the same workspace.
+                With a tanh output, ``ws.outs[-1]`` keeps the pre-activation and ``ws.y`` the output.
 
         Returns:
             The output, and the saved activations ``[x, h_1, ..., h_{L-1}]`` (each layer's input) that
@@ -131,7 +132,8 @@ class StackedMLP:
                     torch.relu_(h)
             acts = [x, *ws.outs[:-1]]
         if self.tanh_output:
-            h = torch.tanh_(h)
+            # Not in place: the pre-activation stays available (``ws.outs[-1]``) for the actor regulariser.
+            h = torch.tanh(h) if ws is None else torch.tanh(h, out=ws.y)
         return h, acts
 
     def backward(
@@ -185,7 +187,8 @@ class Workspace:
     """Preallocated per-layer outputs of one stacked forward pass, and their transposed views.
 
     Attributes:
-        outs: layer l's output ``(A, B, sizes[l+1])`` (after ReLU for hidden layers).
+        outs: layer l's output ``(A, B, sizes[l+1])`` (after ReLU for hidden layers; the last one before tanh).
+        y: the tanh output ``(A, B, sizes[-1])`` (tanh-output networks only).
         acts_t: transposed views of the hidden activations, aligned with ``forward``'s ``acts``
             (``acts_t[0]`` is None: the input belongs to the caller).
     """
@@ -193,6 +196,7 @@ class Workspace:
     def __init__(self, spec: StackedMLP, batch_size: int) -> None:
         a = spec.num_agents
         self.outs = [torch.empty(a, batch_size, o, dtype=torch.float32) for o in spec.sizes[1:]]
+        self.y = torch.empty(a, batch_size, spec.sizes[-1], dtype=torch.float32)
         self.acts_t: list[torch.Tensor | None] = [None, *(h.transpose(1, 2) for h in self.outs[:-1])]
 
 

@@ -253,6 +253,9 @@ class TrainingSpec(Frozen):
     """Surrogate envs collected from in parallel."""
     updates_per_step: float = Field(default=1.0, gt=0)
     """Update-to-data ratio: gradient updates per batched env step (fractions allowed)."""
+    actor_preact_l2: float = Field(default=1e-3, ge=0)
+    """Actor regulariser: this times the mean squared pre-tanh output is added to each actor's loss (as in
+    OpenAI's MADDPG code); it keeps the tanh out of saturation. 0 disables it. swarmctl's own default."""
     learning_starts: int = Field(default=256, ge=0)
     """Transitions in the buffer before the first update."""
     starts: StartMode = "fixed"

@@ -1,0 +1,404 @@
+"""The training loop: collect from parallel surrogate envs -> update -> log -> checkpoint, stage by stage.
+
+Collection: ``mission.training.num_envs`` FormationEnvs (E) are stepped at once. Every batched step the actors
+act on all E observations (plus exploration noise), the E transitions go into the replay buffer, and
+``updates_per_step`` gradient updates follow (fractions accumulate; the update-to-data ratio is
+``updates_per_step / E`` updates per transition). No updates run during a stage's warm-up episodes or before the
+buffer holds ``learning_starts`` transitions.
+
+Transitions store the true termination flag only (crash or success; boundary exits if the arena ends
+episodes); a time-limit truncation is stored as not terminated, with the ended episode's last observation as
+the next observation (the env's ``final_joint_obs``), so the learner bootstraps through it.
+
+Curriculum (``swarmctl.learn.curriculum``): each stage sets the envs' success radius, clears the replay buffer
+(rewards and terminations depend on the radius), resets the noise schedule, runs the warm-up, then trains until
+promotion or ``max_episodes``. The networks, targets and Adam states carry over from stage to stage.
+
+Interruption and resume: ``run(should_stop=...)`` checks the callback after every batched step and returns
+early; a checkpoint (``state_dict``) holds the weights, optimisers, buffer, counters, stage windows and every
+RNG. Episodes in flight when a checkpoint is taken are dropped (their transitions stay in the buffer): every
+``run`` call starts fresh episodes in all envs from the trainer's RNG, so a trainer restored from a checkpoint
+continues exactly as the interrupted trainer itself would have.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from swarmctl.envs.formation import FormationEnv
+from swarmctl.learn.buffer import ReplayBuffer
+from swarmctl.learn.curriculum import Stage, StageOutcome, StageTracker, plan_stages
+from swarmctl.learn.maddpg import MADDPG, ExplorationNoise, MADDPGConfig, NoiseSchedule, noisy_actions
+from swarmctl.telemetry.sink import NullSink, TelemetrySink
+
+METRIC_FIELDS = (
+    "episode",
+    "stage",
+    "threshold_m",
+    "stage_episode",
+    "warmup",
+    "reward",
+    "success",
+    "length",
+    "crashed",
+    "min_separation_m",
+    "success_rate",
+    "sigma",
+    "updates",
+    "updates_per_s",
+    "critic_loss",
+    "actor_loss",
+    "wall_s",
+)
+"""Columns of ``metrics.csv``: one row per finished episode. ``reward`` is the episode return averaged over the
+agents; ``success_rate`` the stage's windowed rate after this episode; ``wall_s`` training time so far."""
+
+
+@dataclass
+class EpisodeRecord:
+    """One finished training episode (a ``metrics.csv`` row)."""
+
+    episode: int
+    stage: int
+    threshold_m: float
+    stage_episode: int
+    warmup: bool
+    reward: float
+    success: bool
+    length: int
+    crashed: bool
+    min_separation_m: float
+    success_rate: float
+    sigma: float
+    updates: int
+    updates_per_s: float
+    critic_loss: float
+    actor_loss: float
+    wall_s: float
+
+    def row(self) -> list:
+        return [getattr(self, f) for f in METRIC_FIELDS]
+
+
+@dataclass
+class TrainResult:
+    """What a ``run`` did."""
+
+    outcomes: list[StageOutcome]
+    finished: bool
+    """True when every stage ended (False: stopped early by ``should_stop``)."""
+    episodes: int
+    updates: int
+    wall_s: float
+    records: list[EpisodeRecord] = field(default_factory=list)
+
+
+class Trainer:
+    """MADDPG + curriculum on FormationEnvs for one mission.
+
+    Args:
+        mission: the mission (training hyperparameters, curriculum, env).
+        seed: overrides ``mission.training.seed``.
+        curriculum: False trains directly at the final threshold.
+        max_episodes: overrides every stage's ``max_episodes``.
+        sink: telemetry; ``training_progress`` is called once per finished episode.
+        on_episode: called with every ``EpisodeRecord`` (the CLI's progress display and CSV writer).
+        on_stage_end: called with each ``StageOutcome`` when a stage ends (the CLI saves a checkpoint and plot).
+    """
+
+    def __init__(
+        self,
+        mission,  # noqa: ANN001 - a swarmctl.mission.Mission
+        *,
+        seed: int | None = None,
+        curriculum: bool = True,
+        max_episodes: int | None = None,
+        sink: TelemetrySink | None = None,
+        on_episode: Callable[[EpisodeRecord], None] | None = None,
+        on_stage_end: Callable[[StageOutcome], None] | None = None,
+    ) -> None:
+        t = mission.training
+        self.mission = mission
+        self.seed = t.seed if seed is None else int(seed)
+        self.curriculum = curriculum
+        self.stages: list[Stage] = plan_stages(mission, curriculum, max_episodes)
+        self.sink = sink or NullSink()
+        self.on_episode = on_episode
+        self.on_stage_end = on_stage_end
+        self.num_envs = t.num_envs
+        self.env = FormationEnv(
+            mission, num_envs=t.num_envs, threshold_m=self.stages[0].threshold_m, starts=t.starts, seed=self.seed
+        )
+        a = mission.n_drones
+        self.cfg = MADDPGConfig.from_mission(mission, self.env.obs_dim, self.env.joint_obs_dim)
+        self.learner = MADDPG(self.cfg, seed=self.seed)
+        self.shares_joint_obs = mission.observation == "joint"
+        self.buffer = ReplayBuffer(
+            t.buffer_size, a, self.env.joint_obs_dim, self.env.obs_dim, shares_joint_obs=self.shares_joint_obs
+        )
+        self.batch = self.buffer.new_batch(t.batch_size)
+        self.rng = np.random.default_rng(self.seed + 1)  # noise and env reset seeds
+        self.sample_gen = torch.Generator().manual_seed(self.seed + 2)  # minibatch indices
+        self.noise = ExplorationNoise(t.noise.kind, (t.num_envs, a, 2), t.noise.ou_theta, self.rng)
+        self.schedule = NoiseSchedule(t.noise.sigma_start, t.noise.sigma_end, t.noise.decay_episodes)
+        self.updates_per_step = float(t.updates_per_step)
+        self.learning_starts = max(int(t.learning_starts), t.batch_size)
+        # counters (all restored by load_state_dict)
+        self.stage_index = 0
+        self.tracker = StageTracker(self.stages[0])
+        self.outcomes: list[StageOutcome] = []
+        self.episodes = 0
+        self.env_steps = 0
+        self.updates = 0
+        self.wall_s = 0.0
+        self.stage_wall_s = 0.0
+        self.stage_updates = 0
+        self.update_credit = 0.0
+        self.last_losses = (float("nan"), float("nan"))
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def finished(self) -> bool:
+        """Every stage has ended."""
+        return self.stage_index >= len(self.stages)
+
+    @property
+    def stage(self) -> Stage | None:
+        return None if self.finished else self.stages[self.stage_index]
+
+    # ------------------------------------------------------------------ main loop
+    def run(self, should_stop: Callable[[], bool] | None = None, max_wall_s: float | None = None) -> TrainResult:
+        """Train until every stage ends, ``should_stop()`` returns True, or ``max_wall_s`` of training time passed.
+
+        Each call starts fresh episodes in every env (see the module docstring), so calling ``run`` again, or on a
+        trainer restored with ``load_state_dict``, continues the same training.
+        """
+        records: list[EpisodeRecord] = []
+        if self.finished:
+            return TrainResult(list(self.outcomes), True, self.episodes, self.updates, self.wall_s, records)
+        env, learner, buf, batch = self.env, self.learner, self.buffer, self.batch
+        env.set_threshold(self.stage.threshold_m)
+        obs, _ = env.reset(seed=int(self.rng.integers(2**31 - 1)))
+        joint = env.joint_obs()
+        e, a = self.num_envs, self.mission.n_drones
+        self.noise.reset(np.ones(e, dtype=bool))
+        ep_return = np.zeros((e, a))
+        ep_len = np.zeros(e, dtype=np.int64)
+        ep_crash = np.zeros(e, dtype=bool)
+        ep_minsep = np.full(e, np.inf)
+        rate_t0, rate_n0 = time.perf_counter(), self.updates
+        updates_per_s = 0.0
+        t_prev = time.perf_counter()
+
+        while not self.finished:
+            tracker = self.tracker
+            sigma = self.schedule.sigma(tracker.episodes)
+            actions = noisy_actions(learner.act(obs), self.noise.sample(sigma))
+            next_obs, rewards, terminated, truncated, info = env.step(actions)
+            final_joint = info["final_joint_obs"]
+            buf.add(
+                joint,
+                actions,
+                rewards,
+                terminated,
+                final_joint,
+                None if self.shares_joint_obs else obs,
+                None if self.shares_joint_obs else info["final_obs"],
+            )
+            self.env_steps += e
+            ep_return += rewards
+            ep_len += 1
+            ep_crash |= info["crashed"]
+            np.minimum(ep_minsep, info["min_separation_m"], out=ep_minsep)
+
+            if not tracker.in_warmup and len(buf) >= self.learning_starts:
+                self.update_credit += self.updates_per_step
+                n = int(self.update_credit)
+                self.update_credit -= n
+                for k in range(n):
+                    losses = learner.update(buf.sample_into(batch, self.sample_gen), with_losses=k == n - 1)
+                    if losses is not None:
+                        self.last_losses = (float(losses[0]), float(losses[1]))
+                self.updates += n
+                self.stage_updates += n
+
+            now = time.perf_counter()
+            self.wall_s += now - t_prev
+            self.stage_wall_s += now - t_prev
+            t_prev = now
+            if now - rate_t0 > 1.0:
+                updates_per_s = (self.updates - rate_n0) / (now - rate_t0)
+                rate_t0, rate_n0 = now, self.updates
+
+            ended = info["ended"]
+            if ended.any():
+                for i in np.flatnonzero(ended):
+                    if self.tracker.done:
+                        break  # the stage ended on an earlier env of this step: drop the rest
+                    self.tracker.record(bool(info["success"][i]))
+                    self.episodes += 1
+                    rec = EpisodeRecord(
+                        episode=self.episodes,
+                        stage=self.stage_index,
+                        threshold_m=self.stage.threshold_m,
+                        stage_episode=self.tracker.episodes,
+                        warmup=self.tracker.episodes <= self.stage.warmup_episodes,
+                        reward=float(ep_return[i].mean()),
+                        success=bool(info["success"][i]),
+                        length=int(ep_len[i]),
+                        crashed=bool(ep_crash[i]),
+                        min_separation_m=float(ep_minsep[i]),
+                        success_rate=self.tracker.success_rate,
+                        sigma=sigma,
+                        updates=self.updates,
+                        updates_per_s=updates_per_s,
+                        critic_loss=self.last_losses[0],
+                        actor_loss=self.last_losses[1],
+                        wall_s=self.wall_s,
+                    )
+                    records.append(rec)
+                    self._report(rec)
+                ep_return[ended] = 0.0
+                ep_len[ended] = 0
+                ep_crash[ended] = False
+                ep_minsep[ended] = np.inf
+                self.noise.reset(ended)
+                if self.tracker.done:
+                    self._end_stage()
+                    if self.finished:
+                        break
+                    # New stage: new threshold, fresh episodes everywhere.
+                    env.set_threshold(self.stage.threshold_m)
+                    next_obs, _ = env.reset(seed=int(self.rng.integers(2**31 - 1)))
+                    self.noise.reset(np.ones(e, dtype=bool))
+                    ep_return[:] = 0.0
+                    ep_len[:] = 0
+                    ep_crash[:] = False
+                    ep_minsep[:] = np.inf
+            obs = next_obs
+            joint = env.joint_obs()
+            if should_stop is not None and should_stop():
+                break
+            if max_wall_s is not None and self.wall_s >= max_wall_s:
+                break
+        return TrainResult(list(self.outcomes), self.finished, self.episodes, self.updates, self.wall_s, records)
+
+    def _report(self, rec: EpisodeRecord) -> None:
+        self.sink.training_progress(
+            {
+                "stage": rec.stage,
+                "threshold_m": rec.threshold_m,
+                "episode": rec.episode,
+                "stage_episode": rec.stage_episode,
+                "success_rate": rec.success_rate,
+                "mean_reward": rec.reward,
+                "updates_per_s": rec.updates_per_s,
+            }
+        )
+        if self.on_episode is not None:
+            self.on_episode(rec)
+
+    def _end_stage(self) -> None:
+        tr, st = self.tracker, self.stage
+        outcome = StageOutcome(
+            index=st.index,
+            threshold_m=st.threshold_m,
+            episodes=tr.episodes,
+            converged=tr.converged_at is not None,
+            episodes_to_converge=tr.converged_at,
+            final_success_rate=tr.success_rate,
+            updates=self.stage_updates,
+            wall_s=self.stage_wall_s,
+        )
+        self.outcomes.append(outcome)
+        self.stage_index += 1
+        self.stage_updates = 0
+        self.stage_wall_s = 0.0
+        self.update_credit = 0.0
+        if not self.finished:
+            self.tracker = StageTracker(self.stage)
+            # Rewards and terminations in the buffer were computed with the old radius: start the new task's data.
+            self.buffer.size = 0
+            self.buffer.pos = 0
+        if self.on_stage_end is not None:
+            self.on_stage_end(outcome)
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self, include_buffer: bool = True) -> dict:
+        """Everything ``load_state_dict`` needs to continue (plain types and tensors: weights-only loadable)."""
+        state = {
+            "learner": self.learner.state_dict(),
+            "stage_index": self.stage_index,
+            "tracker": self.tracker.state_dict(),
+            "outcomes": [o.to_dict() for o in self.outcomes],
+            "episodes": self.episodes,
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "wall_s": self.wall_s,
+            "stage_wall_s": self.stage_wall_s,
+            "stage_updates": self.stage_updates,
+            "update_credit": self.update_credit,
+            "last_losses": list(self.last_losses),
+            "rng": self.rng.bit_generator.state,
+            "sample_gen": self.sample_gen.get_state(),
+            "seed": self.seed,
+            "curriculum": self.curriculum,
+            "stages": [vars(s).copy() for s in self.stages],
+        }
+        if include_buffer:
+            state["buffer"] = self.buffer.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore ``state_dict()``. The trainer must be built for the same mission and options."""
+        stages = [Stage(**s) for s in state["stages"]]
+        if stages != self.stages:
+            raise ValueError(
+                f"the checkpoint's stage plan {[s.threshold_m for s in stages]} (curriculum={state['curriculum']}) "
+                f"differs from this run's {[s.threshold_m for s in self.stages]} (curriculum={self.curriculum})"
+            )
+        self.learner.load_state_dict(state["learner"])
+        self.stage_index = int(state["stage_index"])
+        self.outcomes = [StageOutcome(**o) for o in state["outcomes"]]
+        if not self.finished:
+            self.tracker = StageTracker(self.stage)
+            self.tracker.load_state_dict(state["tracker"])
+        self.episodes = int(state["episodes"])
+        self.env_steps = int(state["env_steps"])
+        self.updates = int(state["updates"])
+        self.wall_s = float(state["wall_s"])
+        self.stage_wall_s = float(state["stage_wall_s"])
+        self.stage_updates = int(state["stage_updates"])
+        self.update_credit = float(state["update_credit"])
+        self.last_losses = tuple(float(v) for v in state["last_losses"])
+        self.rng.bit_generator.state = state["rng"]
+        self.sample_gen.set_state(state["sample_gen"])
+        if "buffer" in state:
+            self.buffer.load_state_dict(state["buffer"])
+
+
+def write_metrics_header(path: Path) -> None:
+    """Start ``metrics.csv`` with its header row."""
+    with open(path, "w", newline="") as f:
+        csv.writer(f).writerow(METRIC_FIELDS)
+
+
+def append_metrics(path: Path, records: list[EpisodeRecord]) -> None:
+    """Append rows to ``metrics.csv``."""
+    with open(path, "a", newline="") as f:
+        w = csv.writer(f)
+        for r in records:
+            w.writerow(r.row())
+
+
+def read_metrics(path: Path) -> list[dict[str, str]]:
+    """``metrics.csv`` rows as dicts of strings."""
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
