@@ -602,6 +602,14 @@ class SitlFleet:
                 from swarmctl.sitl.binaries import resolve_binary as resolve
             resolved = resolve(self.binary)
             binary_path, version, copter_defaults = resolved.path, resolved.describe(), resolved.defaults_parm_path
+            if copter_defaults is None:
+                # The binary embeds no defaults and -w wipes its eeprom: without copter.parm it never arms.
+                raise VehicleError(
+                    f"no copter.parm for {binary_path}: ArduCopter SITL does not pass its pre-arm checks without "
+                    "ArduPilot's copter defaults",
+                    hint="put ArduPilot's Tools/autotest/default_params/copter.parm beside the binary, or use the "
+                    "downloaded binary (`swarmctl sitl-fetch`), which comes with it; see docs/sitl-binaries.md",
+                )
         self.plans = plan_fleet(
             self.mission, self.run_dir, binary=binary_path, copter_defaults=copter_defaults, speedup=self.speedup,
             flight_base_port=self.flight_base_port, status_base_port=self.status_base_port,

@@ -183,12 +183,24 @@ def test_zombie_is_not_alive_and_reused_pid_is_left_alone() -> None:
 
 
 # ------------------------------------------------------------------------------------------ failures while starting
-def _fake_binary(tmp_path: Path, script: str):  # noqa: ANN202
+def _fake_binary(tmp_path: Path, script: str, with_defaults: bool = True):  # noqa: ANN202
     exe = tmp_path / "arducopter"
     exe.write_text("#!/bin/sh\n" + script)
     exe.chmod(0o755)
-    return lambda _binary: ResolvedBinary(path=exe, defaults_parm_path=None, version="custom", firmware_version=None,
-                                          git_sha=None, sha256="0" * 64, source="flag")
+    parm = tmp_path / "copter.parm"
+    parm.write_text("FRAME_CLASS 1\n")
+    return lambda _binary: ResolvedBinary(
+        path=exe, defaults_parm_path=parm if with_defaults else None, version="custom", firmware_version=None,
+        git_sha=None, sha256="0" * 64, source="flag",
+    )
+
+
+def test_real_binary_without_copter_defaults_is_refused(triangle, tmp_path: Path) -> None:  # noqa: ANN001
+    fleet = L.SitlFleet(triangle, run_dir=tmp_path / "run", binary=Path("x"),
+                        resolve=_fake_binary(tmp_path, "exit 0\n", with_defaults=False), flight_base_port=free_base_port())
+    with pytest.raises(VehicleError, match="no copter.parm for .*arducopter: ArduCopter SITL does not pass"):
+        asyncio.run(fleet.start())
+    assert fleet.procs == []
 
 
 def test_crashed_instance_reported_with_exit_code_and_log(triangle, tmp_path: Path) -> None:  # noqa: ANN001
@@ -203,6 +215,7 @@ def test_crashed_instance_reported_with_exit_code_and_log(triangle, tmp_path: Pa
     with pytest.raises(VehicleError, match=r"uav_0 \(sysid 1, pid \d+\) exited with code 7 while starting") as e:
         asyncio.run(go())
     assert "AP: no such frame" in str(e.value) and "--serial0 udpclient:127.0.0.1:" in str(e.value)
+    assert f"--defaults {tmp_path}/copter.parm," in str(e.value), "ArduPilot's copter defaults come first"
     assert not L.state_path(tmp_path / "run").exists()
 
 
