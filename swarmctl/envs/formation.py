@@ -169,8 +169,9 @@ class FormationEnv:
 
         shape = (self.num_envs, self.num_agents)
         self._cmd = np.empty(shape + (2,), dtype=np.float64)
-        self._prev_dist = np.full(shape, np.inf)
-        self._prev_near = np.zeros(shape, dtype=bool)
+        # Agent-major (A, E), contiguous, owned here: the reward kernel's layout (see RewardKernel).
+        self._prev_dist = np.full(shape[::-1], np.inf)
+        self._prev_near = np.zeros(shape[::-1], dtype=bool)
         self._steps = np.zeros(self.num_envs, dtype=np.int64)
         self._return = np.zeros(shape)
         self._joint: np.ndarray | None = None
@@ -197,7 +198,7 @@ class FormationEnv:
         self._threshold_m = t
         self._near_r = near_radius(self.reward_params, t)
         # Re-evaluate "was near" against the new zone so the change itself earns no enter/leave reward.
-        self._prev_near = self._prev_dist < self._near_r
+        np.less(self._prev_dist, self._near_r, out=self._prev_near)
 
     # -- episode API ---------------------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict[str, Any]]:
@@ -210,7 +211,7 @@ class FormationEnv:
         pos = self.world.pos_m
         info = {
             "pos_m": pos.copy(),
-            "dist_m": self._prev_dist.copy(),
+            "dist_m": np.ascontiguousarray(self._prev_dist.T),
             "min_separation_m": self._min_separation(pos),
         }
         return obs, info
@@ -229,13 +230,13 @@ class FormationEnv:
         world.step(cmd)
         pos, vel = world.pos_m, world.vel_m_s
 
-        r = self._rewards(pos, self.targets_m, self._prev_dist, self._prev_near, self._threshold_m)
-        self._prev_dist = r.dist_m
-        self._prev_near = r.near
+        r = self._rewards(pos, self.targets_m, self._prev_dist.T, self._prev_near.T, self._threshold_m)
+        np.copyto(self._prev_dist, r.dist_m.T)
+        np.copyto(self._prev_near, r.near.T)
         steps = self._steps
         np.add(steps, 1, out=steps)
         np.add(self._return, r.total, out=self._return)
-        oob = np.logical_or.reduce(r.out_of_bounds, axis=-1)
+        oob = r.any_out_of_bounds
         terminated = np.logical_or(r.crashed, r.success)
         if self.terminate_on_exit:
             np.logical_or(terminated, oob, out=terminated)
@@ -254,14 +255,25 @@ class FormationEnv:
             "reward_terms": r.terms,
             "ended": ended,
         }
-        obs, self._joint = observe(pos, vel, self.targets_m, self.observation_mode, r.delta_m)
+        obs, self._joint = observe(pos, vel, self.targets_m, self.observation_mode)
         if ended.any():
             info["final_obs"] = obs
             info["final_joint_obs"] = self._joint
             info["episode_return"] = np.where(ended[:, None], self._return, np.nan)
             info["episode_length"] = np.where(ended, steps, 0)
             self._reset_envs(ended)
-            obs = self._observe()
+            if ended.all():
+                obs = self._observe()
+            else:  # only the ended envs' rows change
+                idx = np.flatnonzero(ended)
+                new_obs, new_joint = observe(pos[idx], vel[idx], self.targets_m[idx], self.observation_mode)
+                obs = obs.copy()
+                obs[idx] = new_obs
+                if self.observation_mode == "joint":
+                    self._joint = obs[:, 0]
+                else:
+                    self._joint = self._joint.copy()
+                    self._joint[idx] = new_joint
         else:
             info["final_obs"] = obs
             info["final_joint_obs"] = self._joint
@@ -302,8 +314,16 @@ class FormationEnv:
             starts = np.zeros((self.num_envs, self.num_agents, 2))
             starts[mask] = new
         self.world.reset(mask, starts)
-        # Unmasked envs get bit-identical values back (same state, same computation).
-        self._prev_dist = distances_to_targets(self.world.pos_m, self.targets_m)
-        self._prev_near = self._prev_dist < self._near_r
-        self._steps[mask] = 0
-        self._return[mask] = 0.0
+        pos = self.world.pos_m
+        if n == self.num_envs:
+            np.copyto(self._prev_dist, distances_to_targets(pos, self.targets_m).T)
+            np.less(self._prev_dist, self._near_r, out=self._prev_near)
+            self._steps.fill(0)
+            self._return.fill(0.0)
+        else:
+            idx = np.flatnonzero(mask)
+            dist = distances_to_targets(pos[idx], self.targets_m[idx]).T
+            self._prev_dist[:, idx] = dist
+            self._prev_near[:, idx] = dist < self._near_r
+            self._steps[idx] = 0
+            self._return[idx] = 0.0

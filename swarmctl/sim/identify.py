@@ -91,6 +91,8 @@ class FitResult:
     message: str
     kept_start: bool = False
     """True when no candidate beat the starting constants, so they were returned unchanged."""
+    latency_s: float = 0.0
+    """The fitted pure delay from setpoint stamp to telemetry (0 unless fitted); not a surrogate constant."""
     notes: tuple[str, ...] = field(default_factory=tuple)
 
     def as_dict(self) -> dict[str, float]:
@@ -121,30 +123,42 @@ def _grid(records: Sequence[StepRecord], h_s: float) -> tuple[np.ndarray, int]:
     return t0, n
 
 
-def _command_grid(records: Sequence[StepRecord], t0: np.ndarray, n: int, h_s: float) -> np.ndarray:
-    """The command in force at the middle of each integration step, per record: (n, R, 2)."""
+def _command_grid(records: Sequence[StepRecord], t0: np.ndarray, n: int, h_s: float,
+                  latency_s: float = 0.0) -> np.ndarray:
+    """The mean command over each integration step, per record, with every command taking effect
+    ``latency_s`` after it was sent: (n, R, 2).
+
+    Averaging (rather than sampling) makes the replay a continuous, piecewise-linear function of the command
+    times and of ``latency_s``, so a least-squares fit can move them smoothly.
+    """
     out = np.empty((n, len(records), 2))
     for k, r in enumerate(records):
-        mid = t0[k] + (np.arange(n) + 0.5) * h_s
-        idx = np.searchsorted(r.cmd_t_s, mid, side="right") - 1
-        out[:, k] = np.where((idx >= 0)[:, None], r.cmd_m_s[np.maximum(idx, 0)], r.vel_m_s[0])
+        edges = t0[k] + np.arange(n + 1) * h_s
+        times = r.cmd_t_s + latency_s
+        knots = np.concatenate([[min(edges[0], times[0]) - h_s], times, [max(edges[-1], times[-1]) + h_s]])
+        # value j holds on [knots[j], knots[j + 1]): the first measured velocity, then each command.
+        values = np.vstack([r.vel_m_s[:1], r.cmd_m_s])
+        integral = np.vstack([np.zeros((1, 2)), np.cumsum(values * np.diff(knots)[:, None], axis=0)])
+        for c in range(2):
+            out[:, k, c] = np.diff(np.interp(edges, knots, integral[:, c])) / h_s
     return out
 
 
-def simulate_records(records: Sequence[StepRecord], p: DynamicsParams) -> list[np.ndarray]:
+def simulate_records(records: Sequence[StepRecord], p: DynamicsParams, latency_s: float = 0.0) -> list[np.ndarray]:
     """Replay each record's commands through the surrogate dynamics; the velocity at its sample times.
 
     Every record is integrated on its own grid, aligned to its first command, with the step the surrogate
-    World uses (``p.control_period_s / p.substeps``), starting from its first measured velocity; the command
-    of a step is the one in force at the step's midpoint, and the velocity between grid points is linear.
-    (All records are stepped together as one batch; a shorter record just runs past its last sample.)
+    World uses (``p.control_period_s / p.substeps``), starting from its first measured velocity; each step's
+    command is the mean of the commands in force during it (each taking effect ``latency_s`` after it was
+    sent), and the velocity between grid points is linear. (All records are stepped together as one batch;
+    a shorter record just runs past its last sample.)
 
     Shapes:
         records: R of them. Returns R arrays, the r-th of shape (K_r, 2) like ``records[r].vel_m_s``.
     """
     h_s = p.control_period_s / p.substeps
     t0, n = _grid(records, h_s)
-    cmd = _command_grid(records, t0, n, h_s)
+    cmd = _command_grid(records, t0, n, h_s, latency_s)
     return _simulate_on_grid(records, p, t0, h_s, cmd)[0]
 
 
@@ -217,6 +231,10 @@ def fit_dynamics(
     records: Sequence[StepRecord],
     start: DynamicsParams,
     *,
+    fit_latency: bool = True,
+    max_latency_s: float = 0.5,
+    loss: str = "linear",
+    f_scale_m_s: float = 0.1,
     bounds: dict[str, tuple[float, float]] | None = None,
     max_nfev: int = 400,
 ) -> FitResult:
@@ -227,9 +245,17 @@ def fit_dynamics(
     never worse than ``start``: if no candidate lowers the error, ``start`` is returned with ``kept_start``.
     ``substeps`` and ``control_period_s`` are taken from ``start`` and not fitted.
 
+    With ``fit_latency`` a fourth, nuisance parameter is fitted alongside: a pure delay in [0, max_latency_s]
+    between stamping a setpoint and seeing its effect in the stamped telemetry (uplink, the vehicle's loop
+    phase, downlink). The surrogate has no such term, so without it the time constant would absorb the
+    link's latency; it is reported as ``FitResult.latency_s`` and is not part of the ``dynamics:`` block.
+
     Args:
         records: one ``StepRecord`` per drone (at least one).
-        start: the constants in use (``DynamicsParams.from_mission``); their error is the "before" figure.
+        start: the constants in use (``DynamicsParams.from_mission``); their error, with no latency, is the
+            "before" figure.
+        fit_latency: fit the delay as well (else it is 0).
+        max_latency_s: the delay's upper bound, vehicle seconds.
         bounds: per-parameter (low, high) search bounds; defaults to ``DEFAULT_BOUNDS``.
         max_nfev: residual evaluations per starting point.
 
@@ -243,26 +269,39 @@ def fit_dynamics(
     b = {**DEFAULT_BOUNDS, **(bounds or {})}
     lo = np.log([b[n][0] for n in PARAM_NAMES])
     hi = np.log([b[n][1] for n in PARAM_NAMES])
+    if fit_latency:
+        lo, hi = np.append(lo, -max_latency_s), np.append(hi, max_latency_s)
     h_s = start.control_period_s / start.substeps
     t0, n = _grid(records, h_s)
-    cmd = _command_grid(records, t0, n, h_s)
+    cmd_no_latency = _command_grid(records, t0, n, h_s)
     measured = np.concatenate([r.vel_m_s.ravel() for r in records])
 
-    def simulate(x_log: np.ndarray) -> tuple[list[np.ndarray], dict[str, bool]]:
-        return _simulate_on_grid(records, with_vector(start, np.exp(x_log)), t0, h_s, cmd)
+    def split(x: np.ndarray) -> tuple[DynamicsParams, float]:
+        return with_vector(start, np.exp(x[:3])), (float(x[3]) if fit_latency else 0.0)
 
-    def residual(x_log: np.ndarray) -> np.ndarray:
-        sims, _ = simulate(x_log)
+    def simulate(x: np.ndarray) -> tuple[list[np.ndarray], dict[str, bool]]:
+        p, latency_s = split(x)
+        cmd = _command_grid(records, t0, n, h_s, latency_s) if latency_s else cmd_no_latency
+        return _simulate_on_grid(records, p, t0, h_s, cmd)
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        sims, _ = simulate(x)
         return np.concatenate([s.ravel() for s in sims]) - measured
 
-    before_sims, _ = simulate(np.log(params_vector(start)))
+    x_start = np.log(params_vector(start))
+    if fit_latency:
+        x_start = np.append(x_start, 0.0)
+    before_sims, _ = simulate(x_start)
     per_before, overall_before = rms_errors(records, before_sims)
 
     best = None
     nfev = 0
     for guess in (start, initial_guess(records, start)):
-        x0 = np.clip(np.log(params_vector(guess)), lo + 1e-9, hi - 1e-9)
-        sol = least_squares(residual, x0, bounds=(lo, hi), method="trf", x_scale=1.0, max_nfev=max_nfev,
+        x0 = np.log(params_vector(guess))
+        if fit_latency:
+            x0 = np.append(x0, 0.25 * max_latency_s)
+        x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
+        sol = least_squares(residual, x0, bounds=(lo, hi), method="trf", x_scale=1.0, max_nfev=max_nfev, loss=loss, f_scale=f_scale_m_s,
                             diff_step=1e-4)
         nfev += int(sol.nfev)
         if best is None or sol.cost < best.cost:
@@ -272,17 +311,19 @@ def fit_dynamics(
     fitted_sims, excited = simulate(best.x)
     per_after, overall_after = rms_errors(records, fitted_sims)
     kept_start = not overall_after < overall_before
+    fitted_x = x_start if kept_start else best.x
     if kept_start:
-        fitted_x, per_after, overall_after = np.log(params_vector(start)), per_before, overall_before
+        per_after, overall_after = per_before, overall_before
         _, excited = simulate(fitted_x)
+    fitted, latency_s = split(fitted_x)
+    if kept_start:
+        stderr = dict.fromkeys(PARAM_NAMES, math.inf)
     else:
-        fitted_x = best.x
-    fitted = with_vector(start, np.exp(fitted_x))
-    stderr = _stderr(best.jac, best.fun, np.exp(fitted_x)) if not kept_start else dict.fromkeys(PARAM_NAMES, math.inf)
-    notes = []
-    for name in PARAM_NAMES:
-        if not excited[name]:
-            notes.append(f"{name} is not constrained by this test ({_why_unexcited(name)})")
+        stderr = _stderr(best.jac, best.fun, np.exp(fitted_x[:3]))
+    notes = [f"{name} is not constrained by this test ({_why_unexcited(name)})"
+             for name in PARAM_NAMES if not excited[name]]
+    if fit_latency and not kept_start and latency_s > 0.98 * max_latency_s:
+        notes.append(f"the fitted latency sits at its bound ({max_latency_s:g} s): the data may not fit this model")
     return FitResult(
         start=start,
         fitted=fitted,
@@ -297,6 +338,7 @@ def fit_dynamics(
         nfev=nfev,
         message=str(best.message),
         kept_start=kept_start,
+        latency_s=latency_s,
         notes=tuple(notes),
     )
 

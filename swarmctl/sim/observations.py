@@ -117,34 +117,33 @@ def observe(
     vel_m_s: np.ndarray,
     targets_m: np.ndarray,
     mode: str,
-    delta_m: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Actor observations and the joint (critic) observation straight from world state.
 
-    Equal to ``actor_obs(drone_features(...), mode, ...)`` and ``joint_obs(...)``, built with fewer array
-    ops (the env's per-step path): ``joint`` writes every agent's copy of the joint vector in two broadcasts.
-
-    Args:
-        pos_m, vel_m_s, targets_m: world state and targets.
-        mode: ``joint``, ``local`` or ``relative``.
-        delta_m: ``pos_m - targets_m`` if the caller already has it.
+    Equal to ``actor_obs(drone_features(...), mode, ...)`` and ``joint_obs(...)``, built with fewer and
+    cheaper array ops (the env's per-step path): each drone's features are written as two complex numbers
+    (``dx + i dy``, ``vx + i vy``) instead of four strided floats.
 
     Shapes:
-        pos_m, vel_m_s: (E, A, 2); targets_m: (A, 2) or (E, A, 2); delta_m: (E, A, 2).
-        Returns obs (E, A, obs_dim(mode, A)) and joint (E, 4A), both fresh (joint may be a view of obs).
+        pos_m, vel_m_s: (E, A, 2) float64; targets_m: (A, 2) or (E, A, 2).
+        Returns obs (E, A, obs_dim(mode, A)) and joint (E, 4A), both fresh.
     """
-    if delta_m is None:
-        delta_m = pos_m - targets_m
     num_envs, num_drones = pos_m.shape[0], pos_m.shape[1]
-    if mode == "joint":
-        obs = np.empty((num_envs, num_drones, num_drones, FEATURES_PER_DRONE))
-        obs[..., 0:2] = delta_m[:, None]
-        obs[..., 2:4] = vel_m_s[:, None]
-        obs = obs.reshape(num_envs, num_drones, FEATURES_PER_DRONE * num_drones)
-        return obs, obs[:, 0]
     feats = np.empty((num_envs, num_drones, FEATURES_PER_DRONE))
-    feats[..., 0:2] = delta_m
-    feats[..., 2:4] = vel_m_s
+    fc = feats.view(np.complex128)
+    np.subtract(_complex(pos_m), _complex(targets_m), out=fc[..., 0])
+    np.copyto(fc[..., 1], _complex(vel_m_s))
+    joint = feats.reshape(num_envs, FEATURES_PER_DRONE * num_drones)
+    if mode == "joint":
+        obs = np.empty((num_envs, num_drones, FEATURES_PER_DRONE * num_drones))
+        np.copyto(obs, joint[:, None, :])
+        return obs, joint
     if mode == "local":
-        return feats, feats.reshape(num_envs, FEATURES_PER_DRONE * num_drones)
-    return actor_obs(feats, mode, pos_m, vel_m_s), joint_obs(feats)
+        return feats.copy(), joint
+    return actor_obs(feats, mode, pos_m, vel_m_s), joint
+
+
+def _complex(xy: np.ndarray) -> np.ndarray:
+    if xy.flags.c_contiguous and xy.dtype == np.float64:
+        return xy.view(np.complex128)[..., 0]
+    return np.ascontiguousarray(xy, dtype=np.float64).view(np.complex128)[..., 0]

@@ -77,14 +77,13 @@ class RewardResult:
     """Rewards and the per-step events they are built from.
 
     Shapes:
-        total (E, A); delta_m (E, A, 2); terms (E, A, 6) in ``TERM_NAMES`` order; dist_m, near, inside, out_of_bounds (E, A);
-        min_separation_m, crashed, success (E,).
+        total (E, A); terms (E, A, 6) in ``TERM_NAMES`` order; dist_m, near, inside, out_of_bounds (E, A);
+        min_separation_m, crashed, success, any_out_of_bounds (E,). Every array is fresh; all but ``total``
+        may be non-contiguous views (the kernel works agent-major, see ``RewardKernel``).
     """
 
     total: np.ndarray
-    """Sum of the six terms per agent."""
-    delta_m: np.ndarray
-    """``pos_m - targets_m`` (the observations' dx, dy), (E, A, 2)."""
+    """Sum of the six terms per agent (C-contiguous)."""
     terms: np.ndarray
     """Per-term breakdown, last axis in ``TERM_NAMES`` order."""
     dist_m: np.ndarray
@@ -101,6 +100,8 @@ class RewardResult:
     """Some pair is at or within s2."""
     success: np.ndarray
     """Every drone is within d_done at once."""
+    any_out_of_bounds: np.ndarray
+    """Some drone of the env is outside the arena."""
 
 
 @lru_cache(maxsize=64)
@@ -173,8 +174,10 @@ def compute_rewards(
 class RewardKernel:
     """``compute_rewards`` for a fixed (E, A), with scratch buffers and views built once.
 
-    At E = 1 numpy's per-call overhead dominates, so the kernel uses only ufuncs with ``out=`` on cached views
-    and as few reductions as it can; every array in the returned ``RewardResult`` is fresh.
+    Works agent-major: per-drone arrays are (A, E) and pairwise ones (A_j, A_i, E), complex for 2-vectors.
+    Sums and minima over drones are then reductions over leading axes of contiguous arrays, which numpy does
+    fast at any E, while a reduction over a short trailing axis (length A or 2) costs about 40 us at E = 1024;
+    at E = 1 numpy's per-call overhead dominates, so the kernel uses ufuncs with ``out=`` on cached views.
 
     Shapes:
         as ``compute_rewards``; ``pos_m`` must be float64 (E, A, 2).
@@ -184,50 +187,45 @@ class RewardKernel:
         self.p = p
         self.num_envs, self.num_drones = num_envs, num_drones
         e, a = num_envs, num_drones
-        self._delta = np.empty((e, a, 2))
-        self._delta_c = self._delta.view(np.complex128)[..., 0]
-        self._abs = np.empty((e, a, 2))
-        # Term-major (6, E, A) so every term is a contiguous (E, A) block; returned as an (E, A, 6) view.
-        self._terms = np.empty((len(TERM_NAMES), e, a))
-        self._t = list(self._terms)  # cached contiguous (E, A) views, one per term
-        self._diff = np.empty((e, a, a), dtype=np.complex128)
-        self._d = np.empty((e, a, a))
-        self._d_flat = self._d.reshape(e, a * a)
-        self._g = np.empty((e, a, a))
-        self._crash_pair = np.empty((e, a, a), dtype=bool)
-        self._diag_inf = np.broadcast_to(_diag_inf(a), (e, a, a)).copy()
-        self._lo = np.asarray(p.bounds_min_m, dtype=np.float64)
-        self._hi = np.asarray(p.bounds_max_m, dtype=np.float64)
-        self._b1 = np.empty((e, a, 2), dtype=bool)
-        self._b2 = np.empty((e, a, 2), dtype=bool)
-        self._b1_x, self._b1_y = self._b1[..., 0], self._b1[..., 1]
-        self._less = np.empty((e, a), dtype=bool)
-        self._greater = np.empty((e, a), dtype=bool)
+        c = np.complex128
+        self._pos = np.empty((a, e), dtype=c)
+        self._pos_x, self._pos_y = self._pos.real, self._pos.imag
+        self._pos_i, self._pos_j = self._pos[None, :, :], self._pos[:, None, :]
+        self._targets = np.empty((a, e), dtype=c)
+        self._delta = np.empty((a, e), dtype=c)
+        self._delta_x, self._delta_y = self._delta.real, self._delta.imag
+        self._f1, self._f2 = np.empty((a, e)), np.empty((a, e))
+        self._diff = np.empty((a, a, e), dtype=c)
+        self._d = np.empty((a, a, e))
+        self._d_flat = self._d.reshape(a * a, e)
+        self._g = np.empty((a, a, e))
+        self._crash_pair = np.empty((a, a, e), dtype=bool)
+        self._diag_inf = np.broadcast_to(_diag_inf(a)[:, :, None], (a, a, e)).copy()
+        self._b1, self._b2 = np.empty((a, e), dtype=bool), np.empty((a, e), dtype=bool)
+        self._less, self._greater = np.empty((a, e), dtype=bool), np.empty((a, e), dtype=bool)
         # intp, not uint8: numpy's fancy indexing casts any other index type first (5x slower at E = 1)
-        self._code = np.empty((e, a), dtype=np.intp)
-        self._code2 = np.empty((e, a), dtype=np.intp)
-        # Constants as 0-d arrays and bool -> value tables indexed by a uint8 view of the mask: at E = 1 this
-        # avoids numpy's slower scalar conversion and mixed-type casting loops.
+        self._code, self._code2 = np.empty((a, e), dtype=np.intp), np.empty((a, e), dtype=np.intp)
+        # Constants as 0-d arrays: at E = 1 numpy converts Python scalars on every call.
         f = np.float64
         self._neg_c1, self._neg_c2 = np.array(-f(p.c1)), np.array(-f(p.c2))
         self._s1, self._s2, self._zero = np.array(f(p.s1_m)), np.array(f(p.s2_m)), np.array(0.0)
         self._neg_r_crash = np.array(-f(p.r_crash))
         self._r_done, self._neg_r_bound = np.array(f(p.r_done)), np.array(-f(p.r_bound))
+        self._x_lo, self._y_lo = np.array(f(p.bounds_min_m[0])), np.array(f(p.bounds_min_m[1]))
+        self._x_hi, self._y_hi = np.array(f(p.bounds_max_m[0])), np.array(f(p.bounds_max_m[1]))
         # index 2 * near_now + near_before: outside, left, entered, stayed
         self._near_table = np.array([0.0, p.near_leave, p.near_enter, p.near_stay])
         # index 2 * closer + farther (never both)
         self._progress_table = np.array([0.0, p.progress_worsening, p.progress_improving, 0.0])
         self._pos_obj: np.ndarray | None = None
-        self._pos_i: np.ndarray | None = None
-        self._pos_j: np.ndarray | None = None
+        self._pos_t: np.ndarray | None = None
 
-    def _pair_views(self, pos_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        # A World hands back the same position array every step: build its complex views once.
+    def _positions(self, pos_m: np.ndarray) -> np.ndarray:
+        # A World hands back the same position array every step: build its complex (A, E) view once.
         if pos_m is not self._pos_obj:
-            pc = as_complex(pos_m)
+            self._pos_t = as_complex(pos_m).T
             self._pos_obj = pos_m
-            self._pos_i, self._pos_j = pc[:, :, None], pc[:, None, :]
-        return self._pos_i, self._pos_j
+        return self._pos_t
 
     def __call__(
         self,
@@ -237,17 +235,24 @@ class RewardKernel:
         prev_near: np.ndarray,
         threshold_m: float,
     ) -> RewardResult:
-        p, t = self.p, self._t
+        p = self.p
+        # Term-major (6, A, E): every term is a contiguous block. Fresh each call (returned, never reused).
+        terms = np.empty((len(TERM_NAMES), self.num_drones, self.num_envs))
+        t = list(terms)
+        pos = self._pos
+        np.copyto(pos, self._positions(pos_m))
+        tg = as_complex(targets_m)
+        np.copyto(self._targets, tg[:, None] if tg.ndim == 1 else tg.T)
         # target: -c1 * L1 distance
-        np.subtract(pos_m, targets_m, out=self._delta)
-        np.abs(self._delta, out=self._abs)
-        np.add.reduce(self._abs, axis=-1, out=t[0])
+        np.subtract(pos, self._targets, out=self._delta)
+        np.abs(self._delta_x, out=self._f1)
+        np.abs(self._delta_y, out=self._f2)
+        np.add(self._f1, self._f2, out=t[0])
         np.multiply(t[0], self._neg_c1, out=t[0])
-        dist = np.abs(self._delta_c)
+        dist = np.abs(self._delta)
 
-        # danger: the APF, summed over the other drones (the diagonal is +inf, so it contributes 0)
-        pi, pj = self._pair_views(pos_m)
-        np.subtract(pi, pj, out=self._diff)
+        # danger: the APF, summed over the other drones j (the diagonal is +inf, so it contributes 0)
+        np.subtract(self._pos_i, self._pos_j, out=self._diff)
         d = self._d
         np.abs(self._diff, out=d)
         np.add(d, self._diag_inf, out=d)
@@ -257,8 +262,8 @@ class RewardKernel:
         np.multiply(g, self._neg_c2, out=g)
         np.less_equal(d, self._s2, out=self._crash_pair)
         np.copyto(g, self._neg_r_crash, where=self._crash_pair)
-        np.add.reduce(g, axis=-1, out=t[1])
-        min_sep = np.minimum.reduce(self._d_flat, axis=1)
+        np.add.reduce(g, axis=0, out=t[1])
+        min_sep = np.minimum.reduce(self._d_flat, axis=0)
 
         # done: bonus inside the stage's success radius
         inside = dist < threshold_m
@@ -266,10 +271,14 @@ class RewardKernel:
         np.multiply(t[2], self._r_done, out=t[2])
 
         # bound: penalty outside the arena
-        np.less(pos_m, self._lo, out=self._b1)
-        np.greater(pos_m, self._hi, out=self._b2)
-        np.logical_or(self._b1, self._b2, out=self._b1)
-        oob = np.logical_or(self._b1_x, self._b1_y)
+        oob, b = self._b1, self._b2
+        np.less(self._pos_x, self._x_lo, out=oob)
+        np.greater(self._pos_x, self._x_hi, out=b)
+        np.logical_or(oob, b, out=oob)
+        np.less(self._pos_y, self._y_lo, out=b)
+        np.logical_or(oob, b, out=oob)
+        np.greater(self._pos_y, self._y_hi, out=b)
+        oob = np.logical_or(oob, b)
         np.copyto(t[3], oob)
         np.multiply(t[3], self._neg_r_bound, out=t[3])
 
@@ -278,13 +287,14 @@ class RewardKernel:
         code, code2 = self._code, self._code2
         np.copyto(code, near)
         np.add(code, code, out=code)
-        np.copyto(code2, prev_near)
+        np.copyto(code2, prev_near.T)
         np.add(code, code2, out=code)
         np.copyto(t[4], self._near_table[code])
 
         # progress: improving / worsening distance to target
-        np.less(dist, prev_dist_m, out=self._less)
-        np.greater(dist, prev_dist_m, out=self._greater)
+        prev_dist = prev_dist_m.T
+        np.less(dist, prev_dist, out=self._less)
+        np.greater(dist, prev_dist, out=self._greater)
         np.copyto(code, self._less)
         np.add(code, code, out=code)
         np.copyto(code2, self._greater)
@@ -292,14 +302,14 @@ class RewardKernel:
         np.copyto(t[5], self._progress_table[code])
 
         return RewardResult(
-            total=np.add.reduce(self._terms, axis=0),
-            delta_m=self._delta.copy(),
-            terms=self._terms.copy().transpose(1, 2, 0),
-            dist_m=dist,
-            near=near,
-            inside=inside,
-            out_of_bounds=oob,
+            total=np.ascontiguousarray(np.add.reduce(terms, axis=0).T),
+            terms=terms.transpose(2, 1, 0),
+            dist_m=dist.T,
+            near=near.T,
+            inside=inside.T,
+            out_of_bounds=oob.T,
             min_separation_m=min_sep,
             crashed=min_sep <= self._s2,
-            success=np.logical_and.reduce(inside, axis=-1),
+            success=np.logical_and.reduce(inside, axis=0),
+            any_out_of_bounds=np.logical_or.reduce(oob, axis=0),
         )

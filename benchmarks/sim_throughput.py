@@ -1,0 +1,237 @@
+"""Surrogate throughput: env-steps per second with the full reward and auto-reset, on one thread.
+
+Prints one JSON line per measurement:
+
+    {"benchmark": "sim_throughput", "api": "parallel" | "batched", "num_envs": E, "env_steps_per_s": X, ...}
+
+env-steps/s = step calls x num_envs. ``api: parallel`` is the PettingZoo ``ParallelEnv`` view (E = 1, dict
+actions in, dicts out, ``reset()`` when the episode ends); ``api: batched`` is ``FormationEnv.step`` on
+(E, A, 2) arrays with masked auto-reset. Actions are uniform random in [-1, 1] (precomputed, so the RNG is not
+timed), which makes drones crash, leave and time out, so resets happen throughout. ``env_steps_per_s`` is
+the best of ``--repeats`` timed runs (the least disturbed by other load); ``median`` and ``worst`` give the
+spread.
+
+``--torch`` also measures ``backend: torch``: a port of the same step (dynamics, six reward terms, joint
+obs, masked reset to the fixed starts) written in torch with ``torch.set_num_threads(1)``, checked against
+the numpy env on the same actions before it is timed. swarmctl uses numpy because it measured faster
+(docs/performance.md).
+
+Usage: python benchmarks/sim_throughput.py [--mission missions/triangle.yaml] [--repeats 5] [--torch]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # one thread, before numpy loads its BLAS
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+BATCHED_E = (1, 64, 1024, 8192)
+STEPS = {1: 20_000, 64: 5_000, 1024: 1_000, 8192: 150}
+ACTION_BANK = 64
+
+
+def emit(api: str, num_envs: int, rates: list[float], **extra: object) -> None:
+    line = {
+        "benchmark": "sim_throughput",
+        "api": api,
+        "num_envs": num_envs,
+        "env_steps_per_s": round(max(rates)),
+        "median": round(statistics.median(rates)),
+        "worst": round(min(rates)),
+        "repeats": len(rates),
+        "threads": 1,
+        **extra,
+    }
+    print(json.dumps(line), flush=True)
+
+
+def time_parallel(mission, steps: int, repeats: int) -> list[float]:  # noqa: ANN001
+    from swarmctl.envs.parallel import FormationParallelEnv
+
+    env = FormationParallelEnv(mission, seed=0)
+    rng = np.random.default_rng(0)
+    bank = [{a: rng.uniform(-1, 1, 2) for a in env.possible_agents} for _ in range(ACTION_BANK)]
+    rates = []
+    for _ in range(repeats):
+        env.reset(seed=0)
+        t0 = time.perf_counter()
+        for i in range(steps):
+            env.step(bank[i % ACTION_BANK])
+            if not env.agents:
+                env.reset()
+        rates.append(steps / (time.perf_counter() - t0))
+    return rates
+
+
+def time_batched(make_env, num_envs: int, steps: int, repeats: int, num_drones: int) -> list[float]:  # noqa: ANN001
+    env = make_env(num_envs)
+    rng = np.random.default_rng(0)
+    bank = rng.uniform(-1, 1, (ACTION_BANK, num_envs, num_drones, 2))
+    rates = []
+    for _ in range(repeats):
+        env.reset(seed=0)
+        t0 = time.perf_counter()
+        for i in range(steps):
+            env.step(bank[i % ACTION_BANK])
+        rates.append(steps * num_envs / (time.perf_counter() - t0))
+    return rates
+
+
+class TorchFormationStep:
+    """The FormationEnv step (fixed starts) ported to torch, for the backend comparison only."""
+
+    def __init__(self, mission, num_envs: int) -> None:  # noqa: ANN001
+        import torch
+
+        self.torch = torch
+        t = torch.float64
+        self.E, self.A = num_envs, mission.n_drones
+        d, r, a = mission.dynamics, mission.reward, mission.arena
+        self.vmax, self.period = d.max_speed_m_s, mission.control_period_s
+        self.substeps = d.substeps
+        self.dt = self.period / d.substeps
+        gain = min(1.0, self.dt / d.time_constant_s)
+        self.keep, self.max_dv = 1.0 - gain, d.max_accel_m_s2 * self.dt
+        self.r = r
+        self.bounds = (a.x_min_m, a.x_max_m, a.y_min_m, a.y_max_m)
+        self.terminate_on_exit = a.terminate_on_exit
+        self.thr = mission.final_threshold_m
+        self.near_r = r.near_radius_m if r.near_radius_m is not None else self.thr
+        self.max_steps = mission.training.max_steps_per_episode
+        starts = torch.tensor(np.asarray(mission.starts_m), dtype=t)
+        targets = torch.tensor(np.asarray(mission.targets_m), dtype=t)
+        self.sx, self.sy = starts[:, 0].expand(num_envs, -1).clone(), starts[:, 1].expand(num_envs, -1).clone()
+        self.tx, self.ty = targets[:, 0], targets[:, 1]
+        self.diag_inf = torch.diag(torch.full((self.A,), float("inf"), dtype=t))
+        self.near_table = torch.tensor([0.0, r.near_leave, r.near_enter, r.near_stay], dtype=t)
+        self.progress_table = torch.tensor([0.0, r.progress_worsening, r.progress_improving, 0.0], dtype=t)
+
+    def reset(self, seed: int | None = None) -> None:
+        torch = self.torch
+        self.x, self.y = self.sx.clone(), self.sy.clone()
+        self.vx, self.vy = torch.zeros_like(self.x), torch.zeros_like(self.y)
+        self.prev_dist = torch.hypot(self.x - self.tx, self.y - self.ty)
+        self.prev_near = self.prev_dist < self.near_r
+        self.steps = torch.zeros(self.E, dtype=torch.int64)
+
+    def step(self, actions):  # noqa: ANN001, ANN201
+        torch, r = self.torch, self.r
+        act = torch.as_tensor(actions).clamp(-1.0, 1.0) * self.vmax
+        ax, ay = act[..., 0], act[..., 1]
+        f = self.vmax / torch.clamp(torch.hypot(ax, ay), min=self.vmax)
+        cx, cy = ax * f, ay * f
+        ex, ey = cx - self.vx, cy - self.vy
+        e = torch.hypot(ex, ey)
+        inv = 1.0 / torch.clamp(e, min=1e-300)
+        ux, uy = ex * inv, ey * inv
+        esum = torch.zeros_like(e)
+        for _ in range(self.substeps):
+            e = torch.maximum(e * self.keep, e - self.max_dv)
+            esum += e
+        self.vx, self.vy = cx - e * ux, cy - e * uy
+        self.x = self.x + self.period * cx - self.dt * esum * ux
+        self.y = self.y + self.period * cy - self.dt * esum * uy
+        x, y = self.x, self.y
+
+        dx, dy = x - self.tx, y - self.ty
+        t_target = -r.c1 * (dx.abs() + dy.abs())
+        dist = torch.hypot(dx, dy)
+        d = torch.hypot(x[:, :, None] - x[:, None, :], y[:, :, None] - y[:, None, :]) + self.diag_inf
+        g = -r.c2 * torch.clamp(r.s1_m - d, min=0.0)
+        g = torch.where(d <= r.s2_m, -r.r_crash, g)
+        t_danger = g.sum(-1)
+        min_sep = d.flatten(1).amin(1)
+        inside = dist < self.thr
+        t_done = inside * r.r_done
+        x0, x1, y0, y1 = self.bounds
+        oob = (x < x0) | (x > x1) | (y < y0) | (y > y1)
+        t_bound = oob * -r.r_bound
+        near = dist < self.near_r
+        t_near = self.near_table[near.long() * 2 + self.prev_near.long()]
+        t_prog = self.progress_table[(dist < self.prev_dist).long() * 2 + (dist > self.prev_dist).long()]
+        total = t_target + t_danger + t_done + t_bound + t_near + t_prog
+        self.prev_dist, self.prev_near = dist, near
+
+        self.steps += 1
+        term = (min_sep <= r.s2_m) | inside.all(-1)
+        if self.terminate_on_exit:
+            term = term | oob.any(-1)
+        trunc = (self.steps >= self.max_steps) & ~term
+        feats = torch.stack([dx, dy, self.vx, self.vy], dim=-1).reshape(self.E, 1, 4 * self.A)
+        obs = feats.expand(self.E, self.A, 4 * self.A).contiguous()
+        ended = term | trunc
+        if bool(ended.any()):
+            m = ended[:, None]
+            self.x, self.y = torch.where(m, self.sx, self.x), torch.where(m, self.sy, self.y)
+            self.vx, self.vy = torch.where(m, 0.0, self.vx), torch.where(m, 0.0, self.vy)
+            self.steps = torch.where(ended, 0, self.steps)
+            self.prev_dist = torch.hypot(self.x - self.tx, self.y - self.ty)
+            self.prev_near = self.prev_dist < self.near_r
+            feats = torch.stack([self.x - self.tx, self.y - self.ty, self.vx, self.vy], dim=-1)
+            obs = feats.reshape(self.E, 1, 4 * self.A).expand(self.E, self.A, 4 * self.A).contiguous()
+        return obs, total, term, trunc
+
+
+def check_torch_port(mission) -> None:  # noqa: ANN001
+    """The torch port must match the numpy env step for step (fixed starts, random actions)."""
+    from swarmctl.envs import FormationEnv
+
+    env = FormationEnv(mission, num_envs=16, starts="fixed", seed=0)
+    port = TorchFormationStep(mission, 16)
+    env.reset()
+    port.reset()
+    rng = np.random.default_rng(1)
+    for k in range(3 * mission.training.max_steps_per_episode):
+        a = rng.uniform(-1.2, 1.2, (16, mission.n_drones, 2))
+        obs, rew, term, trunc, _ = env.step(a)
+        t_obs, t_rew, t_term, t_trunc = port.step(a)
+        ok = (np.allclose(obs, t_obs.numpy(), atol=1e-9) and np.allclose(rew, t_rew.numpy(), atol=1e-9)
+              and np.array_equal(term, t_term.numpy()) and np.array_equal(trunc, t_trunc.numpy()))
+        if not ok:
+            raise SystemExit(f"torch port diverges from the numpy env at step {k}; not timing it")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--mission", default=str(ROOT / "missions" / "triangle.yaml"))
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--scale", type=float, default=1.0, help="multiply the step counts (e.g. 0.01 for a smoke run)")
+    ap.add_argument("--torch", action="store_true", help="also time the torch port (backend comparison)")
+    args = ap.parse_args(argv)
+
+    from swarmctl.envs import FormationEnv
+    from swarmctl.mission import load_mission
+
+    m = load_mission(args.mission)
+    steps = {e: max(10, int(n * args.scale)) for e, n in STEPS.items()}
+    common = {"mission": m.name, "num_drones": m.n_drones}
+
+    emit("parallel", 1, time_parallel(m, steps[1], args.repeats), backend="numpy", **common)
+    for e in BATCHED_E:
+        rates = time_batched(lambda n: FormationEnv(m, num_envs=n, seed=0), e, steps[e], args.repeats, m.n_drones)
+        emit("batched", e, rates, backend="numpy", **common)
+    if args.torch:
+        import torch
+
+        torch.set_num_threads(1)
+        check_torch_port(m)
+        with torch.inference_mode():
+            for e in BATCHED_E:
+                rates = time_batched(lambda n: TorchFormationStep(m, n), e, steps[e], args.repeats, m.n_drones)
+                emit("batched", e, rates, backend="torch", **common)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
