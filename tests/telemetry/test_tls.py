@@ -45,5 +45,5 @@ async def test_tls_misconfigurations_cannot_connect(tls_broker: Broker, pki: Pki
         cfg = parse_mqtt_url(url.replace("mqtts://", "mqtt://"), env={})
     with pytest.raises(aiomqtt.MqttError):
         async with asyncio.timeout(10):
-            async with aiomqtt.Client(**client_kwargs(cfg), timeout=1.0):
+            async with aiomqtt.Client(**client_kwargs(cfg), timeout=0.5):
                 pass
