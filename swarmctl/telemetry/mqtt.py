@@ -310,11 +310,16 @@ def _jsonable(x: Any, depth: int = 0) -> Any:
     return str(x)
 
 
+NUM_DECIMALS = 4
+"""Known numeric fields are rounded to this many decimals (0.1 mm, 0.1 ms): smaller messages, and no
+``-4.26e-10`` noise from the estimators."""
+
+
 def _num(v: Any) -> float | None:
     v = _jsonable(v)
     if isinstance(v, bool) or not isinstance(v, int | float):
         return None
-    return float(v)
+    return round(float(v), NUM_DECIMALS) + 0.0  # + 0.0 turns -0.0 into 0.0
 
 
 def _int(v: Any) -> int | None:
@@ -532,7 +537,8 @@ class MqttSink:
         with self._lock:
             if self._closing:
                 return
-            payload = {"v": SCHEMA_VERSION, "mission": self.mission, "seq": self._seq, "stamp_unix_s": time.time()}
+            payload = {"v": SCHEMA_VERSION, "mission": self.mission, "seq": self._seq,
+                       "stamp_unix_s": round(time.time(), 3)}
             payload.update(body)
             self._seq += 1
             if len(self._queue) == self._queue.maxlen:
@@ -628,7 +634,7 @@ class MqttSink:
             "reason": reason,
             "role": self.role,
             "client_id": self.client_id,
-            "stamp_unix_s": time.time(),
+            "stamp_unix_s": round(time.time(), 3),
         }
         return json.dumps(body).encode()
 

@@ -165,3 +165,12 @@ def test_importing_telemetry_does_not_import_the_mqtt_client() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60)
     assert out.stdout.strip() == "[]"
+
+
+def test_numbers_are_rounded_to_a_tenth_of_a_millimetre() -> None:
+    sink = _sink()
+    sink.drone_state(0, {"pos_m": [-4.26e-10, 1.234567891, 5.0], "vel_m_s": np.array([-1e-12, 0.33333333]),
+                         "time_s": 12.3456789})
+    (p,) = _queued(sink)
+    assert p["pos_m"] == [0.0, 1.2346, 5.0] and str(p["pos_m"][0]) == "0.0"
+    assert p["vel_m_s"] == [0.0, 0.3333] and p["time_s"] == 12.3457
