@@ -103,7 +103,7 @@ def _sitl_up(mission, speedup, binary, surrogate, detach, gcs, run_dir, timeout_
         raise MissionError("--surrogate and --binary exclude each other", hint="pick one")
     m = load_mission(mission)
     rd = _run_dir(run_dir)
-    err_console = Console(stderr=True)
+    err_console = Console(stderr=True, width=max(120, Console(stderr=True).width))
     kind = "surrogate copters" if surrogate else "ArduCopter SITL instances"
     title = f"{m.name}: {m.n_drones} {kind}, speedup {speedup:g}"
 

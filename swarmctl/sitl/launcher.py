@@ -32,6 +32,7 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 from swarmctl.errors import MissionError, VehicleError
+from swarmctl.sim.dynamics import DynamicsParams
 from swarmctl.sitl.params import instance_params, write_param_file
 
 STATE_NAME = "state.json"
@@ -158,15 +159,17 @@ def build_argv(
 def surrogate_argv(
     python: str | Path,
     *,
-    mission_path: Path | None,
+    dynamics: DynamicsParams,
     boot_delay_s: float,
     **kwargs,  # noqa: ANN003 - build_argv's keywords
 ) -> list[str]:
-    """The surrogate copter's command line: ``build_argv``'s flags after ``python -m swarmctl.sitl.surrogate_copter``."""
+    """The surrogate copter's command line: ``build_argv``'s flags after ``python -m swarmctl.sitl.surrogate_copter``,
+    then ``--boot-delay-s`` and the mission's ``--dynamics`` (passed as numbers: loading the mission in every
+    copter would cost a second of start-up each)."""
     argv = [str(python), "-m", "swarmctl.sitl.surrogate_copter", *build_argv("x", **kwargs)[1:]]
-    argv += ["--boot-delay-s", f"{boot_delay_s:g}"]
-    if mission_path is not None:
-        argv += ["--mission", str(mission_path)]
+    d = dynamics
+    argv += ["--boot-delay-s", f"{boot_delay_s:g}", "--dynamics",
+             f"{d.max_speed_m_s:g},{d.max_accel_m_s2:g},{d.time_constant_s:g},{d.substeps},{d.control_period_s:g}"]
     return argv
 
 
@@ -209,7 +212,6 @@ def plan_fleet(
     status_base_port: int | None = None,
     instance_base: int = 0,
     gcs: str | None = None,
-    mission_path: Path | None = None,
     boot_delay_s: float = DEFAULT_SURROGATE_BOOT_DELAY_S,
     python: str = sys.executable,
 ) -> list[InstancePlan]:
@@ -236,7 +238,8 @@ def plan_fleet(
             flight_port=flight_base_port + i, status_port=status_base + i, gcs_spec=gcs_spec,
         )
         if binary is None:
-            argv = surrogate_argv(python, mission_path=mission_path, boot_delay_s=boot_delay_s, **common)
+            argv = surrogate_argv(python, dynamics=DynamicsParams.from_mission(mission), boot_delay_s=boot_delay_s,
+                                  **common)
         else:
             argv = build_argv(binary, **common)
         plans.append(InstancePlan(
@@ -613,8 +616,7 @@ class SitlFleet:
         self.plans = plan_fleet(
             self.mission, self.run_dir, binary=binary_path, copter_defaults=copter_defaults, speedup=self.speedup,
             flight_base_port=self.flight_base_port, status_base_port=self.status_base_port,
-            instance_base=self.instance_base, gcs=self.gcs, mission_path=self.mission_path,
-            boot_delay_s=self.boot_delay_s,
+            instance_base=self.instance_base, gcs=self.gcs, boot_delay_s=self.boot_delay_s,
         )
         check_ports(self.plans, real_binary=not self.surrogate)
         write_param_files(self.mission, self.plans, self.speedup)

@@ -1044,8 +1044,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--boot-delay-s", type=float, default=10.0,
                    help="vehicle seconds until the position is available (GUIDED accepted); the GPS fix, "
                    "EKF origin and pre-arm bit come earlier in ArduCopter 4.5.7's proportions")
+    p.add_argument("--dynamics", default=None, metavar="V,A,TAU,SUBSTEPS,PERIOD",
+                   help="the surrogate sim's dynamics: max_speed_m_s,max_accel_m_s2,time_constant_s,substeps,"
+                   "control_period_s (what sitl-up passes, from the mission)")
     p.add_argument("--mission", type=Path, default=None,
-                   help="mission YAML whose dynamics and control period drive the horizontal motion")
+                   help="mission YAML whose dynamics and control period drive the horizontal motion "
+                   "(instead of --dynamics)")
     return p
 
 
@@ -1088,7 +1092,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         except ValueError as err:
             print(f"error: --serial{n}: {err}", file=sys.stderr)
             return 2
-    if args.mission is not None:
+    if args.dynamics is not None:
+        try:
+            v, a, tau, n, period = args.dynamics.split(",")
+            dynamics = DynamicsParams(float(v), float(a), float(tau), int(n), float(period))
+        except ValueError:
+            print(f"error: --dynamics {args.dynamics!r} is not V,A,TAU,SUBSTEPS,PERIOD", file=sys.stderr)
+            return 2
+        if min(dynamics.max_speed_m_s, dynamics.max_accel_m_s2, dynamics.time_constant_s,
+               dynamics.substeps, dynamics.control_period_s) <= 0:
+            print(f"error: --dynamics {args.dynamics!r}: every value must be positive", file=sys.stderr)
+            return 2
+    elif args.mission is not None:
         from swarmctl.mission import load_mission
 
         dynamics = DynamicsParams.from_mission(load_mission(args.mission))

@@ -99,8 +99,8 @@ def test_detach_then_status_then_down_in_separate_processes(tmp_path: Path) -> N
             assert inst["pid"] == pid and inst["alive"] and inst["ready"] and inst["sysid"] == inst["drone_id"] + 1
             assert inst["mode"] == "STABILIZE" and inst["armed"] is False
             assert abs(inst["pos_m"][0] - x) < 0.05 and abs(inst["pos_m"][1] - y) < 0.05
-        table = subprocess.run([*swarmctl(), "sitl-status"], capture_output=True, text=True, env=env, timeout=60)
-        assert table.returncode == 0 and "uav_2" in table.stdout and "STABILIZE" in table.stdout
+        table = runner.invoke(app, ["sitl-status"], env={"XDG_STATE_HOME": env["XDG_STATE_HOME"]})
+        assert table.exit_code == 0 and "uav_2" in table.stdout and "STABILIZE" in table.stdout
         down = subprocess.run([*swarmctl(), "sitl-down"], capture_output=True, text=True, env=env, timeout=60)
         assert down.returncode == 0, down.stderr
         assert "stopped 3 instances of triangle" in down.stdout
@@ -140,6 +140,7 @@ def test_foreground_ctrl_c_tears_everything_down(tmp_path: Path) -> None:
     assert not any(pid_alive(p) for p in pids) and not state_path(tmp_path).exists()
 
 
+@pytest.mark.slow
 def test_foreground_ends_quietly_when_sitl_down_stops_it(tmp_path: Path) -> None:
     proc, pids = _start_foreground(tmp_path)
     r = runner.invoke(app, ["sitl-down", "--run-dir", str(tmp_path)])

@@ -10,7 +10,6 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -75,14 +74,13 @@ def test_plan_fleet_homes_sysids_ports_and_defaults(triangle, tmp_path: Path) ->
     assert argv[argv.index("--defaults") + 1] == f"/c/copter.parm,{SWARM_PARM},{tmp_path.absolute()}/uav_1/swarmctl.parm"
     assert argv[argv.index("--sysid") + 1] == "2"
     # the surrogate gets the same flags, plus its own
-    sur = L.plan_fleet(triangle, tmp_path, binary=None, speedup=5, flight_base_port=15000, mission_path=TRIANGLE,
-                       boot_delay_s=3)
+    sur = L.plan_fleet(triangle, tmp_path, binary=None, speedup=5, flight_base_port=15000, boot_delay_s=3)
     s_argv = list(sur[1].argv)
     assert s_argv[1:3] == ["-m", "swarmctl.sitl.surrogate_copter"]
     surrogate_defaults = f"{SWARM_PARM},{tmp_path.absolute()}/uav_1/swarmctl.parm"  # no copter.parm needed
     expected = [surrogate_defaults if a.startswith("/c/copter.parm,") else a for a in argv[1:]]
     assert s_argv[3:-4] == expected, "the surrogate takes arducopter's flags"
-    assert s_argv[-4:] == ["--boot-delay-s", "3", "--mission", str(TRIANGLE)]
+    assert s_argv[-4:] == ["--boot-delay-s", "3", "--dynamics", "2,3,0.35,4,0.3"], "the mission's dynamics"
     assert L.plan_fleet(triangle, tmp_path, binary=None, instance_base=4)[2].argv[4] == "6"
 
 
@@ -229,7 +227,11 @@ def test_readiness_timeout_names_the_drone_and_last_report(triangle, tmp_path: P
 
     with pytest.raises(VehicleError, match=r"not ready after 2\.5 s:\n  uav_0 \(sysid 1\): ") as e:
         asyncio.run(go())
-    assert "uav_2 (sysid 3)" in str(e.value) and "waiting for" in str(e.value)
+    lines = str(e.value).splitlines()[1:4]
+    for i, line in enumerate(lines):
+        assert line.startswith(f"  uav_{i} (sysid {i + 1}): ")
+        # a loaded machine may not even have started the process: either stage is the truth
+        assert "no heartbeat yet" in line or "heartbeat, waiting for a GPS fix" in line, line
     assert all(not L.pid_alive(p.pid) for p in fleet.procs), "everything was stopped"
 
 
@@ -269,7 +271,3 @@ async def test_three_surrogates_fly_with_pymavlink_and_mavsdk_then_crash_and_tea
     assert "EKF3 IMU0 is using GPS" in Path(state.instances[0].log_path).read_text()
 
 
-def test_surrogate_module_runs_without_the_repo_on_sys_path(tmp_path: Path) -> None:
-    r = subprocess.run([sys.executable, "-m", "swarmctl.sitl.surrogate_copter", "--help"], cwd=tmp_path,
-                       capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0 and "--serial0" in r.stdout

@@ -126,7 +126,7 @@ def take_off(c: Copter, alt_m: float = 5.0) -> None:
     raise AssertionError("takeoff did not reach the altitude")
 
 
-def test_heartbeat_like_arducopter_and_no_streams_until_requested(copter: Copter) -> None:
+def test_heartbeat_streams_and_requests(copter: Copter) -> None:
     hb = copter.recv("HEARTBEAT")
     assert (hb.autopilot, hb.type, hb.custom_mode) == (mav.MAV_AUTOPILOT_ARDUPILOTMEGA, mav.MAV_TYPE_QUADROTOR, 0)
     assert hb.get_srcSystem() == 3 and hb.get_srcComponent() == 1
@@ -138,17 +138,17 @@ def test_heartbeat_like_arducopter_and_no_streams_until_requested(copter: Copter
         if m is not None:
             seen.add(m.get_type())
     assert seen == {"HEARTBEAT"}, "stream rates default to 0: only HEARTBEAT (and event messages)"
+    # SET_MESSAGE_INTERVAL starts one message, interval -1 stops it
     assert copter.set_interval(mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5) == mav.MAV_RESULT_ACCEPTED
     assert copter.recv("GLOBAL_POSITION_INT", 2) is not None
-    assert copter.set_interval(mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0) == mav.MAV_RESULT_ACCEPTED  # -1: stop
+    assert copter.set_interval(mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0) == mav.MAV_RESULT_ACCEPTED
     copter.latest("GLOBAL_POSITION_INT", 0.2)
     assert copter.recv("GLOBAL_POSITION_INT", 0.5) is None
-
-
-def test_request_data_stream_and_request_message(copter: Copter) -> None:
+    # REQUEST_DATA_STREAM sets a stream group's rate
     copter.conn.mav.request_data_stream_send(copter.sysid, 1, mav.MAV_DATA_STREAM_EXTENDED_STATUS, 4, 1)
     st = copter.recv("SYS_STATUS", 2)
     assert st is not None and st.onboard_control_sensors_present & mav.MAV_SYS_STATUS_PREARM_CHECK
+    # REQUEST_MESSAGE: the ack and the message
     copter.conn.mav.command_long_send(copter.sysid, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0,
                                       mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)
     got = {}
@@ -160,6 +160,7 @@ def test_request_data_stream_and_request_message(copter: Copter) -> None:
     av = got["AUTOPILOT_VERSION"]
     assert av.flight_sw_version >> 24 == 4
     assert av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    assert copter.command(mav.MAV_CMD_DO_MOTOR_TEST) == mav.MAV_RESULT_UNSUPPORTED, "not modelled: unsupported"
 
 
 def test_guided_and_arming_refused_until_position(tmp_path: Path) -> None:
@@ -204,7 +205,7 @@ def test_boot_timeline_prearm_then_position(tmp_path: Path) -> None:
         c.stop()
 
 
-def test_fly_guided_velocity_then_guid_timeout_brakes(copter: Copter) -> None:
+def test_flight_velocity_guid_timeout_position_target_loiter_landing_sigterm(copter: Copter) -> None:
     take_off(copter)
     copter.set_interval(mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 10)
     start = copter.latest("LOCAL_POSITION_NED")
@@ -219,43 +220,40 @@ def test_fly_guided_velocity_then_guid_timeout_brakes(copter: Copter) -> None:
     held = copter.latest("LOCAL_POSITION_NED", 0.3)
     assert abs(held.vx) < 0.1 and abs(held.vy) < 0.1
     assert abs(held.z + 5.0) < 0.3, "it holds the altitude"
-
-
-def test_setpoints_ignored_outside_guided_and_loiter_without_rc_lands(copter: Copter) -> None:
-    take_off(copter)
+    # A position target: it goes there (position targets never time out).
+    position_only = 0b110111111000  # 3576: use x, y, z
+    copter.conn.mav.set_position_target_local_ned_send(
+        0, copter.sysid, 1, mav.MAV_FRAME_LOCAL_NED, position_only, 3.0, -4.0, -5.0, 0, 0, 0, 0, 0, 0, 0, 0
+    )
+    time.sleep(1.5)  # 15 s of vehicle time
+    m = copter.latest("LOCAL_POSITION_NED", 0.2)
+    assert math.hypot(m.x - 3.0, m.y + 4.0) < 0.3
+    # LOITER: setpoints are ignored outside GUIDED...
     assert copter.set_mode(LOITER) == mav.MAV_RESULT_ACCEPTED
-    copter.set_interval(mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 10)
     for _ in range(5):
         copter.velocity(2.0, 0.0)
         time.sleep(0.05)
     m = copter.latest("LOCAL_POSITION_NED", 0.1)
     assert abs(m.vx) < 0.2, "SET_POSITION_TARGET_LOCAL_NED is ignored outside GUIDED"
-    # No RC input: LOITER's throttle is at minimum, it descends (2.5 m/s) and lands within ~3 s of vehicle time.
+    # ...and with no RC input its throttle is at minimum: it descends (2.5 m/s) and lands within ~3 s.
     end = time.monotonic() + 3
     landed = False
     while time.monotonic() < end and not landed:
         g = copter.recv("GLOBAL_POSITION_INT", 0.5)
         landed = g is not None and g.relative_alt < 50
     assert landed
-    # ...and disarms after DISARM_DELAY (10 s) on the ground.
+    # It disarms after DISARM_DELAY (10 s) on the ground.
     end = time.monotonic() + 3
-    while time.monotonic() < end:
+    disarmed = False
+    while time.monotonic() < end and not disarmed:
         hb = copter.recv("HEARTBEAT", 0.5)
-        if hb is not None and not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED:
-            return
-    raise AssertionError("never disarmed")
-
-
-def test_position_target_moves_there(copter: Copter) -> None:
-    take_off(copter)
-    copter.set_interval(mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 10)
-    position_only = 0b110111111000  # 3576: use x, y, z
-    copter.conn.mav.set_position_target_local_ned_send(
-        0, copter.sysid, 1, mav.MAV_FRAME_LOCAL_NED, position_only, 3.0, -4.0, -5.0, 0, 0, 0, 0, 0, 0, 0, 0
-    )
-    time.sleep(1.5)  # 15 s of vehicle time; position targets never time out
-    m = copter.latest("LOCAL_POSITION_NED", 0.2)
-    assert math.hypot(m.x - 3.0, m.y + 4.0) < 0.3
+        disarmed = hb is not None and not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+    assert disarmed
+    # SIGTERM: a clean, quick exit.
+    t0 = time.monotonic()
+    assert copter.stop() == 0
+    assert time.monotonic() - t0 < 2
+    assert "stopped" in copter.log_path.read_text()
 
 
 def test_params_read_set_and_47_names(tmp_path: Path) -> None:
@@ -294,22 +292,13 @@ def test_params_read_set_and_47_names(tmp_path: Path) -> None:
         c.stop()
 
 
-def test_sigterm_exits_cleanly(tmp_path: Path) -> None:
-    c = Copter(tmp_path)
-    assert c.recv("HEARTBEAT") is not None
-    t0 = time.monotonic()
-    assert c.stop() == 0
-    assert time.monotonic() - t0 < 2
-    assert "stopped" in c.log_path.read_text()
-
-
-def test_bad_flags_exit_2(tmp_path: Path) -> None:
-    r = subprocess.run([sys.executable, "-m", "swarmctl.sitl.surrogate_copter", "--serial0", "tcp:0:wait"],
-                       capture_output=True, text=True, timeout=30)
-    assert r.returncode == 2 and "not modelled" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "swarmctl.sitl.surrogate_copter", "--home", "nowhere"],
-                       capture_output=True, text=True, timeout=30)
-    assert r.returncode == 2 and "--home" in r.stderr
+def test_bad_flags_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
+    assert sc.main(["--serial0", "tcp:0:wait"]) == 2
+    assert "not modelled" in capsys.readouterr().err
+    assert sc.main(["--home", "nowhere"]) == 2
+    assert "--home" in capsys.readouterr().err
+    assert sc.main(["--dynamics", "2,3,0.35"]) == 2
+    assert "--dynamics" in capsys.readouterr().err
 
 
 def test_horizontal_motion_is_the_surrogate_sims_dynamics() -> None:
