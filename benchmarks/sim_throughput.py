@@ -8,8 +8,9 @@ env-steps/s = step calls x num_envs. ``api: parallel`` is the PettingZoo ``Paral
 actions in, dicts out, ``reset()`` when the episode ends); ``api: batched`` is ``FormationEnv.step`` on
 (E, A, 2) arrays with masked auto-reset. Actions are uniform random in [-1, 1] (precomputed, so the RNG is not
 timed), which makes drones crash, leave and time out, so resets happen throughout. ``env_steps_per_s`` is
-the best of ``--repeats`` timed runs (the least disturbed by other load); ``median`` and ``worst`` give the
-spread.
+the best of ``--repeats`` wall-clock runs (the least disturbed by other load); ``median`` and ``worst`` give
+the spread. ``cpu_env_steps_per_s`` divides by this process's CPU time instead (best run): on a shared
+machine it shows what the code costs when it is not waiting for a core.
 
 ``--torch`` also measures ``backend: torch``: a port of the same step (dynamics, six reward terms, joint
 obs, masked reset to the fixed starts) written in torch with ``torch.set_num_threads(1)``, checked against
@@ -41,7 +42,9 @@ STEPS = {1: 20_000, 64: 5_000, 1024: 1_000, 8192: 150}
 ACTION_BANK = 64
 
 
-def emit(api: str, num_envs: int, rates: list[float], **extra: object) -> None:
+def emit(api: str, num_envs: int, runs: list[tuple[float, float]], **extra: object) -> None:
+    rates = [w for w, _ in runs]
+    cpu_rates = [c for _, c in runs]
     line = {
         "benchmark": "sim_throughput",
         "api": api,
@@ -49,6 +52,7 @@ def emit(api: str, num_envs: int, rates: list[float], **extra: object) -> None:
         "env_steps_per_s": round(max(rates)),
         "median": round(statistics.median(rates)),
         "worst": round(min(rates)),
+        "cpu_env_steps_per_s": round(max(cpu_rates)),
         "repeats": len(rates),
         "threads": 1,
         **extra,
@@ -56,36 +60,50 @@ def emit(api: str, num_envs: int, rates: list[float], **extra: object) -> None:
     print(json.dumps(line), flush=True)
 
 
-def time_parallel(mission, steps: int, repeats: int) -> list[float]:  # noqa: ANN001
+def timed(run) -> tuple[float, float]:  # noqa: ANN001
+    """(wall seconds, this process's CPU seconds) of ``run()``."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    run()
+    return time.perf_counter() - w0, time.process_time() - c0
+
+
+def time_parallel(mission, steps: int, repeats: int) -> list[tuple[float, float]]:  # noqa: ANN001
     from swarmctl.envs.parallel import FormationParallelEnv
 
     env = FormationParallelEnv(mission, seed=0)
     rng = np.random.default_rng(0)
     bank = [{a: rng.uniform(-1, 1, 2) for a in env.possible_agents} for _ in range(ACTION_BANK)]
-    rates = []
-    for _ in range(repeats):
-        env.reset(seed=0)
-        t0 = time.perf_counter()
+
+    def run() -> None:
         for i in range(steps):
             env.step(bank[i % ACTION_BANK])
             if not env.agents:
                 env.reset()
-        rates.append(steps / (time.perf_counter() - t0))
-    return rates
+
+    out = []
+    for _ in range(repeats):
+        env.reset(seed=0)
+        wall_s, cpu_s = timed(run)
+        out.append((steps / wall_s, steps / max(cpu_s, 1e-9)))
+    return out
 
 
-def time_batched(make_env, num_envs: int, steps: int, repeats: int, num_drones: int) -> list[float]:  # noqa: ANN001
+def time_batched(make_env, num_envs: int, steps: int, repeats: int,  # noqa: ANN001
+                 num_drones: int) -> list[tuple[float, float]]:
     env = make_env(num_envs)
     rng = np.random.default_rng(0)
     bank = rng.uniform(-1, 1, (ACTION_BANK, num_envs, num_drones, 2))
-    rates = []
-    for _ in range(repeats):
-        env.reset(seed=0)
-        t0 = time.perf_counter()
+
+    def run() -> None:
         for i in range(steps):
             env.step(bank[i % ACTION_BANK])
-        rates.append(steps * num_envs / (time.perf_counter() - t0))
-    return rates
+
+    out = []
+    for _ in range(repeats):
+        env.reset(seed=0)
+        wall_s, cpu_s = timed(run)
+        out.append((steps * num_envs / wall_s, steps * num_envs / max(cpu_s, 1e-9)))
+    return out
 
 
 class TorchFormationStep:

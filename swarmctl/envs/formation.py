@@ -162,8 +162,9 @@ class FormationEnv:
             raise MissionError(f"unknown start mode {self.start_mode!r}", hint=f"use one of {', '.join(START_MODES)}")
         self.start_jitter_m = float(mission.training.start_jitter_m)
         self.base_starts_m = np.array(mission.starts_m, dtype=np.float64)
-        self.targets_m = np.broadcast_to(np.asarray(mission.targets_m, dtype=np.float64),
-                                         (self.num_envs, self.num_agents, 2)).copy()
+        self._targets_m = np.broadcast_to(np.asarray(mission.targets_m, dtype=np.float64),
+                                          (self.num_envs, self.num_agents, 2)).copy()
+        self._targets_m.setflags(write=False)
         self.seed = mission.training.seed if seed is None else seed
         self.rng = np.random.default_rng(self.seed)
 
@@ -185,6 +186,21 @@ class FormationEnv:
 
     # -- configuration -------------------------------------------------------------------------------------
     @property
+    def targets_m(self) -> np.ndarray:
+        """Each env's drone targets, (E, A, 2), metres; read-only (change them with ``set_targets``)."""
+        return self._targets_m
+
+    def set_targets(self, targets_m: np.ndarray) -> None:
+        """Give every env new targets ((A, 2), or (E, A, 2) per env); they take effect from the next step."""
+        t = np.broadcast_to(np.asarray(targets_m, dtype=np.float64), (self.num_envs, self.num_agents, 2)).copy()
+        if not np.isfinite(t).all():
+            raise MissionError("targets must be finite numbers")
+        t.setflags(write=False)
+        self._targets_m = t
+        self._prev_dist = np.ascontiguousarray(distances_to_targets(self.world.pos_m, t).T)
+        self._prev_near = self._prev_dist < self._near_r
+
+    @property
     def threshold_m(self) -> float:
         """The current success radius d_done, metres."""
         return self._threshold_m
@@ -198,7 +214,7 @@ class FormationEnv:
         self._threshold_m = t
         self._near_r = near_radius(self.reward_params, t)
         # Re-evaluate "was near" against the new zone so the change itself earns no enter/leave reward.
-        np.less(self._prev_dist, self._near_r, out=self._prev_near)
+        self._prev_near = self._prev_dist < self._near_r
 
     # -- episode API ---------------------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict[str, Any]]:
@@ -231,8 +247,9 @@ class FormationEnv:
         pos, vel = world.pos_m, world.vel_m_s
 
         r = self._rewards(pos, self.targets_m, self._prev_dist.T, self._prev_near.T, self._threshold_m)
-        np.copyto(self._prev_dist, r.dist_m.T)
-        np.copyto(self._prev_near, r.near.T)
+        # No copy: the kernel only reads these, and _reset_envs copies before it writes (info shares them).
+        self._prev_dist = r.dist_m.T
+        self._prev_near = r.near.T
         steps = self._steps
         np.add(steps, 1, out=steps)
         np.add(self._return, r.total, out=self._return)
@@ -316,13 +333,15 @@ class FormationEnv:
         self.world.reset(mask, starts)
         pos = self.world.pos_m
         if n == self.num_envs:
-            np.copyto(self._prev_dist, distances_to_targets(pos, self.targets_m).T)
-            np.less(self._prev_dist, self._near_r, out=self._prev_near)
+            self._prev_dist = np.ascontiguousarray(distances_to_targets(pos, self.targets_m).T)
+            self._prev_near = self._prev_dist < self._near_r
             self._steps.fill(0)
             self._return.fill(0.0)
         else:
             idx = np.flatnonzero(mask)
             dist = distances_to_targets(pos[idx], self.targets_m[idx]).T
+            self._prev_dist = self._prev_dist.copy()
+            self._prev_near = self._prev_near.copy()
             self._prev_dist[:, idx] = dist
             self._prev_near[:, idx] = dist < self._near_r
             self._steps[idx] = 0

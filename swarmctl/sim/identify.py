@@ -172,8 +172,10 @@ def _simulate_on_grid(
     vel = np.ascontiguousarray([r.vel_m_s[0] for r in records], dtype=np.float64)
     vel_grid = np.empty((n + 1, r_count, 2))
     vel_grid[0] = vel
+    cmd_now = np.empty((r_count, 2))  # one buffer, so the stepper keeps its cached views of it
     for i in range(n):
-        stepper.step(pos, vel, cmd[i])
+        cmd_now[...] = cmd[i]
+        stepper.step(pos, vel, cmd_now)
         vel_grid[i + 1] = vel
     steps = np.arange(n + 1) * h_s
     out = []
@@ -302,7 +304,7 @@ def fit_dynamics(
             x0 = np.append(x0, 0.25 * max_latency_s)
         x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
         sol = least_squares(residual, x0, bounds=(lo, hi), method="trf", x_scale=1.0, max_nfev=max_nfev, loss=loss, f_scale=f_scale_m_s,
-                            diff_step=1e-4)
+                            diff_step=1e-4, ftol=1e-6, xtol=1e-6)
         nfev += int(sol.nfev)
         if best is None or sol.cost < best.cost:
             best = sol

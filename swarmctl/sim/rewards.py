@@ -190,17 +190,22 @@ class RewardKernel:
         c = np.complex128
         self._pos = np.empty((a, e), dtype=c)
         self._pos_x, self._pos_y = self._pos.real, self._pos.imag
-        self._pos_i, self._pos_j = self._pos[None, :, :], self._pos[:, None, :]
         self._targets = np.empty((a, e), dtype=c)
         self._delta = np.empty((a, e), dtype=c)
         self._delta_x, self._delta_y = self._delta.real, self._delta.imag
         self._f1, self._f2 = np.empty((a, e)), np.empty((a, e))
-        self._diff = np.empty((a, a, e), dtype=c)
-        self._d = np.empty((a, a, e))
-        self._d_flat = self._d.reshape(a * a, e)
-        self._g = np.empty((a, a, e))
-        self._crash_pair = np.empty((a, a, e), dtype=bool)
-        self._diag_inf = np.broadcast_to(_diag_inf(a)[:, :, None], (a, a, e)).copy()
+        # Each unordered pair once: (P, E) with P = A(A-1)/2; a (A, P) incidence matrix sums a pair's term
+        # into both of its drones (one small matmul instead of a scatter).
+        self._pair_i, self._pair_j = (x.astype(np.intp) for x in np.triu_indices(a, k=1))
+        n_pairs = self._pair_i.size
+        self._incidence = np.zeros((a, n_pairs))
+        self._incidence[self._pair_i, np.arange(n_pairs)] = 1.0
+        self._incidence[self._pair_j, np.arange(n_pairs)] = 1.0
+        self._pi, self._pj = np.empty((n_pairs, e), dtype=c), np.empty((n_pairs, e), dtype=c)
+        self._d = np.empty((n_pairs, e))
+        self._g = np.empty((n_pairs, e))
+        self._crash_pair = np.empty((n_pairs, e), dtype=bool)
+        self._inf_e = np.full(e, np.inf)
         self._b1, self._b2 = np.empty((a, e), dtype=bool), np.empty((a, e), dtype=bool)
         self._less, self._greater = np.empty((a, e), dtype=bool), np.empty((a, e), dtype=bool)
         # intp, not uint8: numpy's fancy indexing casts any other index type first (5x slower at E = 1)
@@ -218,6 +223,7 @@ class RewardKernel:
         # index 2 * closer + farther (never both)
         self._progress_table = np.array([0.0, p.progress_worsening, p.progress_improving, 0.0])
         self._pos_obj: np.ndarray | None = None
+        self._targets_obj: np.ndarray | None = None
         self._pos_t: np.ndarray | None = None
 
     def _positions(self, pos_m: np.ndarray) -> np.ndarray:
@@ -241,8 +247,11 @@ class RewardKernel:
         t = list(terms)
         pos = self._pos
         np.copyto(pos, self._positions(pos_m))
-        tg = as_complex(targets_m)
-        np.copyto(self._targets, tg[:, None] if tg.ndim == 1 else tg.T)
+        if targets_m is not self._targets_obj:
+            tg = as_complex(targets_m)
+            np.copyto(self._targets, tg[:, None] if tg.ndim == 1 else tg.T)
+            # A read-only array cannot change under us: convert it once. Writable ones every call.
+            self._targets_obj = None if targets_m.flags.writeable else targets_m
         # target: -c1 * L1 distance
         np.subtract(pos, self._targets, out=self._delta)
         np.abs(self._delta_x, out=self._f1)
@@ -251,19 +260,23 @@ class RewardKernel:
         np.multiply(t[0], self._neg_c1, out=t[0])
         dist = np.abs(self._delta)
 
-        # danger: the APF, summed over the other drones j (the diagonal is +inf, so it contributes 0)
-        np.subtract(self._pos_i, self._pos_j, out=self._diff)
-        d = self._d
-        np.abs(self._diff, out=d)
-        np.add(d, self._diag_inf, out=d)
-        g = self._g
-        np.subtract(self._s1, d, out=g)
-        np.maximum(g, self._zero, out=g)
-        np.multiply(g, self._neg_c2, out=g)
-        np.less_equal(d, self._s2, out=self._crash_pair)
-        np.copyto(g, self._neg_r_crash, where=self._crash_pair)
-        np.add.reduce(g, axis=0, out=t[1])
-        min_sep = np.minimum.reduce(self._d_flat, axis=0)
+        # danger: the APF per pair, added to both drones of the pair
+        if self._pair_i.size:
+            pi, pj, d, g = self._pi, self._pj, self._d, self._g
+            np.take(pos, self._pair_i, axis=0, out=pi)
+            np.take(pos, self._pair_j, axis=0, out=pj)
+            np.subtract(pi, pj, out=pi)
+            np.abs(pi, out=d)
+            np.subtract(self._s1, d, out=g)
+            np.maximum(g, self._zero, out=g)
+            np.multiply(g, self._neg_c2, out=g)
+            np.less_equal(d, self._s2, out=self._crash_pair)
+            np.copyto(g, self._neg_r_crash, where=self._crash_pair)
+            np.matmul(self._incidence, g, out=t[1])
+            min_sep = np.minimum.reduce(d, axis=0)
+        else:
+            t[1].fill(0.0)
+            min_sep = self._inf_e.copy()
 
         # done: bonus inside the stage's success radius
         inside = dist < threshold_m

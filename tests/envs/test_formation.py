@@ -245,3 +245,18 @@ def test_actions_are_clipped_to_the_unit_box():
     oa, *_ = env_a.step(big)
     ob, *_ = env_b.step(np.ones((1, 3, 2)))
     np.testing.assert_array_equal(oa, ob)
+
+
+def test_targets_are_read_only_and_set_targets_moves_them():
+    env = FormationEnv(mission(), num_envs=2)
+    env.reset()
+    with pytest.raises(ValueError, match="read-only"):
+        env.targets_m[0, 0, 0] = 1.0
+    new = np.array([[1.0, 1.0], [5.0, 5.0], [-5.0, 5.0]])
+    env.set_targets(new)
+    np.testing.assert_array_equal(env.targets_m[1], new)
+    obs, rew, *_ , info = env.step(np.zeros((2, 3, 2)))
+    np.testing.assert_allclose(info["dist_m"][0], np.linalg.norm(env.world.pos_m[0] - new, axis=-1))
+    np.testing.assert_allclose(obs[0, 0, :2], env.world.pos_m[0, 0] - new[0])
+    with pytest.raises(MissionError, match="finite"):
+        env.set_targets(np.full((3, 2), np.nan))
