@@ -97,3 +97,38 @@ def test_monitor_state_renders_what_it_got() -> None:
     assert "2.5" in text  # message age
     assert "last command: land REJECTED (stale)" in text
     assert (state.messages, state.unreadable) == (3, 1)
+
+
+def test_mqtt_command_user_errors() -> None:
+    runner = CliRunner()
+    base = ["mqtt-command", "--mqtt", "mqtt://127.0.0.1:1/p"]
+    env = {"SWARMCTL_CMD_SECRET": "x" * 20, "SWARMCTL_MQTT_URL": ""}
+    r = runner.invoke(app, [*base, "explode", "--mission", "tri"], env=env)
+    assert r.exit_code == 2 and "unknown command 'explode'" in r.output and "hold, resume, land, rtl, abort" in r.output
+    r = runner.invoke(app, [*base, "hold"], env=env)
+    assert r.exit_code == 2 and "--mission is required" in r.output
+    r = runner.invoke(app, [*base, "hold", "--mission", "tri"], env={**env, "SWARMCTL_CMD_SECRET": ""})
+    assert r.exit_code == 2 and "SWARMCTL_CMD_SECRET is not set" in r.output
+    r = runner.invoke(app, [*base, "hold", "--mission", "tri", "--operator", "bad name"], env=env)
+    assert r.exit_code == 2 and "--operator 'bad name'" in r.output
+
+
+def test_open_sink_warns_when_the_broker_is_not_up(capsys, monkeypatch) -> None:
+    monkeypatch.delenv("SWARMCTL_MQTT_URL", raising=False)
+    from swarmctl.cli.mqtt_options import open_sink_from_options, sink_summary
+    from swarmctl.telemetry.sink import NullSink
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t0 = time.monotonic()
+    sink = open_sink_from_options(f"mqtt://127.0.0.1:{port}/p", mission_name="tri", role="train",
+                                  connect_timeout_s=0.5)
+    try:
+        assert time.monotonic() - t0 < 2.0
+        sink.training_progress({"episode": 1})  # queued, never raises
+        assert "cannot reach the MQTT broker mqtt://127.0.0.1:" in capsys.readouterr().err
+    finally:
+        sink.close()
+    assert sink_summary(sink) == "telemetry: 0 messages sent, 0 dropped (queue full), 1 unsent, 0 reconnects"
+    assert isinstance(open_sink_from_options(None, mission_name="tri", role="train"), NullSink)
