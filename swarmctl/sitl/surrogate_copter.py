@@ -786,6 +786,8 @@ class SurrogateCopter:
         target = getattr(msg, "target_system", None)
         if target not in (None, 0, self.sysid):
             return
+        if getattr(msg, "target_component", 0) not in (0, mav.MAV_COMP_ID_AUTOPILOT1):
+            return  # addressed to another component of this system (a camera, a gimbal)
         if t == "HEARTBEAT":
             if msg.get_srcSystem() == int(self.params.get("SYSID_MYGCS")):
                 self.s.gcs_heartbeat_s = now_s

@@ -73,11 +73,14 @@ def pymavlink_fly(url: str, sysid: int, fly_wall_s: float = 0.5) -> tuple[float,
         c.close()
 
 
-async def mavsdk_fly(urls: dict[int, str], fly_wall_s: float = 0.6) -> dict[int, float]:
+async def mavsdk_fly(
+    urls: dict[int, str], fly_wall_s: float = 0.6, expect_params: dict[str, float] | None = None
+) -> dict[int, float]:
     """One Mavsdk, several connections: health, arm, take off, offboard velocity 1 m/s north; returns north moved."""
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.offboard import OffboardAsync
+    from mavsdk.asyncio.plugins.param import ParamAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
     from mavsdk.plugins.offboard import VelocityNedYaw
 
@@ -97,6 +100,9 @@ async def mavsdk_fly(urls: dict[int, str], fly_wall_s: float = 0.6) -> dict[int,
         async def fly(sysid: int) -> None:
             s = systems[sysid]
             tel, act, off = TelemetryAsync(s), ActionAsync(s), OffboardAsync(s)
+            for name, value in (expect_params or {}).items():  # the parameter files reached the vehicle
+                got = await ParamAsync(s).get_param_float(name)
+                assert abs(got - value) < 1e-6, (sysid, name, got, value)
             async with asyncio.timeout(10):
                 async for ok in tel.subscribe_health_all_ok():
                     if ok:

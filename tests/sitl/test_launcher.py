@@ -259,7 +259,8 @@ async def test_three_surrogates_fly_with_pymavlink_and_mavsdk_then_crash_and_tea
         # drone 0 with pymavlink, drones 1 and 2 with mavsdk
         east_m, alt_m = await asyncio.to_thread(flying.pymavlink_fly, state.instances[0].pymavlink_url, 1)
         assert 5.0 < east_m < 15.0 and abs(alt_m - 3.0) < 0.3  # ~0.5 s wall = ~5 s of vehicle time at 2 m/s
-        moved = await flying.mavsdk_fly({i.sysid: i.mavsdk_url for i in state.instances[1:]})
+        moved = await flying.mavsdk_fly({i.sysid: i.mavsdk_url for i in state.instances[1:]},
+                                        expect_params={"GUID_TIMEOUT": 2.0, "FS_GCS_TIMEOUT": 30.0})
         assert all(3.0 < m < 9.0 for m in moved.values()), moved  # ~6 s of vehicle time at 1 m/s
         # SIGKILL one copter: reported with the drone and the signal
         os.kill(state.instances[2].pid, signal.SIGKILL)

@@ -47,7 +47,8 @@ async def test_three_real_arducopters_ready_at_their_starts_and_fly(tmp_path: Pa
             assert abs(st.pos_m[0] - start[0]) < 0.5 and abs(st.pos_m[1] - start[1]) < 0.5
         east_m, alt_m = await asyncio.to_thread(flying.pymavlink_fly, state.instances[0].pymavlink_url, 1, 1.0)
         assert east_m > 3.0 and abs(alt_m - 3.0) < 0.5  # 1 s wall = 5 s of vehicle time at 2 m/s, after the ramp
-        moved = await flying.mavsdk_fly({i.sysid: i.mavsdk_url for i in state.instances[1:]}, fly_wall_s=1.2)
+        moved = await flying.mavsdk_fly({i.sysid: i.mavsdk_url for i in state.instances[1:]}, fly_wall_s=1.2,
+                                        expect_params={"GUID_TIMEOUT": 1.0, "FS_GCS_TIMEOUT": 15.0})
         assert all(m > 2.0 for m in moved.values()), moved
         pids = [i.pid for i in state.instances]
     assert not any(L.pid_alive(p) for p in pids)
