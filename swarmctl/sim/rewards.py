@@ -228,10 +228,13 @@ class RewardKernel:
 
     def _positions(self, pos_m: np.ndarray) -> np.ndarray:
         # A World hands back the same position array every step: build its complex (A, E) view once.
-        if pos_m is not self._pos_obj:
-            self._pos_t = as_complex(pos_m).T
-            self._pos_obj = pos_m
-        return self._pos_t
+        if pos_m is self._pos_obj:
+            return self._pos_t
+        pos_t = as_complex(pos_m).T
+        # Only a view of the caller's own memory may be reused; as_complex copies other layouts.
+        if pos_m.flags.c_contiguous and pos_m.dtype == np.float64:
+            self._pos_obj, self._pos_t = pos_m, pos_t
+        return pos_t
 
     def __call__(
         self,

@@ -260,3 +260,35 @@ def test_targets_are_read_only_and_set_targets_moves_them():
     np.testing.assert_allclose(obs[0, 0, :2], env.world.pos_m[0, 0] - new[0])
     with pytest.raises(MissionError, match="finite"):
         env.set_targets(np.full((3, 2), np.nan))
+
+
+class StridedWorld(SurrogateWorld):
+    """A world whose position array is a non-contiguous view that is updated in place (like a live world)."""
+
+    def __init__(self, *args):
+        super().__init__(*args)
+        self._big = np.zeros((self.num_envs, self.num_drones, 4))
+
+    @property
+    def pos_m(self):
+        self._big[..., ::2] = super().pos_m
+        return self._view
+
+    def reset(self, mask, starts_m):
+        super().reset(mask, starts_m)
+        self._view = self._big[..., ::2]
+
+
+def test_a_world_with_strided_state_gives_the_same_rollout():
+    m = mission()
+    a = FormationEnv(m, num_envs=2, starts="random", seed=2)
+    b = FormationEnv(m, world=StridedWorld(DynamicsParams.from_mission(m), 2, 3), starts="random", seed=2)
+    oa, _ = a.reset()
+    ob, _ = b.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        act = rng.uniform(-1, 1, (2, 3, 2))
+        oa, ra, *_ = a.step(act)
+        ob, rb, *_ = b.step(act)
+        np.testing.assert_array_equal(oa, ob)
+        np.testing.assert_array_equal(ra, rb)
