@@ -102,9 +102,9 @@ async def test_fly_with_mqtt_survives_a_broker_restart(broker: Broker, paho_subs
     pids = [i.pid for i in fleet.state.instances]
     sub = paho_subscriber(broker.cfg("monitor"), f"swarmctl/swarm/{NAME}/#")
     log = tmp_path / "flight.jsonl"
-    # --hold-s 40 vehicle seconds = 5 s wall at speedup 8: the window for the restart and the commands.
+    # --hold-s 56 vehicle seconds = 7 s wall at speedup 8: the window for the restart and the commands.
     argv = [sys.executable, "-m", "swarmctl", "fly", str(mission_path), "--run-dir", str(fleet.run_dir), "--yes",
-            "--log", str(log), "--policy", "greedy", "--hold-s", "40", "--mqtt", broker.url("vehicle")]
+            "--log", str(log), "--policy", "greedy", "--hold-s", "56", "--mqtt", broker.url("vehicle")]
     env = {**os.environ, "SWARMCTL_CMD_SECRET": SECRET, "SWARMCTL_MQTT_URL": ""}
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env)
     try:

@@ -27,21 +27,28 @@ def test_monitor_shows_a_running_swarm(broker: Broker, sim_loop) -> None:
     sink = MqttSink(broker.cfg("vehicle"), "triangle", role="fly", rate_hz=10.0).start()
     assert sink.wait_connected(5.0)
 
+    stepping = threading.Event()
+    stop = threading.Event()
+
     def publish() -> None:
-        sim_loop(sink, steps=90, period_s=0.02)
+        while not stop.is_set():  # 1 s loops until the monitor has run
+            sim_loop(sink, steps=50, period_s=0.02, on_start=lambda _: stepping.set())
 
     def train() -> None:
-        for episode in range(18):
+        episode = 0
+        while not stop.is_set():
             sink.training_progress({"stage": 1, "threshold_m": 2.0, "episode": episode, "success_rate": 0.85})
+            episode += 1
             time.sleep(0.1)
 
     threads = [threading.Thread(target=f, daemon=True) for f in (publish, train)]
     for t in threads:
         t.start()
     try:
-        time.sleep(0.3)
-        result = _run(["monitor", "--mqtt", broker.url("monitor"), "--duration", "1.2", "--plain"])
+        assert stepping.wait(30.0), "the surrogate loop never started"
+        result = _run(["monitor", "--mqtt", broker.url("monitor"), "--duration", "1.5", "--plain"])
     finally:
+        stop.set()
         for t in threads:
             t.join(10)
         sink.close()
