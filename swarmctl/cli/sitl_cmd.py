@@ -42,6 +42,7 @@ def _status_table(statuses, title: str):  # noqa: ANN001, ANN202 - rich objects 
     return t
 
 
+@reports_user_errors
 def sitl_up(
     mission: Annotated[Path, typer.Argument(help="Mission YAML file: one instance per drone.", show_default=False)],
     speedup: Annotated[float, typer.Option(help="Vehicle time per wall time (SITL --speedup).")] = 1.0,
@@ -82,13 +83,6 @@ def sitl_up(
 
     Flight clients connect to each drone's mavsdk_url, udpin://127.0.0.1:BASE+i. See docs/sitl.md.
     """
-    _sitl_up(mission, speedup, binary, surrogate, detach, gcs, run_dir, timeout_s, base_port, instance_base,
-             boot_delay_s)
-
-
-@reports_user_errors
-def _sitl_up(mission, speedup, binary, surrogate, detach, gcs, run_dir, timeout_s, base_port, instance_base,  # noqa: ANN001
-             boot_delay_s) -> None:
     import asyncio
     import signal
 
@@ -139,6 +133,7 @@ def _sitl_up(mission, speedup, binary, surrogate, detach, gcs, run_dir, timeout_
         raise Interrupted(f"sitl-up interrupted: every instance in {rd} was stopped") from None
 
 
+@reports_user_errors
 def sitl_status(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
     run_dir: RunDir = None,
@@ -150,11 +145,6 @@ def sitl_status(
 
     It listens on each instance's status link (UDP 127.0.0.1:BASE+100+i), not on the flight links.
     """
-    _sitl_status(as_json, run_dir, timeout_s)
-
-
-@reports_user_errors
-def _sitl_status(as_json: bool, run_dir: Path | None, timeout_s: float) -> None:
     import asyncio
     from dataclasses import asdict
 
@@ -185,6 +175,7 @@ def _sitl_status(as_json: bool, run_dir: Path | None, timeout_s: float) -> None:
     Console(width=max(120, Console().width)).print(t)
 
 
+@reports_user_errors
 def sitl_down(
     run_dir: RunDir = None,
     grace_s: Annotated[float, typer.Option(help="Seconds between SIGTERM and SIGKILL.")] = 5.0,
@@ -193,11 +184,6 @@ def sitl_down(
 
     Each process group sitl-up started (and nothing else) gets SIGTERM, then SIGKILL after the grace period.
     """
-    _sitl_down(run_dir, grace_s)
-
-
-@reports_user_errors
-def _sitl_down(run_dir: Path | None, grace_s: float) -> None:
     from swarmctl.sitl.launcher import state_path, stop_fleet
 
     rd = _run_dir(run_dir)

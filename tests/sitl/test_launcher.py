@@ -180,6 +180,41 @@ def test_zombie_is_not_alive_and_reused_pid_is_left_alone() -> None:
             other.wait()
 
 
+def _instance(pid: int, ticks: int | None, drone_id: int = 0, status_port: int = 1) -> L.InstanceState:
+    return L.InstanceState(drone_id=drone_id, sysid=drone_id + 1, pid=pid, pgid=pid, pid_start_ticks=ticks,
+                           instance=drone_id, workdir="", log_path="", flight_port=1, status_port=status_port,
+                           mavsdk_url="udpin://127.0.0.1:1", pymavlink_url="", status_url="", home=(0, 0, 0))
+
+
+def _state(tmp_path: Path, instances: list[L.InstanceState]) -> L.FleetState:
+    return L.FleetState(run_dir=str(tmp_path), binary="b", version="v", speedup=1.0, surrogate=True,
+                        mission_path=None, mission_name="m", origin=(0.0, 0.0, 0.0), detached=True, owner_pid=1,
+                        created_unix=0.0, instances=instances)
+
+
+def test_a_running_swarm_in_the_run_dir_is_not_overwritten(triangle, tmp_path: Path) -> None:  # noqa: ANN001
+    live = subprocess.Popen(["sleep", "30"], start_new_session=True)
+    try:
+        L.write_state(tmp_path, _state(tmp_path, [_instance(live.pid, L.proc_start_ticks(live.pid))]))
+        fleet = L.SitlFleet(triangle, run_dir=tmp_path, surrogate=True, flight_base_port=free_base_port())
+        with pytest.raises(VehicleError, match="is still running"):
+            asyncio.run(fleet.start())
+        assert fleet.procs == [] and L.state_path(tmp_path).exists()
+    finally:
+        live.kill()
+        live.wait()
+
+
+def test_status_of_a_dead_instance(tmp_path: Path) -> None:
+    dead = subprocess.Popen(["sleep", "30"])
+    ticks = L.proc_start_ticks(dead.pid)  # so a reuse of the pid cannot make it look alive
+    dead.kill()
+    dead.wait()
+    reports = asyncio.run(L.query_fleet(_state(tmp_path, [_instance(dead.pid, ticks)]), timeout_s=0.5))
+    assert reports[0].alive is False and reports[0].ready is False and reports[0].link == "down"
+    assert reports[0].stage == "process not running" and reports[0].pos_m is None
+
+
 # ------------------------------------------------------------------------------------------ failures while starting
 def _fake_binary(tmp_path: Path, script: str, with_defaults: bool = True):  # noqa: ANN202
     exe = tmp_path / "arducopter"
