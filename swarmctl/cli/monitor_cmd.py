@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import dataclasses
 import json
 import time
@@ -188,6 +187,8 @@ async def _connect_error(err: Exception, cfg: Any) -> SwarmctlError:
 
 
 async def _monitor(cfg: Any, mission: str | None, duration_s: float, live: bool) -> MonitorState:
+    import asyncio
+
     import aiomqtt
     from rich.console import Console
     from rich.live import Live
@@ -247,6 +248,8 @@ def monitor(
     mqtt_key: MqttKeyOption = None,
 ) -> None:
     """Live terminal view of running swarms (drone states, swarm status, training, commands), read from MQTT."""
+    import asyncio
+
     from rich.console import Console
 
     if plain and duration_s <= 0:
@@ -261,6 +264,8 @@ def monitor(
 
 
 async def _send(cfg: Any, mission: str, payload: bytes, nonce: str, wait_s: float) -> dict[str, Any] | None:
+    import asyncio
+
     import aiomqtt
 
     from swarmctl.telemetry.mqtt import client_kwargs
@@ -304,6 +309,8 @@ def mqtt_command(
     mqtt_key: MqttKeyOption = None,
 ) -> None:
     """Send a signed operator command to the whole swarm (HMAC with $SWARMCTL_CMD_SECRET); wait for the answer."""
+    import asyncio
+
     from swarmctl.telemetry.commands import load_secret, sign_command
 
     name = _mission_name(mission) if mission else None

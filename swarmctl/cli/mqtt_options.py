@@ -23,7 +23,6 @@ Operator commands for a flight (inside the flight's event loop)::
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import os
 import sys
@@ -34,6 +33,8 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 if TYPE_CHECKING:
+    import asyncio
+
     from swarmctl.mission import Mission
     from swarmctl.telemetry.mqtt import MqttConfig
     from swarmctl.telemetry.sink import TelemetrySink
@@ -171,6 +172,7 @@ async def operator_commands(
     Raises:
         MissionError: the secret is set but too short.
     """
+    import asyncio
     import time
 
     from swarmctl.telemetry.commands import ENV_SECRET, CommandVerifier, command_stream, load_secret
