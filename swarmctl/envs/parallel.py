@@ -74,7 +74,7 @@ class FormationParallelEnv(ParallelEnv):
         self.agents = self.possible_agents[:]
         self._state = self.env.joint_obs()[0]
         self.last_info = info
-        return {a: obs[0, i] for i, a in self._index}, {a: {} for a in self.possible_agents}
+        return dict(zip(self.possible_agents, obs[0], strict=True)), {a: {} for a in self.possible_agents}
 
     def step(self, actions: dict[str, np.ndarray]) -> tuple[
         dict[str, np.ndarray], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict]
@@ -100,7 +100,7 @@ class FormationParallelEnv(ParallelEnv):
             self._state = info["final_joint_obs"][0]
         t, u = bool(term[0]), bool(trunc[0])
         return (
-            {a: obs[0, i] for i, a in self._index},
+            dict(zip(self.possible_agents, obs[0], strict=True)),
             dict(zip(agents, rew[0].tolist(), strict=True)),
             dict.fromkeys(agents, t),
             dict.fromkeys(agents, u),
