@@ -79,3 +79,87 @@ def plot_trajectories(
     out = Path(path)
     fig.savefig(out)
     return out
+
+
+def plot_flightlog(path: str | Path, record, title: str = "") -> Path:  # noqa: ANN001 - a FlightRecord
+    """Draw a flight log (``swarmctl.telemetry.flightlog.read_flightlog``): the trajectories in the mission
+    frame, the formation error (RMS distance to the targets) over time, and the minimum pairwise separation
+    over time against the safety minimum; steps where the safety monitor held or shielded are shaded.
+
+    Shapes:
+        record.pos_m: (T, A, 2); record.t_s, record.formation_error_m, record.min_separation_m: (T,).
+
+    Returns:
+        The path written.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Circle, Rectangle
+
+    h = record.header
+    pos = np.asarray(record.pos_m, dtype=np.float64)
+    starts = record.starts_m
+    targets = record.targets_m
+    num_drones = targets.shape[0] if targets.size else (pos.shape[1] if pos.ndim == 3 else 0)
+    names = h.get("agent_names") or [f"uav_{i}" for i in range(num_drones)]
+    threshold_m = float(h.get("threshold_m", 0.0) or 0.0)
+    min_sep_m = h.get("min_separation_m")
+    t = np.asarray(record.t_s, dtype=np.float64)
+
+    fig = Figure(figsize=(13.0, 5.2), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 3, 1)
+    fence = h.get("geofence")
+    if fence:
+        (x0, y0), (x1, y1) = fence
+        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor="0.6", lw=1, label="geofence"))
+    for i in range(num_drones):
+        c = f"C{i % 10}"
+        if pos.shape[0]:
+            ax.plot(pos[:, i, 0], pos[:, i, 1], "-", color=c, lw=1.6, label=names[i])
+            ax.plot(*pos[-1, i], "s", color=c, ms=5)
+        if starts.size:
+            ax.plot(*starts[i], "o", color=c, ms=8, mfc="white", mew=2)
+        if targets.size:
+            ax.plot(*targets[i], "x", color=c, ms=10, mew=2)
+            if threshold_m > 0:
+                ax.add_patch(Circle(tuple(targets[i]), threshold_m, fill=False, edgecolor=c, linestyle="--", lw=1))
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x east (m)")
+    ax.set_ylabel("y north (m)")
+    ax.set_title("trajectories (o start, x target, square end)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=7)
+
+    def shade(axis) -> None:  # noqa: ANN001
+        for k, action in enumerate(record.actions):
+            if action != "FLY" and k + 1 < len(t):
+                axis.axvspan(t[k], t[k + 1], color="tab:red", alpha=0.15, lw=0)
+
+    ax2 = fig.add_subplot(1, 3, 2)
+    ax2.plot(t, record.formation_error_m, "-", color="C0", label="RMS distance to targets")
+    if threshold_m > 0:
+        ax2.axhline(threshold_m, color="k", linestyle="--", lw=1, label=f"success radius {threshold_m:g} m")
+    shade(ax2)
+    ax2.set_xlabel("vehicle time (s)")
+    ax2.set_ylabel("formation error (m)")
+    ax2.set_title("formation error")
+    ax2.grid(True, alpha=0.3)
+    ax2.legend(loc="best", fontsize=7)
+
+    ax3 = fig.add_subplot(1, 3, 3)
+    ax3.plot(t, record.min_separation_m, "-", color="C1", label="min pairwise separation")
+    if min_sep_m:
+        ax3.axhline(float(min_sep_m), color="tab:red", linestyle="--", lw=1, label=f"safety minimum {min_sep_m:g} m")
+    shade(ax3)
+    ax3.set_xlabel("vehicle time (s)")
+    ax3.set_ylabel("separation (m)")
+    ax3.set_title("minimum separation (red: monitor held/landed)")
+    ax3.grid(True, alpha=0.3)
+    ax3.legend(loc="best", fontsize=7)
+    summary = record.summary or {}
+    fig.suptitle(title or f"{h.get('mission', '?')}: {h.get('policy', '?')} -> {summary.get('outcome', 'no summary')}")
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out)
+    return out

@@ -33,16 +33,20 @@ def _root(
 
 
 # Command groups register themselves; keep one line per module.
+from swarmctl.cli import fly_cmd  # noqa: E402
 from swarmctl.cli import identify_cmd  # noqa: E402
 from swarmctl.cli import mission_cmd  # noqa: E402
 from swarmctl.cli import monitor_cmd  # noqa: E402
+from swarmctl.cli import plot_cmd  # noqa: E402
 from swarmctl.cli import sim_cmd  # noqa: E402
 from swarmctl.cli import sitl_cmd  # noqa: E402
 from swarmctl.cli import sitl_fetch_cmd  # noqa: E402
 
 identify_cmd.register(app)
+fly_cmd.register(app)
 mission_cmd.register(app)
 monitor_cmd.register(app)
+plot_cmd.register(app)
 sim_cmd.register(app)
 sitl_cmd.register(app)
 sitl_fetch_cmd.register(app)

@@ -208,6 +208,10 @@ class Preflight:
         return [r for r in self.rows if r.status == "fail"]
 
 
+WATCHDOG_MIN_WALL_S = 0.5
+"""The watchdog never fires on a shorter silence than this (wall seconds): asyncio jitter on a busy computer
+must not land a swarm. By default it fires after three control periods of vehicle time."""
+
 MAVSDK_GCS_SYSID = 245
 """The sysid MAVSDK's ground-station configuration sends heartbeats as."""
 
@@ -279,7 +283,7 @@ class FlyOptions:
     max_steps: int = 200
     land_timeout_s: float = 90.0
     watchdog_timeout_wall_s: float | None = None
-    """None: three control periods of vehicle time in wall seconds, at least 1 s."""
+    """None: three control periods of vehicle time in wall seconds, at least ``WATCHDOG_MIN_WALL_S``."""
 
 
 @dataclass
@@ -348,7 +352,7 @@ class _Flight:
         self.t0 = self.clock.now_s()
         wd_s = opts.watchdog_timeout_wall_s
         if wd_s is None:
-            wd_s = max(1.0, self.clock.wall_s(3 * self.mission.control_period_s))
+            wd_s = max(WATCHDOG_MIN_WALL_S, self.clock.wall_s(3 * self.mission.control_period_s))
         self.watchdog = Watchdog(wd_s, self.clock.wall_s(self.params.hold_grace_s),
                                  on_stall=self._watchdog_hold, on_grace=self._watchdog_land)
         self.policy_ms: list[float] = []
@@ -433,11 +437,16 @@ class _Flight:
         t_policy0 = self.clock.now_s()
         next_s = t_policy0
         held_since: float | None = None
+        last_step_s = period
+        prev_now: float | None = None
         for step in itertools.count():
             self.watchdog.beat()
             if self.watchdog.tripped:
                 raise FlightAborted(f"watchdog: {self.watchdog.tripped}")
             now = self.clock.now_s()
+            if prev_now is not None:
+                last_step_s = now - prev_now
+            prev_now = now
             snap, alt = swarm.state()
             holding = held_since is not None
             if holding:
@@ -448,7 +457,11 @@ class _Flight:
                 actions = self.policy.act(pos, snap.vel_m_s)
                 self.policy_ms.append((time.perf_counter() - c0) * 1e3)
                 proposed = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0) * self.mission.dynamics.max_speed_m_s
-            verdict, self.state = evaluate(self.state, snap, proposed, now, self.params, self._operator_commands())
+            # The shields predict over the time these commands will really be in force: a control loop that
+            # ran late (a busy computer, or SITL at speedup) is expected to be late again.
+            horizon_s = max(period, 1.5 * last_step_s)
+            verdict, self.state = evaluate(self.state, snap, proposed, now, self.params, self._operator_commands(),
+                                           horizon_s)
             if verdict.action == Action.FLY and verdict.trips:
                 self.result.shield_interventions += 1
             elif verdict.action == Action.HOLD and verdict.trips:

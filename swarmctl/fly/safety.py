@@ -193,10 +193,16 @@ def _pair_required_m(pos_m: np.ndarray, vel_m_s: np.ndarray, i: int, j: int, p: 
 
 
 def _pair_violates(r0: np.ndarray, w: np.ndarray, required_m: float, horizon_s: float) -> bool:
-    """Predicted to end up closer than ``required_m`` and closer than now (so moving apart is always allowed)."""
-    d_now = float(np.hypot(*r0))
-    d_min = float(segment_min_distance(r0, w, horizon_s))
-    return d_min < min(required_m, d_now) - 1e-9
+    """The pair is closing in (``r0 . w < 0``) and is, or is predicted to come, inside ``required_m``.
+
+    A pair that is not closing in never violates, so moving apart (or sideways) is always allowed. The
+    closing test is an exact sign, with no tolerance: a tolerance on distances made the rule non-monotone at
+    the boundary (found by the property test)."""
+    if not float(r0[0] * w[0] + r0[1] * w[1]) < 0.0:
+        return False
+    if float(np.hypot(*r0)) < required_m:
+        return True
+    return float(segment_min_distance(r0, w, horizon_s)) < required_m
 
 
 def _pair_scale(r0: np.ndarray, w: np.ndarray, required_m: float, horizon_s: float) -> float:
@@ -215,7 +221,7 @@ def _pair_scale(r0: np.ndarray, w: np.ndarray, required_m: float, horizon_s: flo
 
 
 def separation_shield(
-    pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray, p: SafetyParams
+    pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray, p: SafetyParams, horizon_s: float | None = None
 ) -> tuple[np.ndarray, tuple[Trip, ...]]:
     """Slow or stop every pair predicted to come within the minimum separation during the next period.
 
@@ -223,14 +229,16 @@ def separation_shield(
     its closest approach is below ``min_separation_m`` plus a braking margin (from the current closing speed)
     and below the distance it has now. Both commands of a violating pair are scaled by the largest factor that
     clears it; a drone in several pairs takes the smallest factor. A pair still violating after three passes
-    is stopped (both commands zero, which cannot bring it closer).
+    is stopped (both commands zero, which cannot bring it closer). ``horizon_s`` (default: the control period)
+    is how long the commands will be in force; the runtime passes the longer of the period and the time its
+    last step really took, so a late control loop is predicted as late.
 
     Shapes:
         pos_m, vel_m_s, cmd_m_s: (A, 2). Returns the shielded commands (A, 2) and the trips.
     """
     a = pos_m.shape[0]
     cmd = np.array(cmd_m_s, dtype=np.float64, copy=True)
-    horizon_s = p.control_period_s
+    horizon_s = p.control_period_s if horizon_s is None else max(horizon_s, p.control_period_s)
     required = {(i, j): _pair_required_m(pos_m, vel_m_s, i, j, p) for i in range(a) for j in range(i + 1, a)}
     trips: list[Trip] = []
     slowed: dict[tuple[int, int], float] = {}
@@ -273,16 +281,19 @@ def separation_shield(
     return cmd, tuple(trips)
 
 
-def geofence_shield(pos_m: np.ndarray, cmd_m_s: np.ndarray, p: SafetyParams) -> tuple[np.ndarray, tuple[Trip, ...]]:
+def geofence_shield(
+    pos_m: np.ndarray, cmd_m_s: np.ndarray, p: SafetyParams, horizon_s: float | None = None
+) -> tuple[np.ndarray, tuple[Trip, ...]]:
     """Remove the outward part of any command that would take a drone past the fence (less a margin) within
-    one control period. Motion back inside is always allowed.
+    ``horizon_s`` (default: one control period). Motion back inside is always allowed.
 
     Shapes:
         pos_m, cmd_m_s: (A, 2). Returns the shielded commands (A, 2) and the trips.
     """
     lo = np.asarray(p.fence_min_m) + p.fence_margin_m
     hi = np.asarray(p.fence_max_m) - p.fence_margin_m
-    pred = pos_m + cmd_m_s * p.control_period_s
+    horizon_s = p.control_period_s if horizon_s is None else max(horizon_s, p.control_period_s)
+    pred = pos_m + cmd_m_s * horizon_s
     cmd = np.array(cmd_m_s, dtype=np.float64, copy=True)
     out_lo = (pred < lo) & (cmd < 0)
     out_hi = (pred > hi) & (cmd > 0)
@@ -334,6 +345,7 @@ def evaluate(
     now_s: float,
     p: SafetyParams,
     operator: tuple[str, ...] = (),
+    horizon_s: float | None = None,
 ) -> tuple[Verdict, MonitorState]:
     """Run every monitor on one control period's proposed commands.
 
@@ -344,6 +356,7 @@ def evaluate(
         now_s: the current time on the same clock as ``snapshot.stamp_s``.
         p: the limits.
         operator: operator commands accepted since the last call, oldest first.
+        horizon_s: how long these commands will be in force (default, and at least: one control period).
 
     Returns:
         The verdict and the next state.
@@ -414,9 +427,9 @@ def evaluate(
         trips.append(Trip("speed", f"uav_{i} command clamped to {p.max_speed_m_s:g} m/s", (int(i),)))
     pos = np.asarray(snapshot.pos_m, dtype=np.float64)
     vel = np.asarray(snapshot.vel_m_s, dtype=np.float64)
-    cmd, gt = geofence_shield(pos, cmd, p)
+    cmd, gt = geofence_shield(pos, cmd, p, horizon_s)
     trips.extend(gt)
-    cmd, st = separation_shield(pos, vel, cmd, p)
+    cmd, st = separation_shield(pos, vel, cmd, p, horizon_s)
     trips.extend(st)
     # The shields only ever shrink commands, but re-clamp so the bound holds by construction.
     cmd = clamp_speed(cmd, p.max_speed_m_s)

@@ -162,10 +162,12 @@ class MavsdkLink:
     async def start(self) -> None:
         """Set stream rates and start one pump task per stream."""
         rates = [
+            # Only LOCAL_POSITION_NED needs the control rate; every other stream is for status and
+            # preflight. At SITL speedup each stream arrives speedup times faster in wall time, and mavsdk
+            # drops callbacks a busy Python cannot keep up with, so the rest stay slow.
             ("position_velocity_ned", POSITION_RATE_HZ),
-            ("position", POSITION_RATE_HZ),
-            ("velocity_ned", POSITION_RATE_HZ),
-            ("attitude_euler", POSITION_RATE_HZ),
+            ("position", SLOW_RATE_HZ),
+            ("attitude_euler", SLOW_RATE_HZ),
             ("home", SLOW_RATE_HZ),
             ("battery", SLOW_RATE_HZ),
             ("gps_info", SLOW_RATE_HZ),
@@ -319,13 +321,13 @@ class MavsdkLink:
         return None
 
     # ---------------------------------------------------------------------------------------------- actions
-    async def _call(self, what: str, coro) -> None:  # noqa: ANN001
+    async def _call(self, what: str, coro, timeout_s: float = CALL_TIMEOUT_S) -> None:  # noqa: ANN001
         try:
-            await asyncio.wait_for(coro, CALL_TIMEOUT_S)
+            await asyncio.wait_for(coro, timeout_s)
         except (ActionError, OffboardError) as err:
             raise VehicleError(f"{self.name} ({self.url}): {what} failed: {err.result.name}") from None
         except TimeoutError:
-            raise VehicleError(f"{self.name} ({self.url}): {what} got no answer within {CALL_TIMEOUT_S:g} s") from None
+            raise VehicleError(f"{self.name} ({self.url}): {what} got no answer within {timeout_s:g} s") from None
 
     async def arm(self) -> None:
         await self._call("arm", self.action.arm())
@@ -360,11 +362,11 @@ class MavsdkLink:
     async def hold(self) -> None:
         await self.set_velocity_ned(0.0, 0.0, 0.0)
 
-    async def land(self) -> None:
-        await self._call("land", self.action.land())
+    async def land(self, timeout_s: float = CALL_TIMEOUT_S) -> None:
+        await self._call("land", self.action.land(), timeout_s)
 
-    async def return_to_launch(self) -> None:
-        await self._call("RTL", self.action.return_to_launch())
+    async def return_to_launch(self, timeout_s: float = CALL_TIMEOUT_S) -> None:
+        await self._call("RTL", self.action.return_to_launch(), timeout_s)
 
     # mavsdk 4.1: each *Async plugin wraps the blocking plugin in ``._plugin``; calling it from the watchdog
     # thread needs no event loop, which is the point (the loop may be the thing that hung).

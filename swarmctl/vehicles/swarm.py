@@ -36,6 +36,9 @@ SETTLED_SPEED_M_S = 0.35
 ALT_GAIN_PER_S = 1.0
 """Proportional gain of the altitude hold during velocity control, (m/s) per metre of error."""
 MAX_CLIMB_M_S = 0.7
+CALL_TIMEOUT_S = 10.0
+UNRESPONSIVE_CALL_TIMEOUT_S = 2.0
+"""Wall seconds to wait for a LAND/RTL answer from a drone whose telemetry already stopped."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,18 +69,13 @@ def endpoints(mission, run_dir: Path | None, *, prefer: str = "auto") -> Endpoin
     Raises:
         MissionError: neither source gives a URL for every drone, or the fleet has another drone count.
     """
-    try:
-        from swarmctl.sitl import launcher
-    except ImportError:  # TRANSITIONAL: until sitl/launcher.py lands
-        launcher = None
-    rd = Path(run_dir) if run_dir is not None else (launcher.default_run_dir() if launcher else Path("runs/sitl"))
-    if prefer in ("auto", "sitl") and launcher is not None:
+    from swarmctl.sitl import launcher
+
+    rd = Path(run_dir) if run_dir is not None else launcher.default_run_dir()
+    if prefer in ("auto", "sitl"):
         state = None
-        try:
-            state = launcher.read_state(rd)
-        except (FileNotFoundError, VehicleError, MissionError):
-            if prefer == "sitl":
-                raise
+        if prefer == "sitl" or launcher.state_path(rd).exists():
+            state = launcher.read_state(rd)  # a missing (sitl) or unreadable file is a VehicleError naming it
         if state is not None:
             if len(state.instances) != mission.n_drones:
                 raise MissionError(
@@ -170,13 +168,27 @@ class Swarm:
     async def hold_all(self) -> None:
         await self._all("hold", [link.hold() for link in self.links])
 
-    async def land_all(self, only: Sequence[int] | None = None) -> list[str]:
-        """Command LAND on every drone (or ``only`` these); returns the errors instead of raising, since this
-        runs while something already went wrong."""
-        return await self._best_effort([link.land() for i, link in enumerate(self.links) if only is None or i in only])
+    def responsive(self) -> np.ndarray:
+        """Per drone: connected and its telemetry no older than ``safety.telemetry_timeout_s`` (A,) bool."""
+        ages = self.telemetry_ages_s()
+        live = np.asarray([link.snapshot().connected for link in self.links])
+        return live & (ages <= self.mission.safety.telemetry_timeout_s)
+
+    def _end_timeouts_s(self) -> list[float]:
+        # A vehicle that stopped answering gets a short wait (wall s), so the others are not held up by it.
+        return [CALL_TIMEOUT_S if ok else UNRESPONSIVE_CALL_TIMEOUT_S for ok in self.responsive()]
+
+    async def land_all(self) -> list[str]:
+        """Command LAND on every drone; returns the errors instead of raising, since this runs while something
+        may already have gone wrong."""
+        return await self._best_effort(
+            [link.land(timeout_s=t) for link, t in zip(self.links, self._end_timeouts_s(), strict=True)]
+        )
 
     async def rtl_all(self) -> list[str]:
-        return await self._best_effort([link.return_to_launch() for link in self.links])
+        return await self._best_effort(
+            [link.return_to_launch(timeout_s=t) for link, t in zip(self.links, self._end_timeouts_s(), strict=True)]
+        )
 
     async def _best_effort(self, coros) -> list[str]:  # noqa: ANN001
         results = await asyncio.gather(*coros, return_exceptions=True)
@@ -309,11 +321,12 @@ class Swarm:
             await asyncio.sleep(self.clock.wall_s(0.1))
 
     async def wait_landed(self, timeout_s: float) -> np.ndarray:
-        """Wait (vehicle seconds) until every connected drone is on the ground; returns who is (A,) bool."""
+        """Wait (vehicle seconds) until every responsive drone is on the ground; returns who is known to be
+        down (A,) bool (an unresponsive drone counts as not landed: nobody can tell)."""
         start = self.clock.now_s()
         while True:
             landed = self.landed()
-            live = np.asarray([link.snapshot().connected for link in self.links])
+            live = self.responsive()
             if landed[live].all() or self.clock.now_s() - start > timeout_s:
                 return landed & live
             await asyncio.sleep(self.clock.wall_s(0.2))

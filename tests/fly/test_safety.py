@@ -98,14 +98,19 @@ def test_pulling_two_drones_closer_never_relaxes_the_verdict(p0, p1, k, data):
 
 
 @given(a=st.integers(3, 4), k=st.floats(0.1, 1.0), data=st.data())
-def test_pulling_a_swarm_together_never_removes_a_separation_trip(a, k, data):
+def test_pulling_a_swarm_together_never_removes_the_separation_verdict(a, k, data):
+    """With more than two drones the shield's passes interact (slowing one drone changes its other pairs), so
+    which pairs end up named can change; that the separation shield fires, and the action, cannot relax."""
     pos = data.draw(arrays(a))
     vel = data.draw(cmds(a, -2, 2))
     cmd = data.draw(cmds(a, -2, 2))
     near = pos[0] + k * (pos - pos[0])
-    _, t_far = separation_shield(pos, vel, cmd, P)
-    _, t_near = separation_shield(near, vel, cmd, P)
-    assert {t.drone_ids for t in t_far} <= {t.drone_ids for t in t_near}
+    v_far, _ = evaluate(MonitorState(), snap(pos, vel), cmd, 10.0, P)
+    v_near, _ = evaluate(MonitorState(), snap(near, vel), cmd, 10.0, P)
+    assert v_near.action >= v_far.action
+    fired_far = any(t.monitor == "separation" for t in v_far.trips)
+    fired_near = any(t.monitor == "separation" for t in v_near.trips)
+    assert fired_near or not fired_far
 
 
 def test_head_on_pair_is_stopped_before_min_separation_in_closed_loop():

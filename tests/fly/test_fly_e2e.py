@@ -1,0 +1,162 @@
+"""End-to-end flights against a surrogate-copter fleet (real processes speaking MAVLink on real sockets),
+started through the SITL launcher, flown by ``swarmctl fly`` in a subprocess (or by the runtime in-process
+where a test needs a policy of its own). Every test checks the flight log, not only the exit code."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from swarmctl.telemetry.flightlog import read_flightlog
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def fly_argv(mission_path: Path, run_dir: Path, log: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "swarmctl", "fly", str(mission_path), "--run-dir", str(run_dir), "--yes",
+            "--log", str(log), *extra]
+
+
+ENV = {**os.environ, "PYTHONFAULTHANDLER": "1"}
+
+
+def communicate(proc: subprocess.Popen, timeout_s: float = 90.0) -> tuple[str, str]:
+    """Wait for fly; if it hangs, SIGABRT makes faulthandler dump every thread's stack into the failure."""
+    try:
+        return proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGABRT)
+        out, err = proc.communicate(timeout=30)
+        raise AssertionError(f"fly hung for {timeout_s:g} s; stacks:\n{err[-8000:]}") from None
+
+
+def last_json(stdout: str) -> dict:
+    lines = [ln for ln in stdout.strip().splitlines() if ln.strip()]
+    assert lines, "no stdout"
+    return json.loads(lines[-1])
+
+
+def wait_for_log(log: Path, predicate, timeout_s: float = 60.0, proc: subprocess.Popen | None = None) -> None:  # noqa: ANN001
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if log.exists():
+            lines = [json.loads(ln) for ln in log.read_text().splitlines() if ln.strip().endswith("}")]
+            if any(predicate(obj) for obj in lines):
+                return
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"fly exited early ({proc.returncode}): {proc.stdout.read() if proc.stdout else ''}")
+        time.sleep(0.05)
+    raise AssertionError(f"log {log} never showed what the test waited for")
+
+
+def test_triangle_forms_and_lands(fleet, mission_path, tmp_path):
+    log = tmp_path / "flight.jsonl"
+    proc = subprocess.run(fly_argv(mission_path, fleet.run_dir, log, "--policy", "greedy", "--hold-s", "2"),
+                          capture_output=True, text=True, timeout=120, cwd=REPO, env=ENV)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = last_json(proc.stdout)
+    assert summary["outcome"] == "formed" and summary["formation_reached"] and summary["landed"]
+    assert summary["landed_per_drone"] == [True, True, True]
+    assert summary["log"] == str(log)
+    assert "preflight" in proc.stdout
+    rec = read_flightlog(log)
+    threshold = rec.header["threshold_m"]
+    # The log shows the formation: some logged step has every drone inside the final threshold.
+    dist = np.linalg.norm(rec.pos_m - rec.targets_m[None], axis=-1)
+    assert (dist.max(axis=1) < threshold).any()
+    assert summary["final_rms_error_m"] < threshold
+    assert rec.min_separation_m.min() >= rec.header["min_separation_m"]
+    kinds = [e["kind"] for e in rec.events]
+    assert kinds.index("takeoff") < kinds.index("starts") < kinds.index("formed") < kinds.index("land")
+    assert rec.summary["outcome"] == "formed"
+    # swarmctl plot draws it
+    out = tmp_path / "flight.png"
+    p = subprocess.run([sys.executable, "-m", "swarmctl", "plot", str(log), "-o", str(out)], capture_output=True,
+                       text=True, timeout=120, cwd=REPO)
+    assert p.returncode == 0, p.stderr
+    assert out.stat().st_size > 10_000
+
+
+def test_killed_vehicle_others_hold_then_land_exit_4(fleet, mission_path, tmp_path):
+    log = tmp_path / "flight.jsonl"
+    proc = subprocess.Popen(fly_argv(mission_path, fleet.run_dir, log, "--policy", "greedy", "--hold-s", "60"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=ENV)
+    try:
+        wait_for_log(log, lambda o: o.get("kind") == "formed", proc=proc)
+        victim = fleet.state.instances[1]
+        os.kill(victim.pid, signal.SIGKILL)
+        out, err = communicate(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 4, err[-3000:]
+    summary = last_json(out)
+    assert summary["outcome"] == "aborted"
+    assert summary["landed_per_drone"] == [True, False, True]
+    assert any("uav_1" in t and ("telemetry" in t or "link" in t) for t in summary["trips"])
+    assert "landing all" in err
+    rec = read_flightlog(log)
+    held = [i for i, a in enumerate(rec.actions) if a == "HOLD"]
+    assert held, "no step was held"
+    assert rec.actions[-1] == "LAND"
+    # while held, nothing but zero velocity was sent
+    assert np.all(rec.cmd_m_s[held] == 0.0)
+
+
+def test_frozen_telemetry_holds_all(fleet, mission_path, tmp_path):
+    log = tmp_path / "flight.jsonl"
+    proc = subprocess.Popen(fly_argv(mission_path, fleet.run_dir, log, "--policy", "greedy", "--hold-s", "60"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=ENV)
+    victim = fleet.state.instances[2]
+    try:
+        wait_for_log(log, lambda o: o.get("type") == "step" and o.get("step", 0) >= 2, proc=proc)
+        os.kill(victim.pid, signal.SIGSTOP)
+        wait_for_log(log, lambda o: o.get("type") == "step" and o["verdict"]["action"] == "HOLD", proc=proc)
+        out, err = communicate(proc)
+    finally:
+        os.kill(victim.pid, signal.SIGCONT)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 4, err[-3000:]
+    rec = read_flightlog(log)
+    first_hold = rec.actions.index("HOLD")
+    steps = [json.loads(ln) for ln in log.read_text().splitlines() if '"type": "step"' in ln]
+    trip = steps[first_hold]["verdict"]["trips"][0]
+    assert trip["monitor"] in ("telemetry", "link") and trip["drones"] == [2]
+    # every drone held (zero commands) from then on, and the flight ended by landing
+    assert np.all(rec.cmd_m_s[first_hold:] == 0.0)
+    assert set(rec.actions[first_hold:]) <= {"HOLD", "LAND"}
+    summary = last_json(out)
+    assert summary["outcome"] == "aborted"
+    assert summary["landed_per_drone"][:2] == [True, True]
+
+
+def test_sigint_mid_flight_lands_all(fleet, mission_path, tmp_path):
+    log = tmp_path / "flight.jsonl"
+    proc = subprocess.Popen(fly_argv(mission_path, fleet.run_dir, log, "--policy", "greedy", "--hold-s", "60"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=ENV)
+    try:
+        wait_for_log(log, lambda o: o.get("type") == "step" and o.get("step", 0) >= 2, proc=proc)
+        proc.send_signal(signal.SIGINT)
+        out, err = communicate(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err[-3000:]
+    summary = last_json(out)
+    assert summary["interrupted"] == "SIGINT"
+    assert summary["landed"] and summary["landed_per_drone"] == [True, True, True]
+    assert "drones landed" in err
+    kinds = [e["kind"] for e in read_flightlog(log).events]
+    assert kinds.index("signal") < kinds.index("land") < kinds.index("landed")
