@@ -571,6 +571,10 @@ class MqttSink:
     def start(self) -> MqttSink:
         """Run the publisher in a daemon thread with its own asyncio loop; returns self."""
         if self._thread is None:
+            import importlib.util
+
+            if importlib.util.find_spec("aiomqtt") is None:
+                raise MissionError("MQTT telemetry needs the aiomqtt package", hint="pip install 'aiomqtt>=2'")
             self._thread = threading.Thread(target=self._thread_main, name=f"mqtt-{self.role}", daemon=True)
             self._thread.start()
             self._started.wait(5.0)
@@ -582,6 +586,7 @@ class MqttSink:
         except Exception:  # noqa: BLE001 - a bug in the publisher must not take the caller down; log it
             log.exception("telemetry: the MQTT publisher thread crashed")
         finally:
+            self._started.set()  # never leave start() waiting
             self._done.set()
 
     def wait_connected(self, timeout_s: float) -> bool:
