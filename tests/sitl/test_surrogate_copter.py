@@ -331,3 +331,57 @@ def test_param_store_aliases() -> None:
     assert not ps.set("NO_SUCH_PARAM", 1)
     with pytest.raises(KeyError):
         ps.get("NO_SUCH_PARAM")
+
+
+def _flying_copter(**params: float) -> sc.SurrogateCopter:
+    """An in-process copter (no links) hovering at 5 m in GUIDED, for deterministic mode logic."""
+    p = DynamicsParams(max_speed_m_s=2.0, max_accel_m_s2=3.0, time_constant_s=0.35, substeps=4, control_period_s=0.3)
+    c = sc.SurrogateCopter(home=sc.DEFAULT_HOME, sysid=1, instance=0, speedup=1.0, defaults=[], serials={},
+                           boot_delay_s=0.0, dynamics=p)
+    for name, value in params.items():
+        assert c.params.set(name, value)
+    assert c.set_mode(GUIDED, 0.0) == (True, "")
+    assert c.arm(True, False, 0.0) == (True, "")
+    assert c.takeoff(5.0, 0.0) == (True, "")
+    run(c, 0.0, 10.0)
+    assert abs(c.s.alt_m - 5.0) < 0.15 and c.s.takeoff_alt_m is None
+    return c
+
+
+def run(c: sc.SurrogateCopter, t0: float, t1: float) -> float:
+    t = t0
+    while t < t1:
+        c.tick(c.tick_s, t)
+        t += c.tick_s
+    return t
+
+
+def test_gcs_failsafe_lands_after_the_timeout_once_a_gcs_was_heard() -> None:
+    c = _flying_copter(FS_GCS_ENABLE=5, FS_GCS_TIMEOUT=5.0)
+    t = run(c, 10.0, 30.0)
+    assert c.s.mode == GUIDED, "no failsafe before the first GCS heartbeat (ArduCopter behaves so)"
+    c.s.gcs_heartbeat_s = t
+    t = run(c, t, t + 4.9)
+    assert c.s.mode == GUIDED
+    t = run(c, t, t + 0.3)
+    assert c.s.mode == 9 and c.s.gcs_failsafe, "FS_GCS_ENABLE 5: land"
+    run(c, t, t + 30.0)
+    assert c.s.alt_m == 0.0 and not c.s.armed, "landed and disarmed"
+
+
+def test_fence_breach_lands_and_rtl_returns_home() -> None:
+    c = _flying_copter(FENCE_ENABLE=1, FENCE_TYPE=3, FENCE_ACTION=2, FENCE_RADIUS=30.0)
+    c.s.guided_kind, c.s.guided_pos_enu_m = "pos", np.array([40.0, 0.0, 5.0])
+    run(c, 10.0, 40.0)
+    assert c.s.fence_breached and c.s.mode == 9
+    assert 30.0 < c.s.pos_en_m[0, 0] < 33.0, "it stopped just past the circle"
+    r = _flying_copter(RTL_ALT=800)
+    r.s.guided_kind, r.s.guided_pos_enu_m = "pos", np.array([6.0, 8.0, 5.0])
+    t = run(r, 10.0, 25.0)
+    assert r.set_mode(6, t) == (True, "")
+    peak = 0.0
+    while t < 80.0 and r.s.armed:
+        t = run(r, t, t + 0.5)
+        peak = max(peak, r.s.alt_m)
+    assert not r.s.armed and abs(peak - 8.0) < 0.3, "climbed to RTL_ALT, came home, landed, disarmed"
+    assert np.hypot(*r.s.pos_en_m[0]) < 1.0
