@@ -207,7 +207,6 @@ class RewardKernel:
         self._crash_pair = np.empty((n_pairs, e), dtype=bool)
         self._inf_e = np.full(e, np.inf)
         self._b1, self._b2 = np.empty((a, e), dtype=bool), np.empty((a, e), dtype=bool)
-        self._less, self._greater = np.empty((a, e), dtype=bool), np.empty((a, e), dtype=bool)
         # intp, not uint8: numpy's fancy indexing casts any other index type first (5x slower at E = 1)
         self._code, self._code2 = np.empty((a, e), dtype=np.intp), np.empty((a, e), dtype=np.intp)
         # Constants as 0-d arrays: at E = 1 numpy converts Python scalars on every call.
@@ -220,8 +219,9 @@ class RewardKernel:
         self._x_hi, self._y_hi = np.array(f(p.bounds_max_m[0])), np.array(f(p.bounds_max_m[1]))
         # index 2 * near_now + near_before: outside, left, entered, stayed
         self._near_table = np.array([0.0, p.near_leave, p.near_enter, p.near_stay])
-        # index 2 * closer + farther (never both)
-        self._progress_table = np.array([0.0, p.progress_worsening, p.progress_improving, 0.0])
+        self._prog_h = np.array((p.progress_improving - p.progress_worsening) / 2)
+        m = (p.progress_improving + p.progress_worsening) / 2
+        self._prog_m = None if m == 0 else np.array(m)
         self._pos_obj: np.ndarray | None = None
         self._targets_obj: np.ndarray | None = None
         self._pos_t: np.ndarray | None = None
@@ -308,14 +308,16 @@ class RewardKernel:
         np.copyto(t[4], self._near_table[code])
 
         # progress: improving / worsening distance to target
-        prev_dist = prev_dist_m.T
-        np.less(dist, prev_dist, out=self._less)
-        np.greater(dist, prev_dist, out=self._greater)
-        np.copyto(code, self._less)
-        np.add(code, code, out=code)
-        np.copyto(code2, self._greater)
-        np.add(code, code2, out=code)
-        np.copyto(t[5], self._progress_table[code])
+        # s = sign(prev - dist) in {1 closer, 0, -1 farther}: term = s * h + |s| * m gives improving,
+        # 0, worsening with h = (improving - worsening) / 2, m = (improving + worsening) / 2.
+        f1 = self._f1
+        np.subtract(prev_dist_m.T, dist, out=f1)
+        np.sign(f1, out=f1)
+        np.multiply(f1, self._prog_h, out=t[5])
+        if self._prog_m is not None:
+            np.abs(f1, out=f1)
+            np.multiply(f1, self._prog_m, out=f1)
+            np.add(t[5], f1, out=t[5])
 
         return RewardResult(
             total=np.ascontiguousarray(np.add.reduce(terms, axis=0).T),

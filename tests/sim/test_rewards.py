@@ -75,7 +75,9 @@ def test_equals_the_plain_reference(pos, d_done, own_near_radius, data):
     targets = data.draw(arrays(np.float64, (a, 2), elements=st.floats(-8, 8)))
     prev_dist = data.draw(arrays(np.float64, (e, a), elements=st.floats(0, 20)))
     prev_near = data.draw(arrays(np.bool_, (e, a)))
-    p = RewardParams(**{**{f: getattr(P, f) for f in P.__slots__}, "near_radius_m": 2.5 if own_near_radius else None})
+    # the variant also has asymmetric progress constants
+    variant = {"near_radius_m": 2.5, "progress_improving": 0.07, "progress_worsening": -0.02}
+    p = RewardParams(**{**{f: getattr(P, f) for f in P.__slots__}, **(variant if own_near_radius else {})})
     r = compute_rewards(pos, targets, prev_dist, prev_near, d_done, p)
     want = reference(pos, targets, prev_dist, prev_near, d_done, p)
     np.testing.assert_allclose(r.terms, want, rtol=0, atol=1e-9)
