@@ -446,6 +446,13 @@ def _ours(inst: InstanceState) -> bool:
     return inst.pid_start_ticks is None or ticks == inst.pid_start_ticks
 
 
+def _bare_instance(proc: subprocess.Popen) -> InstanceState:
+    """Just enough of an InstanceState to stop a process this process started (its own group leader)."""
+    return InstanceState(drone_id=-1, sysid=0, pid=proc.pid, pgid=proc.pid, pid_start_ticks=None, instance=-1,
+                         workdir="", log_path="", flight_port=0, status_port=0, mavsdk_url="", pymavlink_url="",
+                         status_url="", home=(0.0, 0.0, 0.0))
+
+
 def stop_instances(instances: Sequence[InstanceState], grace_s: float = TERM_GRACE_S) -> list[str]:
     """SIGTERM each instance's process group, SIGKILL what is left after ``grace_s``; returns what was done."""
     notes: list[str] = []
@@ -629,10 +636,16 @@ class SitlFleet:
         for p, st in zip(self.plans, self.status, strict=True):
             p.workdir.mkdir(parents=True, exist_ok=True)
             with open(p.log_path, "ab") as log:
-                proc = subprocess.Popen(
-                    list(p.argv), cwd=p.workdir, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                    start_new_session=True,
-                )
+                try:
+                    proc = subprocess.Popen(
+                        list(p.argv), cwd=p.workdir, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                        start_new_session=True,
+                    )
+                except OSError as err:
+                    raise VehicleError(
+                        f"{p.label}: cannot start {p.argv[0]}: {err.strerror}",
+                        hint="is it an arducopter SITL binary for this machine? (see docs/sitl-binaries.md)",
+                    ) from None
             self.procs.append(proc)
             st.pid = proc.pid
         self.state = FleetState(
@@ -668,6 +681,8 @@ class SitlFleet:
         self._release_links()
         if self.state is not None:
             await asyncio.to_thread(stop_instances, self.state.instances)
+        else:  # failed while starting them: stop the ones that did start
+            await asyncio.to_thread(stop_instances, [_bare_instance(proc) for proc in self.procs])
         for proc in self.procs:
             with contextlib.suppress(subprocess.TimeoutExpired):
                 proc.wait(timeout=2.0)

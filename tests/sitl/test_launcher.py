@@ -4,6 +4,7 @@ real launch of three surrogate copters flown with pymavlink and mavsdk."""
 from __future__ import annotations
 
 import asyncio
+import errno
 import importlib.util
 import json
 import os
@@ -250,6 +251,31 @@ def test_crashed_instance_reported_with_exit_code_and_log(triangle, tmp_path: Pa
     assert "AP: no such frame" in str(e.value) and "--serial0 udpclient:127.0.0.1:" in str(e.value)
     assert f"--defaults {tmp_path}/copter.parm," in str(e.value), "ArduPilot's copter defaults come first"
     assert not L.state_path(tmp_path / "run").exists()
+
+
+def test_a_binary_that_cannot_execute_is_reported_and_nothing_is_left(
+    triangle, tmp_path: Path, monkeypatch: pytest.MonkeyPatch  # noqa: ANN001
+) -> None:
+    resolve = _fake_binary(tmp_path, "exec sleep 30\n")
+    real_popen, started = subprocess.Popen, []
+
+    def popen(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202 - drone 0 starts, drone 1's exec fails
+        if started:
+            raise OSError(errno.ENOEXEC, "Exec format error")
+        started.append(real_popen(*args, **kwargs))
+        return started[-1]
+
+    monkeypatch.setattr(L.subprocess, "Popen", popen)
+    fleet = L.SitlFleet(triangle, run_dir=tmp_path / "run", binary=Path("x"), resolve=resolve,
+                        flight_base_port=free_base_port())
+
+    async def go() -> None:
+        async with fleet:
+            pass
+
+    with pytest.raises(VehicleError, match=r"uav_1: cannot start .*arducopter: Exec format error"):
+        asyncio.run(go())
+    assert len(started) == 1 and started[0].poll() is not None, "drone 0, already started, was stopped"
 
 
 def test_readiness_timeout_names_the_drone_and_last_report(triangle, tmp_path: Path) -> None:  # noqa: ANN001
