@@ -162,3 +162,16 @@ def test_sign_rejects_unknown_kind() -> None:
 def test_canonical_form_is_stable() -> None:
     fields = {"b": 1, "a": [1, 2], "hmac": "ignored", "c": None}
     assert canonical_bytes(fields) == b'{"a":[1,2],"b":1,"c":null}'
+
+
+@given(
+    st.sampled_from(["v", "kind", "mission", "operator", "issued_ms", "nonce"]),
+    st.one_of(st.integers(), st.text(max_size=20), st.none(), st.booleans()),
+)
+def test_any_changed_field_is_refused(field: str, value) -> None:
+    fields = json.loads(sign_command("hold", "tri", SECRET, now_s=NOW_S))
+    if fields[field] == value and type(fields[field]) is type(value):
+        return  # not a change
+    fields[field] = value
+    with pytest.raises(CommandRejected):
+        _verifier().verify(json.dumps(fields), now_s=NOW_S)

@@ -139,3 +139,10 @@ def test_open_sink_warns_when_the_broker_is_not_up(capsys, monkeypatch) -> None:
         sink.close()
     assert sink_summary(sink) == "telemetry: 0 messages sent, 0 dropped (queue full), 1 unsent, 0 reconnects"
     assert isinstance(open_sink_from_options(None, mission_name="tri", role="train"), NullSink)
+
+
+@pytest.mark.mqtt
+def test_monitor_live_view_runs_and_stops(broker: Broker) -> None:
+    result = _run(["monitor", "--mqtt", broker.url("monitor"), "--duration", "0.5"])
+    assert result.exit_code == 0, result.output
+    assert "waiting for messages" in result.output and "topic swarmctl/swarm/+/#" in result.output
