@@ -13,6 +13,10 @@ formation:
   targets_m: [[0.0, -5.0], [-4.33, 2.5], [4.33, 2.5]]
   assignment: fixed
 arena: {x_min_m: -10.0, x_max_m: 10.0, y_min_m: -10.0, y_max_m: 10.0}
+training:
+  # Train from the starts plus uniform +-0.5 m jitter (training.start_jitter_m), so the policy covers more
+  # than one trajectory and `swarmctl eval` (jittered starts by default) measures 200 different episodes.
+  starts: jitter
 curriculum:
   stages:
     - {threshold_m: 3.0}

@@ -134,7 +134,11 @@ class Trainer:
         self.on_stage_end = on_stage_end
         self.num_envs = t.num_envs
         self.env = FormationEnv(
-            mission, num_envs=t.num_envs, threshold_m=self.stages[0].threshold_m, starts=t.starts, seed=self.seed
+            mission,
+            num_envs=t.num_envs,
+            threshold_m=self.stages[0].threshold_m,
+            starts=t.starts,
+            seed=self.seed,
         )
         a = mission.n_drones
         self.cfg = MADDPGConfig.from_mission(mission, self.env.obs_dim, self.env.joint_obs_dim)
@@ -174,7 +178,9 @@ class Trainer:
         return None if self.finished else self.stages[self.stage_index]
 
     # ------------------------------------------------------------------ main loop
-    def run(self, should_stop: Callable[[], bool] | None = None, max_wall_s: float | None = None) -> TrainResult:
+    def run(
+        self, should_stop: Callable[[], bool] | None = None, max_wall_s: float | None = None
+    ) -> TrainResult:
         """Train until every stage ends, ``should_stop()`` returns True, or ``max_wall_s`` of training time passed.
 
         Each call starts fresh episodes in every env (see the module docstring), so calling ``run`` again, or on a
@@ -288,7 +294,9 @@ class Trainer:
                 break
             if max_wall_s is not None and self.wall_s >= max_wall_s:
                 break
-        return TrainResult(list(self.outcomes), self.finished, self.episodes, self.updates, self.wall_s, records)
+        return TrainResult(
+            list(self.outcomes), self.finished, self.episodes, self.updates, self.wall_s, records
+        )
 
     def _report(self, rec: EpisodeRecord) -> None:
         self.sink.training_progress(

@@ -249,10 +249,11 @@ class TrainingSpec(Frozen):
     """Time limit: an episode is truncated after this many control periods."""
     seed: int = 0
     """Seed for networks, noise, starts and sampling."""
-    num_envs: int = Field(default=1, ge=1)
-    """Surrogate envs collected from in parallel."""
-    updates_per_step: float = Field(default=1.0, gt=0)
-    """Update-to-data ratio: gradient updates per batched env step (fractions allowed)."""
+    num_envs: int = Field(default=8, ge=1)
+    """Surrogate envs collected from in parallel (swarmctl's default 8: measured in docs/results.md)."""
+    updates_per_step: float = Field(default=2.0, gt=0)
+    """Gradient updates per batched env step (fractions allowed); with ``num_envs`` E the update-to-data ratio
+    is ``updates_per_step / E`` updates per transition (default 2/8 = 0.25, swarmctl's own)."""
     actor_preact_l2: float = Field(default=1e-3, ge=0)
     """Actor regulariser: this times the mean squared pre-tanh output is added to each actor's loss (as in
     OpenAI's MADDPG code); it keeps the tanh out of saturation. 0 disables it. swarmctl's own default."""

@@ -1,0 +1,361 @@
+"""Evaluation: metrics over recorded trajectories (any world), and surrogate rollouts to record them.
+
+The metric functions are pure: they take positions over time, so the same table is computed for surrogate
+rollouts here and for SITL or real flights (``swarmctl.vehicles``). Definitions (per episode):
+
+- ``success``: at some step every drone is within ``threshold_m`` of its target at once (the env's success).
+- ``time_to_formation_s``: the first such step times the control period (successful episodes only).
+- ``final_rms_error_m``: ``sqrt(mean_i d_i^2)`` at the last recorded step (does the formation hold?).
+- ``in_formation_at_end``: every drone within ``threshold_m`` at the last step.
+- ``min_separation_m``: the smallest pairwise distance over the episode.
+- ``collision``: some pair at or within ``s2_m`` (the reward's crash distance); ``near_miss``: some pair closer
+  than ``safety.min_separation_m`` but no collision.
+- ``boundary_exit``: some drone outside the arena at some step.
+- ``overshoot_m``: the largest distance any drone travels *past* its target along its approach direction
+  (start -> target), i.e. ``max_t max(0, (p_i(t) - target_i) . u_i)`` (the paper names overshoot as its policy's
+  weakness).
+- ``path_length_m``: distance flown, averaged over the drones.
+
+Surrogate evaluation rolls out the full time limit (``training.max_steps_per_episode``) without ending the
+episode at success, so it shows what the policy does after reaching the formation.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+Controller = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+"""``controller(obs (E, A, D), pos_m (E, A, 2), vel_m_s (E, A, 2)) -> actions (E, A, 2)`` in [-1, 1]."""
+
+JSON_KEYS = (
+    "episodes",
+    "success_rate",
+    "collisions",
+    "near_misses",
+    "boundary_exits",
+    "min_separation_m",
+    "time_to_formation_s",
+    "final_rms_error_m",
+    "in_formation_at_end_rate",
+    "overshoot_m",
+    "path_length_m",
+)
+
+
+def pairwise_min_distance(pos_m: np.ndarray) -> np.ndarray:
+    """Smallest pairwise distance per time step (inf with one drone).
+
+    Shapes:
+        pos_m: (..., T, A, 2). Returns (..., T).
+    """
+    a = pos_m.shape[-2]
+    if a < 2:
+        return np.full(pos_m.shape[:-2], np.inf)
+    d = np.linalg.norm(pos_m[..., :, None, :] - pos_m[..., None, :, :], axis=-1)
+    iu = np.triu_indices(a, k=1)
+    return d[..., iu[0], iu[1]].min(axis=-1)
+
+
+def distances_to_targets(pos_m: np.ndarray, targets_m: np.ndarray) -> np.ndarray:
+    """Distance of each drone to its target per step.
+
+    Shapes:
+        pos_m: (..., T, A, 2); targets_m: (A, 2) or broadcastable. Returns (..., T, A).
+    """
+    return np.linalg.norm(pos_m - targets_m, axis=-1)
+
+
+def first_formation_step(dist_m: np.ndarray, threshold_m: float) -> np.ndarray:
+    """Index of the first step where every drone is within the threshold; -1 if never.
+
+    Shapes:
+        dist_m: (N, T, A). Returns (N,) int.
+    """
+    inside = (dist_m < threshold_m).all(axis=-1)
+    any_in = inside.any(axis=-1)
+    return np.where(any_in, inside.argmax(axis=-1), -1)
+
+
+def overshoot(pos_m: np.ndarray, starts_m: np.ndarray, targets_m: np.ndarray) -> np.ndarray:
+    """How far each drone goes past its target along its approach direction, max over time (>= 0).
+
+    Shapes:
+        pos_m: (N, T, A, 2); starts_m: (N, A, 2) or (A, 2); targets_m: (A, 2). Returns (N, A).
+    """
+    approach = targets_m - starts_m
+    norm = np.linalg.norm(approach, axis=-1, keepdims=True)
+    u = approach / np.maximum(norm, 1e-9)
+    past = np.einsum("ntak,nak->nta", pos_m - targets_m, np.broadcast_to(u, (pos_m.shape[0], *u.shape[-2:])))
+    return np.maximum(past.max(axis=1), 0.0)
+
+
+def path_length(pos_m: np.ndarray) -> np.ndarray:
+    """Distance flown by each drone.
+
+    Shapes:
+        pos_m: (N, T, A, 2). Returns (N, A).
+    """
+    return np.linalg.norm(np.diff(pos_m, axis=1), axis=-1).sum(axis=1)
+
+
+def outside(
+    pos_m: np.ndarray, bounds_min_m: tuple[float, float], bounds_max_m: tuple[float, float]
+) -> np.ndarray:
+    """Whether any drone is outside the rectangle at any step, per episode.
+
+    Shapes:
+        pos_m: (N, T, A, 2). Returns (N,) bool.
+    """
+    lo, hi = np.asarray(bounds_min_m), np.asarray(bounds_max_m)
+    return ((pos_m < lo) | (pos_m > hi)).any(axis=(1, 2, 3))
+
+
+@dataclass
+class EpisodeMetrics:
+    """Per-episode metrics (arrays over N episodes)."""
+
+    success: np.ndarray
+    time_to_formation_s: np.ndarray
+    final_rms_error_m: np.ndarray
+    in_formation_at_end: np.ndarray
+    min_separation_m: np.ndarray
+    collision: np.ndarray
+    near_miss: np.ndarray
+    boundary_exit: np.ndarray
+    overshoot_m: np.ndarray
+    path_length_m: np.ndarray
+
+
+def episode_metrics(
+    pos_m: np.ndarray,
+    starts_m: np.ndarray,
+    targets_m: np.ndarray,
+    *,
+    threshold_m: float,
+    s2_m: float,
+    min_separation_m: float,
+    control_period_s: float,
+    bounds_min_m: tuple[float, float],
+    bounds_max_m: tuple[float, float],
+) -> EpisodeMetrics:
+    """Every metric of the module docstring, per episode.
+
+    Args:
+        pos_m: positions, the first step being the start (T >= 1 steps recorded).
+        starts_m: each episode's start positions.
+        targets_m: the targets.
+        threshold_m: success radius; s2_m: collision distance; min_separation_m: near-miss distance.
+        control_period_s: seconds per recorded step.
+        bounds_min_m, bounds_max_m: the arena corners.
+
+    Shapes:
+        pos_m: (N, T, A, 2); starts_m: (N, A, 2); targets_m: (A, 2).
+    """
+    pos_m = np.asarray(pos_m, dtype=np.float64)
+    targets_m = np.asarray(targets_m, dtype=np.float64)
+    dist = distances_to_targets(pos_m, targets_m)
+    first = first_formation_step(dist, threshold_m)
+    success = first >= 0
+    sep = pairwise_min_distance(pos_m).min(axis=-1)
+    collision = sep <= s2_m
+    return EpisodeMetrics(
+        success=success,
+        time_to_formation_s=np.where(success, first * control_period_s, np.nan),
+        final_rms_error_m=np.sqrt((dist[:, -1] ** 2).mean(axis=-1)),
+        in_formation_at_end=(dist[:, -1] < threshold_m).all(axis=-1),
+        min_separation_m=sep,
+        collision=collision,
+        near_miss=(sep < min_separation_m) & ~collision,
+        boundary_exit=outside(pos_m, bounds_min_m, bounds_max_m),
+        overshoot_m=overshoot(pos_m, np.asarray(starts_m, dtype=np.float64), targets_m).max(axis=-1),
+        path_length_m=path_length(pos_m).mean(axis=-1),
+    )
+
+
+def _nanmean(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if x.size else None
+
+
+@dataclass
+class EvalReport:
+    """Aggregated evaluation (see ``JSON_KEYS``), the per-episode metrics and context."""
+
+    metrics: EpisodeMetrics
+    threshold_m: float
+    context: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def episodes(self) -> int:
+        return int(self.metrics.success.shape[0])
+
+    def summary(self) -> dict[str, Any]:
+        """The aggregate numbers: rates over episodes, means over episodes (time to formation: successful
+        ones), the worst minimum separation and the largest overshoot alongside the means."""
+        m = self.metrics
+        return {
+            "episodes": self.episodes,
+            "threshold_m": self.threshold_m,
+            "success_rate": float(m.success.mean()),
+            "collisions": int(m.collision.sum()),
+            "near_misses": int(m.near_miss.sum()),
+            "boundary_exits": int(m.boundary_exit.sum()),
+            "min_separation_m": float(m.min_separation_m.min()),
+            "min_separation_mean_m": float(m.min_separation_m.mean()),
+            "time_to_formation_s": _nanmean(m.time_to_formation_s),
+            "final_rms_error_m": float(m.final_rms_error_m.mean()),
+            "in_formation_at_end_rate": float(m.in_formation_at_end.mean()),
+            "overshoot_m": float(m.overshoot_m.mean()),
+            "overshoot_max_m": float(m.overshoot_m.max()),
+            "path_length_m": float(m.path_length_m.mean()),
+        }
+
+    def to_json(self) -> str:
+        """The summary plus the context (mission, policy, starts, ...), as JSON text."""
+        return json.dumps({**self.summary(), **self.context}, indent=2, sort_keys=True)
+
+    def table(self, title: str = "evaluation"):  # noqa: ANN201 - rich.table.Table, imported lazily
+        """A rich table of the summary."""
+        from rich.table import Table
+
+        s = self.summary()
+        t = Table(title=title, show_header=True, header_style="bold")
+        t.add_column("metric")
+        t.add_column("value", justify="right")
+
+        def fmt(v: float | None, unit: str = "", digits: int = 2) -> str:
+            return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}{unit}"
+
+        n = s["episodes"]
+        t.add_row("episodes", str(n))
+        t.add_row(f"success rate (all within {self.threshold_m:g} m)", f"{100 * s['success_rate']:.1f} %")
+        t.add_row("time to formation (successful)", fmt(s["time_to_formation_s"], " s"))
+        t.add_row("final formation RMS error", fmt(s["final_rms_error_m"], " m", 3))
+        t.add_row("in formation at the end", f"{100 * s['in_formation_at_end_rate']:.1f} %")
+        t.add_row(
+            "min pairwise separation (worst / mean)",
+            f"{s['min_separation_m']:.2f} / {s['min_separation_mean_m']:.2f} m",
+        )
+        t.add_row("collisions (episodes)", str(s["collisions"]))
+        t.add_row("near-misses (episodes)", str(s["near_misses"]))
+        t.add_row("boundary exits (episodes)", str(s["boundary_exits"]))
+        t.add_row("overshoot (mean / max)", f"{s['overshoot_m']:.2f} / {s['overshoot_max_m']:.2f} m")
+        t.add_row("path length per drone", fmt(s["path_length_m"], " m"))
+        return t
+
+
+@dataclass
+class Rollouts:
+    """Recorded surrogate episodes.
+
+    Shapes:
+        pos_m: (N, T + 1, A, 2), the first step being the start; starts_m: (N, A, 2).
+    """
+
+    pos_m: np.ndarray
+    starts_m: np.ndarray
+
+
+def rollout_surrogate(
+    mission,  # noqa: ANN001 - a swarmctl.mission.Mission
+    controller: Controller,
+    episodes: int,
+    *,
+    starts: str = "jitter",
+    seed: int = 0,
+    steps: int | None = None,
+    batch: int = 256,
+) -> Rollouts:
+    """Fly ``episodes`` episodes on the vectorized surrogate for the full time limit, recording positions.
+
+    Starts come from the env's sampler (``swarmctl.envs.formation.sample_starts``) with ``seed``.
+    """
+    from swarmctl.envs.formation import sample_starts
+    from swarmctl.envs.surrogate import SurrogateWorld
+    from swarmctl.sim.dynamics import DynamicsParams
+    from swarmctl.sim.observations import observe
+
+    steps = int(mission.training.max_steps_per_episode if steps is None else steps)
+    rng = np.random.default_rng(seed)
+    a = mission.n_drones
+    r, arena = mission.reward, mission.arena
+    all_starts = sample_starts(
+        starts,
+        np.asarray(mission.starts_m, dtype=np.float64),
+        episodes,
+        rng,
+        jitter_m=float(mission.training.start_jitter_m),
+        bounds_min_m=(arena.x_min_m, arena.y_min_m),
+        bounds_max_m=(arena.x_max_m, arena.y_max_m),
+        s1_m=r.s1_m,
+        s2_m=r.s2_m,
+    )
+    targets = np.asarray(mission.targets_m, dtype=np.float64)
+    vmax = float(mission.dynamics.max_speed_m_s)
+    params = DynamicsParams.from_mission(mission)
+    out = np.empty((episodes, steps + 1, a, 2))
+    for lo in range(0, episodes, batch):
+        hi = min(episodes, lo + batch)
+        e = hi - lo
+        world = SurrogateWorld(params, e, a)
+        world.reset(np.ones(e, dtype=bool), all_starts[lo:hi])
+        tg = np.broadcast_to(targets, (e, a, 2))
+        out[lo:hi, 0] = world.pos_m
+        for t in range(steps):
+            pos, vel = world.pos_m, world.vel_m_s
+            obs, _ = observe(pos, vel, tg, mission.observation)
+            act = np.clip(np.asarray(controller(obs, pos, vel), dtype=np.float64), -1.0, 1.0)
+            world.step(act * vmax)
+            out[lo:hi, t + 1] = world.pos_m
+    return Rollouts(pos_m=out, starts_m=all_starts)
+
+
+def evaluate_rollouts(
+    mission,  # noqa: ANN001
+    rollouts: Rollouts,
+    threshold_m: float | None = None,
+    context: dict[str, Any] | None = None,
+) -> EvalReport:
+    """``episode_metrics`` with the mission's distances and arena, as an ``EvalReport``."""
+    thr = float(mission.final_threshold_m if threshold_m is None else threshold_m)
+    a = mission.arena
+    m = episode_metrics(
+        rollouts.pos_m,
+        rollouts.starts_m,
+        np.asarray(mission.targets_m),
+        threshold_m=thr,
+        s2_m=mission.reward.s2_m,
+        min_separation_m=mission.safety.min_separation_m,
+        control_period_s=mission.control_period_s,
+        bounds_min_m=(a.x_min_m, a.y_min_m),
+        bounds_max_m=(a.x_max_m, a.y_max_m),
+    )
+    return EvalReport(metrics=m, threshold_m=thr, context=dict(context or {}))
+
+
+def greedy_controller(mission) -> Controller:  # noqa: ANN001
+    """The classical baseline (P-control + APF repulsion, ``swarmctl.sim.greedy``) as a ``Controller``."""
+    from swarmctl.sim.greedy import GreedyParams, greedy_actions
+
+    params = GreedyParams.from_mission(mission)
+    targets = np.asarray(mission.targets_m, dtype=np.float64)
+
+    def act(obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
+        return greedy_actions(pos_m, vel_m_s, targets, params)
+
+    return act
+
+
+def policy_controller(policy) -> Controller:  # noqa: ANN001 - anything with .act(obs)
+    """A policy with ``act(obs) -> actions`` (``NumpyPolicy``, ``MADDPG``) as a ``Controller``."""
+
+    def act(obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
+        return policy.act(obs)
+
+    return act

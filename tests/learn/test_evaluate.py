@@ -1,0 +1,103 @@
+"""Evaluation metrics on hand-built trajectories, and the report's JSON keys."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from swarmctl.learn.evaluate import (
+    EvalReport,
+    episode_metrics,
+    overshoot,
+    pairwise_min_distance,
+)
+
+TARGETS = np.array([[0.0, -5.0], [5.0, 0.0]])
+STARTS = np.array([[0.0, 0.0], [0.0, 3.0]])
+
+
+def _metrics(pos, **kw):
+    args = dict(
+        threshold_m=1.0,
+        s2_m=0.5,
+        min_separation_m=1.0,
+        control_period_s=0.5,
+        bounds_min_m=(-10.0, -10.0),
+        bounds_max_m=(10.0, 10.0),
+    )
+    args.update(kw)
+    return episode_metrics(pos, np.broadcast_to(STARTS, (pos.shape[0], 2, 2)), TARGETS, **args)
+
+
+def _straight(n_steps: int = 11) -> np.ndarray:
+    """Both drones move in a straight line from start to target, arriving at the last step."""
+    f = np.linspace(0, 1, n_steps)[:, None, None]
+    return (STARTS + f * (TARGETS - STARTS))[None]
+
+
+def test_success_timing_error_and_path_length() -> None:
+    pos = _straight()
+    m = _metrics(pos)
+    assert m.success[0] and m.in_formation_at_end[0]
+    # drone 0 is within 1 m from step 9 (0.5 m left), drone 1 (5.83 m path) from step 9 too
+    d = np.linalg.norm(pos[0] - TARGETS, axis=-1)
+    first = int(np.argmax((d < 1.0).all(axis=-1)))
+    assert m.time_to_formation_s[0] == pytest.approx(first * 0.5)
+    assert m.final_rms_error_m[0] == pytest.approx(0.0, abs=1e-12)
+    assert m.path_length_m[0] == pytest.approx((5.0 + np.hypot(5.0, 3.0)) / 2)
+    assert m.overshoot_m[0] == pytest.approx(0.0, abs=1e-12)
+    assert not m.collision[0] and not m.boundary_exit[0]
+
+
+def test_failure_collision_near_miss_boundary_and_overshoot() -> None:
+    pos = np.repeat(_straight(), 4, axis=0)
+    pos[1, 5, 1] = pos[1, 5, 0] + [0.3, 0.0]  # collision (0.3 m <= s2)
+    pos[2, 5, 1] = pos[2, 5, 0] + [0.8, 0.0]  # near-miss (0.8 m < 1.0 m)
+    pos[3, 6, 0] = [0.0, -12.0]  # drone 0 leaves the arena, 7 m past its target
+    pos[3, -1, 0] = [0.0, -7.5]  # and ends 2.5 m past it: no formation at the end
+    m = _metrics(pos)
+    assert m.collision.tolist() == [False, True, False, False]
+    assert m.near_miss.tolist() == [False, False, True, False]
+    assert m.boundary_exit.tolist() == [False, False, False, True]
+    assert m.overshoot_m[3] == pytest.approx(7.0)
+    assert not m.in_formation_at_end[3] and m.final_rms_error_m[3] == pytest.approx(np.sqrt(2.5**2 / 2))
+    never = _metrics(pos[:1, :3])  # stopped after 3 steps, far away
+    assert not never.success[0] and np.isnan(never.time_to_formation_s[0])
+
+
+def test_overshoot_is_measured_along_the_approach_only() -> None:
+    pos = _straight()[:, :, :1].copy()  # one drone
+    pos[0, -1, 0] = TARGETS[0] + [0.7, 0.0]  # sideways at the end: not past the target
+    assert overshoot(pos, STARTS[:1], TARGETS[:1])[0, 0] == pytest.approx(0.0, abs=1e-12)
+    pos[0, -1, 0] = TARGETS[0] + [0.0, -0.4]  # beyond it along the approach (southwards)
+    assert overshoot(pos, STARTS[:1], TARGETS[:1])[0, 0] == pytest.approx(0.4)
+
+
+def test_pairwise_min_distance_single_drone_is_inf() -> None:
+    assert np.isinf(pairwise_min_distance(np.zeros((4, 1, 2)))).all()
+
+
+def test_report_json_has_the_documented_keys() -> None:
+    rep = EvalReport(_metrics(np.repeat(_straight(), 3, axis=0)), threshold_m=1.0, context={"policy": "x"})
+    d = json.loads(rep.to_json())
+    for key in (
+        "success_rate",
+        "collisions",
+        "min_separation_m",
+        "time_to_formation_s",
+        "final_rms_error_m",
+        "overshoot_m",
+        "episodes",
+        "near_misses",
+        "boundary_exits",
+        "path_length_m",
+    ):
+        assert key in d
+    assert d["episodes"] == 3 and d["success_rate"] == 1.0 and d["collisions"] == 0 and d["policy"] == "x"
+    from rich.console import Console
+
+    console = Console(record=True, width=100)
+    console.print(rep.table())
+    assert "success rate" in console.export_text()
