@@ -163,3 +163,68 @@ def plot_flightlog(path: str | Path, record, title: str = "") -> Path:  # noqa: 
     out = Path(path)
     fig.savefig(out)
     return out
+
+
+def plot_training_curves(
+    path: str | Path,
+    episodes: np.ndarray,
+    rewards: np.ndarray,
+    success_rate: np.ndarray,
+    threshold_m: float,
+    title: str = "",
+    *,
+    warmup: np.ndarray | None = None,
+    promote_success_rate: float | None = None,
+    smooth: int = 20,
+) -> Path:
+    """One curriculum stage's training curve, like the paper's figures: episode reward and success rate.
+
+    Args:
+        path: output image file.
+        episodes: episode numbers (x axis).
+        rewards: episode return (averaged over the agents) per episode.
+        success_rate: the stage's windowed success rate after each episode, in [0, 1].
+        threshold_m: the stage's success radius (for the title/legend).
+        title: figure title.
+        warmup: per-episode flags of the warm-up episodes (no updates), shaded grey.
+        promote_success_rate: the promotion criterion, drawn as a dashed line.
+        smooth: moving-average window for the reward curve.
+
+    Shapes:
+        episodes, rewards, success_rate, warmup: (N,).
+
+    Returns:
+        The path written.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    ep = np.asarray(episodes, dtype=np.float64)
+    rew = np.asarray(rewards, dtype=np.float64)
+    sr = np.asarray(success_rate, dtype=np.float64)
+    fig = Figure(figsize=(7.0, 5.2), dpi=100)
+    FigureCanvasAgg(fig)
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    ax1.plot(ep, rew, ".", color="C0", ms=3, alpha=0.5, label="episode reward")
+    if rew.size >= 2:
+        k = max(1, min(smooth, rew.size))
+        ma = np.convolve(rew, np.ones(k) / k, mode="valid")
+        ax1.plot(ep[k - 1 :], ma, "-", color="C0", lw=1.8, label=f"mean of {k}")
+    ax2.plot(ep, 100.0 * sr, "-", color="C2", lw=1.8, label="success rate (window)")
+    if promote_success_rate is not None:
+        ax2.axhline(100.0 * promote_success_rate, color="k", ls="--", lw=1, label="promotion")
+    if warmup is not None and np.any(warmup):
+        w = np.asarray(warmup, dtype=bool)
+        for ax in (ax1, ax2):
+            ax.axvspan(ep[w].min() - 0.5, ep[w].max() + 0.5, color="0.85", label="warm-up (no updates)")
+    ax1.set_ylabel("episode reward")
+    ax2.set_ylabel("success (%)")
+    ax2.set_ylim(-3, 103)
+    ax2.set_xlabel("episode")
+    for ax in (ax1, ax2):
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    fig.suptitle(title or f"training at d_done = {threshold_m:g} m")
+    out = Path(path)
+    fig.savefig(out)
+    return out

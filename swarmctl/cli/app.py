@@ -41,6 +41,7 @@ from swarmctl.cli import plot_cmd  # noqa: E402
 from swarmctl.cli import sim_cmd  # noqa: E402
 from swarmctl.cli import sitl_cmd  # noqa: E402
 from swarmctl.cli import sitl_fetch_cmd  # noqa: E402
+from swarmctl.cli import train_cmd  # noqa: E402
 
 identify_cmd.register(app)
 fly_cmd.register(app)
@@ -50,6 +51,7 @@ plot_cmd.register(app)
 sim_cmd.register(app)
 sitl_cmd.register(app)
 sitl_fetch_cmd.register(app)
+train_cmd.register(app)
 
 
 def main() -> None:
