@@ -54,7 +54,7 @@ def sitl_identify(
         if len(records) != m.n_drones:
             raise MissionError(f"step log {from_log} has {len(records)} drones but mission {m.name!r} has "
                                f"{m.n_drones}", hint="fit it with the mission it was flown with")
-        source = f"step log {from_log}"
+        source = f"step log {from_log} ({header.get('timing', 'arrival')} timing)"
     else:
         records, source = _fly(m, mission, run_dir, speed_m_s, step_s, yes, log, connect_timeout_s,
                                ready_timeout_s, console)
@@ -78,7 +78,7 @@ def _fly(m, mission_path: Path, run_dir: Path | None, speed_m_s: float | None, s
 
     speed = 1.25 * m.dynamics.max_speed_m_s if speed_m_s is None else speed_m_s
     plan = plan_for_mission(m, speed, step_s)  # a plan that cannot fit the geofence fails before connecting
-    eps = _sitl_endpoints(m, mission_path, run_dir)
+    eps, status_ports = _sitl_endpoints(m, mission_path, run_dir)
     console.print(f"swarm: {len(eps.drones)} drones from {eps.source} (speedup {eps.speedup:g}"
                   f"{', surrogate copters' if eps.surrogate else ''})")
     console.print(f"plan: take off to {m.altitude_m:g} m, fly to the starts, then {len(plan.steps_m_s)} steps of "
@@ -89,20 +89,29 @@ def _fly(m, mission_path: Path, run_dir: Path | None, speed_m_s: float | None, s
             raise SwarmctlError("not confirmed: nothing armed", hint="pass --yes to skip the question")
     meta = {"mission": m.name, "source": eps.source, "speedup": eps.speedup, "surrogate": eps.surrogate}
     try:
-        records = asyncio.run(_fly_async(m, eps, plan, log, meta, connect_timeout_s, ready_timeout_s))
+        result = asyncio.run(_fly_async(m, eps, status_ports, plan, log, meta, connect_timeout_s, ready_timeout_s))
     except KeyboardInterrupt:
         raise Interrupted("interrupted: the step test was stopped and the drones told to land") from None
+    for note in result.notes:
+        console.print(f"note: {note}")
+    console.print(f"timing: {_TIMING[result.timing]}")
     if log is not None:
         console.print(f"step log written to {log}")
-    return records, eps.source
+    return result.records, eps.source
 
 
-async def _fly_async(m, eps, plan, log, meta, connect_timeout_s, ready_timeout_s):  # noqa: ANN001, ANN202
+_TIMING = {
+    "vehicle": "each sample's own vehicle time (LOCAL_POSITION_NED time_boot_ms on the status links)",
+    "arrival": "arrival stamps on the swarm clock (noisier under load and at high speedups)",
+}
+
+
+async def _fly_async(m, eps, status_ports, plan, log, meta, connect_timeout_s, ready_timeout_s):  # noqa: ANN001, ANN202
     from swarmctl.vehicles.step_test import run_step_test
     from swarmctl.vehicles.swarm import open_swarm
 
     async with open_swarm(m, eps, connect_timeout_s=connect_timeout_s, ready_timeout_s=ready_timeout_s) as swarm:
-        return await run_step_test(swarm, plan, log_path=log, meta=meta)
+        return await run_step_test(swarm, plan, status_ports=status_ports, log_path=log, meta=meta)
 
 
 def _sitl_endpoints(m, mission_path: Path, run_dir: Path | None):  # noqa: ANN001, ANN202
@@ -112,12 +121,12 @@ def _sitl_endpoints(m, mission_path: Path, run_dir: Path | None):  # noqa: ANN00
     rd = Path(run_dir) if run_dir is not None else launcher.default_run_dir()
     hint = f"start one with `swarmctl sitl-up {mission_path} --surrogate --detach" + (
         f" --run-dir {rd}`" if run_dir is not None else "`")
-    try:
-        return endpoints(m, rd, prefer="sitl")
-    except FileNotFoundError:
-        raise VehicleError(f"no SITL swarm is running in {rd}", hint=hint) from None
-    except VehicleError as err:
-        raise VehicleError(f"no usable SITL swarm in {rd}: {err.message}", hint=err.hint or hint) from None
+    if not launcher.state_path(rd).exists():
+        raise VehicleError(f"no SITL swarm is running in {rd} (no {launcher.state_path(rd).name} there)", hint=hint)
+    eps = endpoints(m, rd, prefer="sitl")
+    state = launcher.read_state(rd)
+    ports = [inst.status_port for inst in sorted(state.instances, key=lambda inst: inst.drone_id)]
+    return eps, ports
 
 
 def render_fit(fit, m, source: str, console) -> None:  # noqa: ANN001
@@ -143,6 +152,8 @@ def render_fit(fit, m, source: str, console) -> None:  # noqa: ANN001
         err = fit.stderr[name]
         params.add_row(name, f"{getattr(fit.start, name):.4g}", f"{getattr(fit.fitted, name):.4g}",
                        f"{err:.2g}" if err < float("inf") else "-", "yes" if fit.excited[name] else "no")
+    if fit.latency_s:
+        params.add_row("latency_s", "0", f"{fit.latency_s:.3g}", "-", "(link delay, not a surrogate constant)")
     console.print(params)
     for note in fit.notes:
         console.print(f"note: {note}")

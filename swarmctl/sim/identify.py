@@ -301,7 +301,7 @@ def fit_dynamics(
     for guess in (start, initial_guess(records, start)):
         x0 = np.log(params_vector(guess))
         if fit_latency:
-            x0 = np.append(x0, 0.25 * max_latency_s)
+            x0 = np.append(x0, 0.0)
         x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
         sol = least_squares(residual, x0, bounds=(lo, hi), method="trf", x_scale=1.0, max_nfev=max_nfev, loss=loss, f_scale=f_scale_m_s,
                             diff_step=1e-4, ftol=1e-6, xtol=1e-6)

@@ -18,6 +18,7 @@ The step log (JSONL) records every setpoint and sample, so a test can be fitted 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import math
 from dataclasses import dataclass
@@ -125,11 +126,10 @@ class _Recording:
     cmd: list[list[tuple[float, float]]]
     t: list[list[float]]
     vel: list[list[tuple[float, float]]]
-    pos: list[list[tuple[float, float]]]
 
     @classmethod
     def empty(cls, n: int) -> _Recording:
-        return cls(*([[] for _ in range(n)] for _ in range(5)))
+        return cls(*([[] for _ in range(n)] for _ in range(4)))
 
     def records(self) -> list[StepRecord]:
         out = []
@@ -146,17 +146,178 @@ class _Recording:
         return out
 
 
-async def run_step_test(swarm, plan: StepPlan, *, fly_to_starts: bool = True,  # noqa: ANN001 - a vehicles.swarm.Swarm
-                        log_path: Path | None = None, meta: dict | None = None) -> list[StepRecord]:
+LOCAL_POSITION_NED_ID = 32
+SET_MESSAGE_INTERVAL = 511
+MAX_DELAY_P90_S = 0.1
+"""Telemetry delays above this (90th percentile, vehicle seconds) make the test's timing suspect."""
+VEHICLE_TIMING_RATE_HZ = 20.0
+"""LOCAL_POSITION_NED rate asked of each status link during the test, Hz of vehicle time."""
+
+
+@dataclass(frozen=True)
+class StepTestResult:
+    """What a step test recorded.
+
+    ``timing`` says which clock the records use: ``vehicle`` (each sample's own ``time_boot_ms`` from
+    LOCAL_POSITION_NED on the instance's status link, setpoint stamps mapped onto that clock) or ``arrival``
+    (the swarm's vehicle clock at the moment each telemetry sample reached the link; noisier under load and at
+    high speedups).
+    """
+
+    records: list[StepRecord]
+    timing: str
+    notes: tuple[str, ...] = ()
+
+
+def _timed_status_link_class():  # noqa: ANN202 - imported lazily: pymavlink stays out of plain imports
+    from swarmctl.sitl.probe import StatusLink
+
+    class TimedStatusLink(StatusLink):
+        """A status link that also keeps every LOCAL_POSITION_NED with its vehicle time and arrival time."""
+
+        def __init__(self, port: int, label: str) -> None:
+            super().__init__(port, label)
+            self.clock = None
+            self.samples: list[tuple[float, float, float, float, float]] = []
+            """(arrival on the swarm clock, time_boot_s, v_north, v_east, v_down)"""
+
+        def _on_message(self, msg) -> None:  # noqa: ANN001 - pymavlink message
+            super()._on_message(msg)
+            if msg.get_type() == "LOCAL_POSITION_NED" and self.clock is not None:
+                self.samples.append((self.clock.now_s(), msg.time_boot_ms / 1000.0, msg.vx, msg.vy, msg.vz))
+
+    return TimedStatusLink
+
+
+async def _open_vehicle_timing(swarm, status_ports: list[int], notes: list[str]) -> list | None:  # noqa: ANN001
+    """Bind every status link and ask it for LOCAL_POSITION_NED at ``VEHICLE_TIMING_RATE_HZ``; None (and a note)
+    if any of that fails, in which case the test uses arrival stamps."""
+    from swarmctl.errors import VehicleError as _VehicleError
+
+    cls = _timed_status_link_class()
+    links = []
+    try:
+        for i, port in enumerate(status_ports):
+            link = await cls.open(port, f"uav_{i}")
+            link.clock = swarm.clock
+            links.append(link)
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + 5.0
+        while any(lk.snapshot.sysid is None or lk.peer is None for lk in links) and loop.time() < deadline:
+            await asyncio.sleep(0.05)
+        for i, lk in enumerate(links):
+            if lk.snapshot.sysid != i + 1:
+                raise _VehicleError(f"uav_{i}: status port {lk.port} heard sysid {lk.snapshot.sysid}, not {i + 1}")
+            result = await lk.command_long(SET_MESSAGE_INTERVAL,
+                                           [float(LOCAL_POSITION_NED_ID), 1e6 / VEHICLE_TIMING_RATE_HZ])
+            if result != 0:
+                raise _VehicleError(f"uav_{i}: SET_MESSAGE_INTERVAL on the status link answered {result}")
+    except _VehicleError as err:
+        notes.append(f"vehicle timing unavailable ({err.message}); using arrival stamps")
+        for lk in links:
+            lk.close()
+        return None
+    return links
+
+
+async def _close_vehicle_timing(links: list) -> None:  # noqa: ANN001
+    for lk in links:
+        try:
+            await lk.command_long(SET_MESSAGE_INTERVAL, [float(LOCAL_POSITION_NED_ID), 0.0])  # back to its default
+        finally:
+            lk.close()
+
+
+def clock_map(arrival_s: np.ndarray, boot_s: np.ndarray, windows: int = 16) -> tuple[float, float]:
+    """(rate, offset) with ``arrival ~= rate * boot + offset + delay``, delay >= 0, fitted to the lower envelope.
+
+    Delays are one-sided and their level drifts with the machine's load (a starved process can fall seconds
+    behind its socket), so a least-squares line through every sample tilts. Instead: take the least-delayed
+    sample of each of ``windows`` equal stretches of vehicle time, keep the better half of those (the
+    stretches the client kept up; ranked against a rate of 1, then against the first estimate), take the
+    median of their pairwise slopes (Theil-Sen) as the rate, and put the line through the least-delayed
+    sample overall.
+
+    Shapes:
+        arrival_s, boot_s: (K,), K >= 2.
+    """
+    arrival_s = np.asarray(arrival_s, dtype=np.float64)
+    boot_s = np.asarray(boot_s, dtype=np.float64)
+    lag = arrival_s - boot_s
+    edges = np.linspace(boot_s.min(), boot_s.max(), windows + 1)
+    picks = []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        inside = np.flatnonzero((boot_s >= lo) & (boot_s <= hi))
+        if inside.size:
+            picks.append(int(inside[np.argmin(lag[inside])]))
+    picks = np.asarray(sorted(set(picks)))
+    rate = 1.0
+    for _ in range(2):  # the second pass ranks the stretches against the first pass's line
+        resid = arrival_s[picks] - rate * boot_s[picks]
+        good = picks[resid <= np.median(resid)]
+        if good.size < 2:
+            break
+        i, j = np.triu_indices(good.size, k=1)
+        db = boot_s[good][j] - boot_s[good][i]
+        slopes = (arrival_s[good][j] - arrival_s[good][i])[db > 0] / db[db > 0]
+        if slopes.size:
+            rate = float(np.median(slopes))
+    offset = float(np.min(arrival_s - rate * boot_s))
+    return rate, offset
+
+
+def delay_percentiles_s(arrival_s: np.ndarray, boot_s: np.ndarray, rate: float, offset: float) -> np.ndarray:
+    """The 50th, 90th and 99th percentile of how late samples arrived, vehicle seconds (0: the best one).
+
+    Shapes:
+        arrival_s, boot_s: (K,). Returns (3,).
+    """
+    return np.percentile(np.asarray(arrival_s) - (rate * np.asarray(boot_s) + offset), [50, 90, 99])
+
+
+def _vehicle_time_records(swarm, rec: _Recording, links: list, window: tuple[float, float],  # noqa: ANN001
+                          notes: list[str]) -> list[StepRecord] | None:
+    """Records on each vehicle's own clock from the status-link samples (None if a drone has too few)."""
+    from swarmctl.geo import vehicle_vel_ned_to_mission
+
+    out = []
+    for i, lk in enumerate(links):
+        s = np.asarray(lk.samples, dtype=np.float64).reshape(-1, 5)
+        origin = swarm.links[i].snapshot().origin
+        inside = (s[:, 0] >= window[0]) & (s[:, 0] <= window[1])
+        if inside.sum() < 10 or origin is None:
+            notes.append(f"uav_{i}: only {int(inside.sum())} LOCAL_POSITION_NED samples on its status link; "
+                         "using arrival stamps")
+            return None
+        rate, offset = clock_map(s[:, 0], s[:, 1])
+        p50, p90, p99 = delay_percentiles_s(s[inside, 0], s[inside, 1], rate, offset)
+        if p90 > MAX_DELAY_P90_S:
+            notes.append(
+                f"uav_{i}: telemetry reached swarmctl late (delay p50 {p50:.2f} s, p90 {p90:.2f} s, p99 {p99:.2f} s "
+                "of vehicle time): the machine did not keep up with this speedup, so setpoints were late too and "
+                "the fit is unreliable; run sitl-up with a lower --speedup")
+        boot = s[inside, 1]
+        keep = np.concatenate([[True], np.diff(boot) > 0])
+        vel = vehicle_vel_ned_to_mission(s[inside][keep][:, 2:5], origin, swarm.mission.origin)[:, :2]
+        cmd_t = (np.asarray(rec.cmd_t[i]) - offset) / rate
+        out.append(StepRecord(i, cmd_t, np.asarray(rec.cmd[i], dtype=np.float64).reshape(-1, 2), boot[keep], vel))
+    return out
+
+
+async def run_step_test(swarm, plan: StepPlan, *, status_ports: list[int] | None = None,  # noqa: ANN001 - a Swarm
+                        fly_to_starts: bool = True, log_path: Path | None = None,
+                        meta: dict | None = None) -> StepTestResult:
     """Fly ``plan`` on every drone of ``swarm`` and return one ``StepRecord`` per drone.
 
     Takes off if needed, flies to the mission starts (``fly_to_starts``), hovers ``plan.settle_s``, steps, hovers,
-    then holds and lands (always, in a ``finally``). Times are the swarm's vehicle clock: a setpoint is
-    stamped just before it is sent, a sample when its telemetry arrived.
+    then holds and lands (always, in a ``finally``). A setpoint is stamped on the swarm clock halfway through
+    sending it. Samples are the swarm's telemetry snapshots stamped on arrival, unless ``status_ports`` (each
+    instance's sitl-up status link) are given and usable: then the records use each vehicle's own clock
+    (``StepTestResult.timing``).
 
     Raises:
         FlightAborted: a drone's link was lost, its telemetry went stale, or it left the geofence (all land).
-        VehicleError: a flight action failed (all land).
+        VehicleError: a flight action failed (all land), or too little was recorded to fit.
     """
     mission = swarm.mission
     clock = swarm.clock
@@ -166,20 +327,21 @@ async def run_step_test(swarm, plan: StepPlan, *, fly_to_starts: bool = True,  #
     stale_s = mission.safety.telemetry_timeout_s
     recording = asyncio.Event()
     stop = asyncio.Event()
+    notes: list[str] = []
+    window = [math.inf, -math.inf]
 
     async def recorder() -> None:
         last = np.full(a, -math.inf)
         while not stop.is_set():
-            snap, _ = swarm.state()
             if recording.is_set():
+                snap, _ = swarm.state()
                 for i in range(a):
                     if snap.stamp_s[i] > last[i] and np.isfinite(snap.vel_m_s[i]).all():
                         last[i] = snap.stamp_s[i]
                         rec.t[i].append(float(snap.stamp_s[i]))
                         rec.vel[i].append((float(snap.vel_m_s[i, 0]), float(snap.vel_m_s[i, 1])))
-                        rec.pos[i].append((float(snap.pos_m[i, 0]), float(snap.pos_m[i, 1])))
-            # Telemetry comes at 10 Hz of vehicle time; poll well above that so arrival stamps stay sharp.
-            await asyncio.sleep(clock.wall_s(0.01))
+            # Snapshots carry their own arrival stamps; polling at 4x the 10 Hz telemetry only avoids missing one.
+            await asyncio.sleep(clock.wall_s(0.025))
 
     def check() -> None:
         snap, _ = swarm.state()
@@ -195,8 +357,9 @@ async def run_step_test(swarm, plan: StepPlan, *, fly_to_starts: bool = True,  #
 
     async def command(cmd_m_s: np.ndarray) -> None:
         check()
-        t = clock.now_s()
+        t_before = clock.now_s()
         await swarm.send_velocities(cmd_m_s)
+        t = 0.5 * (t_before + clock.now_s())
         if recording.is_set():
             for i in range(a):
                 rec.cmd_t[i].append(t)
@@ -210,12 +373,16 @@ async def run_step_test(swarm, plan: StepPlan, *, fly_to_starts: bool = True,  #
             await asyncio.sleep(max(0.0, clock.wall_s(next_t - clock.now_s())))
         return next_t
 
+    timing_links = None
     rec_task = asyncio.create_task(recorder(), name="step-test-recorder")
     try:
+        if status_ports:
+            timing_links = await _open_vehicle_timing(swarm, list(status_ports), notes)
         await swarm.takeoff()
         if fly_to_starts:
             await swarm.fly_to(mission.starts_m)
         settle_periods = max(1, round(plan.settle_s / mission.control_period_s))
+        window[0] = clock.now_s()
         recording.set()
         next_t = clock.now_s()
         next_t = await hold_for(np.zeros(2), settle_periods, next_t)
@@ -223,41 +390,66 @@ async def run_step_test(swarm, plan: StepPlan, *, fly_to_starts: bool = True,  #
             next_t = await hold_for(row, plan.periods_per_step, next_t)
         await hold_for(np.zeros(2), settle_periods, next_t)
         recording.clear()
+        window[1] = clock.now_s()
+    except BaseException:
+        if log_path is not None:  # keep what was recorded before the abort
+            with contextlib.suppress(ValueError):
+                write_step_log(log_path, rec.records(), plan, {**(meta or {}), "timing": "arrival",
+                                                               "aborted": True})
+        raise
     finally:
         stop.set()
         rec_task.cancel()
-        try:
+        with contextlib.suppress(asyncio.CancelledError):
             await rec_task
-        except asyncio.CancelledError:
-            pass
         try:
             await swarm.hold_all()
         finally:
-            await swarm.land_all()
-            await swarm.wait_landed(60.0)
-        if log_path is not None:
-            write_step_log(log_path, rec, plan, meta or {})
-    try:
-        return rec.records()
-    except ValueError as err:
-        raise VehicleError(f"the step test recorded too little to fit: {err}",
-                           hint="is velocity telemetry streaming (>= 10 Hz)?") from None
+            try:
+                await swarm.land_all()
+                await swarm.wait_landed(60.0)
+            finally:
+                if timing_links is not None:
+                    await _close_vehicle_timing(timing_links)
+    result = None
+    if timing_links is not None:
+        records = _vehicle_time_records(swarm, rec, timing_links, (window[0], window[1]), notes)
+        if records is not None:
+            result = StepTestResult(records, "vehicle", tuple(notes))
+    if result is None:
+        try:
+            result = StepTestResult(rec.records(), "arrival", tuple(notes))
+        except ValueError as err:
+            raise VehicleError(f"the step test recorded too little to fit: {err}",
+                               hint="is velocity telemetry streaming (>= 10 Hz)?") from None
+    if log_path is not None:
+        raw = [np.asarray(lk.samples).reshape(-1, 5) for lk in timing_links] if result.timing == "vehicle" else None
+        write_step_log(log_path, result.records, plan, {**(meta or {}), "timing": result.timing}, raw)
+    return result
 
 
-def write_step_log(path: Path, rec: _Recording, plan: StepPlan, meta: dict) -> Path:
-    """JSONL: a header line, then one line per setpoint (``cmd``) and per sample (``vel``), per drone."""
+def write_step_log(path: Path, records: list[StepRecord], plan: StepPlan, meta: dict,
+                   raw: list[np.ndarray] | None = None) -> Path:
+    """JSONL: a header line, then one line per setpoint (``cmd``) and per sample (``vel``), per drone, on the
+    records' clock (``meta["timing"]``); with vehicle timing also every status-link sample as it came
+    (``raw``: arrival on the swarm clock, time_boot, NED velocity), for checking the clock map."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w") as f:
-        f.write(json.dumps({"kind": "header", "format": LOG_FORMAT, "num_drones": len(rec.t),
+        f.write(json.dumps({"kind": "header", "format": LOG_FORMAT, "num_drones": len(records),
                             "step_s": plan.step_s, "control_period_s": plan.control_period_s,
                             "steps_m_s": plan.steps_m_s.tolist(), **meta}) + "\n")
-        for i in range(len(rec.t)):
-            for t, c in zip(rec.cmd_t[i], rec.cmd[i], strict=True):
-                f.write(json.dumps({"kind": "cmd", "drone_id": i, "t_s": t, "cmd_m_s": list(c)}) + "\n")
-            for t, v, p in zip(rec.t[i], rec.vel[i], rec.pos[i], strict=True):
-                f.write(json.dumps({"kind": "vel", "drone_id": i, "t_s": t, "vel_m_s": list(v),
-                                    "pos_m": list(p)}) + "\n")
+        for r in records:
+            for t, c in zip(r.cmd_t_s, r.cmd_m_s, strict=True):
+                f.write(json.dumps({"kind": "cmd", "drone_id": r.drone_id, "t_s": float(t),
+                                    "cmd_m_s": [float(c[0]), float(c[1])]}) + "\n")
+            for t, v in zip(r.t_s, r.vel_m_s, strict=True):
+                f.write(json.dumps({"kind": "vel", "drone_id": r.drone_id, "t_s": float(t),
+                                    "vel_m_s": [float(v[0]), float(v[1])]}) + "\n")
+        for i, samples in enumerate(raw or []):
+            for row in samples:
+                f.write(json.dumps({"kind": "raw", "drone_id": i, "arrival_s": float(row[0]), "boot_s": float(row[1]),
+                                    "vel_ned_m_s": [float(x) for x in row[2:5]]}) + "\n")
     return path
 
 
@@ -296,8 +488,7 @@ def read_step_log(path: Path) -> tuple[dict, list[StepRecord]]:
             elif row["kind"] == "vel":
                 rec.t[i].append(float(row["t_s"]))
                 rec.vel[i].append((float(row["vel_m_s"][0]), float(row["vel_m_s"][1])))
-                rec.pos[i].append((float(row["pos_m"][0]), float(row["pos_m"][1])))
-            else:
+            elif row["kind"] != "raw":  # raw status-link samples are for diagnosis only
                 raise MissionError(f"{path}:{n}: unknown line kind {row['kind']!r}")
         except (json.JSONDecodeError, KeyError, TypeError, ValueError, IndexError) as err:
             raise MissionError(f"{path}:{n}: malformed step-log line ({type(err).__name__}: {err})") from None

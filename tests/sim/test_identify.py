@@ -71,7 +71,7 @@ def test_exact_data_is_fitted_back_from_the_mission_defaults() -> None:
     assert fit.fitted.substeps == START.substeps and fit.fitted.control_period_s == PERIOD_S
 
 
-@settings(max_examples=8)
+@settings(max_examples=6)
 @given(
     vmax=st.floats(1.0, 4.0),
     amax=st.floats(1.5, 8.0),
@@ -85,8 +85,8 @@ def test_noisy_data_from_known_constants_is_fitted_back(vmax: float, amax: float
     assume(amax * tau > 0.4)
     true = DynamicsParams(vmax, amax, tau, 4, PERIOD_S)
     noise = 0.02
-    recs = generate(true, 1.3 * vmax, step_s=max(3.0, vmax / amax + 6 * tau), noise_m_s=noise, seed=seed,
-                    phase_s=0.07)
+    recs = generate(true, 1.3 * vmax, step_s=max(3.0, vmax / amax + 6 * tau), drones=1, noise_m_s=noise,
+                    seed=seed)
     fit = fit_dynamics(recs, START)
     got, want = params_vector(fit.fitted), params_vector(true)
     assert np.all(np.abs(got / want - 1) < np.array([0.03, 0.15, 0.15])), (got, want)

@@ -8,17 +8,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from swarmctl.errors import FlightAborted, MissionError
 from swarmctl.fly.safety import SwarmSnapshot
 from swarmctl.mission import load_mission
 from swarmctl.sim.dynamics import DynamicsParams, DynamicsStepper
-from swarmctl.sim.identify import fit_dynamics, params_vector
+from swarmctl.sim.identify import StepRecord, fit_dynamics, params_vector
 from swarmctl.vehicles.link import VehicleClock
 from swarmctl.vehicles.step_test import (
     StepPlan,
-    _Recording,
+    clock_map,
     default_plan,
+    delay_percentiles_s,
     plan_for_mission,
     read_step_log,
     run_step_test,
@@ -133,22 +136,41 @@ def test_a_plan_that_cannot_fit_the_geofence_is_refused_before_flying() -> None:
 
 
 def test_step_log_round_trip(tmp_path: Path) -> None:
-    rec = _Recording.empty(2)
-    for i in range(2):
-        rec.cmd_t[i] += [0.0, 0.3]
-        rec.cmd[i] += [(0.0, 0.0), (1.0, -0.5)]
-        rec.t[i] += [0.05 + i, 0.15 + i, 0.25 + i]
-        rec.vel[i] += [(0.0, 0.0), (0.1, 0.2), (0.3, -0.1)]
-        rec.pos[i] += [(0.0, 0.0), (0.0, 0.0), (0.1, 0.0)]
+    records = [
+        StepRecord(i, np.array([0.0, 0.3]), np.array([[0.0, 0.0], [1.0, -0.5]]), np.array([0.05, 0.15, 0.25]) + i,
+                   np.array([[0.0, 0.0], [0.1, 0.2], [0.3, -0.1]]))
+        for i in range(2)
+    ]
     plan = default_plan(1.0, 1.0, 0.3)
-    path = write_step_log(tmp_path / "steps.jsonl", rec, plan, {"mission": "x"})
-    header, records = read_step_log(path)
-    assert header["mission"] == "x" and header["num_drones"] == 2
-    for i, r in enumerate(records):
-        assert r.drone_id == i
-        np.testing.assert_array_equal(r.t_s, rec.t[i])
-        np.testing.assert_array_equal(r.vel_m_s, rec.vel[i])
-        np.testing.assert_array_equal(r.cmd_m_s, rec.cmd[i])
+    raw = [np.array([[10.0, 0.05, 0.0, 0.0, 0.0]]), np.zeros((0, 5))]
+    path = write_step_log(tmp_path / "steps.jsonl", records, plan, {"mission": "x", "timing": "vehicle"}, raw)
+    assert '"kind": "raw"' in path.read_text()  # kept for diagnosis, skipped on reading
+    header, again = read_step_log(path)
+    assert header["mission"] == "x" and header["num_drones"] == 2 and header["timing"] == "vehicle"
+    for r, a in zip(records, again, strict=True):
+        assert a.drone_id == r.drone_id
+        for name in ("cmd_t_s", "cmd_m_s", "t_s", "vel_m_s"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(r, name))
+
+
+@given(
+    rate=st.floats(0.5, 1.5),
+    offset=st.floats(-1e4, 1e4),
+    delays=st.lists(st.floats(0.0, 0.05), min_size=40, max_size=200),
+    stall=st.floats(0.0, 20.0),
+)
+def test_the_clock_map_follows_the_least_delayed_samples(rate, offset, delays, stall) -> None:  # noqa: ANN001
+    # A client that fell far behind in the middle third (a backlog of ``stall`` seconds) must not tilt the map.
+    boot = np.linspace(0.0, 100.0, len(delays))
+    d = np.asarray(delays)
+    d[len(d) // 3: 2 * len(d) // 3] += stall
+    d[0] = 0.0  # at least one sample came straight through
+    arrival = rate * boot + offset + d
+    got_rate, got_offset = clock_map(arrival, boot)
+    assert got_rate == pytest.approx(rate, abs=2e-3)
+    assert np.all(arrival - (got_rate * boot + got_offset) >= -1e-9)  # every delay >= 0
+    # the median sample is an unstalled one: its delay is its own (<= 0.05 s) plus the rate error over 100 s
+    assert delay_percentiles_s(arrival, boot, got_rate, got_offset)[0] < 0.05 + 100 * 2e-3
 
 
 @pytest.mark.parametrize(
@@ -177,7 +199,9 @@ async def test_a_step_test_on_a_fake_swarm_fits_back_its_dynamics(tmp_path: Path
     true = DynamicsParams(2.2, 4.0, 0.45, m.dynamics.substeps, m.control_period_s)
     swarm = FakeSwarm(m, true, speedup=25.0)
     plan = StepPlan(default_plan(2.75, 2.0, m.control_period_s).steps_m_s, 2.0, m.control_period_s, settle_s=1.0)
-    records = await run_step_test(swarm, plan, log_path=tmp_path / "steps.jsonl")
+    result = await run_step_test(swarm, plan, log_path=tmp_path / "steps.jsonl")
+    assert result.timing == "arrival" and result.notes == ()
+    records = result.records
     assert swarm.events == ["takeoff", "fly_to", "hold", "land", "landed"]
     assert len(records) == 3
     assert all(len(r.t_s) > 0.8 * plan.duration_s / 0.1 for r in records)  # ~10 Hz samples were recorded
