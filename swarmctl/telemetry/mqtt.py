@@ -694,6 +694,12 @@ class MqttSink:
                     log.warning("telemetry: cannot connect (%s); retrying with backoff", text)
                 else:
                     log.debug("telemetry: reconnect attempt failed: %s", text)
+            except Exception as err:  # noqa: BLE001 - a client bug must not end telemetry for the whole run
+                with self._lock:
+                    self._connected = False
+                    self._failures += 1
+                    self._last_error = f"{type(err).__name__}: {err}"
+                log.exception("telemetry: unexpected error in the MQTT publisher; reconnecting")
             await self._sleep_unless_closing(delay_s)
             delay_s = min(delay_s * 2.0, self._backoff[1])
 
