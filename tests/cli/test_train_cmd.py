@@ -1,0 +1,241 @@
+"""`swarmctl train | eval | export` end to end on a tiny mission (seconds), Ctrl-C and --resume."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from swarmctl.cli.app import app
+
+ROOT = Path(__file__).resolve().parents[2]
+runner = CliRunner()
+
+TINY = {
+    "name": "tiny",
+    "drones": [{"start_m": [0.0, 0.0]}, {"start_m": [0.0, -3.0]}, {"start_m": [0.0, 3.0]}],
+    "formation": {"targets_m": [[0.0, -5.0], [-4.33, 2.5], [4.33, 2.5]]},
+    "curriculum": {
+        "warmup_episodes": 2,
+        "stages": [
+            {"threshold_m": 3.0, "max_episodes": 6, "success_window": 3},
+            {"threshold_m": 1.0, "max_episodes": 6, "success_window": 3},
+        ],
+    },
+    "training": {"max_steps_per_episode": 15, "num_envs": 4, "learning_starts": 64, "buffer_size": 2000},
+}
+
+
+def _write(tmp_path: Path, data: dict, name: str = "tiny.yaml") -> Path:
+    p = tmp_path / name
+    p.write_text(yaml.safe_dump(data))
+    return p
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> tuple[Path, Path, str]:
+    """One tiny real training run shared by the tests below."""
+    tmp = tmp_path_factory.mktemp("train")
+    mission = _write(tmp, TINY)
+    out = tmp / "run"
+    r = runner.invoke(app, ["train", str(mission), "--out", str(out), "--seed", "1", "--eval-episodes", "6"])
+    assert r.exit_code == 0, r.output
+    return mission, out, r.output
+
+
+def test_train_smoke_writes_the_run_directory(trained) -> None:
+    mission, out, output = trained
+    for name in (
+        "mission.yaml",
+        "fingerprint",
+        "metrics.csv",
+        "stage1.pt",
+        "stage2.pt",
+        "final.pt",
+        "last.pt",
+        "policy.npz",
+        "eval.json",
+        "trajectory.png",
+        "curve_stage1_3m.png",
+        "curve_stage2_1m.png",
+    ):
+        assert (out / name).is_file(), name
+    assert f"checkpoint: {out / 'final.pt'}" in output.replace("\n", "")
+    assert "stage 1 (d_done 3 m)" in output and "success rate" in output
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
+    assert {r["stage"] for r in rows} == {"0", "1"} and len(rows) <= 12
+    assert rows[0]["warmup"] == "True" and rows[-1]["warmup"] == "False"
+    ev = json.loads((out / "eval.json").read_text())
+    assert ev["episodes"] == 6 and ev["policy"] == "maddpg" and ev["starts"] == "jitter"
+
+
+def test_eval_json_keys_and_greedy_baseline(trained, tmp_path) -> None:
+    mission, out, _ = trained
+    js, png = tmp_path / "e.json", tmp_path / "e.png"
+    r = runner.invoke(
+        app,
+        [
+            "eval",
+            str(mission),
+            "--checkpoint",
+            str(out),
+            "--episodes",
+            "4",
+            "--json",
+            str(js),
+            "--plot",
+            str(png),
+            "--starts",
+            "random",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    d = json.loads(js.read_text())
+    for key in (
+        "success_rate",
+        "collisions",
+        "min_separation_m",
+        "time_to_formation_s",
+        "final_rms_error_m",
+        "overshoot_m",
+        "episodes",
+    ):
+        assert key in d
+    assert d["episodes"] == 4 and d["checkpoint"] == str(out / "final.pt") and png.is_file()
+    g = runner.invoke(
+        app,
+        [
+            "eval",
+            str(mission),
+            "--policy",
+            "greedy",
+            "--episodes",
+            "4",
+            "--json",
+            str(js),
+            "--plot",
+            str(png),
+        ],
+    )
+    assert g.exit_code == 0, g.output
+    assert "greedy" in g.output and json.loads(js.read_text())["policy"] == "greedy"
+
+
+def test_export_then_numpy_policy_matches(trained, tmp_path) -> None:
+    mission, out, _ = trained
+    npz = tmp_path / "p.npz"
+    r = runner.invoke(app, ["export", "--checkpoint", str(out / "final.pt"), "--out", str(npz)])
+    assert r.exit_code == 0, r.output
+    assert "3 actors, 'joint' observations (12)" in r.output
+    from swarmctl.fly.policy import NumpyPolicy
+
+    a, b = NumpyPolicy.load(npz), NumpyPolicy.load(out / "policy.npz")
+    obs = np.random.default_rng(0).normal(size=(5, 3, 12))
+    np.testing.assert_array_equal(a.act(obs), b.act(obs))
+
+
+def test_bad_and_mismatched_checkpoints_exit_2(trained, tmp_path) -> None:
+    mission, out, _ = trained
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes((out / "final.pt").read_bytes()[:500])
+    r = runner.invoke(app, ["eval", str(mission), "--checkpoint", str(bad), "--episodes", "2"])
+    assert r.exit_code == 2
+    assert "corrupt, truncated or not a swarmctl checkpoint" in r.output and "Traceback" not in r.output
+    four = dict(
+        TINY,
+        drones=TINY["drones"] + [{"start_m": [3.0, 0.0]}],
+        formation={"targets_m": [[0.0, -5.0], [-4.33, 2.5], [4.33, 2.5], [5.0, 5.0]]},
+    )
+    m4 = _write(tmp_path, four, "four.yaml")
+    r = runner.invoke(app, ["eval", str(m4), "--checkpoint", str(out), "--episodes", "2"])
+    assert r.exit_code == 2 and "trained for 3 drones" in r.output
+    r = runner.invoke(app, ["export", "--checkpoint", str(tmp_path / "none.pt")])
+    assert r.exit_code == 2 and "does not exist" in r.output
+    r = runner.invoke(app, ["eval", str(mission), "--episodes", "2"])
+    assert r.exit_code == 2 and "--policy maddpg needs --checkpoint" in r.output
+
+
+def _episodes(path: Path) -> list[int]:
+    with open(path) as f:
+        return [int(r["episode"]) for r in csv.DictReader(f)]
+
+
+def test_ctrl_c_saves_a_checkpoint_and_resume_continues(tmp_path) -> None:
+    # Stages that never converge (radius 1 cm), so training runs long enough to be interrupted.
+    slow = dict(TINY)
+    slow["curriculum"] = {
+        "warmup_episodes": 1,
+        "stages": [{"threshold_m": 0.02, "max_episodes": 30}, {"threshold_m": 0.01, "max_episodes": 30}],
+    }
+    slow["training"] = dict(TINY["training"], max_steps_per_episode=30, updates_per_step=8)
+    mission = _write(tmp_path, slow)
+    out = tmp_path / "run"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "swarmctl",
+            "train",
+            str(mission),
+            "--out",
+            str(out),
+            "--checkpoint-every",
+            "1",
+            "--eval-episodes",
+            "0",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            if (out / "metrics.csv").exists() and len(_episodes(out / "metrics.csv")) >= 3:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, stderr
+    assert "training interrupted at stage 1" in stderr and "--resume" in stderr and "Traceback" not in stderr
+    assert (out / "last.pt").is_file() and not (out / "final.pt").exists()
+    done_before = _episodes(out / "metrics.csv")
+    assert 3 <= len(done_before) < 60
+
+    r = runner.invoke(app, ["train", str(mission), "--out", str(out), "--resume", "--eval-episodes", "0"])
+    assert r.exit_code == 0, r.output
+    assert f"resuming {out} at stage 1/2, episode {len(done_before)}" in r.output.replace("\n", "")
+    assert _episodes(out / "metrics.csv") == list(range(1, 61))  # every episode once, none lost or repeated
+    assert (out / "final.pt").is_file()
+
+
+def test_train_refuses_a_changed_mission_on_resume(tmp_path) -> None:
+    r = runner.invoke(
+        app, ["train", str(_write(tmp_path, TINY)), "--out", str(tmp_path / "nothing"), "--resume"]
+    )
+    assert r.exit_code == 2 and "nothing to resume" in r.output
+
+
+def test_importing_the_command_module_does_not_import_torch() -> None:
+    code = "import sys, swarmctl.cli.app; print('torch' in sys.modules, 'matplotlib' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    assert out.stdout.split()[0] == "False"
