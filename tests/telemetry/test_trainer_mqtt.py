@@ -1,0 +1,48 @@
+"""The real trainer (tiny budget) publishing its progress through a real broker; messages match the schema."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import jsonschema
+import pytest
+import yaml
+
+from swarmctl.mission import mission_from_dict
+from swarmctl.telemetry.mqtt import MqttSink
+from swarmctl.telemetry.schemas import TRAINING_SCHEMA
+
+if TYPE_CHECKING:
+    from .conftest import Broker
+
+pytestmark = pytest.mark.mqtt
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+async def test_trainer_progress_arrives(broker: Broker, subscribe) -> None:
+    torch = pytest.importorskip("torch")
+    torch.set_num_threads(1)
+    from swarmctl.learn.trainer import Trainer
+
+    raw = yaml.safe_load((REPO / "missions" / "triangle.yaml").read_text())
+    raw["name"] = "train-mqtt"
+    raw["training"] = {**raw.get("training", {}), "max_steps_per_episode": 5, "learning_starts": 8, "batch_size": 8}
+    m = mission_from_dict(raw, source="test")
+    col = await subscribe(broker.cfg("monitor"), "swarmctl/swarm/train-mqtt/training")
+    sink = MqttSink(broker.cfg("vehicle"), m.name, role="train").start()
+    try:
+        assert sink.wait_connected(5.0)
+        result = Trainer(m, max_episodes=2, sink=sink).run()
+        await col.wait_for(lambda ms: len(ms) >= result.episodes, timeout_s=10.0)
+    finally:
+        sink.close()
+    bodies = col.on("/training")
+    assert len(bodies) == result.episodes >= 2 * len(m.curriculum.stages)
+    for b in bodies:
+        jsonschema.validate(b, TRAINING_SCHEMA)
+    assert [b["threshold_m"] for b in bodies][0] == m.curriculum.stages[0].threshold_m
+    assert bodies[-1]["threshold_m"] == m.final_threshold_m
+    assert [b["episode"] for b in bodies] == sorted(b["episode"] for b in bodies)
+    assert all(b["success_rate"] is None or 0 <= b["success_rate"] <= 1 for b in bodies)
