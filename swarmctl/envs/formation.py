@@ -283,6 +283,7 @@ class FormationEnv:
                 obs = self._observe()
             else:  # only the ended envs' rows change
                 idx = np.flatnonzero(ended)
+                pos, vel = world.pos_m, world.vel_m_s  # re-read: a World may return new arrays after reset
                 new_obs, new_joint = observe(pos[idx], vel[idx], self.targets_m[idx], self.observation_mode)
                 obs = obs.copy()
                 obs[idx] = new_obs

@@ -201,7 +201,7 @@ class RewardKernel:
         self._incidence = np.zeros((a, n_pairs))
         self._incidence[self._pair_i, np.arange(n_pairs)] = 1.0
         self._incidence[self._pair_j, np.arange(n_pairs)] = 1.0
-        self._pi, self._pj = np.empty((n_pairs, e), dtype=c), np.empty((n_pairs, e), dtype=c)
+        self._pi = np.empty((n_pairs, e), dtype=c)
         self._d = np.empty((n_pairs, e))
         self._g = np.empty((n_pairs, e))
         self._crash_pair = np.empty((n_pairs, e), dtype=bool)
@@ -265,10 +265,9 @@ class RewardKernel:
 
         # danger: the APF per pair, added to both drones of the pair
         if self._pair_i.size:
-            pi, pj, d, g = self._pi, self._pj, self._d, self._g
-            np.take(pos, self._pair_i, axis=0, out=pi)
-            np.take(pos, self._pair_j, axis=0, out=pj)
-            np.subtract(pi, pj, out=pi)
+            pi, d, g = self._pi, self._d, self._g
+            # fancy indexing, not np.take(out=): take's Python wrapper costs more than the copies at E = 1
+            np.subtract(pos[self._pair_i], pos[self._pair_j], out=pi)
             np.abs(pi, out=d)
             np.subtract(self._s1, d, out=g)
             np.maximum(g, self._zero, out=g)
