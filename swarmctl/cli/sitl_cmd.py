@@ -123,7 +123,7 @@ def sitl_up(
                     typer.echo(f"ready: {m.n_drones} {kind} detached; state file {rd / 'state.json'}. "
                                "`swarmctl sitl-status` / `swarmctl sitl-down` find them.")
                     return
-                typer.echo(f"ready: {m.n_drones} {kind}. Ctrl-C stops them.")
+                typer.echo(f"ready: {m.n_drones} {kind}; state file {rd / 'state.json'}. Ctrl-C stops them.")
                 await fleet.watch()
                 typer.echo("the swarm was stopped by sitl-down")
 
