@@ -169,6 +169,14 @@ def test_guided_and_arming_refused_until_position(tmp_path: Path) -> None:
         assert c.recv("HEARTBEAT") is not None
         assert c.set_mode(GUIDED) == mav.MAV_RESULT_FAILED
         assert c.recv("HEARTBEAT").custom_mode == STABILIZE
+        # the SET_MODE message too; ArduPilot acks it with the message id (11) as the command
+        c.conn.mav.set_mode_send(c.sysid, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
+        ack = c.recv("COMMAND_ACK")
+        assert (ack.command, ack.result) == (mav.MAVLINK_MSG_ID_SET_MODE, mav.MAV_RESULT_FAILED)
+        c.conn.mav.set_mode_send(c.sysid, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 9)  # LAND needs no position
+        ack = c.recv("COMMAND_ACK")
+        assert (ack.command, ack.result) == (mav.MAVLINK_MSG_ID_SET_MODE, mav.MAV_RESULT_ACCEPTED)
+        assert c.set_mode(STABILIZE) == mav.MAV_RESULT_ACCEPTED
         assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_FAILED
         c.latest("STATUSTEXT", 0.2)
         assert any("GUIDED requires position" in t for t in c.texts), c.texts
