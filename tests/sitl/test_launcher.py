@@ -4,6 +4,7 @@ real launch of three surrogate copters flown with pymavlink and mavsdk."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import errno
 import importlib.util
 import json
@@ -299,12 +300,26 @@ def test_readiness_timeout_names_the_drone_and_last_report(triangle, tmp_path: P
 # ------------------------------------------------------------------------------------------ a real launch
 async def test_three_surrogates_fly_with_pymavlink_and_mavsdk_then_crash_and_teardown(triangle, tmp_path) -> None:  # noqa: ANN001
     progress: list[list[str]] = []
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # a ground station on --gcs
+    gcs.bind(("127.0.0.1", 0))
+    gcs.settimeout(0.2)
     fleet = L.SitlFleet(
         triangle, run_dir=tmp_path, surrogate=True, speedup=10, boot_delay_s=3, timeout_s=30,
-        mission_path=TRIANGLE, flight_base_port=free_base_port(),
+        mission_path=TRIANGLE, flight_base_port=free_base_port(), gcs=f"udp://127.0.0.1:{gcs.getsockname()[1]}",
         on_progress=lambda st: progress.append([s.stage for s in st]),
     )
     async with fleet:
+        from pymavlink.dialects.v20 import ardupilotmega as mav
+
+        parser, gcs_sysids = mav.MAVLink(None), set()
+        parser.robust_parsing = True
+        deadline = time.monotonic() + 3
+        while gcs_sysids != {1, 2, 3} and time.monotonic() < deadline:
+            with contextlib.suppress(TimeoutError):
+                gcs_sysids |= {m.get_srcSystem() for m in parser.parse_buffer(gcs.recv(4096)) or []
+                               if m.get_type() == "HEARTBEAT"}
+        gcs.close()
+        assert gcs_sysids == {1, 2, 3}, "every copter also talks to the --gcs output"
         state = L.read_state(tmp_path)
         assert [i.sysid for i in state.instances] == [1, 2, 3] and state.surrogate
         assert all(s.ready for s in fleet.status) and progress[-1] == ["ready"] * 3
