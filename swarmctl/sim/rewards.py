@@ -222,6 +222,9 @@ class RewardKernel:
         self._prog_h = np.array((p.progress_improving - p.progress_worsening) / 2)
         m = (p.progress_improving + p.progress_worsening) / 2
         self._prog_m = None if m == 0 else np.array(m)
+        # Term-major (6, A, E) scratch: every term is a contiguous block; a copy is returned.
+        self._terms = np.empty((len(TERM_NAMES), a, e))
+        self._t = list(self._terms)
         self._pos_obj: np.ndarray | None = None
         self._targets_obj: np.ndarray | None = None
         self._pos_t: np.ndarray | None = None
@@ -244,10 +247,7 @@ class RewardKernel:
         prev_near: np.ndarray,
         threshold_m: float,
     ) -> RewardResult:
-        p = self.p
-        # Term-major (6, A, E): every term is a contiguous block. Fresh each call (returned, never reused).
-        terms = np.empty((len(TERM_NAMES), self.num_drones, self.num_envs))
-        t = list(terms)
+        p, terms, t = self.p, self._terms, self._t
         pos = self._pos
         np.copyto(pos, self._positions(pos_m))
         if targets_m is not self._targets_obj:
@@ -320,7 +320,7 @@ class RewardKernel:
 
         return RewardResult(
             total=np.ascontiguousarray(np.add.reduce(terms, axis=0).T),
-            terms=terms.transpose(2, 1, 0),
+            terms=terms.copy().transpose(2, 1, 0),
             dist_m=dist.T,
             near=near.T,
             inside=inside.T,
