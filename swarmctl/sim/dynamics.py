@@ -52,10 +52,6 @@ def step_dynamics(
     return pos, vel
 
 
-GRID_MAX_ELEMENTS = 4096
-"""Largest n(n+1) x batch size for which ``DynamicsStepper`` uses the closed-form substeps."""
-
-
 class DynamicsStepper:
     """In-place, allocation-free ``step_dynamics`` for a fixed batch shape.
 
@@ -67,12 +63,9 @@ class DynamicsStepper:
     (zero-copy views of the float (..., 2) arrays), so a norm is one ``abs``. At small batch sizes numpy's
     per-call overhead, not arithmetic, is the cost, hence the low op count.
 
-    For small batches the substep loop is replaced by its closed form: after m substeps
-    ``|e_m| = max_{0<=k<=m} (1-gain)^(m-k) (|e_0| - k max_dv)`` (k acceleration-limited substeps first, then
-    lag steps; the max picks the right k). One broadcast over an (n, n+1) grid of constants and two
-    reductions give every ``|e_m|`` at once: 4 ops instead of 4n, at n(n+1)/4 times the arithmetic, which
-    only pays while the batch is small (``GRID_MAX_ELEMENTS``). Both paths are tested against the plain
-    update.
+    The same code runs for every batch size, so a batched step is bit-identical to stepping each env alone.
+    (A closed form of the substeps, ``|e_m| = max_k (1-gain)^(m-k) (|e_0| - k max_dv)``, would save ops at
+    E = 1 but costs n(n+1)/4 times the arithmetic; choosing it by batch size would break that identity.)
 
     Shapes:
         batch_shape: e.g. (E, A). ``step`` takes pos_m, vel_m_s, cmd_m_s of batch_shape + (2,), float64;
@@ -98,18 +91,6 @@ class DynamicsStepper:
         self._e_lag = np.empty(batch_shape, dtype=np.float64)
         self._esum = np.empty(batch_shape, dtype=np.float64)
         self._views: tuple[object, object, object, np.ndarray, np.ndarray, np.ndarray] | None = None
-        n = p.substeps
-        size = int(np.prod(batch_shape))
-        self.use_grid = n > 1 and n * (n + 1) * size <= GRID_MAX_ELEMENTS
-        if self.use_grid:
-            m = np.arange(1, n + 1)[:, None]  # substep index 1..n
-            k = np.arange(n + 1)[None, :]  # acceleration-limited substeps among the first m
-            power = np.where(k <= m, m - k, 0).astype(np.float64)
-            self._grid_gain = ((1.0 - gain) ** power)[..., None]  # (n, n+1, 1)
-            # masked (k > m) entries become -inf, so the max over k ignores them
-            self._grid_off = np.where(k <= m, self._grid_gain[..., 0] * k * float(self._max_dv), np.inf)[..., None]
-            self._grid = np.empty((n, n + 1, size))
-            self._e_m = np.empty((n, size))
 
     def _complex_views(self, pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray) -> tuple:
         # The world passes the same arrays every step: build their complex views once.
@@ -141,21 +122,13 @@ class DynamicsStepper:
         np.abs(u, out=e)
         np.maximum(e, self._tiny, out=e_lag)
         np.divide(u, e_lag, out=u)
-        if self.use_grid:
-            grid, e_m = self._grid, self._e_m
-            np.multiply(self._grid_gain, e.reshape(-1), out=grid)
-            np.subtract(grid, self._grid_off, out=grid)
-            np.maximum.reduce(grid, axis=1, out=e_m)
-            np.add.reduce(e_m, axis=0, out=esum.reshape(-1))
-            np.copyto(e.reshape(-1), e_m[-1])
-        else:
-            esum.fill(0.0)
-            keep, max_dv = self._keep, self._max_dv
-            for _ in range(self.p.substeps):
-                np.multiply(e, keep, out=e_lag)
-                np.subtract(e, max_dv, out=e)
-                np.maximum(e, e_lag, out=e)
-                np.add(esum, e, out=esum)
+        esum.fill(0.0)
+        keep, max_dv = self._keep, self._max_dv
+        for _ in range(self.p.substeps):
+            np.multiply(e, keep, out=e_lag)
+            np.subtract(e, max_dv, out=e)
+            np.maximum(e, e_lag, out=e)
+            np.add(esum, e, out=esum)
         # vel = cmd - |e| u ;  pos += sum_k dt * vel_k = period * cmd - dt * esum * u
         np.multiply(u, e, out=tmp)
         np.subtract(cmd, tmp, out=vel)

@@ -110,17 +110,3 @@ def test_stepper_updates_in_place_and_accepts_strided_commands():
     DynamicsStepper(p, (2, 3)).step(pos, vel, cmd)
     assert np.array_equal(pos, want_pos) and np.array_equal(vel, want_vel)
 
-
-@given(states())
-def test_closed_form_substeps_equal_the_loop(s):
-    p, pos, vel, cmd = s
-    small = DynamicsStepper(p, pos.shape[:-1])
-    loop = DynamicsStepper(p, pos.shape[:-1])
-    loop.use_grid = False
-    pa, va, pb, vb = pos.copy(), vel.copy(), pos.copy(), vel.copy()
-    for _ in range(3):
-        small.step(pa, va, cmd)
-        loop.step(pb, vb, cmd)
-    np.testing.assert_allclose(pa, pb, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(va, vb, rtol=0, atol=1e-9)
-    assert small.use_grid == (p.substeps > 1 and p.substeps * (p.substeps + 1) * pos.shape[0] * pos.shape[1] <= 4096)
