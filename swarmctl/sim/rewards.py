@@ -194,13 +194,15 @@ class RewardKernel:
         self._delta = np.empty((a, e), dtype=c)
         self._delta_x, self._delta_y = self._delta.real, self._delta.imag
         self._f1, self._f2 = np.empty((a, e)), np.empty((a, e))
-        # Each unordered pair once: (P, E) with P = A(A-1)/2; a (A, P) incidence matrix sums a pair's term
-        # into both of its drones (one small matmul instead of a scatter).
+        # Each unordered pair once: (P, E) with P = A(A-1)/2. ``_pairs_of[i]`` lists the A-1 pairs drone i is
+        # in, so its APF sum is one gather and one reduction over a middle axis (fixed order at any E, unlike
+        # a BLAS matmul, so a batched step stays bit-identical to each env alone).
         self._pair_i, self._pair_j = (x.astype(np.intp) for x in np.triu_indices(a, k=1))
         n_pairs = self._pair_i.size
-        self._incidence = np.zeros((a, n_pairs))
-        self._incidence[self._pair_i, np.arange(n_pairs)] = 1.0
-        self._incidence[self._pair_j, np.arange(n_pairs)] = 1.0
+        self._pairs_of = np.array(
+            [[q for q in range(n_pairs) if i in (self._pair_i[q], self._pair_j[q])] for i in range(a)],
+            dtype=np.intp,
+        ).reshape(a, a - 1)
         self._pi = np.empty((n_pairs, e), dtype=c)
         self._d = np.empty((n_pairs, e))
         self._g = np.empty((n_pairs, e))
@@ -274,7 +276,7 @@ class RewardKernel:
             np.multiply(g, self._neg_c2, out=g)
             np.less_equal(d, self._s2, out=self._crash_pair)
             np.copyto(g, self._neg_r_crash, where=self._crash_pair)
-            np.matmul(self._incidence, g, out=t[1])
+            np.add.reduce(g[self._pairs_of], axis=1, out=t[1])
             min_sep = np.minimum.reduce(d, axis=0)
         else:
             t[1].fill(0.0)

@@ -178,3 +178,21 @@ def test_success_needs_every_drone_inside_at_once():
     targets = [[0.0, 0.0], [5.0, 0.0]]
     assert one([[0.2, 0.0], [5.3, 0.0]], targets).success[0]
     assert not one([[0.2, 0.0], [6.3, 0.0]], targets).success[0]
+
+
+@given(
+    st.integers(1, 7).flatmap(
+        lambda a: arrays(np.float64, st.tuples(st.integers(2, 6), st.just(a), st.just(2)), elements=coord)
+    ),
+    st.data(),
+)
+def test_batched_rewards_equal_each_env_alone(pos, data):
+    e, a = pos.shape[:2]
+    targets = data.draw(arrays(np.float64, (a, 2), elements=st.floats(-8, 8)))
+    prev_dist = data.draw(arrays(np.float64, (e, a), elements=st.floats(0, 20)))
+    prev_near = data.draw(arrays(np.bool_, (e, a)))
+    r = compute_rewards(pos, targets, prev_dist, prev_near, 1.0, P)
+    for k in range(e):
+        one_env = compute_rewards(pos[k : k + 1], targets, prev_dist[k : k + 1], prev_near[k : k + 1], 1.0, P)
+        assert np.array_equal(one_env.terms[0], r.terms[k])
+        assert np.array_equal(one_env.min_separation_m[0], r.min_separation_m[k])
