@@ -292,3 +292,23 @@ def test_a_world_with_strided_state_gives_the_same_rollout():
         ob, rb, *_ = b.step(act)
         np.testing.assert_array_equal(oa, ob)
         np.testing.assert_array_equal(ra, rb)
+
+
+@pytest.mark.parametrize("observation", ["joint", "local", "relative"])
+def test_batched_env_equals_each_env_alone(observation):
+    m = mission(observation=observation, training={"max_steps_per_episode": 12})
+    batched = FormationEnv(m, num_envs=4, starts="fixed")
+    alone = [FormationEnv(m, num_envs=1, starts="fixed") for _ in range(4)]
+    batched.reset()
+    for env in alone:
+        env.reset()
+    rng = np.random.default_rng(7)
+    for _ in range(60):
+        a = rng.uniform(-1, 1, (4, 3, 2))
+        obs, rew, term, trunc, info = batched.step(a)
+        for k, env in enumerate(alone):
+            o1, r1, te1, tr1, i1 = env.step(a[k : k + 1])
+            assert np.array_equal(o1[0], obs[k]) and np.array_equal(r1[0], rew[k])
+            assert te1[0] == term[k] and tr1[0] == trunc[k]
+            assert np.array_equal(i1["final_obs"][0], info["final_obs"][k])
+            assert np.array_equal(i1["final_joint_obs"][0], info["final_joint_obs"][k])
