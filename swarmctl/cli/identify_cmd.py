@@ -60,7 +60,6 @@ def sitl_identify(
                                ready_timeout_s, console)
     with console.status("fitting"):
         fit = fit_dynamics(records, start)
-    render_fit(fit, m, source, console)
     if out is not None:
         from swarmctl.mission.load import dump_mission
 
@@ -68,6 +67,7 @@ def sitl_identify(
         out.write_text(f"# {m.name} with dynamics fitted by swarmctl sitl-identify from {source}\n"
                        + dump_mission(fitted))
         console.print(f"mission with the fitted dynamics written to {out}")
+    render_fit(fit, m, source, console)  # last: the dynamics: block ends the output, ready to paste
 
 
 def _fly(m, mission_path: Path, run_dir: Path | None, speed_m_s: float | None, step_s: float, yes: bool,  # noqa: ANN001

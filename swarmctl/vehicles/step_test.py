@@ -2,10 +2,11 @@
 
 Every drone flies the same sequence of horizontal velocity steps at the same time (so the formation only
 translates and no two drones get closer than they started), with a setpoint every control period, while a
-recorder task samples each drone's velocity telemetry with its arrival stamp. The plan is a list of
+recorder samples each drone's velocity: with its own vehicle time when the sitl-up status links are
+available (``StepTestResult.timing``), else with the arrival stamp of the swarm's telemetry. The plan is a list of
 (east, north) velocities in the mission frame, each held ``step_s`` vehicle seconds; the default one steps
-each axis to +v, 0, -v, 0, then to +v/2, 0, -v/2, 0, so the drones end where they began, and the first sign
-of each axis is chosen to keep the excursion inside the geofence.
+each axis to +v, -v, 0, then to +v/2, -v/2, 0, so the drones end where they began, and the first sign of
+each axis is chosen to keep the excursion inside the geofence.
 
 Flight: take off (if needed), fly to the mission's start positions, hover, run the steps, hover, and land.
 Landing (after a hold) is in a ``finally``: an error, a stale or lost link, a geofence exit or Ctrl-C all
@@ -70,7 +71,12 @@ class StepPlan:
 
 def default_plan(speed_m_s: float, step_s: float, control_period_s: float, *, east_sign: float = 1.0,
                  north_sign: float = 1.0) -> StepPlan:
-    """+v, 0, -v, 0 on east, then north, then the same at v/2 (16 steps; returns to where it started)."""
+    """+v, -v, 0 on east, then north, then the same at v/2 (12 steps; returns to where it started).
+
+    The reversals (+v to -v) are the steps that pin the acceleration limit down: they ask for twice the speed
+    change, so the loop stays acceleration-limited for a good part of a second; the steps from and to rest
+    show the lag and, at v above the cap, the speed cap.
+    """
     if not speed_m_s > 0:
         raise MissionError(f"--speed-m-s must be > 0, got {speed_m_s}", hint="e.g. --speed-m-s 2.5")
     if not step_s >= control_period_s:
@@ -83,7 +89,7 @@ def default_plan(speed_m_s: float, step_s: float, control_period_s: float, *, ea
         for axis, sign in ((0, east_sign), (1, north_sign)):
             unit = np.zeros(2)
             unit[axis] = sign * amp
-            rows += [tuple(unit), (0.0, 0.0), tuple(-unit), (0.0, 0.0)]
+            rows += [tuple(unit), tuple(-unit), (0.0, 0.0)]
     return StepPlan(np.asarray(rows, dtype=np.float64), float(step_s), float(control_period_s))
 
 

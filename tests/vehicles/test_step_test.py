@@ -110,7 +110,8 @@ class FakeSwarm:
 def test_default_plan_returns_to_the_start_and_reaches_speed_times_step() -> None:
     plan = default_plan(2.5, 2.0, 0.3)
     d = plan.displacement_m()
-    assert len(plan.steps_m_s) == 16 and plan.periods_per_step == 7
+    assert len(plan.steps_m_s) == 12 and plan.periods_per_step == 7
+    assert np.abs(np.diff(plan.steps_m_s, axis=0)).max() == 5.0  # the reversals
     np.testing.assert_allclose(d[-1], 0.0, atol=1e-12)
     assert np.abs(d).max() == pytest.approx(2.5 * 7 * 0.3)
     assert np.abs(plan.steps_m_s).max() == 2.5 and set(np.abs(plan.steps_m_s).ravel()) == {0.0, 1.25, 2.5}
