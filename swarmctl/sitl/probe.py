@@ -59,8 +59,9 @@ class VehicleSnapshot:
 
     @property
     def position_ok(self) -> bool:
-        """The EKF uses GPS: EKF_STATUS_REPORT has an absolute horizontal position, or LOCAL_POSITION_NED flows."""
-        return self.ekf_pos_ok or self.local_position_seen
+        """The EKF uses GPS (EKF_STATUS_REPORT has an absolute horizontal position, or LOCAL_POSITION_NED flows)
+        and GLOBAL_POSITION_INT has said where the vehicle is."""
+        return (self.ekf_pos_ok or self.local_position_seen) and self.lat_deg is not None
 
     @property
     def ready_without_guided(self) -> bool:
