@@ -153,8 +153,11 @@ def render_fit(fit, m, source: str, console) -> None:  # noqa: ANN001
         params.add_row(name, f"{getattr(fit.start, name):.4g}", f"{getattr(fit.fitted, name):.4g}",
                        f"{err:.2g}" if err < float("inf") else "-", "yes" if fit.excited[name] else "no")
     if fit.latency_s:
-        params.add_row("latency_s", "0", f"{fit.latency_s:.3g}", "-", "(link delay, not a surrogate constant)")
+        params.add_row("latency_s *", "0", f"{fit.latency_s:.3g}", "-", "-")
     console.print(params)
+    if fit.latency_s:
+        console.print("* the fitted delay from setpoint to telemetry: a property of the link, not a surrogate "
+                      "constant, so not in the block below")
     for note in fit.notes:
         console.print(f"note: {note}")
     if fit.kept_start:
