@@ -8,7 +8,15 @@ import torch
 from swarmctl.mission import mission_from_dict
 
 torch.set_num_threads(1)  # as the trainer does: tiny nets, and two threads stall under load
-torch.set_flush_denormal(True)
+
+
+@pytest.fixture(autouse=True)
+def _flush_denormal():
+    """As the trainer does, but only for these tests: flush-to-zero is process-wide CPU state, and left on it
+    breaks every later test that draws floats with hypothesis (it refuses to run without subnormals)."""
+    torch.set_flush_denormal(True)
+    yield
+    torch.set_flush_denormal(False)
 
 TINY = {
     "name": "tiny",
