@@ -5,7 +5,8 @@
 
 Every run trains in-process with ``swarmctl.learn.trainer.Trainer`` (the code behind ``swarmctl train``) on
 ``missions/triangle.yaml`` (or a variant of it), then evaluates the final policy on 200 jittered-start episodes
-at the final threshold with ``swarmctl.learn.evaluate`` (the code behind ``swarmctl eval``). One JSON line per
+at the final threshold with ``swarmctl.learn.evaluate`` (the code behind ``swarmctl eval``): ``eval`` holds the
+drones once the formation is reached (as ``swarmctl fly`` does), ``eval_no_hold`` keeps the policy flying. One JSON line per
 run goes to ``OUT/results.jsonl``; a markdown summary (mean +- std over seeds) is printed at the end, and
 training-curve PNGs of the first seed of the curriculum and direct runs go to ``OUT/``.
 
@@ -82,6 +83,15 @@ def run_one(
         m, policy_controller(tr.learner), EVAL_EPISODES, starts="jitter", seed=EVAL_SEED
     )
     ev = evaluate_rollouts(m, rollouts).summary()
+    flying = rollout_surrogate(
+        m,
+        policy_controller(tr.learner),
+        EVAL_EPISODES,
+        starts="jitter",
+        seed=EVAL_SEED,
+        hold_after_formation=False,
+    )
+    ev_flying = evaluate_rollouts(m, flying).summary()
     if curve_dir is not None:
         from swarmctl.plots import plot_training_curves
 
@@ -108,6 +118,7 @@ def run_one(
         "updates": tr.updates,
         "train_wall_s": round(wall, 2),
         "eval": ev,
+        "eval_no_hold": ev_flying,
     }
 
 

@@ -24,9 +24,8 @@ def _setup_torch() -> None:
     import torch
 
     # One thread: these networks are tiny, and with two threads small ops stall under load (measured).
+    # (The trainer flushes subnormal floats itself while it runs, and restores IEEE floats after: Trainer.run.)
     torch.set_num_threads(1)
-    # Adam's second moments underflow to subnormals, which are ~10x slower on x86 (measured: 85 us vs 3 us sqrt).
-    torch.set_flush_denormal(True)
 
 
 def _default_out(mission_name: str, resume: bool) -> Path:
@@ -52,6 +51,7 @@ def run_evaluation(
     plot_path: Path | None,
     console,  # noqa: ANN001 - rich Console
     title: str | None = None,
+    after_formation: str = "hold",
 ) -> Any:
     """Roll out ``episodes`` surrogate episodes of the policy, print the table, write the JSON and the plot."""
     from swarmctl.learn.evaluate import (
@@ -61,7 +61,13 @@ def run_evaluation(
         rollout_surrogate,
     )
 
-    context: dict[str, Any] = {"mission": mission.name, "policy": policy, "starts": starts, "seed": seed}
+    context: dict[str, Any] = {
+        "mission": mission.name,
+        "policy": policy,
+        "starts": starts,
+        "seed": seed,
+        "after_formation": after_formation,
+    }
     if policy == "greedy":
         controller = greedy_controller(mission)
     else:
@@ -79,7 +85,9 @@ def run_evaluation(
         controller = policy_controller(policy_from_checkpoint(ckpt, str(path)))
         context["checkpoint"] = str(path)
     t0 = time.perf_counter()
-    rollouts = rollout_surrogate(mission, controller, episodes, starts=starts, seed=seed)
+    rollouts = rollout_surrogate(
+        mission, controller, episodes, starts=starts, seed=seed, hold_after_formation=after_formation == "hold"
+    )
     report = evaluate_rollouts(mission, rollouts, context=context)
     report.context["eval_wall_s"] = round(time.perf_counter() - t0, 3)
     console.print(report.table(title or f"{mission.name}: {policy}, {episodes} episodes, {starts} starts"))
@@ -414,11 +422,19 @@ def eval_cmd(
         typer.Option("--plot", help="Trajectory PNG of the first episode (default: next to the checkpoint)."),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the start positions.")] = 0,
+    after_formation: Annotated[
+        str,
+        typer.Option(
+            help="hold: stop the drones once the formation is reached (as `swarmctl fly` does); "
+            "policy: keep flying the policy to the end of the episode."
+        ),
+    ] = "hold",
 ) -> None:
     """Evaluate a trained policy (or the greedy baseline) on the surrogate: success, timing, separation, overshoot.
 
-    Episodes run the mission's full time limit (they do not stop at success), so the table also shows whether
-    the formation holds. On the deterministic surrogate, --starts fixed repeats one episode; jitter is the default.
+    Episodes run the mission's full time limit. By default the drones hold once the formation is reached (as
+    `swarmctl fly` does); --after-formation policy keeps the policy flying them. On the deterministic surrogate,
+    --starts fixed repeats one episode; jitter is the default.
     """
     from rich.console import Console
 
@@ -428,6 +444,8 @@ def eval_cmd(
         raise MissionError(f"--starts {starts!r} is not one of {', '.join(STARTS)}")
     if policy not in ("maddpg", "greedy"):
         raise MissionError(f"--policy {policy!r} is not maddpg or greedy")
+    if after_formation not in ("hold", "policy"):
+        raise MissionError(f"--after-formation {after_formation!r} is not hold or policy")
     m = load_mission(mission)
     if plot is None:
         if policy == "maddpg" and checkpoint is not None:
@@ -447,6 +465,7 @@ def eval_cmd(
         json_path=json_path,
         plot_path=plot,
         console=Console(),
+        after_formation=after_formation,
     )
 
 

@@ -16,8 +16,10 @@ rollouts here and for SITL or real flights (``swarmctl.vehicles``). Definitions 
   weakness).
 - ``path_length_m``: distance flown, averaged over the drones.
 
-Surrogate evaluation rolls out the full time limit (``training.max_steps_per_episode``) without ending the
-episode at success, so it shows what the policy does after reaching the formation.
+Surrogate evaluation rolls out the full time limit (``training.max_steps_per_episode``). By default the drones
+hold (zero velocity command) once the formation is reached, as ``swarmctl fly`` does; with
+``hold_after_formation=False`` the policy keeps flying them, which shows what it does after the formation
+(training episodes end at success, so that part is untrained).
 """
 
 from __future__ import annotations
@@ -271,10 +273,15 @@ def rollout_surrogate(
     seed: int = 0,
     steps: int | None = None,
     batch: int = 256,
+    hold_after_formation: bool = True,
+    threshold_m: float | None = None,
 ) -> Rollouts:
     """Fly ``episodes`` episodes on the vectorized surrogate for the full time limit, recording positions.
 
-    Starts come from the env's sampler (``swarmctl.envs.formation.sample_starts``) with ``seed``.
+    Starts come from the env's sampler (``swarmctl.envs.formation.sample_starts``) with ``seed``. With
+    ``hold_after_formation`` (the default, as ``swarmctl fly`` does) an episode's drones are commanded to hold
+    (zero velocity) from the step every drone is within ``threshold_m`` (default: the final threshold) of its
+    target; otherwise the policy keeps flying them for the whole episode.
     """
     from swarmctl.envs.formation import sample_starts
     from swarmctl.envs.surrogate import SurrogateWorld
@@ -299,6 +306,7 @@ def rollout_surrogate(
     targets = np.asarray(mission.targets_m, dtype=np.float64)
     vmax = float(mission.dynamics.max_speed_m_s)
     params = DynamicsParams.from_mission(mission)
+    thr = float(mission.final_threshold_m if threshold_m is None else threshold_m)
     out = np.empty((episodes, steps + 1, a, 2))
     for lo in range(0, episodes, batch):
         hi = min(episodes, lo + batch)
@@ -307,10 +315,14 @@ def rollout_surrogate(
         world.reset(np.ones(e, dtype=bool), all_starts[lo:hi])
         tg = np.broadcast_to(targets, (e, a, 2))
         out[lo:hi, 0] = world.pos_m
+        formed = np.zeros(e, dtype=bool)
         for t in range(steps):
             pos, vel = world.pos_m, world.vel_m_s
+            if hold_after_formation:
+                formed |= (np.linalg.norm(pos - tg, axis=-1) < thr).all(axis=-1)
             obs, _ = observe(pos, vel, tg, mission.observation)
             act = np.clip(np.asarray(controller(obs, pos, vel), dtype=np.float64), -1.0, 1.0)
+            act[formed] = 0.0
             world.step(act * vmax)
             out[lo:hi, t + 1] = world.pos_m
     return Rollouts(pos_m=out, starts_m=all_starts)

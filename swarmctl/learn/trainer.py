@@ -185,7 +185,18 @@ class Trainer:
 
         Each call starts fresh episodes in every env (see the module docstring), so calling ``run`` again, or on a
         trainer restored with ``load_state_dict``, continues the same training.
+
+        While it runs, subnormal floats are flushed to zero (``torch.set_flush_denormal``): Adam's second moments
+        underflow to subnormals, which are far slower on x86 (measured here: 85 us vs 3 us for one ``sqrt`` of
+        the critic's moments). The setting is process-global CPU state, so it is switched off again on return.
         """
+        torch.set_flush_denormal(True)
+        try:
+            return self._run(should_stop, max_wall_s)
+        finally:
+            torch.set_flush_denormal(False)
+
+    def _run(self, should_stop: Callable[[], bool] | None, max_wall_s: float | None) -> TrainResult:
         records: list[EpisodeRecord] = []
         if self.finished:
             return TrainResult(list(self.outcomes), True, self.episodes, self.updates, self.wall_s, records)

@@ -218,8 +218,9 @@ class NoiseSpec(Frozen):
     """Noise standard deviation at the start of each stage (action units, actions are in [-1, 1])."""
     sigma_end: float = Field(default=0.05, ge=0)
     """Noise standard deviation at the end of the decay."""
-    decay_episodes: int = Field(default=200, ge=1)
-    """Episodes over which sigma decays linearly from sigma_start to sigma_end, per stage."""
+    decay_episodes: int = Field(default=50, ge=1)
+    """Episodes over which sigma decays linearly from sigma_start to sigma_end, per stage (swarmctl's default 50:
+    promotion is judged on these noisy episodes, so the noise must be small by then; docs/results.md)."""
     ou_theta: float = Field(default=0.15, ge=0)
     """OU mean-reversion rate (per step), ``kind: ou`` only."""
 

@@ -101,3 +101,37 @@ def test_report_json_has_the_documented_keys() -> None:
     console = Console(record=True, width=100)
     console.print(rep.table())
     assert "success rate" in console.export_text()
+
+
+def test_surrogate_rollout_holds_after_the_formation_by_default() -> None:
+    from swarmctl.learn.evaluate import greedy_controller, rollout_surrogate
+    from swarmctl.mission import mission_from_dict
+
+    m = mission_from_dict(
+        {
+            "name": "h",
+            "drones": [{"start_m": [0.0, 0.0]}, {"start_m": [0.0, 3.0]}],
+            "formation": {"targets_m": [[0.0, -5.0], [5.0, 3.0]]},
+            "training": {"max_steps_per_episode": 60},
+        }
+    )
+    greedy = greedy_controller(m)
+    formed = {"mask": None}
+
+    def greedy_then_east(obs, pos, vel):  # greedy until formed, then east at full speed forever
+        d = np.linalg.norm(pos - m.targets_m, axis=-1).max(axis=-1)
+        if formed["mask"] is None:
+            formed["mask"] = np.zeros(pos.shape[0], dtype=bool)
+        formed["mask"] |= d < 1.0
+        east = np.zeros(pos.shape)
+        east[..., 0] = 1.0
+        return np.where(formed["mask"][:, None, None], east, greedy(obs, pos, vel))
+
+    held = rollout_surrogate(m, greedy_then_east, 3, starts="jitter", seed=0)
+    formed["mask"] = None
+    free = rollout_surrogate(m, greedy_then_east, 3, starts="jitter", seed=0, hold_after_formation=False)
+    dist_held = np.linalg.norm(held.pos_m[:, -1] - m.targets_m, axis=-1)
+    dist_free = np.linalg.norm(free.pos_m[:, -1] - m.targets_m, axis=-1)
+    assert dist_held.max() < 1.5  # stopped near the targets (the velocity loop's lag carries it a little)
+    assert dist_free.min() > 5.0  # kept flying east, away from the targets
+    np.testing.assert_array_equal(held.starts_m, free.starts_m)
