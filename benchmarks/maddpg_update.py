@@ -1,8 +1,10 @@
 """Benchmark: full 3-agent MADDPG updates per second on one thread (batch 64, the paper's networks).
 
 Prints one JSON line per implementation: ``swarmctl`` (``swarmctl.learn.maddpg.MADDPG``: agents stacked,
-hand-written gradients, flat Adam) and ``reference`` (the per-agent-loop autograd version in
-``benchmarks/reference_maddpg.py``). Each update includes sampling the minibatch from a filled replay buffer.
+hand-written gradients, fused flat Adam; as the trainer calls it), ``swarmctl+losses`` (the same, also computing
+both losses every update) and ``reference`` (the per-agent-loop autograd version in
+``benchmarks/reference_maddpg.py``). Each update includes sampling the minibatch from a filled 15,000-row
+replay buffer. Subnormal floats are flushed to zero, as the trainer does while it runs.
 
     .venv/bin/python benchmarks/maddpg_update.py [--seconds 3] [--repeats 3] [--threads 1]
 
@@ -68,14 +70,17 @@ def main() -> None:
     ap.add_argument("--skip-reference", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    torch.set_flush_denormal(
-        True
-    )  # as the trainer does: Adam's second moments go subnormal and stall the FPU
+    # As the trainer does while it runs: Adam's second moments go subnormal, which stalls the FPU.
+    torch.set_flush_denormal(True)
     a = args.agents
     cfg = MADDPGConfig(num_agents=a, obs_dim=4 * a, joint_obs_dim=4 * a, batch_size=args.batch)
     buf = _filled_buffer(cfg, 15000, seed=0)
-    # Losses are computed on every update here too (the trainer only asks for them now and then).
-    impls = {"swarmctl": lambda: MADDPG(cfg, seed=0).update}
+    # "swarmctl": the update as the trainer calls it (the losses, two extra reductions, are only computed on the
+    # last update of each batched env step); "swarmctl+losses": the losses on every update too.
+    impls = {
+        "swarmctl": lambda: (lambda m: lambda b: m.update(b, with_losses=False))(MADDPG(cfg, seed=0)),
+        "swarmctl+losses": lambda: MADDPG(cfg, seed=0).update,
+    }
     if not args.skip_reference:
         impls["reference"] = lambda: ReferenceMADDPG(MADDPG(cfg, seed=0)).update
     for name, make in impls.items():
