@@ -58,7 +58,7 @@ class DynamicsStepper:
     Within one control period the command is constant, so the velocity error ``e = cmd - vel`` keeps its
     direction ``u`` and only its magnitude evolves: one substep maps ``|e|`` to
     ``max((1 - gain) * |e|, |e| - max_dv)`` (the lag step, or the acceleration-limited step when that one
-    is shorter). The substep loop therefore runs on a real (E, A) array with four ufuncs per substep, and
+    is shorter). The substep loop therefore runs on a real (E, A) array with three ufuncs per substep, and
     ``vel = cmd - |e| u``, ``pos += dt * sum_k vel_k`` close it. 2-vectors are handled as complex numbers
     (zero-copy views of the float (..., 2) arrays), so a norm is one ``abs``. At small batch sizes numpy's
     per-call overhead, not arithmetic, is the cost, hence the low op count.
@@ -90,6 +90,8 @@ class DynamicsStepper:
         self._e = np.empty(batch_shape, dtype=np.float64)
         self._e_lag = np.empty(batch_shape, dtype=np.float64)
         self._esum = np.empty(batch_shape, dtype=np.float64)
+        self._e_all = np.empty((p.substeps,) + tuple(batch_shape), dtype=np.float64)
+        self._rows = list(self._e_all)
         self._views: tuple[object, object, object, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def _complex_views(self, pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray) -> tuple:
@@ -122,13 +124,16 @@ class DynamicsStepper:
         np.abs(u, out=e)
         np.maximum(e, self._tiny, out=e_lag)
         np.divide(u, e_lag, out=u)
-        esum.fill(0.0)
-        keep, max_dv = self._keep, self._max_dv
-        for _ in range(self.p.substeps):
-            np.multiply(e, keep, out=e_lag)
-            np.subtract(e, max_dv, out=e)
-            np.maximum(e, e_lag, out=e)
-            np.add(esum, e, out=esum)
+        # |e| after each substep goes to its own row; one reduction over rows sums them (in row order)
+        keep, max_dv, rows, tmp_r = self._keep, self._max_dv, self._rows, self._e_lag
+        prev = e
+        for row in rows:
+            np.multiply(prev, keep, out=tmp_r)
+            np.subtract(prev, max_dv, out=row)
+            np.maximum(row, tmp_r, out=row)
+            prev = row
+        np.add.reduce(self._e_all, axis=0, out=esum)
+        e = prev
         # vel = cmd - |e| u ;  pos += sum_k dt * vel_k = period * cmd - dt * esum * u
         np.multiply(u, e, out=tmp)
         np.subtract(cmd, tmp, out=vel)
