@@ -296,18 +296,31 @@ def fit_dynamics(
     before_sims, _ = simulate(x_start)
     per_before, overall_before = rms_errors(records, before_sims)
 
+    def solve(fun, x0: np.ndarray, lo_: np.ndarray, hi_: np.ndarray):  # noqa: ANN001, ANN202
+        return least_squares(fun, np.clip(x0, lo_ + 1e-9, hi_ - 1e-9), bounds=(lo_, hi_), method="trf",
+                             loss=loss, f_scale=f_scale_m_s, diff_step=1e-4, ftol=1e-6, xtol=1e-6,
+                             max_nfev=max_nfev)
+
+    # Stage 1: the three constants with no delay, from both starting points. Stage 2: add the delay, starting
+    # from stage 1's best at zero delay (fitting all four at once from far away can trade the delay against
+    # the acceleration limit and stop in a worse basin).
     best = None
     nfev = 0
     for guess in (start, initial_guess(records, start)):
-        x0 = np.log(params_vector(guess))
-        if fit_latency:
-            x0 = np.append(x0, 0.0)
-        x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
-        sol = least_squares(residual, x0, bounds=(lo, hi), method="trf", x_scale=1.0, max_nfev=max_nfev, loss=loss, f_scale=f_scale_m_s,
-                            diff_step=1e-4, ftol=1e-6, xtol=1e-6)
+        sol = solve(lambda x3: residual(np.append(x3, 0.0)) if fit_latency else residual(x3),
+                    np.log(params_vector(guess)), lo[:3], hi[:3])
         nfev += int(sol.nfev)
         if best is None or sol.cost < best.cost:
             best = sol
+    assert best is not None
+    if fit_latency:
+        stage1 = best
+        best = solve(residual, np.append(stage1.x, 0.0), lo, hi)
+        nfev += int(best.nfev)
+        if not best.cost <= stage1.cost:
+            best = stage1
+            best.x = np.append(stage1.x, 0.0)
+            best.jac = np.hstack([stage1.jac, np.zeros((stage1.jac.shape[0], 1))])
     assert best is not None
 
     fitted_sims, excited = simulate(best.x)

@@ -23,9 +23,9 @@ START = DynamicsParams(2.0, 3.0, 0.35, 4, PERIOD_S)  # the mission defaults
 
 
 def step_sequence(speed_m_s: float) -> list[tuple[float, float]]:
-    v = speed_m_s
-    return [(v, 0), (0, 0), (-v, 0), (0, 0), (0, v), (0, 0), (0, -v), (0, 0),
-            (v / 2, 0), (0, 0), (0, -v / 2), (0, 0)]
+    v = speed_m_s  # the shape of swarmctl.vehicles.step_test.default_plan: +v, -v, 0 per axis, then at v/2
+    return [(v, 0), (-v, 0), (0, 0), (0, v), (0, -v), (0, 0), (v / 2, 0), (-v / 2, 0), (0, 0),
+            (0, v / 2), (0, -v / 2), (0, 0)]
 
 
 def generate(true: DynamicsParams, speed_m_s: float, *, step_s: float = 3.0, drones: int = 2,

@@ -236,3 +236,21 @@ async def test_cancellation_mid_test_still_lands_everyone() -> None:
         await task
     assert swarm.events[-3:] == ["hold", "land", "landed"]
     assert math.isfinite(swarm.t_s)
+
+
+async def test_status_ports_in_use_fall_back_to_arrival_stamps_with_a_note() -> None:
+    import socket
+
+    m = load_mission(TRIANGLE)
+    swarm = FakeSwarm(m, DynamicsParams.from_mission(m), speedup=25.0)
+    plan = StepPlan(default_plan(2.0, 1.0, m.control_period_s).steps_m_s[:3], 1.0, m.control_period_s, settle_s=0.6)
+    blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    blocker.bind(("127.0.0.1", 0))  # e.g. a `swarmctl sitl-status` listening on uav_0's status port
+    try:
+        result = await run_step_test(swarm, plan, status_ports=[blocker.getsockname()[1], 1, 2])
+    finally:
+        blocker.close()
+    assert result.timing == "arrival"
+    assert len(result.notes) == 1 and result.notes[0].startswith("vehicle timing unavailable (uav_0: status port")
+    assert result.notes[0].endswith("in use by another process); using arrival stamps")
+    assert swarm.events[-3:] == ["hold", "land", "landed"] and len(result.records) == 3
