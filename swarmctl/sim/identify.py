@@ -243,8 +243,9 @@ def fit_dynamics(
     """Fit ``max_speed_m_s``, ``max_accel_m_s2`` and ``time_constant_s`` to the recorded velocities.
 
     Bounded least squares (trust-region reflective) on the log of the three constants, from two starting points:
-    ``start`` (the mission's constants) and ``initial_guess(records)``; the better end point wins. The result is
-    never worse than ``start``: if no candidate lowers the error, ``start`` is returned with ``kept_start``.
+    ``start`` (the mission's constants) and ``initial_guess(records)``; the better end point wins (and, with
+    ``fit_latency``, is then refined with the delay, starting from zero delay). The result is never worse than
+    ``start``: if no candidate lowers the error, ``start`` is returned with ``kept_start``.
     ``substeps`` and ``control_period_s`` are taken from ``start`` and not fitted.
 
     With ``fit_latency`` a fourth, nuisance parameter is fitted alongside: a pure delay in [0, max_latency_s]
