@@ -89,8 +89,8 @@ class DynamicsStepper:
         self._tmp_c = np.empty(batch_shape, dtype=np.complex128)
         self._e = np.empty(batch_shape, dtype=np.float64)
         self._e_lag = np.empty(batch_shape, dtype=np.float64)
-        self._esum = np.empty(batch_shape, dtype=np.float64)
         self._e_all = np.empty((p.substeps,) + tuple(batch_shape), dtype=np.float64)
+        self._e_acc = np.empty_like(self._e_all)
         self._rows = list(self._e_all)
         self._views: tuple[object, object, object, np.ndarray, np.ndarray, np.ndarray] | None = None
 
@@ -109,7 +109,7 @@ class DynamicsStepper:
     def step(self, pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray) -> None:
         """Advance ``pos_m`` and ``vel_m_s`` in place by one control period under command ``cmd_m_s``."""
         pos, vel, cmd_in = self._complex_views(pos_m, vel_m_s, cmd_m_s)
-        cmd, u, tmp, e, e_lag, esum = self._cmd, self._dir, self._tmp_c, self._e, self._e_lag, self._esum
+        cmd, u, tmp, e, e_lag = self._cmd, self._dir, self._tmp_c, self._e, self._e_lag
         if cmd_in is None:
             cmd.real = cmd_m_s[..., 0]
             cmd.imag = cmd_m_s[..., 1]
@@ -124,16 +124,18 @@ class DynamicsStepper:
         np.abs(u, out=e)
         np.maximum(e, self._tiny, out=e_lag)
         np.divide(u, e_lag, out=u)
-        # |e| after each substep goes to its own row; one reduction over rows sums them (in row order)
-        keep, max_dv, rows, tmp_r = self._keep, self._max_dv, self._rows, self._e_lag
+        # |e| after each substep goes to its own row. The rows are summed with add.accumulate, which is
+        # sequential by definition; add.reduce may use pairwise summation for some batch shapes, and a
+        # batched step would then round differently from each env alone.
+        keep, max_dv = self._keep, self._max_dv
         prev = e
-        for row in rows:
-            np.multiply(prev, keep, out=tmp_r)
+        for row in self._rows:
+            np.multiply(prev, keep, out=e_lag)
             np.subtract(prev, max_dv, out=row)
-            np.maximum(row, tmp_r, out=row)
+            np.maximum(row, e_lag, out=row)
             prev = row
-        np.add.reduce(self._e_all, axis=0, out=esum)
-        e = prev
+        np.add.accumulate(self._e_all, axis=0, out=self._e_acc)
+        esum, e = self._e_acc[-1], prev
         # vel = cmd - |e| u ;  pos += sum_k dt * vel_k = period * cmd - dt * esum * u
         np.multiply(u, e, out=tmp)
         np.subtract(cmd, tmp, out=vel)

@@ -276,7 +276,8 @@ class RewardKernel:
             np.multiply(g, self._neg_c2, out=g)
             np.less_equal(d, self._s2, out=self._crash_pair)
             np.copyto(g, self._neg_r_crash, where=self._crash_pair)
-            np.add.reduce(g[self._pairs_of], axis=1, out=t[1])
+            # add.accumulate is sequential at any E (add.reduce may go pairwise for some shapes)
+            np.copyto(t[1], np.add.accumulate(g[self._pairs_of], axis=1)[:, -1])
             min_sep = np.minimum.reduce(d, axis=0)
         else:
             t[1].fill(0.0)
@@ -321,7 +322,7 @@ class RewardKernel:
             np.add(t[5], f1, out=t[5])
 
         return RewardResult(
-            total=np.ascontiguousarray(np.add.reduce(terms, axis=0).T),
+            total=np.ascontiguousarray(np.add.accumulate(terms, axis=0)[-1].T),
             terms=terms.copy().transpose(2, 1, 0),
             dist_m=dist.T,
             near=near.T,

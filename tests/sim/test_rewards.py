@@ -181,8 +181,9 @@ def test_success_needs_every_drone_inside_at_once():
 
 
 @given(
-    st.integers(1, 7).flatmap(
-        lambda a: arrays(np.float64, st.tuples(st.integers(2, 6), st.just(a), st.just(2)), elements=coord)
+    # up to 11 drones: 10 pairs per drone, past numpy's 8-element pairwise-summation block
+    st.integers(1, 11).flatmap(
+        lambda a: arrays(np.float64, st.tuples(st.integers(2, 9), st.just(a), st.just(2)), elements=coord)
     ),
     st.data(),
 )
