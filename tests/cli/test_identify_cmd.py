@@ -4,6 +4,7 @@ surrogate-copter swarm started by ``sitl-up --surrogate --detach``, whose dynami
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import re
 import signal
@@ -20,7 +21,7 @@ from swarmctl.cli.app import app
 from swarmctl.mission import load_mission
 from swarmctl.sim.dynamics import DynamicsParams, step_dynamics
 from swarmctl.sim.identify import StepRecord
-from swarmctl.sitl.launcher import pid_alive, read_state
+from swarmctl.sitl.launcher import FleetState, InstanceState, pid_alive, read_state, write_state
 from swarmctl.vehicles.step_test import default_plan, write_step_log
 
 REPO = Path(__file__).resolve().parents[2]
@@ -96,6 +97,18 @@ def test_a_step_test_that_leaves_the_geofence_is_refused_before_connecting(tmp_p
     assert "lower --speed-m-s or --step-s" in r.stderr
 
 
+def test_without_yes_a_no_arms_nothing(tmp_path: Path) -> None:
+    # A state file for a fleet that is not there: the command must ask before it connects to anything.
+    instances = [InstanceState(i, i + 1, 999999, 999999, None, i, str(tmp_path), str(tmp_path / "log"), 1, 2,
+                               f"udpin://127.0.0.1:{40000 + i}", "x", "x", (0.0, 0.0, 0.0)) for i in range(3)]
+    write_state(tmp_path, FleetState(str(tmp_path), "surrogate", "v", 5.0, True, str(TRIANGLE), "triangle",
+                                     (0.0, 0.0, 0.0), True, 999999, 0.0, instances))
+    r = runner.invoke(app, ["sitl-identify", str(TRIANGLE), "--run-dir", str(tmp_path)], input="n\n")
+    assert r.exit_code == 1, r.output
+    assert "arm and fly 3 drones?" in r.stdout and "12 steps of 2.1 s at up to 2.5 m/s" in r.stdout
+    assert "error: not confirmed: nothing armed" in r.stderr and "--yes" in r.stderr
+
+
 def test_fitting_a_step_log_recovers_its_constants_and_writes_the_mission(tmp_path: Path) -> None:
     true = DynamicsParams(2.6, 4.5, 0.45, 4, 0.3)
     log = synthetic_log(tmp_path, true)
@@ -166,7 +179,7 @@ def test_end_to_end_the_fit_recovers_the_surrogate_copters_dynamics(tmp_path: Pa
         st = subprocess.run([*swarmctl(), "sitl-status", "--json", "--run-dir", str(run_dir)],
                             capture_output=True, text=True, timeout=60)
         assert st.returncode == 0, st.stderr
-        assert '"armed": true' not in st.stdout
+        assert [i["armed"] for i in json.loads(st.stdout)["instances"]] == [False, False, False]
     finally:
         down = subprocess.run([*swarmctl(), "sitl-down", "--run-dir", str(run_dir)], capture_output=True, text=True,
                               timeout=60)
