@@ -12,7 +12,8 @@ curriculum's episode budget.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import asdict, dataclass
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
 
 
 @dataclass(frozen=True)
@@ -78,19 +79,30 @@ class StageOutcome:
     final_success_rate: float
     updates: int
     wall_s: float
+    policy_checks: list = field(default_factory=list)
+    """(stage episode, noise-free success rate) of every promotion check."""
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
 class StageTracker:
-    """Counts a stage's episodes and decides promotion from the windowed success rate."""
+    """Counts a stage's episodes and decides promotion.
+
+    Promotion needs the success rate over the last ``success_window`` training episodes (with exploration noise)
+    to reach ``promote_success_rate`` *and*, if a ``check`` is given to ``record``, the noise-free policy to reach
+    it too on ``check()``'s fresh episodes. Noisy training episodes alone overstate the policy: measured here, a
+    policy that succeeded in 90 % of its noisy episodes could stall just outside the radius without the noise.
+    After a failed check the next one waits ``success_window // 2`` episodes.
+    """
 
     def __init__(self, stage: Stage) -> None:
         self.stage = stage
         self.episodes = 0
         self.window: deque[bool] = deque(maxlen=stage.success_window)
         self.converged_at: int | None = None
+        self.next_check = 0
+        self.checks: list[tuple[int, float]] = []
 
     @property
     def in_warmup(self) -> bool:
@@ -103,24 +115,46 @@ class StageTracker:
         return sum(self.window) / len(self.window) if self.window else 0.0
 
     @property
+    def criterion_met(self) -> bool:
+        """The window is full and its success rate reaches the promotion rate."""
+        return (
+            len(self.window) == self.stage.success_window
+            and self.success_rate >= self.stage.promote_success_rate
+        )
+
+    @property
     def done(self) -> bool:
         """Converged, or out of episodes."""
         return self.converged_at is not None or self.episodes >= self.stage.max_episodes
 
-    def record(self, success: bool) -> None:
-        """Count one finished episode of this stage."""
+    def record(self, success: bool, check: Callable[[], float] | None = None) -> None:
+        """Count one finished episode of this stage; promote if the rule (and the optional check) says so."""
         if self.done:
             raise RuntimeError("episode recorded after the stage ended")
         self.episodes += 1
         self.window.append(bool(success))
-        full = len(self.window) == self.stage.success_window
-        if full and self.success_rate >= self.stage.promote_success_rate:
-            self.converged_at = self.episodes
+        if not self.criterion_met or self.episodes < self.next_check:
+            return
+        if check is not None:
+            rate = float(check())
+            self.checks.append((self.episodes, rate))
+            if rate < self.stage.promote_success_rate:
+                self.next_check = self.episodes + max(1, self.stage.success_window // 2)
+                return
+        self.converged_at = self.episodes
 
     def state_dict(self) -> dict:
-        return {"episodes": self.episodes, "window": list(self.window), "converged_at": self.converged_at}
+        return {
+            "episodes": self.episodes,
+            "window": list(self.window),
+            "converged_at": self.converged_at,
+            "next_check": self.next_check,
+            "checks": [list(c) for c in self.checks],
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.episodes = int(state["episodes"])
         self.window = deque((bool(v) for v in state["window"]), maxlen=self.stage.success_window)
         self.converged_at = None if state["converged_at"] is None else int(state["converged_at"])
+        self.next_check = int(state.get("next_check", 0))
+        self.checks = [(int(e), float(r)) for e, r in state.get("checks", [])]

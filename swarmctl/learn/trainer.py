@@ -166,6 +166,7 @@ class Trainer:
         self.stage_updates = 0
         self.update_credit = 0.0
         self.last_losses = (float("nan"), float("nan"))
+        self._check_env: FormationEnv | None = None
 
     # ------------------------------------------------------------------ properties
     @property
@@ -259,7 +260,7 @@ class Trainer:
                 for i in np.flatnonzero(ended):
                     if self.tracker.done:
                         break  # the stage ended on an earlier env of this step: drop the rest
-                    self.tracker.record(bool(info["success"][i]))
+                    self.tracker.record(bool(info["success"][i]), check=self._policy_check)
                     self.episodes += 1
                     rec = EpisodeRecord(
                         episode=self.episodes,
@@ -309,6 +310,36 @@ class Trainer:
             list(self.outcomes), self.finished, self.episodes, self.updates, self.wall_s, records
         )
 
+    def _policy_check(self) -> float:
+        """Success rate of the noise-free policy on ``success_window`` fresh episodes at the stage's radius.
+
+        Uses its own env (training starts, episodes end as in training); its seed comes from the trainer's RNG,
+        so runs stay reproducible and resumable.
+        """
+        st = self.stage
+        n = st.success_window
+        if self._check_env is None or self._check_env.num_envs != n:
+            self._check_env = FormationEnv(
+                self.mission,
+                num_envs=n,
+                threshold_m=st.threshold_m,
+                starts=self.mission.training.starts,
+                seed=self.seed,
+            )
+        env = self._check_env
+        env.set_threshold(st.threshold_m)
+        obs, _ = env.reset(seed=int(self.rng.integers(2**31 - 1)))
+        done = np.zeros(n, dtype=bool)
+        success = np.zeros(n, dtype=bool)
+        for _ in range(self.env.max_steps):
+            obs, _, _, _, info = env.step(self.learner.act(obs))
+            new = info["ended"] & ~done
+            success |= new & info["success"]
+            done |= info["ended"]
+            if done.all():
+                break
+        return float(success.mean())
+
     def _report(self, rec: EpisodeRecord) -> None:
         self.sink.training_progress(
             {
@@ -335,6 +366,7 @@ class Trainer:
             final_success_rate=tr.success_rate,
             updates=self.stage_updates,
             wall_s=self.stage_wall_s,
+            policy_checks=[list(c) for c in tr.checks],
         )
         self.outcomes.append(outcome)
         self.stage_index += 1

@@ -155,3 +155,26 @@ def test_same_seed_same_training_other_seed_differs() -> None:
         t.run()
         runs.append(t.learner.params.clone())
     assert torch.equal(runs[0], runs[1]) and not torch.equal(runs[0], runs[2])
+
+
+def test_promotion_waits_for_the_noise_free_check() -> None:
+    st = Stage(0, 3.0, max_episodes=50, success_window=4, promote_success_rate=0.75, warmup_episodes=0)
+    tr = StageTracker(st)
+    rates = iter([0.5, 1.0])
+    calls = []
+
+    def check() -> float:
+        calls.append(tr.episodes)
+        return next(rates)
+
+    for _ in range(4):
+        tr.record(True, check=check)
+    assert calls == [4] and not tr.done  # criterion met, check failed: keep training
+    tr.record(True, check=check)  # next check only after window // 2 = 2 more episodes
+    assert calls == [4]
+    tr.record(True, check=check)
+    assert calls == [4, 6] and tr.converged_at == 6
+    assert tr.checks == [(4, 0.5), (6, 1.0)]
+    restored = StageTracker(st)
+    restored.load_state_dict(tr.state_dict())
+    assert restored.checks == tr.checks and restored.converged_at == 6 and restored.next_check == tr.next_check
