@@ -90,7 +90,7 @@ def _fly(m, mission_path: Path, run_dir: Path | None, speed_m_s: float | None, s
     meta = {"mission": m.name, "source": eps.source, "speedup": eps.speedup, "surrogate": eps.surrogate}
     try:
         result = asyncio.run(_fly_async(m, eps, status_ports, plan, log, meta, connect_timeout_s, ready_timeout_s))
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, asyncio.CancelledError):
         raise Interrupted("interrupted: the step test was stopped and the drones told to land") from None
     for note in result.notes:
         console.print(f"note: {note}")
@@ -107,8 +107,14 @@ _TIMING = {
 
 
 async def _fly_async(m, eps, status_ports, plan, log, meta, connect_timeout_s, ready_timeout_s):  # noqa: ANN001, ANN202
+    import asyncio
+    import signal
+
     from swarmctl.vehicles.step_test import run_step_test
     from swarmctl.vehicles.swarm import open_swarm
+
+    # SIGTERM cancels the flight like Ctrl-C does, so run_step_test's finally lands the drones.
+    asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, asyncio.current_task().cancel)
 
     async with open_swarm(m, eps, connect_timeout_s=connect_timeout_s, ready_timeout_s=ready_timeout_s) as swarm:
         return await run_step_test(swarm, plan, status_ports=status_ports, log_path=log, meta=meta)

@@ -188,3 +188,44 @@ def test_end_to_end_the_fit_recovers_the_surrogate_copters_dynamics(tmp_path: Pa
                 os.killpg(p, signal.SIGKILL)
     assert down.returncode == 0, down.stderr
     assert not any(pid_alive(p) for p in pids), "no surrogate copter is left running"
+
+
+@pytest.mark.slow
+def test_sigterm_mid_test_lands_every_drone_and_exits_130(tmp_path: Path) -> None:
+    import time
+
+    run_dir = tmp_path / "sitl"
+    up = subprocess.run(
+        [*swarmctl(), "sitl-up", str(TRIANGLE), "--surrogate", "--detach", "--speedup", "5", "--boot-delay-s", "4",
+         "--timeout-s", "60", "--run-dir", str(run_dir), "--base-port", str(flying.free_base_port())],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert up.returncode == 0, up.stderr
+    pids = [i.pid for i in read_state(run_dir).instances]
+    proc = None
+    try:
+        proc = subprocess.Popen([*swarmctl(), "sitl-identify", str(TRIANGLE), "--run-dir", str(run_dir), "--yes"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        log = run_dir / "uav_0" / "sitl.log"
+        end = time.monotonic() + 90
+        while "armed in" not in log.read_text() and time.monotonic() < end and proc.poll() is None:
+            time.sleep(0.2)
+        assert "armed in" in log.read_text(), "the step test never armed"
+        time.sleep(2.0)  # airborne, somewhere in the transit or the steps
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=120)
+        assert proc.returncode == 130, out + err
+        assert "interrupted: the step test was stopped and the drones told to land" in err
+        st = subprocess.run([*swarmctl(), "sitl-status", "--json", "--run-dir", str(run_dir)],
+                            capture_output=True, text=True, timeout=60)
+        assert [i["armed"] for i in json.loads(st.stdout)["instances"]] == [False, False, False], st.stdout
+        for i in range(3):
+            assert "mode LAND" in (run_dir / f"uav_{i}" / "sitl.log").read_text()
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+        subprocess.run([*swarmctl(), "sitl-down", "--run-dir", str(run_dir)], capture_output=True, timeout=60)
+        for p in pids:
+            if pid_alive(p):
+                os.killpg(p, signal.SIGKILL)
+    assert not any(pid_alive(p) for p in pids)
