@@ -40,11 +40,13 @@ from swarmctl.errors import (
     VehicleError,
 )
 from swarmctl.fly.safety import (
+    WATCHDOG_PERIODS,
     Action,
     MonitorState,
     SafetyParams,
     evaluate,
     min_separation_m,
+    shield_horizon_s,
     watchdog_stalled,
 )
 from swarmctl.telemetry.flightlog import FlightLog
@@ -352,7 +354,7 @@ class _Flight:
         self.t0 = self.clock.now_s()
         wd_s = opts.watchdog_timeout_wall_s
         if wd_s is None:
-            wd_s = max(WATCHDOG_MIN_WALL_S, self.clock.wall_s(3 * self.mission.control_period_s))
+            wd_s = max(WATCHDOG_MIN_WALL_S, self.clock.wall_s(WATCHDOG_PERIODS * self.mission.control_period_s))
         self.watchdog = Watchdog(wd_s, self.clock.wall_s(self.params.hold_grace_s),
                                  on_stall=self._watchdog_hold, on_grace=self._watchdog_land)
         self.policy_ms: list[float] = []
@@ -459,7 +461,7 @@ class _Flight:
                 proposed = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0) * self.mission.dynamics.max_speed_m_s
             # The shields predict over the time these commands will really be in force: a control loop that
             # ran late (a busy computer, or SITL at speedup) is expected to be late again.
-            horizon_s = max(period, 1.5 * last_step_s)
+            horizon_s = shield_horizon_s(self.params, last_step_s)
             verdict, self.state = evaluate(self.state, snap, proposed, now, self.params, self._operator_commands(),
                                            horizon_s)
             if verdict.action == Action.FLY and verdict.trips:

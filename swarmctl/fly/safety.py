@@ -25,6 +25,7 @@ Actions are ordered FLY < HOLD < LAND/RTL; LAND and RTL latch (a flight never re
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -106,6 +107,9 @@ class SafetyParams:
     """The velocity loop's lag (the mission's ``dynamics``), also part of the braking margin."""
     fence_margin_m: float = 0.5
     """The fence shield keeps predicted positions this far inside the fence."""
+    command_latency_s: float = 0.3
+    """Vehicle seconds a new setpoint may take to reach a copter, during which it still flies the last one
+    (MAVLink over a radio or serial link; at SITL speedup a few wall milliseconds become tenths of a second)."""
 
     @classmethod
     def from_mission(cls, mission) -> SafetyParams:  # noqa: ANN001 - keeps pydantic out of the hot path
@@ -135,6 +139,8 @@ class MonitorState:
     """LAND or RTL once decided: it never goes back."""
     latched_aborted: bool = False
     latched_trips: tuple[Trip, ...] = field(default_factory=tuple)
+    last_cmd_m_s: np.ndarray | None = None
+    """The commands sent last period (zeros while holding): the vehicles still track them."""
 
 
 @dataclass(frozen=True)
@@ -179,41 +185,60 @@ def segment_min_distance(r0: np.ndarray, w: np.ndarray, horizon_s: float) -> np.
     return np.sqrt(np.einsum("...i,...i->...", closest, closest))
 
 
-def _pair_required_m(pos_m: np.ndarray, vel_m_s: np.ndarray, i: int, j: int, p: SafetyParams) -> float:
-    """min_separation plus the distance the pair needs to brake from its current closing speed."""
+def _pair_required_m(
+    pos_m: np.ndarray, vel_m_s: np.ndarray, i: int, j: int, p: SafetyParams, last_cmd_m_s: np.ndarray | None = None
+) -> float:
+    """min_separation plus the distance the pair needs to brake from its worst-case closing speed.
+
+    A copter tracks the last command it got until the new one arrives (command latency, and the velocity
+    loop's lag), so each drone's velocity is taken as the worse, for this pair, of its measured velocity and
+    the command it was last sent."""
     r = pos_m[i] - pos_m[j]
     d = float(np.hypot(*r))
     n = r / d if d > 1e-9 else np.zeros(2)
-    closing_m_s = max(0.0, -float(np.dot(vel_m_s[i] - vel_m_s[j], n)))
-    # A copter told to stop keeps closing for a while: the velocity loop lags (about closing * tau) and then
-    # decelerates at most at max_accel (closing^2 / 2a; one drone's worth, although both brake). Without this
-    # margin a head-on pair at 2 m/s each ends up ~0.85 m apart with min_separation_m = 1 (see the closed-loop
-    # test in tests/fly/test_safety.py).
-    return p.min_separation_m + closing_m_s * p.time_constant_s + closing_m_s**2 / (2.0 * p.max_accel_m_s2)
+    cand_i = [vel_m_s[i]] if last_cmd_m_s is None else [vel_m_s[i], last_cmd_m_s[i]]
+    cand_j = [vel_m_s[j]] if last_cmd_m_s is None else [vel_m_s[j], last_cmd_m_s[j]]
+    closing_m_s = max(0.0, max(-float(np.dot(u, n)) for u in cand_i) + max(float(np.dot(u, n)) for u in cand_j))
+    # Without this margin a head-on pair at 2 m/s each ends up ~0.85 m apart with min_separation_m = 1 (see the
+    # closed-loop tests in tests/fly/test_safety.py).
+    return p.min_separation_m + _brake_m(closing_m_s, p)
 
 
-def _pair_violates(r0: np.ndarray, w: np.ndarray, required_m: float, horizon_s: float) -> bool:
-    """The pair is closing in (``r0 . w < 0``) and is, or is predicted to come, inside ``required_m``.
+def _brake_m(closing_m_s: float, p: SafetyParams) -> float:
+    """Distance a pair closing at ``closing_m_s`` covers before it has stopped: the stop command may take
+    ``command_latency_s`` to arrive, the velocity loop lags (about closing * tau), then decelerates at most at
+    max_accel (closing^2 / 2a; one drone's worth, although both brake)."""
+    return closing_m_s * (p.command_latency_s + p.time_constant_s) + closing_m_s**2 / (2.0 * p.max_accel_m_s2)
+
+
+def _pair_violates(r0: np.ndarray, w: np.ndarray, required_m: float, horizon_s: float, p: SafetyParams) -> bool:
+    """The pair is closing in (``r0 . w < 0``) and is, or during the horizon comes, closer than it could still
+    stop from: ``required_m`` (min separation plus braking from the velocities it already has), raised to
+    min separation plus braking from the commanded closing speed ``-w . r0/|r0|``.
 
     A pair that is not closing in never violates, so moving apart (or sideways) is always allowed. The
     closing test is an exact sign, with no tolerance: a tolerance on distances made the rule non-monotone at
     the boundary (found by the property test)."""
-    if not float(r0[0] * w[0] + r0[1] * w[1]) < 0.0:
+    dot = float(r0[0] * w[0] + r0[1] * w[1])
+    if not dot < 0.0:
         return False
-    if float(np.hypot(*r0)) < required_m:
+    d_now = float(np.hypot(*r0))
+    closing_cmd = -dot / max(d_now, 1e-12)
+    req = max(required_m, p.min_separation_m + _brake_m(closing_cmd, p))
+    if d_now < req:
         return True
-    return float(segment_min_distance(r0, w, horizon_s)) < required_m
+    return float(segment_min_distance(r0, w, horizon_s)) < req
 
 
-def _pair_scale(r0: np.ndarray, w: np.ndarray, required_m: float, horizon_s: float) -> float:
-    """Largest s in [0, 1] such that the pair moving at ``s * w`` does not violate (bisection; the closest
-    approach is non-increasing in s because scaling w only lengthens the same segment)."""
-    if not _pair_violates(r0, w, required_m, horizon_s):
+def _pair_scale(r0: np.ndarray, w: np.ndarray, required_m: float, horizon_s: float, p: SafetyParams) -> float:
+    """Largest s in [0, 1] such that the pair moving at ``s * w`` does not violate (bisection; violation is
+    monotone in s: a larger s only lengthens the same path and raises the commanded closing speed)."""
+    if not _pair_violates(r0, w, required_m, horizon_s, p):
         return 1.0
     lo, hi = 0.0, 1.0
     for _ in range(30):
         mid = 0.5 * (lo + hi)
-        if _pair_violates(r0, w * mid, required_m, horizon_s):
+        if _pair_violates(r0, w * mid, required_m, horizon_s, p):
             hi = mid
         else:
             lo = mid
@@ -221,7 +246,12 @@ def _pair_scale(r0: np.ndarray, w: np.ndarray, required_m: float, horizon_s: flo
 
 
 def separation_shield(
-    pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray, p: SafetyParams, horizon_s: float | None = None
+    pos_m: np.ndarray,
+    vel_m_s: np.ndarray,
+    cmd_m_s: np.ndarray,
+    p: SafetyParams,
+    horizon_s: float | None = None,
+    last_cmd_m_s: np.ndarray | None = None,
 ) -> tuple[np.ndarray, tuple[Trip, ...]]:
     """Slow or stop every pair predicted to come within the minimum separation during the next period.
 
@@ -239,13 +269,15 @@ def separation_shield(
     a = pos_m.shape[0]
     cmd = np.array(cmd_m_s, dtype=np.float64, copy=True)
     horizon_s = p.control_period_s if horizon_s is None else max(horizon_s, p.control_period_s)
-    required = {(i, j): _pair_required_m(pos_m, vel_m_s, i, j, p) for i in range(a) for j in range(i + 1, a)}
+    required = {
+        (i, j): _pair_required_m(pos_m, vel_m_s, i, j, p, last_cmd_m_s) for i in range(a) for j in range(i + 1, a)
+    }
     trips: list[Trip] = []
     slowed: dict[tuple[int, int], float] = {}
     for _ in range(3):
         scale = np.ones(a)
         for (i, j), req in required.items():
-            s = _pair_scale(pos_m[i] - pos_m[j], cmd[i] - cmd[j], req, horizon_s)
+            s = _pair_scale(pos_m[i] - pos_m[j], cmd[i] - cmd[j], req, horizon_s, p)
             if s < 1.0:
                 scale[i] = min(scale[i], s)
                 scale[j] = min(scale[j], s)
@@ -260,7 +292,7 @@ def separation_shield(
     while changed:
         changed = False
         for (i, j), req in required.items():
-            if _pair_violates(pos_m[i] - pos_m[j], cmd[i] - cmd[j], req, horizon_s):
+            if _pair_violates(pos_m[i] - pos_m[j], cmd[i] - cmd[j], req, horizon_s, p):
                 cmd[i] = 0.0
                 cmd[j] = 0.0
                 stopped.add((i, j))
@@ -403,7 +435,7 @@ def evaluate(
                      f"no recovery within hold_grace_s={p.hold_grace_s:g} s: landing all", (), Action.LAND)
             )
             return _end(state, Action.LAND, tuple(trips), True, a)
-        return Verdict(Action.HOLD, np.zeros((a, 2)), tuple(trips), False), state
+        return Verdict(Action.HOLD, np.zeros((a, 2)), tuple(trips), False), replace(state, last_cmd_m_s=np.zeros((a, 2)))
     state = replace(state, hold_since_s=None)
 
     # 3. geofence breach: a drone is outside the fence now
@@ -417,7 +449,8 @@ def evaluate(
         return _end(state, Action.LAND, bt, True, a)
 
     if state.operator_hold:
-        return Verdict(Action.HOLD, np.zeros((a, 2)), (Trip("operator", "operator hold", (), Action.HOLD),)), state
+        return (Verdict(Action.HOLD, np.zeros((a, 2)), (Trip("operator", "operator hold", (), Action.HOLD),)),
+                replace(state, last_cmd_m_s=np.zeros((a, 2))))
 
     # 4-7. shields
     proposed = np.asarray(cmd_m_s, dtype=np.float64)
@@ -425,15 +458,31 @@ def evaluate(
     over = np.linalg.norm(np.where(np.isfinite(proposed), proposed, np.inf), axis=-1) > p.max_speed_m_s + 1e-9
     for i in np.flatnonzero(over):
         trips.append(Trip("speed", f"uav_{i} command clamped to {p.max_speed_m_s:g} m/s", (int(i),)))
-    pos = np.asarray(snapshot.pos_m, dtype=np.float64)
     vel = np.asarray(snapshot.vel_m_s, dtype=np.float64)
+    # Where the drones are now, not where their (up to telemetry_timeout_s old) samples say they were.
+    pos = np.asarray(snapshot.pos_m, dtype=np.float64) + vel * np.clip(age_s, 0.0, p.telemetry_timeout_s)[:, None]
+    last = state.last_cmd_m_s if state.last_cmd_m_s is not None and state.last_cmd_m_s.shape == (a, 2) else None
     cmd, gt = geofence_shield(pos, cmd, p, horizon_s)
     trips.extend(gt)
-    cmd, st = separation_shield(pos, vel, cmd, p, horizon_s)
+    cmd, st = separation_shield(pos, vel, cmd, p, horizon_s, last)
     trips.extend(st)
     # The shields only ever shrink commands, but re-clamp so the bound holds by construction.
     cmd = clamp_speed(cmd, p.max_speed_m_s)
-    return Verdict(Action.FLY, cmd, tuple(trips)), state
+    return Verdict(Action.FLY, cmd, tuple(trips)), replace(state, last_cmd_m_s=cmd.copy())
+
+
+WATCHDOG_PERIODS = 3
+"""The watchdog fires after this many control periods without a control step (at least 0.5 s wall)."""
+
+
+def shield_horizon_s(p: SafetyParams, last_step_s: float | None = None) -> float:
+    """How far ahead the shields predict: the longest a command can stay in force. That is until the watchdog
+    would zero it (``WATCHDOG_PERIODS`` control periods), or longer if the last control step really took
+    longer (1.5 times it: a loop that ran late is expected to run late again)."""
+    h = WATCHDOG_PERIODS * p.control_period_s
+    if last_step_s is not None and math.isfinite(last_step_s):
+        h = max(h, 1.5 * last_step_s)
+    return h
 
 
 def watchdog_stalled(last_beat_s: float, now_s: float, timeout_s: float) -> bool:

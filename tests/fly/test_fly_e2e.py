@@ -13,7 +13,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from swarmctl.telemetry.flightlog import read_flightlog
 
@@ -78,10 +77,14 @@ def test_triangle_forms_and_lands(fleet, mission_path, tmp_path):
     assert kinds.index("takeoff") < kinds.index("starts") < kinds.index("formed") < kinds.index("land")
     assert rec.summary["outcome"] == "formed"
     # swarmctl plot draws it
+    from typer.testing import CliRunner
+
+    from swarmctl.cli.app import app
+
     out = tmp_path / "flight.png"
-    p = subprocess.run([sys.executable, "-m", "swarmctl", "plot", str(log), "-o", str(out)], capture_output=True,
-                       text=True, timeout=120, cwd=REPO)
-    assert p.returncode == 0, p.stderr
+    res = CliRunner().invoke(app, ["plot", str(log), "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "outcome formed" in res.output
     assert out.stat().st_size > 10_000
 
 

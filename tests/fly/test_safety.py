@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from swarmctl.fly.safety import (
@@ -14,6 +14,7 @@ from swarmctl.fly.safety import (
     min_separation_m,
     segment_min_distance,
     separation_shield,
+    shield_horizon_s,
     watchdog_stalled,
 )
 from swarmctl.mission import load_mission
@@ -46,7 +47,13 @@ def snap(pos, vel=None, stamp=None, connected=None, now=10.0):
 
 
 def arrays(a):
-    return st.lists(st.tuples(xy, xy), min_size=a, max_size=a).map(np.array)
+    """A drones' positions, pairwise at least 1 cm apart (coincident drones have no direction between them)."""
+
+    def apart(p):
+        d = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(len(p))
+        return bool((d >= 0.01).all())
+
+    return st.lists(st.tuples(xy, xy), min_size=a, max_size=a).map(np.array).filter(apart)
 
 
 def cmds(a, lo=-4.0, hi=4.0):
@@ -232,3 +239,63 @@ def test_watchdog_stalled():
     assert not watchdog_stalled(10.0, 10.5, 1.0)
     assert watchdog_stalled(10.0, 11.01, 1.0)
     assert watchdog_stalled(float("nan"), 11.0, 1.0)
+
+
+def _closed_loop_min_separation(pos0, cmd_fn, periods, latency_s, age_s, p=P):
+    """Fly drones through ``evaluate`` and the surrogate dynamics with late telemetry (``age_s``), late
+    commands (``latency_s``) and irregular control periods; returns the smallest separation seen (0.01 s
+    resolution) and the number of separation trips."""
+    dt = 0.01
+    fine = DynamicsParams(2.0, 3.0, 0.35, 1, dt)
+    pos = np.array(pos0, dtype=float)
+    vel = np.zeros_like(pos)
+    history = [(0.0, pos.copy(), vel.copy())]
+    active = np.zeros_like(pos)
+    pending: list[tuple[float, np.ndarray]] = []
+    state = MonitorState()
+    t, closest, trips, last_period = 0.0, min_separation_m(pos), 0, p.control_period_s
+    for period in periods:
+        seen_t = max(0.0, t - age_s)
+        _, seen_pos, seen_vel = min(history, key=lambda h: abs(h[0] - seen_t))
+        s = SwarmSnapshot(seen_pos, seen_vel, np.full(len(pos), seen_t), np.ones(len(pos), bool))
+        verdict, state = evaluate(state, s, cmd_fn(seen_pos), t, p, horizon_s=shield_horizon_s(p, last_period))
+        trips += sum(tr.monitor == "separation" for tr in verdict.trips)
+        pending.append((t + latency_s, verdict.cmd_m_s))
+        for _ in range(int(round(period / dt))):
+            while pending and pending[0][0] <= t:
+                active = pending.pop(0)[1]
+            pos, vel = step_dynamics(pos[None], vel[None], active[None], fine)
+            pos, vel = pos[0], vel[0]
+            t += dt
+            history.append((t, pos.copy(), vel.copy()))
+            closest = min(closest, min_separation_m(pos))
+        last_period = period
+    return closest, trips
+
+
+@given(
+    gap=st.floats(2.5, 8.0),
+    angle=st.floats(0.0, 2 * np.pi),
+    periods=st.lists(st.floats(0.3, 0.8), min_size=40, max_size=40),
+    latency=st.floats(0.0, 0.3),
+    age=st.floats(0.0, 0.3),
+)
+@settings(max_examples=25)
+def test_head_on_with_late_telemetry_late_commands_and_slow_loop_keeps_separation(gap, angle, periods, latency, age):
+    """The case the live test found: a loaded computer runs the control loop late, samples are old and
+    commands land late. Extrapolating positions by their age, taking the last command as the velocity still
+    being flown, braking from the commanded closing speed, and predicting over the watchdog's timeout (or
+    longer, after slow steps) keeps the pair apart."""
+    d = np.array([np.cos(angle), np.sin(angle)])
+    pos0 = [-0.5 * gap * d, 0.5 * gap * d]
+
+    def at_each_other(pos):
+        v = pos[1] - pos[0]
+        v = v / max(np.linalg.norm(v), 1e-9) * 2.0
+        return np.array([v, -v])
+
+    closest, trips = _closed_loop_min_separation(pos0, at_each_other, periods, latency, age)
+    assert trips > 0
+    # 1 cm: the shield lets a pair creep up to exactly min_separation_m, and the first period, longer than any
+    # before it, is predicted short (seen: 2 mm). Before the latency-aware margin this case reached 0.955 m.
+    assert closest >= P.min_separation_m - 0.01, closest
