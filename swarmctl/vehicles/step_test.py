@@ -179,7 +179,9 @@ def _timed_status_link_class():  # noqa: ANN202 - imported lazily: pymavlink sta
     from swarmctl.sitl.probe import StatusLink
 
     class TimedStatusLink(StatusLink):
-        """A status link that also keeps every LOCAL_POSITION_NED with its vehicle time and arrival time."""
+        """A status link that also keeps every LOCAL_POSITION_NED with its vehicle time and arrival time.
+
+        (Extends ``StatusLink._on_message``, the probe's per-message hook.)"""
 
         def __init__(self, port: int, label: str) -> None:
             super().__init__(port, label)
@@ -198,8 +200,6 @@ def _timed_status_link_class():  # noqa: ANN202 - imported lazily: pymavlink sta
 async def _open_vehicle_timing(swarm, status_ports: list[int], notes: list[str]) -> list | None:  # noqa: ANN001
     """Bind every status link and ask it for LOCAL_POSITION_NED at ``VEHICLE_TIMING_RATE_HZ``; None (and a note)
     if any of that fails, in which case the test uses arrival stamps."""
-    from swarmctl.errors import VehicleError as _VehicleError
-
     cls = _timed_status_link_class()
     links = []
     try:
@@ -213,12 +213,12 @@ async def _open_vehicle_timing(swarm, status_ports: list[int], notes: list[str])
             await asyncio.sleep(0.05)
         for i, lk in enumerate(links):
             if lk.snapshot.sysid != i + 1:
-                raise _VehicleError(f"uav_{i}: status port {lk.port} heard sysid {lk.snapshot.sysid}, not {i + 1}")
+                raise VehicleError(f"uav_{i}: status port {lk.port} heard sysid {lk.snapshot.sysid}, not {i + 1}")
             result = await lk.command_long(SET_MESSAGE_INTERVAL,
                                            [float(LOCAL_POSITION_NED_ID), 1e6 / VEHICLE_TIMING_RATE_HZ])
             if result != 0:
-                raise _VehicleError(f"uav_{i}: SET_MESSAGE_INTERVAL on the status link answered {result}")
-    except _VehicleError as err:
+                raise VehicleError(f"uav_{i}: SET_MESSAGE_INTERVAL on the status link answered {result}")
+    except VehicleError as err:
         notes.append(f"vehicle timing unavailable ({err.message}); using arrival stamps")
         for lk in links:
             lk.close()
