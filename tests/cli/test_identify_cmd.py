@@ -229,3 +229,37 @@ def test_sigterm_mid_test_lands_every_drone_and_exits_130(tmp_path: Path) -> Non
             if pid_alive(p):
                 os.killpg(p, signal.SIGKILL)
     assert not any(pid_alive(p) for p in pids)
+
+
+@pytest.mark.sitl
+@pytest.mark.skipif(not os.environ.get("SWARMCTL_SITL_BINARY"), reason="SWARMCTL_SITL_BINARY is not set")
+def test_real_arducopter_swarm_is_identified(tmp_path: Path) -> None:
+    # ArduCopter's GUIDED loop is not the surrogate's model, so there are no true constants to compare with:
+    # the command must finish, use vehicle time, constrain all three constants and improve on the defaults.
+    import random
+
+    run_dir = tmp_path / "sitl"
+    up = subprocess.run(
+        [*swarmctl(), "sitl-up", str(TRIANGLE), "--binary", os.environ["SWARMCTL_SITL_BINARY"], "--detach",
+         "--speedup", "2", "--timeout-s", "240", "--run-dir", str(run_dir), "--base-port",
+         str(flying.free_base_port()), "--instance-base", str(random.randrange(10, 60))],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert up.returncode == 0, up.stderr
+    pids = [i.pid for i in read_state(run_dir).instances]
+    try:
+        r = subprocess.run([*swarmctl(), "sitl-identify", str(TRIANGLE), "--run-dir", str(run_dir), "--yes",
+                            "--log", str(tmp_path / "steps.jsonl")], capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "timing: each sample's own vehicle time" in r.stdout
+        m = re.search(r"RMS velocity error (\d+\.\d+) -> (\d+\.\d+) m/s", r.stdout)
+        assert m and float(m.group(2)) <= float(m.group(1)), r.stdout
+        assert "is not constrained" not in r.stdout, r.stdout
+        got = fitted_block(r.stdout)
+        assert 0.5 < got["max_speed_m_s"] < 4.0 and 0.3 < got["max_accel_m_s2"] < 30 and got["time_constant_s"] < 3
+    finally:
+        subprocess.run([*swarmctl(), "sitl-down", "--run-dir", str(run_dir)], capture_output=True, timeout=60)
+        for p in pids:
+            if pid_alive(p):
+                os.killpg(p, signal.SIGKILL)
+    assert not any(pid_alive(p) for p in pids)
