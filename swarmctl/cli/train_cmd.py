@@ -429,6 +429,13 @@ def eval_cmd(
             "policy: keep flying the policy to the end of the episode."
         ),
     ] = "hold",
+    backend: Annotated[
+        str, typer.Option(help="surrogate, or sitl: fly the episodes on a running sitl-up swarm (or real copters) "
+                          "and print a sim-gap report against the surrogate.")
+    ] = "surrogate",
+    run_dir: Annotated[
+        Path | None, typer.Option("--run-dir", help="--backend sitl: the sitl-up run directory (default: sitl-up's).")
+    ] = None,
 ) -> None:
     """Evaluate a trained policy (or the greedy baseline) on the surrogate: success, timing, separation, overshoot.
 
@@ -447,6 +454,14 @@ def eval_cmd(
     if after_formation not in ("hold", "policy"):
         raise MissionError(f"--after-formation {after_formation!r} is not hold or policy")
     m = load_mission(mission)
+    if backend not in ("surrogate", "sitl"):
+        raise MissionError(f"--backend {backend!r} is not surrogate or sitl")
+    if backend == "sitl":  # swarmctl.vehicles.live (helper E): same starts, same metrics, plus the sim gap
+        from swarmctl.vehicles.live import run_live_evaluation
+
+        run_live_evaluation(m, policy=policy, checkpoint=checkpoint, episodes=episodes, starts=starts, seed=seed,
+                            run_dir=run_dir, console=Console(), json_path=json_path)
+        return
     if plot is None:
         if policy == "maddpg" and checkpoint is not None:
             base = checkpoint if checkpoint.is_dir() else checkpoint.parent
