@@ -58,7 +58,7 @@ class DynamicsStepper:
     Within one control period the command is constant, so the velocity error ``e = cmd - vel`` keeps its
     direction ``u`` and only its magnitude evolves: one substep maps ``|e|`` to
     ``max((1 - gain) * |e|, |e| - max_dv)`` (the lag step, or the acceleration-limited step when that one
-    is shorter). The substep loop therefore runs on a real (E, A) array with three ufuncs per substep, and
+    is shorter). The substep loop therefore runs on a real (E, A) array with three or four ufuncs per substep, and
     ``vel = cmd - |e| u``, ``pos += dt * sum_k vel_k`` close it. 2-vectors are handled as complex numbers
     (zero-copy views of the float (..., 2) arrays), so a norm is one ``abs``. At small batch sizes numpy's
     per-call overhead, not arithmetic, is the cost, hence the low op count.
@@ -89,9 +89,9 @@ class DynamicsStepper:
         self._tmp_c = np.empty(batch_shape, dtype=np.complex128)
         self._e = np.empty(batch_shape, dtype=np.float64)
         self._e_lag = np.empty(batch_shape, dtype=np.float64)
+        self._esum = np.empty(batch_shape, dtype=np.float64)
         self._e_all = np.empty((p.substeps,) + tuple(batch_shape), dtype=np.float64)
-        self._e_acc = np.empty_like(self._e_all)
-        self._rows = list(self._e_all)
+        self._rows = list(self._e_all) if p.substeps < 8 else None
         self._views: tuple[object, object, object, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def _complex_views(self, pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray) -> tuple:
@@ -124,18 +124,28 @@ class DynamicsStepper:
         np.abs(u, out=e)
         np.maximum(e, self._tiny, out=e_lag)
         np.divide(u, e_lag, out=u)
-        # |e| after each substep goes to its own row. The rows are summed with add.accumulate, which is
-        # sequential by definition; add.reduce may use pairwise summation for some batch shapes, and a
-        # batched step would then round differently from each env alone.
         keep, max_dv = self._keep, self._max_dv
-        prev = e
-        for row in self._rows:
-            np.multiply(prev, keep, out=e_lag)
-            np.subtract(prev, max_dv, out=row)
-            np.maximum(row, e_lag, out=row)
-            prev = row
-        np.add.accumulate(self._e_all, axis=0, out=self._e_acc)
-        esum, e = self._e_acc[-1], prev
+        if self._rows is not None:
+            # |e| after each substep goes to its own row, and one reduction sums the rows. numpy sums fewer
+            # than 8 elements sequentially whatever the layout, so this rounds the same at every E.
+            prev = e
+            for row in self._rows:
+                np.multiply(prev, keep, out=e_lag)
+                np.subtract(prev, max_dv, out=row)
+                np.maximum(row, e_lag, out=row)
+                prev = row
+            esum, e = self._esum, prev
+            np.add.reduce(self._e_all, axis=0, out=esum)
+        else:
+            # From 8 rows numpy may sum pairwise when the reduced axis ends up innermost (at E = 1 it
+            # does): accumulate in the loop instead, one add per substep, in a fixed order.
+            esum = self._esum
+            esum.fill(0.0)
+            for _ in range(self.p.substeps):
+                np.multiply(e, keep, out=e_lag)
+                np.subtract(e, max_dv, out=e)
+                np.maximum(e, e_lag, out=e)
+                np.add(esum, e, out=esum)
         # vel = cmd - |e| u ;  pos += sum_k dt * vel_k = period * cmd - dt * esum * u
         np.multiply(u, e, out=tmp)
         np.subtract(cmd, tmp, out=vel)

@@ -118,6 +118,23 @@ def as_complex(xy: np.ndarray) -> np.ndarray:
     return xy.view(np.complex128)[..., 0]
 
 
+def ordered_sum(x: np.ndarray, axis: int) -> np.ndarray:
+    """Sum along ``axis`` in an order that does not depend on the sizes of the other axes.
+
+    numpy's ``add.reduce`` adds fewer than 8 elements sequentially, but from 8 on it sums pairwise when
+    the reduced axis ends up innermost, which happens when the other axes are small (E = 1): a batched step
+    would then round differently from each env alone. Longer axes are summed in chunks of 7, in order.
+    (``add.accumulate`` is sequential too, but 20x slower over a non-inner axis at E = 1024.)
+    """
+    n = x.shape[axis]
+    if n < 8:
+        return np.add.reduce(x, axis=axis)
+    total = np.add.reduce(np.take(x, range(0, 7), axis=axis), axis=axis)
+    for start in range(7, n, 7):
+        total += np.add.reduce(np.take(x, range(start, min(start + 7, n)), axis=axis), axis=axis)
+    return total
+
+
 def pairwise_distances(pos_m: np.ndarray) -> np.ndarray:
     """Distance between every pair of drones in each env, with +inf on the diagonal (self).
 
@@ -276,8 +293,7 @@ class RewardKernel:
             np.multiply(g, self._neg_c2, out=g)
             np.less_equal(d, self._s2, out=self._crash_pair)
             np.copyto(g, self._neg_r_crash, where=self._crash_pair)
-            # add.accumulate is sequential at any E (add.reduce may go pairwise for some shapes)
-            np.copyto(t[1], np.add.accumulate(g[self._pairs_of], axis=1)[:, -1])
+            np.copyto(t[1], ordered_sum(g[self._pairs_of], axis=1))
             min_sep = np.minimum.reduce(d, axis=0)
         else:
             t[1].fill(0.0)
@@ -322,7 +338,7 @@ class RewardKernel:
             np.add(t[5], f1, out=t[5])
 
         return RewardResult(
-            total=np.ascontiguousarray(np.add.accumulate(terms, axis=0)[-1].T),
+            total=np.ascontiguousarray(ordered_sum(terms, axis=0).T),
             terms=terms.copy().transpose(2, 1, 0),
             dist_m=dist.T,
             near=near.T,
