@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -47,18 +48,22 @@ def _clean(x: Any) -> Any:
 
 
 class FlightLog:
-    """Append-only JSONL writer. ``close`` is idempotent; use as a context manager."""
+    """Append-only JSONL writer. ``close`` is idempotent; use as a context manager. Thread-safe: the
+    runtime's watchdog thread logs its trips into the same file."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = self.path.open("w", encoding="utf-8")
+        self._lock = threading.Lock()
 
     def write(self, line_type: str, **fields: Any) -> None:
-        if self._f.closed:
-            return
-        self._f.write(json.dumps(_clean({"type": line_type, **fields}), allow_nan=False) + "\n")
-        self._f.flush()
+        line = json.dumps(_clean({"type": line_type, **fields}), allow_nan=False) + "\n"
+        with self._lock:
+            if self._f.closed:
+                return
+            self._f.write(line)
+            self._f.flush()
 
     def header(self, **fields: Any) -> None:
         self.write("header", **fields)
@@ -73,8 +78,9 @@ class FlightLog:
         self.write("summary", **summary)
 
     def close(self) -> None:
-        if not self._f.closed:
-            self._f.close()
+        with self._lock:
+            if not self._f.closed:
+                self._f.close()
 
     def __enter__(self) -> FlightLog:
         return self

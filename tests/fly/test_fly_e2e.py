@@ -163,3 +163,23 @@ def test_sigint_mid_flight_lands_all(fleet, mission_path, tmp_path):
     assert "drones landed" in err
     kinds = [e["kind"] for e in read_flightlog(log).events]
     assert kinds.index("signal") < kinds.index("land") < kinds.index("landed")
+
+
+def test_dry_run_prints_preflight_and_plan_and_arms_nothing(fleet, mission_path, tmp_path):
+    log = tmp_path / "never.jsonl"
+    argv = fly_argv(mission_path, fleet.run_dir, log, "--policy", "greedy", "--dry-run")
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=120, cwd=REPO, env=ENV)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for text in ("preflight", "armable", "GPS fix", "distance to start", "GUID_TIMEOUT", "FS_GCS_ENABLE", "plan:",
+                 "transit layer"):
+        assert text in proc.stdout
+    summary = last_json(proc.stdout)
+    assert summary == {"outcome": "dry-run", "preflight_ok": True, "failures": []}
+    assert not log.exists()
+    # without --yes it asks, and "no" arms nothing
+    argv = [a for a in fly_argv(mission_path, fleet.run_dir, log, "--policy", "greedy") if a != "--yes"]
+    proc = subprocess.run(argv, input="n\n", capture_output=True, text=True, timeout=120, cwd=REPO, env=ENV)
+    assert proc.returncode == 1
+    assert "arm and fly 3 drones?" in proc.stdout
+    assert "not confirmed: nothing armed" in proc.stderr
+    assert not log.exists()

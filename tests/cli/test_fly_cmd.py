@@ -1,0 +1,92 @@
+"""``swarmctl fly`` and ``swarmctl plot``: help, and the user errors that stop before anything is armed."""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import yaml
+from typer.testing import CliRunner
+
+from swarmctl.cli.app import app
+
+REPO = Path(__file__).resolve().parents[2]
+runner = CliRunner()
+
+
+def mission_with(tmp_path: Path, connect: list[str | None]) -> Path:
+    raw = yaml.safe_load((REPO / "missions" / "triangle.yaml").read_text())
+    for d, url in zip(raw["drones"], connect, strict=True):
+        if url is not None:
+            d["connect"] = url
+    p = tmp_path / "m.yaml"
+    p.write_text(yaml.safe_dump(raw))
+    return p
+
+
+def test_fly_help_lists_options_and_exit_codes():
+    res = runner.invoke(app, ["fly", "--help"])
+    assert res.exit_code == 0
+    for word in ("--policy", "--checkpoint", "--dry-run", "--yes", "--hold-s", "--end", "--run-dir", "4 a safety"):
+        assert word in res.output
+
+
+def test_fly_needs_exactly_one_policy(tmp_path):
+    res = runner.invoke(app, ["fly", str(REPO / "missions" / "triangle.yaml"), "--run-dir", str(tmp_path)])
+    assert res.exit_code == 2
+    assert "give exactly one of --policy" in res.output
+
+
+def test_fly_missing_policy_file(tmp_path):
+    res = runner.invoke(app, ["fly", str(REPO / "missions" / "triangle.yaml"), "--policy", str(tmp_path / "x.npz"),
+                              "--run-dir", str(tmp_path)])
+    assert res.exit_code == 2
+    assert "x.npz" in res.output
+
+
+def test_fly_without_a_fleet_or_urls_says_how_to_get_one(tmp_path):
+    res = runner.invoke(app, ["fly", str(REPO / "missions" / "triangle.yaml"), "--policy", "greedy",
+                              "--run-dir", str(tmp_path / "nothing")])
+    assert res.exit_code == 2
+    assert "no running SITL fleet in" in res.output and "drones[0].connect is not set" in res.output
+    assert "sitl-up" in res.output
+    assert "Traceback" not in res.output
+
+
+def test_fly_bad_connection_url_is_a_clear_vehicle_error(tmp_path):
+    m = mission_with(tmp_path, ["nope://127.0.0.1:9", None, None])
+    res = runner.invoke(app, ["fly", str(m), "--policy", "greedy", "--run-dir", str(tmp_path / "none")])
+    assert res.exit_code == 2  # drones[1] has no URL: refused before any connection
+    m = mission_with(tmp_path, ["nope://127.0.0.1:9", "udpin://127.0.0.1:1", "udpin://127.0.0.1:2"])
+    res = runner.invoke(app, ["fly", str(m), "--policy", "greedy", "--run-dir", str(tmp_path / "none"), "--yes"])
+    assert res.exit_code == 3, res.output
+    assert "uav_0: cannot open connection 'nope://127.0.0.1:9'" in res.output
+    assert "Traceback" not in res.output
+
+
+def test_fly_silent_vehicle_times_out_with_drone_and_url(tmp_path):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    url = f"udpin://127.0.0.1:{port}"
+    m = mission_with(tmp_path, [url, "udpin://127.0.0.1:1", "udpin://127.0.0.1:2"])
+    res = runner.invoke(app, ["fly", str(m), "--policy", "greedy", "--run-dir", str(tmp_path / "none"),
+                              "--connect-timeout-s", "1", "--yes"])
+    assert res.exit_code == 3
+    assert f"uav_0: no heartbeat from an autopilot on {url} within 1 s" in res.output
+
+
+def test_fly_rejects_bad_flags(tmp_path):
+    res = runner.invoke(app, ["fly", str(REPO / "missions" / "triangle.yaml"), "--policy", "greedy", "--hold-s", "-1"])
+    assert res.exit_code == 2 and "--hold-s must be >= 0" in res.output
+    res = runner.invoke(app, ["fly", str(REPO / "missions" / "triangle.yaml"), "--policy", "greedy", "--end", "crash"])
+    assert res.exit_code == 2
+
+
+def test_plot_missing_and_bad_logs(tmp_path):
+    res = runner.invoke(app, ["plot", str(tmp_path / "none.jsonl")])
+    assert res.exit_code == 2 and "does not exist" in res.output
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"type": "step"}\n')
+    res = runner.invoke(app, ["plot", str(bad)])
+    assert res.exit_code == 2 and "has no header line" in res.output
