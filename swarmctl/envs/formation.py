@@ -272,7 +272,7 @@ class FormationEnv:
             "reward_terms": r.terms,
             "ended": ended,
         }
-        obs, self._joint = observe(pos, vel, self.targets_m, self.observation_mode)
+        obs, self._joint = observe(pos, vel, self.targets_m, self.observation_mode, r.delta)
         if ended.any():
             info["final_obs"] = obs
             info["final_joint_obs"] = self._joint

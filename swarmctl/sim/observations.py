@@ -117,6 +117,7 @@ def observe(
     vel_m_s: np.ndarray,
     targets_m: np.ndarray,
     mode: str,
+    delta: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Actor observations and the joint (critic) observation straight from world state.
 
@@ -124,14 +125,19 @@ def observe(
     cheaper array ops (the env's per-step path): each drone's features are written as two complex numbers
     (``dx + i dy``, ``vx + i vy``) instead of four strided floats.
 
+    ``delta`` (complex ``dx + i dy``, e.g. ``RewardResult.delta``) saves recomputing ``pos_m - targets_m``.
+
     Shapes:
-        pos_m, vel_m_s: (E, A, 2) float64; targets_m: (A, 2) or (E, A, 2).
+        pos_m, vel_m_s: (E, A, 2) float64; targets_m: (A, 2) or (E, A, 2); delta: (E, A) complex.
         Returns obs (E, A, obs_dim(mode, A)) and joint (E, 4A), both fresh.
     """
     num_envs, num_drones = pos_m.shape[0], pos_m.shape[1]
     feats = np.empty((num_envs, num_drones, FEATURES_PER_DRONE))
     fc = feats.view(np.complex128)
-    np.subtract(_complex(pos_m), _complex(targets_m), out=fc[..., 0])
+    if delta is None:
+        np.subtract(_complex(pos_m), _complex(targets_m), out=fc[..., 0])
+    else:
+        np.copyto(fc[..., 0], delta)
     np.copyto(fc[..., 1], _complex(vel_m_s))
     joint = feats.reshape(num_envs, FEATURES_PER_DRONE * num_drones)
     if mode == "joint":

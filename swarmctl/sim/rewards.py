@@ -78,7 +78,7 @@ class RewardResult:
 
     Shapes:
         total (E, A); terms (E, A, 6) in ``TERM_NAMES`` order; dist_m, near, inside, out_of_bounds (E, A);
-        min_separation_m, crashed, success, any_out_of_bounds (E,). Every array is fresh; all but ``total``
+        min_separation_m, crashed, success, any_out_of_bounds (E,); delta (E, A) complex. Every array is fresh; all but ``total``
         may be non-contiguous views (the kernel works agent-major, see ``RewardKernel``).
     """
 
@@ -102,6 +102,8 @@ class RewardResult:
     """Every drone is within d_done at once."""
     any_out_of_bounds: np.ndarray
     """Some drone of the env is outside the arena."""
+    delta: np.ndarray
+    """``pos - target`` per drone as complex ``dx + i dy``, (E, A) (the observations reuse it)."""
 
 
 @lru_cache(maxsize=64)
@@ -348,4 +350,5 @@ class RewardKernel:
             crashed=min_sep <= self._s2,
             success=np.logical_and.reduce(inside, axis=0),
             any_out_of_bounds=np.logical_or.reduce(oob, axis=0),
+            delta=self._delta.T.copy(),
         )

@@ -73,3 +73,11 @@ def test_fast_observe_equals_the_building_blocks(pos_targets, mode):
     np.testing.assert_array_equal(obs, actor_obs(f, mode, pos, vel))
     np.testing.assert_array_equal(joint, joint_obs(f))
     assert obs.shape[-1] == obs_dim(mode, pos.shape[1])
+
+
+def test_observe_with_a_precomputed_delta_is_the_same():
+    delta = (POS - TARGETS).view(np.complex128)[..., 0]
+    a = observe(POS, VEL, TARGETS, "joint")
+    b = observe(POS, VEL, TARGETS, "joint", delta)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
