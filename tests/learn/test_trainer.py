@@ -177,4 +177,22 @@ def test_promotion_waits_for_the_noise_free_check() -> None:
     assert tr.checks == [(4, 0.5), (6, 1.0)]
     restored = StageTracker(st)
     restored.load_state_dict(tr.state_dict())
-    assert restored.checks == tr.checks and restored.converged_at == 6 and restored.next_check == tr.next_check
+    assert (
+        restored.checks == tr.checks and restored.converged_at == 6 and restored.next_check == tr.next_check
+    )
+
+
+@pytest.mark.parametrize("mode", ["relative", "local"])
+def test_other_observation_layouts_train_and_store_actor_obs(mode: str) -> None:
+    m = tiny_mission(observation=mode)
+    tr = Trainer(m, seed=0)
+    res = tr.run()
+    assert res.finished and tr.updates > 0
+    lay = tr.buffer.layout
+    assert not lay.shares_joint_obs and lay.obs_dim == tr.env.obs_dim
+    rows = tr.buffer.data[: len(tr.buffer)]
+    # own features [dx, dy, vx, vy] lead each actor's observation: equal to the joint obs' block for that drone
+    a = m.n_drones
+    obs = rows[:, lay.obs].view(-1, a, lay.obs_dim)
+    x = rows[:, lay.x].view(-1, a, 4)
+    torch.testing.assert_close(obs[:, :, :4], x)
