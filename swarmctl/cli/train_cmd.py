@@ -86,7 +86,12 @@ def run_evaluation(
         context["checkpoint"] = str(path)
     t0 = time.perf_counter()
     rollouts = rollout_surrogate(
-        mission, controller, episodes, starts=starts, seed=seed, hold_after_formation=after_formation == "hold"
+        mission,
+        controller,
+        episodes,
+        starts=starts,
+        seed=seed,
+        hold_after_formation=after_formation == "hold",
     )
     report = evaluate_rollouts(mission, rollouts, context=context)
     report.context["eval_wall_s"] = round(time.perf_counter() - t0, 3)
@@ -377,19 +382,25 @@ def train(
             else f"not converged ({o.episodes})"
         )
         console.print(f"  stage {o.index + 1} d_done {o.threshold_m:g} m: {verdict}")
-    if eval_episodes > 0:
-        run_evaluation(
-            m,
-            policy="maddpg",
-            checkpoint=final_path,
-            episodes=eval_episodes,
-            starts=eval_starts,
-            seed=trainer.seed + 1000,
-            json_path=run_dir / "eval.json",
-            plot_path=run_dir / "trajectory.png",
-            console=console,
-            title=f"final policy: {eval_episodes} episodes, {eval_starts} starts, success at {m.final_threshold_m:g} m",
-        )
+    try:
+        if eval_episodes > 0:
+            run_evaluation(
+                m,
+                policy="maddpg",
+                checkpoint=final_path,
+                episodes=eval_episodes,
+                starts=eval_starts,
+                seed=trainer.seed + 1000,
+                json_path=run_dir / "eval.json",
+                plot_path=run_dir / "trajectory.png",
+                console=console,
+                title=f"final policy: {eval_episodes} episodes, {eval_starts} starts, success at {m.final_threshold_m:g} m",
+            )
+    except KeyboardInterrupt:
+        raise Interrupted(
+            f"interrupted during the final evaluation; training finished and is saved in {final_path}",
+            hint=f"evaluate it with: swarmctl eval {mission} --checkpoint {run_dir}",
+        ) from None
     curves = ", ".join(p.name for p in sorted(run_dir.glob("curve_stage*.png")))
     console.print(f"checkpoint: {final_path}")
     console.print(f"numpy policy: {policy_path}")
@@ -430,11 +441,15 @@ def eval_cmd(
         ),
     ] = "hold",
     backend: Annotated[
-        str, typer.Option(help="surrogate, or sitl: fly the episodes on a running sitl-up swarm (or real copters) "
-                          "and print a sim-gap report against the surrogate.")
+        str,
+        typer.Option(
+            help="surrogate, or sitl: fly the episodes on a running sitl-up swarm (or real copters) "
+            "and print a sim-gap report against the surrogate."
+        ),
     ] = "surrogate",
     run_dir: Annotated[
-        Path | None, typer.Option("--run-dir", help="--backend sitl: the sitl-up run directory (default: sitl-up's).")
+        Path | None,
+        typer.Option("--run-dir", help="--backend sitl: the sitl-up run directory (default: sitl-up's)."),
     ] = None,
 ) -> None:
     """Evaluate a trained policy (or the greedy baseline) on the surrogate: success, timing, separation, overshoot.
@@ -459,8 +474,17 @@ def eval_cmd(
     if backend == "sitl":  # swarmctl.vehicles.live (helper E): same starts, same metrics, plus the sim gap
         from swarmctl.vehicles.live import run_live_evaluation
 
-        run_live_evaluation(m, policy=policy, checkpoint=checkpoint, episodes=episodes, starts=starts, seed=seed,
-                            run_dir=run_dir, console=Console(), json_path=json_path)
+        run_live_evaluation(
+            m,
+            policy=policy,
+            checkpoint=checkpoint,
+            episodes=episodes,
+            starts=starts,
+            seed=seed,
+            run_dir=run_dir,
+            console=Console(),
+            json_path=json_path,
+        )
         return
     if plot is None:
         if policy == "maddpg" and checkpoint is not None:
