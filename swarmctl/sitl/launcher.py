@@ -46,6 +46,11 @@ TERM_GRACE_S = 5.0
 REPO_SWARM_PARM = Path(__file__).resolve().parents[2] / "sitl" / "swarm.parm"
 
 COPTER_GUIDED = 4
+# ArduPilot's SITL exits when its parent process is gone (SITL_State::_fdm_input_step: "make sure we die if our
+# parent dies", kill(parent_pid, 0) on every physics step). A detached swarm outlives sitl-up, so each real
+# instance runs under a /bin/sh that stays its parent and exits with the binary's status (128 + N if signal N
+# killed it). The shell leads the instance's process group; sitl-down signals the whole group.
+PARENT_KEEPER = ("/bin/sh", "-c", '"$@"; exit $?', "swarmctl-sitl-parent")
 COPTER_STABILIZE = 0
 
 
@@ -135,8 +140,10 @@ def build_argv(
     """The command line of one real ``arducopter`` SITL instance (ArduPilot 4.5+ flags).
 
     ``--serial0``/``--serial1`` are UDP client links to 127.0.0.1 (no TCP listener that blocks the boot, nothing
-    on all interfaces); ``gcs_spec`` adds ``--serial2``. ``-w`` wipes the instance's eeprom.bin so the defaults
-    files are what counts. ``--sysid`` and the per-instance file both set the sysid (SYSID_THISMAV / MAV_SYSID).
+    on all interfaces); ``gcs_spec`` sets ``--serial2``, and without it SERIAL2 is ``none`` (a stock binary
+    otherwise listens on TCP 5763 + 10*I on all interfaces; seen on ArduCopter 4.7.0-dev). ``-w`` wipes the
+    instance's eeprom.bin so the defaults files are what counts. ``--sysid`` and the per-instance file both set
+    the sysid (SYSID_THISMAV / MAV_SYSID).
     """
     lat, lon, alt, yaw = home
     argv = [
@@ -150,8 +157,7 @@ def build_argv(
         "--serial0", f"udpclient:127.0.0.1:{flight_port}",
         "--serial1", f"udpclient:127.0.0.1:{status_port}",
     ]
-    if gcs_spec is not None:
-        argv += ["--serial2", gcs_spec]
+    argv += ["--serial2", gcs_spec if gcs_spec is not None else "none"]
     argv.append("-w")
     return argv
 
@@ -278,15 +284,14 @@ def _port_free(kind: int, port: int, host: str) -> bool:
 def check_ports(plans: Sequence[InstancePlan], *, real_binary: bool) -> None:
     """Find every port the swarm needs that is already taken, before anything starts.
 
-    Checks each drone's flight and status UDP ports on 127.0.0.1, and for real binaries the ports a stock
-    arducopter opens itself with ``-I n``: RC input UDP 5501 + 10n and the SERIAL2 TCP listener 5763 + 10n
-    (both on all interfaces).
+    Checks each drone's flight and status UDP ports on 127.0.0.1, and for real binaries the port a stock
+    arducopter still opens itself with ``-I n``: RC input UDP 5501 + 10n on all interfaces (SERIAL0..2 are
+    overridden by ``build_argv``, so no TCP listener is left).
 
     Raises:
         VehicleError: one message listing every drone and port in use (exit 3).
     """
     problems: list[str] = []
-    has_gcs = any("--serial2" in p.argv for p in plans)
     for p in plans:
         for port, what in ((p.flight_port, "flight link"), (p.status_port, "status link")):
             if not _port_free(socket.SOCK_DGRAM, port, "127.0.0.1"):
@@ -295,10 +300,6 @@ def check_ports(plans: Sequence[InstancePlan], *, real_binary: bool) -> None:
             rc_port = 5501 + 10 * p.instance
             if not _port_free(socket.SOCK_DGRAM, rc_port, "0.0.0.0"):
                 problems.append(f"{p.label}: udp {rc_port} (arducopter -I {p.instance} RC input) is in use")
-            if not has_gcs:
-                tcp = 5763 + 10 * p.instance
-                if not _port_free(socket.SOCK_STREAM, tcp, "0.0.0.0"):
-                    problems.append(f"{p.label}: tcp {tcp} (arducopter -I {p.instance} SERIAL2) is in use")
     if problems:
         raise VehicleError(
             "ports in use, nothing was started:\n  " + "\n  ".join(problems),
@@ -637,8 +638,9 @@ class SitlFleet:
             p.workdir.mkdir(parents=True, exist_ok=True)
             with open(p.log_path, "ab") as log:
                 try:
+                    cmd = list(p.argv) if self.surrogate else [*PARENT_KEEPER, *p.argv]
                     proc = subprocess.Popen(
-                        list(p.argv), cwd=p.workdir, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                        cmd, cwd=p.workdir, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                         start_new_session=True,
                     )
                 except OSError as err:
@@ -696,6 +698,8 @@ class SitlFleet:
         for p, proc, st in zip(self.plans, self.procs, self.status, strict=True):
             rc = proc.poll()
             if rc is not None:
+                if not self.surrogate and rc > 128:  # the parent-keeping shell reports a signal as 128 + N
+                    rc = 128 - rc
                 st.exit_code = rc
                 st.stage = f"exited ({rc})"
                 out.append((p, rc))

@@ -12,6 +12,7 @@ import os
 import signal
 import socket
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -56,7 +57,8 @@ def test_build_argv_pinned() -> None:
     ]
     no_gcs = L.build_argv("a", instance=0, home=(1, 2, 3, 0), sysid=1, speedup=1.5, defaults=["d"], flight_port=1,
                           status_port=2)
-    assert "--serial2" not in no_gcs and no_gcs[no_gcs.index("--speedup") + 1] == "1.5"
+    # Without --gcs SERIAL2 is "none": a stock 4.7 binary otherwise listens on TCP 5763+10*I (all interfaces).
+    assert no_gcs[no_gcs.index("--serial2") + 1] == "none" and no_gcs[no_gcs.index("--speedup") + 1] == "1.5"
     assert not any(a.startswith("tcp:") for a in no_gcs), "no TCP listener that would block the boot"
 
 
@@ -348,3 +350,33 @@ async def test_three_surrogates_fly_with_pymavlink_and_mavsdk_then_crash_and_tea
     assert "EKF3 IMU0 is using GPS" in Path(state.instances[0].log_path).read_text()
 
 
+
+
+# ------------------------------------------------------------------------------------------ detached parents
+_PARENT_CHECKER = """#!/bin/sh
+# like ArduPilot SITL (SITL_State::_fdm_input_step): remember the parent, exit if it is gone
+parent=$PPID
+sleep 1
+if kill -0 "$parent" 2>/dev/null; then echo alive > "$1"; else echo orphaned > "$1"; fi
+"""
+
+
+def _launch_and_exit(tmp_path: Path, prefix: tuple[str, ...]) -> str:
+    """A short-lived launcher process starts the checker in its own session and exits at once."""
+    exe = tmp_path / "checker.sh"
+    exe.write_text(_PARENT_CHECKER)
+    exe.chmod(0o755)
+    out = tmp_path / f"out{len(prefix)}"
+    code = (f"import subprocess; subprocess.Popen({[*prefix, str(exe), str(out)]!r}, start_new_session=True, "
+            "stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=10)
+    end = time.monotonic() + 10
+    while time.monotonic() < end and not (out.exists() and out.read_text().strip()):
+        time.sleep(0.05)
+    return out.read_text().strip()
+
+
+def test_real_instances_keep_a_parent_after_sitl_up_exits(tmp_path: Path) -> None:
+    # ArduPilot SITL exits when its parent process is gone, so a detached swarm needs a parent that stays.
+    assert _launch_and_exit(tmp_path, ()) == "orphaned", "the check itself can fail"
+    assert _launch_and_exit(tmp_path, L.PARENT_KEEPER) == "alive"
