@@ -11,10 +11,13 @@ Horizontal motion uses ``swarmctl.sim.dynamics.step_dynamics`` (the surrogate si
 velocity loop), so a policy behaves here as on the surrogate. Vertical motion is a simple rate-limited
 climb or descent. Time runs at ``speedup`` times wall time; every duration below is vehicle (sim) time.
 
-It deliberately reproduces the ArduCopter behaviours that bite clients: stream rates are 0 until requested
-(only HEARTBEAT and event messages are sent), GUIDED is refused ("requires position") until the position is
-available after the boot delay, a velocity target times out after GUID_TIMEOUT (the copter brakes to a
-hover), and LOITER without RC input descends and lands. What it does not model is listed in docs/sitl.md.
+It deliberately reproduces the ArduCopter behaviours that bite clients (checked against a real ArduCopter
+4.7.0-dev SITL, docs/sitl.md): stream rates are 0 until requested (only HEARTBEAT and event messages are
+sent), the pre-arm bit only comes once the EKF uses GPS after the boot delay, so nothing arms before the
+position is available; a mode change is accepted while disarmed (as ArduCopter does) and, once armed,
+GUIDED/LOITER/RTL/BRAKE are refused ("requires position") without a position; a velocity target times out
+after GUID_TIMEOUT (the copter brakes to a hover, still in GUIDED), and LOITER without RC input descends and
+lands. What it does not model is listed in docs/sitl.md.
 
 This is a process entry point: it logs to stdout and exits 0 on SIGTERM or SIGINT.
 """
@@ -330,13 +333,14 @@ class SurrogateCopter:
         self.sysid = int(self.params.get("SYSID_THISMAV"))
         self.dynamics = dynamics
         self.tick_s = dynamics.control_period_s / dynamics.substeps
-        # Boot timeline in vehicle seconds, proportioned like ArduCopter 4.5.7 SITL at speedup 1
-        # (GPS fix 11 s, EKF origin 20 s, pre-arm 24 s, EKF using GPS 41.5 s).
+        # Boot timeline in vehicle seconds, proportioned like ArduCopter 4.7.0-dev SITL at speedup 1 (measured,
+        # docs/sitl.md): GPS fix 10 s, EKF origin 20 s, EKF using GPS 42 s, and the pre-arm bit with it
+        # ("PreArm: Need Position Estimate" until then; 4.5.7 had set it earlier, at ~24 s).
         self.boot_delay_s = boot_delay_s
-        self.gps_fix_s = 0.27 * boot_delay_s
+        self.gps_fix_s = 0.24 * boot_delay_s
         self.origin_s = 0.48 * boot_delay_s
-        self.prearm_s = 0.58 * boot_delay_s
         self.position_s = boot_delay_s
+        self.prearm_s = boot_delay_s
         self._events_done: set[str] = set()
         self.s = VehicleState(yaw_rad=math.radians(home[3]))
         self.links: list[Link] = []
@@ -564,8 +568,10 @@ class SurrogateCopter:
         name = MODE_NAMES[mode]
         if mode not in MODELLED_MODES:
             return False, f"Mode change failed: {name} is not modelled by the surrogate copter"
-        if mode in NEEDS_POSITION and not self.position_ok(now_s):
-            return False, f"Mode change failed: {name} requires position"
+        # ArduCopter skips its mode checks while disarmed (mode.cpp: ignore_checks = !armed; the arming
+        # checks cover it): a disarmed copter enters GUIDED before the EKF uses GPS, an armed one does not.
+        if mode in NEEDS_POSITION and s.armed and not self.position_ok(now_s):
+            return False, f"Mode change to {name} failed: requires position"
         if mode == s.mode:
             return True, ""
         self._enter_mode(mode)
@@ -592,7 +598,7 @@ class SurrogateCopter:
                 if not self.gps_ok(now_s):
                     return False, "PreArm: GPS 1: Bad fix"
                 if not self.prearm_ok(now_s):
-                    return False, "PreArm: EKF3 waiting for GPS config data"
+                    return False, "PreArm: Need Position Estimate"
                 if s.mode not in ARMABLE_MODES:
                     return False, f"Arm: Mode not armable ({MODE_NAMES[s.mode]})"
                 if s.mode in NEEDS_POSITION and not self.position_ok(now_s):

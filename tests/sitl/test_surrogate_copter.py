@@ -84,12 +84,16 @@ class Copter:
         return self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz if hz > 0 else -1)
 
     def wait_position_ok(self, timeout_s: float = 5.0) -> None:
+        """Until the pre-arm bit (it comes with the EKF's position), then GUIDED. A disarmed ArduCopter accepts
+        GUIDED at any time, so an accepted mode change says nothing about the position."""
         end = time.monotonic() + timeout_s
+        self.set_interval(mav.MAVLINK_MSG_ID_SYS_STATUS, 10)
         while time.monotonic() < end:
-            if self.set_mode(GUIDED) == mav.MAV_RESULT_ACCEPTED:
+            m = self.recv("SYS_STATUS", 0.2)
+            if m is not None and m.onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK:
+                assert self.set_mode(GUIDED) == mav.MAV_RESULT_ACCEPTED
                 return
-            time.sleep(0.1)
-        raise AssertionError("GUIDED never accepted")
+        raise AssertionError("no pre-arm bit")
 
     def velocity(self, vn: float, ve: float, vd: float = 0.0, mask: int = VELOCITY_ONLY) -> None:
         self.conn.mav.set_position_target_local_ned_send(
@@ -163,24 +167,35 @@ def test_heartbeat_streams_and_requests(copter: Copter) -> None:
     assert copter.command(mav.MAV_CMD_DO_MOTOR_TEST) == mav.MAV_RESULT_UNSUPPORTED, "not modelled: unsupported"
 
 
-def test_guided_and_arming_refused_until_position(tmp_path: Path) -> None:
+def test_before_position_arming_refused_mode_changes_accepted_while_disarmed(tmp_path: Path) -> None:
+    # As a real ArduCopter 4.7.0-dev SITL does (docs/sitl.md): disarmed, GUIDED is accepted before the EKF uses
+    # GPS (ArduCopter skips mode checks while disarmed); arming is refused with a PreArm text;
+    # an armed copter without a position is refused GUIDED ("Mode change to GUIDED failed: requires position").
     c = Copter(tmp_path, speedup=1.0, boot_delay_s=60.0)
     try:
         assert c.recv("HEARTBEAT") is not None
-        assert c.set_mode(GUIDED) == mav.MAV_RESULT_FAILED
-        assert c.recv("HEARTBEAT").custom_mode == STABILIZE
+        assert c.set_mode(GUIDED) == mav.MAV_RESULT_ACCEPTED
+        assert c.recv("HEARTBEAT").custom_mode == GUIDED
+        assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_FAILED
         # the SET_MODE message too; ArduPilot acks it with the message id (11) as the command
+        c.conn.mav.set_mode_send(c.sysid, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, STABILIZE)
+        ack = c.recv("COMMAND_ACK")
+        assert (ack.command, ack.result) == (mav.MAVLINK_MSG_ID_SET_MODE, mav.MAV_RESULT_ACCEPTED)
+        assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_FAILED
+        c.latest("STATUSTEXT", 0.2)
+        assert any(t.startswith("PreArm: ") for t in c.texts), c.texts
+        # force-armed in STABILIZE without a position: now the mode checks apply
+        assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196) == mav.MAV_RESULT_ACCEPTED
+        assert c.set_mode(GUIDED) == mav.MAV_RESULT_FAILED
         c.conn.mav.set_mode_send(c.sysid, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
         ack = c.recv("COMMAND_ACK")
         assert (ack.command, ack.result) == (mav.MAVLINK_MSG_ID_SET_MODE, mav.MAV_RESULT_FAILED)
+        assert c.recv("HEARTBEAT").custom_mode == STABILIZE
+        c.latest("STATUSTEXT", 0.2)
+        assert any("Mode change to GUIDED failed: requires position" in t for t in c.texts), c.texts
         c.conn.mav.set_mode_send(c.sysid, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 9)  # LAND needs no position
         ack = c.recv("COMMAND_ACK")
         assert (ack.command, ack.result) == (mav.MAVLINK_MSG_ID_SET_MODE, mav.MAV_RESULT_ACCEPTED)
-        assert c.set_mode(STABILIZE) == mav.MAV_RESULT_ACCEPTED
-        assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_FAILED
-        c.latest("STATUSTEXT", 0.2)
-        assert any("GUIDED requires position" in t for t in c.texts), c.texts
-        assert any(t.startswith("PreArm") for t in c.texts), c.texts
         # no position is sent before the EKF uses GPS, even when asked for
         c.set_interval(mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 10)
         assert c.recv("LOCAL_POSITION_NED", 0.5) is None
@@ -190,24 +205,25 @@ def test_guided_and_arming_refused_until_position(tmp_path: Path) -> None:
         assert c.stop() == 0
 
 
-def test_boot_timeline_prearm_then_position(tmp_path: Path) -> None:
-    c = Copter(tmp_path, speedup=10.0, boot_delay_s=10.0)  # pre-arm at 5.8 s, position at 10 s vehicle time
+def test_boot_timeline_position_then_prearm(tmp_path: Path) -> None:
+    c = Copter(tmp_path, speedup=10.0, boot_delay_s=10.0)  # position and pre-arm at 10 s vehicle time
     try:
         assert c.recv("HEARTBEAT") is not None
         t0 = time.monotonic()
         c.set_interval(mav.MAVLINK_MSG_ID_SYS_STATUS, 10)
         c.set_interval(mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 10)
         prearm_s = position_s = None
-        while time.monotonic() - t0 < 3 and position_s is None:
+        while time.monotonic() - t0 < 3 and (position_s is None or prearm_s is None):
             m = c.recv(["SYS_STATUS", "EKF_STATUS_REPORT"], 0.5)
             if m is None:
                 continue
             if m.get_type() == "SYS_STATUS" and m.onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK:
                 prearm_s = prearm_s or time.monotonic() - t0
             if m.get_type() == "EKF_STATUS_REPORT" and m.flags & mav.EKF_POS_HORIZ_ABS:
-                position_s = time.monotonic() - t0
+                position_s = position_s or time.monotonic() - t0
         assert prearm_s is not None and position_s is not None
-        assert prearm_s < position_s, "the pre-arm bit comes before the EKF uses GPS, as in ArduCopter"
+        # ArduCopter 4.7.0-dev SITL: the pre-arm bit comes with the EKF using GPS, not before (docs/sitl.md)
+        assert prearm_s >= position_s - 0.15, (prearm_s, position_s)
         assert 0.3 < position_s < 1.5  # 10 s of vehicle time at 10x, from the first heartbeat
     finally:
         c.stop()
