@@ -358,6 +358,7 @@ class _Flight:
         self.watchdog = Watchdog(wd_s, self.clock.wall_s(self.params.hold_grace_s),
                                  on_stall=self._watchdog_hold, on_grace=self._watchdog_land)
         self.policy_ms: list[float] = []
+        self._hold_broken = False
 
     def t(self) -> float:
         return self.clock.now_s() - self.t0
@@ -478,14 +479,23 @@ class _Flight:
                 if verdict.action == Action.RTL:
                     self.opts.end = "rtl"
                 return
-            await self._apply(verdict)
+            if holding and verdict.action == Action.FLY:
+                if verdict.trips or self._hold_broken:
+                    # A shield fired while holding position (e.g. a drone drifting toward another): brake
+                    # instead, and stay braking for the rest of the hold.
+                    self._hold_broken = True
+                    await swarm.hold_all()
+            else:
+                await self._apply(verdict)
+                if holding:  # a monitor hold (zero velocity) replaced the position hold
+                    self._hold_broken = True
             if not holding and worst < self.threshold_m and verdict.action == Action.FLY:
                 self.result.formation_reached = True
                 self.result.time_to_formation_s = round(self.clock.now_s() - t_policy0, 3)
                 self.log.event(self.t(), "formed", f"every drone within {self.threshold_m:g} m of its target; "
-                               f"holding {self.opts.hold_s:g} s")
+                               f"holding that position {self.opts.hold_s:g} s")
                 held_since = self.clock.now_s()
-                await swarm.hold_all()
+                await swarm.hold_at(np.nan_to_num(snap.pos_m))
             if holding and self.clock.now_s() - held_since >= self.opts.hold_s:
                 self.result.outcome = "formed"
                 return

@@ -5,7 +5,9 @@ One ``Mavsdk`` instance serves the whole swarm (``MavsdkHub``); each drone gets 
 
 - mavsdk 4.x runs every plugin call in the event loop's default executor, so the hub gives the loop a
   larger one: a few drones times a few concurrent calls would starve the stock 6 threads on 2 cores.
-- ArduCopter streams nothing until asked: the link sets position/velocity rates itself (>= 10 Hz).
+- ArduCopter streams nothing until asked (SRn_* default 0): a stream that does not arrive within
+  ``STREAM_WAIT_S`` gets its rate requested (position/velocity 10 Hz); streams a parameter file already set
+  are left alone (see ``start`` for the ArduCopter SITL crash this avoids).
 - MAVSDK maps ArduCopter's GUIDED to OFFBOARD. ``offboard.stop()`` switches to LOITER, which lands a SITL
   copter with no RC; "hold" here is a zero velocity in GUIDED. MAVSDK re-sends the last setpoint at 20 Hz,
   so a hung controller keeps the copter moving: the runtime's watchdog thread uses the *blocking* plugin
@@ -40,6 +42,8 @@ POSITION_RATE_HZ = 10.0
 SLOW_RATE_HZ = 2.0
 LINK_LOST_AFTER_S = 1.0
 """Wall seconds of MAVSDK reporting the system disconnected before the link counts as lost."""
+STREAM_WAIT_S = 1.5
+"""Wall seconds a new link waits for streams to arrive unasked before it requests their rates."""
 CALL_TIMEOUT_S = 10.0
 """Wall-clock limit for one MAVSDK command (arm, takeoff, mode change, param read)."""
 
@@ -150,6 +154,9 @@ class MavsdkLink:
         self._tasks: list[asyncio.Task] = []
         self._hold_yaw_deg: float | None = None
         self.rate_warnings: list[str] = []
+        self.rates_requested: list[str] = []
+        self._seen: set[str] = set()
+        self._pos_vel_count = 0
         self._closed = False
 
     # ---------------------------------------------------------------------------------------------- telemetry
@@ -160,27 +167,7 @@ class MavsdkLink:
         self._snap = replace(self._snap, **fields)
 
     async def start(self) -> None:
-        """Set stream rates and start one pump task per stream."""
-        rates = [
-            # Only LOCAL_POSITION_NED needs the control rate; every other stream is for status and
-            # preflight. At SITL speedup each stream arrives speedup times faster in wall time, and mavsdk
-            # drops callbacks a busy Python cannot keep up with, so the rest stay slow.
-            ("position_velocity_ned", POSITION_RATE_HZ),
-            ("position", SLOW_RATE_HZ),
-            ("attitude_euler", SLOW_RATE_HZ),
-            ("home", SLOW_RATE_HZ),
-            ("battery", SLOW_RATE_HZ),
-            ("gps_info", SLOW_RATE_HZ),
-            ("in_air", SLOW_RATE_HZ),
-            ("landed_state", SLOW_RATE_HZ),
-            ("health", SLOW_RATE_HZ),
-        ]
-        for stream, hz in rates:
-            try:
-                await asyncio.wait_for(getattr(self.telemetry, f"set_rate_{stream}")(hz), CALL_TIMEOUT_S)
-            except (TelemetryError, TimeoutError) as err:
-                # Not fatal by itself: readiness needs position samples, and a missing stream shows as stale.
-                self.rate_warnings.append(f"{stream} at {hz:g} Hz: {type(err).__name__} {err}")
+        """Start one pump task per stream, then ask for the rates of the streams that stay silent."""
         pumps = {
             "pos_vel": self._pump_pos_vel,
             "position": self._pump_position,
@@ -196,6 +183,39 @@ class MavsdkLink:
         }
         for label, pump in pumps.items():
             self._tasks.append(asyncio.create_task(self._guard(pump), name=f"{self.name}-{label}"))
+        # (MAVSDK stream, its pump, rate). Only LOCAL_POSITION_NED needs the control rate; the rest is status.
+        rates = [
+            ("position_velocity_ned", "pos_vel", POSITION_RATE_HZ),
+            ("position", "position", SLOW_RATE_HZ),
+            ("attitude_euler", "heading", SLOW_RATE_HZ),
+            ("battery", "battery", SLOW_RATE_HZ),
+            ("gps_info", "gps", SLOW_RATE_HZ),
+            ("in_air", "in_air", SLOW_RATE_HZ),
+            ("landed_state", "landed", SLOW_RATE_HZ),
+            ("health", "health", SLOW_RATE_HZ),
+        ]
+        # Ask only for streams that do not arrive by themselves (SRn_*/MAVn_* parameters, e.g. sitl/swarm.parm).
+        # Seen on an ArduCopter SITL dev build (4.7-dev, FPE traps on): MAV_CMD_SET_MESSAGE_INTERVAL for
+        # GLOBAL_POSITION_INT at 2 Hz after the others aborted the instance ("Floating point exception"), so
+        # a swarm whose parameters already set the rates gets no interval commands at all.
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        n0 = self._pos_vel_count
+        while loop.time() < t0 + STREAM_WAIT_S:
+            await asyncio.sleep(0.05)
+        # Position/velocity must come at the control rate (vehicle time), whatever a parameter file says.
+        pos_vel_hz = (self._pos_vel_count - n0) / (loop.time() - t0) / self.clock.speedup
+        if pos_vel_hz < 0.8 * POSITION_RATE_HZ:
+            self._seen.discard("pos_vel")
+        for stream, pump, hz in rates:
+            if pump in self._seen:
+                continue
+            try:
+                await asyncio.wait_for(getattr(self.telemetry, f"set_rate_{stream}")(hz), CALL_TIMEOUT_S)
+                self.rates_requested.append(f"{stream} {hz:g} Hz")
+            except (TelemetryError, TimeoutError) as err:
+                # Not fatal by itself: readiness needs position samples, and a missing stream shows as stale.
+                self.rate_warnings.append(f"{stream} at {hz:g} Hz: {type(err).__name__} {err}")
 
     async def _guard(self, pump) -> None:  # noqa: ANN001
         # A pump that dies must not take the flight down with it: its data just goes stale, which the
@@ -205,6 +225,8 @@ class MavsdkLink:
 
     async def _pump_pos_vel(self) -> None:
         async for pv in self.telemetry.subscribe_position_velocity_ned():
+            self._seen.add("pos_vel")
+            self._pos_vel_count += 1
             p, v = pv.position, pv.velocity
             self._update(
                 stamp_s=self.clock.now_s(),
@@ -214,38 +236,49 @@ class MavsdkLink:
 
     async def _pump_position(self) -> None:
         async for pos in self.telemetry.subscribe_position():
+            self._seen.add("position")
             self._update(relative_alt_m=pos.relative_altitude_m)
 
     async def _pump_heading(self) -> None:
         async for att in self.telemetry.subscribe_attitude_euler():
+            self._seen.add("heading")
             self._update(heading_deg=att.yaw_deg % 360.0)
 
     async def _pump_armed(self) -> None:
         async for armed in self.telemetry.subscribe_armed():
+            self._seen.add("armed")
             self._update(armed=bool(armed))
 
     async def _pump_in_air(self) -> None:
         async for in_air in self.telemetry.subscribe_in_air():
+            self._seen.add("in_air")
             self._update(in_air=bool(in_air))
 
     async def _pump_landed(self) -> None:
         async for state in self.telemetry.subscribe_landed_state():
+            self._seen.add("landed")
             self._update(landed_state=state.name)
 
     async def _pump_mode(self) -> None:
         async for mode in self.telemetry.subscribe_flight_mode():
+            self._seen.add("mode")
             self._update(flight_mode=mode.name)
 
     async def _pump_battery(self) -> None:
         async for b in self.telemetry.subscribe_battery():
+            self._seen.add("battery")
             self._update(battery_percent=b.remaining_percent, battery_voltage_v=b.voltage_v)
 
     async def _pump_gps(self) -> None:
         async for g in self.telemetry.subscribe_gps_info():
+            self._seen.add("gps")
             self._update(gps_fix=g.fix_type.name, num_satellites=int(g.num_satellites))
 
     async def _pump_health(self) -> None:
         async for h in self.telemetry.subscribe_health():
+            # mavsdk emits health without SYS_STATUS too (all False); only a positive report proves the stream.
+            if h.is_global_position_ok or h.is_armable:
+                self._seen.add("health")
             self._update(
                 health={
                     "armable": bool(h.is_armable),

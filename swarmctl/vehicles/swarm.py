@@ -165,6 +165,17 @@ class Swarm:
             coros.append(link.set_velocity_ned(float(v[0]), float(v[1]), vd))
         await self._all("velocity setpoints", coros)
 
+    async def hold_at(self, xy_m: np.ndarray, alt_m: float | None = None) -> None:
+        """Position targets at ``xy_m`` (mission frame) and the mission altitude, without waiting: holds a
+        formation in place (a zero velocity only brakes, and the copters drift; position targets do not time
+        out either)."""
+        alt = self.altitude_m if alt_m is None else alt_m
+        coros = []
+        for i, link in enumerate(self.links):
+            ned = mission_to_vehicle_ned(np.array([xy_m[i, 0], xy_m[i, 1], alt]), self.mission.origin, self._origin(i))
+            coros.append(link.goto_ned(float(ned[0]), float(ned[1]), float(ned[2])))
+        await self._all("hold position", coros)
+
     async def hold_all(self) -> None:
         await self._all("hold", [link.hold() for link in self.links])
 

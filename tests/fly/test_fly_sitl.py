@@ -1,0 +1,68 @@
+"""``swarmctl fly`` against three real arducopter SITL processes: run with
+``SWARMCTL_SITL_BINARY=/path/to/arducopter pytest -m sitl tests/fly/test_fly_sitl.py``.
+
+Skipped, with that reason, when SWARMCTL_SITL_BINARY is not set. The binary needs ArduPilot's copter defaults
+(copter.parm beside it or in its source tree; see docs/sitl-binaries.md) to pass the pre-arm checks.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from swarmctl.errors import VehicleError
+from swarmctl.mission import load_mission
+from swarmctl.telemetry.flightlog import read_flightlog
+
+REPO = Path(__file__).resolve().parents[2]
+POLICY = Path(__file__).parent / "data" / "triangle_policy.npz"
+
+pytestmark = [
+    pytest.mark.sitl,
+    pytest.mark.skipif(not os.environ.get("SWARMCTL_SITL_BINARY"), reason="SWARMCTL_SITL_BINARY is not set"),
+]
+
+
+async def test_fly_triangle_on_real_arducopter_sitl(tmp_path: Path) -> None:
+    import yaml
+
+    from swarmctl.sitl.launcher import SitlFleet
+
+    raw = yaml.safe_load((REPO / "missions" / "triangle.yaml").read_text())
+    raw["safety"] = {"telemetry_timeout_s": 3.0, "hold_grace_s": 3.0}
+    mission_path = tmp_path / "triangle-sitl.yaml"
+    mission_path.write_text(yaml.safe_dump(raw))
+    mission = load_mission(mission_path)
+    fleet = None
+    for _ in range(6):
+        base = random.randrange(20000, 40000, 10)
+        fleet = SitlFleet(mission, run_dir=tmp_path / "sitl", surrogate=False, speedup=5.0, timeout_s=240,
+                          mission_path=mission_path, flight_base_port=base, status_base_port=base + 5,
+                          instance_base=random.randrange(10, 60))
+        try:
+            await fleet.__aenter__()
+            break
+        except VehicleError as err:
+            if "ports in use" not in str(err):
+                raise
+    assert fleet is not None and fleet.state is not None
+    try:
+        log = tmp_path / "flight.jsonl"
+        proc = subprocess.run(
+            [sys.executable, "-m", "swarmctl", "fly", str(mission_path), "--policy", str(POLICY), "--yes",
+             "--hold-s", "3", "--run-dir", str(fleet.run_dir), "--log", str(log)],
+            capture_output=True, text=True, timeout=400, cwd=REPO,
+        )
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        summary = json.loads(proc.stdout.strip().splitlines()[-1])
+        assert summary["outcome"] == "formed" and summary["landed"]
+        rec = read_flightlog(log)
+        assert rec.min_separation_m.min() >= mission.safety.min_separation_m
+    finally:
+        await fleet.close()
