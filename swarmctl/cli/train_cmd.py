@@ -14,6 +14,7 @@ from typing import Annotated, Any
 import typer
 
 from swarmctl.cli.boundary import reports_user_errors
+from swarmctl.cli.mqtt_options import MqttCaOption, MqttCertOption, MqttKeyOption, MqttUrlOption
 from swarmctl.errors import CheckpointError, Interrupted, MissionError
 
 MissionFile = Annotated[Path, typer.Argument(help="Mission YAML file.", show_default=False)]
@@ -168,6 +169,10 @@ def train(
     checkpoint_every: Annotated[
         int, typer.Option(min=1, help="Write last.pt every this many episodes.")
     ] = 100,
+    mqtt: MqttUrlOption = None,
+    mqtt_ca: MqttCaOption = None,
+    mqtt_cert: MqttCertOption = None,
+    mqtt_key: MqttKeyOption = None,
 ) -> None:
     """Train MADDPG with the mission's curriculum on the surrogate; checkpoints, metrics, plots and an eval report.
 
@@ -270,9 +275,9 @@ def train(
             f"{100 * outcome.final_success_rate:.0f}%, {outcome.updates} updates, {outcome.wall_s:.1f} s -> {path}"
         )
 
-    from swarmctl.telemetry.sink import NullSink
+    from swarmctl.cli.mqtt_options import open_sink_from_options, sink_summary
 
-    sink = NullSink()  # `--mqtt` (helper D's option) replaces this with an MQTT sink
+    sink = open_sink_from_options(mqtt, mission=m, role="train", ca=mqtt_ca, cert=mqtt_cert, key=mqtt_key)
     trainer = Trainer(
         m,
         seed=seed,
@@ -358,6 +363,8 @@ def train(
             signal.signal(signal.SIGINT, previous)
         flush_metrics()
         sink.close()
+        if (line := sink_summary(sink)) is not None:
+            typer.echo(line, err=True)
     wall = time.perf_counter() - t0
     if not result.finished:
         save_checkpoint(last_path if last_path.name == "last.pt" else run_dir / "last.pt", ckpt_of(trainer))
