@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -46,3 +47,34 @@ async def test_trainer_progress_arrives(broker: Broker, subscribe) -> None:
     assert bodies[-1]["threshold_m"] == m.final_threshold_m
     assert [b["episode"] for b in bodies] == sorted(b["episode"] for b in bodies)
     assert all(b["success_rate"] is None or 0 <= b["success_rate"] <= 1 for b in bodies)
+
+
+def test_train_cli_publishes_with_mqtt(broker: Broker, paho_subscriber, tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    from typer.testing import CliRunner
+
+    from swarmctl.cli.app import app
+
+    raw = yaml.safe_load((REPO / "missions" / "triangle.yaml").read_text())
+    raw["name"] = "train-cli"
+    raw["training"] = {**raw.get("training", {}), "max_steps_per_episode": 5, "learning_starts": 8, "batch_size": 8}
+    raw["curriculum"] = {"stages": [{"threshold_m": 3.0}]}
+    mission = tmp_path / "m.yaml"
+    mission.write_text(yaml.safe_dump(raw))
+    sub = paho_subscriber(broker.cfg("monitor"), "swarmctl/swarm/train-cli/#")
+    result = CliRunner().invoke(
+        app,
+        ["train", str(mission), "--episodes", "2", "--eval-episodes", "0", "--out", str(tmp_path / "run"),
+         "--mqtt", broker.url("vehicle")],
+        env={"SWARMCTL_MQTT_URL": ""},
+    )
+    assert result.exit_code == 0, result.output
+    assert "telemetry: 2 messages sent, 0 dropped" in result.output
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and not any(t.endswith("/status") and b["reason"] == "closed"
+                                                   for _, t, b in sub.snapshot()):
+        time.sleep(0.05)
+    msgs = sub.snapshot()
+    assert [b["episode"] for _, t, b in msgs if t.endswith("/training")] == [1, 2]
+    assert [(b["state"], b["role"]) for _, t, b in msgs if t.endswith("/status")] == [
+        ("online", "train"), ("offline", "train")]
