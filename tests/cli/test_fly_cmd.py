@@ -90,3 +90,14 @@ def test_plot_missing_and_bad_logs(tmp_path):
     bad.write_text('{"type": "step"}\n')
     res = runner.invoke(app, ["plot", str(bad)])
     assert res.exit_code == 2 and "has no header line" in res.output
+
+
+def test_flight_path_never_imports_torch():
+    import json
+    import subprocess
+    import sys
+
+    code = ("import json, sys; import swarmctl.cli.fly_cmd, swarmctl.fly.runtime, swarmctl.vehicles.live, "
+            "swarmctl.vehicles.mavsdk_link, swarmctl.fly.policy; print(json.dumps(sorted(sys.modules)))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert "torch" not in {m.split(".")[0] for m in json.loads(out.stdout)}
