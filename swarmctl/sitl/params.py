@@ -2,8 +2,10 @@
 
 ArduPilot 4.7 renamed several parameters that swarmctl writes (``SYSID_THISMAV -> MAV_SYSID``,
 ``SRn_* -> MAV(n+1)_*``, ``WPNAV_SPEED`` in cm/s ``-> WP_SPD`` in m/s, ...). A defaults file may hold both
-families: a binary ignores the names it does not know ("Ignored unknown param" in its log), so one file
-serves 4.5, 4.6 and 4.7 binaries. The surrogate copter accepts both families and maps them onto one value.
+families: a binary skips the names it does not know (ArduCopter 4.7.0-dev printed nothing about them), so one
+file serves 4.5, 4.6 and 4.7 binaries. The renames did not land together: at git 2598e9d4 (4.7.0-dev) the
+binary knew MAV_SYSID, MAV_GCS_SYSID and MAVn_* but still WPNAV_SPEED, WPNAV_ACCEL and RTL_ALT, not WP_SPD,
+WP_ACC or RTL_ALT_M (docs/sitl.md). The surrogate copter accepts both families and maps them onto one value.
 """
 
 from __future__ import annotations
