@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from swarmctl.telemetry.flightlog import read_flightlog
 
@@ -171,6 +172,7 @@ def test_sigint_mid_flight_lands_all(fleet, mission_path, tmp_path):
     assert kinds.index("signal") < kinds.index("land") < kinds.index("landed")
 
 
+@pytest.mark.slow  # ~15 s: two fly processes; the flights above already pass through the same preflight
 def test_dry_run_prints_preflight_and_plan_and_arms_nothing(fleet, mission_path, tmp_path):
     log = tmp_path / "never.jsonl"
     argv = fly_argv(mission_path, fleet.run_dir, log, "--policy", "greedy", "--dry-run")

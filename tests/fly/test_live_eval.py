@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 import yaml
 from typer.testing import CliRunner
 
@@ -16,6 +17,7 @@ from swarmctl.vehicles.live import LiveWorld
 from swarmctl.vehicles.swarm import endpoints
 
 
+@pytest.mark.slow  # ~10 s; the eval test below runs the same LiveWorld in the default run
 def test_formation_env_runs_on_the_live_world(fleet, mission_path):
     m = load_mission(mission_path)
     world = LiveWorld(m, endpoints(m, fleet.run_dir))
