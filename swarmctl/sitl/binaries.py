@@ -120,11 +120,13 @@ class ResolvedBinary:
             a binary given by path.
         firmware_version: the content of ``firmware-version.txt`` (e.g. ``4.6.3-FIRMWARE_VERSION_TYPE_OFFICIAL``),
             or None for a custom binary.
-        git_sha: the ArduPilot commit it was built from, or None for a custom binary.
+        git_sha: the ArduPilot commit it was built from (for a custom binary the 8 hex digits of its boot
+            banner, see ``embedded_banner``), or None.
         sha256: the binary's SHA-256 (hex), checked against the manifest for cached binaries.
         source: ``flag``, ``env``, ``cache`` or ``download``.
         manifest_path: the cache manifest, or None for a custom binary.
-        apm_version: the ``APMVERSION:`` line of ``git-version.txt`` (e.g. ``ArduCopter V4.6.3``), or None.
+        apm_version: the ``APMVERSION:`` line of ``git-version.txt`` (e.g. ``ArduCopter V4.6.3``), for a
+            custom binary its boot banner's version (``ArduCopter V4.7.0-dev``), or None.
     """
 
     path: Path
@@ -140,6 +142,9 @@ class ResolvedBinary:
     def describe(self) -> str:
         """One line for logs and the SITL state file, e.g. ``ArduCopter V4.6.3 (stable, git 3fc7011a)``."""
         if self.version == "custom":
+            if self.apm_version:  # the banner found in the binary, e.g. 'ArduCopter V4.7.0-dev'
+                git = f"git {self.git_sha[:8]}, " if self.git_sha else ""
+                return f"{self.apm_version} (custom {self.path}, {git}sha256 {self.sha256[:12]})"
             return f"custom arducopter {self.path} (sha256 {self.sha256[:12]})"
         name = self.apm_version or self.firmware_version or "ArduCopter"
         git = f", git {self.git_sha[:8]}" if self.git_sha else ""
@@ -657,6 +662,24 @@ def _explicit_defaults(binary: Path) -> Path | None:
     return None
 
 
+_BANNER_RE = re.compile(rb"(ArduCopter V\d+\.\d+\.\d+[\w.-]*) \(([0-9a-f]{8})\)")
+
+
+def embedded_banner(path: Path) -> tuple[str, str] | None:
+    """The version banner ArduCopter prints at boot, read from the binary: ('ArduCopter V4.7.0-dev', '2598e9d4').
+
+    None when the file holds no such string (not ArduCopter, or an unreadable file).
+    """
+    try:
+        data = Path(path).read_bytes()
+    except OSError:
+        return None
+    m = _BANNER_RE.search(data)
+    if m is None:
+        return None
+    return m.group(1).decode(), m.group(2).decode()
+
+
 def explicit_binary(path: Path, source: Literal["flag", "env"] = "flag") -> ResolvedBinary:
     """Check a binary given by ``--binary`` or ``SWARMCTL_SITL_BINARY``: it must be an executable file."""
     what = "--binary" if source == "flag" else ENV_BINARY
@@ -674,14 +697,16 @@ def explicit_binary(path: Path, source: Literal["flag", "env"] = "flag") -> Reso
         )
     if not os.access(p, os.X_OK):
         raise VehicleError(f"{what} {p} is not executable", hint=f"chmod +x {p}")
+    banner = embedded_banner(p)
     return ResolvedBinary(
         path=p,
         defaults_parm_path=_explicit_defaults(p),
         version="custom",
         firmware_version=None,
-        git_sha=None,
+        git_sha=banner[1] if banner else None,
         sha256=sha256_file(p),
         source=source,
+        apm_version=banner[0] if banner else None,
     )
 
 

@@ -505,6 +505,19 @@ def test_explicit_binary_finds_copter_parm_in_its_source_tree(tmp_path: Path) ->
     assert resolve_binary(binary, env={}).defaults_parm_path == beside
 
 
+
+def test_explicit_binary_version_comes_from_its_boot_banner(tmp_path: Path) -> None:
+    # A source build has no git-version.txt; ArduCopter's banner string is in the binary (as in 4.7.0-dev SITL:
+    # "ArduCopter V4.7.0-dev (2598e9d4)").
+    binary = make_executable(tmp_path / "arducopter")
+    binary.write_bytes(b"\x7fELF\0junk\0ArduCopter V4.7.0-dev\0x\0ArduCopter V4.7.0-dev (2598e9d4)\0tail")
+    got = resolve_binary(binary, env={})
+    assert (got.apm_version, got.git_sha) == ("ArduCopter V4.7.0-dev", "2598e9d4")
+    assert got.describe() == f"ArduCopter V4.7.0-dev (custom {binary}, git 2598e9d4, sha256 {got.sha256[:12]})"
+    plain = make_executable(tmp_path / "other")
+    assert resolve_binary(plain, env={}).describe().startswith(f"custom arducopter {plain} (sha256 ")
+
+
 # --- small pure pieces ----------------------------------------------------------------------------------------
 
 
