@@ -256,6 +256,21 @@ def test_crashed_instance_reported_with_exit_code_and_log(triangle, tmp_path: Pa
     assert not L.state_path(tmp_path / "run").exists()
 
 
+def test_a_real_binary_killed_by_a_signal_is_reported_as_that_signal(triangle, tmp_path: Path) -> None:  # noqa: ANN001
+    # The binary runs under the parent-keeping shell, which exits 128 + N when signal N kills it.
+    resolve = _fake_binary(tmp_path, 'echo "about to be killed"\nkill -9 $$\n')
+    fleet = L.SitlFleet(triangle, run_dir=tmp_path / "run", binary=Path("x"), resolve=resolve,
+                        flight_base_port=free_base_port(), timeout_s=10)
+
+    async def go() -> None:
+        async with fleet:
+            pass
+
+    with pytest.raises(VehicleError, match=r"uav_0 \(sysid 1, pid \d+\) was killed by signal 9 while starting") as e:
+        asyncio.run(go())
+    assert "about to be killed" in str(e.value)
+    assert all(not L.group_alive(p.pid) for p in fleet.procs)
+
 def test_a_binary_that_cannot_execute_is_reported_and_nothing_is_left(
     triangle, tmp_path: Path, monkeypatch: pytest.MonkeyPatch  # noqa: ANN001
 ) -> None:
