@@ -32,26 +32,32 @@ def _root(
     """swarmctl: mission file -> trained policy -> SITL check -> real flight."""
 
 
-# Command groups register themselves; keep one line per module.
-from swarmctl.cli import fly_cmd  # noqa: E402
-from swarmctl.cli import identify_cmd  # noqa: E402
-from swarmctl.cli import mission_cmd  # noqa: E402
-from swarmctl.cli import monitor_cmd  # noqa: E402
-from swarmctl.cli import plot_cmd  # noqa: E402
-from swarmctl.cli import sim_cmd  # noqa: E402
-from swarmctl.cli import sitl_cmd  # noqa: E402
-from swarmctl.cli import sitl_fetch_cmd  # noqa: E402
-from swarmctl.cli import train_cmd  # noqa: E402
+# Command groups register themselves, in the order a user meets them: mission -> surrogate -> training ->
+# SITL -> flight -> telemetry. `swarmctl --help` lists them in this order.
+from swarmctl.cli import (  # noqa: E402
+    fly_cmd,
+    identify_cmd,
+    mission_cmd,
+    monitor_cmd,
+    plot_cmd,
+    sim_cmd,
+    sitl_cmd,
+    sitl_fetch_cmd,
+    train_cmd,
+)
 
-identify_cmd.register(app)
-fly_cmd.register(app)
-mission_cmd.register(app)
-monitor_cmd.register(app)
-plot_cmd.register(app)
-sim_cmd.register(app)
-sitl_cmd.register(app)
-sitl_fetch_cmd.register(app)
-train_cmd.register(app)
+for _module in (
+    mission_cmd,
+    sim_cmd,
+    train_cmd,
+    sitl_fetch_cmd,
+    sitl_cmd,
+    identify_cmd,
+    fly_cmd,
+    plot_cmd,
+    monitor_cmd,
+):
+    _module.register(app)
 
 
 def main() -> None:
