@@ -9,6 +9,7 @@ from typing import Annotated
 import typer
 
 from swarmctl.cli.boundary import reports_user_errors
+from swarmctl.cli.mqtt_options import MqttCaOption, MqttCertOption, MqttKeyOption, MqttUrlOption
 from swarmctl.errors import Interrupted
 
 RunDir = Annotated[
@@ -73,6 +74,10 @@ def sitl_up(
     boot_delay_s: Annotated[
         float, typer.Option(help="--surrogate only: vehicle seconds until the position is available.")
     ] = 20.0,
+    mqtt: MqttUrlOption = None,
+    mqtt_ca: MqttCaOption = None,
+    mqtt_cert: MqttCertOption = None,
+    mqtt_key: MqttKeyOption = None,
 ) -> None:
     """Start one SITL copter per drone at the mission's start positions and wait until all are ready.
 
@@ -82,6 +87,10 @@ def sitl_up(
     sitl-status and sitl-down find it through the state file in the run dir.
 
     Flight clients connect to each drone's mavsdk_url, udpin://127.0.0.1:BASE+i. See docs/sitl.md.
+
+    With --mqtt, the foreground publishes each instance's state (from its status link) at the mission's
+    telemetry rate while it runs, so sitl-status finds those ports busy; --detach publishes one state per
+    drone once all are ready, then closes. See docs/mqtt.md.
     """
     import asyncio
     import signal
@@ -100,6 +109,16 @@ def sitl_up(
     err_console = Console(stderr=True, width=max(120, Console(stderr=True).width))
     kind = "surrogate copters" if surrogate else "ArduCopter SITL instances"
     title = f"{m.name}: {m.n_drones} {kind}, speedup {speedup:g}"
+    from swarmctl.cli.mqtt_options import open_sink_from_options, sink_summary
+    from swarmctl.sitl.publish import publish_snapshot, watch_publishing
+    from swarmctl.telemetry.sink import NullSink
+
+    # Opened before any instance starts: a broker that refuses us fails here, with nothing left running.
+    sink = open_sink_from_options(mqtt, mission=m, role="sitl-up", ca=mqtt_ca, cert=mqtt_cert, key=mqtt_key)
+    publishing = not isinstance(sink, NullSink)
+
+    def telemetry_warning(text: str) -> None:
+        typer.echo(f"warning: telemetry: {text}", err=True)
 
     async def main() -> None:
         task = asyncio.current_task()
@@ -122,15 +141,25 @@ def sitl_up(
                     fleet.detach()
                     typer.echo(f"ready: {m.n_drones} {kind} detached; state file {rd / 'state.json'}. "
                                "`swarmctl sitl-status` / `swarmctl sitl-down` find them.")
-                    return
+                    return state
                 typer.echo(f"ready: {m.n_drones} {kind}; state file {rd / 'state.json'}. Ctrl-C stops them.")
-                await fleet.watch()
+                await watch_publishing(fleet, sink, m.telemetry.rate_hz, publishing, on_error=telemetry_warning)
                 typer.echo("the swarm was stopped by sitl-down")
+        return None
 
     try:
-        asyncio.run(main())
+        detached_state = asyncio.run(main())
+        if detached_state is not None and publishing:
+            missing = asyncio.run(publish_snapshot(detached_state, sink))
+            if missing:
+                telemetry_warning("no heartbeat on the status link of " + ", ".join(f"uav_{i}" for i in missing)
+                                  + "; published no state for them")
     except (KeyboardInterrupt, asyncio.CancelledError):
         raise Interrupted(f"sitl-up interrupted: every instance in {rd} was stopped") from None
+    finally:
+        sink.close()
+        if (line := sink_summary(sink)) is not None:
+            typer.echo(line, err=True)
 
 
 @reports_user_errors

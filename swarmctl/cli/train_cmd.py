@@ -53,8 +53,13 @@ def run_evaluation(
     console,  # noqa: ANN001 - rich Console
     title: str | None = None,
     after_formation: str = "hold",
+    sink: Any = None,
 ) -> Any:
-    """Roll out ``episodes`` surrogate episodes of the policy, print the table, write the JSON and the plot."""
+    """Roll out ``episodes`` surrogate episodes of the policy, print the table, write the JSON and the plot.
+
+    With a telemetry ``sink``, episode 0 is published while it runs and the result at the end
+    (``swarmctl.telemetry.eval_publish``).
+    """
     from swarmctl.learn.evaluate import (
         evaluate_rollouts,
         greedy_controller,
@@ -85,6 +90,12 @@ def run_evaluation(
             console.print(f"[yellow]note:[/] {note}")
         controller = policy_controller(policy_from_checkpoint(ckpt, str(path)))
         context["checkpoint"] = str(path)
+    publisher = None
+    if sink is not None:
+        from swarmctl.telemetry.eval_publish import SurrogateEvalPublisher
+
+        publisher = SurrogateEvalPublisher(sink, mission, int(mission.training.max_steps_per_episode))
+        controller = publisher.wrap(controller)
     t0 = time.perf_counter()
     rollouts = rollout_surrogate(
         mission,
@@ -96,6 +107,12 @@ def run_evaluation(
     )
     report = evaluate_rollouts(mission, rollouts, context=context)
     report.context["eval_wall_s"] = round(time.perf_counter() - t0, 3)
+    if sink is not None:
+        from swarmctl.telemetry.eval_publish import publish_eval_progress
+
+        publish_eval_progress(sink, episodes_done=report.episodes, episodes=episodes,
+                              successes=int(report.metrics.success.sum()), threshold_m=report.threshold_m,
+                              backend="surrogate", summary=report.summary())
     console.print(report.table(title or f"{mission.name}: {policy}, {episodes} episodes, {starts} starts"))
     if json_path is not None:
         json_path.parent.mkdir(parents=True, exist_ok=True)
@@ -458,15 +475,21 @@ def eval_cmd(
         Path | None,
         typer.Option("--run-dir", help="--backend sitl: the sitl-up run directory (default: sitl-up's)."),
     ] = None,
+    mqtt: MqttUrlOption = None,
+    mqtt_ca: MqttCaOption = None,
+    mqtt_cert: MqttCertOption = None,
+    mqtt_key: MqttKeyOption = None,
 ) -> None:
     """Evaluate a trained policy (or the greedy baseline) on the surrogate: success, timing, separation, overshoot.
 
     Episodes run the mission's full time limit. By default the drones hold once the formation is reached (as
     `swarmctl fly` does); --after-formation policy keeps the policy flying them. On the deterministic surrogate,
     --starts fixed repeats one episode; jitter is the default.
-    """
-    from rich.console import Console
 
+    With --mqtt it publishes swarm status and drone states (surrogate: the first episode, sampled at the
+    mission's telemetry rate; sitl: every episode, with the safety monitor's verdict), and the progress
+    and result on the training topic (phase "eval"). See docs/mqtt.md.
+    """
     from swarmctl.mission import load_mission
 
     if starts not in STARTS:
@@ -478,6 +501,28 @@ def eval_cmd(
     m = load_mission(mission)
     if backend not in ("surrogate", "sitl"):
         raise MissionError(f"--backend {backend!r} is not surrogate or sitl")
+    from swarmctl.cli.mqtt_options import open_sink_from_options, sink_summary
+
+    sink = open_sink_from_options(mqtt, mission=m, role="eval", ca=mqtt_ca, cert=mqtt_cert, key=mqtt_key)
+    try:
+        _eval_with_sink(m, sink, checkpoint=checkpoint, episodes=episodes, starts=starts, policy=policy,
+                        json_path=json_path, plot=plot, seed=seed, after_formation=after_formation, backend=backend,
+                        run_dir=run_dir)
+    finally:
+        sink.close()
+        if (line := sink_summary(sink)) is not None:
+            typer.echo(line, err=True)
+
+
+def _eval_with_sink(m, sink, *, checkpoint: Path | None, episodes: int, starts: str, policy: str,  # noqa: ANN001
+                    json_path: Path | None, plot: Path | None, seed: int, after_formation: str, backend: str,
+                    run_dir: Path | None) -> None:
+    """The body of ``eval`` once the mission is loaded and the telemetry sink is open."""
+    from rich.console import Console
+
+    from swarmctl.telemetry.sink import NullSink
+
+    publish = None if isinstance(sink, NullSink) else sink
     if backend == "sitl":  # swarmctl.vehicles.live (helper E): same starts, same metrics, plus the sim gap
         from swarmctl.vehicles.live import run_live_evaluation
 
@@ -491,6 +536,7 @@ def eval_cmd(
             run_dir=run_dir,
             console=Console(),
             json_path=json_path,
+            sink=publish,
         )
         return
     if plot is None:
@@ -512,6 +558,7 @@ def eval_cmd(
         plot_path=plot,
         console=Console(),
         after_formation=after_formation,
+        sink=publish,
     )
 
 

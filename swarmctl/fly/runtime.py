@@ -359,6 +359,7 @@ class _Flight:
                                  on_stall=self._watchdog_hold, on_grace=self._watchdog_land)
         self.policy_ms: list[float] = []
         self._hold_broken = False
+        self._hold_keys: set[tuple[str, tuple[int, ...]]] = set()
 
     def t(self) -> float:
         return self.clock.now_s() - self.t0
@@ -403,8 +404,11 @@ class _Flight:
             formation_error_m=err, min_separation_m=sep, telemetry_age_s=ages,
         )
         self.result.trajectory_m.append(snap.pos_m.copy())
-        for i in range(self.swarm.num_drones):
+        for i, link in enumerate(self.swarm.links):
+            ls = link.snapshot()  # mode, armed, battery as the link last heard them (NaN battery: unknown -> null)
             self.sink.drone_state(i, {"time_s": self.t(), "pos_m": [*snap.pos_m[i], alt[i]], "vel_m_s": snap.vel_m_s[i],
+                                      "mode": None if ls.flight_mode == "UNKNOWN" else ls.flight_mode,
+                                      "armed": ls.armed if ls.connected else None, "battery": ls.battery_percent,
                                       "link_age_s": ages[i]})
         self.sink.swarm_status({"time_s": self.t(), "formation_error_m": err, "min_separation_m": sep,
                                 "verdict": verdict.to_json()})
@@ -468,10 +472,15 @@ class _Flight:
             if verdict.action == Action.FLY and verdict.trips:
                 self.result.shield_interventions += 1
             elif verdict.action == Action.HOLD and verdict.trips:
-                for r in verdict.reasons:
-                    if r not in self.result.trips:
-                        self.result.trips.append(r)
-                        self.log.event(self.t(), "hold", r)
+                # One summary line per (monitor, drones) while the hold lasts; every step's numbers are in the log.
+                for trip in verdict.trips:
+                    key = (trip.monitor, trip.drone_ids)
+                    if key not in self._hold_keys:
+                        self._hold_keys.add(key)
+                        self.result.trips.append(f"{trip.monitor}: {trip.reason}")
+                        self.log.event(self.t(), "hold", f"{trip.monitor}: {trip.reason}")
+            if verdict.action == Action.FLY:
+                self._hold_keys.clear()
             worst = self._record(step, "hold" if holding else "policy", snap, alt, proposed, verdict)
             self.result.steps = step + 1
             if verdict.ends_flight:

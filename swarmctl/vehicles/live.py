@@ -41,8 +41,11 @@ class LiveWorld:
     """
 
     def __init__(self, mission, eps: Endpoints, *, connect_timeout_s: float = 15.0,  # noqa: ANN001
-                 ready_timeout_s: float = 120.0) -> None:
+                 ready_timeout_s: float = 120.0, sink=None) -> None:  # noqa: ANN001 - a TelemetrySink or None
         self.mission = mission
+        self.sink = sink
+        self.episode = 0
+        self._episode_t0_s: float | None = None
         self._loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self._loop.run_forever, name="swarmctl-live-world", daemon=True)
         self._thread.start()
@@ -114,6 +117,7 @@ class LiveWorld:
 
         self._run(go())
         self._state = MonitorState()
+        self._episode_t0_s = None
         self._next_s = None
         self._last_step_s = self.period_s
         self._refresh()
@@ -131,6 +135,14 @@ class LiveWorld:
         snap, _ = self.swarm.state()
         verdict, self._state = evaluate(self._state, snap, cmd, now, self.params,
                                         horizon_s=shield_horizon_s(self.params, self._last_step_s))
+        if self.sink is not None:  # eval --mqtt: every control period, the sink rate-limits
+            from swarmctl.telemetry.eval_publish import publish_live_step
+
+            if self._episode_t0_s is None:
+                self._episode_t0_s = now
+            _, alt = self.swarm.state()
+            publish_live_step(self.sink, self.swarm.links, snap, alt, self.mission.targets_m, verdict, now,
+                              now - self._episode_t0_s, self.episode)
         if verdict.trips:
             if verdict.action == Action.FLY:
                 self.shield_interventions += 1
@@ -254,7 +266,7 @@ def sim_gap(mission, sur_pos_m: np.ndarray, live_pos_m: np.ndarray) -> SimGap:  
 
 
 def rollout_live(mission, world: LiveWorld, controller, starts_m: np.ndarray, steps: int,  # noqa: ANN001
-                 hold_after_formation: bool = True) -> np.ndarray:
+                 hold_after_formation: bool = True, on_episode=None) -> np.ndarray:  # noqa: ANN001
     """``rollout_surrogate``'s loop on a live world: per episode, fly to its start, run ``steps`` control periods
     (holding once formed, as the surrogate evaluation and ``fly`` do), record positions.
 
@@ -269,6 +281,7 @@ def rollout_live(mission, world: LiveWorld, controller, starts_m: np.ndarray, st
     n, a = starts_m.shape[0], starts_m.shape[1]
     out = np.empty((n, steps + 1, a, 2))
     for k in range(n):
+        world.episode = k
         world.reset(np.ones(1, dtype=bool), starts_m[k][None])
         out[k, 0] = world.pos_m[0]
         formed = False
@@ -283,6 +296,8 @@ def rollout_live(mission, world: LiveWorld, controller, starts_m: np.ndarray, st
             world.step(act * vmax)
             out[k, t + 1] = world.pos_m[0]
         world.hold()
+        if on_episode is not None:  # (k, that episode's positions (steps + 1, A, 2))
+            on_episode(k, out[k])
     return out
 
 
@@ -313,8 +328,11 @@ def load_controller(mission, policy: str, checkpoint: Path | None):  # noqa: ANN
 
 def run_live_evaluation(mission, *, policy: str, checkpoint: Path | None, episodes: int, starts: str,  # noqa: ANN001
                         seed: int, run_dir: Path | None, console, json_path: Path | None = None,  # noqa: ANN001
-                        steps: int | None = None) -> dict[str, Any]:
-    """``swarmctl eval --backend sitl``: the eval table on the live swarm, then the sim-gap report."""
+                        steps: int | None = None, sink=None) -> dict[str, Any]:  # noqa: ANN001
+    """``swarmctl eval --backend sitl``: the eval table on the live swarm, then the sim-gap report.
+
+    With a telemetry ``sink``: drone states and swarm status every control period, progress per episode and
+    the result at the end (``swarmctl.telemetry.eval_publish``)."""
     import json
 
     from swarmctl.envs.formation import sample_starts
@@ -335,10 +353,22 @@ def run_live_evaluation(mission, *, policy: str, checkpoint: Path | None, episod
     eps = endpoints(mission, run_dir)
     console.print(f"live swarm: {len(eps.drones)} drones from {eps.source} (speedup {eps.speedup:g}); "
                   f"{episodes} episode(s) of {steps} steps, policy {label}, starts {starts}")
-    world = LiveWorld(mission, eps)
+    world = LiveWorld(mission, eps, sink=sink)
+    on_episode = None
+    if sink is not None:
+        from swarmctl.learn.evaluate import distances_to_targets, first_formation_step
+        from swarmctl.telemetry.eval_publish import publish_eval_progress
+
+        formed: list[bool] = []
+
+        def on_episode(k: int, pos_m: np.ndarray) -> None:
+            dist = distances_to_targets(pos_m[None], np.asarray(mission.targets_m))
+            formed.append(bool(first_formation_step(dist, float(mission.final_threshold_m))[0] >= 0))
+            publish_eval_progress(sink, episodes_done=k + 1, episodes=episodes, successes=sum(formed),
+                                  threshold_m=float(mission.final_threshold_m), backend="sitl")
     landed: list[bool] = []
     try:
-        live_pos = rollout_live(mission, world, controller, starts_m, steps)
+        live_pos = rollout_live(mission, world, controller, starts_m, steps, on_episode=on_episode)
     except KeyboardInterrupt:
         landed = world.close()
         raise Interrupted(f"evaluation interrupted; drones landed: {landed}") from None
@@ -357,6 +387,12 @@ def run_live_evaluation(mission, *, policy: str, checkpoint: Path | None, episod
                   f"{g['traj_rms_diff_m_max']:.2f} m); success surrogate {100 * g['success_rate_surrogate']:.0f} % vs "
                   f"live {100 * g['success_rate_live']:.0f} %")
     out = {**report.summary(), **context, "sim_gap": g}
+    if sink is not None:
+        from swarmctl.telemetry.eval_publish import publish_eval_progress
+
+        publish_eval_progress(sink, episodes_done=report.episodes, episodes=episodes,
+                              successes=int(report.metrics.success.sum()), threshold_m=report.threshold_m,
+                              backend="sitl", summary=out)
     if json_path is not None:
         Path(json_path).write_text(json.dumps(out, indent=2, sort_keys=True))
     return out

@@ -157,5 +157,9 @@ async def test_fly_with_mqtt_survives_a_broker_restart(broker: Broker, paho_subs
     for _, topic, body in msgs:
         suffix = next(s for s in SCHEMA_BY_SUFFIX if topic.endswith(s))
         jsonschema.validate(body, SCHEMAS[SCHEMA_BY_SUFFIX[suffix]])
+    states = [b for _, t, b in msgs if t.endswith("/state")]
+    # mode, armed and battery come from each drone's link (the surrogate copter reports a battery).
+    assert states and all(s["mode"] and s["armed"] is not None and s["battery"] is not None for s in states), [
+        s for s in states if not (s["mode"] and s["armed"] is not None and s["battery"] is not None)][:3]
     hold = [b["verdict"] for _, t, b in msgs if t.endswith("/swarm") and b["verdict"]["action"] == "HOLD"]
     assert any("operator hold" in trip["reason"] for trip in hold[0]["trips"]), hold[0]
