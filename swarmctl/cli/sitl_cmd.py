@@ -148,14 +148,24 @@ def sitl_up(
         return None
 
     try:
-        detached_state = asyncio.run(main())
+        try:
+            detached_state = asyncio.run(main())
+        except (KeyboardInterrupt, asyncio.CancelledError):
+            raise Interrupted(f"sitl-up interrupted: every instance in {rd} was stopped") from None
         if detached_state is not None and publishing:
-            missing = asyncio.run(publish_snapshot(detached_state, sink))
+            from swarmctl.errors import VehicleError
+
+            try:
+                missing = asyncio.run(publish_snapshot(detached_state, sink))
+            except KeyboardInterrupt:
+                raise Interrupted("sitl-up interrupted while publishing the first states; the detached swarm "
+                                  "keeps running (`swarmctl sitl-down` stops it)") from None
+            except VehicleError as err:  # a status port busy (a sitl-status running): the swarm is fine
+                missing = []
+                telemetry_warning(f"published no states: {err}")
             if missing:
                 telemetry_warning("no heartbeat on the status link of " + ", ".join(f"uav_{i}" for i in missing)
                                   + "; published no state for them")
-    except (KeyboardInterrupt, asyncio.CancelledError):
-        raise Interrupted(f"sitl-up interrupted: every instance in {rd} was stopped") from None
     finally:
         sink.close()
         if (line := sink_summary(sink)) is not None:
