@@ -3,8 +3,9 @@
 One ``Mavsdk`` instance serves the whole swarm (``MavsdkHub``); each drone gets its own connection, and its
 ``System`` is found by sysid (``drone_id + 1``). Facts this code relies on (docs/flying.md, FLIGHT_STACK.md):
 
-- mavsdk 4.x runs every plugin call in the event loop's default executor, so the hub gives the loop a
-  larger one: a few drones times a few concurrent calls would starve the stock 6 threads on 2 cores.
+- mavsdk 4.x runs every plugin call in the event loop's default executor, so the hub gives the loop its own
+  (``DaemonExecutor``): up to 32 threads (a few drones times a few concurrent calls starve the stock 6 on 2
+  cores), and none of them can keep the process from exiting when a dead vehicle's call never returns.
 - ArduCopter streams nothing until asked (SRn_* default 0): a stream that does not arrive within
   ``STREAM_WAIT_S`` gets its rate requested (position/velocity 10 Hz); streams a parameter file already set
   are left alone (see ``start`` for the ArduCopter SITL crash this avoids).
@@ -19,10 +20,12 @@ One ``Mavsdk`` instance serves the whole swarm (``MavsdkHub``); each drone gets 
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import math
+import queue
+import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from typing import Any
 
@@ -52,6 +55,68 @@ def _name(drone_id: int) -> str:
     return f"uav_{drone_id}"
 
 
+class DaemonExecutor(concurrent.futures.ThreadPoolExecutor):
+    """The event loop's default executor while a hub is open: daemon worker threads that shutdown does not
+    wait for indefinitely.
+
+    mavsdk 4.x runs every plugin call in the default executor. A call to a vehicle that died (LAND to a killed
+    SITL instance) blocks its thread inside the native library long after our ``wait_for`` gave up; a
+    ``ThreadPoolExecutor`` then keeps ``asyncio.run`` and the interpreter from exiting (seen: the fly process
+    hung > 90 s after writing its summary). Here ``shutdown`` waits at most ``join_timeout_s`` and stuck
+    threads die with the process. (A ThreadPoolExecutor subclass only because asyncio 3.11 insists on one;
+    every method that runs work is replaced, so the base class never starts a thread.)
+    """
+
+    def __init__(self, max_workers: int = 32, join_timeout_s: float = 2.0) -> None:
+        super().__init__(max_workers=1)
+        self._max = max_workers
+        self._join_timeout_s = join_timeout_s
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._threads: list[threading.Thread] = []
+        self._idle = 0
+        self._lock = threading.Lock()
+        self._shutdown = False
+
+    def submit(self, fn, /, *args, **kwargs):  # noqa: ANN001, ANN201 - concurrent.futures.Executor API
+        with self._lock:
+            if self._shutdown:
+                raise RuntimeError("cannot schedule new futures after shutdown")
+            fut: concurrent.futures.Future = concurrent.futures.Future()
+            self._q.put((fut, fn, args, kwargs))
+            if self._idle == 0 and len(self._threads) < self._max:
+                t = threading.Thread(target=self._work, name=f"mavsdk-call-{len(self._threads)}", daemon=True)
+                self._threads.append(t)
+                t.start()
+            else:
+                self._idle -= 1
+            return fut
+
+    def _work(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            fut, fn, args, kwargs = item
+            if fut.set_running_or_notify_cancel():
+                try:
+                    fut.set_result(fn(*args, **kwargs))
+                except BaseException as err:  # noqa: BLE001 - handed to the awaiting coroutine
+                    fut.set_exception(err)
+            with self._lock:
+                self._idle += 1
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        with self._lock:
+            self._shutdown = True
+            threads = list(self._threads)
+        for _ in threads:
+            self._q.put(None)
+        if wait:
+            deadline = time.monotonic() + self._join_timeout_s
+            for t in threads:
+                t.join(max(0.0, deadline - time.monotonic()))
+
+
 class MavsdkHub:
     """The swarm's one ``Mavsdk`` instance. Use ``async with MavsdkHub() as hub: link = await hub.connect(...)``."""
 
@@ -59,11 +124,11 @@ class MavsdkHub:
         self.clock = clock
         self._mavsdk: Mavsdk | None = None
         self._links: list[MavsdkLink] = []
-        self._executor: ThreadPoolExecutor | None = None
+        self._executor: DaemonExecutor | None = None
 
     async def __aenter__(self) -> MavsdkHub:
         loop = asyncio.get_running_loop()
-        self._executor = ThreadPoolExecutor(max_workers=32, thread_name_prefix="mavsdk")
+        self._executor = DaemonExecutor(max_workers=32)
         loop.set_default_executor(self._executor)
         self._mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
         return self
