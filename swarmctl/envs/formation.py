@@ -180,7 +180,8 @@ class FormationEnv:
         self._rewards = RewardKernel(self.reward_params, self.num_envs, self.num_agents)
         self._lo, self._hi = np.array(-1.0), np.array(1.0)
         self._vmax = np.array(self.max_speed_m_s)
-        self._max_steps = np.array(self.max_steps)
+        self._max_steps = np.array(self.max_steps, dtype=np.int64)
+        self._one = np.array(1, dtype=np.int64)  # 0-d constants: numpy converts Python scalars on every call
         self._threshold_m = 0.0
         self.set_threshold(mission.final_threshold_m if threshold_m is None else threshold_m)
 
@@ -251,7 +252,7 @@ class FormationEnv:
         self._prev_dist = r.dist_m.T
         self._prev_near = r.near.T
         steps = self._steps
-        np.add(steps, 1, out=steps)
+        np.add(steps, self._one, out=steps)
         np.add(self._return, r.total, out=self._return)
         oob = r.any_out_of_bounds
         terminated = np.logical_or(r.crashed, r.success)

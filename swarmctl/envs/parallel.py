@@ -74,7 +74,8 @@ class FormationParallelEnv(ParallelEnv):
         self.agents = self.possible_agents[:]
         self._state = self.env.joint_obs()[0]
         self.last_info = info
-        return dict(zip(self.possible_agents, obs[0], strict=True)), {a: {} for a in self.possible_agents}
+        o = obs[0]
+        return {a: o[i] for i, a in self._index}, {a: {} for a in self.possible_agents}
 
     def step(self, actions: dict[str, np.ndarray]) -> tuple[
         dict[str, np.ndarray], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict]
@@ -91,17 +92,16 @@ class FormationParallelEnv(ParallelEnv):
         obs, rew, term, trunc, info = self.env.step(buf)
         self.last_info = info
         agents = self.agents
-        ended = bool(term[0] or trunc[0])
-        if ended:
-            obs = info["final_obs"]
-            self._state = info["final_joint_obs"][0]
-            self.agents = []
-        else:
-            self._state = info["final_joint_obs"][0]
         t, u = bool(term[0]), bool(trunc[0])
+        self._state = info["final_joint_obs"][0]
+        if t or u:
+            obs = info["final_obs"]
+            self.agents = []
+        o, r = obs[0], rew[0].tolist()
+        # Comprehensions over indices: zip() over an ndarray's rows costs several times more at this size.
         return (
-            dict(zip(self.possible_agents, obs[0], strict=True)),
-            dict(zip(agents, rew[0].tolist(), strict=True)),
+            {a: o[i] for i, a in self._index},
+            {a: r[i] for i, a in self._index},
             dict.fromkeys(agents, t),
             dict.fromkeys(agents, u),
             {a: {} for a in agents},

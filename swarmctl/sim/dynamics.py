@@ -56,12 +56,13 @@ class DynamicsStepper:
     """In-place, allocation-free ``step_dynamics`` for a fixed batch shape.
 
     Within one control period the command is constant, so the velocity error ``e = cmd - vel`` keeps its
-    direction ``u`` and only its magnitude evolves: one substep maps ``|e|`` to
+    direction and only its magnitude evolves: one substep maps ``|e|`` to
     ``max((1 - gain) * |e|, |e| - max_dv)`` (the lag step, or the acceleration-limited step when that one
-    is shorter). The substep loop therefore runs on a real (E, A) array with three or four ufuncs per substep, and
-    ``vel = cmd - |e| u``, ``pos += dt * sum_k vel_k`` close it. 2-vectors are handled as complex numbers
-    (zero-copy views of the float (..., 2) arrays), so a norm is one ``abs``. At small batch sizes numpy's
-    per-call overhead, not arithmetic, is the cost, hence the low op count.
+    is shorter). The substep loop therefore runs on the real (E, A) ratio ``s_k = |e_k| / |e_0|`` with three
+    ufuncs per substep, and ``vel = cmd - s_m e_0``, ``pos += dt * sum_k vel_k`` close it. 2-vectors are
+    handled as complex numbers (zero-copy views of the float (..., 2) arrays), so a norm is one ``abs``. At
+    small batch sizes numpy's per-call overhead, not arithmetic, is the cost, hence the low op count and the
+    0-d constants of matching dtype.
 
     The same code runs for every batch size, so a batched step is bit-identical to stepping each env alone.
     (A closed form of the substeps, ``|e_m| = max_k (1-gain)^(m-k) (|e_0| - k max_dv)``, would save ops at
@@ -78,20 +79,24 @@ class DynamicsStepper:
         # dt / tau > 1 would overshoot the command; cap the lag gain at 1 (reach the command in one substep).
         gain = min(1.0, self.dt_s / p.time_constant_s)
         f = np.float64
+        # 0-d constants, complex where they scale complex arrays: numpy converts Python scalars, and casts
+        # a real operand of a complex op, on every call (2-3x the op at E = 1).
         self._keep = np.array(f(1.0 - gain))
         self._max_dv = np.array(f(p.max_accel_m_s2 * self.dt_s))
         self._vmax = np.array(f(p.max_speed_m_s))
-        self._period = np.array(f(p.control_period_s))
+        self._period_c = np.array(np.complex128(p.control_period_s))
         self._neg_dt = np.array(f(-self.dt_s))
         self._tiny = np.array(f(1e-300))
+        self._one = np.array(f(1.0))
         self._cmd = np.empty(batch_shape, dtype=np.complex128)
-        self._dir = np.empty(batch_shape, dtype=np.complex128)
+        self._err = np.empty(batch_shape, dtype=np.complex128)
         self._tmp_c = np.empty(batch_shape, dtype=np.complex128)
         self._e = np.empty(batch_shape, dtype=np.float64)
-        self._e_lag = np.empty(batch_shape, dtype=np.float64)
-        self._esum = np.empty(batch_shape, dtype=np.float64)
-        self._e_all = np.empty((p.substeps,) + tuple(batch_shape), dtype=np.float64)
-        self._rows = list(self._e_all) if p.substeps < 8 else None
+        self._dv = np.empty(batch_shape, dtype=np.float64)
+        self._s_lag = np.empty(batch_shape, dtype=np.float64)
+        self._ssum = np.empty(batch_shape, dtype=np.float64)
+        self._s_all = np.empty((p.substeps,) + tuple(batch_shape), dtype=np.float64)
+        self._rows = list(self._s_all) if p.substeps < 8 else None
         self._views: tuple[object, object, object, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def _complex_views(self, pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray) -> tuple:
@@ -109,7 +114,7 @@ class DynamicsStepper:
     def step(self, pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray) -> None:
         """Advance ``pos_m`` and ``vel_m_s`` in place by one control period under command ``cmd_m_s``."""
         pos, vel, cmd_in = self._complex_views(pos_m, vel_m_s, cmd_m_s)
-        cmd, u, tmp, e, e_lag = self._cmd, self._dir, self._tmp_c, self._e, self._e_lag
+        cmd, w, tmp, e, dv = self._cmd, self._err, self._tmp_c, self._e, self._dv
         if cmd_in is None:
             cmd.real = cmd_m_s[..., 0]
             cmd.imag = cmd_m_s[..., 1]
@@ -119,38 +124,45 @@ class DynamicsStepper:
         np.maximum(e, self._vmax, out=e)
         np.divide(self._vmax, e, out=e)
         np.multiply(cmd_in, e, out=cmd)
-        # error magnitude and (constant) direction
-        np.subtract(cmd, vel, out=u)
-        np.abs(u, out=e)
-        np.maximum(e, self._tiny, out=e_lag)
-        np.divide(u, e_lag, out=u)
-        keep, max_dv = self._keep, self._max_dv
+        # The velocity error w = cmd - vel keeps its direction; track its magnitude relative to the start,
+        # s_k = |e_k| / |e_0| (s_0 = 1), so no unit vector is needed: s_{k+1} = max(keep s_k, s_k - max_dv / |e_0|).
+        np.subtract(cmd, vel, out=w)
+        np.abs(w, out=e)
+        np.maximum(e, self._tiny, out=e)
+        np.divide(self._max_dv, e, out=dv)
+        keep, s_lag = self._keep, self._s_lag
         if self._rows is not None:
-            # |e| after each substep goes to its own row, and one reduction sums the rows. numpy sums fewer
+            # s after each substep goes to its own row, and one reduction sums the rows. numpy sums fewer
             # than 8 elements sequentially whatever the layout, so this rounds the same at every E.
-            prev = e
-            for row in self._rows:
-                np.multiply(prev, keep, out=e_lag)
-                np.subtract(prev, max_dv, out=row)
-                np.maximum(row, e_lag, out=row)
+            rows = self._rows
+            prev = rows[0]
+            np.subtract(self._one, dv, out=prev)  # first substep from s_0 = 1: max(keep, 1 - dv)
+            np.maximum(prev, keep, out=prev)
+            for row in rows[1:]:
+                np.multiply(prev, keep, out=s_lag)
+                np.subtract(prev, dv, out=row)
+                np.maximum(row, s_lag, out=row)
                 prev = row
-            esum, e = self._esum, prev
-            np.add.reduce(self._e_all, axis=0, out=esum)
+            ssum, s = self._ssum, prev
+            np.add.reduce(self._s_all, axis=0, out=ssum)
         else:
             # From 8 rows numpy may sum pairwise when the reduced axis ends up innermost (at E = 1 it
             # does): accumulate in the loop instead, one add per substep, in a fixed order.
-            esum = self._esum
-            esum.fill(0.0)
+            ssum, s = self._ssum, self._s_lag
+            ssum.fill(0.0)
+            s = self._s_all[0]
+            s.fill(1.0)
+            lag = self._s_all[1]
             for _ in range(self.p.substeps):
-                np.multiply(e, keep, out=e_lag)
-                np.subtract(e, max_dv, out=e)
-                np.maximum(e, e_lag, out=e)
-                np.add(esum, e, out=esum)
-        # vel = cmd - |e| u ;  pos += sum_k dt * vel_k = period * cmd - dt * esum * u
-        np.multiply(u, e, out=tmp)
+                np.multiply(s, keep, out=lag)
+                np.subtract(s, dv, out=s)
+                np.maximum(s, lag, out=s)
+                np.add(ssum, s, out=ssum)
+        # vel = cmd - s_m w ;  pos += sum_k dt * vel_k = period * cmd - dt * ssum * w
+        np.multiply(w, s, out=tmp)
         np.subtract(cmd, tmp, out=vel)
-        np.multiply(esum, self._neg_dt, out=esum)
-        np.multiply(u, esum, out=tmp)
+        np.multiply(ssum, self._neg_dt, out=ssum)
+        np.multiply(w, ssum, out=tmp)
         np.add(pos, tmp, out=pos)
-        np.multiply(cmd, self._period, out=tmp)
+        np.multiply(cmd, self._period_c, out=tmp)
         np.add(pos, tmp, out=pos)

@@ -208,18 +208,22 @@ class RewardKernel:
         e, a = num_envs, num_drones
         c = np.complex128
         self._pos = np.empty((a, e), dtype=c)
-        self._pos_x, self._pos_y = self._pos.real, self._pos.imag
+        self._pos_xy = self._pos.view(np.float64).reshape(a, e, 2)
         self._targets = np.empty((a, e), dtype=c)
         self._delta = np.empty((a, e), dtype=c)
-        self._delta_x, self._delta_y = self._delta.real, self._delta.imag
+        # |dx|, |dy| in one contiguous abs over the float view, then one add of its two strided halves
+        self._delta_xy = self._delta.view(np.float64).reshape(a, e, 2)
+        self._abs_xy = np.empty((a, e, 2))
+        self._abs_x, self._abs_y = self._abs_xy[..., 0], self._abs_xy[..., 1]
         self._f1, self._f2 = np.empty((a, e)), np.empty((a, e))
         # Each unordered pair once: (P, E) with P = A(A-1)/2. ``_pairs_of[i]`` lists the A-1 pairs drone i is
         # in, so its APF sum is one gather and one reduction over a middle axis (fixed order at any E, unlike
         # a BLAS matmul, so a batched step stays bit-identical to each env alone).
-        self._pair_i, self._pair_j = (x.astype(np.intp) for x in np.triu_indices(a, k=1))
-        n_pairs = self._pair_i.size
+        self._pair_ij = np.array(np.triu_indices(a, k=1), dtype=np.intp).reshape(2, -1)
+        pair_i, pair_j = self._pair_ij
+        n_pairs = pair_i.size
         self._pairs_of = np.array(
-            [[q for q in range(n_pairs) if i in (self._pair_i[q], self._pair_j[q])] for i in range(a)],
+            [[q for q in range(n_pairs) if i in (pair_i[q], pair_j[q])] for i in range(a)],
             dtype=np.intp,
         ).reshape(a, a - 1)
         self._pi = np.empty((n_pairs, e), dtype=c)
@@ -227,7 +231,15 @@ class RewardKernel:
         self._g = np.empty((n_pairs, e))
         self._crash_pair = np.empty((n_pairs, e), dtype=bool)
         self._inf_e = np.full(e, np.inf)
-        self._b1, self._b2 = np.empty((a, e), dtype=bool), np.empty((a, e), dtype=bool)
+        # Bound check on the (A, E, 2) float view: full-size limits keep every op contiguous and unbroadcast
+        # (numpy's slow path costs 2-3x at E = 1); "either axis outside" is a uint16 view of the two bools.
+        self._lo_xy = np.empty((a, e, 2))
+        self._lo_xy[...] = p.bounds_min_m
+        self._hi_xy = np.empty((a, e, 2))
+        self._hi_xy[...] = p.bounds_max_m
+        self._out_xy, self._out_hi = np.empty((a, e, 2), dtype=bool), np.empty((a, e, 2), dtype=bool)
+        self._out_any = self._out_xy.view(np.uint16).reshape(a, e)
+        self._zero_u16 = np.array(0, dtype=np.uint16)
         # intp, not uint8: numpy's fancy indexing casts any other index type first (5x slower at E = 1)
         self._code, self._code2 = np.empty((a, e), dtype=np.intp), np.empty((a, e), dtype=np.intp)
         # Constants as 0-d arrays: at E = 1 numpy converts Python scalars on every call.
@@ -236,8 +248,6 @@ class RewardKernel:
         self._s1, self._s2, self._zero = np.array(f(p.s1_m)), np.array(f(p.s2_m)), np.array(0.0)
         self._neg_r_crash = np.array(-f(p.r_crash))
         self._r_done, self._neg_r_bound = np.array(f(p.r_done)), np.array(-f(p.r_bound))
-        self._x_lo, self._y_lo = np.array(f(p.bounds_min_m[0])), np.array(f(p.bounds_min_m[1]))
-        self._x_hi, self._y_hi = np.array(f(p.bounds_max_m[0])), np.array(f(p.bounds_max_m[1]))
         # index 2 * near_now + near_before: outside, left, entered, stayed
         self._near_table = np.array([0.0, p.near_leave, p.near_enter, p.near_stay])
         self._prog_h = np.array((p.progress_improving - p.progress_worsening) / 2)
@@ -247,6 +257,8 @@ class RewardKernel:
         self._terms = np.empty((len(TERM_NAMES), a, e))
         self._t = list(self._terms)
         self._pos_obj: np.ndarray | None = None
+        self._threshold_m, self._threshold = None, None
+        self._near_r = None if p.near_radius_m is None else np.array(np.float64(p.near_radius_m))
         self._targets_obj: np.ndarray | None = None
         self._pos_t: np.ndarray | None = None
 
@@ -268,7 +280,7 @@ class RewardKernel:
         prev_near: np.ndarray,
         threshold_m: float,
     ) -> RewardResult:
-        p, terms, t = self.p, self._terms, self._t
+        terms, t = self._terms, self._t
         pos = self._pos
         np.copyto(pos, self._positions(pos_m))
         if targets_m is not self._targets_obj:
@@ -278,48 +290,50 @@ class RewardKernel:
             self._targets_obj = None if targets_m.flags.writeable else targets_m
         # target: -c1 * L1 distance
         np.subtract(pos, self._targets, out=self._delta)
-        np.abs(self._delta_x, out=self._f1)
-        np.abs(self._delta_y, out=self._f2)
-        np.add(self._f1, self._f2, out=t[0])
+        np.abs(self._delta_xy, out=self._abs_xy)
+        np.add(self._abs_x, self._abs_y, out=t[0])
         np.multiply(t[0], self._neg_c1, out=t[0])
         dist = np.abs(self._delta)
 
         # danger: the APF per pair, added to both drones of the pair
-        if self._pair_i.size:
+        if self._pair_ij.shape[1]:
             pi, d, g = self._pi, self._d, self._g
             # fancy indexing, not np.take(out=): take's Python wrapper costs more than the copies at E = 1
-            np.subtract(pos[self._pair_i], pos[self._pair_j], out=pi)
+            ends = pos[self._pair_ij]  # (2, P, E): one gather for both ends of every pair
+            np.subtract(ends[0], ends[1], out=pi)
             np.abs(pi, out=d)
             np.subtract(self._s1, d, out=g)
             np.maximum(g, self._zero, out=g)
             np.multiply(g, self._neg_c2, out=g)
             np.less_equal(d, self._s2, out=self._crash_pair)
             np.copyto(g, self._neg_r_crash, where=self._crash_pair)
-            np.copyto(t[1], ordered_sum(g[self._pairs_of], axis=1))
+            if self.num_drones < 9:  # A - 1 < 8 terms: add.reduce is sequential, as ordered_sum
+                np.add.reduce(g[self._pairs_of], axis=1, out=t[1])
+            else:
+                np.copyto(t[1], ordered_sum(g[self._pairs_of], axis=1))
             min_sep = np.minimum.reduce(d, axis=0)
         else:
             t[1].fill(0.0)
             min_sep = self._inf_e.copy()
 
         # done: bonus inside the stage's success radius
-        inside = dist < threshold_m
+        if threshold_m != self._threshold_m:
+            self._threshold_m, self._threshold = threshold_m, np.array(np.float64(threshold_m))
+        inside = np.less(dist, self._threshold)
         np.copyto(t[2], inside)
         np.multiply(t[2], self._r_done, out=t[2])
 
         # bound: penalty outside the arena
-        oob, b = self._b1, self._b2
-        np.less(self._pos_x, self._x_lo, out=oob)
-        np.greater(self._pos_x, self._x_hi, out=b)
-        np.logical_or(oob, b, out=oob)
-        np.less(self._pos_y, self._y_lo, out=b)
-        np.logical_or(oob, b, out=oob)
-        np.greater(self._pos_y, self._y_hi, out=b)
-        oob = np.logical_or(oob, b)
+        out_xy = self._out_xy
+        np.less(self._pos_xy, self._lo_xy, out=out_xy)
+        np.greater(self._pos_xy, self._hi_xy, out=self._out_hi)
+        np.logical_or(out_xy, self._out_hi, out=out_xy)
+        oob = np.not_equal(self._out_any, self._zero_u16)  # fresh
         np.copyto(t[3], oob)
         np.multiply(t[3], self._neg_r_bound, out=t[3])
 
         # near: enter / stay / leave, a table lookup on (near now, near before)
-        near = inside if p.near_radius_m is None else dist < p.near_radius_m
+        near = inside if self._near_r is None else np.less(dist, self._near_r)
         code, code2 = self._code, self._code2
         np.copyto(code, near)
         np.add(code, code, out=code)
@@ -328,19 +342,20 @@ class RewardKernel:
         np.copyto(t[4], self._near_table[code])
 
         # progress: improving / worsening distance to target
-        # s = sign(prev - dist) in {1 closer, 0, -1 farther}: term = s * h + |s| * m gives improving,
-        # 0, worsening with h = (improving - worsening) / 2, m = (improving + worsening) / 2.
-        f1 = self._f1
+        # s = sign(prev - dist) in {1 closer, 0, -1 farther}: term = s * (h + m * s) (= s h + |s| m) gives
+        # improving, 0, worsening with h = (improving - worsening) / 2, m = (improving + worsening) / 2.
+        f1, f2 = self._f1, self._f2
         np.subtract(prev_dist_m.T, dist, out=f1)
         np.sign(f1, out=f1)
-        np.multiply(f1, self._prog_h, out=t[5])
         if self._prog_m is not None:
-            np.abs(f1, out=f1)
-            np.multiply(f1, self._prog_m, out=f1)
-            np.add(t[5], f1, out=t[5])
+            np.multiply(f1, self._prog_m, out=f2)
+            np.add(f2, self._prog_h, out=f2)
+            np.multiply(f1, f2, out=t[5])
+        else:
+            np.multiply(f1, self._prog_h, out=t[5])
 
         return RewardResult(
-            total=np.ascontiguousarray(ordered_sum(terms, axis=0).T),
+            total=np.ascontiguousarray(np.add.reduce(terms, axis=0).T),  # 6 terms: sequential, fresh
             terms=terms.copy().transpose(2, 1, 0),
             dist_m=dist.T,
             near=near.T,
