@@ -3,7 +3,6 @@ vehicle or broker libraries, and `swarmctl --help` does not pay for torch."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -21,7 +20,15 @@ PURE_MODULES = [
     "swarmctl.learn.maddpg",
     "swarmctl.learn.trainer",
     "swarmctl.fly.safety",
+    "swarmctl.fly.policy",
+    "swarmctl.sim.identify",
 ]
+
+
+def test_numpy_policy_runs_without_torch() -> None:
+    """The flight policy is what runs on a Raspberry Pi: it must not need torch."""
+    loaded = loaded_after_import("swarmctl.fly.policy")
+    assert "torch" not in loaded
 
 
 def loaded_after_import(module: str) -> set[str]:
@@ -32,8 +39,6 @@ def loaded_after_import(module: str) -> set[str]:
 
 @pytest.mark.parametrize("module", PURE_MODULES)
 def test_pure_modules_do_not_import_vehicle_or_broker_libraries(module: str) -> None:
-    if importlib.util.find_spec(module) is None:
-        pytest.skip(f"{module} does not exist")
     bad = loaded_after_import(module) & set(FORBIDDEN)
     assert not bad, f"{module} pulls in {sorted(bad)}"
 

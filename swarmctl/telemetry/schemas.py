@@ -77,7 +77,7 @@ SWARM_STATUS_SCHEMA: dict[str, Any] = _message_schema(
     "Swarm-level status, published at most telemetry.rate_hz times a second.",
     {
         "time_s": {**_NUM_OR_NULL, "description": "Mission time, seconds."},
-        "formation_error_m": {**_NUM_OR_NULL, "description": "Mean distance of the drones to their slots, m."},
+        "formation_error_m": {**_NUM_OR_NULL, "description": "RMS distance of the drones to their slots (as fly and eval report it), m."},
         "min_separation_m": {**_NUM_OR_NULL, "description": "Smallest pairwise distance between drones, m."},
         "verdict": {
             "type": ["object", "string", "null"],
