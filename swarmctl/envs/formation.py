@@ -247,7 +247,7 @@ class FormationEnv:
         world.step(cmd)
         pos, vel = world.pos_m, world.vel_m_s
 
-        r = self._rewards(pos, self.targets_m, self._prev_dist.T, self._prev_near.T, self._threshold_m)
+        r = self._rewards(pos, self._targets_m, self._prev_dist.T, self._prev_near.T, self._threshold_m)
         # No copy: the kernel only reads these, and _reset_envs copies before it writes (info shares them).
         self._prev_dist = r.dist_m.T
         self._prev_near = r.near.T
@@ -273,8 +273,8 @@ class FormationEnv:
             "reward_terms": r.terms,
             "ended": ended,
         }
-        obs, self._joint = observe(pos, vel, self.targets_m, self.observation_mode, r.delta)
-        if ended.any():
+        obs, self._joint = observe(pos, vel, self._targets_m, self.observation_mode, r.delta)
+        if b"\x01" in ended.tobytes():  # ended.any() without its Python-level wrapper (a bool is one byte)
             info["final_obs"] = obs
             info["final_joint_obs"] = self._joint
             info["episode_return"] = np.where(ended[:, None], self._return, np.nan)

@@ -53,6 +53,7 @@ class FormationParallelEnv(ParallelEnv):
         self.state_space = spaces.Box(-np.inf, np.inf, shape=(self.env.joint_obs_dim,), dtype=np.float64)
         self._actions = np.zeros((1, self.env.num_agents, 2), dtype=np.float64)
         self._index = list(enumerate(self.possible_agents))
+        self._action_rows = [(a, self._actions[0, i]) for i, a in self._index]  # views, filled each step
         self._state: np.ndarray | None = None
         self.last_info: dict[str, Any] = {}
 
@@ -83,13 +84,12 @@ class FormationParallelEnv(ParallelEnv):
         """Step every agent at once; all agents end together."""
         if not self.agents:
             raise RuntimeError("FormationParallelEnv.step() called with no live agents; call reset() first")
-        buf = self._actions
         try:
-            for i, a in self._index:
-                buf[0, i] = actions[a]
+            for a, row in self._action_rows:
+                row[...] = actions[a]
         except KeyError as err:
             raise ValueError(f"missing action for agent {err.args[0]!r}; every live agent acts each step") from None
-        obs, rew, term, trunc, info = self.env.step(buf)
+        obs, rew, term, trunc, info = self.env.step(self._actions)
         self.last_info = info
         agents = self.agents
         t, u = bool(term[0]), bool(trunc[0])

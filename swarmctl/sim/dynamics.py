@@ -113,7 +113,11 @@ class DynamicsStepper:
 
     def step(self, pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray) -> None:
         """Advance ``pos_m`` and ``vel_m_s`` in place by one control period under command ``cmd_m_s``."""
-        pos, vel, cmd_in = self._complex_views(pos_m, vel_m_s, cmd_m_s)
+        v = self._views
+        if v is not None and v[0] is pos_m and v[1] is vel_m_s and v[2] is cmd_m_s:
+            pos, vel, cmd_in = v[3], v[4], v[5]
+        else:
+            pos, vel, cmd_in = self._complex_views(pos_m, vel_m_s, cmd_m_s)
         cmd, w, tmp, e, dv = self._cmd, self._err, self._tmp_c, self._e, self._dv
         if cmd_in is None:
             cmd.real = cmd_m_s[..., 0]

@@ -137,12 +137,12 @@ def observe(
     if delta is None:
         np.subtract(_complex(pos_m), _complex(targets_m), out=fc[..., 0])
     else:
-        np.copyto(fc[..., 0], delta)
-    np.copyto(fc[..., 1], _complex(vel_m_s))
+        fc[..., 0] = delta
+    fc[..., 1] = _complex(vel_m_s)
     joint = feats.reshape(num_envs, FEATURES_PER_DRONE * num_drones)
     if mode == "joint":
         obs = np.empty((num_envs, num_drones, FEATURES_PER_DRONE * num_drones))
-        np.copyto(obs, joint[:, None, :])
+        obs[...] = joint[:, None, :]
         return obs, joint
     if mode == "local":
         return feats.copy(), joint

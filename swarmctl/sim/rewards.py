@@ -78,7 +78,7 @@ class RewardResult:
 
     Shapes:
         total (E, A); terms (E, A, 6) in ``TERM_NAMES`` order; dist_m, near, inside, out_of_bounds (E, A);
-        min_separation_m, crashed, success, any_out_of_bounds (E,); delta (E, A) complex. Every array is fresh; all but ``total``
+        min_separation_m, crashed, success, any_out_of_bounds (E,); delta (E, A) complex. Every array but ``delta`` is fresh; all but ``total``
         may be non-contiguous views (the kernel works agent-major, see ``RewardKernel``).
     """
 
@@ -103,7 +103,8 @@ class RewardResult:
     any_out_of_bounds: np.ndarray
     """Some drone of the env is outside the arena."""
     delta: np.ndarray
-    """``pos - target`` per drone as complex ``dx + i dy``, (E, A) (the observations reuse it)."""
+    """``pos - target`` per drone as complex ``dx + i dy``, (E, A) (the observations reuse it). A view of
+    the kernel's scratch: a ``RewardKernel``'s next call overwrites it (``compute_rewards``' is its own)."""
 
 
 @lru_cache(maxsize=64)
@@ -242,12 +243,12 @@ class RewardKernel:
         self._zero_u16 = np.array(0, dtype=np.uint16)
         # intp, not uint8: numpy's fancy indexing casts any other index type first (5x slower at E = 1)
         self._code, self._code2 = np.empty((a, e), dtype=np.intp), np.empty((a, e), dtype=np.intp)
-        # Constants as 0-d arrays: at E = 1 numpy converts Python scalars on every call.
+        # Constants as 0-d arrays: at E = 1 numpy converts Python scalars on every call. Plain copies are
+        # ``dst[...] = src`` (about half the cost of ``np.copyto``, which goes through a Python dispatcher).
         f = np.float64
         self._neg_c1, self._neg_c2 = np.array(-f(p.c1)), np.array(-f(p.c2))
         self._s1, self._s2, self._zero = np.array(f(p.s1_m)), np.array(f(p.s2_m)), np.array(0.0)
         self._neg_r_crash = np.array(-f(p.r_crash))
-        self._r_done, self._neg_r_bound = np.array(f(p.r_done)), np.array(-f(p.r_bound))
         # index 2 * near_now + near_before: outside, left, entered, stayed
         self._near_table = np.array([0.0, p.near_leave, p.near_enter, p.near_stay])
         self._prog_h = np.array((p.progress_improving - p.progress_worsening) / 2)
@@ -256,6 +257,9 @@ class RewardKernel:
         # Term-major (6, A, E) scratch: every term is a contiguous block; a copy is returned.
         self._terms = np.empty((len(TERM_NAMES), a, e))
         self._t = list(self._terms)
+        self._t23 = self._terms[2:4]
+        self._coef23 = np.empty((2, a, e))
+        self._coef23[0], self._coef23[1] = f(p.r_done), -f(p.r_bound)
         self._pos_obj: np.ndarray | None = None
         self._threshold_m, self._threshold = None, None
         self._near_r = None if p.near_radius_m is None else np.array(np.float64(p.near_radius_m))
@@ -282,7 +286,7 @@ class RewardKernel:
     ) -> RewardResult:
         terms, t = self._terms, self._t
         pos = self._pos
-        np.copyto(pos, self._positions(pos_m))
+        pos[...] = self._pos_t if pos_m is self._pos_obj else self._positions(pos_m)
         if targets_m is not self._targets_obj:
             tg = as_complex(targets_m)
             np.copyto(self._targets, tg[:, None] if tg.ndim == 1 else tg.T)
@@ -319,27 +323,28 @@ class RewardKernel:
         # done: bonus inside the stage's success radius
         if threshold_m != self._threshold_m:
             self._threshold_m, self._threshold = threshold_m, np.array(np.float64(threshold_m))
-        inside = np.less(dist, self._threshold)
-        np.copyto(t[2], inside)
-        np.multiply(t[2], self._r_done, out=t[2])
+        # done and bound share one fresh bool block (inside, out of bounds), turned into both terms by one
+        # copy and one multiply with full-size coefficients (contiguous, unbroadcast: numpy's fast path)
+        flags = np.empty((2,) + dist.shape, dtype=bool)
+        inside = np.less(dist, self._threshold, out=flags[0])
 
         # bound: penalty outside the arena
         out_xy = self._out_xy
         np.less(self._pos_xy, self._lo_xy, out=out_xy)
         np.greater(self._pos_xy, self._hi_xy, out=self._out_hi)
         np.logical_or(out_xy, self._out_hi, out=out_xy)
-        oob = np.not_equal(self._out_any, self._zero_u16)  # fresh
-        np.copyto(t[3], oob)
-        np.multiply(t[3], self._neg_r_bound, out=t[3])
+        oob = np.not_equal(self._out_any, self._zero_u16, out=flags[1])
+        self._t23[...] = flags
+        np.multiply(self._t23, self._coef23, out=self._t23)
 
         # near: enter / stay / leave, a table lookup on (near now, near before)
         near = inside if self._near_r is None else np.less(dist, self._near_r)
         code, code2 = self._code, self._code2
-        np.copyto(code, near)
+        code[...] = near
         np.add(code, code, out=code)
-        np.copyto(code2, prev_near.T)
+        code2[...] = prev_near.T
         np.add(code, code2, out=code)
-        np.copyto(t[4], self._near_table[code])
+        t[4][...] = self._near_table[code]
 
         # progress: improving / worsening distance to target
         # s = sign(prev - dist) in {1 closer, 0, -1 farther}: term = s * (h + m * s) (= s h + |s| m) gives
@@ -365,5 +370,5 @@ class RewardKernel:
             crashed=min_sep <= self._s2,
             success=np.logical_and.reduce(inside, axis=0),
             any_out_of_bounds=np.logical_or.reduce(oob, axis=0),
-            delta=self._delta.T.copy(),
+            delta=self._delta.T,
         )
