@@ -20,6 +20,7 @@ import numpy as np
 
 OBSERVATION_MODES = ("joint", "local", "relative")
 FEATURES_PER_DRONE = 4
+_C128 = np.dtype(np.complex128)  # a dtype object: view() resolves a type object on every call
 
 
 def obs_dim(mode: str, num_drones: int) -> int:
@@ -133,7 +134,7 @@ def observe(
     """
     num_envs, num_drones = pos_m.shape[0], pos_m.shape[1]
     feats = np.empty((num_envs, num_drones, FEATURES_PER_DRONE))
-    fc = feats.view(np.complex128)
+    fc = feats.view(_C128)
     if delta is None:
         np.subtract(_complex(pos_m), _complex(targets_m), out=fc[..., 0])
     else:
@@ -151,5 +152,5 @@ def observe(
 
 def _complex(xy: np.ndarray) -> np.ndarray:
     if xy.flags.c_contiguous and xy.dtype == np.float64:
-        return xy.view(np.complex128)[..., 0]
+        return xy.view(_C128)[..., 0]
     return np.ascontiguousarray(xy, dtype=np.float64).view(np.complex128)[..., 0]

@@ -359,16 +359,17 @@ class RewardKernel:
         else:
             np.multiply(f1, self._prog_h, out=t[5])
 
+        # positional, in field order (keywords cost ~0.4 us at E = 1)
         return RewardResult(
-            total=np.ascontiguousarray(np.add.reduce(terms, axis=0).T),  # 6 terms: sequential, fresh
-            terms=terms.copy().transpose(2, 1, 0),
-            dist_m=dist.T,
-            near=near.T,
-            inside=inside.T,
-            out_of_bounds=oob.T,
-            min_separation_m=min_sep,
-            crashed=min_sep <= self._s2,
-            success=np.logical_and.reduce(inside, axis=0),
-            any_out_of_bounds=np.logical_or.reduce(oob, axis=0),
-            delta=self._delta.T,
+            np.ascontiguousarray(np.add.reduce(terms, axis=0).T),  # total (6 terms: a sequential sum; fresh)
+            terms.copy().transpose(2, 1, 0),  # terms
+            dist.T,  # dist_m
+            near.T,  # near
+            inside.T,  # inside
+            oob.T,  # out_of_bounds
+            min_sep,  # min_separation_m
+            min_sep <= self._s2,  # crashed
+            np.logical_and.reduce(inside, axis=0),  # success
+            np.logical_or.reduce(oob, axis=0),  # any_out_of_bounds
+            self._delta.T,  # delta
         )
