@@ -13,6 +13,9 @@ One ``Mavsdk`` instance serves the whole swarm (``MavsdkHub``); each drone gets 
   copter with no RC; "hold" here is a zero velocity in GUIDED. MAVSDK re-sends the last setpoint at 20 Hz,
   so a hung controller keeps the copter moving: the runtime's watchdog thread uses the *blocking* plugin
   objects (``emergency_hold_blocking``), which work while the event loop is stuck.
+- ``arm`` switches a disarmed copter to GUIDED first unless it is in a mode ArduCopter arms in: mavsdk 4.1's
+  ``action.arm()`` would otherwise switch a copter left in LAND/RTL by the last flight to its "hold", which
+  it maps to BRAKE, and ArduCopter (4.7.0-dev) refuses to arm in BRAKE ("Arm: Mode not armable (BRAKE)").
 - ``set_velocity_ned`` sends type_mask 2503: yaw is an absolute heading, so every setpoint carries the
   heading the drone had when guided control started.
 """
@@ -22,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import json
 import math
 import queue
 import threading
@@ -31,6 +35,7 @@ from typing import Any
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
+from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync, MavlinkDirectError, MavlinkMessage
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError, PositionNedYaw, VelocityNedYaw
 from mavsdk.asyncio.plugins.param import ParamAsync, ParamError
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync, TelemetryError
@@ -49,6 +54,16 @@ STREAM_WAIT_S = 1.5
 """Wall seconds a new link waits for streams to arrive unasked before it requests their rates."""
 CALL_TIMEOUT_S = 10.0
 """Wall-clock limit for one MAVSDK command (arm, takeoff, mode change, param read)."""
+COPTER_GUIDED = 4
+"""ArduCopter's custom-mode number for GUIDED (HEARTBEAT.custom_mode)."""
+MAV_CMD_DO_SET_MODE = 176
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
+                    5: "IN_PROGRESS", 6: "CANCELLED"}
+ARMABLE_MODES = frozenset({"OFFBOARD", "STABILIZED", "ALTCTL", "POSCTL", "ACRO"})
+"""MAVSDK's names for ArduCopter modes that ArduCopter arms in: GUIDED (which MAVSDK calls OFFBOARD),
+STABILIZE, ALT_HOLD, POSHOLD, ACRO. "HOLD" is left out on purpose: MAVSDK may show LOITER (armable) or BRAKE
+(not armable) under it, and ``arm`` switches anything else to GUIDED, where the takeoff happens anyway."""
 
 
 def _name(drone_id: int) -> str:
@@ -215,6 +230,7 @@ class MavsdkLink:
         self.action = ActionAsync(system)
         self.offboard = OffboardAsync(system)
         self.param = ParamAsync(system)
+        self.mavlink_direct = MavlinkDirectAsync(system)
         self._snap = TelemetrySnapshot(drone_id=drone_id, connected=True)
         self._tasks: list[asyncio.Task] = []
         self._hold_yaw_deg: float | None = None
@@ -428,7 +444,56 @@ class MavsdkLink:
             raise VehicleError(f"{self.name} ({self.url}): {what} got no answer within {timeout_s:g} s") from None
 
     async def arm(self) -> None:
+        """Arm, switching to GUIDED first when the copter sits in a mode ArduCopter does not arm in.
+
+        Forced by mavsdk 4.1.0 with ArduCopter 4.7.0-dev (and the surrogate copter, which copies it): after a
+        flight ends with LAND or RTL the disarmed copter stays in that mode, and ``action.arm()`` then switches
+        to MAVSDK's "hold", which it maps to ArduCopter BRAKE, where arming is refused ("Arm: Mode not armable
+        (BRAKE)", ``arm failed: FAILED``). ArduCopter accepts any mode change while disarmed, so GUIDED is set
+        here directly with MAV_CMD_DO_SET_MODE. (Not ``offboard.start()``: its velocity setpoints would cancel
+        the GUIDED takeoff that follows.)
+        """
+        if self._snap.flight_mode not in ARMABLE_MODES:
+            await self.set_guided_mode()
         await self._call("arm", self.action.arm())
+
+    async def set_guided_mode(self, timeout_s: float = CALL_TIMEOUT_S) -> None:
+        """Switch to ArduCopter GUIDED (custom mode 4) and wait (wall seconds) until telemetry shows it.
+
+        Raises:
+            VehicleError: no COMMAND_ACK, a refusal, or telemetry still not showing GUIDED ("OFFBOARD" in
+                MAVSDK's names) within ``timeout_s``; the message names the drone, its URL and the mode it is in.
+        """
+        sysid = self.drone_id + 1
+        fields = {"target_system": sysid, "target_component": 1, "command": MAV_CMD_DO_SET_MODE, "confirmation": 0,
+                  "param1": float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), "param2": float(COPTER_GUIDED),
+                  "param3": 0.0, "param4": 0.0, "param5": 0.0, "param6": 0.0, "param7": 0.0}
+        command = MavlinkMessage(message_name="COMMAND_LONG", target_system_id=sysid, target_component_id=1,
+                                 fields_json=json.dumps(fields))
+        where = f"{self.name} ({self.url}): switching from {self._snap.flight_mode} to GUIDED before arming"
+        hint = "ArduCopter takes any mode while disarmed; is the vehicle armed already, or not an ArduCopter?"
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        try:
+            ack = await asyncio.wait_for(self.mavlink_direct.send_command(command), timeout_s)
+        except MavlinkDirectError as err:
+            raise VehicleError(f"{where} failed: {err.result.name} (no COMMAND_ACK)", hint=hint) from None
+        except TimeoutError:
+            raise VehicleError(f"{where} got no answer within {timeout_s:g} s", hint=hint) from None
+        try:
+            result = int(json.loads(ack.fields_json)["result"])
+        except (ValueError, KeyError, TypeError):
+            raise VehicleError(f"{where}: unreadable COMMAND_ACK {ack.fields_json!r}") from None
+        if result != 0:
+            raise VehicleError(f"{where} was refused: {MAV_RESULT_NAMES.get(result, result)}", hint=hint)
+        while self._snap.flight_mode != "OFFBOARD":
+            if loop.time() > deadline:
+                raise VehicleError(
+                    f"{where}: the mode change was accepted but telemetry still shows {self._snap.flight_mode} "
+                    f"after {timeout_s:g} s",
+                    hint="are HEARTBEATs still arriving on this link?",
+                )
+            await asyncio.sleep(0.05)
 
     async def takeoff(self, relative_alt_m: float) -> None:
         await self._call("set takeoff altitude", self.action.set_takeoff_altitude(float(relative_alt_m)))
