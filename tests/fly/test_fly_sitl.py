@@ -29,7 +29,9 @@ pytestmark = [
 ]
 
 
-async def test_fly_triangle_on_real_arducopter_sitl(tmp_path: Path) -> None:
+async def start_real_fleet(tmp_path: Path):  # noqa: ANN201 - (Mission, Path, SitlFleet)
+    """The triangle with a looser telemetry timeout (real SITL on a small shared machine), on 3 real copters at
+    speedup 5, on free ports."""
     import yaml
 
     from swarmctl.sitl.launcher import SitlFleet
@@ -52,17 +54,40 @@ async def test_fly_triangle_on_real_arducopter_sitl(tmp_path: Path) -> None:
             if "ports in use" not in str(err):
                 raise
     assert fleet is not None and fleet.state is not None
+    return mission, mission_path, fleet
+
+
+def fly(mission_path: Path, run_dir: Path, log: Path, *args: str) -> dict:
+    proc = subprocess.run(
+        [sys.executable, "-m", "swarmctl", "fly", str(mission_path), "--yes", "--run-dir", str(run_dir),
+         "--log", str(log), *args],
+        capture_output=True, text=True, timeout=400, cwd=REPO,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+async def test_fly_triangle_on_real_arducopter_sitl(tmp_path: Path) -> None:
+    mission, mission_path, fleet = await start_real_fleet(tmp_path)
     try:
         log = tmp_path / "flight.jsonl"
-        proc = subprocess.run(
-            [sys.executable, "-m", "swarmctl", "fly", str(mission_path), "--policy", str(POLICY), "--yes",
-             "--hold-s", "3", "--run-dir", str(fleet.run_dir), "--log", str(log)],
-            capture_output=True, text=True, timeout=400, cwd=REPO,
-        )
-        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-        summary = json.loads(proc.stdout.strip().splitlines()[-1])
+        summary = fly(mission_path, fleet.run_dir, log, "--policy", str(POLICY), "--hold-s", "3")
         assert summary["outcome"] == "formed" and summary["landed"]
         rec = read_flightlog(log)
         assert rec.min_separation_m.min() >= mission.safety.min_separation_m
+    finally:
+        await fleet.close()
+
+
+async def test_two_flights_in_a_row_on_real_arducopter_sitl(tmp_path: Path) -> None:
+    """The second flight arms from the LAND the first ended in (mavsdk 4.1's bare ``arm()`` went through BRAKE
+    there and ArduCopter 4.7.0-dev refused)."""
+    _, mission_path, fleet = await start_real_fleet(tmp_path)
+    try:
+        # The second flight starts where the first landed (the formation), metres from the starts.
+        for n, extra in ((1, []), (2, ["--start-tolerance-m", "30"])):
+            summary = fly(mission_path, fleet.run_dir, tmp_path / f"flight{n}.jsonl", "--policy", "greedy",
+                          "--hold-s", "2", *extra)
+            assert summary["outcome"] == "formed" and summary["landed"], (n, summary)
     finally:
         await fleet.close()
