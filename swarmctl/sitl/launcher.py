@@ -43,7 +43,8 @@ DEFAULT_SPEEDUP = 1.0
 DEFAULT_TIMEOUT_S = 120.0
 DEFAULT_SURROGATE_BOOT_DELAY_S = 20.0
 TERM_GRACE_S = 5.0
-REPO_SWARM_PARM = Path(__file__).resolve().parents[2] / "sitl" / "swarm.parm"
+# Shipped inside the package (so a non-editable install has it); the repo's sitl/swarm.parm links to it.
+SWARM_PARM = Path(__file__).resolve().parents[1] / "data" / "swarm.parm"
 
 COPTER_GUIDED = 4
 # ArduPilot's SITL exits when its parent process is gone (SITL_State::_fdm_input_step: "make sure we die if our
@@ -55,10 +56,10 @@ COPTER_STABILIZE = 0
 
 
 def swarm_parm_path() -> Path:
-    """``sitl/swarm.parm`` (shipped with swarmctl)."""
-    if not REPO_SWARM_PARM.is_file():
-        raise VehicleError(f"swarmctl's parameter file {REPO_SWARM_PARM} is missing", hint="reinstall swarmctl")
-    return REPO_SWARM_PARM
+    """swarmctl's swarm parameter file, ``swarmctl/data/swarm.parm`` (``sitl/swarm.parm`` in the repo)."""
+    if not SWARM_PARM.is_file():
+        raise VehicleError(f"swarmctl's parameter file {SWARM_PARM} is missing", hint="reinstall swarmctl")
+    return SWARM_PARM
 
 
 def default_run_dir(env: Mapping[str, str] | None = None) -> Path:

@@ -33,7 +33,7 @@ free_base_port = flying.free_base_port
 
 REPO = Path(__file__).resolve().parents[2]
 TRIANGLE = REPO / "missions" / "triangle.yaml"
-SWARM_PARM = REPO / "sitl" / "swarm.parm"
+SWARM_PARM = REPO / "swarmctl" / "data" / "swarm.parm"  # sitl/swarm.parm links here
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ from swarmctl.sim.dynamics import DynamicsParams, step_dynamics  # noqa: E402
 from swarmctl.sitl import surrogate_copter as sc  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
-SWARM_PARM = REPO / "sitl" / "swarm.parm"
+SWARM_PARM = REPO / "swarmctl" / "data" / "swarm.parm"  # sitl/swarm.parm links here
 GUIDED, LOITER, STABILIZE = 4, 5, 0
 VELOCITY_ONLY = 3527  # type_mask: ignore position, acceleration, yaw and yaw rate
 
