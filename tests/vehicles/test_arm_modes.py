@@ -6,9 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import socket
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -18,32 +15,6 @@ from swarmctl.vehicles.mavsdk_link import MavsdkHub, MavsdkLink
 
 REPO = Path(__file__).resolve().parents[2]
 LAND, RTL, BRAKE = 9, 6, 17  # ArduCopter custom modes
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture
-def copter_port():
-    """One surrogate copter (sysid 1) sending to a free port; stopped by PID afterwards."""
-    port = free_udp_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "swarmctl.sitl.surrogate_copter", "--sysid", "1", "--speedup", "5",
-         "--boot-delay-s", "2", "--serial0", f"udpclient:127.0.0.1:{port}"],
-        cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )
-    try:
-        yield port
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 async def set_mode(link: MavsdkLink, custom_mode: int) -> str:

@@ -4,9 +4,6 @@ mission-frame view of a connected drone."""
 from __future__ import annotations
 
 import asyncio
-import socket
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,33 +14,6 @@ from swarmctl.vehicles.link import VehicleClock
 from swarmctl.vehicles.mavsdk_link import MavsdkHub
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture
-def copter_sysid_7():
-    """One surrogate copter with sysid 7, sending to a free port; stopped by PID afterwards."""
-    port = free_udp_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "swarmctl.sitl.surrogate_copter", "--sysid", "7", "--speedup", "5",
-         "--boot-delay-s", "2", "--serial0", f"udpclient:127.0.0.1:{port}"],
-        cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )
-    try:
-        yield port
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        assert proc.poll() is not None
 
 
 async def test_wrong_sysid_is_a_clear_error(copter_sysid_7):
@@ -66,8 +36,8 @@ async def test_the_right_sysid_connects_and_reports(copter_sysid_7):
         assert await link.get_param("NO_SUCH_PARAM_X") is None
 
 
-async def test_silent_url_times_out_naming_drone_and_url():
-    url = f"udpin://127.0.0.1:{free_udp_port()}"
+async def test_silent_url_times_out_naming_drone_and_url(free_port):
+    url = f"udpin://127.0.0.1:{free_port}"
     async with MavsdkHub(VehicleClock(1.0)) as hub:
         with pytest.raises(VehicleError, match=rf"uav_2: no heartbeat from an autopilot on {url} within 1 s"):
             await hub.connect(2, url, timeout_s=1.0)
