@@ -6,14 +6,12 @@ from __future__ import annotations
 
 import asyncio
 import json
-from pathlib import Path
 
 import pytest
 
 from swarmctl.vehicles.link import VehicleClock
 from swarmctl.vehicles.mavsdk_link import MavsdkHub, MavsdkLink
 
-REPO = Path(__file__).resolve().parents[2]
 LAND, RTL, BRAKE = 9, 6, 17  # ArduCopter custom modes
 
 

@@ -4,7 +4,6 @@ mission-frame view of a connected drone."""
 from __future__ import annotations
 
 import asyncio
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,8 +11,6 @@ import pytest
 from swarmctl.errors import VehicleError
 from swarmctl.vehicles.link import VehicleClock
 from swarmctl.vehicles.mavsdk_link import MavsdkHub
-
-REPO = Path(__file__).resolve().parents[2]
 
 
 async def test_wrong_sysid_is_a_clear_error(copter_sysid_7):
