@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
+import yaml
 
 from swarmctl.mission import mission_from_dict
 
@@ -18,19 +21,7 @@ def _flush_denormal():
     yield
     torch.set_flush_denormal(False)
 
-TINY = {
-    "name": "tiny",
-    "drones": [{"start_m": [0.0, 0.0]}, {"start_m": [0.0, -3.0]}, {"start_m": [0.0, 3.0]}],
-    "formation": {"targets_m": [[0.0, -5.0], [-4.33, 2.5], [4.33, 2.5]]},
-    "curriculum": {
-        "warmup_episodes": 2,
-        "stages": [
-            {"threshold_m": 3.0, "max_episodes": 6, "success_window": 3},
-            {"threshold_m": 1.0, "max_episodes": 6, "success_window": 3},
-        ],
-    },
-    "training": {"max_steps_per_episode": 15, "num_envs": 4, "learning_starts": 64, "buffer_size": 2000},
-}
+TINY = yaml.safe_load((Path(__file__).with_name("tiny_mission.yaml")).read_text())
 
 
 def tiny_mission(**overrides):
