@@ -9,6 +9,7 @@ import errno
 import importlib.util
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -240,6 +241,12 @@ def test_real_binary_without_copter_defaults_is_refused(triangle, tmp_path: Path
     assert fleet.procs == []
 
 
+def _assert_sysids_match_labels(message: str) -> None:
+    named = re.findall(r"uav_(\d) \(sysid (\d),", message)
+    assert named, message
+    assert all(int(sysid) == int(i) + 1 for i, sysid in named), message
+
+
 def test_crashed_instance_reported_with_exit_code_and_log(triangle, tmp_path: Path) -> None:  # noqa: ANN001
     resolve = _fake_binary(tmp_path, 'echo "fake arducopter $*"\necho "AP: no such frame"\nexit 7\n')
     fleet = L.SitlFleet(triangle, run_dir=tmp_path / "run", binary=Path("x"), resolve=resolve,
@@ -249,8 +256,10 @@ def test_crashed_instance_reported_with_exit_code_and_log(triangle, tmp_path: Pa
         async with fleet:
             pass
 
-    with pytest.raises(VehicleError, match=r"uav_0 \(sysid 1, pid \d+\) exited with code 7 while starting") as e:
+    # All three exit; whichever the poll sees first is named (the order of death is the OS's, not ours).
+    with pytest.raises(VehicleError, match=r"uav_\d \(sysid \d, pid \d+\) exited with code 7 while starting") as e:
         asyncio.run(go())
+    _assert_sysids_match_labels(str(e.value))
     assert "AP: no such frame" in str(e.value) and "--serial0 udpclient:127.0.0.1:" in str(e.value)
     assert f"--defaults {tmp_path}/copter.parm," in str(e.value), "ArduPilot's copter defaults come first"
     assert not L.state_path(tmp_path / "run").exists()
@@ -266,8 +275,9 @@ def test_a_real_binary_killed_by_a_signal_is_reported_as_that_signal(triangle, t
         async with fleet:
             pass
 
-    with pytest.raises(VehicleError, match=r"uav_0 \(sysid 1, pid \d+\) was killed by signal 9 while starting") as e:
+    with pytest.raises(VehicleError, match=r"uav_\d \(sysid \d, pid \d+\) was killed by signal 9 while starting") as e:
         asyncio.run(go())
+    _assert_sysids_match_labels(str(e.value))
     assert "about to be killed" in str(e.value)
     assert all(not L.group_alive(p.pid) for p in fleet.procs)
 
