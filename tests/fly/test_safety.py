@@ -46,14 +46,25 @@ def snap(pos, vel=None, stamp=None, connected=None, now=10.0):
     )
 
 
-def arrays(a):
+def _apart(p):
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(len(p))
+    return bool((d >= 0.01).all())
+
+
+def arrays(a, coord=xy):
     """A drones' positions, pairwise at least 1 cm apart (coincident drones have no direction between them)."""
+    return st.lists(st.tuples(coord, coord), min_size=a, max_size=a).map(np.array).filter(_apart)
 
-    def apart(p):
-        d = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(len(p))
-        return bool((d >= 0.01).all())
 
-    return st.lists(st.tuples(xy, xy), min_size=a, max_size=a).map(np.array).filter(apart)
+# The "pull closer" properties compare a swarm with a contracted copy of itself. The shield's closing test is an
+# exact sign, so the contraction must be exact too: in floats, pos[0] + k * (pos - pos[0]) rounds, and with k = 1
+# it once moved a drone 1e-308 m *away* (a subnormal y rounded to 0), which is no contraction at all. Positions on
+# a 1/1024 m grid and k a multiple of 1/1024 make every product and sum exact (under 2**53).
+grid_xy = st.integers(-6 * 1024, 6 * 1024).map(lambda n: n / 1024.0)
+
+
+def grid_k(lo: float) -> st.SearchStrategy[float]:
+    return st.integers(int(np.ceil(lo * 1024)), 1024).map(lambda n: n / 1024.0)
 
 
 def cmds(a, lo=-4.0, hi=4.0):
@@ -88,7 +99,7 @@ def test_after_shield_no_pair_is_predicted_to_close_in(a, data):
             assert d_min >= min(P.min_separation_m, d_now) - 1e-6
 
 
-@given(p0=st.tuples(xy, xy), p1=st.tuples(xy, xy), k=st.floats(0.05, 1.0), data=st.data())
+@given(p0=st.tuples(grid_xy, grid_xy), p1=st.tuples(grid_xy, grid_xy), k=grid_k(0.05), data=st.data())
 def test_pulling_two_drones_closer_never_relaxes_the_verdict(p0, p1, k, data):
     vel = data.draw(cmds(2, -2, 2))
     cmd = data.draw(cmds(2, -2, 2))
@@ -104,11 +115,11 @@ def test_pulling_two_drones_closer_never_relaxes_the_verdict(p0, p1, k, data):
     assert np.all(np.linalg.norm(v_near.cmd_m_s, axis=-1) <= np.linalg.norm(v_far.cmd_m_s, axis=-1) + 1e-6)
 
 
-@given(a=st.integers(3, 4), k=st.floats(0.1, 1.0), data=st.data())
+@given(a=st.integers(3, 4), k=grid_k(0.1), data=st.data())
 def test_pulling_a_swarm_together_never_removes_the_separation_verdict(a, k, data):
     """With more than two drones the shield's passes interact (slowing one drone changes its other pairs), so
     which pairs end up named can change; that the separation shield fires, and the action, cannot relax."""
-    pos = data.draw(arrays(a))
+    pos = data.draw(arrays(a, grid_xy))
     vel = data.draw(cmds(a, -2, 2))
     cmd = data.draw(cmds(a, -2, 2))
     near = pos[0] + k * (pos - pos[0])
