@@ -35,3 +35,26 @@ def reports_user_errors(fn: Callable[P, R]) -> Callable[P, R]:
             raise typer.Exit(err.exit_code) from None
 
     return wrapper
+
+
+def cancel_on_stop_signals(task) -> None:  # noqa: ANN001 - an asyncio.Task
+    """Ctrl-C (SIGINT) and SIGTERM cancel ``task`` once, so its ``finally`` blocks stop processes or land drones;
+    later signals are ignored while that runs.
+
+    Installed explicitly, because ``asyncio.run``'s own Ctrl-C handling is skipped when the process inherits
+    SIGINT as ignored (any command started in the background by a non-interactive shell, e.g. a CI script):
+    measured here, ``sitl-up`` then never stopped on SIGINT.
+    """
+    import asyncio
+    import signal
+
+    loop = asyncio.get_running_loop()
+    fired: list[str] = []
+
+    def on_signal(name: str) -> None:
+        if not fired:
+            fired.append(name)
+            task.cancel()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, on_signal, sig.name)

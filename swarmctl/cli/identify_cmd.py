@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from swarmctl.cli.boundary import reports_user_errors
+from swarmctl.cli.boundary import cancel_on_stop_signals, reports_user_errors
 from swarmctl.errors import Interrupted, MissionError, SwarmctlError, VehicleError
 
 MissionArg = Annotated[Path, typer.Argument(help="Mission YAML file (its dynamics: block is the starting point).",
@@ -108,13 +108,12 @@ _TIMING = {
 
 async def _fly_async(m, eps, status_ports, plan, log, meta, connect_timeout_s, ready_timeout_s):  # noqa: ANN001, ANN202
     import asyncio
-    import signal
 
     from swarmctl.vehicles.step_test import run_step_test
     from swarmctl.vehicles.swarm import open_swarm
 
-    # SIGTERM cancels the flight like Ctrl-C does, so run_step_test's finally lands the drones.
-    asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, asyncio.current_task().cancel)
+    # Ctrl-C and SIGTERM cancel the flight once, so run_step_test's finally lands the drones.
+    cancel_on_stop_signals(asyncio.current_task())
 
     async with open_swarm(m, eps, connect_timeout_s=connect_timeout_s, ready_timeout_s=ready_timeout_s) as swarm:
         return await run_step_test(swarm, plan, status_ports=status_ports, log_path=log, meta=meta)

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from swarmctl.cli.boundary import reports_user_errors
+from swarmctl.cli.boundary import cancel_on_stop_signals, reports_user_errors
 from swarmctl.cli.mqtt_options import MqttCaOption, MqttCertOption, MqttKeyOption, MqttUrlOption
 from swarmctl.errors import Interrupted
 
@@ -93,7 +93,6 @@ def sitl_up(
     drone once all are ready, then closes. See docs/mqtt.md.
     """
     import asyncio
-    import signal
 
     from rich.console import Console
     from rich.live import Live
@@ -121,9 +120,7 @@ def sitl_up(
         typer.echo(f"warning: telemetry: {text}", err=True)
 
     async def main() -> None:
-        task = asyncio.current_task()
-        loop = asyncio.get_running_loop()
-        loop.add_signal_handler(signal.SIGTERM, task.cancel)
+        cancel_on_stop_signals(asyncio.current_task())
         live = Live(console=err_console, refresh_per_second=4, transient=False)
         with live:
             fleet = SitlFleet(

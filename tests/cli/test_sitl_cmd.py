@@ -112,10 +112,12 @@ def test_detach_then_status_then_down_in_separate_processes(tmp_path: Path) -> N
                 os.killpg(p, signal.SIGKILL)
 
 
-def _start_foreground(tmp_path: Path) -> tuple[subprocess.Popen, list[int]]:
+def _start_foreground(tmp_path: Path, sigint_ignored: bool = False) -> tuple[subprocess.Popen, list[int]]:
     proc = subprocess.Popen(
         [*swarmctl(), "sitl-up", str(TRIANGLE), *FAST, "--run-dir", str(tmp_path), "--base-port", str(free_base_port())],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        # A non-interactive shell starts background commands with SIGINT ignored (e.g. `.ci/run &`).
+        preexec_fn=(lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if sigint_ignored else None,
     )
     end = time.monotonic() + 60
     lines = []
@@ -130,14 +132,23 @@ def _start_foreground(tmp_path: Path) -> tuple[subprocess.Popen, list[int]]:
     raise AssertionError(f"sitl-up never became ready: {lines} {proc.stderr.read()}")
 
 
-def test_foreground_ctrl_c_tears_everything_down(tmp_path: Path) -> None:
-    proc, pids = _start_foreground(tmp_path)
-    assert all(pid_alive(p) for p in pids)
-    assert read_state(tmp_path).detached is False, "the state file exists in the foreground too (for fly)"
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=30)
-    assert proc.returncode == 130 and "every instance" in err
-    assert not any(pid_alive(p) for p in pids) and not state_path(tmp_path).exists()
+@pytest.mark.parametrize("sigint_ignored", [False, True], ids=["sigint-default", "sigint-inherited-ignored"])
+def test_foreground_ctrl_c_tears_everything_down(tmp_path: Path, sigint_ignored: bool) -> None:
+    proc, pids = _start_foreground(tmp_path, sigint_ignored)
+    try:
+        assert all(pid_alive(p) for p in pids)
+        assert read_state(tmp_path).detached is False, "the state file exists in the foreground too (for fly)"
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 130 and "every instance" in err
+        assert not any(pid_alive(p) for p in pids) and not state_path(tmp_path).exists()
+    finally:  # a failed test leaves nothing running
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for p in pids:
+            if pid_alive(p):
+                os.killpg(p, signal.SIGKILL)
 
 
 @pytest.mark.slow
