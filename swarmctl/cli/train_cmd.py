@@ -19,6 +19,8 @@ from swarmctl.errors import CheckpointError, Interrupted, MissionError
 
 MissionFile = Annotated[Path, typer.Argument(help="Mission YAML file.", show_default=False)]
 STARTS = ("fixed", "jitter", "random")
+SITL_EPISODES = 20
+"""``train --backend sitl``'s default episode budget (each episode is up to a minute of vehicle time)."""
 
 
 def _setup_torch() -> None:
@@ -186,6 +188,22 @@ def train(
     checkpoint_every: Annotated[
         int, typer.Option(min=1, help="Write last.pt every this many episodes.")
     ] = 100,
+    init: Annotated[
+        Path | None,
+        typer.Option("--init", help="Start from this checkpoint's networks (a .pt file or a run directory) "
+                     "instead of fresh ones."),
+    ] = None,
+    backend: Annotated[
+        str,
+        typer.Option(
+            help="surrogate: the vectorized surrogate sim. sitl: fine-tune --init's policy on a running "
+            "sitl-up swarm (or the mission's connect URLs), through the safety monitor; slow."
+        ),
+    ] = "surrogate",
+    run_dir: Annotated[
+        Path | None,
+        typer.Option("--run-dir", help="--backend sitl: the sitl-up run directory (default: sitl-up's)."),
+    ] = None,
     mqtt: MqttUrlOption = None,
     mqtt_ca: MqttCaOption = None,
     mqtt_cert: MqttCertOption = None,
@@ -195,8 +213,14 @@ def train(
 
     Writes to the run directory: mission.yaml and fingerprint, metrics.csv (one row per episode), a checkpoint at
     each stage end (stageK.pt) and every --checkpoint-every episodes (last.pt), final.pt and policy.npz (the
-    torch-free actors), a training-curve PNG per stage, eval.json and a trajectory PNG. Ctrl-C saves last.pt and
-    exits (code 130); --resume continues from it.
+    torch-free actors), a training-curve PNG per stage, eval.json and a trajectory PNG. Ctrl-C (or SIGTERM)
+    saves last.pt and exits (code 130); --resume continues from it.
+
+    --backend sitl --init C fine-tunes C on the live swarm: one stage at the final threshold (default
+    20 episodes), constant exploration sigma (the mission's noise.sigma_end), updates from the first
+    full batch, one env. Every command goes through the safety monitor, as in `swarmctl fly`; a monitor that
+    ends the flight lands all, saves last.pt and exits 4. The drones land when training ends. See
+    docs/training.md.
     """
     from rich.console import Console
 
@@ -206,14 +230,37 @@ def train(
     if eval_starts not in STARTS:
         raise MissionError(f"--eval-starts {eval_starts!r} is not one of {', '.join(STARTS)}")
     m = load_mission(mission)
+    if backend not in ("surrogate", "sitl"):
+        raise MissionError(f"--backend {backend!r} is not surrogate or sitl")
+    if init is not None and resume:
+        raise MissionError(
+            "--init and --resume exclude each other",
+            hint="--resume continues a run from its own last.pt; --init starts a new run from another run's weights",
+        )
+    live = backend == "sitl"
+    if live and init is None and not resume:
+        raise MissionError(
+            "--backend sitl fine-tunes a trained policy: it needs --init CHECKPOINT",
+            hint=f"train on the surrogate first (swarmctl train {mission}), then pass --init runs/{m.name}",
+        )
+    if live:  # fine-tuning: one stage at the final threshold
+        no_curriculum = True
+        episodes = SITL_EPISODES if episodes is None else episodes
     _setup_torch()
-    from swarmctl.learn.checkpoint import build_checkpoint, load_checkpoint, save_checkpoint
+    from swarmctl.learn.checkpoint import build_checkpoint, save_checkpoint
     from swarmctl.learn.export import policy_from_checkpoint
-    from swarmctl.learn.trainer import Trainer, append_metrics, read_metrics, write_metrics_header
+    from swarmctl.learn.trainer import Trainer, append_metrics, write_metrics_header
 
-    run_dir = out if out is not None else _default_out(m.name, resume)
-    metrics_path = run_dir / "metrics.csv"
-    last_path = run_dir / "last.pt"
+    run_dir_out = out if out is not None else _default_out(m.name, resume)
+    provenance = {"backend": backend}
+    init_state = None
+    if init is not None:  # checked before any link opens: a bad checkpoint never gets a drone airborne
+        init_path, init_state, notes = _load_init(m, init)
+        provenance["init"] = str(init_path)
+        for note in notes:
+            console.print(f"[yellow]note:[/] {note}")
+    metrics_path = run_dir_out / "metrics.csv"
+    last_path = run_dir_out / "last.pt"
     records_all: list = []
     pending: list = []
 
@@ -229,6 +276,7 @@ def train(
             num_stages=len(tr.stages),
             finished=tr.finished,
             trainer_state=tr.state_dict() if include_trainer else None,
+            provenance=provenance,
         )
 
     def flush_metrics() -> None:
@@ -279,8 +327,8 @@ def train(
         tr = trainer_ref[0]
         st = tr.stages[outcome.index]
         flush_metrics()
-        path = save_checkpoint(run_dir / f"stage{outcome.index + 1}.pt", ckpt_of(tr))
-        _stage_plot(run_dir, [r for r in records_all if r.stage == outcome.index] or [], st)
+        path = save_checkpoint(run_dir_out / f"stage{outcome.index + 1}.pt", ckpt_of(tr))
+        _stage_plot(run_dir_out, [r for r in records_all if r.stage == outcome.index] or [], st)
         verdict = (
             f"converged after {outcome.episodes_to_converge} episodes"
             if outcome.converged
@@ -293,143 +341,234 @@ def train(
         )
 
     from swarmctl.cli.mqtt_options import open_sink_from_options, sink_summary
+    from swarmctl.telemetry.sink import NullSink
 
     sink = open_sink_from_options(mqtt, mission=m, role="train", ca=mqtt_ca, cert=mqtt_cert, key=mqtt_key)
-    trainer = Trainer(
-        m,
-        seed=seed,
-        curriculum=not no_curriculum,
-        max_episodes=episodes,
-        sink=sink,
-        on_episode=on_episode,
-        on_stage_end=on_stage_end,
-    )
-    trainer_ref.append(trainer)
-
-    if resume:
-        if not last_path.is_file():
-            final = run_dir / "final.pt"
-            if not final.is_file():
-                raise CheckpointError(
-                    f"nothing to resume in {run_dir}: no last.pt",
-                    hint="pass the --out directory of an interrupted `swarmctl train` run",
-                )
-            last_path = final
-        ckpt = load_checkpoint(last_path)
-        if ckpt.get("mission_fingerprint") != m.fingerprint():
-            raise CheckpointError(
-                f"{last_path} was trained on mission fingerprint {ckpt.get('mission_fingerprint')}, "
-                f"{mission} now has {m.fingerprint()}",
-                hint="resume with the mission file the run started with (a copy is in the run directory)",
-            )
-        if "trainer" not in ckpt:
-            raise CheckpointError(f"{last_path} has no trainer state to resume from")
-        try:
-            trainer.load_state_dict(ckpt["trainer"])
-        except (ValueError, KeyError) as err:
-            raise CheckpointError(
-                f"cannot resume from {last_path}: {err}",
-                hint="resume with the same options (--no-curriculum, --episodes)",
-            ) from None
-        # metrics.csv may hold episodes written after the checkpoint: keep only those the checkpoint has seen.
-        kept = (
-            [r for r in read_metrics(metrics_path) if int(r["episode"]) <= trainer.episodes]
-            if metrics_path.exists()
-            else []
-        )
-        write_metrics_header(metrics_path)
-        if kept:
-            import csv
-
-            from swarmctl.learn.trainer import METRIC_FIELDS
-
-            with open(metrics_path, "a", newline="") as f:
-                w = csv.writer(f)
-                for r in kept:
-                    w.writerow([r[k] for k in METRIC_FIELDS])
-        console.print(
-            f"resuming {run_dir} at stage {trainer.stage_index + 1}/{len(trainer.stages)}, "
-            f"episode {trainer.episodes}, {trainer.updates} updates, buffer {len(trainer.buffer)}"
-        )
-    else:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(mission, run_dir / "mission.yaml")
-        (run_dir / "fingerprint").write_text(m.fingerprint() + "\n")
-        write_metrics_header(metrics_path)
-
-    console.print(
-        f"training {m.name}: {m.n_drones} drones, stages "
-        f"{[s.threshold_m for s in trainer.stages]} m ({'curriculum' if not no_curriculum else 'no curriculum'}), "
-        f"{trainer.num_envs} envs, {trainer.updates_per_step:g} updates/step, seed {trainer.seed} -> {run_dir}"
-    )
-
-    stop = {"requested": False}
-
-    def on_sigint(signum, frame) -> None:  # noqa: ANN001
-        if stop["requested"]:  # a second Ctrl-C: give up at once
-            raise KeyboardInterrupt
-        stop["requested"] = True
-
-    previous = signal.signal(signal.SIGINT, on_sigint) if _in_main_thread() else None
-    t0 = time.perf_counter()
+    publish = None if isinstance(sink, NullSink) else sink
+    world = None
     try:
-        with progress:
-            result = trainer.run(should_stop=lambda: stop["requested"])
+        if live:
+            from swarmctl.vehicles.live import LiveWorld
+            from swarmctl.vehicles.swarm import endpoints
+
+            eps = endpoints(m, run_dir)
+            provenance["swarm"] = eps.source
+            console.print(f"live swarm: {len(eps.drones)} drones from {eps.source} (speedup {eps.speedup:g}); "
+                          "every command goes through the safety monitor")
+            world = LiveWorld(m, eps, sink=publish)
+        t = m.training
+        trainer = Trainer(
+            m,
+            seed=seed,
+            curriculum=not no_curriculum,
+            max_episodes=episodes,
+            sink=sink,
+            on_episode=on_episode,
+            on_stage_end=on_stage_end,
+            world=world,
+            init_learner_state=init_state,
+            sigma=t.noise.sigma_end if live else None,
+            learning_starts=t.batch_size if live else None,
+            policy_check=not live,
+        )
+        trainer_ref.append(trainer)
+        if resume:
+            last_path = _resume(trainer, m, mission, run_dir_out, backend)
+        else:
+            run_dir_out.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(mission, run_dir_out / "mission.yaml")
+            (run_dir_out / "fingerprint").write_text(m.fingerprint() + "\n")
+            write_metrics_header(metrics_path)
+        start = f"from {provenance['init']}" if "init" in provenance else "from fresh networks"
+        console.print(
+            f"training {m.name} on the {backend}: {m.n_drones} drones, stages "
+            f"{[s.threshold_m for s in trainer.stages]} m ({'curriculum' if not no_curriculum else 'no curriculum'}), "
+            f"{trainer.num_envs} env(s), {trainer.updates_per_step:g} updates/step, seed {trainer.seed}, {start} "
+            f"-> {run_dir_out}"
+        )
+        def on_abort() -> None:  # land first, then save
+            if world is not None:
+                world.close()
+            flush_metrics()
+            save_checkpoint(run_dir_out / "last.pt", ckpt_of(trainer))
+
+        result, wall = _run_trainer(trainer, progress, on_abort)
+        if world is not None:
+            landed = world.close()
+            console.print(f"landed: {landed}")
+        if not result.finished:
+            flush_metrics()
+            save_checkpoint(run_dir_out / "last.pt", ckpt_of(trainer))
+            raise Interrupted(
+                f"training interrupted at stage {trainer.stage_index + 1}, episode {trainer.episodes}; "
+                f"checkpoint saved to {run_dir_out / 'last.pt'}",
+                hint=f"continue with: swarmctl train {mission} --out {run_dir_out} --resume"
+                + (" --backend sitl" if live else ""),
+            )
+        flush_metrics()
+        final_ckpt = ckpt_of(trainer)
+        final_path = save_checkpoint(run_dir_out / "final.pt", final_ckpt)
+        save_checkpoint(run_dir_out / "last.pt", final_ckpt)
+        policy_path = policy_from_checkpoint(final_ckpt).save(run_dir_out / "policy.npz")
+        console.print(
+            f"trained in {wall:.1f} s ({trainer.wall_s:.1f} s in the loop over the whole run), "
+            f"{trainer.episodes} episodes, {trainer.updates} updates"
+        )
+        for o in trainer.outcomes:
+            verdict = (
+                f"converged at episode {o.episodes_to_converge}"
+                if o.converged
+                else f"not converged ({o.episodes})"
+            )
+            console.print(f"  stage {o.index + 1} d_done {o.threshold_m:g} m: {verdict}")
+        try:
+            if eval_episodes > 0:
+                run_evaluation(
+                    m,
+                    policy="maddpg",
+                    checkpoint=final_path,
+                    episodes=eval_episodes,
+                    starts=eval_starts,
+                    seed=trainer.seed + 1000,
+                    json_path=run_dir_out / "eval.json",
+                    plot_path=run_dir_out / "trajectory.png",
+                    console=console,
+                    title=f"final policy on the surrogate: {eval_episodes} episodes, {eval_starts} starts, "
+                    f"success at {m.final_threshold_m:g} m",
+                    sink=publish,
+                )
+        except KeyboardInterrupt:
+            raise Interrupted(
+                f"interrupted during the final evaluation; training finished and is saved in {final_path}",
+                hint=f"evaluate it with: swarmctl eval {mission} --checkpoint {run_dir_out}",
+            ) from None
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGINT, previous)
+        if world is not None:
+            world.close()  # idempotent: lands every drone if anything above failed
         flush_metrics()
         sink.close()
         if (line := sink_summary(sink)) is not None:
             typer.echo(line, err=True)
-    wall = time.perf_counter() - t0
-    if not result.finished:
-        save_checkpoint(last_path if last_path.name == "last.pt" else run_dir / "last.pt", ckpt_of(trainer))
-        raise Interrupted(
-            f"training interrupted at stage {trainer.stage_index + 1}, episode {trainer.episodes}; "
-            f"checkpoint saved to {run_dir / 'last.pt'}",
-            hint=f"continue with: swarmctl train {mission} --out {run_dir} --resume",
-        )
-
-    final_ckpt = ckpt_of(trainer)
-    final_path = save_checkpoint(run_dir / "final.pt", final_ckpt)
-    save_checkpoint(run_dir / "last.pt", final_ckpt)
-    policy_path = policy_from_checkpoint(final_ckpt).save(run_dir / "policy.npz")
-    console.print(
-        f"trained in {wall:.1f} s ({trainer.wall_s:.1f} s in the loop over the whole run), {trainer.episodes} episodes, "
-        f"{trainer.updates} updates"
-    )
-    for o in trainer.outcomes:
-        verdict = (
-            f"converged at episode {o.episodes_to_converge}"
-            if o.converged
-            else f"not converged ({o.episodes})"
-        )
-        console.print(f"  stage {o.index + 1} d_done {o.threshold_m:g} m: {verdict}")
-    try:
-        if eval_episodes > 0:
-            run_evaluation(
-                m,
-                policy="maddpg",
-                checkpoint=final_path,
-                episodes=eval_episodes,
-                starts=eval_starts,
-                seed=trainer.seed + 1000,
-                json_path=run_dir / "eval.json",
-                plot_path=run_dir / "trajectory.png",
-                console=console,
-                title=f"final policy: {eval_episodes} episodes, {eval_starts} starts, success at {m.final_threshold_m:g} m",
-            )
-    except KeyboardInterrupt:
-        raise Interrupted(
-            f"interrupted during the final evaluation; training finished and is saved in {final_path}",
-            hint=f"evaluate it with: swarmctl eval {mission} --checkpoint {run_dir}",
-        ) from None
-    curves = ", ".join(p.name for p in sorted(run_dir.glob("curve_stage*.png")))
+    curves = ", ".join(p.name for p in sorted(run_dir_out.glob("curve_stage*.png")))
     console.print(f"checkpoint: {final_path}")
     console.print(f"numpy policy: {policy_path}")
-    console.print(f"plots: {run_dir}/ ({curves}{', trajectory.png' if eval_episodes > 0 else ''})")
+    console.print(f"plots: {run_dir_out}/ ({curves}{', trajectory.png' if eval_episodes > 0 else ''})")
     console.print(f"metrics: {metrics_path}")
+    if live:
+        console.print(f"evaluate it on the swarm: swarmctl eval {mission} --checkpoint {run_dir_out} --backend sitl")
+
+
+def _load_init(m, init: Path) -> tuple[Path, dict, list[str]]:  # noqa: ANN001
+    """``--init``: the checkpoint's learner state, checked against the mission before anything else starts."""
+    from swarmctl.learn.checkpoint import (
+        check_compatible,
+        layout_of,
+        load_checkpoint,
+        resolve_checkpoint_path,
+    )
+    from swarmctl.learn.maddpg import MADDPG, MADDPGConfig
+
+    path = resolve_checkpoint_path(init)
+    ckpt = load_checkpoint(path)
+    notes = check_compatible(ckpt, m, path)
+    lay = layout_of(m)
+    try:
+        MADDPG(MADDPGConfig.from_mission(m, lay["obs_dim"], lay["joint_obs_dim"])).load_state_dict(ckpt["learner"])
+    except (ValueError, KeyError, TypeError) as err:
+        raise CheckpointError(
+            f"cannot start from {path}: its networks (actor {ckpt.get('actor_sizes')}, critic "
+            f"{ckpt.get('critic_sizes')}) do not fit mission {m.name!r} ({err})",
+            hint="set the mission's training.actor_hidden / critic_hidden to the checkpoint's, or drop --init",
+        ) from None
+    return path, ckpt["learner"], notes
+
+
+def _resume(trainer, m, mission: Path, run_dir: Path, backend: str) -> Path:  # noqa: ANN001
+    """``--resume``: restore the trainer from the run's last.pt (or final.pt); rewrite metrics.csv to match."""
+    from swarmctl.learn.checkpoint import load_checkpoint
+    from swarmctl.learn.trainer import METRIC_FIELDS, read_metrics, write_metrics_header
+
+    last_path = run_dir / "last.pt"
+    metrics_path = run_dir / "metrics.csv"
+    if not last_path.is_file():
+        final = run_dir / "final.pt"
+        if not final.is_file():
+            raise CheckpointError(
+                f"nothing to resume in {run_dir}: no last.pt",
+                hint="pass the --out directory of an interrupted `swarmctl train` run",
+            )
+        last_path = final
+    ckpt = load_checkpoint(last_path)
+    if ckpt.get("mission_fingerprint") != m.fingerprint():
+        raise CheckpointError(
+            f"{last_path} was trained on mission fingerprint {ckpt.get('mission_fingerprint')}, "
+            f"{mission} now has {m.fingerprint()}",
+            hint="resume with the mission file the run started with (a copy is in the run directory)",
+        )
+    was = ckpt.get("provenance", {}).get("backend", "surrogate")
+    if was != backend:
+        raise CheckpointError(f"{last_path} is from a --backend {was} run", hint=f"resume it with --backend {was}")
+    if "trainer" not in ckpt:
+        raise CheckpointError(f"{last_path} has no trainer state to resume from")
+    try:
+        trainer.load_state_dict(ckpt["trainer"])
+    except (ValueError, KeyError) as err:
+        raise CheckpointError(
+            f"cannot resume from {last_path}: {err}",
+            hint="resume with the same options (--no-curriculum, --episodes)",
+        ) from None
+    # metrics.csv may hold episodes written after the checkpoint: keep only those the checkpoint has seen.
+    kept = (
+        [r for r in read_metrics(metrics_path) if int(r["episode"]) <= trainer.episodes]
+        if metrics_path.exists()
+        else []
+    )
+    write_metrics_header(metrics_path)
+    if kept:
+        import csv
+
+        with open(metrics_path, "a", newline="") as f:
+            w = csv.writer(f)
+            for r in kept:
+                w.writerow([r[k] for k in METRIC_FIELDS])
+    from rich.console import Console
+
+    Console().print(
+        f"resuming {run_dir} at stage {trainer.stage_index + 1}/{len(trainer.stages)}, "
+        f"episode {trainer.episodes}, {trainer.updates} updates, buffer {len(trainer.buffer)}"
+    )
+    return last_path
+
+
+def _run_trainer(trainer, progress, on_abort):  # noqa: ANN001, ANN202
+    """Run until done or stopped. The first Ctrl-C or SIGTERM asks the loop to stop after its current step (the
+    caller lands and saves last.pt); a second Ctrl-C gives up at once. A safety monitor that ends a live flight
+    calls ``on_abort`` (land, save last.pt) and re-raises ``FlightAborted`` (exit code 4)."""
+    from swarmctl.errors import FlightAborted
+
+    stop = {"requested": False}
+
+    def on_signal(signum, frame) -> None:  # noqa: ANN001
+        if stop["requested"] and signum == signal.SIGINT:  # a second Ctrl-C: give up at once
+            raise KeyboardInterrupt
+        stop["requested"] = True
+
+    previous = {}
+    if _in_main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, on_signal)
+    t0 = time.perf_counter()
+    try:
+        with progress:
+            result = trainer.run(should_stop=lambda: stop["requested"])
+    except FlightAborted as err:
+        on_abort()
+        raise FlightAborted(f"{err.message}; the drones were landed and the training so far saved to last.pt",
+                            hint=err.hint) from None
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return result, time.perf_counter() - t0
 
 
 def _in_main_thread() -> bool:

@@ -8,7 +8,9 @@ A checkpoint is a ``torch.save`` of a dict of plain values and tensors (never pi
   sizes, the action scale (``max_speed_m_s``: action 1 = this many m/s) and the control period;
 - the curriculum stage it was taken at (``stage_index``, ``threshold_m``, ``num_stages``, ``finished``);
 - ``learner``: actors, critics, targets, Adam states (``MADDPG.state_dict``);
-- optionally ``trainer``: counters, stage windows, RNG states and the replay buffer, for ``--resume``.
+- optionally ``trainer``: counters, stage windows, RNG states and the replay buffer, for ``--resume``;
+- optionally ``provenance``: where the weights came from (``backend``: surrogate or sitl; ``init``: the
+  checkpoint a run started from; ``swarm``: the live swarm it was fine-tuned on). Plain strings.
 
 A file that is not a checkpoint, is truncated or corrupt, or does not fit the mission (another drone count or
 observation layout) raises ``CheckpointError`` (exit code 2) naming the file and the mismatch.
@@ -53,6 +55,7 @@ def build_checkpoint(
     num_stages: int,
     finished: bool,
     trainer_state: dict | None = None,
+    provenance: dict[str, str] | None = None,
 ) -> dict[str, Any]:
     """Assemble the checkpoint dict (see the module docstring)."""
     ckpt: dict[str, Any] = {
@@ -73,6 +76,8 @@ def build_checkpoint(
     }
     if trainer_state is not None:
         ckpt["trainer"] = trainer_state
+    if provenance:
+        ckpt["provenance"] = {str(k): str(v) for k, v in provenance.items()}
     return ckpt
 
 

@@ -19,6 +19,12 @@ early; a checkpoint (``state_dict``) holds the weights, optimisers, buffer, coun
 RNG. Episodes in flight when a checkpoint is taken are dropped (their transitions stay in the buffer): every
 ``run`` call starts fresh episodes in all envs from the trainer's RNG, so a trainer restored from a checkpoint
 continues exactly as the interrupted trainer itself would have.
+
+Fine-tuning on a live swarm (``swarmctl train --backend sitl --init C``): pass ``world`` (a
+``swarmctl.vehicles.live.LiveWorld``, E = 1), ``init_learner_state`` (the checkpoint's learner), and usually a
+constant small ``sigma``, a ``learning_starts`` of one batch and ``policy_check=False``. The loop is the same
+code; only the world moves real (or SITL) copters, through the safety monitor. The trainer never imports
+the vehicle code: the world is handed in.
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ import numpy as np
 import torch
 
 from swarmctl.envs.formation import FormationEnv
+from swarmctl.envs.world import World
 from swarmctl.learn.buffer import ReplayBuffer
 from swarmctl.learn.curriculum import Stage, StageOutcome, StageTracker, plan_stages
 from swarmctl.learn.maddpg import MADDPG, ExplorationNoise, MADDPGConfig, NoiseSchedule, noisy_actions
@@ -111,6 +118,13 @@ class Trainer:
         sink: telemetry; ``training_progress`` is called once per finished episode.
         on_episode: called with every ``EpisodeRecord`` (the CLI's progress display and CSV writer).
         on_stage_end: called with each ``StageOutcome`` when a stage ends (the CLI saves a checkpoint and plot).
+        world: collect from this world instead of ``training.num_envs`` surrogate envs (a live swarm).
+        init_learner_state: start from these networks, targets and Adam states (``MADDPG.state_dict()``, as in a
+            checkpoint's ``learner``) instead of a fresh initialisation.
+        sigma: a constant exploration sigma instead of the mission's decay schedule.
+        learning_starts: overrides ``training.learning_starts`` (never below one batch).
+        policy_check: promotion also needs the noise-free policy to succeed on fresh surrogate episodes (see
+            ``StageTracker``). False for a live world: surrogate episodes say nothing about it.
     """
 
     def __init__(
@@ -123,6 +137,11 @@ class Trainer:
         sink: TelemetrySink | None = None,
         on_episode: Callable[[EpisodeRecord], None] | None = None,
         on_stage_end: Callable[[StageOutcome], None] | None = None,
+        world: World | None = None,
+        init_learner_state: dict | None = None,
+        sigma: float | None = None,
+        learning_starts: int | None = None,
+        policy_check: bool = True,
     ) -> None:
         t = mission.training
         self.mission = mission
@@ -132,17 +151,21 @@ class Trainer:
         self.sink = sink or NullSink()
         self.on_episode = on_episode
         self.on_stage_end = on_stage_end
-        self.num_envs = t.num_envs
         self.env = FormationEnv(
             mission,
-            num_envs=t.num_envs,
+            num_envs=None if world is not None else t.num_envs,
+            world=world,
             threshold_m=self.stages[0].threshold_m,
             starts=t.starts,
             seed=self.seed,
         )
+        self.num_envs = self.env.num_envs
         a = mission.n_drones
         self.cfg = MADDPGConfig.from_mission(mission, self.env.obs_dim, self.env.joint_obs_dim)
         self.learner = MADDPG(self.cfg, seed=self.seed)
+        if init_learner_state is not None:
+            self.learner.load_state_dict(init_learner_state)
+        self.policy_check = policy_check
         self.shares_joint_obs = mission.observation == "joint"
         self.buffer = ReplayBuffer(
             t.buffer_size, a, self.env.joint_obs_dim, self.env.obs_dim, shares_joint_obs=self.shares_joint_obs
@@ -150,10 +173,14 @@ class Trainer:
         self.batch = self.buffer.new_batch(t.batch_size)
         self.rng = np.random.default_rng(self.seed + 1)  # noise and env reset seeds
         self.sample_gen = torch.Generator().manual_seed(self.seed + 2)  # minibatch indices
-        self.noise = ExplorationNoise(t.noise.kind, (t.num_envs, a, 2), t.noise.ou_theta, self.rng)
-        self.schedule = NoiseSchedule(t.noise.sigma_start, t.noise.sigma_end, t.noise.decay_episodes)
+        self.noise = ExplorationNoise(t.noise.kind, (self.num_envs, a, 2), t.noise.ou_theta, self.rng)
+        if sigma is None:
+            self.schedule = NoiseSchedule(t.noise.sigma_start, t.noise.sigma_end, t.noise.decay_episodes)
+        else:
+            self.schedule = NoiseSchedule(float(sigma), float(sigma), 1)
         self.updates_per_step = float(t.updates_per_step)
-        self.learning_starts = max(int(t.learning_starts), t.batch_size)
+        self.learning_starts = max(int(t.learning_starts if learning_starts is None else learning_starts),
+                                   t.batch_size)
         # counters (all restored by load_state_dict)
         self.stage_index = 0
         self.tracker = StageTracker(self.stages[0])
@@ -260,7 +287,7 @@ class Trainer:
                 for i in np.flatnonzero(ended):
                     if self.tracker.done:
                         break  # the stage ended on an earlier env of this step: drop the rest
-                    self.tracker.record(bool(info["success"][i]), check=self._policy_check)
+                    self.tracker.record(bool(info["success"][i]), check=self._policy_check if self.policy_check else None)
                     self.episodes += 1
                     rec = EpisodeRecord(
                         episode=self.episodes,

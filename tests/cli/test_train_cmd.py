@@ -227,3 +227,35 @@ def test_importing_the_command_module_does_not_import_torch() -> None:
     code = "import sys, swarmctl.cli.app; print('torch' in sys.modules, 'matplotlib' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     assert out.stdout.split()[0] == "False"
+
+
+def test_backend_and_init_flags_are_checked_before_anything_starts(trained, tmp_path) -> None:
+    mission, out, _ = trained
+    r = runner.invoke(app, ["train", str(mission), "--backend", "sitl", "--out", str(tmp_path / "a")])
+    assert r.exit_code == 2 and "--backend sitl fine-tunes a trained policy: it needs --init" in r.output
+    assert "Traceback" not in r.output and not (tmp_path / "a").exists()
+    r = runner.invoke(app, ["train", str(mission), "--backend", "gazebo"])
+    assert r.exit_code == 2 and "--backend 'gazebo' is not surrogate or sitl" in r.output
+    r = runner.invoke(app, ["train", str(mission), "--init", str(out), "--resume", "--out", str(out)])
+    assert r.exit_code == 2 and "--init and --resume exclude each other" in r.output
+    narrow = _write(tmp_path, dict(TINY, training={**TINY["training"], "actor_hidden": [32, 16]}), "narrow.yaml")
+    r = runner.invoke(app, ["train", str(narrow), "--init", str(out), "--out", str(tmp_path / "b")])
+    assert r.exit_code == 2 and f"cannot start from {out / 'final.pt'}" in r.output and "do not fit" in r.output
+    assert not (tmp_path / "b").exists()
+    # sitl with a good --init but no swarm: a clear error naming where it looked, nothing written
+    r = runner.invoke(app, ["train", str(mission), "--backend", "sitl", "--init", str(out), "--run-dir",
+                            str(tmp_path / "no-swarm"), "--out", str(tmp_path / "c")])
+    assert r.exit_code == 2 and "no running SITL fleet in" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "c").exists()
+
+
+def test_init_on_the_surrogate_records_where_the_weights_came_from(trained, tmp_path) -> None:
+    import torch
+
+    mission, out, _ = trained
+    r = runner.invoke(app, ["train", str(mission), "--init", str(out), "--no-curriculum", "--episodes", "2",
+                            "--eval-episodes", "0", "--out", str(tmp_path / "warm")])
+    assert r.exit_code == 0, r.output
+    assert "training tiny on the surrogate" in r.output
+    ckpt = torch.load(tmp_path / "warm" / "final.pt", weights_only=True)
+    assert ckpt["provenance"] == {"backend": "surrogate", "init": str(out / "final.pt")}

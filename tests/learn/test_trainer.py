@@ -196,3 +196,17 @@ def test_other_observation_layouts_train_and_store_actor_obs(mode: str) -> None:
     obs = rows[:, lay.obs].view(-1, a, lay.obs_dim)
     x = rows[:, lay.x].view(-1, a, 4)
     torch.testing.assert_close(obs[:, :, :4], x)
+
+
+def test_init_learner_state_starts_from_those_networks_and_fine_tune_options_apply(tiny) -> None:
+    donor = Trainer(tiny, seed=3)
+    donor.run(max_wall_s=0.5)  # some updates, so its weights are not an initialisation
+    state = donor.learner.state_dict()
+    tr = Trainer(tiny, seed=4, init_learner_state=state, sigma=0.07, learning_starts=0, policy_check=False)
+    for name in ("actor_params", "critic_params", "actor_target", "critic_target"):
+        assert torch.equal(getattr(tr.learner, name), state[name]), name
+    fresh = Trainer(tiny, seed=4)
+    assert not torch.equal(fresh.learner.actor_params, state["actor_params"])
+    assert tr.schedule.sigma(0) == tr.schedule.sigma(500) == 0.07
+    assert tr.learning_starts == tiny.training.batch_size  # never below one batch
+    assert tr.policy_check is False and fresh.policy_check is True

@@ -1,0 +1,69 @@
+"""`swarmctl train --backend sitl --init C`: MADDPG fine-tuning on a live swarm (the surrogate copter fleet).
+
+The same trainer and FormationEnv code as on the surrogate; the world is ``LiveWorld``, so every command goes
+through the safety monitor and the drones really take off, fly the episodes and land."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from typer.testing import CliRunner
+
+from swarmctl.cli.app import app
+from swarmctl.mission import load_mission
+
+REPO = Path(__file__).resolve().parents[2]
+runner = CliRunner()
+
+
+@pytest.fixture
+def mission_path(tmp_path: Path) -> Path:
+    """The flight-test triangle with short episodes and one small batch, so a few live episodes do updates."""
+    raw = yaml.safe_load((REPO / "missions" / "triangle.yaml").read_text())
+    raw["name"] = "finetune-test"
+    raw["safety"] = {"telemetry_timeout_s": 4.0, "hold_grace_s": 3.0}  # as tests/fly/conftest.py's missions
+    raw["training"] = {"max_steps_per_episode": 12, "batch_size": 8, "num_envs": 4, "buffer_size": 2000,
+                       "learning_starts": 32}
+    raw["curriculum"] = {"warmup_episodes": 1,
+                         "stages": [{"threshold_m": 3.0, "max_episodes": 3, "success_window": 3},
+                                    {"threshold_m": 1.0, "max_episodes": 3, "success_window": 3}]}
+    path = tmp_path / "finetune-test.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    load_mission(path)
+    return path
+
+
+def test_fine_tuning_on_the_live_swarm_updates_the_policy_and_lands(fleet, mission_path: Path, tmp_path: Path):
+    base = tmp_path / "base"
+    r = runner.invoke(app, ["train", str(mission_path), "--out", str(base), "--eval-episodes", "0"])
+    assert r.exit_code == 0, r.output
+    init = torch.load(base / "final.pt", weights_only=True)
+
+    out = tmp_path / "ft"
+    r = runner.invoke(app, ["train", str(mission_path), "--backend", "sitl", "--init", str(base), "--run-dir",
+                            str(fleet.run_dir), "--out", str(out), "--episodes", "3", "--eval-episodes", "5"])
+    assert r.exit_code == 0, r.output
+    text = " ".join(r.output.split())
+    assert "training finetune-test on the sitl" in text and "1 env(s)" in text
+    assert "landed: [True, True, True]" in text
+    assert "swarmctl eval" in text and "--backend sitl" in text
+
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["episode"]) for r in rows] == [1, 2, 3]
+    assert rows[0]["warmup"] == "True" and int(rows[0]["updates"]) == 0  # the warm-up episode only collects
+    assert int(rows[-1]["updates"]) > 0, "live transitions fed gradient updates"
+    assert {float(r["threshold_m"]) for r in rows} == {1.0}  # one stage, at the final threshold
+    assert {float(r["sigma"]) for r in rows} == {0.05}  # the mission's noise.sigma_end, constant
+
+    ckpt = torch.load(out / "final.pt", weights_only=True)
+    assert ckpt["provenance"]["backend"] == "sitl"
+    assert ckpt["provenance"]["init"] == str(base / "final.pt")
+    assert str(fleet.run_dir) in ckpt["provenance"]["swarm"]
+    assert not torch.equal(ckpt["learner"]["actor_params"], init["learner"]["actor_params"])
+    for name in ("policy.npz", "eval.json", "last.pt"):
+        assert (out / name).is_file(), name
