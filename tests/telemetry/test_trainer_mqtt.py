@@ -64,17 +64,21 @@ def test_train_cli_publishes_with_mqtt(broker: Broker, paho_subscriber, tmp_path
     sub = paho_subscriber(broker.cfg("monitor"), "swarmctl/swarm/train-cli/#")
     result = CliRunner().invoke(
         app,
-        ["train", str(mission), "--episodes", "2", "--eval-episodes", "0", "--out", str(tmp_path / "run"),
+        ["train", str(mission), "--episodes", "2", "--eval-episodes", "3", "--out", str(tmp_path / "run"),
          "--mqtt", broker.url("vehicle")],
         env={"SWARMCTL_MQTT_URL": ""},
     )
     assert result.exit_code == 0, result.output
-    assert "telemetry: 2 messages sent, 0 dropped" in result.output
+    assert "telemetry: 0 messages sent" not in result.output and ", 0 dropped" in result.output
     deadline = time.monotonic() + 5.0
     while time.monotonic() < deadline and not any(t.endswith("/status") and b["reason"] == "closed"
                                                    for _, t, b in sub.snapshot()):
         time.sleep(0.05)
     msgs = sub.snapshot()
-    assert [b["episode"] for _, t, b in msgs if t.endswith("/training")] == [1, 2]
+    training = [b for _, t, b in msgs if t.endswith("/training")]
+    assert [b["episode"] for b in training if "phase" not in b.get("extra", {})] == [1, 2]
+    # the final evaluation publishes on the same topic, phase "eval", ending with its summary
+    final = [b for b in training if b.get("extra", {}).get("phase") == "eval" and b["extra"]["final"]]
+    assert len(final) == 1 and final[0]["extra"]["episodes"] == 3 and final[0]["extra"]["backend"] == "surrogate"
     assert [(b["state"], b["role"]) for _, t, b in msgs if t.endswith("/status")] == [
         ("online", "train"), ("offline", "train")]
