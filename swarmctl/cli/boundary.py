@@ -34,7 +34,26 @@ def reports_user_errors(fn: Callable[P, R]) -> Callable[P, R]:
             print(format_error(err), file=sys.stderr)
             raise typer.Exit(err.exit_code) from None
 
+    wrapper.__doc__ = reflow_help(fn.__doc__)
     return wrapper
+
+
+def reflow_help(doc: str | None) -> str | None:
+    """A command docstring with each plain paragraph on one line, so ``--help`` wraps it to the terminal
+    (Typer keeps the source's line breaks after the first paragraph). Paragraphs with list items or indented
+    lines are kept as written."""
+    if not doc:
+        return doc
+    import inspect
+
+    out = []
+    for para in inspect.cleandoc(doc).split("\n\n"):
+        lines = para.splitlines()
+        if any(line.lstrip().startswith(("- ", "* ")) or line.startswith(" ") for line in lines):
+            out.append(para)
+        else:
+            out.append(" ".join(line.strip() for line in lines))
+    return "\n\n".join(out)
 
 
 def cancel_on_stop_signals(task) -> None:  # noqa: ANN001 - an asyncio.Task

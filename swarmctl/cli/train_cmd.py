@@ -21,6 +21,8 @@ MissionFile = Annotated[Path, typer.Argument(help="Mission YAML file.", show_def
 STARTS = ("fixed", "jitter", "random")
 SITL_EPISODES = 20
 """``train --backend sitl``'s default episode budget (each episode is up to a minute of vehicle time)."""
+SITL_WARMUP_EPISODES = 2
+"""``train --backend sitl``'s default warm-up: the checkpoint already flies, so a short one fills the buffer."""
 
 
 def _setup_torch() -> None:
@@ -188,6 +190,11 @@ def train(
     checkpoint_every: Annotated[
         int, typer.Option(min=1, help="Write last.pt every this many episodes.")
     ] = 100,
+    warmup_episodes: Annotated[
+        int | None,
+        typer.Option("--warmup-episodes", min=0, help="Warm-up episodes per stage (noise, no updates); default: "
+                     "the mission's curriculum.warmup_episodes, or 2 with --backend sitl."),
+    ] = None,
     init: Annotated[
         Path | None,
         typer.Option("--init", help="Start from this checkpoint's networks (a .pt file or a run directory) "
@@ -217,7 +224,7 @@ def train(
     saves last.pt and exits (code 130); --resume continues from it.
 
     --backend sitl --init C fine-tunes C on the live swarm: one stage at the final threshold (default
-    20 episodes), constant exploration sigma (the mission's noise.sigma_end), updates from the first
+    20 episodes, 2 of them warm-up), constant exploration sigma (the mission's noise.sigma_end), updates from the first
     full batch, one env. Every command goes through the safety monitor, as in `swarmctl fly`; a monitor that
     ends the flight lands all, saves last.pt and exits 4. The drones land when training ends. See
     docs/training.md.
@@ -246,6 +253,7 @@ def train(
     if live:  # fine-tuning: one stage at the final threshold
         no_curriculum = True
         episodes = SITL_EPISODES if episodes is None else episodes
+        warmup_episodes = SITL_WARMUP_EPISODES if warmup_episodes is None else warmup_episodes
     _setup_torch()
     from swarmctl.learn.checkpoint import build_checkpoint, save_checkpoint
     from swarmctl.learn.export import policy_from_checkpoint
@@ -370,6 +378,7 @@ def train(
             sigma=t.noise.sigma_end if live else None,
             learning_starts=t.batch_size if live else None,
             policy_check=not live,
+            warmup_episodes=warmup_episodes,
         )
         trainer_ref.append(trainer)
         if resume:

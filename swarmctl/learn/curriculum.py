@@ -28,7 +28,8 @@ class Stage:
     warmup_episodes: int
 
 
-def plan_stages(mission, curriculum: bool = True, max_episodes: int | None = None) -> list[Stage]:  # noqa: ANN001
+def plan_stages(mission, curriculum: bool = True, max_episodes: int | None = None,  # noqa: ANN001
+                warmup_episodes: int | None = None) -> list[Stage]:
     """The stages to train.
 
     Args:
@@ -36,9 +37,11 @@ def plan_stages(mission, curriculum: bool = True, max_episodes: int | None = Non
         curriculum: False trains directly at the final threshold (one stage, the final stage's promotion rule,
             and the sum of all stages' ``max_episodes`` as its budget).
         max_episodes: overrides every stage's ``max_episodes`` (``swarmctl train --episodes N``).
+        warmup_episodes: overrides ``curriculum.warmup_episodes`` (``swarmctl train --warmup-episodes N``).
     """
     c = mission.curriculum
     specs = list(c.stages)
+    warmup = c.warmup_episodes if warmup_episodes is None else int(warmup_episodes)
     if curriculum:
         stages = [
             Stage(
@@ -47,7 +50,7 @@ def plan_stages(mission, curriculum: bool = True, max_episodes: int | None = Non
                 max_episodes=max_episodes if max_episodes is not None else s.max_episodes,
                 success_window=s.success_window,
                 promote_success_rate=s.promote_success_rate,
-                warmup_episodes=c.warmup_episodes,
+                warmup_episodes=warmup,
             )
             for i, s in enumerate(specs)
         ]
@@ -61,7 +64,7 @@ def plan_stages(mission, curriculum: bool = True, max_episodes: int | None = Non
                 max_episodes=budget,
                 success_window=last.success_window,
                 promote_success_rate=last.promote_success_rate,
-                warmup_episodes=c.warmup_episodes,
+                warmup_episodes=warmup,
             )
         ]
     return stages

@@ -125,6 +125,7 @@ class Trainer:
         learning_starts: overrides ``training.learning_starts`` (never below one batch).
         policy_check: promotion also needs the noise-free policy to succeed on fresh surrogate episodes (see
             ``StageTracker``). False for a live world: surrogate episodes say nothing about it.
+        warmup_episodes: overrides ``curriculum.warmup_episodes`` for every stage.
     """
 
     def __init__(
@@ -142,12 +143,13 @@ class Trainer:
         sigma: float | None = None,
         learning_starts: int | None = None,
         policy_check: bool = True,
+        warmup_episodes: int | None = None,
     ) -> None:
         t = mission.training
         self.mission = mission
         self.seed = t.seed if seed is None else int(seed)
         self.curriculum = curriculum
-        self.stages: list[Stage] = plan_stages(mission, curriculum, max_episodes)
+        self.stages: list[Stage] = plan_stages(mission, curriculum, max_episodes, warmup_episodes)
         self.sink = sink or NullSink()
         self.on_episode = on_episode
         self.on_stage_end = on_stage_end

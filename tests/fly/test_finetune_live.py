@@ -45,7 +45,8 @@ def test_fine_tuning_on_the_live_swarm_updates_the_policy_and_lands(fleet, missi
 
     out = tmp_path / "ft"
     r = runner.invoke(app, ["train", str(mission_path), "--backend", "sitl", "--init", str(base), "--run-dir",
-                            str(fleet.run_dir), "--out", str(out), "--episodes", "3", "--eval-episodes", "5"])
+                            str(fleet.run_dir), "--out", str(out), "--episodes", "3", "--warmup-episodes", "1",
+                            "--eval-episodes", "5"])
     assert r.exit_code == 0, r.output
     text = " ".join(r.output.split())
     assert "training finetune-test on the sitl" in text and "1 env(s)" in text
