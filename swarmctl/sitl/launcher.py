@@ -21,6 +21,7 @@ import contextlib
 import errno
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -43,6 +44,8 @@ DEFAULT_SPEEDUP = 1.0
 DEFAULT_TIMEOUT_S = 120.0
 DEFAULT_SURROGATE_BOOT_DELAY_S = 20.0
 TERM_GRACE_S = 5.0
+AUTO_PORT_TRIES = 20
+"""``SitlFleet(flight_base_port=None)``: random port bases tried before giving up."""
 # Shipped inside the package (so a non-editable install has it); the repo's sitl/swarm.parm links to it.
 SWARM_PARM = Path(__file__).resolve().parents[1] / "data" / "swarm.parm"
 
@@ -533,6 +536,9 @@ class SitlFleet:
             fleet.state.instances[0].mavsdk_url  # 'udpin://127.0.0.1:14540'
 
     ``close()`` is idempotent; leaving the block (also by an exception or cancellation) closes.
+
+    ``flight_base_port=None`` picks free ports: a random base in 20000-59990 whose flight and status ports are
+    all free, tried up to ``AUTO_PORT_TRIES`` times (tests, and several swarms on one machine).
     """
 
     def __init__(
@@ -545,7 +551,7 @@ class SitlFleet:
         mission_path: Path | None = None,
         speedup: float = DEFAULT_SPEEDUP,
         gcs: str | None = None,
-        flight_base_port: int = DEFAULT_FLIGHT_BASE_PORT,
+        flight_base_port: int | None = DEFAULT_FLIGHT_BASE_PORT,
         status_base_port: int | None = None,
         instance_base: int = 0,
         timeout_s: float = DEFAULT_TIMEOUT_S,
@@ -622,12 +628,22 @@ class SitlFleet:
                     hint="put ArduPilot's Tools/autotest/default_params/copter.parm beside the binary, or use the "
                     "downloaded binary (`swarmctl sitl-fetch`), which comes with it; see docs/sitl-binaries.md",
                 )
-        self.plans = plan_fleet(
-            self.mission, self.run_dir, binary=binary_path, copter_defaults=copter_defaults, speedup=self.speedup,
-            flight_base_port=self.flight_base_port, status_base_port=self.status_base_port,
-            instance_base=self.instance_base, gcs=self.gcs, boot_delay_s=self.boot_delay_s,
-        )
-        check_ports(self.plans, real_binary=not self.surrogate)
+        auto_ports = self.flight_base_port is None
+        pick = random.SystemRandom()
+        for attempt in range(AUTO_PORT_TRIES if auto_ports else 1):
+            if auto_ports:
+                self.flight_base_port, self.status_base_port = pick.randrange(20000, 60000 - 200, 10), None
+            self.plans = plan_fleet(
+                self.mission, self.run_dir, binary=binary_path, copter_defaults=copter_defaults,
+                speedup=self.speedup, flight_base_port=self.flight_base_port, status_base_port=self.status_base_port,
+                instance_base=self.instance_base, gcs=self.gcs, boot_delay_s=self.boot_delay_s,
+            )
+            try:
+                check_ports(self.plans, real_binary=not self.surrogate)
+                break
+            except VehicleError:
+                if not auto_ports or attempt == AUTO_PORT_TRIES - 1:
+                    raise
         write_param_files(self.mission, self.plans, self.speedup)
         self.status = [InstanceStatus(p.drone_id, p.sysid) for p in self.plans]
         # Bind the status ports before the instances start, so no early message is lost.

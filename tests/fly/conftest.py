@@ -4,14 +4,12 @@ and a test mission with timeouts sized for a shared, busy 2-core machine at SITL
 from __future__ import annotations
 
 import os
-import random
 import signal
 from pathlib import Path
 
 import pytest
 import yaml
 
-from swarmctl.errors import VehicleError
 from swarmctl.mission import load_mission
 
 REPO = Path(__file__).resolve().parents[2]
@@ -31,23 +29,13 @@ def write_mission(tmp_path: Path, name: str = "fly-test", **safety) -> Path:
 
 
 async def start_fleet(mission_path: Path, run_dir: Path, speedup: float = SPEEDUP):  # noqa: ANN201
-    """Start a surrogate fleet on free ports (random base, retried if taken); returns the entered SitlFleet."""
+    """Start a surrogate fleet on free ports (``SitlFleet`` picks them); returns the entered SitlFleet."""
     from swarmctl.sitl.launcher import SitlFleet
 
-    mission = load_mission(mission_path)
-    last: Exception | None = None
-    for _ in range(8):
-        base = random.randrange(20000, 40000, 10)
-        fleet = SitlFleet(mission, run_dir=run_dir, surrogate=True, speedup=speedup, mission_path=mission_path,
-                          flight_base_port=base, status_base_port=base + 5, boot_delay_s=4.0, timeout_s=60.0)
-        try:
-            await fleet.__aenter__()
-            return fleet
-        except VehicleError as err:
-            if "ports in use" not in str(err):
-                raise
-            last = err
-    raise AssertionError(f"no free ports for the fleet: {last}")
+    fleet = SitlFleet(load_mission(mission_path), run_dir=run_dir, surrogate=True, speedup=speedup,
+                      mission_path=mission_path, flight_base_port=None, boot_delay_s=4.0, timeout_s=60.0)
+    await fleet.__aenter__()
+    return fleet
 
 
 @pytest.fixture

@@ -16,7 +16,6 @@ from pathlib import Path
 
 import pytest
 
-from swarmctl.errors import VehicleError
 from swarmctl.mission import load_mission
 from swarmctl.telemetry.flightlog import read_flightlog
 
@@ -41,18 +40,9 @@ async def start_real_fleet(tmp_path: Path):  # noqa: ANN201 - (Mission, Path, Si
     mission_path = tmp_path / "triangle-sitl.yaml"
     mission_path.write_text(yaml.safe_dump(raw))
     mission = load_mission(mission_path)
-    fleet = None
-    for _ in range(6):
-        base = random.randrange(20000, 40000, 10)
-        fleet = SitlFleet(mission, run_dir=tmp_path / "sitl", surrogate=False, speedup=5.0, timeout_s=240,
-                          mission_path=mission_path, flight_base_port=base, status_base_port=base + 5,
-                          instance_base=random.randrange(10, 60))
-        try:
-            await fleet.__aenter__()
-            break
-        except VehicleError as err:
-            if "ports in use" not in str(err):
-                raise
+    fleet = SitlFleet(mission, run_dir=tmp_path / "sitl", surrogate=False, speedup=5.0, timeout_s=240,
+                      mission_path=mission_path, flight_base_port=None, instance_base=random.randrange(10, 60))
+    await fleet.__aenter__()
     assert fleet is not None and fleet.state is not None
     return mission, mission_path, fleet
 

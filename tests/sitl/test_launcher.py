@@ -9,6 +9,7 @@ import errno
 import importlib.util
 import json
 import os
+import random
 import re
 import signal
 import socket
@@ -245,6 +246,34 @@ def _assert_sysids_match_labels(message: str) -> None:
     named = re.findall(r"uav_(\d) \(sysid (\d),", message)
     assert named, message
     assert all(int(sysid) == int(i) + 1 for i, sysid in named), message
+
+
+def test_free_ports_are_picked_and_a_taken_base_is_retried(
+    triangle, tmp_path: Path, monkeypatch: pytest.MonkeyPatch  # noqa: ANN001
+) -> None:
+    real_check, bases = L.check_ports, []
+
+    def check_ports(plans, *, real_binary):  # noqa: ANN001, ANN202 - the first base is "taken"
+        bases.append(plans[0].flight_port)
+        if len(bases) == 1:
+            raise VehicleError("ports in use, nothing was started: uav_0: udp 127.0.0.1:1 (flight link) is in use")
+        return real_check(plans, real_binary=real_binary)
+
+    monkeypatch.setattr(L, "check_ports", check_ports)
+    fleet = L.SitlFleet(triangle, run_dir=tmp_path / "run", binary=Path("x"), flight_base_port=None,
+                        instance_base=random.randrange(10, 60),  # RC input ports (5501 + 10 n) stay free
+                        resolve=_fake_binary(tmp_path, "exit 7\n"), timeout_s=10)
+
+    async def go() -> None:
+        async with fleet:
+            pass
+
+    with pytest.raises(VehicleError, match="exited with code 7"):  # started on the second base
+        asyncio.run(go())
+    assert len(bases) == 2 and bases[0] != bases[1]
+    for p in fleet.plans:
+        assert 20000 <= p.flight_port < 60000 and p.status_port == p.flight_port + 100
+    assert [p.flight_port for p in fleet.plans] == [bases[1] + i for i in range(3)]
 
 
 def test_crashed_instance_reported_with_exit_code_and_log(triangle, tmp_path: Path) -> None:  # noqa: ANN001

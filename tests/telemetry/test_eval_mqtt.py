@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import subprocess
 import sys
 import time
@@ -19,7 +18,6 @@ import numpy as np
 import pytest
 import yaml
 
-from swarmctl.errors import VehicleError
 from swarmctl.mission import load_mission
 from swarmctl.telemetry.schemas import SCHEMAS
 
@@ -111,20 +109,10 @@ def test_surrogate_eval_publishes_first_episode_and_result(broker: Broker, paho_
 async def _fleet(mission_path: Path, run_dir: Path):  # noqa: ANN202
     from swarmctl.sitl.launcher import SitlFleet
 
-    m = load_mission(mission_path)
-    last: Exception | None = None
-    for _ in range(8):
-        base = random.randrange(20000, 40000, 10)
-        fleet = SitlFleet(m, run_dir=run_dir, surrogate=True, speedup=8.0, mission_path=mission_path,
-                          flight_base_port=base, status_base_port=base + 5, boot_delay_s=4.0, timeout_s=60.0)
-        try:
-            await fleet.__aenter__()
-            return fleet
-        except VehicleError as err:
-            if "ports in use" not in str(err):
-                raise
-            last = err
-    raise AssertionError(f"no free ports for the fleet: {last}")
+    fleet = SitlFleet(load_mission(mission_path), run_dir=run_dir, surrogate=True, speedup=8.0,
+                      mission_path=mission_path, flight_base_port=None, boot_delay_s=4.0, timeout_s=60.0)
+    await fleet.__aenter__()
+    return fleet
 
 
 async def test_sitl_eval_publishes_live_states_verdicts_and_progress(broker: Broker, paho_subscriber,
