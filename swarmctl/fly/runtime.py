@@ -404,16 +404,28 @@ class _Flight:
             formation_error_m=err, min_separation_m=sep, telemetry_age_s=ages,
         )
         self.result.trajectory_m.append(snap.pos_m.copy())
+        self._publish_drone_states(snap, alt, ages)
+        self.sink.swarm_status({"time_s": self.t(), "formation_error_m": err, "min_separation_m": sep,
+                                "verdict": verdict.to_json()})
+        self.result.final_rms_error_m = err
+        return float(dist.max()) if dist.size else math.inf
+
+    def _publish_drone_states(self, snap, alt: np.ndarray, ages: np.ndarray) -> None:  # noqa: ANN001
         for i, link in enumerate(self.swarm.links):
             ls = link.snapshot()  # mode, armed, battery as the link last heard them (NaN battery: unknown -> null)
             self.sink.drone_state(i, {"time_s": self.t(), "pos_m": [*snap.pos_m[i], alt[i]], "vel_m_s": snap.vel_m_s[i],
                                       "mode": None if ls.flight_mode == "UNKNOWN" else ls.flight_mode,
                                       "armed": ls.armed if ls.connected else None, "battery": ls.battery_percent,
                                       "link_age_s": ages[i]})
-        self.sink.swarm_status({"time_s": self.t(), "formation_error_m": err, "min_separation_m": sep,
-                                "verdict": verdict.to_json()})
-        self.result.final_rms_error_m = err
-        return float(dist.max()) if dist.size else math.inf
+
+    async def publish_states(self) -> None:
+        """Drone states through the whole flight (takeoff, transit, landing too), at the mission's telemetry rate;
+        the sink rate-limits them together with the control loop's own."""
+        period_s = 1.0 / float(self.mission.telemetry.rate_hz)
+        while True:
+            await asyncio.sleep(period_s)
+            snap, alt = self.swarm.state()
+            self._publish_drone_states(snap, alt, self.clock.now_s() - snap.stamp_s)
 
     async def _apply(self, verdict) -> None:  # noqa: ANN001
         if verdict.action == Action.FLY:
@@ -568,6 +580,7 @@ async def fly(
     )
     loop = asyncio.get_running_loop()
     flight.watchdog.start()
+    pump = None if isinstance(flight.sink, NullSink) else asyncio.ensure_future(flight.publish_states())
     task = asyncio.current_task()
     fly_task: asyncio.Task | None = None
     landing = False
@@ -601,6 +614,10 @@ async def fly(
             task.uncancel()
         await asyncio.shield(flight.land())
         flight.watchdog.stop()
+        if pump is not None:
+            pump.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await pump
         for sig in installed:
             loop.remove_signal_handler(sig)
     if flight.result.interrupted:

@@ -149,5 +149,7 @@ async def test_fly_with_mqtt_survives_a_broker_restart(broker: Broker, paho_subs
     # mode, armed and battery come from each drone's link (the surrogate copter reports a battery).
     assert states and all(s["mode"] and s["armed"] is not None and s["battery"] is not None for s in states), [
         s for s in states if not (s["mode"] and s["armed"] is not None and s["battery"] is not None)][:3]
+    # drone states cover the whole flight, not only the control loop: the landing is seen too
+    assert any(s["mode"] == "LAND" for s in states), sorted({s["mode"] for s in states})
     hold = [b["verdict"] for _, t, b in msgs if t.endswith("/swarm") and b["verdict"]["action"] == "HOLD"]
     assert any("operator hold" in trip["reason"] for trip in hold[0]["trips"]), hold[0]
