@@ -19,6 +19,10 @@ from swarmctl.errors import CheckpointError, Interrupted, MissionError
 
 MissionFile = Annotated[Path, typer.Argument(help="Mission YAML file.", show_default=False)]
 STARTS = ("fixed", "jitter", "random")
+LiveRunDirOption = Annotated[
+    Path | None,
+    typer.Option("--run-dir", help="--backend sitl: the sitl-up run directory (default: sitl-up's)."),
+]
 SITL_EPISODES = 20
 """``train --backend sitl``'s default episode budget (each episode is up to a minute of vehicle time)."""
 SITL_WARMUP_EPISODES = 2
@@ -207,10 +211,7 @@ def train(
             "sitl-up swarm (or the mission's connect URLs), through the safety monitor; slow."
         ),
     ] = "surrogate",
-    run_dir: Annotated[
-        Path | None,
-        typer.Option("--run-dir", help="--backend sitl: the sitl-up run directory (default: sitl-up's)."),
-    ] = None,
+    run_dir: LiveRunDirOption = None,
     mqtt: MqttUrlOption = None,
     mqtt_ca: MqttCaOption = None,
     mqtt_cert: MqttCertOption = None,
@@ -619,10 +620,7 @@ def eval_cmd(
             "and print a sim-gap report against the surrogate."
         ),
     ] = "surrogate",
-    run_dir: Annotated[
-        Path | None,
-        typer.Option("--run-dir", help="--backend sitl: the sitl-up run directory (default: sitl-up's)."),
-    ] = None,
+    run_dir: LiveRunDirOption = None,
     mqtt: MqttUrlOption = None,
     mqtt_ca: MqttCaOption = None,
     mqtt_cert: MqttCertOption = None,
