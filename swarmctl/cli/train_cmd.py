@@ -383,7 +383,9 @@ def train(
         )
         trainer_ref.append(trainer)
         if resume:
-            last_path = _resume(trainer, m, mission, run_dir_out, backend)
+            last_path, was = _resume(trainer, m, mission, run_dir_out, backend)
+            for key, value in was.items():  # e.g. the init the run started from
+                provenance.setdefault(key, value)
         else:
             run_dir_out.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(mission, run_dir_out / "mission.yaml")
@@ -452,6 +454,11 @@ def train(
                 f"interrupted during the final evaluation; training finished and is saved in {final_path}",
                 hint=f"evaluate it with: swarmctl eval {mission} --checkpoint {run_dir_out}",
             ) from None
+    except KeyboardInterrupt:  # before the loop's own handler (connecting, taking off), or a second Ctrl-C
+        raise Interrupted(
+            "training interrupted" + ("; every drone was told to land" if world is not None else ""),
+            hint=f"last.pt in {run_dir_out}, if written, continues with --resume",
+        ) from None
     finally:
         if world is not None:
             world.close()  # idempotent: lands every drone if anything above failed
@@ -493,8 +500,9 @@ def _load_init(m, init: Path) -> tuple[Path, dict, list[str]]:  # noqa: ANN001
     return path, ckpt["learner"], notes
 
 
-def _resume(trainer, m, mission: Path, run_dir: Path, backend: str) -> Path:  # noqa: ANN001
-    """``--resume``: restore the trainer from the run's last.pt (or final.pt); rewrite metrics.csv to match."""
+def _resume(trainer, m, mission: Path, run_dir: Path, backend: str) -> tuple[Path, dict]:  # noqa: ANN001
+    """``--resume``: restore the trainer from the run's last.pt (or final.pt); rewrite metrics.csv to match.
+    Returns the checkpoint's path and provenance."""
     from swarmctl.learn.checkpoint import load_checkpoint
     from swarmctl.learn.trainer import METRIC_FIELDS, read_metrics, write_metrics_header
 
@@ -547,7 +555,7 @@ def _resume(trainer, m, mission: Path, run_dir: Path, backend: str) -> Path:  # 
         f"resuming {run_dir} at stage {trainer.stage_index + 1}/{len(trainer.stages)}, "
         f"episode {trainer.episodes}, {trainer.updates} updates, buffer {len(trainer.buffer)}"
     )
-    return last_path
+    return last_path, dict(ckpt.get("provenance", {}))
 
 
 def _run_trainer(trainer, progress, on_abort):  # noqa: ANN001, ANN202

@@ -6,6 +6,10 @@ through the safety monitor and the drones really take off, fly the episodes and 
 from __future__ import annotations
 
 import csv
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -68,3 +72,39 @@ def test_fine_tuning_on_the_live_swarm_updates_the_policy_and_lands(fleet, missi
     assert not torch.equal(ckpt["learner"]["actor_params"], init["learner"]["actor_params"])
     for name in ("policy.npz", "eval.json", "last.pt"):
         assert (out / name).is_file(), name
+
+
+def test_ctrl_c_lands_saves_and_resume_continues_on_the_live_swarm(fleet, mission_path: Path, tmp_path: Path):
+    base = tmp_path / "base"
+    r = runner.invoke(app, ["train", str(mission_path), "--out", str(base), "--eval-episodes", "0"])
+    assert r.exit_code == 0, r.output
+    out = tmp_path / "ft"
+    common = ["--backend", "sitl", "--run-dir", str(fleet.run_dir), "--out", str(out), "--episodes", "4",
+              "--warmup-episodes", "1", "--eval-episodes", "0"]
+    proc = subprocess.Popen([sys.executable, "-m", "swarmctl", "train", str(mission_path), "--init", str(base),
+                             "--checkpoint-every", "1", *common],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "last.pt").exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert (out / "last.pt").exists(), "the first live episode never finished"
+        proc.send_signal(signal.SIGINT)  # mid-episode 2
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, stderr[-3000:]
+    assert "training interrupted" in stderr and "--resume --backend sitl" in " ".join(stderr.split())
+    assert "landed: [True, True, True]" in " ".join(stdout.split())
+    with open(out / "metrics.csv") as f:
+        done = [int(r["episode"]) for r in csv.DictReader(f)]
+    assert done and done == list(range(1, len(done) + 1)) and len(done) < 4
+
+    r = runner.invoke(app, ["train", str(mission_path), "--resume", *common])
+    assert r.exit_code == 0, r.output
+    with open(out / "metrics.csv") as f:
+        assert [int(r["episode"]) for r in csv.DictReader(f)] == [1, 2, 3, 4]
+    ckpt = torch.load(out / "final.pt", weights_only=True)
+    assert ckpt["provenance"]["init"] == str(base / "final.pt")  # kept through the resume
