@@ -227,7 +227,7 @@ def train(
     --backend sitl --init C fine-tunes C on the live swarm: one stage at the final threshold (default
     20 episodes, 2 of them warm-up), constant exploration sigma (the mission's noise.sigma_end), updates from the first
     full batch, one env. Every command goes through the safety monitor, as in `swarmctl fly`; a monitor that
-    ends the flight lands all, saves last.pt and exits 4. The drones land when training ends. See
+    ends the flight (exit 4) or a failed link (exit 3) lands all and saves last.pt. The drones land when training ends. See
     docs/training.md.
     """
     from rich.console import Console
@@ -398,11 +398,11 @@ def train(
             f"{trainer.num_envs} env(s), {trainer.updates_per_step:g} updates/step, seed {trainer.seed}, {start} "
             f"-> {run_dir_out}"
         )
-        def on_abort() -> None:  # land first, then save
-            if world is not None:
-                world.close()
+        def on_abort() -> list[bool]:  # land first, then save
+            landed = world.close() if world is not None else []
             flush_metrics()
             save_checkpoint(run_dir_out / "last.pt", ckpt_of(trainer))
+            return landed
 
         result, wall = _run_trainer(trainer, progress, on_abort)
         if world is not None:
@@ -560,9 +560,9 @@ def _resume(trainer, m, mission: Path, run_dir: Path, backend: str) -> tuple[Pat
 
 def _run_trainer(trainer, progress, on_abort):  # noqa: ANN001, ANN202
     """Run until done or stopped. The first Ctrl-C or SIGTERM asks the loop to stop after its current step (the
-    caller lands and saves last.pt); a second Ctrl-C gives up at once. A safety monitor that ends a live flight
-    calls ``on_abort`` (land, save last.pt) and re-raises ``FlightAborted`` (exit code 4)."""
-    from swarmctl.errors import FlightAborted
+    caller lands and saves last.pt); a second Ctrl-C gives up at once. A safety monitor that ends a live flight,
+    or a vehicle link that fails, calls ``on_abort`` (land, save last.pt) and re-raises (exit code 4 or 3)."""
+    from swarmctl.errors import FlightAborted, VehicleError
 
     stop = {"requested": False}
 
@@ -579,10 +579,10 @@ def _run_trainer(trainer, progress, on_abort):  # noqa: ANN001, ANN202
     try:
         with progress:
             result = trainer.run(should_stop=lambda: stop["requested"])
-    except FlightAborted as err:
-        on_abort()
-        raise FlightAborted(f"{err.message}; the drones were landed and the training so far saved to last.pt",
-                            hint=err.hint) from None
+    except (FlightAborted, VehicleError) as err:  # a monitor trip (exit 4), or a link that broke (exit 3)
+        landed = on_abort()
+        raise type(err)(f"{err.message}; the drones were told to land (landed: {landed}) and the training so far "
+                        "saved to last.pt", hint=err.hint) from None
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -6,6 +6,7 @@ through the safety monitor and the drones really take off, fly the episodes and 
 from __future__ import annotations
 
 import csv
+import os
 import signal
 import subprocess
 import sys
@@ -108,3 +109,35 @@ def test_ctrl_c_lands_saves_and_resume_continues_on_the_live_swarm(fleet, missio
         assert [int(r["episode"]) for r in csv.DictReader(f)] == [1, 2, 3, 4]
     ckpt = torch.load(out / "final.pt", weights_only=True)
     assert ckpt["provenance"]["init"] == str(base / "final.pt")  # kept through the resume
+
+
+def test_a_vehicle_killed_mid_fine_tune_lands_the_others_and_saves(fleet, mission_path: Path,
+                                                                         tmp_path: Path):
+    base = tmp_path / "base"
+    r = runner.invoke(app, ["train", str(mission_path), "--out", str(base), "--eval-episodes", "0"])
+    assert r.exit_code == 0, r.output
+    out = tmp_path / "ft"
+    proc = subprocess.Popen([sys.executable, "-m", "swarmctl", "train", str(mission_path), "--backend", "sitl",
+                             "--init", str(base), "--run-dir", str(fleet.run_dir), "--out", str(out), "--episodes",
+                             "6", "--checkpoint-every", "1", "--eval-episodes", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "last.pt").exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert (out / "last.pt").exists(), "the first live episode never finished"
+        first_save = (out / "last.pt").stat().st_mtime_ns
+        os.kill(fleet.state.instances[1].pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    # The safety monitor ends it (stale telemetry, exit 4), or, when the kill lands in the transit to the next
+    # episode's start, the dead link does (exit 3). Either way the others land and the training is saved.
+    assert proc.returncode in (3, 4), stdout[-2000:] + stderr[-3000:]
+    text = " ".join(stderr.split())
+    assert "uav_1" in text and "the training so far saved to last.pt" in text
+    assert "landed: [True, False, True]" in text  # the dead one cannot report landing; the others did
+    assert "Traceback" not in stderr
+    assert (out / "last.pt").stat().st_mtime_ns >= first_save and not (out / "final.pt").exists()
