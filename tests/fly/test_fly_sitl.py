@@ -81,3 +81,27 @@ async def test_two_flights_in_a_row_on_real_arducopter_sitl(tmp_path: Path) -> N
             assert summary["outcome"] == "formed" and summary["landed"], (n, summary)
     finally:
         await fleet.close()
+
+
+async def test_fine_tune_on_real_arducopter_sitl(tmp_path: Path) -> None:
+    """``train --backend sitl --init C`` on real ArduCopter: live episodes feed updates, and every copter lands."""
+    import csv
+
+    _, mission_path, fleet = await start_real_fleet(tmp_path)
+    try:
+        base, out = tmp_path / "base", tmp_path / "ft"
+        quick = subprocess.run([sys.executable, "-m", "swarmctl", "train", str(mission_path), "--out", str(base),
+                                "--episodes", "20", "--eval-episodes", "0"],
+                               capture_output=True, text=True, timeout=300, cwd=REPO)
+        assert quick.returncode == 0, quick.stderr[-3000:]
+        proc = subprocess.run([sys.executable, "-m", "swarmctl", "train", str(mission_path), "--backend", "sitl",
+                               "--init", str(base), "--run-dir", str(fleet.run_dir), "--out", str(out),
+                               "--episodes", "4", "--warmup-episodes", "1", "--eval-episodes", "0"],
+                              capture_output=True, text=True, timeout=500, cwd=REPO)
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        assert "landed: [True, True, True]" in " ".join(proc.stdout.split())
+        with open(out / "metrics.csv") as f:
+            rows = list(csv.DictReader(f))
+        assert len(rows) == 4 and int(rows[-1]["updates"]) > 0
+    finally:
+        await fleet.close()
