@@ -20,6 +20,7 @@ PURE_MODULES = [
     "swarmctl.learn.maddpg",
     "swarmctl.learn.trainer",
     "swarmctl.fly.safety",
+    "swarmctl.fly.watchdog",
     "swarmctl.fly.policy",
     "swarmctl.sim.identify",
 ]
@@ -47,3 +48,11 @@ def test_cli_app_import_is_light() -> None:
     loaded = loaded_after_import("swarmctl.cli.app")
     heavy = loaded & {"torch", "mavsdk", "pymavlink", "aiomqtt", "matplotlib"}
     assert not heavy, f"`swarmctl --help` imports {sorted(heavy)}; import them inside the commands"
+
+
+def test_the_live_world_needs_only_the_safety_rules_and_the_watchdog_from_fly() -> None:
+    """vehicles -> fly is one edge, kept narrow: the live World must not pull in the flight runtime."""
+    code = ("import json, sys; import swarmctl.vehicles.live; "
+            "print(json.dumps(sorted(m for m in sys.modules if m.startswith('swarmctl.fly'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert set(json.loads(out.stdout)) == {"swarmctl.fly", "swarmctl.fly.safety", "swarmctl.fly.watchdog"}

@@ -22,7 +22,6 @@ import contextlib
 import itertools
 import math
 import signal
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -47,8 +46,8 @@ from swarmctl.fly.safety import (
     evaluate,
     min_separation_m,
     shield_horizon_s,
-    watchdog_stalled,
 )
+from swarmctl.fly.watchdog import Watchdog
 from swarmctl.telemetry.flightlog import FlightLog
 from swarmctl.telemetry.sink import NullSink, TelemetrySink
 from swarmctl.vehicles.swarm import Swarm, rms
@@ -126,66 +125,6 @@ def _npz_from_checkpoint(checkpoint: str) -> str:
     out = (p if p.is_dir() else p.parent) / "policy.npz"
     export_mod.export_policy(p, out)
     return str(out)
-
-
-# --------------------------------------------------------------------------------------------------- watchdog
-class Watchdog:
-    """A thread that checks the control loop's heartbeat (wall clock) and acts without the event loop.
-
-    ``on_stall`` runs once when the heartbeat is older than ``timeout_s``; ``on_grace`` once if it stays stalled
-    ``grace_s`` longer. ``tripped`` then holds the reason; the control loop ends the flight when it sees it.
-    """
-
-    def __init__(self, timeout_s: float, grace_s: float, on_stall: Callable[[], Any], on_grace: Callable[[], Any],
-                 poll_s: float = 0.05) -> None:
-        self.timeout_s = timeout_s
-        self.grace_s = grace_s
-        self._on_stall = on_stall
-        self._on_grace = on_grace
-        self._poll_s = poll_s
-        self._last = math.nan
-        self._armed = False
-        self._stop = threading.Event()
-        self._lock = threading.Lock()
-        self.tripped: str | None = None
-        self.landed_by_watchdog = False
-        self._thread = threading.Thread(target=self._run, name="swarmctl-watchdog", daemon=True)
-
-    def start(self) -> Watchdog:
-        self._thread.start()
-        return self
-
-    def beat(self) -> None:
-        with self._lock:
-            self._last = time.monotonic()
-            self._armed = True
-
-    def disarm(self) -> None:
-        with self._lock:
-            self._armed = False
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=2.0)
-
-    def _run(self) -> None:
-        stalled_at: float | None = None
-        while not self._stop.wait(self._poll_s):
-            with self._lock:
-                armed, last = self._armed, self._last
-            now = time.monotonic()
-            if not armed or not watchdog_stalled(last, now, self.timeout_s):
-                stalled_at = None
-                continue
-            if stalled_at is None:
-                stalled_at = now
-                self.tripped = f"control loop silent for {now - last:.2f} s (> {self.timeout_s:.2f} s wall): setpoints zeroed"
-                self._on_stall()
-            elif not self.landed_by_watchdog and now - stalled_at >= self.grace_s:
-                self.tripped += f"; still silent after {self.grace_s:.2f} s: landing all"
-                self.landed_by_watchdog = True
-                self._on_grace()
 
 
 # --------------------------------------------------------------------------------------------------- preflight

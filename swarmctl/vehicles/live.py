@@ -30,6 +30,7 @@ import numpy as np
 
 from swarmctl.errors import FlightAborted, Interrupted
 from swarmctl.fly.safety import Action, MonitorState, SafetyParams, evaluate, shield_horizon_s
+from swarmctl.fly.watchdog import Watchdog
 from swarmctl.vehicles.swarm import Endpoints, Swarm, open_swarm
 
 
@@ -56,8 +57,6 @@ class LiveWorld:
         except BaseException:
             self._stop_loop()
             raise
-        from swarmctl.fly.runtime import Watchdog
-
         self.clock = self.swarm.clock
         self.params = SafetyParams.from_mission(mission)
         self.period_s = float(mission.control_period_s)
