@@ -33,6 +33,7 @@ import time
 from dataclasses import replace
 from typing import Any
 
+from mavsdk import logging as mavsdk_logging
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
 from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync, MavlinkDirectError, MavlinkMessage
@@ -132,6 +133,24 @@ class DaemonExecutor(concurrent.futures.ThreadPoolExecutor):
                 t.join(max(0.0, deadline - time.monotonic()))
 
 
+MAVSDK_LOG_ENV = "SWARMCTL_MAVSDK_LOG"
+"""Lowest MAVSDK log level printed on stderr: ``debug``, ``info``, ``warn`` (the default) or ``error``."""
+
+
+def _filter_mavsdk_log() -> None:
+    """Keep MAVSDK's own stderr lines to warnings and errors (its debug and info lines, e.g. every discovered
+    component and "land complete", drowned the CLI's output); ``$SWARMCTL_MAVSDK_LOG=debug`` shows them all."""
+    import os
+
+    levels = {"debug": 0, "info": 1, "warn": 2, "error": 3}
+    floor = levels.get(os.environ.get(MAVSDK_LOG_ENV, "warn").strip().lower(), 2)
+
+    def keep_or_drop(level, message, file, line) -> bool:  # noqa: ANN001 - True drops the line
+        return int(level) < floor
+
+    mavsdk_logging.log_subscribe(keep_or_drop)
+
+
 class MavsdkHub:
     """The swarm's one ``Mavsdk`` instance. Use ``async with MavsdkHub() as hub: link = await hub.connect(...)``."""
 
@@ -145,6 +164,7 @@ class MavsdkHub:
         loop = asyncio.get_running_loop()
         self._executor = DaemonExecutor(max_workers=32)
         loop.set_default_executor(self._executor)
+        _filter_mavsdk_log()
         self._mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
         return self
 
@@ -159,6 +179,7 @@ class MavsdkHub:
         if self._mavsdk is not None:
             self._mavsdk.destroy()
             self._mavsdk = None
+            mavsdk_logging.log_unsubscribe()  # no callback into Python once MAVSDK's threads are gone
 
     async def _sysids(self) -> dict[int, Any]:
         assert self._mavsdk is not None

@@ -25,7 +25,7 @@ def fly_argv(mission_path: Path, run_dir: Path, log: Path, *extra: str) -> list[
             "--log", str(log), *extra]
 
 
-ENV = {**os.environ, "PYTHONFAULTHANDLER": "1"}
+ENV = {**{k: v for k, v in os.environ.items() if k != "SWARMCTL_MAVSDK_LOG"}, "PYTHONFAULTHANDLER": "1"}
 
 
 def communicate(proc: subprocess.Popen, timeout_s: float = 90.0) -> tuple[str, str]:
@@ -73,6 +73,8 @@ def test_triangle_forms_with_the_exported_policy_and_lands(fleet, mission_path, 
     assert summary["landed_per_drone"] == [True, True, True]
     assert summary["log"] == str(log)
     assert "preflight" in proc.stdout
+    # MAVSDK's own debug/info lines stay off the terminal unless asked for ($SWARMCTL_MAVSDK_LOG)
+    assert "|Debug]" not in proc.stderr and "|Info ]" not in proc.stderr, proc.stderr[-2000:]
     rec = read_flightlog(log)
     threshold = rec.header["threshold_m"]
     # The log shows the formation: some logged step has every drone inside the final threshold.
