@@ -42,10 +42,36 @@ def mission_path(tmp_path: Path) -> Path:
     return path
 
 
-def test_fine_tuning_on_the_live_swarm_updates_the_policy_and_lands(fleet, mission_path: Path, tmp_path: Path):
-    base = tmp_path / "base"
-    r = runner.invoke(app, ["train", str(mission_path), "--out", str(base), "--eval-episodes", "0"])
+@pytest.fixture
+def base(mission_path: Path, tmp_path: Path) -> Path:
+    """A policy trained on the surrogate for the test mission (seconds): the checkpoint to fine-tune."""
+    out = tmp_path / "base"
+    r = runner.invoke(app, ["train", str(mission_path), "--out", str(out), "--eval-episodes", "0"])
     assert r.exit_code == 0, r.output
+    return out
+
+
+def _disturb_after_first_episode(argv: list[str], out: Path, disturb) -> tuple[int, str, str]:  # noqa: ANN001
+    """Run ``swarmctl train ARGV`` (with ``--checkpoint-every 1``), call ``disturb()`` once its first live
+    episode is saved, and return (exit code, stdout, stderr); the process is never left running."""
+    proc = subprocess.Popen([sys.executable, "-m", "swarmctl", "train", *argv, "--checkpoint-every", "1"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "last.pt").exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert (out / "last.pt").exists(), "the first live episode never finished"
+        disturb(proc)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    return proc.returncode, stdout, stderr
+
+
+def test_fine_tuning_on_the_live_swarm_updates_the_policy_and_lands(fleet, mission_path: Path, base: Path,
+                                                                     tmp_path: Path):
     init = torch.load(base / "final.pt", weights_only=True)
 
     out = tmp_path / "ft"
@@ -75,28 +101,14 @@ def test_fine_tuning_on_the_live_swarm_updates_the_policy_and_lands(fleet, missi
         assert (out / name).is_file(), name
 
 
-def test_ctrl_c_lands_saves_and_resume_continues_on_the_live_swarm(fleet, mission_path: Path, tmp_path: Path):
-    base = tmp_path / "base"
-    r = runner.invoke(app, ["train", str(mission_path), "--out", str(base), "--eval-episodes", "0"])
-    assert r.exit_code == 0, r.output
+def test_ctrl_c_lands_saves_and_resume_continues_on_the_live_swarm(fleet, mission_path: Path, base: Path,
+                                                                   tmp_path: Path):
     out = tmp_path / "ft"
     common = ["--backend", "sitl", "--run-dir", str(fleet.run_dir), "--out", str(out), "--episodes", "4",
               "--warmup-episodes", "1", "--eval-episodes", "0"]
-    proc = subprocess.Popen([sys.executable, "-m", "swarmctl", "train", str(mission_path), "--init", str(base),
-                             "--checkpoint-every", "1", *common],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
-    try:
-        deadline = time.monotonic() + 120
-        while not (out / "last.pt").exists() and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert (out / "last.pt").exists(), "the first live episode never finished"
-        proc.send_signal(signal.SIGINT)  # mid-episode 2
-        stdout, stderr = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    assert proc.returncode == 130, stderr[-3000:]
+    rc, stdout, stderr = _disturb_after_first_episode(
+        [str(mission_path), "--init", str(base), *common], out, lambda proc: proc.send_signal(signal.SIGINT))
+    assert rc == 130, stderr[-3000:]
     assert "training interrupted" in stderr and "--resume --backend sitl" in " ".join(stderr.split())
     assert "landed: [True, True, True]" in " ".join(stdout.split())
     with open(out / "metrics.csv") as f:
@@ -111,33 +123,23 @@ def test_ctrl_c_lands_saves_and_resume_continues_on_the_live_swarm(fleet, missio
     assert ckpt["provenance"]["init"] == str(base / "final.pt")  # kept through the resume
 
 
-def test_a_vehicle_killed_mid_fine_tune_lands_the_others_and_saves(fleet, mission_path: Path,
-                                                                         tmp_path: Path):
-    base = tmp_path / "base"
-    r = runner.invoke(app, ["train", str(mission_path), "--out", str(base), "--eval-episodes", "0"])
-    assert r.exit_code == 0, r.output
+def test_a_vehicle_killed_mid_fine_tune_lands_the_others_and_saves(fleet, mission_path: Path, base: Path,
+                                                                    tmp_path: Path):
     out = tmp_path / "ft"
-    proc = subprocess.Popen([sys.executable, "-m", "swarmctl", "train", str(mission_path), "--backend", "sitl",
-                             "--init", str(base), "--run-dir", str(fleet.run_dir), "--out", str(out), "--episodes",
-                             "6", "--checkpoint-every", "1", "--eval-episodes", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
-    try:
-        deadline = time.monotonic() + 120
-        while not (out / "last.pt").exists() and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert (out / "last.pt").exists(), "the first live episode never finished"
-        first_save = (out / "last.pt").stat().st_mtime_ns
+    saved: list[int] = []
+
+    def kill_uav_1(proc) -> None:  # noqa: ANN001
+        saved.append((out / "last.pt").stat().st_mtime_ns)
         os.kill(fleet.state.instances[1].pid, signal.SIGKILL)
-        stdout, stderr = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+
+    rc, stdout, stderr = _disturb_after_first_episode(
+        [str(mission_path), "--backend", "sitl", "--init", str(base), "--run-dir", str(fleet.run_dir), "--out",
+         str(out), "--episodes", "6", "--eval-episodes", "0"], out, kill_uav_1)
     # The safety monitor ends it (stale telemetry, exit 4), or, when the kill lands in the transit to the next
     # episode's start, the dead link does (exit 3). Either way the others land and the training is saved.
-    assert proc.returncode in (3, 4), stdout[-2000:] + stderr[-3000:]
+    assert rc in (3, 4), stdout[-2000:] + stderr[-3000:]
     text = " ".join(stderr.split())
     assert "uav_1" in text and "the training so far saved to last.pt" in text
     assert "landed: [True, False, True]" in text  # the dead one cannot report landing; the others did
     assert "Traceback" not in stderr
-    assert (out / "last.pt").stat().st_mtime_ns >= first_save and not (out / "final.pt").exists()
+    assert (out / "last.pt").stat().st_mtime_ns >= saved[0] and not (out / "final.pt").exists()
