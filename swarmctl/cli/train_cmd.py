@@ -383,7 +383,7 @@ def train(
         )
         trainer_ref.append(trainer)
         if resume:
-            last_path, was = _resume(trainer, m, mission, run_dir_out, backend)
+            last_path, was = _resume(trainer, m, mission, run_dir_out, backend, console)
             for key, value in was.items():  # e.g. the init the run started from
                 provenance.setdefault(key, value)
         else:
@@ -500,7 +500,7 @@ def _load_init(m, init: Path) -> tuple[Path, dict, list[str]]:  # noqa: ANN001
     return path, ckpt["learner"], notes
 
 
-def _resume(trainer, m, mission: Path, run_dir: Path, backend: str) -> tuple[Path, dict]:  # noqa: ANN001
+def _resume(trainer, m, mission: Path, run_dir: Path, backend: str, console) -> tuple[Path, dict]:  # noqa: ANN001
     """``--resume``: restore the trainer from the run's last.pt (or final.pt); rewrite metrics.csv to match.
     Returns the checkpoint's path and provenance."""
     from swarmctl.learn.checkpoint import load_checkpoint
@@ -549,9 +549,7 @@ def _resume(trainer, m, mission: Path, run_dir: Path, backend: str) -> tuple[Pat
             w = csv.writer(f)
             for r in kept:
                 w.writerow([r[k] for k in METRIC_FIELDS])
-    from rich.console import Console
-
-    Console().print(
+    console.print(
         f"resuming {run_dir} at stage {trainer.stage_index + 1}/{len(trainer.stages)}, "
         f"episode {trainer.episodes}, {trainer.updates} updates, buffer {len(trainer.buffer)}"
     )

@@ -3,8 +3,7 @@ and a test mission with timeouts sized for a shared, busy 2-core machine at SITL
 
 from __future__ import annotations
 
-import os
-import signal
+import importlib.util
 from pathlib import Path
 
 import pytest
@@ -13,6 +12,9 @@ import yaml
 from swarmctl.mission import load_mission
 
 REPO = Path(__file__).resolve().parents[2]
+_spec = importlib.util.spec_from_file_location("sitl_flying", REPO / "tests" / "sitl" / "flying.py")
+flying = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(flying)
 SPEEDUP = 8.0
 """Vehicle time runs this much faster than wall time in the flight tests."""
 
@@ -28,16 +30,6 @@ def write_mission(tmp_path: Path, name: str = "fly-test", **safety) -> Path:
     return path
 
 
-async def start_fleet(mission_path: Path, run_dir: Path, speedup: float = SPEEDUP):  # noqa: ANN201
-    """Start a surrogate fleet on free ports (``SitlFleet`` picks them); returns the entered SitlFleet."""
-    from swarmctl.sitl.launcher import SitlFleet
-
-    fleet = SitlFleet(load_mission(mission_path), run_dir=run_dir, surrogate=True, speedup=speedup,
-                      mission_path=mission_path, flight_base_port=None, boot_delay_s=4.0, timeout_s=60.0)
-    await fleet.__aenter__()
-    return fleet
-
-
 @pytest.fixture
 def mission_path(tmp_path: Path) -> Path:
     return write_mission(tmp_path)
@@ -46,22 +38,8 @@ def mission_path(tmp_path: Path) -> Path:
 @pytest.fixture
 async def fleet(tmp_path: Path, mission_path: Path):  # noqa: ANN201
     """A running 3-drone surrogate fleet for ``mission_path``; stopped (by PID) and checked gone afterwards."""
-    f = await start_fleet(mission_path, tmp_path / "sitl")
-    pids = [i.pid for i in f.state.instances]
+    f = await flying.start_surrogate_fleet(mission_path, tmp_path / "sitl", SPEEDUP)
     try:
         yield f
     finally:
-        for pid in pids:  # a test may have SIGSTOPped one: let it see the SIGTERM
-            try:
-                os.kill(pid, signal.SIGCONT)
-            except ProcessLookupError:
-                pass
-        await f.close()
-        alive = []
-        for pid in pids:
-            try:
-                os.kill(pid, 0)
-                alive.append(pid)
-            except ProcessLookupError:
-                pass
-        assert not alive, f"surrogate copters left running: {alive}"
+        await flying.close_fleet_checked(f)

@@ -125,3 +125,36 @@ async def mavsdk_fly(
 
         await asyncio.gather(*(fly(sysid) for sysid in urls))
     return moved
+
+
+async def start_surrogate_fleet(mission_path, run_dir, speedup: float = 8.0):  # noqa: ANN001, ANN201
+    """A 3-drone surrogate-copter fleet for ``mission_path`` on free ports (``SitlFleet`` picks them), entered."""
+    from swarmctl.mission import load_mission
+    from swarmctl.sitl.launcher import SitlFleet
+
+    fleet = SitlFleet(load_mission(mission_path), run_dir=run_dir, surrogate=True, speedup=speedup,
+                      mission_path=mission_path, flight_base_port=None, boot_delay_s=4.0, timeout_s=60.0)
+    await fleet.__aenter__()
+    return fleet
+
+
+async def close_fleet_checked(fleet) -> None:  # noqa: ANN001
+    """Stop the fleet (by PID) and fail if any of its copters is still running. A test may have SIGSTOPped one:
+    it gets SIGCONT first, so it sees the SIGTERM."""
+    import signal
+
+    pids = [i.pid for i in fleet.state.instances]
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+    await fleet.close()
+    alive = []
+    for pid in pids:
+        try:
+            os.kill(pid, 0)
+            alive.append(pid)
+        except ProcessLookupError:
+            pass
+    assert not alive, f"surrogate copters left running: {alive}"

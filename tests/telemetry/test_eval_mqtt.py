@@ -5,6 +5,7 @@ every control period, and per-episode progress. Every message received must matc
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -27,6 +28,9 @@ if TYPE_CHECKING:
 pytestmark = pytest.mark.mqtt
 
 REPO = Path(__file__).resolve().parents[2]
+_spec = importlib.util.spec_from_file_location("sitl_flying", REPO / "tests" / "sitl" / "flying.py")
+flying = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(flying)
 SCHEMA_BY_SUFFIX = {"/state": "drone state", "/swarm": "swarm status", "/status": "publisher status",
                     "/training": "training progress"}
 
@@ -106,34 +110,18 @@ def test_surrogate_eval_publishes_first_episode_and_result(broker: Broker, paho_
     assert result["extra"]["summary"]["final_rms_error_m"] == pytest.approx(report["final_rms_error_m"], abs=1e-6)
 
 
-async def _fleet(mission_path: Path, run_dir: Path):  # noqa: ANN202
-    from swarmctl.sitl.launcher import SitlFleet
-
-    fleet = SitlFleet(load_mission(mission_path), run_dir=run_dir, surrogate=True, speedup=8.0,
-                      mission_path=mission_path, flight_base_port=None, boot_delay_s=4.0, timeout_s=60.0)
-    await fleet.__aenter__()
-    return fleet
-
-
 async def test_sitl_eval_publishes_live_states_verdicts_and_progress(broker: Broker, paho_subscriber,
                                                                      tmp_path: Path) -> None:
     name = "eval-mqtt-sitl"
     mp = _mission(tmp_path, name, 30)
     m = load_mission(mp)
-    fleet = await _fleet(mp, tmp_path / "sitl")
-    pids = [i.pid for i in fleet.state.instances]
+    fleet = await flying.start_surrogate_fleet(mp, tmp_path / "sitl")
     sub = paho_subscriber(broker.cfg("monitor"), f"swarmctl/swarm/{name}/#")
     try:
         _, report = _eval(mp, broker, tmp_path, "--episodes", "1", "--backend", "sitl", "--run-dir",
                           str(fleet.run_dir))
     finally:
-        await fleet.close()
-        for pid in pids:
-            try:
-                os.kill(pid, 0)
-            except ProcessLookupError:
-                continue
-            raise AssertionError(f"surrogate copter {pid} left running")
+        await flying.close_fleet_checked(fleet)
     msgs = _wait_offline(sub)
     _validate(msgs)
     assert report["episodes"] == 1 and report["landed"] == [True, True, True]

@@ -5,6 +5,7 @@ must match its schema."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import signal
@@ -19,7 +20,6 @@ import jsonschema
 import pytest
 import yaml
 
-from swarmctl.mission import load_mission
 from swarmctl.telemetry.commands import sign_command
 from swarmctl.telemetry.mqtt import client_kwargs
 from swarmctl.telemetry.schemas import SCHEMAS
@@ -30,6 +30,9 @@ if TYPE_CHECKING:
 pytestmark = pytest.mark.mqtt
 
 REPO = Path(__file__).resolve().parents[2]
+_spec = importlib.util.spec_from_file_location("sitl_flying", REPO / "tests" / "sitl" / "flying.py")
+flying = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(flying)
 SECRET = "fly-test-secret-0123456789"
 NAME = "fly-mqtt"
 SCHEMA_BY_SUFFIX = {"/state": "drone state", "/swarm": "swarm status", "/status": "publisher status",
@@ -43,15 +46,6 @@ def _mission(tmp_path: Path) -> Path:
     path = tmp_path / f"{NAME}.yaml"
     path.write_text(yaml.safe_dump(raw))
     return path
-
-
-async def _fleet(mission_path: Path, run_dir: Path):  # noqa: ANN202
-    from swarmctl.sitl.launcher import SitlFleet
-
-    fleet = SitlFleet(load_mission(mission_path), run_dir=run_dir, surrogate=True, speedup=8.0,
-                      mission_path=mission_path, flight_base_port=None, boot_delay_s=4.0, timeout_s=60.0)
-    await fleet.__aenter__()
-    return fleet
 
 
 def _wait(pred, timeout_s: float, proc: subprocess.Popen, what: str) -> None:  # noqa: ANN001
@@ -86,8 +80,7 @@ async def _command(broker: Broker, kind: str, sub: Any, proc: subprocess.Popen) 
 
 async def test_fly_with_mqtt_survives_a_broker_restart(broker: Broker, paho_subscriber, tmp_path: Path) -> None:
     mission_path = _mission(tmp_path)
-    fleet = await _fleet(mission_path, tmp_path / "sitl")
-    pids = [i.pid for i in fleet.state.instances]
+    fleet = await flying.start_surrogate_fleet(mission_path, tmp_path / "sitl")
     sub = paho_subscriber(broker.cfg("monitor"), f"swarmctl/swarm/{NAME}/#")
     log = tmp_path / "flight.jsonl"
     # --hold-s 56 vehicle seconds = 7 s wall at speedup 8: the window for the restart and the commands.
@@ -121,13 +114,7 @@ async def test_fly_with_mqtt_survives_a_broker_restart(broker: Broker, paho_subs
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGINT)
             proc.communicate(timeout=60)
-        await fleet.close()
-        for pid in pids:
-            try:
-                os.kill(pid, 0)
-            except ProcessLookupError:
-                continue
-            raise AssertionError(f"surrogate copter {pid} left running")
+        await flying.close_fleet_checked(fleet)
     assert proc.returncode == 0, err[-3000:]
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["outcome"] == "formed" and summary["landed"], summary
