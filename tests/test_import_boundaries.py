@@ -19,8 +19,8 @@ PURE_MODULES = [
     "swarmctl.envs.formation",
     "swarmctl.learn.maddpg",
     "swarmctl.learn.trainer",
-    "swarmctl.fly.safety",
-    "swarmctl.fly.watchdog",
+    "swarmctl.safety.rules",
+    "swarmctl.safety.watchdog",
     "swarmctl.fly.policy",
     "swarmctl.sim.identify",
 ]
@@ -50,9 +50,9 @@ def test_cli_app_import_is_light() -> None:
     assert not heavy, f"`swarmctl --help` imports {sorted(heavy)}; import them inside the commands"
 
 
-def test_the_live_world_needs_only_the_safety_rules_and_the_watchdog_from_fly() -> None:
-    """vehicles -> fly is one edge, kept narrow: the live World must not pull in the flight runtime."""
+def test_the_live_world_imports_no_flight_code() -> None:
+    """The live World runs the safety rules and the watchdog (swarmctl.safety), never the flight runtime."""
     code = ("import json, sys; import swarmctl.vehicles.live; "
             "print(json.dumps(sorted(m for m in sys.modules if m.startswith('swarmctl.fly'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
-    assert set(json.loads(out.stdout)) == {"swarmctl.fly", "swarmctl.fly.safety", "swarmctl.fly.watchdog"}
+    assert json.loads(out.stdout) == []

@@ -1,1 +1,1 @@
-"""Flying: the torch-free policy, the safety monitor and the flight runtime."""
+"""Flying: the torch-free policy and the flight runtime (the safety monitor is `swarmctl.safety`)."""

@@ -1,5 +1,5 @@
 """The flight runtime: preflight, take off, fly to the starts, run the policy through the safety monitor, hold,
-land. Async, at the vehicle edge; every decision about safety is ``swarmctl.fly.safety``'s.
+land. Async, at the vehicle edge; every decision about safety is ``swarmctl.safety.rules``'s.
 
 Shape of a flight (``fly``)::
 
@@ -38,7 +38,7 @@ from swarmctl.errors import (
     SwarmctlError,
     VehicleError,
 )
-from swarmctl.fly.safety import (
+from swarmctl.safety.rules import (
     WATCHDOG_PERIODS,
     Action,
     MonitorState,
@@ -47,7 +47,7 @@ from swarmctl.fly.safety import (
     min_separation_m,
     shield_horizon_s,
 )
-from swarmctl.fly.watchdog import Watchdog
+from swarmctl.safety.watchdog import Watchdog
 from swarmctl.telemetry.flightlog import FlightLog
 from swarmctl.telemetry.sink import NullSink, TelemetrySink
 from swarmctl.vehicles.swarm import Swarm, rms

@@ -29,8 +29,8 @@ from typing import Any
 import numpy as np
 
 from swarmctl.errors import FlightAborted, Interrupted
-from swarmctl.fly.safety import Action, MonitorState, SafetyParams, evaluate, shield_horizon_s
-from swarmctl.fly.watchdog import Watchdog
+from swarmctl.safety.rules import Action, MonitorState, SafetyParams, evaluate, shield_horizon_s
+from swarmctl.safety.watchdog import Watchdog
 from swarmctl.vehicles.swarm import Endpoints, Swarm, open_swarm
 
 

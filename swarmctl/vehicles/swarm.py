@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from swarmctl.errors import FlightAborted, MissionError, VehicleError
-from swarmctl.fly.safety import SwarmSnapshot
+from swarmctl.safety.rules import SwarmSnapshot
 from swarmctl.geo import (
     mission_to_vehicle_ned,
     mission_vel_to_vehicle_ned,

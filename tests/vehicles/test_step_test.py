@@ -12,7 +12,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from swarmctl.errors import FlightAborted, MissionError
-from swarmctl.fly.safety import SwarmSnapshot
+from swarmctl.safety.rules import SwarmSnapshot
 from swarmctl.mission import load_mission
 from swarmctl.sim.dynamics import DynamicsParams, DynamicsStepper
 from swarmctl.sim.identify import StepRecord, fit_dynamics, params_vector

@@ -4,7 +4,7 @@ Nothing here sleeps, reads a clock or touches a vehicle: time is the ``now_s`` a
 memory is an immutable ``MonitorState`` passed in and returned, so every rule is deterministic and
 property-tested (tests/fly/test_safety.py). The runtime (``swarmctl.fly.runtime``) calls ``evaluate`` once per
 control period *after* the policy proposed its commands, and sends only what the verdict allows. The watchdog
-(``swarmctl.fly.watchdog.Watchdog``, deciding with ``watchdog_stalled`` here) runs outside the control loop, in
+(``swarmctl.safety.watchdog.Watchdog``, deciding with ``watchdog_stalled`` here) runs outside the control loop, in
 a thread, because MAVSDK re-sends the last setpoint at 20 Hz:
 a hung controller would otherwise keep a copter flying its last velocity and GUID_TIMEOUT would never fire.
 

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from swarmctl.fly.safety import (
+from swarmctl.safety.rules import (
     Action,
     MonitorState,
     SafetyParams,

@@ -2,7 +2,7 @@
 
 MAVSDK re-sends the last setpoint at 20 Hz, so a hung controller would keep a copter flying its last command
 (ArduCopter's GUID_TIMEOUT never fires). The watchdog runs outside the event loop and acts through callbacks the
-owner gives it (zero the setpoints, land), deciding with ``swarmctl.fly.safety.watchdog_stalled``. Used by
+owner gives it (zero the setpoints, land), deciding with ``swarmctl.safety.rules.watchdog_stalled``. Used by
 ``swarmctl fly`` (``fly.runtime``) and by the live ``World`` (``vehicles.live``) that ``eval --backend sitl`` and
 ``train --backend sitl`` fly.
 """
@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from swarmctl.fly.safety import watchdog_stalled
+from swarmctl.safety.rules import watchdog_stalled
 
 
 class Watchdog:
