@@ -2,9 +2,11 @@
 
 Prints one JSON line per implementation: ``swarmctl`` (``swarmctl.learn.maddpg.MADDPG``: agents stacked,
 hand-written gradients, fused flat Adam; as the trainer calls it), ``swarmctl+losses`` (the same, also computing
-both losses every update) and ``reference`` (the per-agent-loop autograd version in
-``benchmarks/reference_maddpg.py``). Each update includes sampling the minibatch from a filled 15,000-row
-replay buffer. Subnormal floats are flushed to zero, as the trainer does while it runs.
+both losses every update), ``swarmctl-autograd`` (the same learner and networks on its general path,
+``MADDPGConfig(fast_path=False)``: autograd and ``torch.optim.Adam``, what any other network gets) and
+``reference`` (the per-agent-loop autograd version in ``benchmarks/reference_maddpg.py``). ``path`` says which
+update path each line ran. Each update includes sampling the minibatch from a filled 15,000-row replay buffer.
+Subnormal floats are flushed to zero, as the trainer does while it runs.
 
     .venv/bin/python benchmarks/maddpg_update.py [--seconds 3] [--repeats 3] [--threads 1]
 
@@ -14,6 +16,7 @@ The machine is shared: the best of ``--repeats`` timed runs is reported, with th
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import sys
@@ -60,6 +63,11 @@ def _rate(update, buf: ReplayBuffer, gen: torch.Generator, seconds: float, batch
             return n / dt
 
 
+def _without_losses(learner: MADDPG):  # noqa: ANN202
+    """``learner.update`` as the trainer calls it on most updates."""
+    return lambda batch: learner.update(batch, with_losses=False)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=3.0, help="timed seconds per repeat")
@@ -77,13 +85,15 @@ def main() -> None:
     buf = _filled_buffer(cfg, 15000, seed=0)
     # "swarmctl": the update as the trainer calls it (the losses, two extra reductions, are only computed on the
     # last update of each batched env step); "swarmctl+losses": the losses on every update too.
+    autograd_cfg = dataclasses.replace(cfg, fast_path=False)
     impls = {
-        "swarmctl": lambda: (lambda m: lambda b: m.update(b, with_losses=False))(MADDPG(cfg, seed=0)),
-        "swarmctl+losses": lambda: MADDPG(cfg, seed=0).update,
+        "swarmctl": ("hand-written", lambda: _without_losses(MADDPG(cfg, seed=0))),
+        "swarmctl+losses": ("hand-written", lambda: MADDPG(cfg, seed=0).update),
+        "swarmctl-autograd": ("autograd", lambda: _without_losses(MADDPG(autograd_cfg, seed=0))),
     }
     if not args.skip_reference:
-        impls["reference"] = lambda: ReferenceMADDPG(MADDPG(cfg, seed=0)).update
-    for name, make in impls.items():
+        impls["reference"] = ("per-agent autograd", lambda: ReferenceMADDPG(MADDPG(cfg, seed=0)).update)
+    for name, (path, make) in impls.items():
         update = make()
         gen = torch.Generator().manual_seed(0)
         rates = [_rate(update, buf, gen, args.seconds, args.batch) for _ in range(args.repeats)]
@@ -92,6 +102,7 @@ def main() -> None:
                 {
                     "benchmark": "maddpg_update",
                     "impl": name,
+                    "path": path,
                     "updates_per_s": round(max(rates), 1),
                     "updates_per_s_all": [round(r, 1) for r in rates],
                     "agents": a,

@@ -3,12 +3,12 @@
     .venv/bin/python benchmarks/reproduce.py [--seeds 0 1 2] [--only curriculum direct robustness
         generalization greedy] [--out runs/reproduce] [--direct-episodes 1500]
 
-Every run trains in-process with ``swarmctl.learn.trainer.Trainer`` (the code behind ``swarmctl train``) on
-``missions/triangle.yaml`` (or a variant of it), then evaluates the final policy on 200 jittered-start episodes
-at the final threshold with ``swarmctl.learn.evaluate`` (the code behind ``swarmctl eval``): ``eval`` holds the
-drones once the formation is reached (as ``swarmctl fly`` does), ``eval_no_hold`` keeps the policy flying. One JSON line per
-run goes to ``OUT/results.jsonl``; a markdown summary (mean +- std over seeds) is printed at the end, and
-training-curve PNGs of the first seed of the curriculum and direct runs go to ``OUT/``.
+Every run trains in-process with ``swarmctl.pipeline.train.train_mission`` (what ``swarmctl train`` calls) on
+``missions/triangle.yaml`` (or a variant of it) into ``OUT/NAME-seedS/``, then evaluates the final policy on 200
+jittered-start episodes at the final threshold with ``swarmctl.pipeline.evaluate.evaluate_surrogate`` (what
+``swarmctl eval`` calls): ``eval`` holds the drones once the formation is reached (as ``swarmctl fly`` does),
+``eval_no_hold`` keeps the policy flying. One JSON line per run goes to ``OUT/results.jsonl``; a markdown summary
+(mean +- std over seeds) is printed at the end; each run directory has its training-curve PNGs.
 
 Experiments:
 - ``curriculum``: the mission as shipped (3 m -> 2 m -> 1 m).
@@ -22,21 +22,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
+import shutil
 from pathlib import Path
 
 import numpy as np
-import torch
 import yaml
 
-from swarmctl.learn.evaluate import (
-    evaluate_rollouts,
-    greedy_controller,
-    policy_controller,
-    rollout_surrogate,
-)
-from swarmctl.learn.trainer import Trainer
-from swarmctl.mission import mission_from_dict
+from swarmctl.mission import Mission, mission_from_dict
+from swarmctl.pipeline.evaluate import EvalOptions, evaluate_surrogate
+from swarmctl.pipeline.policy import resolve_policy
+from swarmctl.pipeline.train import TrainOptions, train_mission
 
 ROOT = Path(__file__).resolve().parents[1]
 TRIANGLE = ROOT / "missions" / "triangle.yaml"
@@ -44,7 +39,7 @@ EVAL_EPISODES = 200
 EVAL_SEED = 12345
 
 
-def _mission(overrides: dict | None = None):  # noqa: ANN202
+def _mission(overrides: dict | None = None) -> Mission:
     data = yaml.safe_load(TRIANGLE.read_text())
     for key, value in (overrides or {}).items():
         if isinstance(value, dict):
@@ -70,44 +65,21 @@ def run_one(
     name: str,
     overrides: dict | None,
     seed: int,
+    out: Path,
     curriculum: bool = True,
     max_episodes: int | None = None,
-    curve_dir: Path | None = None,
 ) -> dict:
     m = _mission(overrides)
-    tr = Trainer(m, seed=seed, curriculum=curriculum, max_episodes=max_episodes)
-    t0 = time.perf_counter()
-    res = tr.run()
-    wall = time.perf_counter() - t0
-    rollouts = rollout_surrogate(
-        m, policy_controller(tr.learner), EVAL_EPISODES, starts="jitter", seed=EVAL_SEED
-    )
-    ev = evaluate_rollouts(m, rollouts).summary()
-    flying = rollout_surrogate(
-        m,
-        policy_controller(tr.learner),
-        EVAL_EPISODES,
-        starts="jitter",
-        seed=EVAL_SEED,
-        hold_after_formation=False,
-    )
-    ev_flying = evaluate_rollouts(m, flying).summary()
-    if curve_dir is not None:
-        from swarmctl.plots import plot_training_curves
-
-        for st in tr.stages:
-            sel = [r for r in res.records if r.stage == st.index]
-            if sel:
-                plot_training_curves(
-                    curve_dir / f"{name}_seed{seed}_stage{st.index + 1}.png",
-                    np.array([r.stage_episode for r in sel]),
-                    np.array([r.reward for r in sel]),
-                    np.array([r.success_rate for r in sel]),
-                    st.threshold_m,
-                    title=f"{name} seed {seed}: stage {st.index + 1}, d_done = {st.threshold_m:g} m",
-                    warmup=np.array([r.warmup for r in sel]),
-                    promote_success_rate=st.promote_success_rate,
-                )
+    run_dir = out / f"{name.replace(' ', '_').replace('#', '')}-seed{seed}"
+    shutil.rmtree(run_dir, ignore_errors=True)
+    res = train_mission(m, run_dir, TrainOptions(seed=seed, curriculum=curriculum, episodes=max_episodes,
+                                                 eval_episodes=0))
+    pol = resolve_policy(run_dir, m)
+    ev = evaluate_surrogate(m, pol, EvalOptions(EVAL_EPISODES, "jitter", EVAL_SEED)).report.summary()
+    ev_flying = evaluate_surrogate(
+        m, pol, EvalOptions(EVAL_EPISODES, "jitter", EVAL_SEED, after_formation="policy")
+    ).report.summary()
+    tr = res.trainer
     return {
         "experiment": name,
         "seed": seed,
@@ -116,7 +88,8 @@ def run_one(
         "stages": [o.to_dict() for o in tr.outcomes],
         "episodes": tr.episodes,
         "updates": tr.updates,
-        "train_wall_s": round(wall, 2),
+        "train_wall_s": round(res.wall_s, 2),
+        "run_dir": str(run_dir),
         "eval": ev,
         "eval_no_hold": ev_flying,
     }
@@ -164,8 +137,6 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("runs/reproduce"))
     ap.add_argument("--direct-episodes", type=int, default=1500)
     args = ap.parse_args()
-    torch.set_num_threads(1)
-    torch.set_flush_denormal(True)
     args.out.mkdir(parents=True, exist_ok=True)
     out_jsonl = args.out / "results.jsonl"
     rows: list[dict] = []
@@ -208,13 +179,11 @@ def main() -> None:
             )
     for name, overrides, kw in plans:
         for seed in args.seeds:
-            curve_dir = args.out if seed == args.seeds[0] and name in ("curriculum", "direct") else None
-            record(run_one(name, overrides, seed, curve_dir=curve_dir, **kw))
+            record(run_one(name, overrides, seed, args.out, **kw))
     if "greedy" in args.only:
         m = _mission()
-        ev = evaluate_rollouts(
-            m, rollout_surrogate(m, greedy_controller(m), EVAL_EPISODES, starts="jitter", seed=EVAL_SEED)
-        ).summary()
+        ev = evaluate_surrogate(m, resolve_policy("greedy", m), EvalOptions(EVAL_EPISODES, "jitter", EVAL_SEED))
+        ev = ev.report.summary()
         record({"experiment": "greedy", "seed": "-", "stages": [], "eval": ev})
     print()
     print(summarize(rows))

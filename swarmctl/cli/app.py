@@ -35,6 +35,7 @@ def _root(
 # Command groups register themselves, in the order a user meets them: mission -> surrogate -> training ->
 # SITL -> flight -> telemetry. `swarmctl --help` lists them in this order.
 from swarmctl.cli import (  # noqa: E402
+    eval_cmd,
     fly_cmd,
     identify_cmd,
     mission_cmd,
@@ -50,6 +51,7 @@ for _module in (
     mission_cmd,
     sim_cmd,
     train_cmd,
+    eval_cmd,
     sitl_fetch_cmd,
     sitl_cmd,
     identify_cmd,

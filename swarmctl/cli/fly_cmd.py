@@ -12,6 +12,7 @@ import typer
 
 from swarmctl.cli.boundary import reports_user_errors
 from swarmctl.cli.mqtt_options import MqttCaOption, MqttCertOption, MqttKeyOption, MqttUrlOption
+from swarmctl.cli.options import CheckpointOption, policy_option
 from swarmctl.errors import MissionError, SwarmctlError
 
 
@@ -57,19 +58,26 @@ def render_plan(mission, swarm, policy_label: str, opts, console) -> None:  # no
 
 
 async def _fly_async(
-    mission_path: Path, policy: str | None, checkpoint: str | None, dry_run: bool, yes: bool, opts,  # noqa: ANN001
+    mission_path: Path, policy: str | None, checkpoint: Path | None, dry_run: bool, yes: bool, opts,  # noqa: ANN001
     run_dir: Path | None, log_path: Path | None, start_tolerance_m: float, connect_timeout_s: float,
     ready_timeout_s: float, console, sink=None,  # noqa: ANN001
 ) -> dict:
     import asyncio
 
-    from swarmctl.fly.runtime import fly, load_policy, preflight
+    from swarmctl.cli.options import one_policy
+    from swarmctl.fly.runtime import LoadedPolicy, fly, preflight
     from swarmctl.mission import load_mission
+    from swarmctl.pipeline.policy import resolve_policy
     from swarmctl.telemetry.flightlog import FlightLog
     from swarmctl.vehicles.swarm import endpoints, open_swarm
 
     m = load_mission(mission_path)
-    pol = load_policy(m, policy, checkpoint)  # before connecting: a bad policy never touches a vehicle
+    # Before connecting: a bad policy never touches a vehicle. A run directory flies its torch-free policy.npz.
+    resolved = resolve_policy(one_policy(policy, checkpoint), m)
+    for note in resolved.notes:
+        console.print(f"[yellow]note:[/] {note}")
+    pol = LoadedPolicy(lambda pos, vel: resolved.act(pos[None], vel[None])[0], resolved.label,
+                       resolved.numpy_policy.observation_mode if resolved.numpy_policy is not None else None)
     eps = endpoints(m, run_dir)
     console.print(f"swarm: {len(eps.drones)} drones from {eps.source} (speedup {eps.speedup:g})")
     async with open_swarm(m, eps, connect_timeout_s=connect_timeout_s, ready_timeout_s=ready_timeout_s) as swarm:
@@ -102,10 +110,9 @@ async def _fly_async(
 @reports_user_errors
 def fly_command(
     mission: Annotated[Path, typer.Argument(help="Mission YAML file.", show_default=False)],
-    policy: Annotated[str | None, typer.Option("--policy", help="'greedy', or a torch-free policy.npz "
-                                                "(swarmctl export).", show_default=False)] = None,
-    checkpoint: Annotated[str | None, typer.Option("--checkpoint", help="A training checkpoint (its policy.npz "
-                                                    "export is used).", show_default=False)] = None,
+    policy: Annotated[str | None, policy_option("Required (or --checkpoint). A run directory flies its "
+                                                "torch-free policy.npz when that is its final.pt's export.")] = None,
+    checkpoint: CheckpointOption = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Connect, run the preflight, print the plan, stop.")] = False,
     yes: Annotated[bool, typer.Option("--yes", "-y", help="Do not ask before arming.")] = False,
     hold_s: Annotated[float, typer.Option("--hold-s", help="Hold the formation this long (vehicle seconds).")] = 10.0,

@@ -31,15 +31,12 @@ from typing import Any
 import numpy as np
 
 from swarmctl.errors import (
-    CheckpointError,
     FlightAborted,
     Interrupted,
-    MissionError,
     SwarmctlError,
     VehicleError,
 )
 from swarmctl.safety.rules import (
-    WATCHDOG_PERIODS,
     Action,
     MonitorState,
     SafetyParams,
@@ -47,7 +44,7 @@ from swarmctl.safety.rules import (
     min_separation_m,
     shield_horizon_s,
 )
-from swarmctl.safety.watchdog import Watchdog
+from swarmctl.safety.watchdog import Watchdog, stall_timeout_wall_s
 from swarmctl.telemetry.flightlog import FlightLog
 from swarmctl.telemetry.sink import NullSink, TelemetrySink
 from swarmctl.vehicles.swarm import Swarm, rms
@@ -64,67 +61,6 @@ class LoadedPolicy:
     act: PolicyFn
     label: str
     observation_mode: str | None = None
-
-
-def load_policy(mission, policy: str | None, checkpoint: str | None) -> LoadedPolicy:  # noqa: ANN001
-    """``--policy greedy``, ``--policy file.npz`` (C's torch-free export) or ``--checkpoint C``.
-
-    Raises:
-        MissionError: neither or both given. CheckpointError: the file does not fit the mission.
-    """
-    from swarmctl.sim.observations import actor_obs, drone_features
-
-    if (policy is None) == (checkpoint is None):
-        raise MissionError("give exactly one of --policy (greedy or a policy.npz) or --checkpoint",
-                           hint="e.g. --policy greedy, or --policy runs/x/policy.npz")
-    targets = np.asarray(mission.targets_m, dtype=np.float64)
-    if policy == "greedy":
-        from swarmctl.sim.greedy import GreedyParams, greedy_actions
-
-        gp = GreedyParams.from_mission(mission)
-
-        def act_greedy(pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
-            return greedy_actions(pos[None], vel[None], targets, gp)[0]
-
-        return LoadedPolicy(act_greedy, "greedy")
-    from swarmctl.fly.policy import NumpyPolicy
-
-    if checkpoint is not None:
-        npz = _npz_from_checkpoint(checkpoint)
-        label = f"checkpoint {checkpoint}"
-    else:
-        npz = policy
-        label = f"policy {policy}"
-    try:
-        pol = NumpyPolicy.load(npz)
-    except FileNotFoundError:
-        raise CheckpointError(f"policy file {npz} does not exist", hint="export one with swarmctl export") from None
-    pol.check_mission(mission)
-    mode = pol.observation_mode
-
-    def act_numpy(pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
-        feats = drone_features(pos[None], vel[None], targets)
-        return pol.act(actor_obs(feats, mode, pos[None], vel[None]))[0]
-
-    return LoadedPolicy(act_numpy, label, mode)
-
-
-def _npz_from_checkpoint(checkpoint: str) -> str:
-    """A checkpoint directory or file -> the numpy export next to it (or made from it, with torch)."""
-    from pathlib import Path
-
-    p = Path(checkpoint)
-    for cand in (p / "policy.npz", p.with_suffix(".npz"), p.parent / "policy.npz"):
-        if cand.is_file():
-            return str(cand)
-    try:
-        from swarmctl.learn import export as export_mod
-    except ImportError:
-        raise CheckpointError(f"no policy.npz next to checkpoint {checkpoint}",
-                              hint="export it first: swarmctl export CHECKPOINT") from None
-    out = (p if p.is_dir() else p.parent) / "policy.npz"
-    export_mod.export_policy(p, out)
-    return str(out)
 
 
 # --------------------------------------------------------------------------------------------------- preflight
@@ -148,10 +84,6 @@ class Preflight:
     def failures(self) -> list[CheckRow]:
         return [r for r in self.rows if r.status == "fail"]
 
-
-WATCHDOG_MIN_WALL_S = 0.5
-"""The watchdog never fires on a shorter silence than this (wall seconds): asyncio jitter on a busy computer
-must not land a swarm. By default it fires after three control periods of vehicle time."""
 
 MAVSDK_GCS_SYSID = 245
 """The sysid MAVSDK's ground-station configuration sends heartbeats as."""
@@ -293,7 +225,7 @@ class _Flight:
         self.t0 = self.clock.now_s()
         wd_s = opts.watchdog_timeout_wall_s
         if wd_s is None:
-            wd_s = max(WATCHDOG_MIN_WALL_S, self.clock.wall_s(WATCHDOG_PERIODS * self.mission.control_period_s))
+            wd_s = stall_timeout_wall_s(self.mission.control_period_s, self.clock.wall_s)
         self.watchdog = Watchdog(wd_s, self.clock.wall_s(self.params.hold_grace_s),
                                  on_stall=self._watchdog_hold, on_grace=self._watchdog_land)
         self.policy_ms: list[float] = []

@@ -25,12 +25,17 @@ hold (zero velocity command) once the formation is reached, as ``swarmctl fly`` 
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from swarmctl.sim.rewards import distances_to_targets
+
+if TYPE_CHECKING:
+    from swarmctl.envs.world import World
+    from swarmctl.mission import Mission
 
 Controller = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 """``controller(obs (E, A, D), pos_m (E, A, 2), vel_m_s (E, A, 2)) -> actions (E, A, 2)`` in [-1, 1]."""
@@ -62,15 +67,6 @@ def pairwise_min_distance(pos_m: np.ndarray) -> np.ndarray:
     d = np.linalg.norm(pos_m[..., :, None, :] - pos_m[..., None, :, :], axis=-1)
     iu = np.triu_indices(a, k=1)
     return d[..., iu[0], iu[1]].min(axis=-1)
-
-
-def distances_to_targets(pos_m: np.ndarray, targets_m: np.ndarray) -> np.ndarray:
-    """Distance of each drone to its target per step.
-
-    Shapes:
-        pos_m: (..., T, A, 2); targets_m: (A, 2) or broadcastable. Returns (..., T, A).
-    """
-    return np.linalg.norm(pos_m - targets_m, axis=-1)
 
 
 def first_formation_step(dist_m: np.ndarray, threshold_m: float) -> np.ndarray:
@@ -222,35 +218,6 @@ class EvalReport:
         """The summary plus the context (mission, policy, starts, ...), as JSON text."""
         return json.dumps({**self.summary(), **self.context}, indent=2, sort_keys=True)
 
-    def table(self, title: str = "evaluation"):  # noqa: ANN201 - rich.table.Table, imported lazily
-        """A rich table of the summary."""
-        from rich.table import Table
-
-        s = self.summary()
-        t = Table(title=title, show_header=True, header_style="bold")
-        t.add_column("metric")
-        t.add_column("value", justify="right")
-
-        def fmt(v: float | None, unit: str = "", digits: int = 2) -> str:
-            return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}{unit}"
-
-        n = s["episodes"]
-        t.add_row("episodes", str(n))
-        t.add_row(f"success rate (all within {self.threshold_m:g} m)", f"{100 * s['success_rate']:.1f} %")
-        t.add_row("time to formation (successful)", fmt(s["time_to_formation_s"], " s"))
-        t.add_row("final formation RMS error", fmt(s["final_rms_error_m"], " m", 3))
-        t.add_row("in formation at the end", f"{100 * s['in_formation_at_end_rate']:.1f} %")
-        t.add_row(
-            "min pairwise separation (worst / mean)",
-            f"{s['min_separation_m']:.2f} / {s['min_separation_mean_m']:.2f} m",
-        )
-        t.add_row("collisions (episodes)", str(s["collisions"]))
-        t.add_row("near-misses (episodes)", str(s["near_misses"]))
-        t.add_row("boundary exits (episodes)", str(s["boundary_exits"]))
-        t.add_row("overshoot (mean / max)", f"{s['overshoot_m']:.2f} / {s['overshoot_max_m']:.2f} m")
-        t.add_row("path length per drone", fmt(s["path_length_m"], " m"))
-        return t
-
 
 @dataclass
 class Rollouts:
@@ -264,8 +231,73 @@ class Rollouts:
     starts_m: np.ndarray
 
 
+def rollout(
+    mission: Mission,
+    world: World,
+    controller: Controller,
+    starts_m: np.ndarray,
+    steps: int,
+    *,
+    hold_after_formation: bool = True,
+    threshold_m: float | None = None,
+) -> np.ndarray:
+    """Fly one batch of episodes on any ``World`` (surrogate or live), recording positions.
+
+    Every env of ``world`` is reset to its row of ``starts_m``, then ``steps`` control periods are flown. With
+    ``hold_after_formation`` an env's drones are commanded to hold (zero velocity) from the step every drone
+    is within ``threshold_m`` (default: the final threshold) of its target, as ``swarmctl fly`` does;
+    otherwise the controller keeps flying them. The same loop runs on every backend, so the metrics mean the
+    same thing on each.
+
+    Shapes:
+        starts_m: (E, A, 2) with E = world.num_envs. Returns (E, steps + 1, A, 2).
+    """
+    from swarmctl.sim.observations import observe
+
+    e, a = world.num_envs, world.num_drones
+    tg = np.broadcast_to(np.asarray(mission.targets_m, dtype=np.float64), (e, a, 2))
+    vmax = float(mission.dynamics.max_speed_m_s)
+    thr = float(mission.final_threshold_m if threshold_m is None else threshold_m)
+    out = np.empty((e, steps + 1, a, 2))
+    world.reset(np.ones(e, dtype=bool), starts_m)
+    out[:, 0] = world.pos_m
+    formed = np.zeros(e, dtype=bool)
+    for t in range(steps):
+        pos, vel = world.pos_m, world.vel_m_s
+        if hold_after_formation:
+            formed |= (np.linalg.norm(pos - tg, axis=-1) < thr).all(axis=-1)
+        obs, _ = observe(pos, vel, tg, mission.observation)
+        act = np.clip(np.asarray(controller(obs, pos, vel), dtype=np.float64), -1.0, 1.0)
+        act[formed] = 0.0
+        world.step(act * vmax)
+        out[:, t + 1] = world.pos_m
+    return out
+
+
+def eval_starts(mission: Mission, starts: str, episodes: int, seed: int) -> np.ndarray:
+    """The start positions of an evaluation: the env's sampler with ``seed`` (same on every backend).
+
+    Shapes:
+        Returns (episodes, A, 2).
+    """
+    from swarmctl.envs.formation import sample_starts
+
+    r, arena = mission.reward, mission.arena
+    return sample_starts(
+        starts,
+        np.asarray(mission.starts_m, dtype=np.float64),
+        episodes,
+        np.random.default_rng(seed),
+        jitter_m=float(mission.training.start_jitter_m),
+        bounds_min_m=(arena.x_min_m, arena.y_min_m),
+        bounds_max_m=(arena.x_max_m, arena.y_max_m),
+        s1_m=r.s1_m,
+        s2_m=r.s2_m,
+    )
+
+
 def rollout_surrogate(
-    mission,  # noqa: ANN001 - a swarmctl.mission.Mission
+    mission: Mission,
     controller: Controller,
     episodes: int,
     *,
@@ -276,60 +308,24 @@ def rollout_surrogate(
     hold_after_formation: bool = True,
     threshold_m: float | None = None,
 ) -> Rollouts:
-    """Fly ``episodes`` episodes on the vectorized surrogate for the full time limit, recording positions.
-
-    Starts come from the env's sampler (``swarmctl.envs.formation.sample_starts``) with ``seed``. With
-    ``hold_after_formation`` (the default, as ``swarmctl fly`` does) an episode's drones are commanded to hold
-    (zero velocity) from the step every drone is within ``threshold_m`` (default: the final threshold) of its
-    target; otherwise the policy keeps flying them for the whole episode.
-    """
-    from swarmctl.envs.formation import sample_starts
+    """``rollout`` on the vectorized surrogate, ``batch`` episodes at a time, from ``eval_starts``."""
     from swarmctl.envs.surrogate import SurrogateWorld
     from swarmctl.sim.dynamics import DynamicsParams
-    from swarmctl.sim.observations import observe
 
     steps = int(mission.training.max_steps_per_episode if steps is None else steps)
-    rng = np.random.default_rng(seed)
-    a = mission.n_drones
-    r, arena = mission.reward, mission.arena
-    all_starts = sample_starts(
-        starts,
-        np.asarray(mission.starts_m, dtype=np.float64),
-        episodes,
-        rng,
-        jitter_m=float(mission.training.start_jitter_m),
-        bounds_min_m=(arena.x_min_m, arena.y_min_m),
-        bounds_max_m=(arena.x_max_m, arena.y_max_m),
-        s1_m=r.s1_m,
-        s2_m=r.s2_m,
-    )
-    targets = np.asarray(mission.targets_m, dtype=np.float64)
-    vmax = float(mission.dynamics.max_speed_m_s)
+    all_starts = eval_starts(mission, starts, episodes, seed)
     params = DynamicsParams.from_mission(mission)
-    thr = float(mission.final_threshold_m if threshold_m is None else threshold_m)
-    out = np.empty((episodes, steps + 1, a, 2))
+    out = np.empty((episodes, steps + 1, mission.n_drones, 2))
     for lo in range(0, episodes, batch):
         hi = min(episodes, lo + batch)
-        e = hi - lo
-        world = SurrogateWorld(params, e, a)
-        world.reset(np.ones(e, dtype=bool), all_starts[lo:hi])
-        tg = np.broadcast_to(targets, (e, a, 2))
-        out[lo:hi, 0] = world.pos_m
-        formed = np.zeros(e, dtype=bool)
-        for t in range(steps):
-            pos, vel = world.pos_m, world.vel_m_s
-            if hold_after_formation:
-                formed |= (np.linalg.norm(pos - tg, axis=-1) < thr).all(axis=-1)
-            obs, _ = observe(pos, vel, tg, mission.observation)
-            act = np.clip(np.asarray(controller(obs, pos, vel), dtype=np.float64), -1.0, 1.0)
-            act[formed] = 0.0
-            world.step(act * vmax)
-            out[lo:hi, t + 1] = world.pos_m
+        world = SurrogateWorld(params, hi - lo, mission.n_drones)
+        out[lo:hi] = rollout(mission, world, controller, all_starts[lo:hi], steps,
+                             hold_after_formation=hold_after_formation, threshold_m=threshold_m)
     return Rollouts(pos_m=out, starts_m=all_starts)
 
 
 def evaluate_rollouts(
-    mission,  # noqa: ANN001
+    mission: Mission,
     rollouts: Rollouts,
     threshold_m: float | None = None,
     context: dict[str, Any] | None = None,
@@ -349,25 +345,3 @@ def evaluate_rollouts(
         bounds_max_m=(a.x_max_m, a.y_max_m),
     )
     return EvalReport(metrics=m, threshold_m=thr, context=dict(context or {}))
-
-
-def greedy_controller(mission) -> Controller:  # noqa: ANN001
-    """The classical baseline (P-control + APF repulsion, ``swarmctl.sim.greedy``) as a ``Controller``."""
-    from swarmctl.sim.greedy import GreedyParams, greedy_actions
-
-    params = GreedyParams.from_mission(mission)
-    targets = np.asarray(mission.targets_m, dtype=np.float64)
-
-    def act(obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
-        return greedy_actions(pos_m, vel_m_s, targets, params)
-
-    return act
-
-
-def policy_controller(policy) -> Controller:  # noqa: ANN001 - anything with .act(obs)
-    """A policy with ``act(obs) -> actions`` (``NumpyPolicy``, ``MADDPG``) as a ``Controller``."""
-
-    def act(obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
-        return policy.act(obs)
-
-    return act

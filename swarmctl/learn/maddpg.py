@@ -14,12 +14,23 @@ One ``MADDPG.update(batch)`` is, for all agents i at once:
 
 Per agent this is exactly the update of a straightforward per-agent loop (``benchmarks/reference_maddpg.py``,
 critic then actor per agent); the tests check both give the same losses and weights. The networks of all agents
-are stacked (``swarmctl.learn.networks``), every parameter set is one flat buffer, and Adam is applied to the
-flat buffer the way ``torch.optim.Adam`` does it (same formula, same order of operations).
+are batched over agents (``swarmctl.learn.networks.AgentNetwork``) and every parameter set lives in one flat
+buffer, so the soft update is one op and a checkpoint holds flat tensors.
+
+Two implementations of the same update:
+
+- autograd (any ``AgentNetwork``): ``loss.backward()`` and ``torch.optim.Adam``.
+- hand-written (``StackedMLPNet`` actors and critics only, the default): the stacked MLPs' backward written out
+  and Adam applied to the flat buffer the way ``torch.optim.Adam`` does it (same formula, same order of
+  operations). Several times faster for the paper's tiny networks; the tests pin it to the autograd path.
+
+``MADDPGConfig.fast_path`` chooses: None (default) takes the hand-written path whenever both networks are
+``StackedMLPNet``, False always takes autograd, True insists on the hand-written path.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -27,7 +38,16 @@ import numpy as np
 import torch
 
 from swarmctl.learn.buffer import Batch
-from swarmctl.learn.networks import StackedMLP, actor_spec, critic_spec, transposed
+from swarmctl.learn.networks import (
+    AgentNetwork,
+    StackedMLP,
+    StackedMLPNet,
+    actor_spec,
+    bind_to_flat_,
+    critic_spec,
+    num_parameters,
+    transposed,
+)
 
 
 @dataclass(frozen=True)
@@ -48,6 +68,8 @@ class MADDPGConfig:
     actor_preact_l2: float = 1e-3
     adam_betas: tuple[float, float] = (0.9, 0.999)
     adam_eps: float = 1e-8
+    fast_path: bool | None = None
+    """None: hand-written gradients when both networks are ``StackedMLPNet``; False: autograd; True: insist."""
 
     @classmethod
     def from_mission(cls, mission, obs_dim: int, joint_obs_dim: int) -> MADDPGConfig:  # noqa: ANN001
@@ -172,38 +194,154 @@ class FlatAdam:
         self.step_t.copy_(state["step"])
 
 
+class ModuleAdam:
+    """``torch.optim.Adam`` over a network's parameters, its moments kept in two flat buffers.
+
+    The moments are views of ``exp_avg``/``exp_avg_sq`` in ``parameters()`` order, so ``state_dict`` has
+    ``FlatAdam``'s format and a checkpoint does not depend on which update path wrote it. Every parameter gets
+    a zeroed gradient up front and ``zero_grad`` keeps it, so Adam steps every parameter every time (as
+    ``FlatAdam`` does) even if a loss does not reach it.
+    """
+
+    def __init__(self, net: AgentNetwork, lr: float, betas: tuple[float, float], eps: float) -> None:
+        params = list(net.parameters())
+        n = num_parameters(net)
+        self.exp_avg = torch.zeros(n, dtype=torch.float32)
+        self.exp_avg_sq = torch.zeros(n, dtype=torch.float32)
+        self.opt = torch.optim.Adam(params, lr=lr, betas=betas, eps=eps)
+        self._steps: list[torch.Tensor] = []
+        offset = 0
+        for p in params:
+            k = p.numel()
+            p.grad = torch.zeros_like(p)
+            step = torch.zeros((), dtype=torch.float32)
+            # Seeding the state is what torch.optim.Adam's lazy init would do, with views instead of new tensors.
+            self.opt.state[p] = {
+                "step": step,
+                "exp_avg": self.exp_avg[offset : offset + k].view_as(p),
+                "exp_avg_sq": self.exp_avg_sq[offset : offset + k].view_as(p),
+            }
+            self._steps.append(step)
+            offset += k
+
+    def zero_grad(self) -> None:
+        self.opt.zero_grad(set_to_none=False)
+
+    def step(self) -> None:
+        """One Adam step with the parameters' ``.grad``."""
+        self.opt.step()
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {
+            "exp_avg": self.exp_avg.clone(),
+            "exp_avg_sq": self.exp_avg_sq.clone(),
+            "step": self._steps[0].clone(),
+        }
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        self.exp_avg.copy_(state["exp_avg"])
+        self.exp_avg_sq.copy_(state["exp_avg_sq"])
+        for step in self._steps:
+            step.copy_(state["step"])
+
+
 class MADDPG:
-    """Actors, centralized critics, their targets and Adam states for A agents, as flat float32 buffers.
+    """Actors, centralized critics, their targets and Adam states for A agents, parameters in flat buffers.
 
     The online actors and critics share one flat buffer (``params``), and so do their targets (``targets``),
-    so the soft update is one ``lerp_``. ``actor_params``/``critic_params`` (and the target ones) are views.
+    so the soft update is one ``lerp_``. ``actor_params``/``critic_params`` (and the target ones) are views,
+    and the networks' parameters are views of them (``bind_to_flat_``).
 
     Attributes:
-        actor, critic: the stacked network shapes.
+        actor_net, critic_net, actor_target_net, critic_target_net: the networks (``AgentNetwork``).
+        actor, critic: their stacked shapes (``StackedMLP``) when they are ``StackedMLPNet``, else None.
+        fast_path: whether ``update`` uses the hand-written gradients (see the module docstring).
         actor_params, critic_params, actor_target, critic_target: flat parameter views.
     """
 
-    def __init__(self, cfg: MADDPGConfig, seed: int = 0, fused_adam: bool | None = None) -> None:
+    def __init__(
+        self,
+        cfg: MADDPGConfig,
+        seed: int = 0,
+        fused_adam: bool | None = None,
+        actor: AgentNetwork | None = None,
+        critic: AgentNetwork | None = None,
+    ) -> None:
+        """Build the learner.
+
+        Args:
+            cfg: the numbers; ``actor_hidden``/``critic_hidden`` only shape the default networks.
+            seed: initialises the default networks (given networks keep their own weights).
+            fused_adam: the hand-written path's ``FlatAdam`` kernel choice (None: fused where available).
+            actor, critic: networks meeting ``AgentNetwork``; default ``StackedMLPNet`` of ``actor_spec`` /
+                ``critic_spec``, initialised from ``seed`` (actors first, from one generator).
+        """
         self.cfg = cfg
         a = cfg.num_agents
-        self.actor: StackedMLP = actor_spec(a, cfg.obs_dim, cfg.actor_hidden, cfg.act_dim)
-        self.critic: StackedMLP = critic_spec(a, cfg.joint_obs_dim, cfg.critic_hidden, cfg.act_dim)
-        na, nc = self.actor.num_params, self.critic.num_params
+        gen = torch.Generator().manual_seed(seed)
+        if actor is None:
+            actor = StackedMLPNet(actor_spec(a, cfg.obs_dim, cfg.actor_hidden, cfg.act_dim), gen)
+        if critic is None:
+            critic = StackedMLPNet(critic_spec(a, cfg.joint_obs_dim, cfg.critic_hidden, cfg.act_dim), gen)
+        self._check_shapes(actor, critic)
+        self.actor_net, self.critic_net = actor, critic
+        self.actor: StackedMLP | None = actor.spec if isinstance(actor, StackedMLPNet) else None
+        self.critic: StackedMLP | None = critic.spec if isinstance(critic, StackedMLPNet) else None
+        self.fast_path = self._choose_fast_path()
+
+        na, nc = num_parameters(actor), num_parameters(critic)
         self.params = torch.zeros(na + nc, dtype=torch.float32)
         self.targets = torch.zeros(na + nc, dtype=torch.float32)
         self.actor_params, self.critic_params = self.params[:na], self.params[na:]
         self.actor_target, self.critic_target = self.targets[:na], self.targets[na:]
-        gen = torch.Generator().manual_seed(seed)
-        self.actor.init_(self.actor_params, gen)
-        self.critic.init_(self.critic_params, gen)
-        self.targets.copy_(self.params)
-        self.actor_grad = self.actor.new_flat()
-        self.critic_grad = self.critic.new_flat()
-        self.actor_opt = FlatAdam(self.actor_params, cfg.lr_actor, cfg.adam_betas, cfg.adam_eps, fused_adam)
-        self.critic_opt = FlatAdam(
-            self.critic_params, cfg.lr_critic, cfg.adam_betas, cfg.adam_eps, fused_adam
+        bind_to_flat_(actor, self.actor_params)
+        bind_to_flat_(critic, self.critic_params)
+        self.actor_target_net = copy.deepcopy(actor)
+        self.critic_target_net = copy.deepcopy(critic)
+        bind_to_flat_(self.actor_target_net, self.actor_target)
+        bind_to_flat_(self.critic_target_net, self.critic_target)
+        for net in (self.actor_target_net, self.critic_target_net):
+            net.requires_grad_(False)
+
+        betas, eps = cfg.adam_betas, cfg.adam_eps
+        if self.fast_path:
+            self.actor_grad = torch.zeros(na, dtype=torch.float32)
+            self.critic_grad = torch.zeros(nc, dtype=torch.float32)
+            self.actor_opt = FlatAdam(self.actor_params, cfg.lr_actor, betas, eps, fused_adam)
+            self.critic_opt = FlatAdam(self.critic_params, cfg.lr_critic, betas, eps, fused_adam)
+            self._bind_views()
+        else:
+            self.actor_opt = ModuleAdam(actor, cfg.lr_actor, betas, eps)
+            self.critic_opt = ModuleAdam(critic, cfg.lr_critic, betas, eps)
+            self._bind_autograd()
+
+    def _check_shapes(self, actor: AgentNetwork, critic: AgentNetwork) -> None:
+        """Run both networks once on zeros so a network that breaks the protocol fails here, not mid-training."""
+        a, k = self.cfg.num_agents, self.cfg.act_dim
+        critic_in = self.cfg.joint_obs_dim + a * k
+        with torch.no_grad():
+            for name, net, d_in, d_out in (
+                ("actor", actor, self.cfg.obs_dim, k),
+                ("critic", critic, critic_in, 1),
+            ):
+                got = tuple(net(torch.zeros(a, 2, d_in)).shape)
+                if got != (a, 2, d_out):
+                    raise ValueError(f"{name} maps (A, B, {d_in}) = {(a, 2, d_in)} to {got}, expected {(a, 2, d_out)}")
+
+    def _choose_fast_path(self) -> bool:
+        # The hand-written passes apply tanh to the actors' output only: the specs must say so.
+        mlp = (
+            self.actor is not None
+            and self.critic is not None
+            and self.actor.tanh_output
+            and not self.critic.tanh_output
         )
-        self._bind_views()
+        if self.cfg.fast_path and not mlp:
+            raise ValueError(
+                "fast_path=True needs StackedMLPNet actors (tanh_output) and critics (linear output); "
+                f"got {type(self.actor_net).__name__} and {type(self.critic_net).__name__}"
+            )
+        return mlp if self.cfg.fast_path is None else self.cfg.fast_path
 
     def _bind_views(self) -> None:
         """Precompute every view and workspace once: parameters are updated in place, so views stay valid."""
@@ -234,6 +372,17 @@ class MADDPG:
         own_slot = torch.diagonal(self._pi_input[:, :, j:].view(a, b, a, k), dim1=0, dim2=2)  # (B, k, A)
         self._pi_own_actions = own_slot.permute(2, 0, 1)  # (A, B, k) view into _pi_input
 
+    def _bind_autograd(self) -> None:
+        """The autograd actor step's constant masks, and the parameter lists ``backward`` is restricted to."""
+        a, j, k = self.cfg.num_agents, self.cfg.joint_obs_dim, self.cfg.act_dim
+        # Critic i's input with agent i's own action swapped for mu_i, as ``keep * [x, a] + mu_i @ place_i``:
+        # out of place, so autograd sees mu_i's columns and nothing of the buffer's a_i.
+        self._own_action_place = torch.zeros(a, k, j + a * k, dtype=torch.float32)
+        for i in range(a):
+            self._own_action_place[i, :, j + i * k : j + (i + 1) * k] = torch.eye(k)
+        self._keep_others = 1.0 - self._own_action_place.sum(dim=1, keepdim=True)  # (A, 1, J + A*k)
+        self._actor_param_list = list(self.actor_net.parameters())
+
     # ---------------------------------------------------------------- acting
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic actions of the online actors (no noise).
@@ -242,7 +391,11 @@ class MADDPG:
             obs: (E, A, obs_dim). Returns (E, A, 2) float32 in [-1, 1].
         """
         x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)).transpose(0, 1)
-        y, _ = self.actor.forward(self._actor_l, x)
+        if self.fast_path:
+            y, _ = self.actor.forward(self._actor_l, x)
+        else:
+            with torch.no_grad():
+                y = torch.tanh(self.actor_net(x))
         return y.transpose(0, 1).numpy()
 
     # ---------------------------------------------------------------- learning
@@ -254,9 +407,14 @@ class MADDPG:
         Shapes:
             Returns (A, B, 1).
         """
-        next_a, _ = self.actor.forward(self._actor_t, batch.next_obs, self._ws_actor_target)  # (A, B, 2)
-        batch.next_actions_slot.copy_(next_a)
-        next_q, _ = self.critic.forward(self._critic_t, batch.next_critic_input, self._ws_critic_target)
+        if self.fast_path:
+            next_a, _ = self.actor.forward(self._actor_t, batch.next_obs, self._ws_actor_target)  # (A, B, 2)
+            batch.next_actions_slot.copy_(next_a)
+            next_q, _ = self.critic.forward(self._critic_t, batch.next_critic_input, self._ws_critic_target)
+        else:
+            with torch.no_grad():
+                batch.next_actions_slot.copy_(torch.tanh(self.actor_target_net(batch.next_obs)))
+                next_q = self.critic_target_net(batch.next_critic_input)
         # not_terminated = 1 - terminated: zero bootstrap through termination only, full through truncation.
         return torch.addcmul(batch.rewards, next_q, batch.not_terminated, value=self.cfg.gamma)
 
@@ -265,7 +423,8 @@ class MADDPG:
 
         Args:
             batch: a sampled minibatch of ``cfg.batch_size`` rows (``ReplayBuffer.sample_into``).
-            with_losses: also return the losses (two extra reductions each); the trainer asks now and then.
+            with_losses: also return the losses (two extra reductions each on the hand-written path); the
+                trainer asks now and then.
 
         Returns:
             (critic_loss, actor_loss): scalars, each the mean over agents of the per-agent loss; or None.
@@ -276,7 +435,19 @@ class MADDPG:
                 f"batch of {b} transitions, the learner was built for batch_size={self.cfg.batch_size}"
             )
         y = self.target_values(batch)
+        if self.fast_path:
+            losses = self._update_fast(batch, y, with_losses)
+        else:
+            losses = self._update_autograd(batch, y)
+        # Soft target updates, actors and critics in one op.
+        self.targets.lerp_(self.params, self.cfg.tau)
+        return losses if with_losses else None
 
+    def _update_fast(
+        self, batch: Batch, y: torch.Tensor, with_losses: bool
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The critic and actor steps with the hand-written stacked-MLP gradients and ``FlatAdam``."""
+        b = batch.batch_size
         # Critic step.
         q, cacts = self.critic.forward(self._critic_l, batch.critic_input, self._ws_critic)
         diff = q.sub_(y)
@@ -300,16 +471,42 @@ class MADDPG:
         acts_t = [batch.obs_t, *self._ws_actor.acts_t[1:]]
         self.actor.backward(self._actor_wt, aacts, grad_pre, self._actor_g, acts_t=acts_t)
         self.actor_opt.step(self.actor_grad)
-
-        # Soft target updates, actors and critics in one op.
-        self.targets.lerp_(self.params, self.cfg.tau)
         if with_losses:
             return critic_loss, actor_loss
         return None
 
+    def _update_autograd(self, batch: Batch, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The critic and actor steps with autograd and ``torch.optim.Adam``, for any ``AgentNetwork``.
+
+        Each backward is of the *sum* of the per-agent losses (each agent's networks see only their own loss),
+        and the losses returned are their mean, as on the hand-written path.
+        """
+        a = self.cfg.num_agents
+        # Critic step.
+        q = self.critic_net(batch.critic_input)
+        critic_loss = (q - y).square().mean(dim=(1, 2)).sum()
+        self.critic_opt.zero_grad()
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        # Actor step through the updated critics: agent i's own action from its actor, the others' from the buffer.
+        z = self.actor_net(batch.obs)  # (A, B, 2), before the tanh
+        pi_input = torch.baddbmm(batch.critic_input * self._keep_others, torch.tanh(z), self._own_action_place)
+        actor_loss = self.critic_net(pi_input).mean(dim=(1, 2)).sum().neg()
+        if self.cfg.actor_preact_l2:
+            actor_loss = actor_loss + self.cfg.actor_preact_l2 * z.square().mean(dim=(1, 2)).sum()
+        self.actor_opt.zero_grad()
+        # Only the actors' gradients: the critics were stepped already and must not see this loss.
+        actor_loss.backward(inputs=self._actor_param_list)
+        self.actor_opt.step()
+        return critic_loss.detach() / a, actor_loss.detach() / a
+
     # ---------------------------------------------------------------- state
     def state_dict(self) -> dict[str, object]:
-        """Every tensor needed to continue training bit-for-bit (plain tensors: weights-only loadable)."""
+        """Every tensor needed to continue training bit-for-bit (plain tensors: weights-only loadable).
+
+        The same keys and flat layouts on either update path.
+        """
         return {
             "actor_params": self.actor_params.clone(),
             "critic_params": self.critic_params.clone(),
@@ -330,10 +527,6 @@ class MADDPG:
             dst.copy_(src)
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
-
-    def actor_layers_numpy(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """The online actors as numpy arrays: per layer (W (A, in, out), b (A, out)) float32 copies."""
-        return [(w.numpy().copy(), b[:, 0, :].numpy().copy()) for w, b in self._actor_l]
 
 
 class NoiseSchedule:

@@ -14,14 +14,21 @@ hot loop. ``tests/learn`` checks the maths against autograd and against a per-ag
 
 Layout conventions (batch-first over agents): activations are ``(A, B, features)``; weights ``(A, in, out)``
 (so ``y = x @ W + b``, the transpose of ``nn.Linear.weight``); biases ``(A, 1, out)``.
+
+The hand-written passes fit this one architecture only. The learner takes any network meeting the
+``AgentNetwork`` protocol and trains it with autograd; ``StackedMLPNet`` is the plain MLP as such a network
+(the learner's default), and only for it does the learner switch to the hand-written passes.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import torch
+from torch import nn
 
 Layer = tuple[torch.Tensor, torch.Tensor]
 """One layer's (weight ``(A, in, out)``, bias ``(A, 1, out)``), views into a flat buffer."""
@@ -212,3 +219,86 @@ def critic_spec(
 ) -> StackedMLP:
     """The stacked centralized critics: ``[joint_obs_dim + A * act_dim, *hidden, 1]``, linear output."""
     return StackedMLP(num_agents, (joint_obs_dim + num_agents * act_dim, *hidden, 1), tanh_output=False)
+
+
+@runtime_checkable
+class AgentNetwork(Protocol):
+    """What the learner needs of a network: A agents' networks of one kind, batched over agents.
+
+    In practice an ``nn.Module`` (the learner deep-copies it for the target network). Its ``parameters()``
+    are all it trains, soft-updates and checkpoints (module buffers such as BatchNorm statistics are not), and
+    agent i's output must depend on agent i's input rows only: the learner minimises the sum of the per-agent
+    losses, which is each agent's own loss only if no parameter is shared between agents.
+
+    - Actor: ``obs (A, B, obs_dim) -> z (A, B, act_dim)``, the action *before* the tanh. The learner applies
+      the tanh (actions in [-1, 1]) itself, because its regulariser penalises ``z``.
+    - Critic: ``[x, a_1..a_N] (A, B, joint_obs_dim + A * act_dim) -> Q (A, B, 1)``.
+
+    Inputs may be expanded (stride-0) views; a network must not write to them.
+    """
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor: ...
+
+    def parameters(self, recurse: bool = True) -> Iterator[nn.Parameter]: ...
+
+
+class StackedMLPNet(nn.Module):
+    """``StackedMLP`` as an ``AgentNetwork``: the learner's default network and the one with a fast path.
+
+    The parameters are registered layer by layer, weight then bias, in ``StackedMLP.views``' layout, so the
+    flat buffer of ``parameters()`` in order is exactly ``spec``'s flat buffer (checkpoints depend on it).
+    ``forward`` returns the last linear layer's output; the tanh of an actor (``spec.tanh_output``) is left to
+    the learner, as the protocol asks.
+
+    Attributes:
+        spec: the stacked shapes.
+    """
+
+    def __init__(self, spec: StackedMLP, generator: torch.Generator | None = None) -> None:
+        """Build the layers, initialised with ``spec.init_`` from ``generator`` (zeros without one)."""
+        super().__init__()
+        self.spec = spec
+        flat = spec.new_flat()
+        if generator is not None:
+            spec.init_(flat, generator)
+        for li, (w, b) in enumerate(spec.views(flat)):
+            self.register_parameter(f"weight_{li}", nn.Parameter(w.clone()))
+            self.register_parameter(f"bias_{li}", nn.Parameter(b.clone()))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Every agent's network on its inputs, ReLU between layers, no output activation.
+
+        Shapes:
+            x: (A, B, sizes[0]). Returns (A, B, sizes[-1]).
+        """
+        h = x
+        last = self.spec.num_layers - 1
+        for li in range(self.spec.num_layers):
+            h = torch.baddbmm(getattr(self, f"bias_{li}"), h, getattr(self, f"weight_{li}"))
+            if li < last:
+                h = torch.relu(h)
+        return h
+
+
+def num_parameters(net: AgentNetwork) -> int:
+    """Total number of elements of ``net.parameters()``."""
+    return sum(p.numel() for p in net.parameters())
+
+
+def bind_to_flat_(net: AgentNetwork, flat: torch.Tensor) -> None:
+    """Copy ``net``'s parameters into ``flat``, in ``parameters()`` order, and make them views of it.
+
+    Afterwards in-place writes to ``flat`` (Adam, the soft target update, loading a checkpoint) are the
+    network's parameters, and the parameters stay leaves that autograd fills ``.grad`` of.
+
+    Shapes:
+        flat: (num_parameters(net),).
+    """
+    if flat.shape != (num_parameters(net),):
+        raise ValueError(f"flat buffer has shape {tuple(flat.shape)}, expected ({num_parameters(net)},)")
+    offset = 0
+    for p in net.parameters():
+        view = flat[offset : offset + p.numel()].view_as(p)
+        view.copy_(p.detach())
+        p.data = view
+        offset += p.numel()

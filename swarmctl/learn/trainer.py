@@ -43,7 +43,6 @@ from swarmctl.envs.world import World
 from swarmctl.learn.buffer import ReplayBuffer
 from swarmctl.learn.curriculum import Stage, StageOutcome, StageTracker, plan_stages
 from swarmctl.learn.maddpg import MADDPG, ExplorationNoise, MADDPGConfig, NoiseSchedule, noisy_actions
-from swarmctl.telemetry.sink import NullSink, TelemetrySink
 
 METRIC_FIELDS = (
     "episode",
@@ -115,7 +114,6 @@ class Trainer:
         seed: overrides ``mission.training.seed``.
         curriculum: False trains directly at the final threshold.
         max_episodes: overrides every stage's ``max_episodes``.
-        sink: telemetry; ``training_progress`` is called once per finished episode.
         on_episode: called with every ``EpisodeRecord`` (the CLI's progress display and CSV writer).
         on_stage_end: called with each ``StageOutcome`` when a stage ends (the CLI saves a checkpoint and plot).
         world: collect from this world instead of ``training.num_envs`` surrogate envs (a live swarm).
@@ -135,7 +133,6 @@ class Trainer:
         seed: int | None = None,
         curriculum: bool = True,
         max_episodes: int | None = None,
-        sink: TelemetrySink | None = None,
         on_episode: Callable[[EpisodeRecord], None] | None = None,
         on_stage_end: Callable[[StageOutcome], None] | None = None,
         world: World | None = None,
@@ -150,7 +147,6 @@ class Trainer:
         self.seed = t.seed if seed is None else int(seed)
         self.curriculum = curriculum
         self.stages: list[Stage] = plan_stages(mission, curriculum, max_episodes, warmup_episodes)
-        self.sink = sink or NullSink()
         self.on_episode = on_episode
         self.on_stage_end = on_stage_end
         self.env = FormationEnv(
@@ -370,17 +366,6 @@ class Trainer:
         return float(success.mean())
 
     def _report(self, rec: EpisodeRecord) -> None:
-        self.sink.training_progress(
-            {
-                "stage": rec.stage,
-                "threshold_m": rec.threshold_m,
-                "episode": rec.episode,
-                "stage_episode": rec.stage_episode,
-                "success_rate": rec.success_rate,
-                "mean_reward": rec.reward,
-                "updates_per_s": rec.updates_per_s,
-            }
-        )
         if self.on_episode is not None:
             self.on_episode(rec)
 

@@ -15,7 +15,17 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from swarmctl.safety.rules import watchdog_stalled
+from swarmctl.safety.rules import WATCHDOG_PERIODS, watchdog_stalled
+
+WATCHDOG_MIN_WALL_S = 0.5
+"""The watchdog never fires on a shorter silence than this (wall seconds): asyncio jitter on a busy computer
+must not land a swarm. By default it fires after ``WATCHDOG_PERIODS`` control periods of vehicle time."""
+
+
+def stall_timeout_wall_s(control_period_s: float, wall_s: Callable[[float], float]) -> float:
+    """The default heartbeat timeout: ``WATCHDOG_PERIODS`` control periods of vehicle time in wall seconds
+    (``wall_s`` converts, e.g. ``VehicleClock.wall_s`` under a SITL speedup), at least ``WATCHDOG_MIN_WALL_S``."""
+    return max(WATCHDOG_MIN_WALL_S, wall_s(WATCHDOG_PERIODS * control_period_s))
 
 
 class Watchdog:

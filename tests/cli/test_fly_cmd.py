@@ -34,7 +34,10 @@ def test_fly_help_lists_options_and_exit_codes():
 def test_fly_needs_exactly_one_policy(tmp_path):
     res = runner.invoke(app, ["fly", str(REPO / "missions" / "triangle.yaml"), "--run-dir", str(tmp_path)])
     assert res.exit_code == 2
-    assert "give exactly one of --policy" in res.output
+    assert "no policy given" in res.output
+    res = runner.invoke(app, ["fly", str(REPO / "missions" / "triangle.yaml"), "--policy", "greedy", "--checkpoint",
+                              str(tmp_path), "--run-dir", str(tmp_path)])
+    assert res.exit_code == 2 and "give one of --policy or --checkpoint, not both" in res.output
 
 
 def test_fly_missing_policy_file(tmp_path):

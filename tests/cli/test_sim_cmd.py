@@ -61,4 +61,5 @@ def test_bad_threshold_and_plot_folder_exit_2(tmp_path):
 
 def test_unknown_policy_is_a_usage_error():
     result = runner.invoke(app, ["sim", TRIANGLE, "--policy", "maddpg"])
-    assert result.exit_code == 2
+    assert result.exit_code == 2 and "policy maddpg does not exist" in result.output
+    assert "run directory" in result.output and "Traceback" not in result.output

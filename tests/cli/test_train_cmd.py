@@ -151,7 +151,7 @@ def test_bad_and_mismatched_checkpoints_exit_2(trained, tmp_path) -> None:
     r = runner.invoke(app, ["export", "--checkpoint", str(tmp_path / "none.pt")])
     assert r.exit_code == 2 and "does not exist" in r.output
     r = runner.invoke(app, ["eval", str(mission), "--episodes", "2"])
-    assert r.exit_code == 2 and "--policy maddpg needs --checkpoint" in r.output
+    assert r.exit_code == 2 and "no policy given" in r.output and "--policy" in r.output
 
 
 def _episodes(path: Path) -> list[int]:

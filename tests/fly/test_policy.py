@@ -29,7 +29,7 @@ def test_export_matches_torch_actors_within_1e5(tmp_path, mode: str) -> None:
 
     from swarmctl.learn.buffer import ReplayBuffer
     from swarmctl.learn.checkpoint import build_checkpoint, save_checkpoint
-    from swarmctl.learn.export import export_policy
+    from swarmctl.pipeline.policy import export_policy
     from swarmctl.learn.maddpg import MADDPG, MADDPGConfig
     from swarmctl.sim.observations import obs_dim
 
@@ -66,7 +66,7 @@ def test_export_matches_torch_actors_within_1e5(tmp_path, mode: str) -> None:
         finished=True,
     )
     cpath = save_checkpoint(tmp_path / "final.pt", ckpt)
-    npz = export_policy(tmp_path, tmp_path / "policy.npz")  # a run directory resolves to final.pt
+    npz, _ = export_policy(tmp_path, tmp_path / "policy.npz")  # a run directory resolves to final.pt
     pol = NumpyPolicy.load(npz)
     assert pol.observation_mode == mode and pol.num_drones == 3 and pol.obs_dim == d
     assert pol.max_speed_m_s == m.dynamics.max_speed_m_s and pol.metadata["stage_index"] == 2

@@ -96,15 +96,11 @@ def test_report_json_has_the_documented_keys() -> None:
     ):
         assert key in d
     assert d["episodes"] == 3 and d["success_rate"] == 1.0 and d["collisions"] == 0 and d["policy"] == "x"
-    from rich.console import Console
-
-    console = Console(record=True, width=100)
-    console.print(rep.table())
-    assert "success rate" in console.export_text()
 
 
 def test_surrogate_rollout_holds_after_the_formation_by_default() -> None:
-    from swarmctl.learn.evaluate import greedy_controller, rollout_surrogate
+    from swarmctl.learn.evaluate import rollout_surrogate
+    from swarmctl.pipeline.policy import greedy_controller
     from swarmctl.mission import mission_from_dict
 
     m = mission_from_dict(

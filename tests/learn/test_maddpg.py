@@ -1,7 +1,8 @@
-"""The fast MADDPG update against the per-agent-loop reference, TD-target semantics, Adam, noise."""
+"""The MADDPG update (both paths) against the per-agent-loop reference and each other, TD targets, Adam, noise."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import sys
 from pathlib import Path
@@ -58,7 +59,7 @@ def _max_diff(xs, ys) -> float:
     )
 
 
-@pytest.mark.parametrize("fused", [False, True])
+@pytest.mark.parametrize("path", ["hand-written", "hand-written-fused", "autograd"])
 @pytest.mark.parametrize(
     "cfg",
     [
@@ -69,11 +70,13 @@ def _max_diff(xs, ys) -> float:
     ],
     ids=["paper-joint", "relative-2-agents"],
 )
-def test_fast_update_matches_per_agent_reference(cfg: MADDPGConfig, fused: bool) -> None:
+def test_update_matches_per_agent_reference(cfg: MADDPGConfig, path: str) -> None:
+    fused = path == "hand-written-fused"
     if fused and not _fused_adam_available():
         pytest.skip("this torch has no CPU fused Adam")
     ref_mod = _reference_module()
-    fast = MADDPG(cfg, seed=7, fused_adam=fused)
+    fast = MADDPG(dataclasses.replace(cfg, fast_path=path != "autograd"), seed=7, fused_adam=fused)
+    assert fast.fast_path == (path != "autograd")
     ref = ref_mod.ReferenceMADDPG(fast)
     buf = _filled(cfg)
     gen = torch.Generator().manual_seed(1)
@@ -96,6 +99,76 @@ def test_fast_update_matches_per_agent_reference(cfg: MADDPGConfig, fused: bool)
     init = MADDPG(cfg, seed=7)
     assert float((init.actor_params - fast.actor_params).abs().max()) > 1e-3
     assert float((init.critic_params - fast.critic_params).abs().max()) > 1e-3
+
+
+def _flat_grads(net) -> torch.Tensor:  # noqa: ANN001
+    return torch.cat([p.grad.reshape(-1) for p in net.parameters()])
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        MADDPGConfig(num_agents=2, obs_dim=8, joint_obs_dim=8, actor_hidden=(8,), critic_hidden=(8,)),
+        MADDPGConfig(num_agents=3, obs_dim=12, joint_obs_dim=12),  # the paper: [64, 32, 16] / [64, 32, 32]
+        MADDPGConfig(
+            num_agents=4, obs_dim=16, joint_obs_dim=16, actor_hidden=(32, 32, 32), critic_hidden=(32, 32, 32)
+        ),
+        MADDPGConfig(
+            num_agents=3, obs_dim=5, joint_obs_dim=9, actor_hidden=(64, 32, 16), critic_hidden=(8,), batch_size=16
+        ),
+    ],
+    ids=["2-agents-[8]", "3-agents-paper", "4-agents-[32,32,32]", "3-agents-relative-obs"],
+)
+def test_hand_written_path_matches_autograd_path(cfg: MADDPGConfig) -> None:
+    """The pin that lets the hand-written path exist: same losses, gradients, weights, targets, Adam states."""
+    fast = MADDPG(cfg, seed=5)  # fused Adam where available, as the trainer runs it
+    auto = MADDPG(dataclasses.replace(cfg, fast_path=False), seed=5)
+    assert fast.fast_path and not auto.fast_path
+    torch.testing.assert_close(fast.params, auto.params, rtol=0, atol=0)
+    buf = _filled(cfg, seed=3)
+    gen = torch.Generator().manual_seed(4)
+    slot = buf.new_batch(cfg.batch_size)
+    for step in range(1, 11):
+        buf.sample_into(slot, gen)
+        (fc, fa), (ac, aa) = fast.update(slot), auto.update(slot)
+        torch.testing.assert_close(fc, ac, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(fa, aa, rtol=1e-5, atol=1e-6)
+        if step in (1, 10):
+            # The last step's gradients: the autograd path leaves them in the parameters' .grad.
+            torch.testing.assert_close(fast.critic_grad, _flat_grads(auto.critic_net), rtol=1e-4, atol=1e-6)
+            torch.testing.assert_close(fast.actor_grad, _flat_grads(auto.actor_net), rtol=1e-4, atol=1e-6)
+            torch.testing.assert_close(fast.params, auto.params, rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(fast.targets, auto.targets, rtol=1e-5, atol=1e-6)
+            fs, as_ = fast.state_dict(), auto.state_dict()
+            for opt in ("actor_opt", "critic_opt"):
+                assert float(fs[opt]["step"]) == float(as_[opt]["step"]) == step
+                torch.testing.assert_close(fs[opt]["exp_avg"], as_[opt]["exp_avg"], rtol=1e-4, atol=1e-8)
+                torch.testing.assert_close(fs[opt]["exp_avg_sq"], as_[opt]["exp_avg_sq"], rtol=1e-4, atol=1e-10)
+    obs = np.random.default_rng(0).normal(size=(5, cfg.num_agents, cfg.obs_dim))
+    np.testing.assert_allclose(fast.act(obs), auto.act(obs), rtol=1e-5, atol=1e-6)
+    assert float((MADDPG(cfg, seed=5).params - fast.params).abs().max()) > 1e-3  # the weights really moved
+
+
+def test_checkpoints_move_between_paths() -> None:
+    """Both paths write the same state_dict format, so either continues the other's training."""
+    cfg = MADDPGConfig(num_agents=3, obs_dim=12, joint_obs_dim=12)
+    fast = MADDPG(cfg, seed=1)
+    buf = _filled(cfg)
+    slot = buf.new_batch(64)
+    gen = torch.Generator().manual_seed(2)
+    for _ in range(3):
+        fast.update(buf.sample_into(slot, gen))
+    auto = MADDPG(dataclasses.replace(cfg, fast_path=False), seed=9)
+    auto.load_state_dict(fast.state_dict())
+    assert {k: tuple(v.shape) for k, v in auto.state_dict().items() if isinstance(v, torch.Tensor)} == {
+        k: tuple(v.shape) for k, v in fast.state_dict().items() if isinstance(v, torch.Tensor)
+    }
+    back = MADDPG(cfg, seed=3)
+    back.load_state_dict(auto.state_dict())
+    for m in (fast, auto, back):
+        m.update(buf.gather_into(slot, torch.arange(64)))
+    torch.testing.assert_close(auto.params, fast.params, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(back.params, fast.params, rtol=1e-5, atol=1e-6)
 
 
 def test_td_target_bootstraps_through_truncation_not_termination() -> None:

@@ -1,11 +1,20 @@
-"""The hand-written stacked-MLP forward/backward against autograd."""
+"""The hand-written stacked-MLP forward/backward against autograd; ``StackedMLPNet`` and flat binding."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from swarmctl.learn.networks import StackedMLP, actor_spec, critic_spec, transposed
+from swarmctl.learn.networks import (
+    AgentNetwork,
+    StackedMLP,
+    StackedMLPNet,
+    actor_spec,
+    bind_to_flat_,
+    critic_spec,
+    num_parameters,
+    transposed,
+)
 
 
 def _autograd_reference(spec: StackedMLP, flat: torch.Tensor, x: torch.Tensor, g_out: torch.Tensor):
@@ -68,3 +77,33 @@ def test_init_matches_linear_bounds() -> None:
         bound = 1.0 / w.shape[1] ** 0.5
         assert float(w.abs().max()) <= bound and float(b.abs().max()) <= bound
         assert float(w.std()) > bound / 3  # actually random, not zeros
+
+
+@pytest.mark.parametrize("spec", [actor_spec(3, 12, [64, 32, 16]), critic_spec(2, 8, [8])])
+def test_stacked_mlp_net_is_the_spec_in_its_flat_layout(spec: StackedMLP) -> None:
+    net = StackedMLPNet(spec, torch.Generator().manual_seed(4))
+    assert isinstance(net, AgentNetwork)
+    flat = spec.init_(spec.new_flat(), torch.Generator().manual_seed(4))
+    # parameters() in order are exactly the spec's flat buffer: checkpoints and export rely on it.
+    assert num_parameters(net) == spec.num_params
+    torch.testing.assert_close(torch.cat([p.detach().reshape(-1) for p in net.parameters()]), flat, rtol=0, atol=0)
+    x = torch.randn(spec.num_agents, 5, spec.sizes[0], generator=torch.Generator().manual_seed(5))
+    ws = spec.workspace(5)
+    spec.forward(spec.views(flat), x, ws)
+    # The module's output is the last layer before any tanh (the learner applies an actor's tanh).
+    torch.testing.assert_close(net(x), ws.outs[-1], rtol=0, atol=0)
+
+
+def test_bind_to_flat_makes_parameters_views_that_autograd_still_fills() -> None:
+    net = StackedMLPNet(actor_spec(2, 6, [8]), torch.Generator().manual_seed(0))
+    before = [p.detach().clone() for p in net.parameters()]
+    flat = torch.zeros(num_parameters(net))
+    bind_to_flat_(net, flat)
+    for p, q in zip(net.parameters(), before, strict=True):
+        torch.testing.assert_close(p.detach(), q, rtol=0, atol=0)
+    flat.add_(1.0)  # an in-place write to the buffer is a write to the parameters
+    torch.testing.assert_close(next(net.parameters()).detach(), before[0] + 1.0)
+    net(torch.randn(2, 3, 6)).sum().backward()
+    assert all(p.is_leaf and p.grad is not None for p in net.parameters())
+    with pytest.raises(ValueError, match="expected"):
+        bind_to_flat_(net, torch.zeros(3))

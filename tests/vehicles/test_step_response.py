@@ -12,12 +12,12 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from swarmctl.errors import FlightAborted, MissionError
-from swarmctl.safety.rules import SwarmSnapshot
 from swarmctl.mission import load_mission
+from swarmctl.safety.rules import SwarmSnapshot
 from swarmctl.sim.dynamics import DynamicsParams, DynamicsStepper
 from swarmctl.sim.identify import StepRecord, fit_dynamics, params_vector
 from swarmctl.vehicles.link import VehicleClock
-from swarmctl.vehicles.step_test import (
+from swarmctl.vehicles.step_response import (
     StepPlan,
     clock_map,
     default_plan,

@@ -1,0 +1,138 @@
+"""``swarmctl eval`` and ``swarmctl export``: parse, call ``swarmctl.pipeline``, render."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from swarmctl.cli.boundary import reports_user_errors
+from swarmctl.cli.mqtt_options import MqttCaOption, MqttCertOption, MqttKeyOption, MqttUrlOption
+from swarmctl.cli.options import CheckpointOption, LiveRunDirOption, MissionFile, one_policy, policy_option
+
+
+def eval_cmd(
+    mission: MissionFile,
+    policy: Annotated[str | None, policy_option("Required (or --checkpoint).")] = None,
+    checkpoint: CheckpointOption = None,
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes to roll out.")] = 200,
+    starts: Annotated[
+        str, typer.Option(help="fixed (the mission's starts), jitter (+-training.start_jitter_m) or random.")
+    ] = "jitter",
+    json_path: Annotated[Path | None, typer.Option("--json", help="Write the metrics as JSON here.")] = None,
+    plot: Annotated[
+        Path | None,
+        typer.Option("--plot", help="Trajectory PNG of the first episode (default: next to the checkpoint)."),
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the start positions.")] = 0,
+    after_formation: Annotated[
+        str,
+        typer.Option(help="hold: stop the drones once the formation is reached (as `swarmctl fly` does); "
+                     "policy: keep flying the policy to the end of the episode."),
+    ] = "hold",
+    backend: Annotated[
+        str,
+        typer.Option(help="surrogate, or sitl: fly the episodes on a running sitl-up swarm (or real copters) "
+                     "and print a sim-gap report against the surrogate."),
+    ] = "surrogate",
+    run_dir: LiveRunDirOption = None,
+    mqtt: MqttUrlOption = None,
+    mqtt_ca: MqttCaOption = None,
+    mqtt_cert: MqttCertOption = None,
+    mqtt_key: MqttKeyOption = None,
+) -> None:
+    """Evaluate a policy (a trained one, or the greedy baseline) on the surrogate: success, timing, separation,
+    overshoot.
+
+    Episodes run the mission's full time limit. By default the drones hold once the formation is reached (as
+    `swarmctl fly` does); --after-formation policy keeps the policy flying them. On the deterministic surrogate,
+    --starts fixed repeats one episode; jitter is the default.
+
+    With --mqtt it publishes swarm status and drone states (surrogate: the first episode, sampled at the
+    mission's telemetry rate; sitl: every episode, with the safety monitor's verdict), and the progress
+    and result on the training topic (phase "eval"). See docs/mqtt.md.
+    """
+    from rich.console import Console
+
+    from swarmctl.cli.mqtt_options import open_sink_from_options, sink_summary
+    from swarmctl.cli.render import eval_table, print_notes, sim_gap_table
+    from swarmctl.errors import MissionError
+    from swarmctl.mission import load_mission
+    from swarmctl.pipeline.evaluate import EvalOptions, evaluate_live, evaluate_surrogate
+    from swarmctl.pipeline.events import fan_out, publish_events
+    from swarmctl.pipeline.policy import resolve_policy
+    from swarmctl.pipeline.train import setup_torch
+    from swarmctl.telemetry.sink import NullSink
+
+    opts = EvalOptions(episodes=episodes, starts=starts, seed=seed,
+                       after_formation=after_formation)  # type: ignore[arg-type]  # checked inside
+    spec = one_policy(policy, checkpoint)
+    m = load_mission(mission)
+    if backend not in ("surrogate", "sitl"):
+        raise MissionError(f"--backend {backend!r} is not surrogate or sitl")
+    if spec not in ("greedy", "zero"):
+        setup_torch()
+    pol = resolve_policy(spec, m)  # before any link opens: a bad policy never touches a vehicle
+    console = Console()
+    sink = open_sink_from_options(mqtt, mission=m, role="eval", ca=mqtt_ca, cert=mqtt_cert, key=mqtt_key)
+    publish = None if isinstance(sink, NullSink) else sink
+    handler = fan_out(print_notes(console), publish_events(publish) if publish is not None else None)
+    try:
+        if backend == "sitl":
+            from swarmctl.vehicles.swarm import endpoints
+
+            result = evaluate_live(m, pol, opts, endpoints(m, run_dir), sink=publish, on_event=handler)
+            console.print(eval_table(result.report, f"evaluation on the live swarm ({result.backend})"))
+            assert result.gap is not None
+            console.print(sim_gap_table(result.gap, m.agent_names))
+            g = result.gap.summary()
+            console.print(f"sim gap: trajectory RMS difference mean {g['traj_rms_diff_m_mean']:.2f} m (max "
+                          f"{g['traj_rms_diff_m_max']:.2f} m); success surrogate "
+                          f"{100 * g['success_rate_surrogate']:.0f} % vs live {100 * g['success_rate_live']:.0f} %")
+            if json_path is not None:
+                result.write_json(json_path)
+            return
+        result = evaluate_surrogate(m, pol, opts, sink=publish, on_event=handler)
+    finally:
+        sink.close()
+        if (line := sink_summary(sink)) is not None:
+            typer.echo(line, err=True)
+    console.print(eval_table(result.report, f"{m.name}: {pol.label}, {episodes} episodes, {starts} starts"))
+    if json_path is not None:
+        console.print(f"metrics: {result.write_json(json_path)}")
+    if plot is None:
+        if pol.checkpoint_path is not None:
+            plot = pol.checkpoint_path.parent / f"eval_{starts}.png"
+        else:
+            plot = Path(f"eval_{m.name}_{pol.kind}_{starts}.png")
+    path = result.plot(m, plot, f"{m.name}: {pol.label}, first of {episodes} episodes ({starts} starts)")
+    console.print(f"trajectory plot: {path}")
+
+
+def export_cmd(
+    policy: Annotated[str | None, policy_option("A .pt checkpoint, a run directory or a .npz.")] = None,
+    checkpoint: CheckpointOption = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Output .npz (default: policy.npz next to it).")] = None,
+    mission: Annotated[
+        Path | None, typer.Option("--mission", help="Check the policy against this mission file first.")
+    ] = None,
+) -> None:
+    """Write a checkpoint's actors as a torch-free numpy policy (.npz) for `swarmctl fly` / a Raspberry Pi."""
+    from swarmctl.mission import load_mission
+    from swarmctl.pipeline.policy import export_policy
+
+    spec = Path(one_policy(policy, checkpoint))
+    base = spec if spec.is_dir() else spec.parent
+    dst = out if out is not None else base / "policy.npz"
+    path, pol = export_policy(spec, dst, load_mission(mission) if mission is not None else None)
+    typer.echo(
+        f"wrote {path}: {pol.num_drones} actors, '{pol.observation_mode}' observations ({pol.obs_dim}), "
+        f"layers {pol.metadata.get('actor_sizes')}, action scale {pol.max_speed_m_s:g} m/s"
+    )
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``eval`` and ``export`` to the root app."""
+    app.command("eval")(reports_user_errors(eval_cmd))
+    app.command("export")(reports_user_errors(export_cmd))

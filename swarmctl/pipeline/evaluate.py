@@ -1,0 +1,267 @@
+"""Evaluate a policy on any world: the surrogate, or a live swarm (SITL or real copters) with a sim-gap report.
+
+Both backends draw the same starts for the same seed (``swarmctl.learn.evaluate.eval_starts``), fly them with
+the same loop (``swarmctl.learn.evaluate.rollout``) and score them with the same metric code, so a number means
+the same thing on each. A live evaluation also flies the surrogate from the very same starts and compares the
+trajectories (``SimGap``).
+
+These functions print nothing: they return typed results and report progress through ``on_event``
+(``swarmctl.pipeline.events``), which the CLI draws and ``publish_events`` sends to MQTT.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+
+from swarmctl.errors import Interrupted, MissionError
+from swarmctl.learn.evaluate import (
+    EvalReport,
+    Rollouts,
+    eval_starts,
+    evaluate_rollouts,
+    first_formation_step,
+    rollout,
+    rollout_surrogate,
+)
+from swarmctl.pipeline.events import EvalProgress, EventHandler, Note, emit
+from swarmctl.pipeline.policy import ResolvedPolicy
+from swarmctl.sim.rewards import distances_to_targets
+
+if TYPE_CHECKING:
+    from swarmctl.mission import Mission
+    from swarmctl.telemetry.sink import TelemetrySink
+    from swarmctl.vehicles.live import LiveStep
+    from swarmctl.vehicles.swarm import Endpoints
+
+STARTS = ("fixed", "jitter", "random")
+AfterFormation = Literal["hold", "policy"]
+
+
+@dataclass(frozen=True)
+class EvalOptions:
+    """What to evaluate on.
+
+    Attributes:
+        episodes: episodes to fly.
+        starts: ``fixed``, ``jitter`` or ``random`` (``swarmctl.envs.formation.sample_starts``).
+        seed: seed of the starts.
+        after_formation: ``hold`` (zero velocity once formed, as ``fly`` does) or ``policy`` (keep flying it).
+        steps: control periods per episode (default: the mission's ``training.max_steps_per_episode``).
+    """
+
+    episodes: int = 200
+    starts: str = "jitter"
+    seed: int = 0
+    after_formation: AfterFormation = "hold"
+    steps: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.starts not in STARTS:
+            raise MissionError(f"--starts {self.starts!r} is not one of {', '.join(STARTS)}")
+        if self.after_formation not in ("hold", "policy"):
+            raise MissionError(f"--after-formation {self.after_formation!r} is not hold or policy")
+
+    def steps_for(self, mission: Mission) -> int:
+        return int(mission.training.max_steps_per_episode if self.steps is None else self.steps)
+
+
+@dataclass
+class SimGap:
+    """Surrogate vs live, per episode and drone.
+
+    Shapes:
+        traj_rms_m: (N, A) RMS over time of |p_live - p_surrogate|; success_*: (N,); ttf_*_s: (N,) (NaN: never).
+    """
+
+    traj_rms_m: np.ndarray
+    success_surrogate: np.ndarray
+    success_live: np.ndarray
+    ttf_surrogate_s: np.ndarray
+    ttf_live_s: np.ndarray
+
+    def summary(self) -> dict[str, Any]:
+        def nanmean(x: np.ndarray) -> float | None:
+            x = x[np.isfinite(x)]
+            return float(x.mean()) if x.size else None
+
+        return {
+            "traj_rms_diff_m_mean": float(self.traj_rms_m.mean()),
+            "traj_rms_diff_m_max": float(self.traj_rms_m.max()),
+            "traj_rms_diff_m_per_drone": [float(v) for v in self.traj_rms_m.mean(axis=0)],
+            "success_rate_surrogate": float(self.success_surrogate.mean()),
+            "success_rate_live": float(self.success_live.mean()),
+            "time_to_formation_surrogate_s": nanmean(self.ttf_surrogate_s),
+            "time_to_formation_live_s": nanmean(self.ttf_live_s),
+        }
+
+
+def sim_gap(mission: Mission, sur_pos_m: np.ndarray, live_pos_m: np.ndarray) -> SimGap:
+    """Compare two sets of trajectories of the same episodes.
+
+    Shapes:
+        sur_pos_m, live_pos_m: (N, T + 1, A, 2), same N, T, A.
+    """
+    diff = np.linalg.norm(live_pos_m - sur_pos_m, axis=-1)  # (N, T+1, A)
+    rms = np.sqrt(np.mean(diff**2, axis=1))
+    targets = np.asarray(mission.targets_m)
+    thr = float(mission.final_threshold_m)
+    out = []
+    for pos in (sur_pos_m, live_pos_m):
+        first = first_formation_step(distances_to_targets(pos, targets), thr)
+        ok = first >= 0
+        out.append((ok, np.where(ok, first * mission.control_period_s, np.nan)))
+    return SimGap(rms, out[0][0], out[1][0], out[0][1], out[1][1])
+
+
+@dataclass
+class EvalResult:
+    """An evaluation: the report (metrics and context), the recorded episodes, and for a live one the sim gap.
+
+    Attributes:
+        report: the metrics table's numbers (``EvalReport.summary``) and context (mission, policy, seed, ...).
+        rollouts: the recorded episodes.
+        backend: ``surrogate``, or the live swarm's source (``sitl-up``, ``mission``).
+        gap: surrogate vs live from the same starts (live evaluations only).
+    """
+
+    report: EvalReport
+    rollouts: Rollouts
+    backend: str = "surrogate"
+    gap: SimGap | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        """What ``--json`` writes: the summary, the context, and for a live evaluation the sim gap."""
+        out = {**self.report.summary(), **self.report.context, **self.extra}
+        if self.gap is not None:
+            out["sim_gap"] = self.gap.summary()
+        return out
+
+    def write_json(self, path: Path) -> Path:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(self.summary(), indent=2, sort_keys=True) + "\n")
+        return path
+
+    def plot(self, mission: Mission, path: Path, title: str) -> Path:
+        """Trajectory PNG of the first episode."""
+        from swarmctl.plots import plot_trajectories
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        a = mission.arena
+        plot_trajectories(path, self.rollouts.pos_m[0], self.rollouts.starts_m[0], mission.targets_m,
+                          self.report.threshold_m, title=title, bounds_m=(a.x_min_m, a.x_max_m, a.y_min_m, a.y_max_m))
+        return path
+
+
+def evaluate_surrogate(
+    mission: Mission,
+    policy: ResolvedPolicy,
+    opts: EvalOptions,
+    *,
+    sink: TelemetrySink | None = None,
+    on_event: EventHandler | None = None,
+) -> EvalResult:
+    """Roll out ``opts.episodes`` surrogate episodes of ``policy`` and score them.
+
+    With a telemetry ``sink``, the first episode's drone states are published while it runs
+    (``swarmctl.telemetry.eval_publish``), and progress and result go out as events.
+    """
+    context: dict[str, Any] = {"mission": mission.name, "policy": policy.kind if policy.kind in ("greedy", "zero")
+                               else "maddpg", "starts": opts.starts, "seed": opts.seed,
+                               "after_formation": opts.after_formation}
+    if policy.checkpoint_path is not None:
+        context["checkpoint"] = str(policy.checkpoint_path)
+    elif policy.kind == "npz":
+        context["policy_file"] = policy.label.removeprefix("policy ")
+    for note in policy.notes:
+        emit(on_event, Note(note, level="warning"))
+    controller = policy.controller
+    if sink is not None:
+        from swarmctl.telemetry.eval_publish import SurrogateEvalPublisher
+
+        controller = SurrogateEvalPublisher(sink, mission, opts.steps_for(mission)).wrap(controller)
+    t0 = time.perf_counter()
+    rollouts = rollout_surrogate(mission, controller, opts.episodes, starts=opts.starts, seed=opts.seed,
+                                 steps=opts.steps, hold_after_formation=opts.after_formation == "hold")
+    report = evaluate_rollouts(mission, rollouts, context=context)
+    report.context["eval_wall_s"] = round(time.perf_counter() - t0, 3)
+    result = EvalResult(report, rollouts)
+    emit(on_event, EvalProgress(report.episodes, opts.episodes, int(report.metrics.success.sum()),
+                                report.threshold_m, "surrogate", result.summary()))
+    return result
+
+
+def evaluate_live(
+    mission: Mission,
+    policy: ResolvedPolicy,
+    opts: EvalOptions,
+    endpoints: Endpoints,
+    *,
+    sink: TelemetrySink | None = None,
+    on_event: EventHandler | None = None,
+) -> EvalResult:
+    """Fly ``opts.episodes`` episodes on a live swarm (every command through the safety monitor), then the same
+    starts on the surrogate, and compare.
+
+    Each episode: fly to its start (``LiveWorld.reset``), run the policy for ``steps`` control periods (holding
+    once formed unless ``after_formation`` is ``policy``), hold. The drones land at the end, also on Ctrl-C
+    (``Interrupted``) or a tripped monitor (``FlightAborted``).
+    """
+    from swarmctl.vehicles.live import LiveWorld
+
+    steps = opts.steps_for(mission)
+    hold = opts.after_formation == "hold"
+    starts_m = eval_starts(mission, opts.starts, opts.episodes, opts.seed)
+    sur = rollout_surrogate(mission, policy.controller, opts.episodes, starts=opts.starts, seed=opts.seed,
+                            steps=steps, hold_after_formation=hold)
+    emit(on_event, Note(f"live swarm: {len(endpoints.drones)} drones from {endpoints.source} (speedup "
+                        f"{endpoints.speedup:g}); {opts.episodes} episode(s) of {steps} steps, policy {policy.label}, "
+                        f"starts {opts.starts}"))
+    world = LiveWorld(mission, endpoints, on_step=live_step_publisher(mission, sink))
+    live_pos = np.empty_like(sur.pos_m)
+    landed: list[bool] = []
+    successes = 0
+    thr = float(mission.final_threshold_m)
+    try:
+        for k in range(opts.episodes):
+            world.episode = k
+            live_pos[k] = rollout(mission, world, policy.controller, starts_m[k][None], steps,
+                                  hold_after_formation=hold)[0]
+            world.hold()
+            dist = distances_to_targets(live_pos[k][None], np.asarray(mission.targets_m))
+            successes += int(first_formation_step(dist, thr)[0] >= 0)
+            emit(on_event, EvalProgress(k + 1, opts.episodes, successes, thr, "sitl"))
+    except KeyboardInterrupt:
+        landed = world.close()
+        raise Interrupted(f"evaluation interrupted; drones landed: {landed}") from None
+    finally:
+        if not landed:
+            landed = world.close()
+    context = {"mission": mission.name, "policy": policy.label, "starts": opts.starts, "seed": opts.seed,
+               "backend": endpoints.source, "speedup": endpoints.speedup, "landed": landed,
+               "shield_interventions": world.shield_interventions, "monitor_trips": world.trips}
+    report = evaluate_rollouts(mission, Rollouts(live_pos, starts_m), context=context)
+    result = EvalResult(report, Rollouts(live_pos, starts_m), endpoints.source, sim_gap(mission, sur.pos_m, live_pos))
+    emit(on_event, EvalProgress(report.episodes, opts.episodes, int(report.metrics.success.sum()),
+                                report.threshold_m, "sitl", result.summary()))
+    return result
+
+
+def live_step_publisher(mission: Mission, sink: TelemetrySink | None) -> Callable[[LiveStep], None] | None:
+    """A live world's per-step drone states and swarm status on MQTT (None without a sink)."""
+    if sink is None:
+        return None
+    from swarmctl.telemetry.eval_publish import publish_live_step
+
+    def on_step(step: LiveStep) -> None:
+        publish_live_step(sink, step.links, step.snap, step.alt_m, mission.targets_m, step.verdict, step.now_s,
+                          step.episode_t_s, step.episode)
+
+    return on_step
