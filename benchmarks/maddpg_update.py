@@ -48,7 +48,7 @@ def _filled_buffer(cfg: MADDPGConfig, size: int, seed: int) -> ReplayBuffer:
     return buf
 
 
-def _rate(update, buf: ReplayBuffer, gen: torch.Generator, seconds: float, batch: int) -> float:  # noqa: ANN001
+def _rate(update, buf: ReplayBuffer, gen: torch.Generator, seconds: float, batch: int) -> float:
     slot = buf.new_batch(batch)
     for _ in range(20):  # warm-up
         update(buf.sample_into(slot, gen))
@@ -63,7 +63,7 @@ def _rate(update, buf: ReplayBuffer, gen: torch.Generator, seconds: float, batch
             return n / dt
 
 
-def _without_losses(learner: MADDPG):  # noqa: ANN202
+def _without_losses(learner: MADDPG):
     """``learner.update`` as the trainer calls it on most updates."""
     return lambda batch: learner.update(batch, with_losses=False)
 

@@ -29,7 +29,7 @@ def _mlp(sizes: tuple[int, ...]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-def _load_from_stacked(net: nn.Sequential, stacked_layers, agent: int) -> None:  # noqa: ANN001
+def _load_from_stacked(net: nn.Sequential, stacked_layers, agent: int) -> None:
     linears = [m for m in net if isinstance(m, nn.Linear)]
     with torch.no_grad():
         for lin, (w, b) in zip(linears, stacked_layers, strict=True):

@@ -28,6 +28,10 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # one thread, before numpy loads its BLAS
 
 import argparse  # noqa: E402
+from typing import TYPE_CHECKING  # noqa: E402
+
+if TYPE_CHECKING:
+    from swarmctl.mission import Mission
 import json  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
@@ -60,14 +64,14 @@ def emit(api: str, num_envs: int, runs: list[tuple[float, float]], **extra: obje
     print(json.dumps(line), flush=True)
 
 
-def timed(run) -> tuple[float, float]:  # noqa: ANN001
+def timed(run) -> tuple[float, float]:
     """(wall seconds, this process's CPU seconds) of ``run()``."""
     w0, c0 = time.perf_counter(), time.process_time()
     run()
     return time.perf_counter() - w0, time.process_time() - c0
 
 
-def time_parallel(mission, steps: int, repeats: int) -> list[tuple[float, float]]:  # noqa: ANN001
+def time_parallel(mission, steps: int, repeats: int) -> list[tuple[float, float]]:
     from swarmctl.envs.parallel import FormationParallelEnv
 
     env = FormationParallelEnv(mission, seed=0)
@@ -88,7 +92,7 @@ def time_parallel(mission, steps: int, repeats: int) -> list[tuple[float, float]
     return out
 
 
-def time_batched(make_env, num_envs: int, steps: int, repeats: int,  # noqa: ANN001
+def time_batched(make_env, num_envs: int, steps: int, repeats: int,
                  num_drones: int) -> list[tuple[float, float]]:
     env = make_env(num_envs)
     rng = np.random.default_rng(0)
@@ -109,7 +113,7 @@ def time_batched(make_env, num_envs: int, steps: int, repeats: int,  # noqa: ANN
 class TorchFormationStep:
     """The FormationEnv step (fixed starts) ported to torch, for the backend comparison only."""
 
-    def __init__(self, mission, num_envs: int) -> None:  # noqa: ANN001
+    def __init__(self, mission, num_envs: int) -> None:
         import torch
 
         self.torch = torch
@@ -143,7 +147,7 @@ class TorchFormationStep:
         self.prev_near = self.prev_dist < self.near_r
         self.steps = torch.zeros(self.E, dtype=torch.int64)
 
-    def step(self, actions):  # noqa: ANN001, ANN201
+    def step(self, actions):
         torch, r = self.torch, self.r
         act = torch.as_tensor(actions).clamp(-1.0, 1.0) * self.vmax
         ax, ay = act[..., 0], act[..., 1]
@@ -201,7 +205,15 @@ class TorchFormationStep:
         return obs, total, term, trunc
 
 
-def check_torch_port(mission) -> None:  # noqa: ANN001
+def with_model(mission: Mission, model: str) -> Mission:
+    """``mission`` with another dynamics model (``lag`` also drops the delay, as the torch port has none)."""
+    update: dict[str, object] = {"model": model}
+    if model == "lag":
+        update["delay_s"] = 0.0
+    return mission.model_copy(update={"dynamics": mission.dynamics.model_copy(update=update)})
+
+
+def check_torch_port(mission: Mission) -> None:
     """The torch port must match the numpy env step for step (fixed starts, random actions)."""
     from swarmctl.envs import FormationEnv
 
@@ -225,15 +237,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mission", default=str(ROOT / "missions" / "triangle.yaml"))
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--scale", type=float, default=1.0, help="multiply the step counts (e.g. 0.01 for a smoke run)")
-    ap.add_argument("--torch", action="store_true", help="also time the torch port (backend comparison)")
+    ap.add_argument("--torch", action="store_true", help="also time the torch port of the lag model (backend comparison)")
+    ap.add_argument("--model", choices=("mission", "guided", "lag"), default="mission",
+                    help="the dynamics model to time (default: the mission's)")
     args = ap.parse_args(argv)
 
     from swarmctl.envs import FormationEnv
     from swarmctl.mission import load_mission
 
     m = load_mission(args.mission)
+    if args.model != "mission":
+        m = with_model(m, args.model)
     steps = {e: max(10, int(n * args.scale)) for e, n in STEPS.items()}
-    common = {"mission": m.name, "num_drones": m.n_drones}
+    common = {"mission": m.name, "num_drones": m.n_drones, "model": m.dynamics.model,
+              "delay_s": m.dynamics.delay_s, "substeps": m.dynamics.substeps}
 
     emit("parallel", 1, time_parallel(m, steps[1], args.repeats), backend="numpy", **common)
     for e in BATCHED_E:
@@ -243,11 +260,13 @@ def main(argv: list[str] | None = None) -> int:
         import torch
 
         torch.set_num_threads(1)
-        check_torch_port(m)
+        lag = with_model(m, "lag")  # the port implements the lag model only
+        check_torch_port(lag)
+        common_lag = {**common, "model": "lag", "delay_s": 0.0}
         with torch.inference_mode():
             for e in BATCHED_E:
-                rates = time_batched(lambda n: TorchFormationStep(m, n), e, steps[e], args.repeats, m.n_drones)
-                emit("batched", e, rates, backend="torch", **common)
+                rates = time_batched(lambda n: TorchFormationStep(lag, n), e, steps[e], args.repeats, m.n_drones)
+                emit("batched", e, rates, backend="torch", **common_lag)
     return 0
 
 

@@ -25,7 +25,7 @@ async def main(mission_path: Path, binary: Path | None, speedup: float, run_dir:
     texts: dict[tuple[int, str], float] = {}
     t0 = time.monotonic()
 
-    def progress(statuses) -> None:  # noqa: ANN001 - list[InstanceStatus]
+    def progress(statuses) -> None:  # list[InstanceStatus]
         now = time.monotonic() - t0
         for st, link in zip(statuses, fleet._links, strict=False):
             snap = link.snapshot

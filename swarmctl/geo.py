@@ -16,15 +16,19 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+import numpy.typing as npt
 import pymap3d
 
 
 class HasGeodetic(Protocol):
     """Anything with ``lat_deg``, ``lon_deg`` and ``alt_m`` (``GeoPoint``, the mission's ``Origin``)."""
 
-    lat_deg: float
-    lon_deg: float
-    alt_m: float
+    @property
+    def lat_deg(self) -> float: ...
+    @property
+    def lon_deg(self) -> float: ...
+    @property
+    def alt_m(self) -> float: ...
 
 
 @dataclass(frozen=True, slots=True)
@@ -36,7 +40,9 @@ class GeoPoint:
     alt_m: float = 0.0
 
 
-def geodetic_to_enu(lat_deg, lon_deg, alt_m, origin: HasGeodetic) -> np.ndarray:  # noqa: ANN001 - arrays or floats
+def geodetic_to_enu(
+    lat_deg: npt.ArrayLike, lon_deg: npt.ArrayLike, alt_m: npt.ArrayLike, origin: HasGeodetic
+) -> np.ndarray:
     """Geodetic points -> ENU metres about ``origin``.
 
     Shapes:

@@ -7,8 +7,36 @@ matplotlib is imported inside each function (it is slow to import) and only its 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
+
+class FlightRecordLike(Protocol):
+    """What ``plot_flightlog`` reads of a ``swarmctl.telemetry.flightlog.FlightRecord`` (this leaf module may not
+    import telemetry)."""
+
+    @property
+    def header(self) -> dict[str, Any]: ...
+    @property
+    def t_s(self) -> np.ndarray: ...
+    @property
+    def pos_m(self) -> np.ndarray: ...
+    @property
+    def formation_error_m(self) -> np.ndarray: ...
+    @property
+    def min_separation_m(self) -> np.ndarray: ...
+    @property
+    def actions(self) -> list[str]: ...
+    @property
+    def summary(self) -> dict[str, Any] | None: ...
+    @property
+    def targets_m(self) -> np.ndarray: ...
+    @property
+    def starts_m(self) -> np.ndarray: ...
 
 
 def plot_trajectories(
@@ -81,7 +109,7 @@ def plot_trajectories(
     return out
 
 
-def plot_flightlog(path: str | Path, record, title: str = "") -> Path:  # noqa: ANN001 - a FlightRecord
+def plot_flightlog(path: str | Path, record: FlightRecordLike, title: str = "") -> Path:
     """Draw a flight log (``swarmctl.telemetry.flightlog.read_flightlog``): the trajectories in the mission
     frame, the formation error (RMS distance to the targets) over time, and the minimum pairwise separation
     over time against the safety minimum; steps where the safety monitor held or shielded are shaded.
@@ -131,7 +159,7 @@ def plot_flightlog(path: str | Path, record, title: str = "") -> Path:  # noqa: 
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=7)
 
-    def shade(axis) -> None:  # noqa: ANN001
+    def shade(axis: Axes) -> None:
         for k, action in enumerate(record.actions):
             if action != "FLY" and k + 1 < len(t):
                 axis.axvspan(t[k], t[k + 1], color="tab:red", alpha=0.15, lw=0)

@@ -14,7 +14,8 @@ Importing `a.b.c` also runs `a/__init__.py` and `a/b/__init__.py`; those implici
 edges here, only the module named is.
 
 Units: `swarmctl.<sub>.*` belongs to unit `<sub>`; the top-level modules `swarmctl.errors`, `swarmctl.geo` and
-`swarmctl.plots` are their own (leaf) units; `swarmctl` (`__init__.py`) and `swarmctl.__main__` belong to `cli`.
+`swarmctl.plots` are their own (leaf) units; `swarmctl` (`__init__.py`, the version) is the leaf `root`, and
+`swarmctl.__main__` belongs to `cli`.
 """
 
 from __future__ import annotations
@@ -35,18 +36,31 @@ LAYERS: tuple[str, ...] = (
 
 # Leaf units: which units each may import (besides itself), and which units may import it (None: anyone).
 LEAF_IMPORTS: dict[str, frozenset[str]] = {
+    "root": frozenset(),
     "errors": frozenset(),
     "geo": frozenset({"errors"}),
     "plots": frozenset(),
 }
 LEAF_USERS: dict[str, frozenset[str] | None] = {
+    "root": None,
     "errors": None,
     "geo": None,
     "plots": frozenset({"pipeline", "cli"}),
 }
 
-# Modules outside any subpackage that sit in a layer.
-ROOT_MODULES: dict[str, str] = {PACKAGE: "cli", f"{PACKAGE}.__main__": "cli"}
+# Modules outside any subpackage: the package root (`__version__` only) is a leaf; `__main__` runs the CLI.
+ROOT_MODULES: dict[str, str] = {PACKAGE: "root", f"{PACKAGE}.__main__": "cli"}
+
+# Edges the layer order would allow but the architecture rules out (docs/architecture.md): the learner is
+# vehicle- and broker-free (events reach MQTT through the pipeline), and the vehicle edge knows nothing of
+# learning, envs or telemetry (its observers are callbacks).
+FORBIDDEN_EDGES: dict[tuple[str, str], str] = {
+    ("learn", "telemetry"): "the learner reports through callbacks; the pipeline publishes",
+    ("learn", "sitl"): "the learner trains on World objects, never on processes",
+    ("learn", "vehicles"): "the learner trains on World objects, never on links",
+    ("vehicles", "envs"): "the vehicle edge implements the World protocol by shape, it needs no env code",
+    ("vehicles", "telemetry"): "the live world takes an on_step observer; the pipeline publishes",
+}
 
 
 @dataclass(frozen=True)
@@ -214,6 +228,8 @@ def check_edge(source_unit: str, target_unit: str) -> str | None:
         return None
     if LAYERS.index(t) > LAYERS.index(s):
         return f"`{t}` is above `{s}`"
+    if (s, t) in FORBIDDEN_EDGES:
+        return f"`{s}` never imports `{t}`: {FORBIDDEN_EDGES[(s, t)]}"
     return None
 
 

@@ -58,7 +58,8 @@ def test_the_layer_table_is_well_formed() -> None:
     assert len(set(ig.LAYERS)) == len(ig.LAYERS)
     assert not set(ig.LAYERS) & set(ig.LEAF_IMPORTS)
     assert set(ig.LEAF_USERS) == set(ig.LEAF_IMPORTS)
-    assert set(ig.ROOT_MODULES.values()) <= set(ig.LAYERS)
+    assert set(ig.ROOT_MODULES.values()) <= set(ig.LAYERS) | set(ig.LEAF_IMPORTS)
+    assert all(s in ig.LAYERS and t in ig.LAYERS for s, t in ig.FORBIDDEN_EDGES)
     on_disk = {p.parent.name for p in (ROOT / "swarmctl").glob("*/__init__.py")}
     assert on_disk <= set(ig.LAYERS), f"subpackages in no layer: {sorted(on_disk - set(ig.LAYERS))}"
 
@@ -103,6 +104,20 @@ def test_a_function_level_upward_import_and_the_cycles_it_closes_are_reported(tm
     assert "swarmctl/learn/x.py:5" in modules
     assert found["forbidden third-party imports"] == []
     assert "swarmctl/learn/x.py:5" in ig.report(found)
+
+
+def test_an_edge_the_order_allows_but_the_architecture_forbids_is_reported(tmp_path: Path) -> None:
+    root = write_tree(tmp_path, {
+        "swarmctl/vehicles/live.py": """\
+            def publish(sink):
+                from swarmctl.telemetry.eval_publish import publish_live_step
+                return publish_live_step
+            """,
+        "swarmctl/telemetry/eval_publish.py": "X = 1\n",
+    })
+    [line] = ig.all_violations(root)["imports against the layer direction"]
+    assert line.startswith("swarmctl/vehicles/live.py:2: swarmctl.vehicles.live -> swarmctl.telemetry.eval_publish")
+    assert "`vehicles` never imports `telemetry`" in line
 
 
 def test_a_cycle_inside_one_subpackage_is_reported(tmp_path: Path) -> None:

@@ -5,11 +5,14 @@ from __future__ import annotations
 import functools
 import sys
 from collections.abc import Callable
-from typing import ParamSpec, TypeVar
+from typing import TYPE_CHECKING, Any, ParamSpec, TypeVar
 
 import typer
 
 from swarmctl.errors import SwarmctlError
+
+if TYPE_CHECKING:
+    import asyncio
 
 P = ParamSpec("P")
 R = TypeVar("R")
@@ -56,7 +59,7 @@ def reflow_help(doc: str | None) -> str | None:
     return "\n\n".join(out)
 
 
-def cancel_on_stop_signals(task) -> None:  # noqa: ANN001 - an asyncio.Task
+def cancel_on_stop_signals(task: asyncio.Task[Any] | None) -> None:
     """Ctrl-C (SIGINT) and SIGTERM cancel ``task`` once, so its ``finally`` blocks stop processes or land drones;
     later signals are ignored while that runs.
 
@@ -67,6 +70,8 @@ def cancel_on_stop_signals(task) -> None:  # noqa: ANN001 - an asyncio.Task
     import asyncio
     import signal
 
+    # Optional only because callers pass ``asyncio.current_task()``, which is a task inside a coroutine.
+    assert task is not None, "cancel_on_stop_signals runs inside a task"
     loop = asyncio.get_running_loop()
     fired: list[str] = []
 

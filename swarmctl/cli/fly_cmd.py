@@ -6,7 +6,7 @@ import json
 from datetime import UTC, datetime
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -14,6 +14,14 @@ from swarmctl.cli.boundary import reports_user_errors
 from swarmctl.cli.mqtt_options import MqttCaOption, MqttCertOption, MqttKeyOption, MqttUrlOption
 from swarmctl.cli.options import CheckpointOption, policy_option
 from swarmctl.errors import MissionError, SwarmctlError
+
+if TYPE_CHECKING:
+    from rich.console import Console
+
+    from swarmctl.fly.runtime import FlyOptions, Preflight
+    from swarmctl.mission import Mission
+    from swarmctl.telemetry.sink import TelemetrySink
+    from swarmctl.vehicles.swarm import Swarm
 
 
 class EndAction(StrEnum):
@@ -27,7 +35,7 @@ def _default_log(mission_name: str, run_dir: Path | None) -> Path:
     return base / "flights" / f"{mission_name}-{stamp}.jsonl"
 
 
-def render_preflight(pre, console) -> None:  # noqa: ANN001
+def render_preflight(pre: Preflight, console: Console) -> None:
     from rich.table import Table
 
     table = Table(title="preflight", show_lines=False)
@@ -39,7 +47,7 @@ def render_preflight(pre, console) -> None:  # noqa: ANN001
     console.print(table)
 
 
-def render_plan(mission, swarm, policy_label: str, opts, console) -> None:  # noqa: ANN001
+def render_plan(mission: Mission, swarm: Swarm, policy_label: str, opts: FlyOptions, console: Console) -> None:
     import numpy as np
 
     layers = swarm.layer_altitudes_m()
@@ -58,9 +66,9 @@ def render_plan(mission, swarm, policy_label: str, opts, console) -> None:  # no
 
 
 async def _fly_async(
-    mission_path: Path, policy: str | None, checkpoint: Path | None, dry_run: bool, yes: bool, opts,  # noqa: ANN001
+    mission_path: Path, policy: str | None, checkpoint: Path | None, dry_run: bool, yes: bool, opts: FlyOptions,
     run_dir: Path | None, log_path: Path | None, start_tolerance_m: float, connect_timeout_s: float,
-    ready_timeout_s: float, console, sink=None,  # noqa: ANN001
+    ready_timeout_s: float, console: Console, sink: TelemetrySink | None = None,
 ) -> dict:
     import asyncio
 

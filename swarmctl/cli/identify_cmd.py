@@ -3,12 +3,20 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
 from swarmctl.cli.boundary import cancel_on_stop_signals, reports_user_errors
 from swarmctl.errors import Interrupted, MissionError, SwarmctlError, VehicleError
+
+if TYPE_CHECKING:
+    from rich.console import Console
+
+    from swarmctl.mission import Mission
+    from swarmctl.sim.identify import FitResult, StepRecord
+    from swarmctl.vehicles.step_response import StepPlan, StepTestResult
+    from swarmctl.vehicles.swarm import Endpoints
 
 MissionArg = Annotated[Path, typer.Argument(help="Mission YAML file (its dynamics: block is the starting point).",
                                             show_default=False)]
@@ -48,7 +56,7 @@ def sitl_identify(
         raise MissionError(f"cannot write {str(out)!r}: folder {str(out.parent)!r} does not exist",
                            hint="create the folder or pick another --out path")
     if from_log is not None:
-        from swarmctl.vehicles.step_test import read_step_log
+        from swarmctl.vehicles.step_response import read_step_log
 
         header, records = read_step_log(from_log)
         if len(records) != m.n_drones:
@@ -61,20 +69,30 @@ def sitl_identify(
     with console.status("fitting"):
         fit = fit_dynamics(records, start)
     if out is not None:
-        from swarmctl.mission.load import dump_mission
-
-        fitted = m.model_copy(update={"dynamics": m.dynamics.model_copy(update=fit.as_dict())})
-        out.write_text(f"# {m.name} with dynamics fitted by swarmctl sitl-identify from {source}\n"
-                       + dump_mission(fitted))
+        _write_fitted_mission(mission, out, fit, source)
         console.print(f"mission with the fitted dynamics written to {out}")
     render_fit(fit, m, source, console)  # last: the dynamics: block ends the output, ready to paste
 
 
-def _fly(m, mission_path: Path, run_dir: Path | None, speed_m_s: float | None, step_s: float, yes: bool,  # noqa: ANN001
-         log: Path | None, connect_timeout_s: float, ready_timeout_s: float, console):  # noqa: ANN001, ANN202
+def _write_fitted_mission(mission_path: Path, out: Path, fit: FitResult, source: str) -> None:
+    """The mission file as written, with its ``dynamics:`` block set to the fit (nothing else added)."""
+    import yaml
+
+    from swarmctl.mission import load_mission
+
+    raw = yaml.safe_load(mission_path.read_text())
+    raw["dynamics"] = {**(raw.get("dynamics") or {}), **fit.as_dict()}
+    out.write_text(f"# {raw.get('name', mission_path.stem)} with dynamics fitted by swarmctl sitl-identify from "
+                   f"{source}\n" + yaml.safe_dump(raw, sort_keys=False))
+    load_mission(out)  # what train will read: it must load as it is
+
+
+def _fly(m: Mission, mission_path: Path, run_dir: Path | None, speed_m_s: float | None, step_s: float, yes: bool,
+         log: Path | None, connect_timeout_s: float, ready_timeout_s: float,
+         console: Console) -> tuple[list[StepRecord], str]:
     import asyncio
 
-    from swarmctl.vehicles.step_test import plan_for_mission
+    from swarmctl.vehicles.step_response import plan_for_mission
 
     speed = 1.25 * m.dynamics.max_speed_m_s if speed_m_s is None else speed_m_s
     plan = plan_for_mission(m, speed, step_s)  # a plan that cannot fit the geofence fails before connecting
@@ -106,10 +124,11 @@ _TIMING = {
 }
 
 
-async def _fly_async(m, eps, status_ports, plan, log, meta, connect_timeout_s, ready_timeout_s):  # noqa: ANN001, ANN202
+async def _fly_async(m: Mission, eps: Endpoints, status_ports: list[int], plan: StepPlan, log: Path | None,
+                     meta: dict[str, Any], connect_timeout_s: float, ready_timeout_s: float) -> StepTestResult:
     import asyncio
 
-    from swarmctl.vehicles.step_test import run_step_test
+    from swarmctl.vehicles.step_response import run_step_test
     from swarmctl.vehicles.swarm import open_swarm
 
     # Ctrl-C and SIGTERM cancel the flight once, so run_step_test's finally lands the drones.
@@ -119,7 +138,7 @@ async def _fly_async(m, eps, status_ports, plan, log, meta, connect_timeout_s, r
         return await run_step_test(swarm, plan, status_ports=status_ports, log_path=log, meta=meta)
 
 
-def _sitl_endpoints(m, mission_path: Path, run_dir: Path | None):  # noqa: ANN001, ANN202
+def _sitl_endpoints(m: Mission, mission_path: Path, run_dir: Path | None) -> tuple[Endpoints, list[int]]:
     from swarmctl.sitl import launcher
     from swarmctl.vehicles.swarm import endpoints
 
@@ -134,7 +153,7 @@ def _sitl_endpoints(m, mission_path: Path, run_dir: Path | None):  # noqa: ANN00
     return eps, ports
 
 
-def render_fit(fit, m, source: str, console) -> None:  # noqa: ANN001
+def render_fit(fit: FitResult, m: Mission, source: str, console: Console) -> None:
     """The before/after table, per drone and overall, the fitted constants and the dynamics: block."""
     from rich.table import Table
 
@@ -153,16 +172,21 @@ def render_fit(fit, m, source: str, console) -> None:  # noqa: ANN001
     params = Table(title="dynamics")
     for col in ("parameter", "mission", "fitted", "+/- (1 sigma)", "constrained"):
         params.add_column(col, justify="right")
-    for name in PARAM_NAMES:
-        err = fit.stderr[name]
-        params.add_row(name, f"{getattr(fit.start, name):.4g}", f"{getattr(fit.fitted, name):.4g}",
-                       f"{err:.2g}" if err < float("inf") else "-", "yes" if fit.excited[name] else "no")
-    if fit.latency_s:
-        params.add_row("latency_s *", "0", f"{fit.latency_s:.3g}", "-", "-")
+    changed = []
+    for name in (*PARAM_NAMES, "delay_s"):
+        err = fit.stderr.get(name, float("inf"))
+        before, after = getattr(fit.start, name), getattr(fit.fitted, name)
+        excited = fit.excited.get(name, err < float("inf"))
+        params.add_row(name, f"{before:.4g}", f"{after:.4g}", f"{err:.2g}" if err < float("inf") else "-",
+                       "yes" if excited else "no")
+        if f"{before:.4g}" != f"{after:.4g}":
+            changed.append(f"{name} {before:.4g} -> {after:.4g}")
     console.print(params)
-    if fit.latency_s:
-        console.print("* the fitted delay from setpoint to telemetry: a property of the link, not a surrogate "
-                      "constant, so not in the block below")
+    if fit.latency_s < 0:
+        console.print(f"note: the fitted delay is negative ({fit.latency_s:.3g} s): the setpoint and telemetry "
+                      "clocks disagree; the surrogate's delay_s is 0")
+    console.print(f"changed against the mission ({fit.fitted.model} model): "
+                  + ("; ".join(changed) if changed else "nothing"), markup=False, highlight=False)
     for note in fit.notes:
         console.print(f"note: {note}")
     if fit.kept_start:

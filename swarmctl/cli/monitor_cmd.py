@@ -3,17 +3,20 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
 from swarmctl.cli.boundary import reports_user_errors
 from swarmctl.cli.mqtt_options import MqttCaOption, MqttCertOption, MqttKeyOption, config_from_options
 from swarmctl.errors import MissionError, SwarmctlError, VehicleError
+
+if TYPE_CHECKING:
+    from swarmctl.telemetry.mqtt import MqttConfig
+    from swarmctl.telemetry.watch import MissionView, SwarmView
 
 MqttRequired = Annotated[
     str | None,
@@ -25,111 +28,66 @@ MqttRequired = Annotated[
 ]
 
 
-@dataclasses.dataclass
-class MissionView:
-    """What the monitor knows about one mission."""
+def render_view(view: SwarmView, now_unix_s: float, connection: str) -> Any:
+    """A rich renderable of ``view``: the connection line, then one table (and status lines) per mission."""
+    from rich.console import Group
+    from rich.text import Text
 
-    status: dict[str, Any] | None = None
-    drones: dict[int, dict[str, Any]] = dataclasses.field(default_factory=dict)
-    swarm: dict[str, Any] | None = None
-    training: dict[str, Any] | None = None
-    last_ack: dict[str, Any] | None = None
-    last_cmd_kind: str | None = None
+    items: list[Any] = [Text(f"{connection}  ({view.messages} messages)", style="bold")]
+    if not view.missions:
+        items.append(Text("waiting for messages ...", style="dim"))
+    for name, mission in sorted(view.missions.items()):
+        items.extend(_mission_items(name, mission, now_unix_s))
+    return Group(*items)
 
 
-class MonitorState:
-    """The newest message of every kind, per mission, from topics under ``<prefix>/swarm/``."""
+def _mission_items(name: str, view: MissionView, now_unix_s: float) -> list[Any]:
+    """One mission's drone table, then a line each for the swarm status, training and the last command."""
+    from rich.table import Table
+    from rich.text import Text
 
-    def __init__(self, prefix: str) -> None:
-        self.prefix = prefix
-        self.missions: dict[str, MissionView] = {}
-        self.messages = 0
-        self.unreadable = 0
-
-    def update(self, topic: str, payload: bytes | str) -> None:
-        """Take one message; unreadable ones are counted and ignored."""
-        head = f"{self.prefix}/swarm/"
-        if not topic.startswith(head):
-            return
-        parts = topic[len(head) :].split("/")
-        try:
-            body = json.loads(payload)
-        except (ValueError, UnicodeDecodeError):
-            self.unreadable += 1
-            return
-        if not isinstance(body, dict) or len(parts) < 2:
-            self.unreadable += 1
-            return
-        self.messages += 1
-        view = self.missions.setdefault(parts[0], MissionView())
-        rest = parts[1:]
-        if rest == ["status"]:
-            view.status = body
-        elif rest == ["swarm"]:
-            view.swarm = body
-        elif rest == ["training"]:
-            view.training = body
-        elif rest == ["ack"]:
-            view.last_ack = body
-        elif rest == ["cmd"]:
-            view.last_cmd_kind = str(body.get("kind"))
-        elif len(rest) == 3 and rest[0] == "drone" and rest[2] == "state" and rest[1].isdigit():
-            view.drones[int(rest[1])] = body
-        else:
-            self.messages -= 1
-
-    def render(self, now_unix_s: float, connection: str) -> Any:
-        """A rich renderable: one table per mission, plus the connection line."""
-        from rich.console import Group
-        from rich.table import Table
-        from rich.text import Text
-
-        items: list[Any] = [Text(f"{connection}  ({self.messages} messages)", style="bold")]
-        if not self.missions:
-            items.append(Text("waiting for messages ...", style="dim"))
-        for name, view in sorted(self.missions.items()):
-            st = view.status or {}
-            state = st.get("state", "?")
-            title = f"{name}: {state}"
-            if st:
-                title += f" ({st.get('role', '?')}, {st.get('reason', '?')})"
-            table = Table(title=title, title_justify="left", expand=False)
-            for col in ("drone", "pos_m", "vel_m_s", "mode", "armed", "battery %", "link age s", "msg age s"):
-                table.add_column(col, justify="right" if col not in ("mode",) else "left")
-            for drone_id, d in sorted(view.drones.items()):
-                table.add_row(
-                    f"uav_{drone_id}",
-                    _vec(d.get("pos_m")),
-                    _vec(d.get("vel_m_s")),
-                    str(d.get("mode") or "-"),
-                    {True: "yes", False: "no"}.get(d.get("armed"), "-"),
-                    _num(d.get("battery"), 0),
-                    _num(d.get("link_age_s"), 2),
-                    _num(_age(d, now_unix_s), 1),
-                )
-            items.append(table)
-            if view.swarm:
-                s = view.swarm
-                items.append(
-                    Text(
-                        f"  swarm: formation error {_num(s.get('formation_error_m'), 2)} m, "
-                        f"min separation {_num(s.get('min_separation_m'), 2)} m, verdict {_verdict(s.get('verdict'))}"
-                    )
-                )
-            if view.training:
-                t = view.training
-                items.append(
-                    Text(
-                        f"  training: stage {t.get('stage', '-')} (threshold {_num(t.get('threshold_m'), 1)} m), "
-                        f"episode {t.get('episode', '-')}, success rate {_num(t.get('success_rate'), 2)}, "
-                        f"mean reward {_num(t.get('mean_reward'), 1)}"
-                    )
-                )
-            if view.last_ack:
-                a = view.last_ack
-                verdict = "accepted" if a.get("accepted") else f"REJECTED ({a.get('reason')})"
-                items.append(Text(f"  last command: {a.get('kind') or '?'} {verdict}"))
-        return Group(*items)
+    st = view.status or {}
+    title = f"{name}: {st.get('state', '?')}"
+    if st:
+        title += f" ({st.get('role', '?')}, {st.get('reason', '?')})"
+    table = Table(title=title, title_justify="left", expand=False)
+    for col in ("drone", "pos_m", "vel_m_s", "mode", "armed", "battery %", "link age s", "msg age s"):
+        table.add_column(col, justify="left" if col == "mode" else "right")
+    yes_no: dict[bool | None, str] = {True: "yes", False: "no"}
+    for drone_id, d in sorted(view.drones.items()):
+        table.add_row(
+            f"uav_{drone_id}",
+            _vec(d.get("pos_m")),
+            _vec(d.get("vel_m_s")),
+            str(d.get("mode") or "-"),
+            yes_no.get(d.get("armed"), "-"),
+            _num(d.get("battery"), 0),
+            _num(d.get("link_age_s"), 2),
+            _num(_age(d, now_unix_s), 1),
+        )
+    items: list[Any] = [table]
+    if view.swarm:
+        s = view.swarm
+        items.append(
+            Text(
+                f"  swarm: formation error {_num(s.get('formation_error_m'), 2)} m, "
+                f"min separation {_num(s.get('min_separation_m'), 2)} m, verdict {_verdict(s.get('verdict'))}"
+            )
+        )
+    if view.training:
+        t = view.training
+        items.append(
+            Text(
+                f"  training: stage {t.get('stage', '-')} (threshold {_num(t.get('threshold_m'), 1)} m), "
+                f"episode {t.get('episode', '-')}, success rate {_num(t.get('success_rate'), 2)}, "
+                f"mean reward {_num(t.get('mean_reward'), 1)}"
+            )
+        )
+    if view.last_ack:
+        a = view.last_ack
+        verdict = "accepted" if a.get("accepted") else f"REJECTED ({a.get('reason')})"
+        items.append(Text(f"  last command: {a.get('kind') or '?'} {verdict}"))
+    return items
 
 
 def _verdict(v: Any) -> str:
@@ -170,69 +128,36 @@ def _mission_name(mission: str | None) -> str | None:
     return mission
 
 
-def _require_config(mqtt: str | None, ca: Path | None, cert: Path | None, key: Path | None) -> Any:
+def _require_config(mqtt: str | None, ca: Path | None, cert: Path | None, key: Path | None) -> MqttConfig:
     cfg = config_from_options(mqtt, ca=ca, cert=cert, key=key)
     if cfg is None:
         raise MissionError("no broker given", hint="pass --mqtt mqtt://user:pass@host:1883/prefix or set SWARMCTL_MQTT_URL")
     return cfg
 
 
-async def _connect_error(err: Exception, cfg: Any) -> SwarmctlError:
-    from swarmctl.telemetry.mqtt import BrokerError, describe_connect_error
-
-    return BrokerError(
-        describe_connect_error(err, cfg),
-        hint="is the broker running, and are the user and password right? (see docs/mqtt.md)",
-    )
-
-
-async def _monitor(cfg: Any, mission: str | None, duration_s: float, live: bool) -> MonitorState:
-    import asyncio
-
-    import aiomqtt
+async def _monitor(cfg: MqttConfig, mission: str | None, duration_s: float, live: bool) -> SwarmView:
+    """Watch the broker for ``duration_s``, redrawing a live view meanwhile when ``live``."""
     from rich.console import Console
     from rich.live import Live
 
-    state = MonitorState(cfg.prefix)
-    topic = f"{cfg.prefix}/swarm/{mission if mission else '+'}/#"
-    deadline = time.monotonic() + duration_s if duration_s > 0 else None
-    from swarmctl.telemetry.mqtt import client_kwargs
+    from swarmctl.telemetry.watch import SwarmView, watch_swarm, watch_topic
 
-    console = Console()
-    connection = f"connected to {cfg.redacted_url()}, topic {topic}"
-    live_view = Live(state.render(time.time(), connection), console=console, refresh_per_second=4) if live else None
-    if live_view is not None:
-        live_view.start()
-    try:
-        first = True
-        while deadline is None or time.monotonic() < deadline:
-            try:
-                async with aiomqtt.Client(**client_kwargs(cfg), timeout=5.0) as client:
-                    await client.subscribe(topic, qos=0)
-                    first = False
-                    connection = f"connected to {cfg.redacted_url()}, topic {topic}"
-                    while deadline is None or time.monotonic() < deadline:
-                        left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
-                        wait_s = 0.25 if left is None else min(0.25, left)
-                        try:
-                            async with asyncio.timeout(wait_s):
-                                async for message in client.messages:
-                                    state.update(str(message.topic), message.payload)  # type: ignore[arg-type]
-                        except TimeoutError:
-                            pass
-                        if live_view is not None:
-                            live_view.update(state.render(time.time(), connection))
-            except aiomqtt.MqttError as err:
-                if first:
-                    raise await _connect_error(err, cfg) from None
-                connection = f"lost {cfg.redacted_url()} ({err}); reconnecting"
-                if live_view is not None:
-                    live_view.update(state.render(time.time(), connection))
-                await asyncio.sleep(1.0)
-    finally:
-        if live_view is not None:
-            live_view.stop()
-    return state
+    view = SwarmView(cfg.prefix)
+    if not live:
+        return await watch_swarm(cfg, mission, duration_s=duration_s, view=view)
+    topic = watch_topic(cfg, mission)
+
+    def screen() -> Any:
+        if view.link_error is not None:
+            connection = f"lost {cfg.redacted_url()} ({view.link_error}); reconnecting"
+        else:
+            connection = f"connected to {cfg.redacted_url()}, topic {topic}"
+        return render_view(view, time.time(), connection)
+
+    with Live(screen(), console=Console(), refresh_per_second=4) as live_view:
+        return await watch_swarm(
+            cfg, mission, duration_s=duration_s, view=view, on_tick=lambda _: live_view.update(screen())
+        )
 
 
 @reports_user_errors
@@ -256,45 +181,11 @@ def monitor(
         raise MissionError("--plain needs --duration", hint="e.g. --plain --duration 5")
     cfg = _require_config(mqtt, mqtt_ca, mqtt_cert, mqtt_key)
     try:
-        state = asyncio.run(_monitor(cfg, _mission_name(mission), duration_s, live=not plain))
+        view = asyncio.run(_monitor(cfg, _mission_name(mission), duration_s, live=not plain))
     except KeyboardInterrupt:
         return
     if plain:
-        Console(width=120).print(state.render(time.time(), f"snapshot from {cfg.redacted_url()}"))
-
-
-async def _send(cfg: Any, mission: str, payload: bytes, nonce: str, wait_s: float) -> dict[str, Any] | None:
-    import asyncio
-
-    import aiomqtt
-
-    from swarmctl.telemetry.mqtt import client_kwargs
-
-    topics = cfg.topics(mission)
-    try:
-        async with aiomqtt.Client(**client_kwargs(cfg), timeout=5.0) as client:
-            if wait_s > 0:
-                await client.subscribe(topics.ack, qos=1)
-            await client.publish(topics.cmd, payload, qos=1)
-            if wait_s <= 0:
-                return None
-            try:
-                async with asyncio.timeout(wait_s):
-                    async for message in client.messages:
-                        try:
-                            ack = json.loads(message.payload)  # type: ignore[arg-type]
-                        except (ValueError, TypeError):
-                            continue
-                        if isinstance(ack, dict) and ack.get("nonce") == nonce:
-                            return ack
-            except TimeoutError:
-                pass
-            raise VehicleError(
-                f"no vehicle acknowledged the command on {topics.ack} within {wait_s:g} s",
-                hint="is `swarmctl fly` running with --mqtt for this mission? (--wait 0 sends without waiting)",
-            )
-    except aiomqtt.MqttError as err:
-        raise await _connect_error(err, cfg) from None
+        Console(width=120).print(render_view(view, time.time(), f"snapshot from {cfg.redacted_url()}"))
 
 
 @reports_user_errors
@@ -311,7 +202,7 @@ def mqtt_command(
     """Send a signed operator command to the whole swarm (HMAC with $SWARMCTL_CMD_SECRET); wait for the answer."""
     import asyncio
 
-    from swarmctl.telemetry.commands import load_secret, sign_command
+    from swarmctl.telemetry.commands import load_secret, send_command, sign_command
 
     name = _mission_name(mission) if mission else None
     if not name:
@@ -320,9 +211,14 @@ def mqtt_command(
     secret = load_secret()
     payload = sign_command(kind, name, secret, now_s=time.time(), operator=operator)
     nonce = json.loads(payload)["nonce"]
-    ack = asyncio.run(_send(cfg, name, payload, nonce, wait_s))
-    if ack is None:
+    ack = asyncio.run(send_command(cfg, name, payload, wait_s=wait_s))
+    if wait_s <= 0:
         typer.echo(f"sent {kind} to {cfg.topics(name).cmd} (nonce {nonce}); not waiting for an answer")
+    elif ack is None:
+        raise VehicleError(
+            f"no vehicle acknowledged the command on {cfg.topics(name).ack} within {wait_s:g} s",
+            hint="is `swarmctl fly` running with --mqtt for this mission? (--wait 0 sends without waiting)",
+        )
     elif ack.get("accepted"):
         typer.echo(f"accepted: {kind} (nonce {nonce})")
     else:

@@ -150,7 +150,7 @@ def sink_summary(sink: TelemetrySink) -> str | None:
     )
 
 
-def sink_config(sink: TelemetrySink) -> MqttConfig | None:
+def sink_config(sink: TelemetrySink | None) -> MqttConfig | None:
     """The broker config an ``MqttSink`` publishes to (None for other sinks)."""
     return getattr(sink, "cfg", None)
 

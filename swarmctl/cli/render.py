@@ -37,6 +37,8 @@ def eval_table(report: EvalReport, title: str = "evaluation") -> Table:
     t.add_row("near-misses (episodes)", str(s["near_misses"]))
     t.add_row("boundary exits (episodes)", str(s["boundary_exits"]))
     t.add_row("overshoot (mean / max)", f"{s['overshoot_m']:.2f} / {s['overshoot_max_m']:.2f} m")
+    if s.get("shield_interventions_per_episode") is not None:
+        t.add_row("shield interventions per episode", f"{s['shield_interventions_per_episode']:.1f}")
     t.add_row("path length per drone", _fmt(s["path_length_m"], " m"))
     return t
 

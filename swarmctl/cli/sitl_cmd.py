@@ -3,14 +3,20 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from swarmctl.cli.boundary import cancel_on_stop_signals, reports_user_errors
 from swarmctl.cli.mqtt_options import MqttCaOption, MqttCertOption, MqttKeyOption, MqttUrlOption
 from swarmctl.errors import Interrupted
+
+if TYPE_CHECKING:
+    from rich.table import Table
+
+    from swarmctl.sitl.launcher import FleetState, InstanceStatus
 
 RunDir = Annotated[
     Path | None,
@@ -29,7 +35,7 @@ def _run_dir(run_dir: Path | None) -> Path:
     return (run_dir or default_run_dir()).absolute()
 
 
-def _status_table(statuses, title: str):  # noqa: ANN001, ANN202 - rich objects imported lazily
+def _status_table(statuses: Iterable[InstanceStatus], title: str) -> Table:
     from rich.table import Table
 
     t = Table(title=title)
@@ -119,7 +125,7 @@ def sitl_up(
     def telemetry_warning(text: str) -> None:
         typer.echo(f"warning: telemetry: {text}", err=True)
 
-    async def main() -> None:
+    async def main() -> FleetState | None:
         cancel_on_stop_signals(asyncio.current_task())
         live = Live(console=err_console, refresh_per_second=4, transient=False)
         with live:
@@ -131,6 +137,7 @@ def sitl_up(
             async with fleet:
                 live.stop()
                 state = fleet.state
+                assert state is not None  # set by fleet.start()
                 for inst in state.instances:
                     typer.echo(f"uav_{inst.drone_id}  sysid {inst.sysid}  pid {inst.pid}  {inst.mavsdk_url}  "
                                f"log {inst.log_path}")

@@ -50,7 +50,7 @@ def _check_obs_matches_world(env: FormationEnv, obs: np.ndarray, where: str) -> 
 def rollout(env: FormationEnv, actions: np.ndarray, seed: int) -> list[tuple[np.ndarray, ...]]:
     """Reset with ``seed`` and apply ``actions`` (T, E, A, 2); return every step's (obs, reward, term, trunc)."""
     obs, _ = env.reset(seed=seed)
-    out = [(obs,)]
+    out: list[tuple[np.ndarray, ...]] = [(obs,)]
     for a in actions:
         o, r, te, tr, _ = env.step(a)
         out.append((o, r, te, tr))

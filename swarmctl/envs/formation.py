@@ -89,7 +89,7 @@ def sample_starts(
         raise MissionError(f"unknown start mode {mode!r}", hint=f"use one of {', '.join(START_MODES)}")
 
     def invalid(s: np.ndarray) -> np.ndarray:
-        bad = ((s < box_lo) | (s > box_hi)).any(axis=(1, 2))
+        bad: np.ndarray = np.asarray(((s < box_lo) | (s > box_hi)).any(axis=(1, 2)))
         if num_drones > 1:
             bad |= pairwise_distances(s).min(axis=(1, 2)) <= spacing_m
         return bad
@@ -137,8 +137,12 @@ class FormationEnv:
         self.mission = mission
         self.num_agents = mission.n_drones
         self.agent_names = list(mission.agent_names)
+        self.seed = mission.training.seed if seed is None else seed
+        randomize = mission.dynamics.randomize
         if world is None:
-            world = SurrogateWorld(DynamicsParams.from_mission(mission), num_envs or 1, self.num_agents)
+            world = SurrogateWorld(DynamicsParams.as_flown(mission), num_envs or 1, self.num_agents,
+                                   randomize=randomize if randomize.active else None,
+                                   rng=np.random.default_rng([self.seed, 7]))
         elif num_envs is not None and num_envs != world.num_envs:
             raise ValueError(f"num_envs={num_envs} but the world has {world.num_envs} envs")
         if world.num_drones != self.num_agents:
@@ -148,6 +152,7 @@ class FormationEnv:
         self.world = world
         self.num_envs = world.num_envs
         self.reward_params = RewardParams.from_mission(mission)
+        self._c_settle = float(mission.reward.c_settle)
         self.max_speed_m_s = float(mission.dynamics.max_speed_m_s)
         self.max_steps = int(mission.training.max_steps_per_episode)
         self.control_period_s = float(mission.control_period_s)
@@ -165,8 +170,12 @@ class FormationEnv:
         self._targets_m = np.broadcast_to(np.asarray(mission.targets_m, dtype=np.float64),
                                           (self.num_envs, self.num_agents, 2)).copy()
         self._targets_m.setflags(write=False)
-        self.seed = mission.training.seed if seed is None else seed
         self.rng = np.random.default_rng(self.seed)
+        self.hold_steps = mission.formation_hold_steps
+        self._in_formation = np.zeros(self.num_envs, dtype=np.int64)
+        self.obs_noise_m = float(randomize.obs_noise_m)
+        self.obs_noise_m_s = float(randomize.obs_noise_m_s)
+        self._noise_rng = np.random.default_rng([self.seed, 11])
 
         shape = (self.num_envs, self.num_agents)
         self._cmd = np.empty(shape + (2,), dtype=np.float64)
@@ -248,14 +257,23 @@ class FormationEnv:
         pos, vel = world.pos_m, world.vel_m_s
 
         r = self._rewards(pos, self._targets_m, self._prev_dist.T, self._prev_near.T, self._threshold_m)
+        total = r.total
+        if self._c_settle > 0:  # the settle term: -c_settle * speed inside d_done
+            total = total - self._c_settle * np.hypot(vel[..., 0], vel[..., 1]) * r.inside
         # No copy: the kernel only reads these, and _reset_envs copies before it writes (info shares them).
         self._prev_dist = r.dist_m.T
         self._prev_near = r.near.T
         steps = self._steps
         np.add(steps, self._one, out=steps)
-        np.add(self._return, r.total, out=self._return)
+        np.add(self._return, total, out=self._return)
         oob = r.any_out_of_bounds
-        terminated = np.logical_or(r.crashed, r.success)
+        success = r.success
+        if self.hold_steps > 1:  # success once the formation has held for hold_steps steps in a row
+            held = self._in_formation
+            np.add(held, self._one, out=held)
+            held[~r.success] = 0
+            success = held >= self.hold_steps
+        terminated = np.logical_or(r.crashed, success)
         if self.terminate_on_exit:
             np.logical_or(terminated, oob, out=terminated)
         truncated = np.greater_equal(steps, self._max_steps)
@@ -263,7 +281,8 @@ class FormationEnv:
         np.logical_xor(ended, terminated, out=truncated)  # truncated and not terminated
 
         info: dict[str, Any] = {
-            "success": r.success,
+            "success": success,
+            "in_formation": r.success,
             "crashed": r.crashed,
             "out_of_bounds": oob,
             "min_separation_m": r.min_separation_m,
@@ -274,6 +293,8 @@ class FormationEnv:
             "ended": ended,
         }
         obs, self._joint = observe(pos, vel, self._targets_m, self.observation_mode, r.delta)
+        if self.obs_noise_m > 0 or self.obs_noise_m_s > 0:
+            obs, self._joint = self._noisy(obs, self._joint)
         if b"\x01" in ended.tobytes():  # ended.any() without its Python-level wrapper (a bool is one byte)
             info["final_obs"] = obs
             info["final_joint_obs"] = self._joint
@@ -286,6 +307,8 @@ class FormationEnv:
                 idx = np.flatnonzero(ended)
                 pos, vel = world.pos_m, world.vel_m_s  # re-read: a World may return new arrays after reset
                 new_obs, new_joint = observe(pos[idx], vel[idx], self.targets_m[idx], self.observation_mode)
+                if self.obs_noise_m > 0 or self.obs_noise_m_s > 0:
+                    new_obs, new_joint = self._noisy(new_obs, new_joint)
                 obs = obs.copy()
                 obs[idx] = new_obs
                 if self.observation_mode == "joint":
@@ -296,7 +319,7 @@ class FormationEnv:
         else:
             info["final_obs"] = obs
             info["final_joint_obs"] = self._joint
-        return obs, r.total, terminated, truncated, info
+        return obs, total, terminated, truncated, info
 
     def joint_obs(self) -> np.ndarray:
         """The current joint observation (the critic's x), (E, 4A)."""
@@ -312,7 +335,21 @@ class FormationEnv:
     # -- internals -----------------------------------------------------------------------------------------
     def _observe(self) -> np.ndarray:
         obs, self._joint = observe(self.world.pos_m, self.world.vel_m_s, self.targets_m, self.observation_mode)
+        if self.obs_noise_m > 0 or self.obs_noise_m_s > 0:
+            obs, self._joint = self._noisy(obs, self._joint)
         return obs
+
+    def _noisy(self, obs: np.ndarray, joint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Telemetry noise (``dynamics.randomize``): the same per-drone noise in every layout that shows it."""
+        e, a = obs.shape[0], self.num_agents
+        scale = np.array([self.obs_noise_m, self.obs_noise_m, self.obs_noise_m_s, self.obs_noise_m_s])
+        noise = self._noise_rng.standard_normal((e, a, 4)) * scale  # (E, A, [dx, dy, vx, vy])
+        joint = joint + noise.reshape(e, 4 * a)
+        if self.observation_mode == "joint":
+            return np.broadcast_to(joint[:, None, :], obs.shape).copy(), joint
+        obs = obs.copy()
+        obs[..., :4] += noise  # own features; "relative" peers' features stay exact differences
+        return obs, joint
 
     def _min_separation(self, pos: np.ndarray) -> np.ndarray:
         if self.num_agents < 2:
@@ -333,6 +370,7 @@ class FormationEnv:
             starts = np.zeros((self.num_envs, self.num_agents, 2))
             starts[mask] = new
         self.world.reset(mask, starts)
+        self._in_formation[mask] = 0
         pos = self.world.pos_m
         if n == self.num_envs:
             self._prev_dist = np.ascontiguousarray(distances_to_targets(pos, self.targets_m).T)

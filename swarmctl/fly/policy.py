@@ -12,11 +12,14 @@ from __future__ import annotations
 import json
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from swarmctl.errors import CheckpointError
+
+if TYPE_CHECKING:
+    from swarmctl.mission import Mission
 
 POLICY_FORMAT = "swarmctl-numpy-policy"
 POLICY_VERSION = 1
@@ -91,7 +94,8 @@ class NumpyPolicy:
             arrays[f"w{i}"] = w
             arrays[f"b{i}"] = b[:, 0, :]
         with open(path, "wb") as f:
-            np.savez(f, **arrays)
+            # numpy's stub types `**kwds` as ArrayLike but checks a `**dict` against `allow_pickle: bool` too
+            np.savez(f, **arrays)  # type: ignore[arg-type]
         return path
 
     def act(self, obs: np.ndarray) -> np.ndarray:
@@ -118,7 +122,7 @@ class NumpyPolicy:
         out = np.swapaxes(h, 0, 1)
         return out[0] if single else out
 
-    def check_mission(self, mission) -> None:  # noqa: ANN001 - a swarmctl.mission.Mission
+    def check_mission(self, mission: Mission) -> None:
         """``CheckpointError`` (exit 2) if this policy cannot fly ``mission`` (drone count, observation layout)."""
         from swarmctl.sim.observations import obs_dim
 

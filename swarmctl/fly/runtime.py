@@ -26,7 +26,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -48,6 +48,10 @@ from swarmctl.safety.watchdog import Watchdog, stall_timeout_wall_s
 from swarmctl.telemetry.flightlog import FlightLog
 from swarmctl.telemetry.sink import NullSink, TelemetrySink
 from swarmctl.vehicles.swarm import Swarm, rms
+
+if TYPE_CHECKING:
+    from swarmctl.safety.rules import SwarmSnapshot, Verdict
+    from swarmctl.vehicles.link import VehicleLink
 
 PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """(pos_m (A, 2), vel_m_s (A, 2)) -> normalized actions (A, 2) in [-1, 1]."""
@@ -97,7 +101,7 @@ async def preflight(swarm: Swarm, start_tolerance_m: float = 2.0, max_guid_timeo
     rows: list[CheckRow] = []
     families: list[str] = []
 
-    async def params(link):  # noqa: ANN001, ANN202
+    async def params(link: VehicleLink) -> dict[str, float | None]:
         names = ["MAV_SYSID", "SYSID_THISMAV", "MAV_GCS_SYSID", "SYSID_MYGCS", "GUID_TIMEOUT", "FENCE_ENABLE",
                  "FS_GCS_ENABLE"]
         # One at a time per vehicle: concurrent reads on one system came back with wrong values (mavsdk 4.1
@@ -262,7 +266,8 @@ class _Flight:
         if delay > 0:
             await asyncio.sleep(delay)
 
-    def _record(self, step: int, phase: str, snap, alt, proposed, verdict) -> float:  # noqa: ANN001
+    def _record(self, step: int, phase: str, snap: SwarmSnapshot, alt: np.ndarray, proposed: np.ndarray,
+                verdict: Verdict) -> float:
         dist = np.linalg.norm(snap.pos_m - self.targets, axis=-1)
         sep = min_separation_m(snap.pos_m)
         if np.isfinite(sep):
@@ -281,7 +286,7 @@ class _Flight:
         self.result.final_rms_error_m = err
         return float(dist.max()) if dist.size else math.inf
 
-    def _publish_drone_states(self, snap, alt: np.ndarray, ages: np.ndarray) -> None:  # noqa: ANN001
+    def _publish_drone_states(self, snap: SwarmSnapshot, alt: np.ndarray, ages: np.ndarray) -> None:
         for i, link in enumerate(self.swarm.links):
             ls = link.snapshot()  # mode, armed, battery as the link last heard them (NaN battery: unknown -> null)
             self.sink.drone_state(i, {"time_s": self.t(), "pos_m": [*snap.pos_m[i], alt[i]], "vel_m_s": snap.vel_m_s[i],
@@ -298,13 +303,13 @@ class _Flight:
             snap, alt = self.swarm.state()
             self._publish_drone_states(snap, alt, self.clock.now_s() - snap.stamp_s)
 
-    async def _apply(self, verdict) -> None:  # noqa: ANN001
+    async def _apply(self, verdict: Verdict) -> None:
         if verdict.action == Action.FLY:
             await self.swarm.send_velocities(verdict.cmd_m_s)
         elif verdict.action == Action.HOLD:
             await self.swarm.hold_all()
 
-    def _end_by_verdict(self, verdict) -> None:  # noqa: ANN001
+    def _end_by_verdict(self, verdict: Verdict) -> None:
         reasons = verdict.reasons
         self.result.trips.extend(reasons)
         for r in reasons:
@@ -327,6 +332,9 @@ class _Flight:
         t_policy0 = self.clock.now_s()
         next_s = t_policy0
         held_since: float | None = None
+        need = self.mission.formation_hold_steps  # steps in a row inside the threshold (training's rule)
+        streak = 0
+        streak_t0_s = t_policy0
         last_step_s = period
         prev_now: float | None = None
         for step in itertools.count():
@@ -381,14 +389,18 @@ class _Flight:
                 await self._apply(verdict)
                 if holding:  # a monitor hold (zero velocity) replaced the position hold
                     self._hold_broken = True
-            if not holding and worst < self.threshold_m and verdict.action == Action.FLY:
+            inside = not holding and worst < self.threshold_m and verdict.action == Action.FLY
+            if inside and streak == 0:
+                streak_t0_s = now
+            streak = streak + 1 if inside else 0
+            if inside and streak >= need:
                 self.result.formation_reached = True
-                self.result.time_to_formation_s = round(self.clock.now_s() - t_policy0, 3)
+                self.result.time_to_formation_s = round(streak_t0_s - t_policy0, 3)
                 self.log.event(self.t(), "formed", f"every drone within {self.threshold_m:g} m of its target; "
                                f"holding that position {self.opts.hold_s:g} s")
                 held_since = self.clock.now_s()
                 await swarm.hold_at(np.nan_to_num(snap.pos_m))
-            if holding and self.clock.now_s() - held_since >= self.opts.hold_s:
+            if holding and held_since is not None and self.clock.now_s() - held_since >= self.opts.hold_s:
                 self.result.outcome = "formed"
                 return
             if not holding and step + 1 >= self.opts.max_steps:
@@ -475,6 +487,8 @@ async def fly(
             fly_task = tg.create_task(flight.control(), name="swarmctl-fly")
     except* SwarmctlError as group:
         err = group.exceptions[0]
+        while isinstance(err, ExceptionGroup):  # a group nested in the task group's: report its first error
+            err = err.exceptions[0]
         flight.result.error = err
         flight.result.outcome = "aborted" if isinstance(err, FlightAborted) else "failed"
         flight.result.trips.append(str(err))

@@ -22,15 +22,18 @@ import os
 import pickle
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from swarmctl.errors import CheckpointError
+
+if TYPE_CHECKING:
+    from swarmctl.mission import Mission
 
 FORMAT = "swarmctl-checkpoint"
 VERSION = 1
 
 
-def layout_of(mission) -> dict[str, Any]:  # noqa: ANN001
+def layout_of(mission: Mission) -> dict[str, Any]:
     """The observation/action layout a policy for ``mission`` must have."""
     from swarmctl.sim.observations import obs_dim
 
@@ -45,7 +48,7 @@ def layout_of(mission) -> dict[str, Any]:  # noqa: ANN001
 
 
 def build_checkpoint(
-    mission,  # noqa: ANN001
+    mission: Mission,
     learner_state: dict,
     actor_sizes: tuple[int, ...],
     critic_sizes: tuple[int, ...],
@@ -123,7 +126,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     return ckpt
 
 
-def check_compatible(ckpt: dict[str, Any], mission, path: str | Path = "checkpoint") -> list[str]:  # noqa: ANN001
+def check_compatible(ckpt: dict[str, Any], mission: Mission, path: str | Path = "checkpoint") -> list[str]:
     """Raise ``CheckpointError`` if the checkpoint cannot drive ``mission``; return notes on softer differences.
 
     Hard mismatches: drone count, observation mode or size. Notes: another mission fingerprint (targets,

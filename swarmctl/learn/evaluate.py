@@ -1,7 +1,8 @@
 """Evaluation: metrics over recorded trajectories (any world), and surrogate rollouts to record them.
 
 The metric functions are pure: they take positions over time, so the same table is computed for surrogate
-rollouts here and for SITL or real flights (``swarmctl.vehicles``). Definitions (per episode):
+rollouts and for SITL or real flights (``swarmctl.pipeline.evaluate``), from episodes flown by the one loop
+``rollout`` on any ``World``. Definitions (per episode):
 
 - ``success``: at some step every drone is within ``threshold_m`` of its target at once (the env's success).
 - ``time_to_formation_s``: the first such step times the control period (successful episodes only).
@@ -15,18 +16,20 @@ rollouts here and for SITL or real flights (``swarmctl.vehicles``). Definitions 
   (start -> target), i.e. ``max_t max(0, (p_i(t) - target_i) . u_i)`` (the paper names overshoot as its policy's
   weakness).
 - ``path_length_m``: distance flown, averaged over the drones.
+- ``shield_interventions``: control periods in which the geofence or separation shield changed a command
+  (``swarmctl.safety.shielded``; the surrogate evaluation flies through the same shields as a live swarm).
 
 Surrogate evaluation rolls out the full time limit (``training.max_steps_per_episode``). By default the drones
-hold (zero velocity command) once the formation is reached, as ``swarmctl fly`` does; with
-``hold_after_formation=False`` the policy keeps flying them, which shows what it does after the formation
-(training episodes end at success, so that part is untrained).
+hold their positions once the formation is reached (held for ``training.success_hold_s``), as ``swarmctl fly``
+does; with
+``hold_after_formation=False`` the policy keeps flying them, which shows what it does after the formation.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -50,6 +53,8 @@ JSON_KEYS = (
     "time_to_formation_s",
     "final_rms_error_m",
     "in_formation_at_end_rate",
+    "in_formation_at_end",
+    "shield_interventions_per_episode",
     "overshoot_m",
     "path_length_m",
 )
@@ -111,7 +116,7 @@ def outside(
         pos_m: (N, T, A, 2). Returns (N,) bool.
     """
     lo, hi = np.asarray(bounds_min_m), np.asarray(bounds_max_m)
-    return ((pos_m < lo) | (pos_m > hi)).any(axis=(1, 2, 3))
+    return np.asarray(((pos_m < lo) | (pos_m > hi)).any(axis=(1, 2, 3)))
 
 
 @dataclass
@@ -128,6 +133,9 @@ class EpisodeMetrics:
     boundary_exit: np.ndarray
     overshoot_m: np.ndarray
     path_length_m: np.ndarray
+    shield_interventions: np.ndarray | None = None
+    """Control periods in which the geofence or separation shield changed a command, per episode (None: the
+    world had no shields)."""
 
 
 def episode_metrics(
@@ -166,7 +174,7 @@ def episode_metrics(
         success=success,
         time_to_formation_s=np.where(success, first * control_period_s, np.nan),
         final_rms_error_m=np.sqrt((dist[:, -1] ** 2).mean(axis=-1)),
-        in_formation_at_end=(dist[:, -1] < threshold_m).all(axis=-1),
+        in_formation_at_end=np.asarray((dist[:, -1] < threshold_m).all(axis=-1)),
         min_separation_m=sep,
         collision=collision,
         near_miss=(sep < min_separation_m) & ~collision,
@@ -209,6 +217,9 @@ class EvalReport:
             "time_to_formation_s": _nanmean(m.time_to_formation_s),
             "final_rms_error_m": float(m.final_rms_error_m.mean()),
             "in_formation_at_end_rate": float(m.in_formation_at_end.mean()),
+            "in_formation_at_end": float(m.in_formation_at_end.mean()),
+            "shield_interventions_per_episode": (None if m.shield_interventions is None
+                                                 else float(np.mean(m.shield_interventions))),
             "overshoot_m": float(m.overshoot_m.mean()),
             "overshoot_max_m": float(m.overshoot_m.max()),
             "path_length_m": float(m.path_length_m.mean()),
@@ -221,14 +232,21 @@ class EvalReport:
 
 @dataclass
 class Rollouts:
-    """Recorded surrogate episodes.
+    """Recorded episodes (any world).
 
     Shapes:
-        pos_m: (N, T + 1, A, 2), the first step being the start; starts_m: (N, A, 2).
+        pos_m: (N, T + 1, A, 2), the first step being the start; starts_m: (N, A, 2);
+        shield_interventions: (N,) (``swarmctl.safety.shielded``), or None for a world without shields.
     """
 
     pos_m: np.ndarray
     starts_m: np.ndarray
+    shield_interventions: np.ndarray | None = None
+
+
+HOLD_GAIN_1_S = 1.0
+"""The position hold after the formation: commanded velocity per metre of error (ArduCopter's PSC_POSXY_P
+default, 1 /s, the gain of the GUIDED position target ``swarmctl fly`` holds with)."""
 
 
 def rollout(
@@ -244,14 +262,16 @@ def rollout(
     """Fly one batch of episodes on any ``World`` (surrogate or live), recording positions.
 
     Every env of ``world`` is reset to its row of ``starts_m``, then ``steps`` control periods are flown. With
-    ``hold_after_formation`` an env's drones are commanded to hold (zero velocity) from the step every drone
-    is within ``threshold_m`` (default: the final threshold) of its target, as ``swarmctl fly`` does;
-    otherwise the controller keeps flying them. The same loop runs on every backend, so the metrics mean the
+    ``hold_after_formation`` an env's drones hold where they are once the formation is reached, as
+    ``swarmctl fly`` does (a position hold: ``HOLD_GAIN_1_S`` times the position error, as velocity commands): every drone within ``threshold_m`` (default: the final threshold) of its
+    target for ``mission.formation_hold_steps`` steps in a row (``training.success_hold_s``, the same rule
+    that ends a training episode; one step by default). Otherwise the controller keeps flying them. The same loop runs on every backend, so the metrics mean the
     same thing on each.
 
     Shapes:
         starts_m: (E, A, 2) with E = world.num_envs. Returns (E, steps + 1, A, 2).
     """
+    from swarmctl.sim.dynamics import clip_norm
     from swarmctl.sim.observations import observe
 
     e, a = world.num_envs, world.num_drones
@@ -262,14 +282,22 @@ def rollout(
     world.reset(np.ones(e, dtype=bool), starts_m)
     out[:, 0] = world.pos_m
     formed = np.zeros(e, dtype=bool)
+    streak = np.zeros(e, dtype=np.int64)
+    hold_at = np.zeros((e, a, 2))
+    need = mission.formation_hold_steps
     for t in range(steps):
         pos, vel = world.pos_m, world.vel_m_s
         if hold_after_formation:
-            formed |= (np.linalg.norm(pos - tg, axis=-1) < thr).all(axis=-1)
+            inside = (np.linalg.norm(pos - tg, axis=-1) < thr).all(axis=-1)
+            streak = np.where(inside, streak + 1, 0)
+            new = (streak >= need) & ~formed
+            hold_at[new] = pos[new]
+            formed |= new
         obs, _ = observe(pos, vel, tg, mission.observation)
-        act = np.clip(np.asarray(controller(obs, pos, vel), dtype=np.float64), -1.0, 1.0)
-        act[formed] = 0.0
-        world.step(act * vmax)
+        cmd = np.clip(np.asarray(controller(obs, pos, vel), dtype=np.float64), -1.0, 1.0) * vmax
+        if formed.any():  # the position hold fly uses (GUIDED position target), as velocity commands
+            cmd[formed] = clip_norm(HOLD_GAIN_1_S * (hold_at[formed] - pos[formed]), vmax)
+        world.step(cmd)
         out[:, t + 1] = world.pos_m
     return out
 
@@ -307,21 +335,34 @@ def rollout_surrogate(
     batch: int = 256,
     hold_after_formation: bool = True,
     threshold_m: float | None = None,
+    shield: bool = True,
 ) -> Rollouts:
-    """``rollout`` on the vectorized surrogate, ``batch`` episodes at a time, from ``eval_starts``."""
+    """``rollout`` on the vectorized surrogate, ``batch`` episodes at a time, from ``eval_starts``.
+
+    With ``shield`` (the default) every command goes through the flight's speed clamp and shields
+    (``swarmctl.safety.shielded.ShieldedWorld``), as on a live swarm, and the interventions are counted.
+    """
     from swarmctl.envs.surrogate import SurrogateWorld
+    from swarmctl.safety.rules import SafetyParams
+    from swarmctl.safety.shielded import ShieldedWorld
     from swarmctl.sim.dynamics import DynamicsParams
 
     steps = int(mission.training.max_steps_per_episode if steps is None else steps)
     all_starts = eval_starts(mission, starts, episodes, seed)
-    params = DynamicsParams.from_mission(mission)
+    params = DynamicsParams.as_flown(mission)
+    safety = SafetyParams.from_mission(mission)
     out = np.empty((episodes, steps + 1, mission.n_drones, 2))
+    counts = np.zeros(episodes, dtype=np.int64)
     for lo in range(0, episodes, batch):
         hi = min(episodes, lo + batch)
-        world = SurrogateWorld(params, hi - lo, mission.n_drones)
+        world: World = SurrogateWorld(params, hi - lo, mission.n_drones)
+        if shield:
+            world = ShieldedWorld(world, safety)
         out[lo:hi] = rollout(mission, world, controller, all_starts[lo:hi], steps,
                              hold_after_formation=hold_after_formation, threshold_m=threshold_m)
-    return Rollouts(pos_m=out, starts_m=all_starts)
+        if isinstance(world, ShieldedWorld):
+            counts[lo:hi] = world.interventions
+    return Rollouts(pos_m=out, starts_m=all_starts, shield_interventions=counts if shield else None)
 
 
 def evaluate_rollouts(
@@ -344,4 +385,6 @@ def evaluate_rollouts(
         bounds_min_m=(a.x_min_m, a.y_min_m),
         bounds_max_m=(a.x_max_m, a.y_max_m),
     )
+    if rollouts.shield_interventions is not None:
+        m = replace(m, shield_interventions=np.asarray(rollouts.shield_interventions))
     return EvalReport(metrics=m, threshold_m=thr, context=dict(context or {}))

@@ -33,6 +33,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -48,6 +49,9 @@ from swarmctl.learn.networks import (
     num_parameters,
     transposed,
 )
+
+if TYPE_CHECKING:
+    from swarmctl.mission import Mission
 
 
 @dataclass(frozen=True)
@@ -72,7 +76,7 @@ class MADDPGConfig:
     """None: hand-written gradients when both networks are ``StackedMLPNet``; False: autograd; True: insist."""
 
     @classmethod
-    def from_mission(cls, mission, obs_dim: int, joint_obs_dim: int) -> MADDPGConfig:  # noqa: ANN001
+    def from_mission(cls, mission: Mission, obs_dim: int, joint_obs_dim: int) -> MADDPGConfig:
         """The mission's ``training`` section, for an observation layout of ``obs_dim`` per actor."""
         t = mission.training
         return cls(
@@ -146,7 +150,8 @@ class FlatAdam:
                 FlatAdam.fused_default = _fused_adam_available()
             fused = FlatAdam.fused_default
         self.fused = fused
-        self._lists = ([params], None, [self.exp_avg], [self.exp_avg_sq], [], [self.step_t])
+        self._lists: tuple[list[torch.Tensor], None, list[torch.Tensor], list[torch.Tensor], list[torch.Tensor],
+                           list[torch.Tensor]] = ([params], None, [self.exp_avg], [self.exp_avg_sq], [], [self.step_t])
 
     @property
     def step_count(self) -> int:
@@ -301,9 +306,12 @@ class MADDPG:
         bind_to_flat_(self.actor_target_net, self.actor_target)
         bind_to_flat_(self.critic_target_net, self.critic_target)
         for net in (self.actor_target_net, self.critic_target_net):
-            net.requires_grad_(False)
+            for p in net.parameters():  # what nn.Module.requires_grad_(False) does, through the protocol
+                p.requires_grad_(False)
 
         betas, eps = cfg.adam_betas, cfg.adam_eps
+        self.actor_opt: FlatAdam | ModuleAdam
+        self.critic_opt: FlatAdam | ModuleAdam
         if self.fast_path:
             self.actor_grad = torch.zeros(na, dtype=torch.float32)
             self.critic_grad = torch.zeros(nc, dtype=torch.float32)
@@ -346,12 +354,14 @@ class MADDPG:
     def _bind_views(self) -> None:
         """Precompute every view and workspace once: parameters are updated in place, so views stay valid."""
         a, j, k, b = self.cfg.num_agents, self.cfg.joint_obs_dim, self.cfg.act_dim, self.cfg.batch_size
-        self._actor_l = self.actor.views(self.actor_params)
-        self._critic_l = self.critic.views(self.critic_params)
-        self._actor_t = self.actor.views(self.actor_target)
-        self._critic_t = self.critic.views(self.critic_target)
-        self._actor_g = self.actor.views(self.actor_grad)
-        self._critic_g = self.critic.views(self.critic_grad)
+        actor, critic = self.actor, self.critic
+        assert actor is not None and critic is not None  # the fast path has both (_choose_fast_path)
+        self._actor_l = actor.views(self.actor_params)
+        self._critic_l = critic.views(self.critic_params)
+        self._actor_t = actor.views(self.actor_target)
+        self._critic_t = critic.views(self.critic_target)
+        self._actor_g = actor.views(self.actor_grad)
+        self._critic_g = critic.views(self.critic_grad)
         self._actor_wt = transposed(self._actor_l)
         self._critic_wt = transposed(self._critic_l)
         # Critic i's first-layer rows for agent i's own action, transposed: (A, hidden_0, act_dim). A view.
@@ -362,11 +372,11 @@ class MADDPG:
         # d/d(pre) of actor_preact_l2 * mean_{B, k}(pre^2), per agent
         self._preact_coef = 2.0 * self.cfg.actor_preact_l2 / (b * k)
         # Workspaces: one per forward pass whose activations are used later in the same update.
-        self._ws_actor_target = self.actor.workspace(b)
-        self._ws_actor = self.actor.workspace(b)
-        self._ws_critic_target = self.critic.workspace(b)
-        self._ws_critic = self.critic.workspace(b)
-        self._ws_critic_pi = self.critic.workspace(b)
+        self._ws_actor_target = actor.workspace(b)
+        self._ws_actor = actor.workspace(b)
+        self._ws_critic_target = critic.workspace(b)
+        self._ws_critic = critic.workspace(b)
+        self._ws_critic_pi = critic.workspace(b)
         # The actor step's critic input: [x, a_1..a_N] per critic i, with a_i overwritten by mu_i(o_i).
         self._pi_input = torch.zeros(a, b, j + a * k, dtype=torch.float32)
         own_slot = torch.diagonal(self._pi_input[:, :, j:].view(a, b, a, k), dim1=0, dim2=2)  # (B, k, A)
@@ -392,6 +402,7 @@ class MADDPG:
         """
         x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)).transpose(0, 1)
         if self.fast_path:
+            assert self.actor is not None  # the fast path has StackedMLP actors (_choose_fast_path)
             y, _ = self.actor.forward(self._actor_l, x)
         else:
             with torch.no_grad():
@@ -408,6 +419,7 @@ class MADDPG:
             Returns (A, B, 1).
         """
         if self.fast_path:
+            assert self.actor is not None and self.critic is not None  # the fast path has both
             next_a, _ = self.actor.forward(self._actor_t, batch.next_obs, self._ws_actor_target)  # (A, B, 2)
             batch.next_actions_slot.copy_(next_a)
             next_q, _ = self.critic.forward(self._critic_t, batch.next_critic_input, self._ws_critic_target)
@@ -448,30 +460,35 @@ class MADDPG:
     ) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The critic and actor steps with the hand-written stacked-MLP gradients and ``FlatAdam``."""
         b = batch.batch_size
+        actor, critic, actor_opt, critic_opt = self.actor, self.critic, self.actor_opt, self.critic_opt
+        # the fast path has StackedMLP networks and FlatAdam optimisers (_choose_fast_path, __init__)
+        assert actor is not None and critic is not None
+        assert isinstance(actor_opt, FlatAdam) and isinstance(critic_opt, FlatAdam)
         # Critic step.
-        q, cacts = self.critic.forward(self._critic_l, batch.critic_input, self._ws_critic)
+        q, cacts = critic.forward(self._critic_l, batch.critic_input, self._ws_critic)
         diff = q.sub_(y)
         critic_loss = diff.square().mean() if with_losses else None
         acts_t = [batch.critic_input_t, *self._ws_critic.acts_t[1:]]
-        self.critic.backward(self._critic_wt, cacts, diff.mul_(2.0 / b), self._critic_g, acts_t=acts_t)
-        self.critic_opt.step(self.critic_grad)
+        critic.backward(self._critic_wt, cacts, diff.mul_(2.0 / b), self._critic_g, acts_t=acts_t)
+        critic_opt.step(self.critic_grad)
 
         # Actor step through the updated critics: agent i's own action from its actor, the others' from the buffer.
-        mu, aacts = self.actor.forward(self._actor_l, batch.obs, self._ws_actor)  # (A, B, 2)
+        mu, aacts = actor.forward(self._actor_l, batch.obs, self._ws_actor)  # (A, B, 2)
         self._pi_input.copy_(batch.critic_input)
         self._pi_own_actions.copy_(mu)
-        qa, qacts = self.critic.forward(self._critic_l, self._pi_input, self._ws_critic_pi)
+        qa, qacts = critic.forward(self._critic_l, self._pi_input, self._ws_critic_pi)
         actor_loss = qa.mean().neg() if with_losses else None
-        if with_losses and self.cfg.actor_preact_l2:
+        if actor_loss is not None and self.cfg.actor_preact_l2:  # (not None: with_losses)
             actor_loss = actor_loss + self.cfg.actor_preact_l2 * self._ws_actor.outs[-1].square().mean()
-        grad_a = self.critic.backward(self._critic_wt, qacts, self._grad_q_actor, None, self._own_action_w_t)
+        grad_a = critic.backward(self._critic_wt, qacts, self._grad_q_actor, None, self._own_action_w_t)
+        assert grad_a is not None  # backward returns the input gradient when given input_weight_t
         grad_pre = torch.addcmul(grad_a, grad_a, mu.square(), value=-1.0)  # tanh' = 1 - mu^2
         if self._preact_coef:
             grad_pre.add_(self._ws_actor.outs[-1], alpha=self._preact_coef)
         acts_t = [batch.obs_t, *self._ws_actor.acts_t[1:]]
-        self.actor.backward(self._actor_wt, aacts, grad_pre, self._actor_g, acts_t=acts_t)
-        self.actor_opt.step(self.actor_grad)
-        if with_losses:
+        actor.backward(self._actor_wt, aacts, grad_pre, self._actor_g, acts_t=acts_t)
+        actor_opt.step(self.actor_grad)
+        if critic_loss is not None and actor_loss is not None:  # (not None: with_losses)
             return critic_loss, actor_loss
         return None
 
@@ -482,12 +499,14 @@ class MADDPG:
         and the losses returned are their mean, as on the hand-written path.
         """
         a = self.cfg.num_agents
+        actor_opt, critic_opt = self.actor_opt, self.critic_opt
+        assert isinstance(actor_opt, ModuleAdam) and isinstance(critic_opt, ModuleAdam)  # autograd path: __init__
         # Critic step.
         q = self.critic_net(batch.critic_input)
         critic_loss = (q - y).square().mean(dim=(1, 2)).sum()
-        self.critic_opt.zero_grad()
+        critic_opt.zero_grad()
         critic_loss.backward()
-        self.critic_opt.step()
+        critic_opt.step()
 
         # Actor step through the updated critics: agent i's own action from its actor, the others' from the buffer.
         z = self.actor_net(batch.obs)  # (A, B, 2), before the tanh
@@ -495,10 +514,10 @@ class MADDPG:
         actor_loss = self.critic_net(pi_input).mean(dim=(1, 2)).sum().neg()
         if self.cfg.actor_preact_l2:
             actor_loss = actor_loss + self.cfg.actor_preact_l2 * z.square().mean(dim=(1, 2)).sum()
-        self.actor_opt.zero_grad()
+        actor_opt.zero_grad()
         # Only the actors' gradients: the critics were stepped already and must not see this loss.
         actor_loss.backward(inputs=self._actor_param_list)
-        self.actor_opt.step()
+        actor_opt.step()
         return critic_loss.detach() / a, actor_loss.detach() / a
 
     # ---------------------------------------------------------------- state

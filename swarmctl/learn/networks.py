@@ -23,7 +23,7 @@ The hand-written passes fit this one architecture only. The learner takes any ne
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -150,7 +150,7 @@ class StackedMLP:
         grad_pre_out: torch.Tensor,
         grads: list[Layer] | None,
         input_weight_t: torch.Tensor | None = None,
-        acts_t: list[torch.Tensor] | None = None,
+        acts_t: Sequence[torch.Tensor | None] | None = None,
     ) -> torch.Tensor | None:
         """Backpropagate a gradient given at the output layer's pre-activation.
 
@@ -175,7 +175,9 @@ class StackedMLP:
         for li in range(len(weights_t) - 1, -1, -1):
             if grads is not None:
                 gw, gb = grads[li]
-                at = acts_t[li] if acts_t is not None and acts_t[li] is not None else acts[li].transpose(1, 2)
+                at = acts_t[li] if acts_t is not None else None
+                if at is None:
+                    at = acts[li].transpose(1, 2)
                 torch.bmm(at, g, out=gw)
                 torch.sum(g, dim=1, keepdim=True, out=gb)
             if li > 0:

@@ -34,6 +34,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -43,6 +44,9 @@ from swarmctl.envs.world import World
 from swarmctl.learn.buffer import ReplayBuffer
 from swarmctl.learn.curriculum import Stage, StageOutcome, StageTracker, plan_stages
 from swarmctl.learn.maddpg import MADDPG, ExplorationNoise, MADDPGConfig, NoiseSchedule, noisy_actions
+
+if TYPE_CHECKING:
+    from swarmctl.mission import Mission
 
 METRIC_FIELDS = (
     "episode",
@@ -128,7 +132,7 @@ class Trainer:
 
     def __init__(
         self,
-        mission,  # noqa: ANN001 - a swarmctl.mission.Mission
+        mission: Mission,
         *,
         seed: int | None = None,
         curriculum: bool = True,
@@ -190,7 +194,7 @@ class Trainer:
         self.stage_wall_s = 0.0
         self.stage_updates = 0
         self.update_credit = 0.0
-        self.last_losses = (float("nan"), float("nan"))
+        self.last_losses: tuple[float, ...] = (float("nan"), float("nan"))
         self._check_env: FormationEnv | None = None
 
     # ------------------------------------------------------------------ properties
@@ -227,6 +231,7 @@ class Trainer:
         if self.finished:
             return TrainResult(list(self.outcomes), True, self.episodes, self.updates, self.wall_s, records)
         env, learner, buf, batch = self.env, self.learner, self.buffer, self.batch
+        assert self.stage is not None  # not finished: returned above
         env.set_threshold(self.stage.threshold_m)
         obs, _ = env.reset(seed=int(self.rng.integers(2**31 - 1)))
         joint = env.joint_obs()
@@ -282,6 +287,9 @@ class Trainer:
 
             ended = info["ended"]
             if ended.any():
+                stage = self.stage
+                # the loop runs while not finished, and the stage ends only below (_end_stage), after these records
+                assert stage is not None
                 for i in np.flatnonzero(ended):
                     if self.tracker.done:
                         break  # the stage ended on an earlier env of this step: drop the rest
@@ -290,9 +298,9 @@ class Trainer:
                     rec = EpisodeRecord(
                         episode=self.episodes,
                         stage=self.stage_index,
-                        threshold_m=self.stage.threshold_m,
+                        threshold_m=stage.threshold_m,
                         stage_episode=self.tracker.episodes,
-                        warmup=self.tracker.episodes <= self.stage.warmup_episodes,
+                        warmup=self.tracker.episodes <= stage.warmup_episodes,
                         reward=float(ep_return[i].mean()),
                         success=bool(info["success"][i]),
                         length=int(ep_len[i]),
@@ -318,6 +326,7 @@ class Trainer:
                     if self.finished:
                         break
                     # New stage: new threshold, fresh episodes everywhere.
+                    assert self.stage is not None  # not finished: checked just above
                     env.set_threshold(self.stage.threshold_m)
                     next_obs, _ = env.reset(seed=int(self.rng.integers(2**31 - 1)))
                     self.noise.reset(np.ones(e, dtype=bool))
@@ -342,6 +351,7 @@ class Trainer:
         so runs stay reproducible and resumable.
         """
         st = self.stage
+        assert st is not None  # only the current stage's tracker calls this, while that stage runs
         n = st.success_window
         if self._check_env is None or self._check_env.num_envs != n:
             self._check_env = FormationEnv(
@@ -371,6 +381,7 @@ class Trainer:
 
     def _end_stage(self) -> None:
         tr, st = self.tracker, self.stage
+        assert st is not None  # called when the current stage's tracker is done, before stage_index moves on
         outcome = StageOutcome(
             index=st.index,
             threshold_m=st.threshold_m,
@@ -387,8 +398,9 @@ class Trainer:
         self.stage_updates = 0
         self.stage_wall_s = 0.0
         self.update_credit = 0.0
-        if not self.finished:
-            self.tracker = StageTracker(self.stage)
+        stage = self.stage
+        if stage is not None:  # None: every stage has ended (finished)
+            self.tracker = StageTracker(stage)
             # Rewards and terminations in the buffer were computed with the old radius: start the new task's data.
             self.buffer.size = 0
             self.buffer.pos = 0
@@ -432,8 +444,9 @@ class Trainer:
         self.learner.load_state_dict(state["learner"])
         self.stage_index = int(state["stage_index"])
         self.outcomes = [StageOutcome(**o) for o in state["outcomes"]]
-        if not self.finished:
-            self.tracker = StageTracker(self.stage)
+        stage = self.stage
+        if stage is not None:  # None: every stage has ended (finished)
+            self.tracker = StageTracker(stage)
             self.tracker.load_state_dict(state["tracker"])
         self.episodes = int(state["episodes"])
         self.env_steps = int(state["env_steps"])

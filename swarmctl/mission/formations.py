@@ -1,20 +1,59 @@
 """Formation shapes and slot assignment.
 
-Pure numpy. Shapes are generated about the origin, rotated, then shifted to the centre; slot i of a
-regular polygon sits at angle -90 deg + rotation + i * 360/n (so slot 0 of an unrotated triangle is due south,
-as the paper's (0, -5)).
+Pure numpy, below the mission models: ``swarmctl.mission.models`` resolves every mission's targets here, so
+this module never imports it and reads a formation through ``FormationShape`` instead. Shapes are generated
+about the origin, rotated, then shifted to the centre; slot i of a regular polygon sits at angle
+-90 deg + rotation + i * 360/n (so slot 0 of an unrotated triangle is due south, as the paper's (0, -5)).
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from collections.abc import Sequence
+from typing import Literal, Protocol
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
-if TYPE_CHECKING:
-    from swarmctl.mission.models import FormationSpec
+
+class FormationShape(Protocol):
+    """The fields of a formation that the slot functions read; ``swarmctl.mission.models.FormationSpec``
+    (whose validator guarantees the combinations used below) is the one implementation."""
+
+    @property
+    def targets_m(self) -> Sequence[tuple[float, float]] | None:
+        """Explicit slots [x, y], metres, or None for a generated shape."""
+
+    @property
+    def shape(self) -> str | None:
+        """triangle, line, circle or grid, or None with explicit targets."""
+
+    @property
+    def circumradius_m(self) -> float | None:
+        """triangle/circle: centre-to-slot distance, metres (or None with ``side_m``)."""
+
+    @property
+    def side_m(self) -> float | None:
+        """triangle/circle: side length, metres (or None with ``circumradius_m``)."""
+
+    @property
+    def spacing_m(self) -> float | None:
+        """line/grid: distance between neighbouring slots, metres."""
+
+    @property
+    def columns(self) -> int | None:
+        """grid: number of columns, or None for ceil(sqrt(n))."""
+
+    @property
+    def center_m(self) -> tuple[float, float]:
+        """Centre of the generated shape, metres."""
+
+    @property
+    def rotation_deg(self) -> float:
+        """Counter-clockwise rotation about the centre, degrees."""
+
+    @property
+    def assignment(self) -> Literal["fixed", "optimal"]:
+        """fixed (drone i gets slot i) or optimal (Hungarian)."""
 
 
 def polygon_slots(n: int, circumradius_m: float) -> np.ndarray:
@@ -51,7 +90,7 @@ def grid_slots(n: int, spacing_m: float, columns: int | None) -> np.ndarray:
     return np.stack([x, y], axis=-1)
 
 
-def shape_slots(spec: FormationSpec, n: int) -> np.ndarray:
+def shape_slots(spec: FormationShape, n: int) -> np.ndarray:
     """The formation's slots in the mission frame, before assignment.
 
     Shapes:
@@ -62,12 +101,15 @@ def shape_slots(spec: FormationSpec, n: int) -> np.ndarray:
     if spec.shape in ("triangle", "circle"):
         r = spec.circumradius_m
         if r is None:
+            assert spec.side_m is not None  # the validator: exactly one of circumradius_m and side_m
             # side = 2 R sin(pi / n) for a regular n-gon.
             r = spec.side_m / (2 * math.sin(math.pi / n)) if n > 1 else 0.0
         base = polygon_slots(n, r)
     elif spec.shape == "line":
+        assert spec.spacing_m is not None  # the validator: line and grid need spacing_m
         base = line_slots(n, spec.spacing_m)
     elif spec.shape == "grid":
+        assert spec.spacing_m is not None
         base = grid_slots(n, spec.spacing_m, spec.columns)
     else:  # pragma: no cover - the model validator rules this out
         raise ValueError(f"unknown shape {spec.shape!r}")
@@ -82,6 +124,8 @@ def assign_slots(starts_m: np.ndarray, slots_m: np.ndarray) -> np.ndarray:
     Shapes:
         starts_m, slots_m: (A, 2). Returns the reordered slots, (A, 2): row i is drone i's target.
     """
+    from scipy.optimize import linear_sum_assignment  # about 1 s to import; only optimal assignment needs it
+
     cost = np.linalg.norm(starts_m[:, None, :] - slots_m[None, :, :], axis=-1)
     rows, cols = linear_sum_assignment(cost)
     out = np.empty_like(slots_m)
@@ -89,7 +133,7 @@ def assign_slots(starts_m: np.ndarray, slots_m: np.ndarray) -> np.ndarray:
     return out
 
 
-def resolve_targets(spec: FormationSpec, starts_m: np.ndarray) -> np.ndarray:
+def resolve_targets(spec: FormationShape, starts_m: np.ndarray) -> np.ndarray:
     """Each drone's target: the shape's slots, assigned fixed or optimally.
 
     Shapes:

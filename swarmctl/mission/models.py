@@ -9,11 +9,14 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from functools import cached_property
 from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from swarmctl.mission.formations import resolve_targets
 
 Vec2 = tuple[float, float]
 ObservationMode = Literal["joint", "local", "relative"]
@@ -121,17 +124,63 @@ class ArenaSpec(Bounds):
     """End the episode (as terminated) when a drone leaves the arena, besides the penalty."""
 
 
-class DynamicsSpec(Frozen):
-    """The surrogate's model of ArduCopter's GUIDED velocity loop (fitted by ``swarmctl sitl-identify``)."""
+class RandomizationSpec(Frozen):
+    """Domain randomization of the surrogate during training: every training env draws its own dynamics from
+    these ranges at each of its episode starts, and its observations get Gaussian noise. Off by default (each
+    range ``None``: the ``dynamics:`` value itself). See docs/surrogate.md."""
 
+    max_accel_m_s2: tuple[float, float] | None = None
+    """Range (low, high) of ``max_accel_m_s2``, m/s^2."""
+    time_constant_s: tuple[float, float] | None = None
+    """Range of ``time_constant_s`` (the guided model's accel / jerk), seconds."""
+    delay_s: tuple[float, float] | None = None
+    """Range of ``delay_s``, seconds."""
+    obs_noise_m: float = Field(default=0.0, ge=0)
+    """Standard deviation of the noise added to observed positions (dx, dy), metres (GPS/EKF jitter)."""
+    obs_noise_m_s: float = Field(default=0.0, ge=0)
+    """Standard deviation of the noise added to observed velocities, m/s."""
+
+    @model_validator(mode="after")
+    def _ranges(self) -> RandomizationSpec:
+        for name in ("max_accel_m_s2", "time_constant_s", "delay_s"):
+            r = getattr(self, name)
+            if r is not None and not (0 <= r[0] <= r[1] and (name == "delay_s" or r[0] > 0)):
+                raise ValueError(f"{name} must be a range [low, high] with 0 < low <= high (delay: 0 <= low), got {list(r)}")
+        return self
+
+    @property
+    def active(self) -> bool:
+        """Whether anything is randomized."""
+        return (any(getattr(self, n) is not None for n in ("max_accel_m_s2", "time_constant_s", "delay_s"))
+                or self.obs_noise_m > 0 or self.obs_noise_m_s > 0)
+
+
+class DynamicsSpec(Frozen):
+    """The surrogate's model of ArduCopter's GUIDED velocity loop (fitted by ``swarmctl sitl-identify``).
+
+    The defaults are ``sitl-identify``'s fit of a stock ArduCopter V4.7.0-dev SITL (git 90700977, default
+    parameters, speedup 4; docs/surrogate.md): acceleration 2.54 m/s^2 (WPNAV_ACCEL 250 cm/s^2), time
+    constant 0.46 s (accel / PSC_JERK_XY 5 m/s^3 = 0.5 s), delay 0.19 s."""
+
+    model: Literal["guided", "lag"] = "guided"
+    """``guided``: ArduCopter's position-controller shaping of a velocity target (square-root controller,
+    acceleration and jerk limits, acceleration as state) behind a command delay; ``lag``: an
+    acceleration-limited first-order lag (the first wave's model). docs/surrogate.md has both."""
     max_speed_m_s: float = Field(default=2.0, gt=0)
-    """Horizontal speed at action magnitude 1 per axis (the action is scaled by this), and the speed cap."""
-    max_accel_m_s2: float = Field(default=3.0, gt=0)
-    """Acceleration limit of the velocity loop, m/s^2."""
-    time_constant_s: float = Field(default=0.35, gt=0)
-    """Time constant of the first-order lag from commanded to actual velocity, seconds."""
+    """Horizontal speed at action magnitude 1 per axis (the action is scaled by this), and the speed cap. The
+    surrogate also caps at ``safety.max_speed_m_s``, as the flight's clamp does."""
+    max_accel_m_s2: float = Field(default=2.54, gt=0)
+    """Acceleration limit of the velocity loop, m/s^2 (ArduCopter: ``WPNAV_ACCEL`` / ``WP_ACC``)."""
+    time_constant_s: float = Field(default=0.46, gt=0)
+    """``lag``: time constant of the first-order lag. ``guided``: the shaping's time constant ``accel / jerk``
+    (ArduCopter: ``WPNAV_ACCEL / PSC_JERK_XY``), so the jerk limit is ``max_accel_m_s2 / time_constant_s``."""
+    delay_s: float = Field(default=0.19, ge=0, le=2.0)
+    """Time from sending a velocity command to the copter acting on it, seconds (link, scheduling and
+    telemetry latency, as ``sitl-identify`` measures it from setpoint to telemetry)."""
     substeps: int = Field(default=4, ge=1, le=100)
     """Integration substeps per control period."""
+    randomize: RandomizationSpec = Field(default_factory=RandomizationSpec)
+    """Domain randomization for training (off by default)."""
 
 
 class RewardSpec(Frozen):
@@ -164,6 +213,9 @@ class RewardSpec(Frozen):
     """Progress term: reward when the distance to target shrank this step."""
     progress_worsening: float = -0.05
     """Progress term: reward when the distance to target grew this step (negative)."""
+    c_settle: float = Field(default=0.0, ge=0)
+    """Settle term (swarmctl's addition; 0, the paper, turns it off): reward -c_settle * speed (m/s) per step
+    while a drone is within the stage's d_done, so arriving slowly and staying put pays."""
 
     @model_validator(mode="after")
     def _distances(self) -> RewardSpec:
@@ -248,6 +300,10 @@ class TrainingSpec(Frozen):
     """Exploration noise."""
     max_steps_per_episode: int = Field(default=100, ge=1)
     """Time limit: an episode is truncated after this many control periods."""
+    success_hold_s: float = Field(default=0.0, ge=0)
+    """A training episode succeeds (and ends) once every drone has been within the stage's threshold for this
+    long without a break, seconds of vehicle time. 0 (the paper): at the first step they all are. A hold time
+    teaches the policy to arrive and stay, not to fly through the formation."""
     seed: int = 0
     """Seed for networks, noise, starts and sampling."""
     num_envs: int = Field(default=8, ge=1)
@@ -339,8 +395,6 @@ class Mission(Frozen):
 
     @model_validator(mode="after")
     def _cross_checks(self) -> Mission:
-        from swarmctl.mission.formations import resolve_targets
-
         n = len(self.drones)
         f = self.formation
         if f.targets_m is not None and len(f.targets_m) != n:
@@ -358,7 +412,7 @@ class Mission(Frozen):
             d = np.linalg.norm(targets[:, None] - targets[None], axis=-1)
             d[np.diag_indices(n)] = np.inf
             if d.min() <= self.reward.s2_m:
-                i, j = np.unravel_index(np.argmin(d), d.shape)
+                i, j = map(int, np.unravel_index(np.argmin(d), d.shape))
                 raise ValueError(
                     f"formation slots {i} and {j} are {d.min():.3f} m apart, not farther than "
                     f"reward.s2_m={self.reward.s2_m} (the collision distance)"
@@ -369,7 +423,7 @@ class Mission(Frozen):
             )
             s[np.diag_indices(n)] = np.inf
             if s.min() <= self.reward.s2_m:
-                i, j = np.unravel_index(np.argmin(s), s.shape)
+                i, j = map(int, np.unravel_index(np.argmin(s), s.shape))
                 raise ValueError(f"drones[{i}] and drones[{j}] start {s.min():.3f} m apart, inside reward.s2_m")
         return self
 
@@ -393,11 +447,15 @@ class Mission(Frozen):
     @cached_property
     def targets_m(self) -> np.ndarray:
         """Target of each drone after slot assignment, float64, shape (A, 2)."""
-        from swarmctl.mission.formations import resolve_targets
-
         a = resolve_targets(self.formation, self.starts_m)
         a.setflags(write=False)
         return a
+
+    @property
+    def formation_hold_steps(self) -> int:
+        """Control periods in a row every drone must be within the final threshold for the formation to count
+        as reached (``training.success_hold_s``, at least 1). Training episodes, evaluation and ``fly`` share it."""
+        return max(1, math.ceil(round(self.training.success_hold_s / self.control_period_s, 9)))
 
     @property
     def final_threshold_m(self) -> float:

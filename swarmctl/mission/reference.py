@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import json
 import typing
+from collections.abc import Callable
 
 from pydantic import BaseModel
+from pydantic.fields import FieldInfo
 from pydantic_core import PydanticUndefined
 
 from swarmctl.mission.models import Mission
@@ -21,11 +23,12 @@ def _type_name(annotation: object) -> str:
     return text.replace("NoneType", "None").replace("|", "\\|")
 
 
-def _default(field) -> str:  # noqa: ANN001 - pydantic FieldInfo
+def _default(field: FieldInfo) -> str:
     if field.default is not PydanticUndefined:
         value = field.default
     elif field.default_factory is not None:
-        value = field.default_factory()
+        # the models' factories take no arguments (none reads the validated data)
+        value = typing.cast("Callable[[], object]", field.default_factory)()
     else:
         return "**required**"
     if isinstance(value, BaseModel):

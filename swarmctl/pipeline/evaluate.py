@@ -226,14 +226,17 @@ def evaluate_live(
                         f"starts {opts.starts}"))
     world = LiveWorld(mission, endpoints, on_step=live_step_publisher(mission, sink))
     live_pos = np.empty_like(sur.pos_m)
+    shielded = np.zeros(opts.episodes, dtype=np.int64)
     landed: list[bool] = []
     successes = 0
     thr = float(mission.final_threshold_m)
     try:
         for k in range(opts.episodes):
             world.episode = k
+            before = world.shield_interventions
             live_pos[k] = rollout(mission, world, policy.controller, starts_m[k][None], steps,
                                   hold_after_formation=hold)[0]
+            shielded[k] = world.shield_interventions - before
             world.hold()
             dist = distances_to_targets(live_pos[k][None], np.asarray(mission.targets_m))
             successes += int(first_formation_step(dist, thr)[0] >= 0)
@@ -247,8 +250,10 @@ def evaluate_live(
     context = {"mission": mission.name, "policy": policy.label, "starts": opts.starts, "seed": opts.seed,
                "backend": endpoints.source, "speedup": endpoints.speedup, "landed": landed,
                "shield_interventions": world.shield_interventions, "monitor_trips": world.trips}
-    report = evaluate_rollouts(mission, Rollouts(live_pos, starts_m), context=context)
-    result = EvalResult(report, Rollouts(live_pos, starts_m), endpoints.source, sim_gap(mission, sur.pos_m, live_pos))
+    live = Rollouts(live_pos, starts_m, shielded)
+    report = evaluate_rollouts(mission, live, context=context)
+    gap = sim_gap(mission, sur.pos_m, live_pos)
+    result = EvalResult(report, live, endpoints.source, gap, extra={"sim_gap_rms_m": float(gap.traj_rms_m.mean())})
     emit(on_event, EvalProgress(report.episodes, opts.episodes, int(report.metrics.success.sum()),
                                 report.threshold_m, "sitl", result.summary()))
     return result

@@ -17,7 +17,6 @@ network sizes) before anything flies; a mismatch is a ``CheckpointError`` (exit 
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -26,6 +25,7 @@ import numpy as np
 
 from swarmctl.errors import CheckpointError, MissionError
 from swarmctl.fly.policy import NumpyPolicy
+from swarmctl.learn.evaluate import Controller
 
 if TYPE_CHECKING:
     from swarmctl.mission import Mission
@@ -34,9 +34,6 @@ PolicyKind = Literal["greedy", "zero", "npz", "checkpoint"]
 BUILTIN = ("greedy", "zero")
 SPEC_HELP = "greedy, zero, a policy .npz, a .pt checkpoint, or a run directory"
 
-Controller = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
-"""``controller(obs (E, A, D), pos_m (E, A, 2), vel_m_s (E, A, 2)) -> actions (E, A, 2)`` in [-1, 1]
-(the same alias as ``swarmctl.learn.evaluate.Controller``)."""
 
 # What an exported policy records about its checkpoint (``NumpyPolicy.metadata``).
 METADATA_KEYS = (

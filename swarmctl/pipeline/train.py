@@ -205,11 +205,14 @@ class _RunFiles:
         from swarmctl.learn.checkpoint import build_checkpoint
 
         st = tr.stages[min(tr.stage_index, len(tr.stages) - 1)]
+        actor, critic = tr.learner.actor, tr.learner.critic
+        # the Trainer builds MADDPG's default StackedMLPNet networks, whose stacked shapes are always known
+        assert actor is not None and critic is not None
         return build_checkpoint(
             self.mission,
             tr.learner.state_dict(),
-            tr.learner.actor.sizes,
-            tr.learner.critic.sizes,
+            actor.sizes,
+            critic.sizes,
             stage_index=tr.stage_index,
             threshold_m=st.threshold_m,
             num_stages=len(tr.stages),

@@ -27,10 +27,14 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from swarmctl.sim.dynamics import clip_norm
+
+if TYPE_CHECKING:
+    from swarmctl.mission import Mission
 
 
 class Action(enum.IntEnum):
@@ -112,7 +116,7 @@ class SafetyParams:
     (MAVLink over a radio or serial link; at SITL speedup a few wall milliseconds become tenths of a second)."""
 
     @classmethod
-    def from_mission(cls, mission) -> SafetyParams:  # noqa: ANN001 - keeps pydantic out of the hot path
+    def from_mission(cls, mission: Mission) -> SafetyParams:
         s = mission.safety
         g = mission.geofence
         return cls(
@@ -331,7 +335,7 @@ def geofence_shield(
     out_hi = (pred > hi) & (cmd > 0)
     cmd[out_lo | out_hi] = 0.0
     trips = tuple(
-        Trip("geofence", f"uav_{i} would leave the fence (margin {p.fence_margin_m:g} m): outward command removed", (i,))
+        Trip("geofence", f"uav_{i} would leave the fence (margin {p.fence_margin_m:g} m): outward command removed", (int(i),))
         for i in np.flatnonzero((out_lo | out_hi).any(axis=-1))
     )
     return cmd, trips

@@ -82,6 +82,7 @@ class Watchdog:
                 self.tripped = f"control loop silent for {now - last:.2f} s (> {self.timeout_s:.2f} s wall): setpoints zeroed"
                 self._on_stall()
             elif not self.landed_by_watchdog and now - stalled_at >= self.grace_s:
+                assert self.tripped is not None  # set when this stall began
                 self.tripped += f"; still silent after {self.grace_s:.2f} s: landing all"
                 self.landed_by_watchdog = True
                 self._on_grace()

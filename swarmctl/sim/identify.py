@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from swarmctl.sim.dynamics import DynamicsParams, DynamicsStepper
+from swarmctl.sim.dynamics import DynamicsParams, make_stepper
 
 PARAM_NAMES = ("max_speed_m_s", "max_accel_m_s2", "time_constant_s")
 """The fitted fields of ``DynamicsParams`` / the mission's ``dynamics:`` block, in vector order."""
@@ -92,12 +92,15 @@ class FitResult:
     kept_start: bool = False
     """True when no candidate beat the starting constants, so they were returned unchanged."""
     latency_s: float = 0.0
-    """The fitted pure delay from setpoint stamp to telemetry (0 unless fitted); not a surrogate constant."""
+    """The fitted pure delay from setpoint stamp to telemetry (the start's ``delay_s`` unless fitted). The
+    surrogate's ``dynamics.delay_s`` is this, clipped at 0 (``fitted.delay_s``)."""
     notes: tuple[str, ...] = field(default_factory=tuple)
 
-    def as_dict(self) -> dict[str, float]:
-        """The fitted ``dynamics:`` fields, rounded for a mission file."""
-        return {name: float(f"{getattr(self.fitted, name):.4g}") for name in PARAM_NAMES}
+    def as_dict(self) -> dict[str, float | str]:
+        """The fitted ``dynamics:`` fields, rounded for a mission file (the model, the three constants, the delay)."""
+        out: dict[str, float | str] = {"model": self.fitted.model}
+        out.update({name: float(f"{getattr(self.fitted, name):.4g}") for name in (*PARAM_NAMES, "delay_s")})
+        return out
 
 
 def params_vector(p: DynamicsParams) -> np.ndarray:
@@ -111,7 +114,8 @@ def params_vector(p: DynamicsParams) -> np.ndarray:
 
 def with_vector(p: DynamicsParams, x: np.ndarray) -> DynamicsParams:
     """``p`` with its three fitted fields replaced by ``x`` (same order as ``PARAM_NAMES``)."""
-    return replace(p, **{n: float(v) for n, v in zip(PARAM_NAMES, x, strict=True)})
+    vmax, amax, tau = (float(v) for v in x)
+    return replace(p, max_speed_m_s=vmax, max_accel_m_s2=amax, time_constant_s=tau)
 
 
 def _grid(records: Sequence[StepRecord], h_s: float) -> tuple[np.ndarray, int]:
@@ -166,8 +170,8 @@ def _simulate_on_grid(
     records: Sequence[StepRecord], p: DynamicsParams, t0: np.ndarray, h_s: float, cmd: np.ndarray
 ) -> tuple[list[np.ndarray], dict[str, bool]]:
     n, r_count = cmd.shape[0], cmd.shape[1]
-    step_p = DynamicsParams(p.max_speed_m_s, p.max_accel_m_s2, p.time_constant_s, 1, h_s)
-    stepper = DynamicsStepper(step_p, (r_count,))
+    step_p = DynamicsParams(p.max_speed_m_s, p.max_accel_m_s2, p.time_constant_s, 1, h_s, p.model, 0.0)
+    stepper = make_stepper(step_p, (r_count,))  # the latency is in the command grid
     pos = np.zeros((r_count, 2))
     vel = np.ascontiguousarray([r.vel_m_s[0] for r in records], dtype=np.float64)
     vel_grid = np.empty((n + 1, r_count, 2))
@@ -248,15 +252,17 @@ def fit_dynamics(
     ``start``: if no candidate lowers the error, ``start`` is returned with ``kept_start``.
     ``substeps`` and ``control_period_s`` are taken from ``start`` and not fitted.
 
-    With ``fit_latency`` a fourth, nuisance parameter is fitted alongside: a pure delay in [0, max_latency_s]
-    between stamping a setpoint and seeing its effect in the stamped telemetry (uplink, the vehicle's loop
-    phase, downlink). The surrogate has no such term, so without it the time constant would absorb the
-    link's latency; it is reported as ``FitResult.latency_s`` and is not part of the ``dynamics:`` block.
+    With ``fit_latency`` a fourth parameter is fitted alongside: a pure delay in [-max_latency_s,
+    max_latency_s] between stamping a setpoint and seeing its effect in the stamped telemetry (uplink, the
+    vehicle's loop phase, downlink; negative only if the two clocks disagree). Without it the time constant
+    would absorb the link's latency. It is ``FitResult.latency_s``, and, clipped at 0, the surrogate's
+    ``dynamics.delay_s`` (``fitted.delay_s``), so training sees the delay that flight has. The model
+    (``guided`` or ``lag``) is ``start.model``.
 
     Args:
         records: one ``StepRecord`` per drone (at least one).
-        start: the constants in use (``DynamicsParams.from_mission``); their error, with no latency, is the
-            "before" figure.
+        start: the constants in use (``DynamicsParams.from_mission``); their error, with their own delay, is
+            the "before" figure.
         fit_latency: fit the delay as well (else it is 0).
         max_latency_s: the delay's upper bound, vehicle seconds.
         bounds: per-parameter (low, high) search bounds; defaults to ``DEFAULT_BOUNDS``.
@@ -280,7 +286,7 @@ def fit_dynamics(
     measured = np.concatenate([r.vel_m_s.ravel() for r in records])
 
     def split(x: np.ndarray) -> tuple[DynamicsParams, float]:
-        return with_vector(start, np.exp(x[:3])), (float(x[3]) if fit_latency else 0.0)
+        return with_vector(start, np.exp(x[:3])), (float(x[3]) if fit_latency else start.delay_s)
 
     def simulate(x: np.ndarray) -> tuple[list[np.ndarray], dict[str, bool]]:
         p, latency_s = split(x)
@@ -293,7 +299,7 @@ def fit_dynamics(
 
     x_start = np.log(params_vector(start))
     if fit_latency:
-        x_start = np.append(x_start, 0.0)
+        x_start = np.append(x_start, start.delay_s)
     before_sims, _ = simulate(x_start)
     per_before, overall_before = rms_errors(records, before_sims)
 
@@ -302,25 +308,32 @@ def fit_dynamics(
                              loss=loss, f_scale=f_scale_m_s, diff_step=1e-4, ftol=1e-6, xtol=1e-6,
                              max_nfev=max_nfev)
 
-    # Stage 1: the three constants with no delay, from both starting points. Stage 2: add the delay, starting
-    # from stage 1's best at zero delay (fitting all four at once from far away can trade the delay against
-    # the acceleration limit and stop in a worse basin).
+    # Stage 1: the three constants at a fixed delay, from both starting points, for each delay of a coarse
+    # scan (the start's, 0, and every 0.1 s up to the bound): the response is far from convex in the delay, so
+    # a local search from one delay stops where the constants have absorbed a wrong delay (seen: from 0.2 s
+    # on exact 0 s data). Stage 2: all four from the best of them (fitting all four at once from far away can
+    # trade the delay against the acceleration limit and stop in a worse basin).
     best = None
+    best_delay = start.delay_s
     nfev = 0
-    for guess in (start, initial_guess(records, start)):
-        sol = solve(lambda x3: residual(np.append(x3, 0.0)) if fit_latency else residual(x3),
-                    np.log(params_vector(guess)), lo[:3], hi[:3])
-        nfev += int(sol.nfev)
-        if best is None or sol.cost < best.cost:
-            best = sol
+    delays = [start.delay_s]
+    if fit_latency:
+        delays += [d for d in np.round(np.arange(0.0, max_latency_s + 1e-9, 0.1), 6) if abs(d - start.delay_s) > 1e-9]
+    for delay in delays:
+        for guess in (start, initial_guess(records, start)):
+            sol = solve(lambda x3, d=delay: residual(np.append(x3, d)) if fit_latency else residual(x3),
+                        np.log(params_vector(guess)), lo[:3], hi[:3])
+            nfev += int(sol.nfev)
+            if best is None or sol.cost < best.cost:
+                best, best_delay = sol, float(delay)
     assert best is not None
     if fit_latency:
         stage1 = best
-        best = solve(residual, np.append(stage1.x, 0.0), lo, hi)
+        best = solve(residual, np.append(stage1.x, best_delay), lo, hi)
         nfev += int(best.nfev)
         if not best.cost <= stage1.cost:
             best = stage1
-            best.x = np.append(stage1.x, 0.0)
+            best.x = np.append(stage1.x, best_delay)
             best.jac = np.hstack([stage1.jac, np.zeros((stage1.jac.shape[0], 1))])
     assert best is not None
 
@@ -331,11 +344,16 @@ def fit_dynamics(
     if kept_start:
         per_after, overall_after = per_before, overall_before
         _, excited = simulate(fitted_x)
-    fitted, latency_s = split(fitted_x)
+    # Kept: the start itself, not exp(log(start)), which differs in the last bit (hypothesis found 0.125 ->
+    # 0.12500000000000003).
+    fitted, latency_s = (start, start.delay_s) if kept_start else split(fitted_x)
+    fitted = replace(fitted, delay_s=max(0.0, round(latency_s, 4)))
     if kept_start:
-        stderr = dict.fromkeys(PARAM_NAMES, math.inf)
+        stderr = dict.fromkeys((*PARAM_NAMES, "delay_s"), math.inf)
     else:
         stderr = _stderr(best.jac, best.fun, np.exp(fitted_x[:3]))
+        if not fit_latency:
+            stderr["delay_s"] = math.inf
     notes = [f"{name} is not constrained by this test ({_why_unexcited(name)})"
              for name in PARAM_NAMES if not excited[name]]
     if fit_latency and not kept_start and latency_s > 0.98 * max_latency_s:
@@ -368,12 +386,15 @@ def _why_unexcited(name: str) -> str:
 
 
 def _stderr(jac: np.ndarray, fun: np.ndarray, x: np.ndarray) -> dict[str, float]:
-    """Gauss-Newton 1-sigma errors of the constants (not their logs) from the Jacobian at the optimum."""
+    """Gauss-Newton 1-sigma errors of the constants (not their logs) from the Jacobian at the optimum, and of
+    the delay (fitted as itself) when the Jacobian has its column."""
     dof = max(1, fun.size - jac.shape[1])
     s2 = float(fun @ fun) / dof
     jtj = jac.T @ jac
     out = {}
-    for i, name in enumerate(PARAM_NAMES):
+    names = (*PARAM_NAMES, "delay_s")[: jac.shape[1]]
+    x = np.append(x, 1.0) if jac.shape[1] > len(x) else x  # the delay's scale: it is not a log
+    for i, name in enumerate(names):
         if not np.linalg.norm(jac[:, i]) > 1e-9 * max(1.0, float(np.linalg.norm(jac))):
             out[name] = math.inf
             continue
@@ -387,9 +408,9 @@ def _stderr(jac: np.ndarray, fun: np.ndarray, x: np.ndarray) -> dict[str, float]
 
 
 def dynamics_yaml(p: DynamicsParams) -> str:
-    """The ``dynamics:`` block of a mission file for ``p`` (4 significant digits; substeps kept)."""
-    lines = ["dynamics:"]
-    for name in PARAM_NAMES:
+    """The ``dynamics:`` block of a mission file for ``p`` (4 significant digits; model and substeps kept)."""
+    lines = ["dynamics:", f"  model: {p.model}"]
+    for name in (*PARAM_NAMES, "delay_s"):
         lines.append(f"  {name}: {float(f'{getattr(p, name):.4g}')}")
     lines.append(f"  substeps: {p.substeps}")
     return "\n".join(lines) + "\n"

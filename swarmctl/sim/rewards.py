@@ -19,8 +19,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from swarmctl.mission import Mission
 
 TERM_NAMES: tuple[str, ...] = ("target", "danger", "done", "bound", "near", "progress")
 """Order of the last axis of ``RewardResult.terms``."""
@@ -51,7 +55,7 @@ class RewardParams:
     bounds_max_m: tuple[float, float]
 
     @classmethod
-    def from_mission(cls, mission) -> RewardParams:  # noqa: ANN001 - keeps pydantic out of sim/
+    def from_mission(cls, mission: Mission) -> RewardParams:
         r, a = mission.reward, mission.arena
         return cls(
             c1=r.c1,
@@ -261,7 +265,8 @@ class RewardKernel:
         self._coef23 = np.empty((2, a, e))
         self._coef23[0], self._coef23[1] = f(p.r_done), -f(p.r_bound)
         self._pos_obj: np.ndarray | None = None
-        self._threshold_m, self._threshold = None, None
+        self._threshold_m: float | None = None
+        self._threshold: np.ndarray | None = None
         self._near_r = None if p.near_radius_m is None else np.array(np.float64(p.near_radius_m))
         self._targets_obj: np.ndarray | None = None
         self._pos_t: np.ndarray | None = None
@@ -269,6 +274,7 @@ class RewardKernel:
     def _positions(self, pos_m: np.ndarray) -> np.ndarray:
         # A World hands back the same position array every step: build its complex (A, E) view once.
         if pos_m is self._pos_obj:
+            assert self._pos_t is not None  # set together with _pos_obj, which is not None here
             return self._pos_t
         pos_t = as_complex(pos_m).T
         # Only a view of the caller's own memory may be reused; as_complex copies other layouts.
@@ -323,6 +329,7 @@ class RewardKernel:
         # done: bonus inside the stage's success radius
         if threshold_m != self._threshold_m:
             self._threshold_m, self._threshold = threshold_m, np.array(np.float64(threshold_m))
+        assert self._threshold is not None  # set above on the first call (threshold_m never equals None)
         # done and bound share one fresh bool block (inside, out of bounds), turned into both terms by one
         # copy and one multiply with full-size coefficients (contiguous, unbroadcast: numpy's fast path)
         flags = np.empty((2,) + dist.shape, dtype=bool)

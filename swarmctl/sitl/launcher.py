@@ -30,11 +30,17 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, NotRequired, TypedDict, Unpack
 from urllib.parse import urlparse
 
 from swarmctl.errors import MissionError, VehicleError
 from swarmctl.sim.dynamics import DynamicsParams
 from swarmctl.sitl.params import instance_params, write_param_file
+
+if TYPE_CHECKING:
+    from swarmctl.mission import Mission
+    from swarmctl.sitl.binaries import ResolvedBinary
+    from swarmctl.sitl.probe import StatusLink
 
 STATE_NAME = "state.json"
 STATE_SCHEMA = 1
@@ -78,7 +84,7 @@ def state_path(run_dir: Path) -> Path:
 
 
 # ---------------------------------------------------------------------------------------------- planning
-def home_of(mission, drone_id: int, yaw_deg: float = 0.0) -> tuple[float, float, float, float]:  # noqa: ANN001
+def home_of(mission: Mission, drone_id: int, yaw_deg: float = 0.0) -> tuple[float, float, float, float]:
     """Drone ``drone_id``'s SITL home: the mission origin offset by its ``start_m`` (ENU -> WGS-84).
 
     Returns (lat_deg, lon_deg, alt_m, yaw_deg), rounded to 1e-7 deg / 1 mm (SITL's --home precision).
@@ -101,7 +107,7 @@ def mission_frame_xy(
     return float(e), float(n)
 
 
-def mission_origin(mission) -> tuple[float, float, float]:  # noqa: ANN001
+def mission_origin(mission: Mission) -> tuple[float, float, float]:
     """The mission frame's geodetic origin as (lat_deg, lon_deg, alt_m)."""
     o = mission.origin
     return float(o.lat_deg), float(o.lon_deg), float(o.alt_m)
@@ -126,6 +132,20 @@ def gcs_serial_spec(url: str) -> str:
     if not port.isdigit():
         raise MissionError(f"--gcs {url!r} has no port", hint="use udp://127.0.0.1:14550")
     return f"udpclient:{host}:{int(port)}"
+
+
+class ArgvOptions(TypedDict):
+    """``build_argv``'s keywords (what ``surrogate_argv`` passes on)."""
+
+    instance: int
+    home: tuple[float, float, float, float]
+    sysid: int
+    speedup: float
+    defaults: Sequence[str | Path]
+    flight_port: int
+    status_port: int
+    gcs_spec: NotRequired[str | None]
+    model: NotRequired[str]
 
 
 def build_argv(
@@ -171,7 +191,7 @@ def surrogate_argv(
     *,
     dynamics: DynamicsParams,
     boot_delay_s: float,
-    **kwargs,  # noqa: ANN003 - build_argv's keywords
+    **kwargs: Unpack[ArgvOptions],
 ) -> list[str]:
     """The surrogate copter's command line: ``build_argv``'s flags after ``python -m swarmctl.sitl.surrogate_copter``,
     then ``--boot-delay-s`` and the mission's ``--dynamics`` (passed as numbers: loading the mission in every
@@ -179,7 +199,8 @@ def surrogate_argv(
     argv = [str(python), "-m", "swarmctl.sitl.surrogate_copter", *build_argv("x", **kwargs)[1:]]
     d = dynamics
     argv += ["--boot-delay-s", f"{boot_delay_s:g}", "--dynamics",
-             f"{d.max_speed_m_s:g},{d.max_accel_m_s2:g},{d.time_constant_s:g},{d.substeps},{d.control_period_s:g}"]
+             f"{d.max_speed_m_s:g},{d.max_accel_m_s2:g},{d.time_constant_s:g},{d.substeps},{d.control_period_s:g},"
+             f"{d.model},{d.delay_s:g}"]
     return argv
 
 
@@ -212,7 +233,7 @@ class InstancePlan:
 
 
 def plan_fleet(
-    mission,  # noqa: ANN001 - Mission
+    mission: Mission,
     run_dir: Path,
     *,
     binary: Path | None,
@@ -243,7 +264,7 @@ def plan_fleet(
         parm = workdir / "swarmctl.parm"
         defaults = [*([copter_defaults] if copter_defaults and binary is not None else []), swarm_parm_path(), parm]
         home = home_of(mission, i)
-        common = dict(
+        common = ArgvOptions(
             instance=instance_base + i, home=home, sysid=i + 1, speedup=speedup, defaults=defaults,
             flight_port=flight_base_port + i, status_port=status_base + i, gcs_spec=gcs_spec,
         )
@@ -260,7 +281,7 @@ def plan_fleet(
     return plans
 
 
-def write_param_files(mission, plans: Sequence[InstancePlan], speedup: float) -> None:  # noqa: ANN001
+def write_param_files(mission: Mission, plans: Sequence[InstancePlan], speedup: float) -> None:
     """Create each workdir and write its ``swarmctl.parm`` (sysid, fence radius, scaled timeouts)."""
     for p in plans:
         p.workdir.mkdir(parents=True, exist_ok=True)
@@ -543,7 +564,7 @@ class SitlFleet:
 
     def __init__(
         self,
-        mission,  # noqa: ANN001 - Mission
+        mission: Mission,
         *,
         run_dir: Path,
         surrogate: bool = False,
@@ -557,7 +578,7 @@ class SitlFleet:
         timeout_s: float = DEFAULT_TIMEOUT_S,
         boot_delay_s: float = DEFAULT_SURROGATE_BOOT_DELAY_S,
         on_progress: ProgressFn | None = None,
-        resolve=None,  # noqa: ANN001 - binaries.resolve_binary, replaceable in tests
+        resolve: Callable[[Path | None], ResolvedBinary] | None = None,
     ) -> None:
         self.mission = mission
         self.run_dir = Path(run_dir).absolute()
@@ -577,7 +598,7 @@ class SitlFleet:
         self.procs: list[subprocess.Popen] = []
         self.status: list[InstanceStatus] = []
         self.state: FleetState | None = None
-        self._links: list = []
+        self._links: list[StatusLink] = []
         self._detached = False
         self._closed = False
 
@@ -617,7 +638,9 @@ class SitlFleet:
         if not self.surrogate:
             resolve = self._resolve
             if resolve is None:
-                from swarmctl.sitl.binaries import resolve_binary as resolve
+                from swarmctl.sitl.binaries import resolve_binary
+
+                resolve = resolve_binary
             resolved = resolve(self.binary)
             binary_path, version, copter_defaults = resolved.path, resolved.describe(), resolved.defaults_parm_path
             if copter_defaults is None:
@@ -633,6 +656,7 @@ class SitlFleet:
         for attempt in range(AUTO_PORT_TRIES if auto_ports else 1):
             if auto_ports:
                 self.flight_base_port, self.status_base_port = pick.randrange(20000, 60000 - 200, 10), None
+            assert self.flight_base_port is not None  # picked just above when it was None
             self.plans = plan_fleet(
                 self.mission, self.run_dir, binary=binary_path, copter_defaults=copter_defaults,
                 speedup=self.speedup, flight_base_port=self.flight_base_port, status_base_port=self.status_base_port,
@@ -738,7 +762,7 @@ class SitlFleet:
                 st.stage = snap.stage()
             st.last_text = snap.last_text
             st.mode = snap.mode
-            if snap.lat_deg is not None:
+            if snap.lat_deg is not None and snap.lon_deg is not None and snap.alt_m is not None:  # set together
                 st.pos_m = mission_frame_xy(mission_origin(self.mission), snap.lat_deg, snap.lon_deg, snap.alt_m)
         if self.on_progress is not None:
             self.on_progress(self.status)
@@ -830,13 +854,24 @@ class InstanceReport:
     log_path: str
 
 
+class _ReportBase(TypedDict):
+    """The ``InstanceReport`` fields known before listening."""
+
+    drone_id: int
+    sysid: int
+    pid: int
+    alive: bool
+    mavsdk_url: str
+    log_path: str
+
+
 async def query_fleet(state: FleetState, timeout_s: float = 3.0) -> list[InstanceReport]:
     """Listen on every live instance's status port until it reported position (or ``timeout_s`` passed)."""
     from swarmctl.sitl.probe import StatusLink
 
     async def one(inst: InstanceState) -> InstanceReport:
         alive = pid_alive(inst.pid, inst.pid_start_ticks)
-        base = dict(drone_id=inst.drone_id, sysid=inst.sysid, pid=inst.pid, alive=alive,
+        base = _ReportBase(drone_id=inst.drone_id, sysid=inst.sysid, pid=inst.pid, alive=alive,
                     mavsdk_url=inst.mavsdk_url, log_path=inst.log_path)
         if not alive:
             return InstanceReport(**base, ready=False, link="down", mode=None, armed=None, pos_m=None, alt_m=None,
@@ -859,7 +894,7 @@ async def query_fleet(state: FleetState, timeout_s: float = 3.0) -> list[Instanc
             link.close()
         s = link.snapshot
         pos = None
-        if s.lat_deg is not None:
+        if s.lat_deg is not None and s.lon_deg is not None and s.alt_m is not None:  # set together
             pos = [round(v, 3) for v in mission_frame_xy(state.origin, s.lat_deg, s.lon_deg, s.alt_m)]
         return InstanceReport(
             **base, ready=s.ready_without_guided, link="ok" if s.heartbeat_at is not None else "silent",

@@ -15,8 +15,12 @@ import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from swarmctl.errors import VehicleError
+
+if TYPE_CHECKING:
+    from swarmctl.mission import Mission
 
 # ArduPilot < 4.7 name -> (4.7+ name, factor): value_new = value_old * factor.
 RENAMED_4_7: dict[str, tuple[str, float]] = {
@@ -132,7 +136,7 @@ FENCE_RADIUS_MIN_M = 30.0
 FS_GCS_TIMEOUT_MAX_S = 120.0
 
 
-def instance_params(mission, drone_id: int, speedup: float) -> dict[str, float]:  # noqa: ANN001 - Mission
+def instance_params(mission: Mission, drone_id: int, speedup: float) -> dict[str, float]:
     """The per-instance parameters of drone ``drone_id`` (both name families), on top of ``sitl/swarm.parm``.
 
     - sysid ``drone_id + 1`` as ``SYSID_THISMAV`` (< 4.7) and ``MAV_SYSID`` (4.7+);

@@ -13,8 +13,12 @@ import errno
 import os
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Self
 
 from swarmctl.errors import VehicleError
+
+if TYPE_CHECKING:
+    from pymavlink.dialects.v20.ardupilotmega import MAVLink_message
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -111,7 +115,7 @@ class StatusLink:
         self.changed = asyncio.Event()
 
     @classmethod
-    async def open(cls, port: int, label: str) -> StatusLink:
+    async def open(cls, port: int, label: str) -> Self:
         """Bind the port; a port in use is a VehicleError naming ``label`` (e.g. ``uav_0``) and the port."""
         link = cls(port, label)
         loop = asyncio.get_running_loop()
@@ -150,7 +154,7 @@ class StatusLink:
             self._on_message(msg)
         self.changed.set()
 
-    def _on_message(self, msg) -> None:  # noqa: ANN001 - pymavlink message
+    def _on_message(self, msg: MAVLink_message) -> None:
         mav, s = self._mav_mod, self.snapshot
         t = msg.get_type()
         if t == "HEARTBEAT":

@@ -18,11 +18,16 @@ import asyncio
 import contextlib
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from swarmctl.errors import VehicleError
 from swarmctl.sitl.probe import StatusLink
 from swarmctl.telemetry.sink import TelemetrySink
+
+if TYPE_CHECKING:
+    from pymavlink.dialects.v20.ardupilotmega import MAVLink_message
+
+    from swarmctl.sitl.launcher import FleetState, SitlFleet
 
 OPEN_RETRY_S = 0.2
 """How often a busy status port is tried again (the fleet releases its own links when it starts watching)."""
@@ -38,7 +43,7 @@ class PublishingLink(StatusLink):
         self.vel_enu_m_s: tuple[float, float, float] | None = None
         self.battery_percent: float | None = None
 
-    def _on_message(self, msg) -> None:  # noqa: ANN001 - pymavlink message
+    def _on_message(self, msg: MAVLink_message) -> None:
         super()._on_message(msg)
         self.last_heard_s = time.monotonic()
         t = msg.get_type()
@@ -97,11 +102,12 @@ async def open_links(ports: list[tuple[int, str]], timeout_s: float) -> list[Pub
     return links
 
 
-def _ports(state) -> list[tuple[int, str]]:  # noqa: ANN001 - launcher.FleetState
+def _ports(state: FleetState) -> list[tuple[int, str]]:
     return [(inst.status_port, f"uav_{inst.drone_id}") for inst in state.instances]
 
 
-async def publish_fleet(state, sink: TelemetrySink, rate_hz: float, *, open_timeout_s: float = 10.0) -> None:  # noqa: ANN001
+async def publish_fleet(state: FleetState, sink: TelemetrySink, rate_hz: float, *,
+                        open_timeout_s: float = 10.0) -> None:
     """Publish every instance's state at ``rate_hz`` until cancelled (foreground ``sitl-up --mqtt``).
 
     A drone is published once its status link has heard a heartbeat. The status ports are released on exit.
@@ -123,7 +129,7 @@ async def publish_fleet(state, sink: TelemetrySink, rate_hz: float, *, open_time
             link.close()
 
 
-async def publish_snapshot(state, sink: TelemetrySink, timeout_s: float = 5.0) -> list[int]:  # noqa: ANN001
+async def publish_snapshot(state: FleetState, sink: TelemetrySink, timeout_s: float = 5.0) -> list[int]:
     """Publish one state per drone (``sitl-up --detach --mqtt``): listen until every link has a heartbeat and a
     position (or ``timeout_s`` passed), publish what each link knows, release the ports.
 
@@ -153,7 +159,7 @@ async def publish_snapshot(state, sink: TelemetrySink, timeout_s: float = 5.0) -
             link.close()
 
 
-async def watch_publishing(fleet, sink: TelemetrySink, rate_hz: float, enabled: bool,  # noqa: ANN001
+async def watch_publishing(fleet: SitlFleet, sink: TelemetrySink, rate_hz: float, enabled: bool,
                            on_error: Callable[[str], None] | None = None) -> None:
     """``fleet.watch()``, with ``publish_fleet`` beside it when ``enabled``; a publisher error does not end the
     watch (it goes to ``on_error``).
@@ -165,6 +171,7 @@ async def watch_publishing(fleet, sink: TelemetrySink, rate_hz: float, enabled: 
         await fleet.watch()
         return
     # watch() releases the fleet's own status links before its first await; publish_fleet retries until free.
+    assert fleet.state is not None, "watch_publishing needs a started fleet"
     watcher = asyncio.ensure_future(fleet.watch())
     publisher = asyncio.ensure_future(publish_fleet(fleet.state, sink, rate_hz))
     try:

@@ -7,7 +7,7 @@ SYS_STATUS with the pre-arm bit after a boot delay, GPS and position messages, H
 COMMAND_ACK, PARAM_VALUE; modes GUIDED/LOITER/RTL/LAND/BRAKE/STABILIZE, arming, takeoff, GUIDED position
 and velocity targets with GUID_TIMEOUT, message intervals and stream-rate parameters.
 
-Horizontal motion uses ``swarmctl.sim.dynamics.step_dynamics`` (the surrogate sim's model of the GUIDED
+Horizontal motion uses ``swarmctl.sim.dynamics`` (the mission's model of the GUIDED velocity loop, its delay
 velocity loop), so a policy behaves here as on the surrogate. Vertical motion is a simple rate-limited
 climb or descent. Time runs at ``speedup`` times wall time; every duration below is vehicle (sim) time.
 
@@ -33,7 +33,7 @@ import signal
 import socket
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -43,7 +43,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
 
 from swarmctl.errors import SwarmctlError  # noqa: E402
-from swarmctl.sim.dynamics import DynamicsParams, step_dynamics  # noqa: E402
+from swarmctl.sim.dynamics import DynamicsParams, GuidedStepper  # noqa: E402
 from swarmctl.sitl.params import STREAM_GROUPS, old_name, read_param_file  # noqa: E402
 
 log = logging.getLogger("surrogate_copter")
@@ -333,6 +333,10 @@ class SurrogateCopter:
         self.sysid = int(self.params.get("SYSID_THISMAV"))
         self.dynamics = dynamics
         self.tick_s = dynamics.control_period_s / dynamics.substeps
+        self._stepper: GuidedStepper | None = None
+        self._stepper_key: tuple[float, float] | None = None
+        self._delay_line: list[tuple[float, np.ndarray]] = []
+        self._delayed_cmd: np.ndarray | None = None
         # Boot timeline in vehicle seconds, proportioned like ArduCopter 4.7.0-dev SITL at speedup 1 (measured,
         # docs/sitl.md): GPS fix 10 s, EKF origin 20 s, EKF using GPS 42 s, and the pre-arm bit with it
         # ("PreArm: Need Position Estimate" until then; 4.5.7 had set it earlier, at ~24 s).
@@ -391,7 +395,7 @@ class SurrogateCopter:
         except OSError as err:  # nobody listening yet, or a full buffer: ArduPilot drops too
             log.debug("send on serial%d failed: %s", link.index, err)
 
-    def _send_all(self, build) -> None:  # noqa: ANN001 - build(link) -> message
+    def _send_all(self, build: Callable[[Link], mav.MAVLink_message]) -> None:
         for link in self.links:
             self._send(link, build(link))
 
@@ -539,7 +543,7 @@ class SurrogateCopter:
 
     # ------------------------------------------------------------------ boot events
     def boot_events(self, now_s: float) -> None:
-        def once(key: str, when_s: float, fn) -> None:  # noqa: ANN001
+        def once(key: str, when_s: float, fn: Callable[[], object]) -> None:
             if key not in self._events_done and now_s >= when_s:
                 self._events_done.add(key)
                 fn()
@@ -830,6 +834,33 @@ class SurrogateCopter:
             return self.s.speed_override_m_s
         return max(0.1, self.params.get("WPNAV_SPEED") / 100.0)
 
+    def _horizontal_stepper(self, speed: float, dt: float) -> GuidedStepper:
+        """The mission's dynamics model for one drone at this tick length (rebuilt, keeping the acceleration
+        state, when WPNAV_SPEED or the tick changes)."""
+        key = (speed, dt)
+        if self._stepper is None or self._stepper_key != key:
+            d = self.dynamics
+            p = DynamicsParams(speed, d.max_accel_m_s2, d.time_constant_s, 1, dt, d.model, 0.0)
+            stepper = GuidedStepper(p, (1,), lag=d.model == "lag")
+            if self._stepper is not None:
+                stepper.acc_m_s2[...] = self._stepper.acc_m_s2
+            self._stepper, self._stepper_key = stepper, key
+        return self._stepper
+
+    def _delayed(self, cmd_en: np.ndarray, now_s: float) -> np.ndarray:
+        """The horizontal command of ``dynamics.delay_s`` ago (the latency between a setpoint and the motion it
+        causes, which sitl-identify fits)."""
+        delay_s = self.dynamics.delay_s
+        if delay_s <= 0.0:
+            return cmd_en
+        line = self._delay_line
+        line.append((now_s, cmd_en.copy()))
+        out = np.zeros((1, 2))
+        while line and line[0][0] <= now_s - delay_s + 1e-9:
+            out = line.pop(0)[1]
+            self._delayed_cmd = out
+        return self._delayed_cmd if self._delayed_cmd is not None else out
+
     def tick(self, dt: float, now_s: float) -> None:
         """Advance the vehicle by ``dt`` vehicle seconds."""
         s = self.s
@@ -905,12 +936,18 @@ class SurrogateCopter:
                 vz_want = -(high if s.alt_m > low_m else self.params.get("LAND_SPEED") / 100.0)
                 cmd_en = np.zeros((1, 2))
 
-        # Horizontal: the surrogate sim's velocity-loop model; only while off the ground.
+        # Horizontal: the surrogate sim's velocity-loop model (the mission's model, its acceleration state and
+        # its command delay); only while off the ground.
+        cmd_en = self._delayed(cmd_en, now_s)
         if s.armed and (not s.on_ground or vz_want > 0):
-            p = DynamicsParams(speed, self.dynamics.max_accel_m_s2, self.dynamics.time_constant_s, 1, dt)
-            s.pos_en_m, s.vel_en_m_s = step_dynamics(s.pos_en_m, s.vel_en_m_s, cmd_en, p)
+            stepper = self._horizontal_stepper(speed, dt)
+            pos, vel = np.ascontiguousarray(s.pos_en_m), np.ascontiguousarray(s.vel_en_m_s)
+            stepper.step(pos, vel, np.ascontiguousarray(cmd_en))
+            s.pos_en_m, s.vel_en_m_s = pos, vel
         else:
             s.vel_en_m_s = np.zeros((1, 2))
+            if self._stepper is not None:
+                self._stepper.reset()
         # Vertical: rate-limited toward the wanted climb rate.
         max_dvz = 5.0 * dt
         s.vz_up_m_s += float(np.clip(vz_want - s.vz_up_m_s, -max_dvz, max_dvz))
@@ -1052,9 +1089,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--boot-delay-s", type=float, default=10.0,
                    help="vehicle seconds until the position is available (GUIDED accepted); the GPS fix, "
                    "EKF origin and pre-arm bit come earlier in ArduCopter 4.5.7's proportions")
-    p.add_argument("--dynamics", default=None, metavar="V,A,TAU,SUBSTEPS,PERIOD",
+    p.add_argument("--dynamics", default=None, metavar="V,A,TAU,SUBSTEPS,PERIOD[,MODEL,DELAY]",
                    help="the surrogate sim's dynamics: max_speed_m_s,max_accel_m_s2,time_constant_s,substeps,"
-                   "control_period_s (what sitl-up passes, from the mission)")
+                   "control_period_s[,model (guided|lag),delay_s] (what sitl-up passes, from the mission)")
     p.add_argument("--mission", type=Path, default=None,
                    help="mission YAML whose dynamics and control period drive the horizontal motion "
                    "(instead of --dynamics)")
@@ -1102,10 +1139,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
     if args.dynamics is not None:
         try:
-            v, a, tau, n, period = args.dynamics.split(",")
-            dynamics = DynamicsParams(float(v), float(a), float(tau), int(n), float(period))
+            fields = args.dynamics.split(",")
+            if len(fields) not in (5, 7):
+                raise ValueError(fields)
+            v, a, tau, n, period = fields[:5]
+            model, delay = (fields[5], float(fields[6])) if len(fields) == 7 else ("lag", 0.0)
+            if model not in ("guided", "lag") or delay < 0:
+                raise ValueError(model)
+            dynamics = DynamicsParams(float(v), float(a), float(tau), int(n), float(period), model, delay)
         except ValueError:
-            print(f"error: --dynamics {args.dynamics!r} is not V,A,TAU,SUBSTEPS,PERIOD", file=sys.stderr)
+            print(f"error: --dynamics {args.dynamics!r} is not V,A,TAU,SUBSTEPS,PERIOD[,guided|lag,DELAY]",
+                  file=sys.stderr)
             return 2
         if min(dynamics.max_speed_m_s, dynamics.max_accel_m_s2, dynamics.time_constant_s,
                dynamics.substeps, dynamics.control_period_s) <= 0:
@@ -1119,7 +1163,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         from swarmctl.mission.models import DynamicsSpec
 
         d = DynamicsSpec()
-        dynamics = DynamicsParams(d.max_speed_m_s, d.max_accel_m_s2, d.time_constant_s, d.substeps, 0.3)
+        dynamics = DynamicsParams(d.max_speed_m_s, d.max_accel_m_s2, d.time_constant_s, d.substeps, 0.3, d.model,
+                                  d.delay_s)
     defaults = [Path(x) for x in args.defaults.split(",") if x]
     try:
         copter = SurrogateCopter(

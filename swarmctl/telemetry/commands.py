@@ -11,6 +11,8 @@ Unknown, malformed, unauthenticated, stale and replayed commands are rejected an
 with the reason on ``.../ack``; they are never yielded. Accepted commands are yielded to the caller, the flight
 runtime, which passes them through its safety monitor like every other input. Verification is a pure
 function of the message, the secret and ``now_s`` (plus the nonces seen), so tests are deterministic.
+
+The operator side signs with ``sign_command`` and publishes with ``send_command``, which waits for the ack.
 """
 
 from __future__ import annotations
@@ -29,7 +31,13 @@ from collections.abc import AsyncIterator, Callable, Mapping
 from typing import Any, Literal
 
 from swarmctl.errors import MissionError
-from swarmctl.telemetry.mqtt import MqttConfig, client_kwargs, describe_connect_error, is_refusal
+from swarmctl.telemetry.mqtt import (
+    MqttConfig,
+    client_kwargs,
+    connect_failure,
+    describe_connect_error,
+    is_refusal,
+)
 from swarmctl.telemetry.schemas import COMMAND_KINDS, SCHEMA_VERSION
 
 log = logging.getLogger(__name__)
@@ -263,6 +271,49 @@ def ack_payload(mission: str, *, accepted: bool, reason: str, nonce: str | None,
             "stamp_unix_s": time.time(),
         }
     ).encode()
+
+
+async def send_command(cfg: MqttConfig, mission: str, payload: bytes, *, wait_s: float) -> dict[str, Any] | None:
+    """Publish a signed command (``sign_command``'s bytes) on the mission's ``cmd`` topic, then wait for its
+    acknowledgement: the first message on ``ack`` that carries the command's nonce.
+
+    Args:
+        cfg: Broker settings (the operator's credentials: write ``cmd``, read ``ack``).
+        mission: The mission name the command was signed for.
+        payload: The signed command.
+        wait_s: How long to wait for the acknowledgement; 0 or less publishes without waiting.
+
+    Returns:
+        The acknowledgement, or None when not waiting or when none came within ``wait_s``.
+
+    Raises:
+        BrokerError: the broker could not be reached, refused us, or went away.
+    """
+    import aiomqtt
+
+    nonce = json.loads(payload)["nonce"]
+    topics = cfg.topics(mission)
+    try:
+        async with aiomqtt.Client(**client_kwargs(cfg), timeout=5.0) as client:
+            if wait_s > 0:
+                await client.subscribe(topics.ack, qos=1)
+            await client.publish(topics.cmd, payload, qos=1)
+            if wait_s <= 0:
+                return None
+            try:
+                async with asyncio.timeout(wait_s):
+                    async for message in client.messages:
+                        try:
+                            ack = json.loads(message.payload)
+                        except (ValueError, TypeError):
+                            continue
+                        if isinstance(ack, dict) and ack.get("nonce") == nonce:
+                            return ack
+            except TimeoutError:
+                pass
+            return None
+    except aiomqtt.MqttError as err:
+        raise connect_failure(err, cfg) from None
 
 
 async def command_stream(

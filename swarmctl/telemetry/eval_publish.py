@@ -19,14 +19,49 @@ Times (``time_s``) are seconds of the episode (surrogate: step x control period;
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Iterable
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from swarmctl.safety.rules import min_separation_m
 from swarmctl.telemetry.sink import TelemetrySink
 
-Controller = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+if TYPE_CHECKING:
+    from swarmctl.mission import Mission
+    from swarmctl.safety.rules import SwarmSnapshot
+
+
+class StepController(Protocol):
+    """What ``SurrogateEvalPublisher.wrap`` takes and returns: one batched policy step, ``(obs (E, A, D),
+    pos_m (E, A, 2), vel_m_s (E, A, 2)) -> actions (E, A, 2)``.
+
+    The same call as ``swarmctl.learn.evaluate.Controller``, declared here because telemetry sits below learn
+    and may not import it.
+    """
+
+    def __call__(self, obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray, /) -> np.ndarray:
+        """Actions in [-1, 1] for every env and drone."""
+
+
+class LinkState(Protocol):
+    """What ``publish_live_step`` reads of a link's snapshot (``swarmctl.vehicles.link.TelemetrySnapshot``)."""
+
+    @property
+    def flight_mode(self) -> str | None: ...
+    @property
+    def armed(self) -> bool: ...
+    @property
+    def connected(self) -> bool: ...
+    @property
+    def battery_percent(self) -> float: ...
+
+
+class HasLinkState(Protocol):
+    """A ``swarmctl.vehicles.link.VehicleLink`` as ``publish_live_step`` sees it (telemetry sits below vehicles
+    and may not import it)."""
+
+    def snapshot(self) -> LinkState: ...
 
 
 def formation_error_m(pos_m: np.ndarray, targets_m: np.ndarray) -> float:
@@ -40,19 +75,15 @@ def formation_error_m(pos_m: np.ndarray, targets_m: np.ndarray) -> float:
     return float(math.sqrt(np.mean(d * d))) if d.size else float("nan")
 
 
-def min_separation_m(pos_m: np.ndarray) -> float:
-    """Smallest pairwise distance between drones with a known position (NaN with fewer than two).
+def min_known_separation_m(pos_m: np.ndarray) -> float:
+    """``swarmctl.safety.rules.min_separation_m`` over the drones with a known position: inf when fewer than
+    two are known (no pair), which the sink publishes as null.
 
     Shapes:
         pos_m: (A, 2).
     """
     p = np.asarray(pos_m, dtype=np.float64)
-    p = p[np.isfinite(p).all(axis=-1)]
-    if p.shape[0] < 2:
-        return float("nan")
-    d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
-    d[np.diag_indices(p.shape[0])] = np.inf
-    return float(d.min())
+    return min_separation_m(p[np.isfinite(p).all(axis=-1)])
 
 
 class SurrogateEvalPublisher:
@@ -67,7 +98,7 @@ class SurrogateEvalPublisher:
         steps: Steps per episode the rollout runs (``training.max_steps_per_episode`` unless overridden).
     """
 
-    def __init__(self, sink: TelemetrySink, mission, steps: int) -> None:  # noqa: ANN001 - Mission
+    def __init__(self, sink: TelemetrySink, mission: Mission, steps: int) -> None:
         self.sink = sink
         self.steps = int(steps)
         self.targets_m = np.asarray(mission.targets_m, dtype=np.float64)
@@ -75,7 +106,7 @@ class SurrogateEvalPublisher:
         self.altitude_m = float(mission.altitude_m)
         self.calls = 0
 
-    def wrap(self, controller: Controller) -> Controller:
+    def wrap(self, controller: StepController) -> StepController:
         """``controller``, publishing episode 0's state before each of its steps."""
 
         def act(obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
@@ -98,12 +129,12 @@ class SurrogateEvalPublisher:
                                       "vel_m_s": vel_m_s[i], "mode": "surrogate", "armed": None, "battery": None,
                                       "link_age_s": None, "episode": 0, "step": step})
         self.sink.swarm_status({"time_s": t, "formation_error_m": formation_error_m(pos_m, self.targets_m),
-                                "min_separation_m": min_separation_m(pos_m), "verdict": "none",
+                                "min_separation_m": min_known_separation_m(pos_m), "verdict": "none",
                                 "episode": 0, "step": step, "backend": "surrogate"})
 
 
-def publish_live_step(sink: TelemetrySink, links, snap, alt_m: np.ndarray, targets_m: np.ndarray,  # noqa: ANN001
-                      verdict: Any, now_s: float, time_s: float, episode: int) -> None:
+def publish_live_step(sink: TelemetrySink, links: Iterable[HasLinkState], snap: SwarmSnapshot, alt_m: np.ndarray,
+                      targets_m: np.ndarray, verdict: Any, now_s: float, time_s: float, episode: int) -> None:
     """One control period of ``eval --backend sitl``: every drone's state and the swarm status.
 
     Args:
@@ -124,7 +155,7 @@ def publish_live_step(sink: TelemetrySink, links, snap, alt_m: np.ndarray, targe
                              "battery": ls.battery_percent, "link_age_s": now_s - snap.stamp_s[i],
                              "episode": episode})
     sink.swarm_status({"time_s": time_s, "formation_error_m": formation_error_m(snap.pos_m, targets_m),
-                       "min_separation_m": min_separation_m(snap.pos_m), "verdict": verdict.to_json(),
+                       "min_separation_m": min_known_separation_m(snap.pos_m), "verdict": verdict.to_json(),
                        "episode": episode, "backend": "sitl"})
 
 

@@ -278,6 +278,14 @@ def describe_connect_error(err: BaseException, cfg: MqttConfig) -> str:
     return f"MQTT broker {cfg.redacted_url()}: {text}"
 
 
+def connect_failure(err: BaseException, cfg: MqttConfig) -> BrokerError:
+    """The ``BrokerError`` for a one-shot client (monitor, operator command) that could not talk to the broker."""
+    return BrokerError(
+        describe_connect_error(err, cfg),
+        hint="is the broker running, and are the user and password right? (see docs/mqtt.md)",
+    )
+
+
 def is_refusal(err: BaseException) -> bool:
     """Whether a connect error is the broker refusing us (bad credentials, not authorised): retrying won't help."""
     from aiomqtt.exceptions import MqttConnectError  # not re-exported by aiomqtt 2.5's top level
@@ -350,8 +358,8 @@ def _vec(v: Any) -> list[float] | None:
     v = _jsonable(v)
     if not isinstance(v, list) or not 2 <= len(v) <= 3:
         return None
-    out = [_num(c) for c in v]
-    return None if any(c is None for c in out) else out  # type: ignore[misc]
+    out = [c for c in (_num(c) for c in v) if c is not None]
+    return out if len(out) == len(v) else None
 
 
 def _pct(v: Any) -> float | None:
@@ -721,6 +729,7 @@ class MqttSink:
         """Drain the queue into ``client`` until closing (then flush) or until the connection breaks."""
         import aiomqtt
 
+        assert self._wake is not None
         watchdog = asyncio.create_task(self._watch(client))
         try:
             while True:
@@ -732,7 +741,6 @@ class MqttSink:
                         if self._closing:
                             return
                         self._waiting = True
-                        assert self._wake is not None
                         self._wake.clear()
                 if item is None:
                     waiter = asyncio.ensure_future(self._wake.wait())

@@ -78,7 +78,10 @@ SWARM_STATUS_SCHEMA: dict[str, Any] = _message_schema(
     {
         "time_s": {**_NUM_OR_NULL, "description": "Mission time, seconds."},
         "formation_error_m": {**_NUM_OR_NULL, "description": "RMS distance of the drones to their slots (as fly and eval report it), m."},
-        "min_separation_m": {**_NUM_OR_NULL, "description": "Smallest pairwise distance between drones, m."},
+        "min_separation_m": {
+            **_NUM_OR_NULL,
+            "description": "Smallest pairwise distance between drones, m; null when unknown, or when there is no pair (one drone).",
+        },
         "verdict": {
             "type": ["object", "string", "null"],
             "description": "The safety monitor's verdict: its to_json() object (action, aborted, trips), or a word.",

@@ -29,6 +29,7 @@ import numpy as np
 
 from swarmctl.errors import FlightAborted
 from swarmctl.safety.rules import Action, MonitorState, SafetyParams, evaluate, shield_horizon_s
+from swarmctl.safety.shielded import counts_as_intervention
 from swarmctl.safety.watchdog import Watchdog, stall_timeout_wall_s
 from swarmctl.vehicles.swarm import Endpoints, Swarm, open_swarm
 
@@ -167,7 +168,8 @@ class LiveWorld:
                                   self.episode))
         if verdict.trips:
             if verdict.action == Action.FLY:
-                self.shield_interventions += 1
+                if counts_as_intervention([t.monitor for t in verdict.trips]):
+                    self.shield_interventions += 1
             else:
                 self.trips.extend(r for r in verdict.reasons if r not in self.trips)
         if verdict.ends_flight:

@@ -30,8 +30,9 @@ import math
 import queue
 import threading
 import time
+from collections.abc import Awaitable, Callable
 from dataclasses import replace
-from typing import Any
+from typing import Any, ParamSpec, TypeVar
 
 from mavsdk import logging as mavsdk_logging
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
@@ -46,6 +47,9 @@ from mavsdk.plugins.param import ParamResult
 from swarmctl.errors import VehicleError
 from swarmctl.geo import GeoPoint
 from swarmctl.vehicles.link import TelemetrySnapshot, VehicleClock
+
+P = ParamSpec("P")
+T = TypeVar("T")
 
 POSITION_RATE_HZ = 10.0
 SLOW_RATE_HZ = 2.0
@@ -88,20 +92,20 @@ class DaemonExecutor(concurrent.futures.ThreadPoolExecutor):
         self._max = max_workers
         self._join_timeout_s = join_timeout_s
         self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self._threads: list[threading.Thread] = []
+        self._workers: list[threading.Thread] = []  # (not the base class's `_threads`: that one is a set)
         self._idle = 0
         self._lock = threading.Lock()
         self._shutdown = False
 
-    def submit(self, fn, /, *args, **kwargs):  # noqa: ANN001, ANN201 - concurrent.futures.Executor API
+    def submit(self, fn: Callable[P, T], /, *args: P.args, **kwargs: P.kwargs) -> concurrent.futures.Future[T]:
         with self._lock:
             if self._shutdown:
                 raise RuntimeError("cannot schedule new futures after shutdown")
-            fut: concurrent.futures.Future = concurrent.futures.Future()
+            fut: concurrent.futures.Future[T] = concurrent.futures.Future()
             self._q.put((fut, fn, args, kwargs))
-            if self._idle == 0 and len(self._threads) < self._max:
-                t = threading.Thread(target=self._work, name=f"mavsdk-call-{len(self._threads)}", daemon=True)
-                self._threads.append(t)
+            if self._idle == 0 and len(self._workers) < self._max:
+                t = threading.Thread(target=self._work, name=f"mavsdk-call-{len(self._workers)}", daemon=True)
+                self._workers.append(t)
                 t.start()
             else:
                 self._idle -= 1
@@ -124,7 +128,7 @@ class DaemonExecutor(concurrent.futures.ThreadPoolExecutor):
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
         with self._lock:
             self._shutdown = True
-            threads = list(self._threads)
+            threads = list(self._workers)
         for _ in threads:
             self._q.put(None)
         if wait:
@@ -145,7 +149,7 @@ def _filter_mavsdk_log() -> None:
     levels = {"debug": 0, "info": 1, "warn": 2, "error": 3}
     floor = levels.get(os.environ.get(MAVSDK_LOG_ENV, "warn").strip().lower(), 2)
 
-    def keep_or_drop(level, message, file, line) -> bool:  # noqa: ANN001 - True drops the line
+    def keep_or_drop(level: mavsdk_logging.LogLevel, message: str, file: str | None, line: int) -> bool:
         return int(level) < floor
 
     mavsdk_logging.log_subscribe(keep_or_drop)
@@ -309,8 +313,8 @@ class MavsdkLink:
         pos_vel_hz = (self._pos_vel_count - n0) / (loop.time() - t0) / self.clock.speedup
         if pos_vel_hz < 0.8 * POSITION_RATE_HZ:
             self._seen.discard("pos_vel")
-        for stream, pump, hz in rates:
-            if pump in self._seen:
+        for stream, seen_key, hz in rates:
+            if seen_key in self._seen:
                 continue
             try:
                 await asyncio.wait_for(getattr(self.telemetry, f"set_rate_{stream}")(hz), CALL_TIMEOUT_S)
@@ -319,7 +323,7 @@ class MavsdkLink:
                 # Not fatal by itself: readiness needs position samples, and a missing stream shows as stale.
                 self.rate_warnings.append(f"{stream} at {hz:g} Hz: {type(err).__name__} {err}")
 
-    async def _guard(self, pump) -> None:  # noqa: ANN001
+    async def _guard(self, pump: Callable[[], Awaitable[None]]) -> None:
         # A pump that dies must not take the flight down with it: its data just goes stale, which the
         # safety monitor sees. MavsdkError covers the plugin errors; cancellation ends it normally.
         with contextlib.suppress(MavsdkError):
@@ -456,7 +460,7 @@ class MavsdkLink:
         return None
 
     # ---------------------------------------------------------------------------------------------- actions
-    async def _call(self, what: str, coro, timeout_s: float = CALL_TIMEOUT_S) -> None:  # noqa: ANN001
+    async def _call(self, what: str, coro: Awaitable[Any], timeout_s: float = CALL_TIMEOUT_S) -> None:
         try:
             await asyncio.wait_for(coro, timeout_s)
         except (ActionError, OffboardError) as err:

@@ -14,21 +14,26 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-from collections.abc import AsyncIterator, Sequence
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from swarmctl.errors import FlightAborted, MissionError, VehicleError
-from swarmctl.safety.rules import SwarmSnapshot
 from swarmctl.geo import (
     mission_to_vehicle_ned,
     mission_vel_to_vehicle_ned,
     vehicle_ned_to_mission,
     vehicle_vel_ned_to_mission,
 )
+from swarmctl.safety.rules import SwarmSnapshot
 from swarmctl.vehicles.link import VehicleClock, VehicleLink
+
+if TYPE_CHECKING:
+    from swarmctl.geo import GeoPoint
+    from swarmctl.mission import Mission
 
 POSITION_TOLERANCE_M = 0.35
 """A drone counts as at its waypoint within this distance (horizontal and vertical)."""
@@ -59,7 +64,7 @@ class Endpoints:
     surrogate: bool = False
 
 
-def endpoints(mission, run_dir: Path | None, *, prefer: str = "auto") -> Endpoints:  # noqa: ANN001
+def endpoints(mission: Mission, run_dir: Path | None, *, prefer: str = "auto") -> Endpoints:
     """Find the swarm: ``sitl-up``'s state file in ``run_dir`` (default: its default run dir), or the
     mission's ``drones[i].connect`` URLs.
 
@@ -93,7 +98,8 @@ def endpoints(mission, run_dir: Path | None, *, prefer: str = "auto") -> Endpoin
             hint="start one with `swarmctl sitl-up MISSION --detach` (or pass its --run-dir), or give every drone a "
             "connect: URL for real copters",
         )
-    return Endpoints(tuple(Endpoint(i, u) for i, u in enumerate(urls)), 1.0, "mission drones[i].connect")
+    # `if u` drops nothing (every URL is set, checked above); it narrows `str | None` for the type checker
+    return Endpoints(tuple(Endpoint(i, u) for i, u in enumerate(urls) if u), 1.0, "mission drones[i].connect")
 
 
 class Swarm:
@@ -103,7 +109,7 @@ class Swarm:
         every ``*_m`` / ``*_m_s`` array is (A, 2) in the mission frame unless it says otherwise.
     """
 
-    def __init__(self, mission, links: Sequence[VehicleLink], clock: VehicleClock) -> None:  # noqa: ANN001
+    def __init__(self, mission: Mission, links: Sequence[VehicleLink], clock: VehicleClock) -> None:
         self.mission = mission
         self.links = list(links)
         self.clock = clock
@@ -112,7 +118,7 @@ class Swarm:
         self._guided = False
 
     # ----------------------------------------------------------------------------------------- frames
-    def _origin(self, i: int):  # noqa: ANN202
+    def _origin(self, i: int) -> GeoPoint:
         o = self.links[i].snapshot().origin
         if o is None:
             raise VehicleError(f"uav_{i}: EKF origin unknown", hint="wait_ready() must succeed before flying")
@@ -144,7 +150,7 @@ class Swarm:
         return np.asarray([now - link.snapshot().stamp_s for link in self.links])
 
     # ----------------------------------------------------------------------------------------- commands
-    async def _all(self, what: str, coros) -> None:  # noqa: ANN001
+    async def _all(self, what: str, coros: Iterable[Awaitable[Any]]) -> None:
         results = await asyncio.gather(*coros, return_exceptions=True)
         errors = [r for r in results if isinstance(r, BaseException)]
         for r in errors:
@@ -201,7 +207,7 @@ class Swarm:
             [link.return_to_launch(timeout_s=t) for link, t in zip(self.links, self._end_timeouts_s(), strict=True)]
         )
 
-    async def _best_effort(self, coros) -> list[str]:  # noqa: ANN001
+    async def _best_effort(self, coros: Iterable[Awaitable[Any]]) -> list[str]:
         results = await asyncio.gather(*coros, return_exceptions=True)
         out = []
         for r in results:
@@ -219,7 +225,7 @@ class Swarm:
         return self._blocking([link.emergency_land_blocking for link in self.links])
 
     @staticmethod
-    def _blocking(calls) -> list[str]:  # noqa: ANN001
+    def _blocking(calls: Iterable[Callable[[], object]]) -> list[str]:
         errors = []
         for call in calls:
             try:
@@ -309,7 +315,7 @@ class Swarm:
         await self.goto(starts_m, layers, timeout_s, "transit to the starts")
         await self.goto(starts_m, plane, timeout_s, "descend onto the starts")
 
-    async def _wait(self, what: str, done, timeout_s: float) -> None:  # noqa: ANN001
+    async def _wait(self, what: str, done: Callable[[], np.ndarray], timeout_s: float) -> None:
         """Poll ``done()`` (A,) bool until all True; vehicle-time timeout; aborts on a lost or stale drone."""
         start = self.clock.now_s()
         timeout_tel = self.mission.safety.telemetry_timeout_s + self.mission.safety.hold_grace_s
@@ -350,7 +356,7 @@ def rms(x: np.ndarray) -> float:
 
 @contextlib.asynccontextmanager
 async def open_swarm(
-    mission,  # noqa: ANN001
+    mission: Mission,
     eps: Endpoints,
     *,
     connect_timeout_s: float = 15.0,

@@ -3,7 +3,6 @@ surrogate-copter swarm started by ``sitl-up --surrogate --detach``, whose dynami
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import re
@@ -15,20 +14,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from swarmctl_testing import flying
 from typer.testing import CliRunner
 
 from swarmctl.cli.app import app
 from swarmctl.mission import load_mission
-from swarmctl.sim.dynamics import DynamicsParams, step_dynamics
+from swarmctl.sim.dynamics import DynamicsParams, make_stepper
 from swarmctl.sim.identify import StepRecord
 from swarmctl.sitl.launcher import FleetState, InstanceState, pid_alive, read_state, write_state
-from swarmctl.vehicles.step_test import default_plan, write_step_log
+from swarmctl.vehicles.step_response import default_plan, write_step_log
 
 REPO = Path(__file__).resolve().parents[2]
-_spec = importlib.util.spec_from_file_location("sitl_flying", REPO / "tests" / "sitl" / "flying.py")
-assert _spec is not None and _spec.loader is not None
-flying = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(flying)
 TRIANGLE = REPO / "missions" / "triangle.yaml"
 runner = CliRunner()
 
@@ -56,17 +52,19 @@ def fitted_block(stdout: str) -> dict:
 
 
 def synthetic_log(tmp_path: Path, true: DynamicsParams, drones: int = 3) -> Path:
-    """A step log as ``run_step_test`` writes it, from step_dynamics with ``true`` (exact, no noise)."""
+    """A step log as ``run_step_test`` writes it, from the surrogate's stepper for ``true`` (its model,
+    acceleration state and delay line kept across periods; exact, no noise)."""
     plan = default_plan(1.3 * true.max_speed_m_s, 2.1, true.control_period_s)
     records = []
     for d in range(drones):
         pos, vel = np.zeros((1, 2)), np.zeros((1, 2))
+        stepper = make_stepper(true, (1,))
         cmd_t, cmd, t, v = [], [], [0.0], [(0.0, 0.0)]
         k = 0
         for row in [np.zeros(2)] * 5 + [r for r in plan.steps_m_s for _ in range(plan.periods_per_step)]:
             cmd_t.append(k * true.control_period_s)
             cmd.append(row)
-            pos, vel = step_dynamics(pos, vel, np.asarray(row, dtype=np.float64)[None], true)
+            stepper.step(pos, vel, np.asarray(row, dtype=np.float64)[None])
             k += 1
             t.append(k * true.control_period_s)
             v.append(tuple(vel[0]))
@@ -110,7 +108,7 @@ def test_without_yes_a_no_arms_nothing(tmp_path: Path) -> None:
 
 
 def test_fitting_a_step_log_recovers_its_constants_and_writes_the_mission(tmp_path: Path) -> None:
-    true = DynamicsParams(2.6, 4.5, 0.45, 4, 0.3)
+    true = DynamicsParams(2.6, 4.5, 0.45, 4, 0.3, "guided", 0.15)  # the mission's model, with a delay
     log = synthetic_log(tmp_path, true)
     out = tmp_path / "fitted.yaml"
     r = runner.invoke(app, ["sitl-identify", str(TRIANGLE), "--from-log", str(log), "--out", str(out)])
@@ -120,12 +118,14 @@ def test_fitting_a_step_log_recovers_its_constants_and_writes_the_mission(tmp_pa
     assert got["max_speed_m_s"] == pytest.approx(2.6, rel=0.01)
     assert got["max_accel_m_s2"] == pytest.approx(4.5, rel=0.01)
     assert got["time_constant_s"] == pytest.approx(0.45, rel=0.01)
-    assert got["substeps"] == 4
+    assert got["delay_s"] == pytest.approx(0.15, abs=0.3 / 4)  # to within one substep (tests/sim/test_identify.py)
+    assert got["model"] == "guided" and got["substeps"] == 4
     m = re.search(r"RMS velocity error (\d+\.\d+) -> (\d+\.\d+) m/s", r.stdout)
     assert m and float(m.group(2)) < 0.01 < float(m.group(1))
     fitted = load_mission(out)
     assert fitted.dynamics.max_speed_m_s == got["max_speed_m_s"]
     assert fitted.dynamics.time_constant_s == got["time_constant_s"]
+    assert fitted.dynamics.delay_s == got["delay_s"]
     assert fitted.formation == load_mission(TRIANGLE).formation
 
 
@@ -149,7 +149,7 @@ def test_end_to_end_the_fit_recovers_the_surrogate_copters_dynamics(tmp_path: Pa
     # identification starts from the defaults and must find the fleet's constants. 12 substeps keep the
     # surrogate's integration tick (and so its telemetry's time resolution) at 25 ms; speedup 5 leaves a
     # shared 2-core machine time to keep up.
-    truth = {"max_speed_m_s": 2.5, "max_accel_m_s2": 4.0, "time_constant_s": 0.5, "substeps": 12}
+    truth = {"max_speed_m_s": 2.5, "max_accel_m_s2": 4.0, "time_constant_s": 0.5, "delay_s": 0.2, "substeps": 12}
     fleet_mission = write_mission(tmp_path, "identify-truth", truth)
     start_mission = write_mission(tmp_path, "identify-start", {"substeps": 12})
     run_dir = tmp_path / "sitl"
@@ -172,6 +172,8 @@ def test_end_to_end_the_fit_recovers_the_surrogate_copters_dynamics(tmp_path: Pa
         assert got["max_speed_m_s"] == pytest.approx(2.5, rel=0.03), r.stdout
         assert got["max_accel_m_s2"] == pytest.approx(4.0, rel=0.10), r.stdout
         assert got["time_constant_s"] == pytest.approx(0.5, rel=0.05), r.stdout
+        # The copter's own delay, plus what the link and its telemetry timing add (tens of ms at speedup 5).
+        assert 0.2 - 0.025 <= got["delay_s"] <= 0.2 + 0.1, r.stdout
         m = re.search(r"RMS velocity error (\d+\.\d+) -> (\d+\.\d+) m/s", r.stdout)
         assert m and float(m.group(2)) < 0.5 * float(m.group(1)), r.stdout
         assert load_mission(tmp_path / "fitted.yaml").dynamics.max_accel_m_s2 == got["max_accel_m_s2"]

@@ -3,7 +3,6 @@ subprocesses for detach -> status -> down and for Ctrl-C in the foreground."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import signal
@@ -14,17 +13,13 @@ import time
 from pathlib import Path
 
 import pytest
+from swarmctl_testing.flying import free_base_port
 from typer.testing import CliRunner
 
 from swarmctl.cli.app import app
 from swarmctl.sitl.launcher import pid_alive, read_state, state_path
 
 REPO = Path(__file__).resolve().parents[2]
-_spec = importlib.util.spec_from_file_location("sitl_flying", REPO / "tests" / "sitl" / "flying.py")
-assert _spec is not None and _spec.loader is not None
-flying = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(flying)
-free_base_port = flying.free_base_port
 TRIANGLE = REPO / "missions" / "triangle.yaml"
 runner = CliRunner()
 

@@ -54,7 +54,7 @@ class StaleObs(FormationEnv):
 )
 def test_broken_envs_are_caught(cls, message):
     with pytest.raises(EnvContractError, match=message):
-        check_env(lambda: cls(TRIANGLE, num_envs=4, starts="random", seed=0), num_steps=150)
+        check_env(lambda: cls(TRIANGLE, num_envs=4, starts="random", seed=0), num_steps=400)
 
 
 def test_the_real_env_passes():

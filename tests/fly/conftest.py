@@ -3,18 +3,15 @@ and a test mission with timeouts sized for a shared, busy 2-core machine at SITL
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
 import yaml
+from swarmctl_testing import flying
 
 from swarmctl.mission import load_mission
 
 REPO = Path(__file__).resolve().parents[2]
-_spec = importlib.util.spec_from_file_location("sitl_flying", REPO / "tests" / "sitl" / "flying.py")
-flying = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(flying)
 SPEEDUP = 8.0
 """Vehicle time runs this much faster than wall time in the flight tests."""
 
@@ -36,7 +33,7 @@ def mission_path(tmp_path: Path) -> Path:
 
 
 @pytest.fixture
-async def fleet(tmp_path: Path, mission_path: Path):  # noqa: ANN201
+async def fleet(tmp_path: Path, mission_path: Path):
     """A running 3-drone surrogate fleet for ``mission_path``; stopped (by PID) and checked gone afterwards."""
     f = await flying.start_surrogate_fleet(mission_path, tmp_path / "sitl", SPEEDUP)
     try:

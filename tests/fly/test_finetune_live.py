@@ -51,7 +51,7 @@ def base(mission_path: Path, tmp_path: Path) -> Path:
     return out
 
 
-def _disturb_after_first_episode(argv: list[str], out: Path, disturb) -> tuple[int, str, str]:  # noqa: ANN001
+def _disturb_after_first_episode(argv: list[str], out: Path, disturb) -> tuple[int, str, str]:
     """Run ``swarmctl train ARGV`` (with ``--checkpoint-every 1``), call ``disturb()`` once its first live
     episode is saved, and return (exit code, stdout, stderr); the process is never left running."""
     proc = subprocess.Popen([sys.executable, "-m", "swarmctl", "train", *argv, "--checkpoint-every", "1"],
@@ -128,7 +128,7 @@ def test_a_vehicle_killed_mid_fine_tune_lands_the_others_and_saves(fleet, missio
     out = tmp_path / "ft"
     saved: list[int] = []
 
-    def kill_uav_1(proc) -> None:  # noqa: ANN001
+    def kill_uav_1(proc) -> None:
         saved.append((out / "last.pt").stat().st_mtime_ns)
         os.kill(fleet.state.instances[1].pid, signal.SIGKILL)
 

@@ -44,7 +44,7 @@ def last_json(stdout: str) -> dict:
     return json.loads(lines[-1])
 
 
-def wait_for_log(log: Path, predicate, timeout_s: float = 60.0, proc: subprocess.Popen | None = None) -> None:  # noqa: ANN001
+def wait_for_log(log: Path, predicate, timeout_s: float = 60.0, proc: subprocess.Popen | None = None) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if log.exists():

@@ -28,7 +28,7 @@ pytestmark = [
 ]
 
 
-async def start_real_fleet(tmp_path: Path):  # noqa: ANN201 - (Mission, Path, SitlFleet)
+async def start_real_fleet(tmp_path: Path):  # (Mission, Path, SitlFleet)
     """The triangle with a looser telemetry timeout (real SITL on a small shared machine), on 3 real copters at
     speedup 5, on free ports."""
     import yaml

@@ -29,8 +29,8 @@ def test_export_matches_torch_actors_within_1e5(tmp_path, mode: str) -> None:
 
     from swarmctl.learn.buffer import ReplayBuffer
     from swarmctl.learn.checkpoint import build_checkpoint, save_checkpoint
-    from swarmctl.pipeline.policy import export_policy
     from swarmctl.learn.maddpg import MADDPG, MADDPGConfig
+    from swarmctl.pipeline.policy import export_policy
     from swarmctl.sim.observations import obs_dim
 
     m = _mission(observation=mode)

@@ -18,7 +18,7 @@ from swarmctl.vehicles.swarm import endpoints, open_swarm
 async def test_shield_stops_drones_steered_at_each_other(fleet, mission_path, tmp_path):
     m = load_mission(mission_path)
     # uav_0 starts at (0, 0) and uav_1 at (0, -3): push them straight at each other at full speed.
-    def collide(pos, vel):  # noqa: ANN001, ARG001
+    def collide(pos, vel):  # noqa: ARG001
         a = np.zeros((3, 2))
         a[0] = (0.0, -1.0)
         a[1] = (0.0, 1.0)
@@ -44,7 +44,7 @@ async def test_watchdog_zeroes_setpoints_when_the_loop_hangs(fleet, mission_path
     m = load_mission(mission_path)
     calls = {"n": 0}
 
-    def hang_on_step_5(pos, vel):  # noqa: ANN001, ARG001
+    def hang_on_step_5(pos, vel):  # noqa: ARG001
         calls["n"] += 1
         if calls["n"] == 5:
             time.sleep(3.0)  # blocks the event loop itself: only the watchdog thread can act

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
 import torch
+from swarmctl_testing.missions import tiny_mission
 
 from swarmctl.errors import CheckpointError
 from swarmctl.learn.checkpoint import (
@@ -17,11 +17,6 @@ from swarmctl.learn.checkpoint import (
     save_checkpoint,
 )
 from swarmctl.learn.maddpg import MADDPG, MADDPGConfig
-
-_spec = importlib.util.spec_from_file_location("learn_conftest", Path(__file__).with_name("conftest.py"))
-_conf = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(_conf)
-tiny_mission = _conf.tiny_mission
 
 
 def _ckpt(mission, learner=None):

@@ -100,8 +100,8 @@ def test_report_json_has_the_documented_keys() -> None:
 
 def test_surrogate_rollout_holds_after_the_formation_by_default() -> None:
     from swarmctl.learn.evaluate import rollout_surrogate
-    from swarmctl.pipeline.policy import greedy_controller
     from swarmctl.mission import mission_from_dict
+    from swarmctl.pipeline.policy import greedy_controller
 
     m = mission_from_dict(
         {
@@ -123,11 +123,38 @@ def test_surrogate_rollout_holds_after_the_formation_by_default() -> None:
         east[..., 0] = 1.0
         return np.where(formed["mask"][:, None, None], east, greedy(obs, pos, vel))
 
-    held = rollout_surrogate(m, greedy_then_east, 3, starts="jitter", seed=0)
+    # shield=False: this is about holding; the fence shield would stop the eastward flight (next test)
+    held = rollout_surrogate(m, greedy_then_east, 3, starts="jitter", seed=0, shield=False)
     formed["mask"] = None
-    free = rollout_surrogate(m, greedy_then_east, 3, starts="jitter", seed=0, hold_after_formation=False)
+    free = rollout_surrogate(m, greedy_then_east, 3, starts="jitter", seed=0, hold_after_formation=False,
+                             shield=False)
     dist_held = np.linalg.norm(held.pos_m[:, -1] - m.targets_m, axis=-1)
     dist_free = np.linalg.norm(free.pos_m[:, -1] - m.targets_m, axis=-1)
     assert dist_held.max() < 1.5  # stopped near the targets (the velocity loop's lag carries it a little)
     assert dist_free.min() > 5.0  # kept flying east, away from the targets
     np.testing.assert_array_equal(held.starts_m, free.starts_m)
+
+
+def test_the_surrogate_evaluation_flies_through_the_flight_shields() -> None:
+    """Flying east forever: with the shields (the default) the drones stop inside the geofence, and every
+    period the fence shield cut a command counts as an intervention; without them they leave."""
+    from swarmctl.learn.evaluate import evaluate_rollouts, rollout_surrogate
+    from swarmctl.mission import mission_from_dict
+
+    m = mission_from_dict({"name": "f", "drones": [{"start_m": [0.0, 0.0]}, {"start_m": [0.0, 3.0]}],
+                           "formation": {"targets_m": [[0.0, -5.0], [5.0, 3.0]]},
+                           "training": {"max_steps_per_episode": 80}})
+
+    def east(obs, pos, vel):
+        out = np.zeros(pos.shape)
+        out[..., 0] = 1.0
+        return out
+
+    fenced = rollout_surrogate(m, east, 2, starts="fixed", hold_after_formation=False)
+    free = rollout_surrogate(m, east, 2, starts="fixed", hold_after_formation=False, shield=False)
+    x_max = m.geofence.x_max_m
+    assert fenced.pos_m[..., 0].max() <= x_max and free.pos_m[..., 0].max() > x_max
+    assert fenced.shield_interventions is not None and (fenced.shield_interventions > 10).all()
+    assert free.shield_interventions is None
+    rep = evaluate_rollouts(m, fenced).summary()
+    assert rep["shield_interventions_per_episode"] == float(fenced.shield_interventions.mean())

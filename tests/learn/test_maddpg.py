@@ -101,7 +101,7 @@ def test_update_matches_per_agent_reference(cfg: MADDPGConfig, path: str) -> Non
     assert float((init.critic_params - fast.critic_params).abs().max()) > 1e-3
 
 
-def _flat_grads(net) -> torch.Tensor:  # noqa: ANN001
+def _flat_grads(net) -> torch.Tensor:
     return torch.cat([p.grad.reshape(-1) for p in net.parameters()])
 
 

@@ -2,21 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
+from swarmctl_testing.missions import tiny_mission
 
 from swarmctl.learn.checkpoint import build_checkpoint, load_checkpoint, save_checkpoint
 from swarmctl.learn.curriculum import Stage, StageTracker, plan_stages
 from swarmctl.learn.trainer import Trainer
-
-_spec = importlib.util.spec_from_file_location("learn_conftest", Path(__file__).with_name("conftest.py"))
-_conf = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(_conf)
-tiny_mission = _conf.tiny_mission
 
 
 def test_plan_stages_curriculum_direct_and_override() -> None:

@@ -5,6 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from swarmctl.mission import load_mission
 from swarmctl.safety.rules import (
     Action,
     MonitorState,
@@ -17,7 +18,6 @@ from swarmctl.safety.rules import (
     shield_horizon_s,
     watchdog_stalled,
 )
-from swarmctl.mission import load_mission
 from swarmctl.sim.dynamics import DynamicsParams, step_dynamics
 
 P = SafetyParams(

@@ -8,7 +8,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from swarmctl.mission.load import mission_from_dict
-from swarmctl.sim.dynamics import DynamicsParams, step_dynamics
+from swarmctl.sim.dynamics import DynamicsParams, make_stepper
 from swarmctl.sim.identify import (
     PARAM_NAMES,
     StepRecord,
@@ -23,14 +23,15 @@ START = DynamicsParams(2.0, 3.0, 0.35, 4, PERIOD_S)  # the mission defaults
 
 
 def step_sequence(speed_m_s: float) -> list[tuple[float, float]]:
-    v = speed_m_s  # the shape of swarmctl.vehicles.step_test.default_plan: +v, -v, 0 per axis, then at v/2
+    v = speed_m_s  # the shape of swarmctl.vehicles.step_response.default_plan: +v, -v, 0 per axis, then at v/2
     return [(v, 0), (-v, 0), (0, 0), (0, v), (0, -v), (0, 0), (v / 2, 0), (-v / 2, 0), (0, 0),
             (0, v / 2), (0, -v / 2), (0, 0)]
 
 
 def generate(true: DynamicsParams, speed_m_s: float, *, step_s: float = 3.0, drones: int = 2,
              noise_m_s: float = 0.0, seed: int = 0, phase_s: float = 0.0) -> list[StepRecord]:
-    """Fly the sequence through ``step_dynamics`` with ``true``; sample the velocity after every period.
+    """Fly the sequence through the surrogate's stepper for ``true`` (its model, acceleration state and delay
+    line persist across periods); sample the velocity after every period.
 
     ``phase_s`` shifts each drone's clock (drones are not sampled at the same instants)."""
     rng = np.random.default_rng(seed)
@@ -40,13 +41,14 @@ def generate(true: DynamicsParams, speed_m_s: float, *, step_s: float = 3.0, dro
         t0 = d * phase_s
         pos = np.zeros((1, 2))
         vel = np.zeros((1, 2))
+        stepper = make_stepper(true, (1,))
         cmd_t, cmd, t, v = [], [], [t0], [vel[0].copy()]
         k = 0
         for c in [(0.0, 0.0)] + step_sequence(speed_m_s):
             for _ in range(periods):
                 cmd_t.append(t0 + k * true.control_period_s)
                 cmd.append(c)
-                pos, vel = step_dynamics(pos, vel, np.array([c], dtype=np.float64), true)
+                stepper.step(pos, vel, np.array([c], dtype=np.float64))
                 k += 1
                 t.append(t0 + k * true.control_period_s)
                 v.append(vel[0].copy())
@@ -60,6 +62,22 @@ def test_replay_reproduces_step_dynamics_exactly() -> None:
     recs = generate(true, 3.0, phase_s=0.13)
     for rec, sim in zip(recs, simulate_records(recs, true), strict=True):
         np.testing.assert_allclose(sim, rec.vel_m_s, atol=1e-9)
+
+
+@pytest.mark.parametrize("delay_s", [0.0, 0.15, 0.3])
+def test_the_guided_model_and_its_delay_are_fitted_back(delay_s: float) -> None:
+    """ArduCopter's shaping (accel, jerk = accel / tau) behind a delay: all of it comes back from exact data,
+    starting from other constants and another delay."""
+    true = DynamicsParams(2.6, 2.5, 0.5, 4, PERIOD_S, "guided", delay_s)
+    start = DynamicsParams(2.0, 3.0, 0.35, 4, PERIOD_S, "guided", 0.2)
+    fit = fit_dynamics(generate(true, 3.3), start)
+    np.testing.assert_allclose(params_vector(fit.fitted), params_vector(true), rtol=2e-3)
+    # The jerk limit sets the onset of every response, whatever the size of the command, so a delay is seen
+    # only to within one integration substep (0.075 s here): 0.15 s and 0.205 s fit these data to 3e-5 m/s.
+    assert fit.fitted.delay_s == pytest.approx(delay_s, abs=PERIOD_S / 4) and fit.fitted.model == "guided"
+    assert fit.overall_after_m_s < 1e-3 < fit.overall_before_m_s
+    block = dynamics_yaml(fit.fitted)
+    assert "model: guided" in block and f"delay_s: {fit.fitted.delay_s:.4g}"[:12] in block
 
 
 def test_exact_data_is_fitted_back_from_the_mission_defaults() -> None:
@@ -104,7 +122,7 @@ def test_noisy_data_from_known_constants_is_fitted_back(vmax: float, amax: float
     amax=st.floats(0.2, 20.0),
     tau=st.floats(0.02, 3.0),
 )
-def test_the_fit_is_never_worse_than_the_start(data, cmds, vmax, amax, tau) -> None:  # noqa: ANN001
+def test_the_fit_is_never_worse_than_the_start(data, cmds, vmax, amax, tau) -> None:
     # Arbitrary velocities that no model explains: the fit must still not raise the error.
     t = np.arange(len(data)) * 0.1
     cmd_t = np.linspace(0.0, t[-1], len(cmds))
@@ -150,7 +168,7 @@ def test_the_yaml_block_is_a_valid_mission_dynamics_section() -> None:
         ({"vel_m_s": np.array([[0.0, 0.0], [np.nan, 0.0], [0.0, 0.0]])}, "vel_m_s has non-finite"),
     ],
 )
-def test_malformed_records_name_the_drone_and_the_field(kwargs, match) -> None:  # noqa: ANN001
+def test_malformed_records_name_the_drone_and_the_field(kwargs, match) -> None:
     base = {"drone_id": 2, "cmd_t_s": np.array([0.0]), "cmd_m_s": np.zeros((1, 2)),
             "t_s": np.array([0.0, 0.1, 0.2]), "vel_m_s": np.zeros((3, 2))}
     with pytest.raises(ValueError, match=f"uav_2: {match}"):

@@ -6,7 +6,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import errno
-import importlib.util
 import json
 import os
 import random
@@ -20,6 +19,8 @@ from pathlib import Path
 
 import pymap3d
 import pytest
+from swarmctl_testing import flying
+from swarmctl_testing.flying import free_base_port
 
 from swarmctl.errors import MissionError, VehicleError
 from swarmctl.mission import load_mission
@@ -27,19 +28,13 @@ from swarmctl.sitl import launcher as L
 from swarmctl.sitl.binaries import ResolvedBinary
 from swarmctl.sitl.params import read_param_file
 
-_spec = importlib.util.spec_from_file_location("sitl_flying", Path(__file__).with_name("flying.py"))
-assert _spec is not None and _spec.loader is not None
-flying = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(flying)
-free_base_port = flying.free_base_port
-
 REPO = Path(__file__).resolve().parents[2]
 TRIANGLE = REPO / "missions" / "triangle.yaml"
 SWARM_PARM = REPO / "swarmctl" / "data" / "swarm.parm"  # sitl/swarm.parm links here
 
 
 @pytest.fixture(scope="module")
-def triangle():  # noqa: ANN201
+def triangle():
     return load_mission(TRIANGLE)
 
 
@@ -64,7 +59,7 @@ def test_build_argv_pinned() -> None:
     assert not any(a.startswith("tcp:") for a in no_gcs), "no TCP listener that would block the boot"
 
 
-def test_plan_fleet_homes_sysids_ports_and_defaults(triangle, tmp_path: Path) -> None:  # noqa: ANN001
+def test_plan_fleet_homes_sysids_ports_and_defaults(triangle, tmp_path: Path) -> None:
     plans = L.plan_fleet(triangle, tmp_path, binary=Path("/opt/arducopter"), copter_defaults=Path("/c/copter.parm"),
                          speedup=5, flight_base_port=15000)
     assert [p.sysid for p in plans] == [1, 2, 3]
@@ -86,11 +81,11 @@ def test_plan_fleet_homes_sysids_ports_and_defaults(triangle, tmp_path: Path) ->
     surrogate_defaults = f"{SWARM_PARM},{tmp_path.absolute()}/uav_1/swarmctl.parm"  # no copter.parm needed
     expected = [surrogate_defaults if a.startswith("/c/copter.parm,") else a for a in argv[1:]]
     assert s_argv[3:-4] == expected, "the surrogate takes arducopter's flags"
-    assert s_argv[-4:] == ["--boot-delay-s", "3", "--dynamics", "2,3,0.35,4,0.3"], "the mission's dynamics"
+    assert s_argv[-4:] == ["--boot-delay-s", "3", "--dynamics", "2,2.54,0.46,4,0.3,guided,0.19"], "the mission's dynamics"
     assert L.plan_fleet(triangle, tmp_path, binary=None, instance_base=4)[2].argv[4] == "6"
 
 
-def test_instance_params_pinned_with_47_names(triangle, tmp_path: Path) -> None:  # noqa: ANN001
+def test_instance_params_pinned_with_47_names(triangle, tmp_path: Path) -> None:
     assert L.instance_params(triangle, 1, 10.0) == {
         "SYSID_THISMAV": 2, "MAV_SYSID": 2.0,
         "WPNAV_SPEED": 200.0, "WP_SPD": 2.0,
@@ -132,7 +127,7 @@ def test_default_run_dir() -> None:
 
 
 # ------------------------------------------------------------------------------------------ ports, state, pids
-def test_ports_in_use_are_reported_before_launch(triangle, tmp_path: Path) -> None:  # noqa: ANN001
+def test_ports_in_use_are_reported_before_launch(triangle, tmp_path: Path) -> None:
     base = free_base_port()
     blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     blocker.bind(("127.0.0.1", base + 101))
@@ -198,7 +193,7 @@ def _state(tmp_path: Path, instances: list[L.InstanceState]) -> L.FleetState:
                         created_unix=0.0, instances=instances)
 
 
-def test_a_running_swarm_in_the_run_dir_is_not_overwritten(triangle, tmp_path: Path) -> None:  # noqa: ANN001
+def test_a_running_swarm_in_the_run_dir_is_not_overwritten(triangle, tmp_path: Path) -> None:
     live = subprocess.Popen(["sleep", "30"], start_new_session=True)
     try:
         L.write_state(tmp_path, _state(tmp_path, [_instance(live.pid, L.proc_start_ticks(live.pid))]))
@@ -222,7 +217,7 @@ def test_status_of_a_dead_instance(tmp_path: Path) -> None:
 
 
 # ------------------------------------------------------------------------------------------ failures while starting
-def _fake_binary(tmp_path: Path, script: str, with_defaults: bool = True):  # noqa: ANN202
+def _fake_binary(tmp_path: Path, script: str, with_defaults: bool = True):
     exe = tmp_path / "arducopter"
     exe.write_text("#!/bin/sh\n" + script)
     exe.chmod(0o755)
@@ -234,7 +229,7 @@ def _fake_binary(tmp_path: Path, script: str, with_defaults: bool = True):  # no
     )
 
 
-def test_real_binary_without_copter_defaults_is_refused(triangle, tmp_path: Path) -> None:  # noqa: ANN001
+def test_real_binary_without_copter_defaults_is_refused(triangle, tmp_path: Path) -> None:
     fleet = L.SitlFleet(triangle, run_dir=tmp_path / "run", binary=Path("x"),
                         resolve=_fake_binary(tmp_path, "exit 0\n", with_defaults=False), flight_base_port=free_base_port())
     with pytest.raises(VehicleError, match="no copter.parm for .*arducopter: ArduCopter SITL does not pass"):
@@ -249,11 +244,11 @@ def _assert_sysids_match_labels(message: str) -> None:
 
 
 def test_free_ports_are_picked_and_a_taken_base_is_retried(
-    triangle, tmp_path: Path, monkeypatch: pytest.MonkeyPatch  # noqa: ANN001
+    triangle, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     real_check, bases = L.check_ports, []
 
-    def check_ports(plans, *, real_binary):  # noqa: ANN001, ANN202 - the first base is "taken"
+    def check_ports(plans, *, real_binary):  # the first base is "taken"
         bases.append(plans[0].flight_port)
         if len(bases) == 1:
             raise VehicleError("ports in use, nothing was started: uav_0: udp 127.0.0.1:1 (flight link) is in use")
@@ -276,7 +271,7 @@ def test_free_ports_are_picked_and_a_taken_base_is_retried(
     assert [p.flight_port for p in fleet.plans] == [bases[1] + i for i in range(3)]
 
 
-def test_crashed_instance_reported_with_exit_code_and_log(triangle, tmp_path: Path) -> None:  # noqa: ANN001
+def test_crashed_instance_reported_with_exit_code_and_log(triangle, tmp_path: Path) -> None:
     resolve = _fake_binary(tmp_path, 'echo "fake arducopter $*"\necho "AP: no such frame"\nexit 7\n')
     fleet = L.SitlFleet(triangle, run_dir=tmp_path / "run", binary=Path("x"), resolve=resolve,
                         flight_base_port=free_base_port(), timeout_s=10)
@@ -294,7 +289,7 @@ def test_crashed_instance_reported_with_exit_code_and_log(triangle, tmp_path: Pa
     assert not L.state_path(tmp_path / "run").exists()
 
 
-def test_a_real_binary_killed_by_a_signal_is_reported_as_that_signal(triangle, tmp_path: Path) -> None:  # noqa: ANN001
+def test_a_real_binary_killed_by_a_signal_is_reported_as_that_signal(triangle, tmp_path: Path) -> None:
     # The binary runs under the parent-keeping shell, which exits 128 + N when signal N kills it.
     resolve = _fake_binary(tmp_path, 'echo "about to be killed"\nkill -9 $$\n')
     fleet = L.SitlFleet(triangle, run_dir=tmp_path / "run", binary=Path("x"), resolve=resolve,
@@ -311,12 +306,12 @@ def test_a_real_binary_killed_by_a_signal_is_reported_as_that_signal(triangle, t
     assert all(not L.group_alive(p.pid) for p in fleet.procs)
 
 def test_a_binary_that_cannot_execute_is_reported_and_nothing_is_left(
-    triangle, tmp_path: Path, monkeypatch: pytest.MonkeyPatch  # noqa: ANN001
+    triangle, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     resolve = _fake_binary(tmp_path, "exec sleep 30\n")
     real_popen, started = subprocess.Popen, []
 
-    def popen(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202 - drone 0 starts, drone 1's exec fails
+    def popen(*args, **kwargs):  # drone 0 starts, drone 1's exec fails
         if started:
             raise OSError(errno.ENOEXEC, "Exec format error")
         started.append(real_popen(*args, **kwargs))
@@ -335,7 +330,7 @@ def test_a_binary_that_cannot_execute_is_reported_and_nothing_is_left(
     assert len(started) == 1 and started[0].poll() is not None, "drone 0, already started, was stopped"
 
 
-def test_readiness_timeout_names_the_drone_and_last_report(triangle, tmp_path: Path) -> None:  # noqa: ANN001
+def test_readiness_timeout_names_the_drone_and_last_report(triangle, tmp_path: Path) -> None:
     fleet = L.SitlFleet(triangle, run_dir=tmp_path, surrogate=True, speedup=1, boot_delay_s=1000, timeout_s=2.5,
                         flight_base_port=free_base_port())
 
@@ -354,7 +349,7 @@ def test_readiness_timeout_names_the_drone_and_last_report(triangle, tmp_path: P
 
 
 # ------------------------------------------------------------------------------------------ a real launch
-async def test_three_surrogates_fly_with_pymavlink_and_mavsdk_then_crash_and_teardown(triangle, tmp_path) -> None:  # noqa: ANN001
+async def test_three_surrogates_fly_with_pymavlink_and_mavsdk_then_crash_and_teardown(triangle, tmp_path) -> None:
     progress: list[list[str]] = []
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # a ground station on --gcs
     gcs.bind(("127.0.0.1", 0))
@@ -402,8 +397,6 @@ async def test_three_surrogates_fly_with_pymavlink_and_mavsdk_then_crash_and_tea
     assert not any(L.pid_alive(p) for p in pids), "no process is left"
     assert not L.state_path(tmp_path).exists()
     assert "EKF3 IMU0 is using GPS" in Path(state.instances[0].log_path).read_text()
-
-
 
 
 # ------------------------------------------------------------------------------------------ detached parents

@@ -8,7 +8,6 @@ Skipped (with that reason) when SWARMCTL_SITL_BINARY is not set. ArduCopter need
 from __future__ import annotations
 
 import asyncio
-import importlib.util
 import json
 import os
 import random
@@ -18,14 +17,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from swarmctl_testing import flying
 
 from swarmctl.mission import load_mission
 from swarmctl.sitl import launcher as L
-
-_spec = importlib.util.spec_from_file_location("sitl_flying", Path(__file__).with_name("flying.py"))
-assert _spec is not None and _spec.loader is not None
-flying = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(flying)
 
 REPO = Path(__file__).resolve().parents[2]
 TRIANGLE = REPO / "missions" / "triangle.yaml"

@@ -44,7 +44,7 @@ class Copter:
         self.proc = subprocess.Popen(argv, stdout=open(self.log_path, "wb"), stderr=subprocess.STDOUT)
         self.texts: list[str] = []
 
-    def recv(self, types: str | list[str], timeout_s: float = 3.0):  # noqa: ANN201
+    def recv(self, types: str | list[str], timeout_s: float = 3.0):
         end = time.monotonic() + timeout_s
         types = [types] if isinstance(types, str) else types
         while time.monotonic() < end:
@@ -57,7 +57,7 @@ class Copter:
                 return m
         return None
 
-    def latest(self, msg_type: str, wall_s: float = 0.3):  # noqa: ANN201
+    def latest(self, msg_type: str, wall_s: float = 0.3):
         """The newest message of a type after draining what is queued for ``wall_s``."""
         last = None
         end = time.monotonic() + wall_s
@@ -110,7 +110,7 @@ class Copter:
 
 
 @pytest.fixture
-def copter(tmp_path):  # noqa: ANN001, ANN201
+def copter(tmp_path):
     c = Copter(tmp_path)
     assert c.recv("HEARTBEAT") is not None
     yield c
@@ -289,7 +289,7 @@ def test_params_read_set_and_47_names(tmp_path: Path) -> None:
         assert hb.get_srcSystem() == 6, "--sysid wins over SYSID_THISMAV from a defaults file"
         assert c.recv("GLOBAL_POSITION_INT", 2) is not None, "MAV1_POSITION (4.7 name of SR0_POSITION) is a rate"
 
-        def read(name: str):  # noqa: ANN202
+        def read(name: str):
             c.conn.mav.param_request_read_send(6, 1, name.encode(), -1)
             return c.recv("PARAM_VALUE")
 

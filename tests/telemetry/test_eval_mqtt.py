@@ -5,7 +5,6 @@ every control period, and per-episode progress. Every message received must matc
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import subprocess
@@ -18,6 +17,7 @@ import jsonschema
 import numpy as np
 import pytest
 import yaml
+from swarmctl_testing import flying
 
 from swarmctl.mission import load_mission
 from swarmctl.telemetry.schemas import SCHEMAS
@@ -28,9 +28,6 @@ if TYPE_CHECKING:
 pytestmark = pytest.mark.mqtt
 
 REPO = Path(__file__).resolve().parents[2]
-_spec = importlib.util.spec_from_file_location("sitl_flying", REPO / "tests" / "sitl" / "flying.py")
-flying = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(flying)
 SCHEMA_BY_SUFFIX = {"/state": "drone state", "/swarm": "swarm status", "/status": "publisher status",
                     "/training": "training progress"}
 

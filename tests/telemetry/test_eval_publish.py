@@ -3,20 +3,26 @@ surrogate rollout, and the wrapped controller flies the same trajectories as the
 
 from __future__ import annotations
 
+import json
+import math
 from pathlib import Path
 from typing import Any
 
+import jsonschema
 import numpy as np
 import pytest
 
-from swarmctl.learn.evaluate import greedy_controller, rollout_surrogate
+from swarmctl.learn.evaluate import rollout_surrogate
 from swarmctl.mission import load_mission
+from swarmctl.pipeline.policy import greedy_controller
 from swarmctl.telemetry.eval_publish import (
     SurrogateEvalPublisher,
     formation_error_m,
-    min_separation_m,
+    min_known_separation_m,
     publish_eval_progress,
 )
+from swarmctl.telemetry.mqtt import MqttSink, parse_mqtt_url
+from swarmctl.telemetry.schemas import SWARM_STATUS_SCHEMA
 
 TRIANGLE = Path(__file__).resolve().parents[2] / "missions" / "triangle.yaml"
 
@@ -44,8 +50,18 @@ def test_formation_error_and_separation_skip_unknown_positions() -> None:
     targets = np.array([[0.0, 0.0], [3.0, 0.0], [0.0, 4.0]])
     pos = np.array([[0.0, 1.0], [3.0, -1.0], [np.nan, np.nan]])
     assert formation_error_m(pos, targets) == pytest.approx(1.0)
-    assert min_separation_m(pos) == pytest.approx(np.hypot(3.0, 2.0))
-    assert np.isnan(min_separation_m(pos[:1])) and np.isnan(formation_error_m(pos[2:], targets[2:]))
+    assert min_known_separation_m(pos) == pytest.approx(np.hypot(3.0, 2.0))
+    assert min_known_separation_m(pos[::2]) == math.inf  # one known drone: no pair, as safety.rules says
+    assert np.isnan(formation_error_m(pos[2:], targets[2:]))
+
+
+def test_no_pair_is_published_as_null() -> None:
+    # Never started: nothing drains the queue, so the queued message is exactly what would go out.
+    sink = MqttSink(parse_mqtt_url("mqtt://127.0.0.1:1/p", env={}), "solo")
+    sink.swarm_status({"min_separation_m": min_known_separation_m(np.array([[1.0, 2.0]]))})
+    (item,) = sink._queue
+    jsonschema.validate(json.loads(json.dumps(item.payload, allow_nan=False)), SWARM_STATUS_SCHEMA)
+    assert item.payload["min_separation_m"] is None
 
 
 def test_surrogate_publisher_sees_episode_zero_and_changes_nothing() -> None:
@@ -63,7 +79,7 @@ def test_surrogate_publisher_sees_episode_zero_and_changes_nothing() -> None:
         assert status["time_s"] == pytest.approx(t * m.control_period_s) and status["verdict"] == "none"
         assert status["formation_error_m"] == pytest.approx(float(np.sqrt(
             (np.linalg.norm(pos - m.targets_m, axis=-1) ** 2).mean())))
-        assert status["min_separation_m"] == pytest.approx(min_separation_m(pos))
+        assert status["min_separation_m"] == pytest.approx(min_known_separation_m(pos))
     for k, (drone_id, state) in enumerate(sink.states):
         t = k // 3
         assert drone_id == k % 3 and state["step"] == t and state["episode"] == 0

@@ -5,7 +5,6 @@ must match its schema."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import signal
@@ -19,6 +18,7 @@ import aiomqtt
 import jsonschema
 import pytest
 import yaml
+from swarmctl_testing import flying
 
 from swarmctl.telemetry.commands import sign_command
 from swarmctl.telemetry.mqtt import client_kwargs
@@ -30,9 +30,6 @@ if TYPE_CHECKING:
 pytestmark = pytest.mark.mqtt
 
 REPO = Path(__file__).resolve().parents[2]
-_spec = importlib.util.spec_from_file_location("sitl_flying", REPO / "tests" / "sitl" / "flying.py")
-flying = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(flying)
 SECRET = "fly-test-secret-0123456789"
 NAME = "fly-mqtt"
 SCHEMA_BY_SUFFIX = {"/state": "drone state", "/swarm": "swarm status", "/status": "publisher status",
@@ -48,7 +45,7 @@ def _mission(tmp_path: Path) -> Path:
     return path
 
 
-def _wait(pred, timeout_s: float, proc: subprocess.Popen, what: str) -> None:  # noqa: ANN001
+def _wait(pred, timeout_s: float, proc: subprocess.Popen, what: str) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if pred():

@@ -11,8 +11,9 @@ import pytest
 from typer.testing import CliRunner
 
 from swarmctl.cli.app import app
-from swarmctl.cli.monitor_cmd import MonitorState
+from swarmctl.cli.monitor_cmd import render_view
 from swarmctl.telemetry.mqtt import MqttSink
+from swarmctl.telemetry.watch import SwarmView
 
 if TYPE_CHECKING:
     from .conftest import Broker
@@ -85,10 +86,10 @@ def test_monitor_unreachable_broker() -> None:
     assert r.exit_code == 3 and f"MQTT broker mqtt://127.0.0.1:{port}/swarmctl" in r.output
 
 
-def test_monitor_state_renders_what_it_got() -> None:
+def test_swarm_view_renders_what_it_got() -> None:
     from rich.console import Console
 
-    state = MonitorState("swarmctl")
+    state = SwarmView("swarmctl")
     state.update("swarmctl/swarm/tri/status", b'{"state": "online", "role": "fly", "reason": "connected"}')
     state.update("swarmctl/swarm/tri/drone/1/state",
                  b'{"pos_m": [1.0, 2.0, 5.0], "vel_m_s": [0.5, 0], "mode": "GUIDED", "armed": true, '
@@ -97,7 +98,7 @@ def test_monitor_state_renders_what_it_got() -> None:
     state.update("swarmctl/swarm/tri/drone/x/state", b"{}")
     state.update("swarmctl/swarm/tri/drone/0/state", b"not json")
     console = Console(width=120, record=True)
-    console.print(state.render(now_unix_s=102.5, connection="test"))
+    console.print(render_view(state, now_unix_s=102.5, connection="test"))
     text = console.export_text()
     assert "tri: online (fly, connected)" in text
     assert "uav_1" in text and "[1.00, 2.00, 5.00]" in text and "GUIDED" in text and "76" in text

@@ -159,7 +159,7 @@ def test_importing_telemetry_does_not_import_the_mqtt_client() -> None:
 
     code = (
         "import sys\n"
-        "import swarmctl.telemetry.mqtt, swarmctl.telemetry.commands, swarmctl.telemetry.schemas\n"
+        "import swarmctl.telemetry.mqtt, swarmctl.telemetry.commands, swarmctl.telemetry.schemas, swarmctl.telemetry.watch\n"
         "import swarmctl.cli.monitor_cmd, swarmctl.cli.mqtt_options, swarmctl.cli.app\n"
         "print(sorted(m for m in ('aiomqtt', 'paho', 'paho.mqtt') if m in sys.modules))\n"
     )

@@ -5,7 +5,6 @@ received must match its schema."""
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import signal
 import subprocess
@@ -16,6 +15,7 @@ from typing import TYPE_CHECKING
 
 import jsonschema
 import pytest
+from swarmctl_testing import flying
 
 from swarmctl.sitl.launcher import pid_alive, read_state
 from swarmctl.telemetry.schemas import SCHEMAS
@@ -32,15 +32,10 @@ FAST = ["--surrogate", "--speedup", "10", "--boot-delay-s", "3", "--timeout-s", 
 TOPIC = "swarmctl/swarm/triangle/#"
 SCHEMA_BY_SUFFIX = {"/state": "drone state", "/status": "publisher status"}
 
-_spec = importlib.util.spec_from_file_location("sitl_flying", REPO / "tests" / "sitl" / "flying.py")
-assert _spec is not None and _spec.loader is not None
-_flying = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(_flying)
-
 
 def _argv(run_dir: Path, broker: Broker, *extra: str) -> list[str]:
     return [sys.executable, "-m", "swarmctl", "sitl-up", str(TRIANGLE), *FAST, "--run-dir", str(run_dir),
-            "--base-port", str(_flying.free_base_port()), "--mqtt", broker.url("vehicle"), *extra]
+            "--base-port", str(flying.free_base_port()), "--mqtt", broker.url("vehicle"), *extra]
 
 
 def _env() -> dict[str, str]:

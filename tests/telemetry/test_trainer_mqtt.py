@@ -22,10 +22,12 @@ pytestmark = pytest.mark.mqtt
 REPO = Path(__file__).resolve().parents[2]
 
 
-async def test_trainer_progress_arrives(broker: Broker, subscribe) -> None:
+async def test_training_progress_arrives(broker: Broker, subscribe, tmp_path: Path) -> None:
+    """The core's training events reach the broker through ``publish_events`` (no CLI in between)."""
     torch = pytest.importorskip("torch")
     torch.set_num_threads(1)
-    from swarmctl.learn.trainer import Trainer
+    from swarmctl.pipeline.events import publish_events
+    from swarmctl.pipeline.train import TrainOptions, train_mission
 
     raw = yaml.safe_load((REPO / "missions" / "triangle.yaml").read_text())
     raw["name"] = "train-mqtt"
@@ -35,7 +37,9 @@ async def test_trainer_progress_arrives(broker: Broker, subscribe) -> None:
     sink = MqttSink(broker.cfg("vehicle"), m.name, role="train").start()
     try:
         assert sink.wait_connected(5.0)
-        result = Trainer(m, max_episodes=2, sink=sink).run()
+        out = train_mission(m, tmp_path / "run", TrainOptions(episodes=2, eval_episodes=0),
+                            on_event=publish_events(sink))
+        result = out.trainer
         await col.wait_for(lambda ms: len(ms) >= result.episodes, timeout_s=10.0)
     finally:
         sink.close()

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from swarmctl.errors import FlightAborted, MissionError
 from swarmctl.mission import load_mission
 from swarmctl.safety.rules import SwarmSnapshot
-from swarmctl.sim.dynamics import DynamicsParams, DynamicsStepper
+from swarmctl.sim.dynamics import DynamicsParams, make_stepper
 from swarmctl.sim.identify import StepRecord, fit_dynamics, params_vector
 from swarmctl.vehicles.link import VehicleClock
 from swarmctl.vehicles.step_response import (
@@ -42,14 +42,14 @@ class FakeSwarm:
     Telemetry is sampled at 10 Hz of vehicle time (stamped at the sample instant); ``lose_link_at_s`` makes
     uav_1 disconnect that long after the steps start."""
 
-    def __init__(self, mission, true: DynamicsParams, speedup: float, lose_link_at_s: float | None = None) -> None:  # noqa: ANN001
+    def __init__(self, mission, true: DynamicsParams, speedup: float, lose_link_at_s: float | None = None) -> None:
         self.mission = mission
         self.clock = VehicleClock(speedup)
         self.num_drones = mission.n_drones
         self.links = [_Link(i) for i in range(self.num_drones)]
         self.h_s = true.control_period_s / true.substeps
-        self._stepper = DynamicsStepper(DynamicsParams(true.max_speed_m_s, true.max_accel_m_s2,
-                                                       true.time_constant_s, 1, self.h_s), (self.num_drones,))
+        self._stepper = make_stepper(DynamicsParams(true.max_speed_m_s, true.max_accel_m_s2, true.time_constant_s,
+                                                    1, self.h_s, true.model, true.delay_s), (self.num_drones,))
         self.pos = np.zeros((self.num_drones, 2))
         self.vel = np.zeros((self.num_drones, 2))
         self.cmd = np.zeros((self.num_drones, 2))
@@ -69,7 +69,7 @@ class FakeSwarm:
                 self.sample = (self.t_s, self.pos.copy(), self.vel.copy())
                 self.next_sample_s += 0.1
 
-    def state(self):  # noqa: ANN201
+    def state(self):
         self._advance()
         t, pos, vel = self.sample
         connected = np.ones(self.num_drones, dtype=bool)
@@ -160,7 +160,7 @@ def test_step_log_round_trip(tmp_path: Path) -> None:
     delays=st.lists(st.floats(0.0, 0.05), min_size=40, max_size=200),
     stall=st.floats(0.0, 20.0),
 )
-def test_the_clock_map_follows_the_least_delayed_samples(rate, offset, delays, stall) -> None:  # noqa: ANN001
+def test_the_clock_map_follows_the_least_delayed_samples(rate, offset, delays, stall) -> None:
     # A client that fell far behind in the middle third (a backlog of ``stall`` seconds) must not tilt the map.
     boot = np.linspace(0.0, 100.0, len(delays))
     d = np.asarray(delays)
@@ -197,7 +197,7 @@ def test_bad_step_logs_are_named(tmp_path: Path, text: str, match: str) -> None:
 
 async def test_a_step_test_on_a_fake_swarm_fits_back_its_dynamics(tmp_path: Path) -> None:
     m = load_mission(TRIANGLE)
-    true = DynamicsParams(2.2, 4.0, 0.45, m.dynamics.substeps, m.control_period_s)
+    true = DynamicsParams(2.2, 4.0, 0.45, m.dynamics.substeps, m.control_period_s, m.dynamics.model, 0.0)
     swarm = FakeSwarm(m, true, speedup=25.0)
     plan = StepPlan(default_plan(2.75, 2.0, m.control_period_s).steps_m_s, 2.0, m.control_period_s, settle_s=1.0)
     result = await run_step_test(swarm, plan, log_path=tmp_path / "steps.jsonl")

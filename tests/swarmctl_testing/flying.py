@@ -1,6 +1,6 @@
 """Test helpers for SITL swarms: free ports, and flying one copter with pymavlink or several with mavsdk.
 
-Loaded by file path from the sitl and cli tests (importlib mode has no package for tests/).
+Imported as ``swarmctl_testing.flying`` by the sitl, cli, fly and telemetry tests.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ def pymavlink_fly(url: str, sysid: int, fly_wall_s: float = 0.5) -> tuple[float,
                     return m.result
             return None
 
-        def local(wall_s: float = 0.3):  # noqa: ANN202
+        def local(wall_s: float = 0.3):
             last, end = None, time.monotonic() + wall_s
             while time.monotonic() < end:
                 m = c.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=0.05)
@@ -127,7 +127,7 @@ async def mavsdk_fly(
     return moved
 
 
-async def start_surrogate_fleet(mission_path, run_dir, speedup: float = 8.0):  # noqa: ANN001, ANN201
+async def start_surrogate_fleet(mission_path, run_dir, speedup: float = 8.0):
     """A 3-drone surrogate-copter fleet for ``mission_path`` on free ports (``SitlFleet`` picks them), entered."""
     from swarmctl.mission import load_mission
     from swarmctl.sitl.launcher import SitlFleet
@@ -138,7 +138,7 @@ async def start_surrogate_fleet(mission_path, run_dir, speedup: float = 8.0):  #
     return fleet
 
 
-async def close_fleet_checked(fleet) -> None:  # noqa: ANN001
+async def close_fleet_checked(fleet) -> None:
     """Stop the fleet (by PID) and fail if any of its copters is still running. A test may have SIGSTOPped one:
     it gets SIGCONT first, so it sees the SIGTERM."""
     import signal

@@ -24,11 +24,20 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol, Self
 
 import numpy as np
 
 from swarmctl.errors import FlightAborted, MissionError, VehicleError
 from swarmctl.sim.identify import StepRecord
+
+if TYPE_CHECKING:
+    from pymavlink.dialects.v20.ardupilotmega import MAVLink_message
+
+    from swarmctl.mission import Mission
+    from swarmctl.sitl.probe import VehicleSnapshot
+    from swarmctl.vehicles.link import VehicleClock
+    from swarmctl.vehicles.swarm import Swarm
 
 LOG_FORMAT = "swarmctl-step-test/1"
 GEOFENCE_MARGIN_M = 1.0
@@ -84,7 +93,7 @@ def default_plan(speed_m_s: float, step_s: float, control_period_s: float, *, ea
             f"--step-s must be at least one control period ({control_period_s:g} s), got {step_s}",
             hint="give the loop time to settle: a few time constants, e.g. --step-s 2",
         )
-    rows: list[tuple[float, float]] = []
+    rows: list[tuple[float, ...]] = []
     for amp in (speed_m_s, speed_m_s / 2):
         for axis, sign in ((0, east_sign), (1, north_sign)):
             unit = np.zeros(2)
@@ -93,7 +102,7 @@ def default_plan(speed_m_s: float, step_s: float, control_period_s: float, *, ea
     return StepPlan(np.asarray(rows, dtype=np.float64), float(step_s), float(control_period_s))
 
 
-def plan_for_mission(mission, speed_m_s: float, step_s: float, starts_m: np.ndarray | None = None) -> StepPlan:  # noqa: ANN001
+def plan_for_mission(mission: Mission, speed_m_s: float, step_s: float, starts_m: np.ndarray | None = None) -> StepPlan:
     """The default plan with per-axis signs that keep every drone inside the mission geofence.
 
     Raises:
@@ -135,7 +144,7 @@ class _Recording:
 
     @classmethod
     def empty(cls, n: int) -> _Recording:
-        return cls(*([[] for _ in range(n)] for _ in range(4)))
+        return cls([[] for _ in range(n)], [[] for _ in range(n)], [[] for _ in range(n)], [[] for _ in range(n)])
 
     def records(self) -> list[StepRecord]:
         out = []
@@ -175,7 +184,25 @@ class StepTestResult:
     notes: tuple[str, ...] = ()
 
 
-def _timed_status_link_class():  # noqa: ANN202 - imported lazily: pymavlink stays out of plain imports
+class _TimedLink(Protocol):
+    """What the step test uses of a ``TimedStatusLink`` (a ``StatusLink``; the class is built lazily, in
+    ``_timed_status_link_class``, so that pymavlink stays out of plain imports)."""
+
+    port: int
+    peer: tuple[str, int] | None
+    snapshot: VehicleSnapshot
+    clock: VehicleClock | None
+    samples: list[tuple[float, float, float, float, float]]
+
+    @classmethod
+    async def open(cls, port: int, label: str) -> Self: ...
+
+    async def command_long(self, command: int, params: list[float], timeout_s: float = ...) -> int | None: ...
+
+    def close(self) -> None: ...
+
+
+def _timed_status_link_class() -> type[_TimedLink]:
     from swarmctl.sitl.probe import StatusLink
 
     class TimedStatusLink(StatusLink):
@@ -185,11 +212,11 @@ def _timed_status_link_class():  # noqa: ANN202 - imported lazily: pymavlink sta
 
         def __init__(self, port: int, label: str) -> None:
             super().__init__(port, label)
-            self.clock = None
+            self.clock: VehicleClock | None = None
             self.samples: list[tuple[float, float, float, float, float]] = []
             """(arrival on the swarm clock, time_boot_s, v_north, v_east, v_down)"""
 
-        def _on_message(self, msg) -> None:  # noqa: ANN001 - pymavlink message
+        def _on_message(self, msg: MAVLink_message) -> None:
             super()._on_message(msg)
             if msg.get_type() == "LOCAL_POSITION_NED" and self.clock is not None:
                 self.samples.append((self.clock.now_s(), msg.time_boot_ms / 1000.0, msg.vx, msg.vy, msg.vz))
@@ -197,11 +224,11 @@ def _timed_status_link_class():  # noqa: ANN202 - imported lazily: pymavlink sta
     return TimedStatusLink
 
 
-async def _open_vehicle_timing(swarm, status_ports: list[int], notes: list[str]) -> list | None:  # noqa: ANN001
+async def _open_vehicle_timing(swarm: Swarm, status_ports: list[int], notes: list[str]) -> list[_TimedLink] | None:
     """Bind every status link and ask it for LOCAL_POSITION_NED at ``VEHICLE_TIMING_RATE_HZ``; None (and a note)
     if any of that fails, in which case the test uses arrival stamps."""
     cls = _timed_status_link_class()
-    links = []
+    links: list[_TimedLink] = []
     try:
         for i, port in enumerate(status_ports):
             link = await cls.open(port, f"uav_{i}")
@@ -226,7 +253,7 @@ async def _open_vehicle_timing(swarm, status_ports: list[int], notes: list[str])
     return links
 
 
-async def _close_vehicle_timing(links: list) -> None:  # noqa: ANN001
+async def _close_vehicle_timing(links: list[_TimedLink]) -> None:
     for lk in links:
         try:
             await lk.command_long(SET_MESSAGE_INTERVAL, [float(LOCAL_POSITION_NED_ID), 0.0])  # back to its default
@@ -251,12 +278,12 @@ def clock_map(arrival_s: np.ndarray, boot_s: np.ndarray, windows: int = 16) -> t
     boot_s = np.asarray(boot_s, dtype=np.float64)
     lag = arrival_s - boot_s
     edges = np.linspace(boot_s.min(), boot_s.max(), windows + 1)
-    picks = []
+    picked: list[int] = []
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
         inside = np.flatnonzero((boot_s >= lo) & (boot_s <= hi))
         if inside.size:
-            picks.append(int(inside[np.argmin(lag[inside])]))
-    picks = np.asarray(sorted(set(picks)))
+            picked.append(int(inside[np.argmin(lag[inside])]))
+    picks = np.asarray(sorted(set(picked)))
     rate = 1.0
     for _ in range(2):  # the second pass ranks the stretches against the first pass's line
         resid = arrival_s[picks] - rate * boot_s[picks]
@@ -281,7 +308,7 @@ def delay_percentiles_s(arrival_s: np.ndarray, boot_s: np.ndarray, rate: float, 
     return np.percentile(np.asarray(arrival_s) - (rate * np.asarray(boot_s) + offset), [50, 90, 99])
 
 
-def _vehicle_time_records(swarm, rec: _Recording, links: list, window: tuple[float, float],  # noqa: ANN001
+def _vehicle_time_records(swarm: Swarm, rec: _Recording, links: list[_TimedLink], window: tuple[float, float],
                           notes: list[str]) -> list[StepRecord] | None:
     """Records on each vehicle's own clock from the status-link samples (None if a drone has too few)."""
     from swarmctl.geo import vehicle_vel_ned_to_mission
@@ -310,9 +337,9 @@ def _vehicle_time_records(swarm, rec: _Recording, links: list, window: tuple[flo
     return out
 
 
-async def run_step_test(swarm, plan: StepPlan, *, status_ports: list[int] | None = None,  # noqa: ANN001 - a Swarm
+async def run_step_test(swarm: Swarm, plan: StepPlan, *, status_ports: list[int] | None = None,
                         fly_to_starts: bool = True, log_path: Path | None = None,
-                        meta: dict | None = None) -> StepTestResult:
+                        meta: dict[str, Any] | None = None) -> StepTestResult:
     """Fly ``plan`` on every drone of ``swarm`` and return one ``StepRecord`` per drone.
 
     Takes off if needed, flies to the mission starts (``fly_to_starts``), hovers ``plan.settle_s``, steps, hovers,
@@ -429,7 +456,10 @@ async def run_step_test(swarm, plan: StepPlan, *, status_ports: list[int] | None
             raise VehicleError(f"the step test recorded too little to fit: {err}",
                                hint="is velocity telemetry streaming (>= 10 Hz)?") from None
     if log_path is not None:
-        raw = [np.asarray(lk.samples).reshape(-1, 5) for lk in timing_links] if result.timing == "vehicle" else None
+        raw = None
+        if result.timing == "vehicle":
+            assert timing_links is not None  # "vehicle" records are built only from the status links
+            raw = [np.asarray(lk.samples).reshape(-1, 5) for lk in timing_links]
         write_step_log(log_path, result.records, plan, {**(meta or {}), "timing": result.timing}, raw)
     return result
 

@@ -1,0 +1,117 @@
+"""A ``World`` wrapper that flies every command through the flight's speed clamp and shields.
+
+``swarmctl fly`` and the live world send only what ``swarmctl.safety.rules.evaluate`` allows: each command
+clamped to ``max_speed_m_s``, its outward part removed near the fence, pairs predicted too close slowed or
+stopped. ``ShieldedWorld`` applies the same three rules, in the same order and with the same code, to any
+world, the vectorized surrogate included, so a surrogate evaluation (and, with ``training.shield``, training)
+sees the limits a flight imposes, and counts shield interventions the way a live evaluation does.
+
+A **shield intervention** is one control period of one env in which the geofence or the separation shield
+changed a command (a speed clamp alone is not one: it is the action's scale, not a safety event). The live
+world counts the same thing (``LiveWorld.shield_interventions``).
+
+The shields run per env, in Python (the separation shield bisects per pair). A vectorized pre-check skips
+every env whose drones are all far from each other and from the fence, which is nearly every step of a
+formation flight, so the cost is paid only where a shield could act.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from swarmctl.envs.world import World
+from swarmctl.safety.rules import (
+    SafetyParams,
+    clamp_speed,
+    geofence_shield,
+    separation_shield,
+    shield_horizon_s,
+)
+
+SHIELD_MONITORS = ("geofence", "separation")
+"""The monitors whose trips count as shield interventions."""
+
+
+def counts_as_intervention(monitors: list[str] | tuple[str, ...]) -> bool:
+    """Whether a control period whose trips came from ``monitors`` is a shield intervention."""
+    return any(m in SHIELD_MONITORS for m in monitors)
+
+
+class ShieldedWorld:
+    """``world`` with every command passed through the flight's clamp and shields. Implements ``World``.
+
+    Attributes:
+        interventions: shield interventions per env since the env's last reset, (E,) int.
+        total_interventions: over the whole life of the world.
+
+    Shapes:
+        pos_m, vel_m_s: (E, A, 2); reset(mask (E,), starts_m (E, A, 2)); step(cmd_m_s (E, A, 2)).
+    """
+
+    def __init__(self, world: World, params: SafetyParams) -> None:
+        self.world = world
+        self.params = params
+        self.horizon_s = shield_horizon_s(params)
+        e, a = world.num_envs, world.num_drones
+        self.interventions = np.zeros(e, dtype=np.int64)
+        self.total_interventions = 0
+        self._last_cmd = np.zeros((e, a, 2))
+        self._cmd = np.zeros((e, a, 2))
+        # Drones closer than this (or this close to the fence) may be shielded within one period: min
+        # separation, the braking margin at the largest closing speed (two drones head-on at the speed cap,
+        # plus 25 % for a measured velocity above the cap), and the ground both cover in the horizon. Envs with
+        # no pair and no drone that close skip the Python shields (a test checks they would not have acted).
+        v = 2.5 * params.max_speed_m_s
+        brake = v * (params.command_latency_s + params.time_constant_s) + v**2 / (2.0 * params.max_accel_m_s2)
+        self._pair_radius_m = params.min_separation_m + brake + v * self.horizon_s
+        self._fence_lo = np.asarray(params.fence_min_m) + params.fence_margin_m + params.max_speed_m_s * self.horizon_s
+        self._fence_hi = np.asarray(params.fence_max_m) - params.fence_margin_m - params.max_speed_m_s * self.horizon_s
+
+    @property
+    def num_envs(self) -> int:
+        return self.world.num_envs
+
+    @property
+    def num_drones(self) -> int:
+        return self.world.num_drones
+
+    @property
+    def pos_m(self) -> np.ndarray:
+        return self.world.pos_m
+
+    @property
+    def vel_m_s(self) -> np.ndarray:
+        return self.world.vel_m_s
+
+    def reset(self, mask: np.ndarray, starts_m: np.ndarray) -> None:
+        self.world.reset(mask, starts_m)
+        self.interventions[mask] = 0
+        self._last_cmd[mask] = 0.0
+
+    def _near(self, pos: np.ndarray) -> np.ndarray:
+        """Envs where a shield could act this period, (E,) bool."""
+        near_fence = ((pos < self._fence_lo) | (pos > self._fence_hi)).any(axis=(1, 2))
+        a = pos.shape[1]
+        if a < 2:
+            return np.asarray(near_fence)
+        d = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)
+        d[:, np.arange(a), np.arange(a)] = np.inf
+        return np.asarray(near_fence | (d.min(axis=(1, 2)) < self._pair_radius_m))
+
+    def step(self, cmd_m_s: np.ndarray) -> None:
+        """Clamp every command, shield the envs that need it, count interventions, step the world."""
+        p = self.params
+        pos, vel = self.world.pos_m, self.world.vel_m_s
+        e, a = pos.shape[0], pos.shape[1]
+        cmd = self._cmd
+        flat = np.asarray(cmd_m_s, dtype=np.float64).reshape(e * a, 2)
+        cmd[...] = clamp_speed(flat, p.max_speed_m_s).reshape(e, a, 2)
+        for i in np.flatnonzero(self._near(pos)):
+            c, gt = geofence_shield(pos[i], cmd[i], p, self.horizon_s)
+            c, st = separation_shield(pos[i], vel[i], c, p, self.horizon_s, self._last_cmd[i])
+            if gt or st:
+                self.interventions[i] += 1
+                self.total_interventions += 1
+            cmd[i] = clamp_speed(c, p.max_speed_m_s)
+        self._last_cmd[...] = cmd
+        self.world.step(cmd)
