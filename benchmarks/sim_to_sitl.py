@@ -1,7 +1,7 @@
 """Sim-to-SITL: a policy and the greedy baseline on the surrogate and on a running swarm, from the same starts.
 
     .venv/bin/python benchmarks/sim_to_sitl.py MISSION --policy RUN_DIR [--run-dir SITL_RUN_DIR]
-        [--episodes 20] [--starts jitter] [--seed 0] [--out DIR] [--surrogate-only]
+        [--episodes 20] [--starts jitter] [--seed 0] [--out DIR] [--surrogate-only] [--policies maddpg greedy]
 
 For each policy (the trained one, then ``greedy``) and each backend (``surrogate``, then ``sitl``: the swarm
 ``swarmctl sitl-up --run-dir SITL_RUN_DIR`` started, real ArduCopter or the surrogate copter) it runs
@@ -83,6 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--surrogate-only", action="store_true", help="skip the SITL backend")
+    ap.add_argument("--policies", nargs="+", choices=("maddpg", "greedy"), default=["maddpg", "greedy"])
     args = ap.parse_args(argv)
 
     from swarmctl.mission import load_mission
@@ -99,6 +100,8 @@ def main(argv: list[str] | None = None) -> int:
 
         eps = endpoints(m, args.run_dir)
     for name, spec in (("maddpg", args.policy), ("greedy", "greedy")):
+        if name not in args.policies:
+            continue
         pol = resolve_policy(spec, m)
         sur = evaluate_surrogate(m, pol, opts)
         print(json.dumps(line(name, "surrogate", sur.summary())), flush=True)

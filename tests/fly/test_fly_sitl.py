@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from swarmctl_testing import flying
 
-from swarmctl.mission import load_mission
 from swarmctl.telemetry.flightlog import read_flightlog
 
 REPO = Path(__file__).resolve().parents[2]
@@ -29,22 +28,7 @@ pytestmark = [
 
 
 async def start_real_fleet(tmp_path: Path):  # (Mission, Path, SitlFleet)
-    """The triangle with a looser telemetry timeout (real SITL on a small shared machine), on 3 real copters at
-    speedup 5, on free ports."""
-    import yaml
-
-    from swarmctl.sitl.launcher import SitlFleet
-
-    raw = yaml.safe_load((REPO / "missions" / "triangle.yaml").read_text())
-    raw["safety"] = {"telemetry_timeout_s": 3.0, "hold_grace_s": 3.0}
-    mission_path = tmp_path / "triangle-sitl.yaml"
-    mission_path.write_text(yaml.safe_dump(raw))
-    mission = load_mission(mission_path)
-    fleet = SitlFleet(mission, run_dir=tmp_path / "sitl", surrogate=False, speedup=5.0, timeout_s=240,
-                      mission_path=mission_path, flight_base_port=None, instance_base=random.randrange(10, 60))
-    await fleet.__aenter__()
-    assert fleet is not None and fleet.state is not None
-    return mission, mission_path, fleet
+    return await flying.start_real_fleet(tmp_path, 5.0)
 
 
 def fly(mission_path: Path, run_dir: Path, log: Path, *args: str) -> dict:

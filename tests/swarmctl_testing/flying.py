@@ -10,6 +10,7 @@ import os
 import random
 import socket
 import time
+from pathlib import Path
 
 
 def free_base_port(n: int = 3) -> int:
@@ -158,3 +159,26 @@ async def close_fleet_checked(fleet) -> None:
         except ProcessLookupError:
             pass
     assert not alive, f"surrogate copters left running: {alive}"
+
+
+async def start_real_fleet(tmp_path: Path, speedup: float = 5.0):  # (Mission, Path, SitlFleet)
+    """The triangle with a looser telemetry timeout (real SITL on a small shared machine), on 3 real copters
+    ($SWARMCTL_SITL_BINARY) at ``speedup``, on free ports and a random instance base, entered."""
+    import random
+
+    import yaml
+
+    from swarmctl.mission import load_mission
+    from swarmctl.sitl.launcher import SitlFleet
+
+    repo = Path(__file__).resolve().parents[2]
+    raw = yaml.safe_load((repo / "missions" / "triangle.yaml").read_text())
+    raw["safety"] = {"telemetry_timeout_s": 3.0, "hold_grace_s": 3.0}
+    mission_path = tmp_path / "triangle-sitl.yaml"
+    mission_path.write_text(yaml.safe_dump(raw))
+    mission = load_mission(mission_path)
+    fleet = SitlFleet(mission, run_dir=tmp_path / "sitl", surrogate=False, speedup=speedup, timeout_s=240,
+                      mission_path=mission_path, flight_base_port=None, instance_base=random.randrange(10, 60))
+    await fleet.__aenter__()
+    assert fleet is not None and fleet.state is not None
+    return mission, mission_path, fleet
