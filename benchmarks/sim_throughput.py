@@ -206,11 +206,18 @@ class TorchFormationStep:
 
 
 def with_model(mission: Mission, model: str) -> Mission:
-    """``mission`` with another dynamics model (``lag`` also drops the delay, as the torch port has none)."""
-    update: dict[str, object] = {"model": model}
-    if model == "lag":
-        update["delay_s"] = 0.0
-    return mission.model_copy(update={"dynamics": mission.dynamics.model_copy(update=update)})
+    """``mission`` with another dynamics model (its delay, randomization and hold time kept)."""
+    return mission.model_copy(update={"dynamics": mission.dynamics.model_copy(update={"model": model})})
+
+
+def as_torch_port(mission: Mission) -> Mission:
+    """What the torch port implements: the paper's env on the lag model (no delay, no randomization, an
+    episode ends at the first step in formation)."""
+    from swarmctl.mission.models import RandomizationSpec
+
+    dyn = mission.dynamics.model_copy(update={"model": "lag", "delay_s": 0.0, "randomize": RandomizationSpec()})
+    training = mission.training.model_copy(update={"success_hold_s": 0.0})
+    return mission.model_copy(update={"dynamics": dyn, "training": training})
 
 
 def check_torch_port(mission: Mission) -> None:
@@ -260,9 +267,9 @@ def main(argv: list[str] | None = None) -> int:
         import torch
 
         torch.set_num_threads(1)
-        lag = with_model(m, "lag")  # the port implements the lag model only
+        lag = as_torch_port(m)
         check_torch_port(lag)
-        common_lag = {**common, "model": "lag", "delay_s": 0.0}
+        common_lag = {**common, "model": "lag", "delay_s": 0.0, "note": "the paper's env on the lag model"}
         with torch.inference_mode():
             for e in BATCHED_E:
                 rates = time_batched(lambda n: TorchFormationStep(lag, n), e, steps[e], args.repeats, m.n_drones)

@@ -41,6 +41,12 @@ def _check_obs_matches_world(env: FormationEnv, obs: np.ndarray, where: str) -> 
     pos, vel = env.world.pos_m, env.world.vel_m_s
     feats = drone_features(pos, vel, env.targets_m)
     want = actor_obs(feats, env.observation_mode, pos, vel)
+    noise = max(env.obs_noise_m, env.obs_noise_m_s)
+    if noise > 0:  # telemetry noise (dynamics.randomize): within 8 sigma of the exact observation, not equal
+        _require(bool(np.abs(obs - want).max() <= 8 * noise), f"{where}: obs is further from observations of the "
+                 f"world's state than its telemetry noise ({noise:g}) allows (max abs diff "
+                 f"{np.abs(obs - want).max():.3g})")
+        return
     _require(np.array_equal(obs, want), f"{where}: obs differs from observations of the world's state "
                                          f"(max abs diff {np.abs(obs - want).max():.3g})")
     joint = env.joint_obs()

@@ -59,3 +59,18 @@ def test_broken_envs_are_caught(cls, message):
 
 def test_the_real_env_passes():
     check_env(lambda: FormationEnv(TRIANGLE, num_envs=4, starts="random", seed=0), num_steps=150)
+
+
+def test_an_env_without_telemetry_noise_is_checked_exactly():
+    """square4 has no randomization: the observations must equal those of the world's state, bit for bit."""
+    square = load_mission(Path(__file__).resolve().parents[2] / "missions" / "square4.yaml")
+    assert not square.dynamics.randomize.active
+    check_env(lambda: FormationEnv(square, num_envs=4, starts="random", seed=0), num_steps=150)
+    with pytest.raises(EnvContractError, match="obs differs from observations of the world's state"):
+        check_env(lambda: _Offset(square, num_envs=4, starts="random", seed=0), num_steps=20)
+
+
+class _Offset(FormationEnv):
+    def reset(self, seed=None):
+        obs, info = super().reset(seed)
+        return obs + 1e-3, info

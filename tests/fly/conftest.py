@@ -16,11 +16,15 @@ SPEEDUP = 8.0
 """Vehicle time runs this much faster than wall time in the flight tests."""
 
 
-def write_mission(tmp_path: Path, name: str = "fly-test", **safety) -> Path:
-    """The triangle mission with test-sized safety timeouts (vehicle seconds) and any overrides."""
+def write_mission(tmp_path: Path, name: str = "fly-test", success_hold_s: float = 0.0, **safety) -> Path:
+    """The triangle mission with test-sized safety timeouts (vehicle seconds) and any overrides. The formation
+    counts as reached at the first step inside (``success_hold_s`` 0, the paper's rule) unless asked: the
+    runtime tests fly a fixed policy file and greedy, and test the hold rule on its own
+    (test_fly_e2e.py)."""
     raw = yaml.safe_load((REPO / "missions" / "triangle.yaml").read_text())
     raw["name"] = name
     raw["safety"] = {"telemetry_timeout_s": 4.0, "hold_grace_s": 3.0, **safety}
+    raw["training"] = {**raw.get("training", {}), "success_hold_s": success_hold_s}
     path = tmp_path / f"{name}.yaml"
     path.write_text(yaml.safe_dump(raw))
     load_mission(path)  # fail here, not in the flight, if the override is invalid

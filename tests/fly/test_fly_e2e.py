@@ -58,13 +58,16 @@ def wait_for_log(log: Path, predicate, timeout_s: float = 60.0, proc: subprocess
 
 
 POLICY = Path(__file__).parent / "data" / "triangle_policy.npz"
-"""A MADDPG policy trained on missions/triangle.yaml (3 curriculum stages down to 1 m) and exported with
-``swarmctl export``: 100 % success from the fixed starts on the surrogate, 7.8 s to formation."""
+"""A MADDPG policy trained on the first wave's missions/triangle.yaml (the lag model, 3 curriculum stages down to
+1 m) and exported with ``swarmctl export``: a fixed policy file for the runtime tests (its quality on the current
+model is not what they test)."""
 
 
 def test_triangle_forms_with_the_exported_policy_and_lands(fleet, mission_path, tmp_path):
     log = tmp_path / "flight.jsonl"
-    proc = subprocess.run(fly_argv(mission_path, fleet.run_dir, log, "--policy", str(POLICY), "--hold-s", "2"),
+    # A 6 s hold: with the fitted ArduCopter model a drone that reaches its target at speed coasts on for about
+    # 1.6 m, and the position hold brings it back (2 s were enough for the first wave's stiffer model).
+    proc = subprocess.run(fly_argv(mission_path, fleet.run_dir, log, "--policy", str(POLICY), "--hold-s", "6"),
                           capture_output=True, text=True, timeout=120, cwd=REPO, env=ENV)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = last_json(proc.stdout)
@@ -193,3 +196,43 @@ def test_dry_run_prints_preflight_and_plan_and_arms_nothing(fleet, mission_path,
     assert "arm and fly 3 drones?" in proc.stdout
     assert "not confirmed: nothing armed" in proc.stderr
     assert not log.exists()
+
+
+
+async def test_fly_holds_only_after_the_formation_held_for_success_hold_s(tmp_path):
+    """With ``training.success_hold_s`` 3 s (as missions/triangle.yaml ships) the runtime keeps flying the policy
+    until every drone has been inside the threshold for 10 periods in a row, and only then holds; the time to
+    formation is the start of that streak."""
+    import asyncio
+
+    import yaml
+    from swarmctl_testing import flying
+
+    raw = yaml.safe_load((REPO / "missions" / "triangle.yaml").read_text())
+    raw["name"] = "fly-hold-test"
+    raw["safety"] = {"telemetry_timeout_s": 4.0, "hold_grace_s": 3.0}
+    assert raw["training"]["success_hold_s"] == 3.0
+    mission_path = tmp_path / "fly-hold-test.yaml"
+    mission_path.write_text(yaml.safe_dump(raw))
+    fleet = await flying.start_surrogate_fleet(mission_path, tmp_path / "sitl", 8.0)
+    try:
+        log = tmp_path / "flight.jsonl"
+        proc = await asyncio.to_thread(
+            subprocess.run, fly_argv(mission_path, fleet.run_dir, log, "--policy", "greedy", "--hold-s", "1"),
+            capture_output=True, text=True, timeout=120, cwd=REPO, env=ENV)
+    finally:
+        await flying.close_fleet_checked(fleet)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = last_json(proc.stdout)
+    assert summary["outcome"] == "formed" and summary["landed"]
+    rec = read_flightlog(log)
+    inside = (np.linalg.norm(rec.pos_m - rec.targets_m[None], axis=-1) < rec.header["threshold_m"]).all(axis=1)
+    formed_t = next(e["t_s"] for e in rec.events if e["kind"] == "formed")
+    before = inside[rec.t_s <= formed_t + 1e-9]
+    run = 0
+    for x in before[::-1]:  # the streak of steps inside that ends at the "formed" event
+        if not x:
+            break
+        run += 1
+    assert run >= 10, f"held for only {run} steps before 'formed'"
+    assert not before[: -run].all() if len(before) > run else True

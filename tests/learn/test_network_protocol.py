@@ -9,28 +9,18 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from swarmctl_testing.reference import reference_module
 from torch import nn
 
 from swarmctl.learn.buffer import ReplayBuffer
 from swarmctl.learn.maddpg import MADDPG, MADDPGConfig
 from swarmctl.learn.networks import AgentNetwork
 
-_REF_PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "reference_maddpg.py"
-
-
-def _reference_module():
-    spec = importlib.util.spec_from_file_location("reference_maddpg", _REF_PATH)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["reference_maddpg"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+_reference_module = reference_module
 
 
 class ResidualLayerNorm(nn.Module):

@@ -17,7 +17,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
 
-from swarmctl.sim.dynamics import DynamicsParams, step_dynamics  # noqa: E402
+from swarmctl.sim.dynamics import DynamicsParams, make_stepper  # noqa: E402
 from swarmctl.sitl import surrogate_copter as sc  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
@@ -325,9 +325,12 @@ def test_bad_flags_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
     assert "--dynamics" in capsys.readouterr().err
 
 
-def test_horizontal_motion_is_the_surrogate_sims_dynamics() -> None:
-    """In GUIDED velocity flight the copter follows step_dynamics exactly, tick by tick."""
-    p = DynamicsParams(max_speed_m_s=2.0, max_accel_m_s2=3.0, time_constant_s=0.35, substeps=4, control_period_s=0.3)
+@pytest.mark.parametrize(("model", "delay_s"), [("lag", 0.0), ("guided", 0.0), ("guided", 0.15)])
+def test_horizontal_motion_is_the_surrogate_sims_dynamics(model: str, delay_s: float) -> None:
+    """In GUIDED velocity flight the copter follows the surrogate's stepper exactly, tick by tick: the mission's
+    model, its acceleration state, and its command delay (here 2 ticks)."""
+    p = DynamicsParams(max_speed_m_s=2.0, max_accel_m_s2=3.0, time_constant_s=0.35, substeps=4, control_period_s=0.3,
+                       model=model, delay_s=delay_s)
     c = sc.SurrogateCopter(home=sc.DEFAULT_HOME, sysid=1, instance=0, speedup=1.0, defaults=[], serials={},
                            boot_delay_s=0.0, dynamics=p)
     c.params.set("WPNAV_SPEED", 200)
@@ -336,9 +339,10 @@ def test_horizontal_motion_is_the_surrogate_sims_dynamics() -> None:
     s.guided_kind, s.guided_vel_enu_m_s, s.guided_vel_at_s = "vel", np.array([1.5, -2.5, 0.0]), 0.0
     pos, vel = np.zeros((1, 2)), np.zeros((1, 2))
     cmd = np.array([[1.5, -2.5]])
+    stepper = make_stepper(p, (1,))
     t = 0.0
     for _ in range(3):  # three control periods of four substeps each
-        pos, vel = step_dynamics(pos, vel, cmd, p)
+        stepper.step(pos, vel, cmd)
         for _ in range(p.substeps):
             c.tick(c.tick_s, t)
             t += c.tick_s
