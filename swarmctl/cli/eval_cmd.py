@@ -111,7 +111,9 @@ def eval_cmd(
 
 
 def export_cmd(
-    policy: Annotated[str | None, policy_option("A .pt checkpoint, a run directory or a .npz.")] = None,
+    policy: Annotated[str | None, typer.Option(
+        "--policy", help="The trained policy: a .pt checkpoint, a run directory (its final.pt) or a .npz.",
+        show_default=False)] = None,
     checkpoint: CheckpointOption = None,
     out: Annotated[Path | None, typer.Option("--out", help="Output .npz (default: policy.npz next to it).")] = None,
     mission: Annotated[
