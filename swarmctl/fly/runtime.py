@@ -44,6 +44,7 @@ from swarmctl.safety.rules import (
     min_separation_m,
     shield_horizon_s,
 )
+from swarmctl.safety.shielded import counts_as_intervention
 from swarmctl.safety.watchdog import Watchdog, stall_timeout_wall_s
 from swarmctl.telemetry.flightlog import FlightLog
 from swarmctl.telemetry.sink import NullSink, TelemetrySink
@@ -360,8 +361,8 @@ class _Flight:
             horizon_s = shield_horizon_s(self.params, last_step_s)
             verdict, self.state = evaluate(self.state, snap, proposed, now, self.params, self._operator_commands(),
                                            horizon_s)
-            if verdict.action == Action.FLY and verdict.trips:
-                self.result.shield_interventions += 1
+            if verdict.action == Action.FLY and counts_as_intervention([t.monitor for t in verdict.trips]):
+                self.result.shield_interventions += 1  # geofence or separation; a speed clamp alone is not one
             elif verdict.action == Action.HOLD and verdict.trips:
                 # One summary line per (monitor, drones) while the hold lasts; every step's numbers are in the log.
                 for trip in verdict.trips:

@@ -318,21 +318,34 @@ def separation_shield(
 
 
 def geofence_shield(
-    pos_m: np.ndarray, cmd_m_s: np.ndarray, p: SafetyParams, horizon_s: float | None = None
+    pos_m: np.ndarray, cmd_m_s: np.ndarray, p: SafetyParams, horizon_s: float | None = None,
+    vel_m_s: np.ndarray | None = None,
 ) -> tuple[np.ndarray, tuple[Trip, ...]]:
-    """Remove the outward part of any command that would take a drone past the fence (less a margin) within
-    ``horizon_s`` (default: one control period). Motion back inside is always allowed.
+    """Remove the outward part of any command that would take a drone past the fence (less a margin): flown for
+    ``horizon_s`` (default: one control period), then braked to a stop. Motion back inside is always allowed.
+
+    The stop is not instant: the next command may take ``command_latency_s`` to arrive, and the velocity loop
+    lags and decelerates at most at ``max_accel_m_s2`` (the separation shield's ``_brake_m``, per axis), from the
+    larger outward speed of the command and, when given, the measured velocity. With ArduCopter's jerk-limited
+    deceleration a copter at 2 m/s coasts about 1.6 m after a stop command (docs/surrogate.md): without the
+    braking distance the shield let a copter at speed cross the fence.
 
     Shapes:
-        pos_m, cmd_m_s: (A, 2). Returns the shielded commands (A, 2) and the trips.
+        pos_m, cmd_m_s, vel_m_s: (A, 2). Returns the shielded commands (A, 2) and the trips.
     """
     lo = np.asarray(p.fence_min_m) + p.fence_margin_m
     hi = np.asarray(p.fence_max_m) - p.fence_margin_m
     horizon_s = p.control_period_s if horizon_s is None else max(horizon_s, p.control_period_s)
+    vel = np.zeros_like(cmd_m_s) if vel_m_s is None else np.nan_to_num(np.asarray(vel_m_s, dtype=np.float64))
+    lag_s = p.command_latency_s + p.time_constant_s
+    v_up = np.maximum(np.maximum(cmd_m_s, vel), 0.0)  # outward speeds toward the high and the low side
+    v_dn = np.maximum(np.maximum(-cmd_m_s, -vel), 0.0)
+    brake_up = v_up * lag_s + v_up**2 / (2.0 * p.max_accel_m_s2)
+    brake_dn = v_dn * lag_s + v_dn**2 / (2.0 * p.max_accel_m_s2)
     pred = pos_m + cmd_m_s * horizon_s
     cmd = np.array(cmd_m_s, dtype=np.float64, copy=True)
-    out_lo = (pred < lo) & (cmd < 0)
-    out_hi = (pred > hi) & (cmd > 0)
+    out_lo = (pred - brake_dn < lo) & (cmd < 0)
+    out_hi = (pred + brake_up > hi) & (cmd > 0)
     cmd[out_lo | out_hi] = 0.0
     trips = tuple(
         Trip("geofence", f"uav_{i} would leave the fence (margin {p.fence_margin_m:g} m): outward command removed", (int(i),))
@@ -466,7 +479,7 @@ def evaluate(
     # Where the drones are now, not where their (up to telemetry_timeout_s old) samples say they were.
     pos = np.asarray(snapshot.pos_m, dtype=np.float64) + vel * np.clip(age_s, 0.0, p.telemetry_timeout_s)[:, None]
     last = state.last_cmd_m_s if state.last_cmd_m_s is not None and state.last_cmd_m_s.shape == (a, 2) else None
-    cmd, gt = geofence_shield(pos, cmd, p, horizon_s)
+    cmd, gt = geofence_shield(pos, cmd, p, horizon_s, vel)
     trips.extend(gt)
     cmd, st = separation_shield(pos, vel, cmd, p, horizon_s, last)
     trips.extend(st)

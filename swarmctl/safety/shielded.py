@@ -64,8 +64,11 @@ class ShieldedWorld:
         v = 2.5 * params.max_speed_m_s
         brake = v * (params.command_latency_s + params.time_constant_s) + v**2 / (2.0 * params.max_accel_m_s2)
         self._pair_radius_m = params.min_separation_m + brake + v * self.horizon_s
-        self._fence_lo = np.asarray(params.fence_min_m) + params.fence_margin_m + params.max_speed_m_s * self.horizon_s
-        self._fence_hi = np.asarray(params.fence_max_m) - params.fence_margin_m - params.max_speed_m_s * self.horizon_s
+        vf = 1.25 * params.max_speed_m_s  # a drone's outward speed: the clamped command, or a measured velocity
+        fence_reach = (vf * self.horizon_s + vf * (params.command_latency_s + params.time_constant_s)
+                       + vf**2 / (2.0 * params.max_accel_m_s2))
+        self._fence_lo = np.asarray(params.fence_min_m) + params.fence_margin_m + fence_reach
+        self._fence_hi = np.asarray(params.fence_max_m) - params.fence_margin_m - fence_reach
 
     @property
     def num_envs(self) -> int:
@@ -107,7 +110,7 @@ class ShieldedWorld:
         flat = np.asarray(cmd_m_s, dtype=np.float64).reshape(e * a, 2)
         cmd[...] = clamp_speed(flat, p.max_speed_m_s).reshape(e, a, 2)
         for i in np.flatnonzero(self._near(pos)):
-            c, gt = geofence_shield(pos[i], cmd[i], p, self.horizon_s)
+            c, gt = geofence_shield(pos[i], cmd[i], p, self.horizon_s, vel[i])
             c, st = separation_shield(pos[i], vel[i], c, p, self.horizon_s, self._last_cmd[i])
             if gt or st:
                 self.interventions[i] += 1

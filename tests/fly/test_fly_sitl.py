@@ -28,7 +28,9 @@ pytestmark = [
 
 
 async def start_real_fleet(tmp_path: Path):  # (Mission, Path, SitlFleet)
-    return await flying.start_real_fleet(tmp_path, 5.0)
+    """The runtime tests fly a fixed first-wave policy file and greedy: the formation counts at the first step
+    inside (the paper's rule), as in tests/fly/conftest.py."""
+    return await flying.start_real_fleet(tmp_path, 5.0, success_hold_s=0.0)
 
 
 def fly(mission_path: Path, run_dir: Path, log: Path, *args: str) -> dict:
@@ -45,7 +47,7 @@ async def test_fly_triangle_on_real_arducopter_sitl(tmp_path: Path) -> None:
     mission, mission_path, fleet = await start_real_fleet(tmp_path)
     try:
         log = tmp_path / "flight.jsonl"
-        summary = fly(mission_path, fleet.run_dir, log, "--policy", str(POLICY), "--hold-s", "3")
+        summary = fly(mission_path, fleet.run_dir, log, "--policy", str(POLICY), "--hold-s", "6")
         assert summary["outcome"] == "formed" and summary["landed"]
         rec = read_flightlog(log)
         assert rec.min_separation_m.min() >= mission.safety.min_separation_m

@@ -310,3 +310,39 @@ def test_head_on_with_late_telemetry_late_commands_and_slow_loop_keeps_separatio
     # 1 cm: the shield lets a pair creep up to exactly min_separation_m, and the first period, longer than any
     # before it, is predicted short (seen: 2 mm). Before the latency-aware margin this case reached 0.955 m.
     assert closest >= P.min_separation_m - 0.01, closest
+
+
+def test_the_fence_shield_leaves_room_to_brake() -> None:
+    """A copter 1.8 m inside the fence at 2 m/s outward: one more period of the command, then the stop takes
+    the latency, the lag and the deceleration (about 2 m at these constants), so the outward command goes now."""
+    from swarmctl.safety.rules import geofence_shield
+
+    x = P.fence_max_m[0] - 1.8
+    pos, cmd, vel = np.array([[x, 0.0]]), np.array([[2.0, 0.0]]), np.array([[2.0, 0.0]])
+    out, trips = geofence_shield(pos, cmd, P, None, vel)
+    assert out[0, 0] == 0.0 and [t.monitor for t in trips] == ["geofence"]
+    far = np.array([[P.fence_max_m[0] - 6.0, 0.0]])
+    assert geofence_shield(far, cmd, P, None, vel)[0][0, 0] == 2.0  # far inside: untouched
+    back, _ = geofence_shield(pos, -cmd, P, None, vel)  # inward is always allowed, even while moving out
+    assert back[0, 0] == -2.0
+
+
+def test_a_guided_copter_flying_at_the_fence_through_the_monitor_stays_inside() -> None:
+    """Closed loop with the fitted ArduCopter model (delay and jerk-limited braking): full speed toward the
+    fence, every command through ``evaluate``; the copter stops inside the fence."""
+    from swarmctl.sim.dynamics import make_stepper
+
+    dyn = DynamicsParams(2.0, 2.54, 0.46, 4, 0.3, "guided", 0.19)
+    p = SafetyParams(max_speed_m_s=2.0, min_separation_m=1.0, control_period_s=0.3, fence_min_m=(-10.0, -10.0),
+                     fence_max_m=(10.0, 10.0), telemetry_timeout_s=1.0, hold_grace_s=3.0, max_accel_m_s2=2.54,
+                     time_constant_s=0.46)
+    stepper = make_stepper(dyn, (1,))
+    pos, vel = np.array([[0.0, 0.0]]), np.zeros((1, 2))
+    state = MonitorState()
+    for k in range(80):
+        snap = SwarmSnapshot(pos.copy(), vel.copy(), np.full(1, k * 0.3), np.ones(1, dtype=bool))
+        verdict, state = evaluate(state, snap, np.array([[2.0, 0.0]]), k * 0.3, p)
+        assert not verdict.ends_flight, verdict.reasons
+        stepper.step(pos, vel, np.ascontiguousarray(verdict.cmd_m_s))
+        assert pos[0, 0] <= 10.0, f"crossed the fence at step {k}: x = {pos[0, 0]:.2f}"
+    assert pos[0, 0] > 5.0  # it did fly toward the fence
