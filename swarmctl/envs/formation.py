@@ -15,7 +15,7 @@ Semantics (docs/surrogate.md):
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -32,6 +32,9 @@ from swarmctl.sim.rewards import (
     near_radius,
     pairwise_distances,
 )
+
+if TYPE_CHECKING:
+    from swarmctl.mission import Mission
 
 START_MODES = ("fixed", "jitter", "random")
 _MAX_START_ROUNDS = 200
@@ -127,7 +130,7 @@ class FormationEnv:
 
     def __init__(
         self,
-        mission,  # noqa: ANN001 - a swarmctl.mission.Mission
+        mission: Mission,
         num_envs: int | None = None,
         world: World | None = None,
         threshold_m: float | None = None,

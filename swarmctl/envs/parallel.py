@@ -8,7 +8,7 @@ call ``reset()`` to start the next.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from gymnasium import spaces
@@ -16,6 +16,9 @@ from pettingzoo.utils.env import ParallelEnv
 
 from swarmctl.envs.formation import FormationEnv
 from swarmctl.envs.world import World
+
+if TYPE_CHECKING:
+    from swarmctl.mission import Mission
 
 
 class FormationParallelEnv(ParallelEnv):
@@ -33,7 +36,7 @@ class FormationParallelEnv(ParallelEnv):
 
     def __init__(
         self,
-        mission,  # noqa: ANN001 - a swarmctl.mission.Mission
+        mission: Mission,
         threshold_m: float | None = None,
         starts: str | None = None,
         seed: int | None = None,

@@ -14,6 +14,10 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from swarmctl.mission import Mission
 
 
 @dataclass(frozen=True)
@@ -28,7 +32,7 @@ class Stage:
     warmup_episodes: int
 
 
-def plan_stages(mission, curriculum: bool = True, max_episodes: int | None = None,  # noqa: ANN001
+def plan_stages(mission: Mission, curriculum: bool = True, max_episodes: int | None = None,
                 warmup_episodes: int | None = None) -> list[Stage]:
     """The stages to train.
 

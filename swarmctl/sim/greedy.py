@@ -17,10 +17,14 @@ The sum is clipped to max speed and divided by it to give a normalized action in
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from swarmctl.sim.rewards import as_complex
+
+if TYPE_CHECKING:
+    from swarmctl.mission import Mission
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,7 +48,7 @@ class GreedyParams:
     cannot stop at once: the velocity loop lags and is acceleration-limited)."""
 
     @classmethod
-    def from_mission(cls, mission, **overrides: float) -> GreedyParams:  # noqa: ANN001 - keeps pydantic out
+    def from_mission(cls, mission: Mission, **overrides: float) -> GreedyParams:
         values = {
             "max_speed_m_s": mission.dynamics.max_speed_m_s,
             "s2_m": mission.reward.s2_m,

@@ -14,8 +14,9 @@ Pure numpy/scipy: no I/O, no asyncio, no MAVLink. All times are vehicle seconds 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -303,7 +304,8 @@ def fit_dynamics(
     before_sims, _ = simulate(x_start)
     per_before, overall_before = rms_errors(records, before_sims)
 
-    def solve(fun, x0: np.ndarray, lo_: np.ndarray, hi_: np.ndarray):  # noqa: ANN001, ANN202
+    def solve(fun: Callable[[np.ndarray], np.ndarray], x0: np.ndarray, lo_: np.ndarray,
+              hi_: np.ndarray) -> Any:
         return least_squares(fun, np.clip(x0, lo_ + 1e-9, hi_ - 1e-9), bounds=(lo_, hi_), method="trf",
                              loss=loss, f_scale=f_scale_m_s, diff_step=1e-4, ftol=1e-6, xtol=1e-6,
                              max_nfev=max_nfev)
@@ -321,8 +323,10 @@ def fit_dynamics(
         delays += [d for d in np.round(np.arange(0.0, max_latency_s + 1e-9, 0.1), 6) if abs(d - start.delay_s) > 1e-9]
     for delay in delays:
         for guess in (start, initial_guess(records, start)):
-            sol = solve(lambda x3, d=delay: residual(np.append(x3, d)) if fit_latency else residual(x3),
-                        np.log(params_vector(guess)), lo[:3], hi[:3])
+            def at_delay(x3: np.ndarray, d: float = float(delay)) -> np.ndarray:
+                return residual(np.append(x3, d)) if fit_latency else residual(x3)
+
+            sol = solve(at_delay, np.log(params_vector(guess)), lo[:3], hi[:3])
             nfev += int(sol.nfev)
             if best is None or sol.cost < best.cost:
                 best, best_delay = sol, float(delay)
