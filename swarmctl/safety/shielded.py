@@ -27,6 +27,7 @@ from swarmctl.safety.rules import (
     separation_shield,
     shield_horizon_s,
 )
+from swarmctl.sim.rewards import pairwise_distances
 
 SHIELD_MONITORS = ("geofence", "separation")
 """The monitors whose trips count as shield interventions."""
@@ -94,12 +95,9 @@ class ShieldedWorld:
     def _near(self, pos: np.ndarray) -> np.ndarray:
         """Envs where a shield could act this period, (E,) bool."""
         near_fence = ((pos < self._fence_lo) | (pos > self._fence_hi)).any(axis=(1, 2))
-        a = pos.shape[1]
-        if a < 2:
+        if pos.shape[1] < 2:
             return np.asarray(near_fence)
-        d = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)
-        d[:, np.arange(a), np.arange(a)] = np.inf
-        return np.asarray(near_fence | (d.min(axis=(1, 2)) < self._pair_radius_m))
+        return np.asarray(near_fence | (pairwise_distances(pos).min(axis=(1, 2)) < self._pair_radius_m))
 
     def step(self, cmd_m_s: np.ndarray) -> None:
         """Clamp every command, shield the envs that need it, count interventions, step the world."""

@@ -282,6 +282,17 @@ class GuidedStepper:
         if not self.batch_shape:
             raise ValueError("GuidedStepper needs a batch shape, e.g. (E, A)")
         self._env_axis = (slice(None),) + (None,) * (len(self.batch_shape) - 1)
+        shape, f = self.batch_shape, np.float64
+        self._bufs = {n: np.empty(shape, dtype=f) for n in ("e", "lin", "root", "tmp", "c", "dan")}
+        self._cbufs = {n: np.empty(shape, dtype=np.complex128) for n in ("w", "da", "cw")}
+        self._gt = np.empty(shape, dtype=bool)
+        # 0-d constants of matching dtype: numpy converts Python scalars on every call.
+        self._c_inv_dt = np.array(f(1.0 / self.dt_s))
+        self._c_dt = np.array(np.complex128(self.dt_s))
+        self._c_tiny = np.array(f(1e-300))
+        self._c_zero = np.array(f(0.0))
+        self._c_one = np.array(f(1.0))
+        self._c_vmax = np.array(f(p.max_speed_m_s))
         e = self.batch_shape[0]
         self.set_env_params(np.full(e, p.max_accel_m_s2), np.full(e, p.time_constant_s), np.full(e, p.delay_s))
 
@@ -294,11 +305,16 @@ class GuidedStepper:
         ax = self._env_axis
         amax = np.asarray(max_accel_m_s2, dtype=np.float64)[ax]
         tau = np.asarray(time_constant_s, dtype=np.float64)[ax]
+        # (E, 1, ...) constants, broadcast over the drones
         self._amax = amax
+        self._amax_dt = amax * self.dt_s
         self._kp = 1.0 / tau
         self._jerk = amax / tau
         self._jerk_dt = self._jerk * self.dt_s
         self._gain = np.minimum(1.0, self.dt_s / tau)
+        self._c_lin = self._jerk / self._kp**2  # where the square-root controller leaves its linear part
+        self._c_two_j = 2.0 * self._jerk
+        self._c_j_lin = self._jerk * self._c_lin  # 2 J (e - lin / 2) = 2 J e - J lin
         d = np.asarray(delay_s, dtype=np.float64) / self.dt_s  # the delay in substeps, (E,)
         full = np.floor(d + 1e-9)
         frac = np.where(d - full > 1e-9, d - full, 0.0)
@@ -309,7 +325,7 @@ class GuidedStepper:
         # (the mean command over the substep, as sitl-identify's replay has it), each from `ago` periods back.
         self._ago = np.ceil((full[None, :] - j) / self.substeps).clip(min=0).astype(np.int64)  # (S, E)
         self._ago_b = np.ceil((full[None, :] + 1 - j) / self.substeps).clip(min=0).astype(np.int64)
-        self._frac = frac[self._env_axis] if self.batch_shape else frac
+        self._frac = frac[self._env_axis]
         self._has_frac = bool((frac > 0).any())
         self._uniform = bool((self._ago == self._ago[:, :1]).all() and (self._ago_b == self._ago_b[:, :1]).all())
         self._env_index = np.arange(len(d))
@@ -343,29 +359,8 @@ class GuidedStepper:
             b = h[(self._ptr - self._ago_b[j]) % per, self._env_index]
         return a + (b - a) * self._frac
 
-    def _buffers(self) -> None:
-        shape = self.batch_shape
-        f = np.float64
-        self._bufs = {n: np.empty(shape, dtype=f) for n in ("e", "lin", "root", "tmp", "c", "dan")}
-        self._cbufs = {n: np.empty(shape, dtype=np.complex128) for n in ("w", "da", "cw")}
-        self._gt = np.empty(shape, dtype=bool)
-        # 0-d or (E, 1, ...) constants of matching dtype: numpy converts Python scalars on every call.
-        j = self._jerk
-        self._c_two_j = 2.0 * j
-        self._c_j_lin = j * (j / self._kp**2)  # 2 J (e - lin / 2) = 2 J e - J lin
-        self._c_lin = j / self._kp**2
-        self._c_inv_dt = np.array(f(1.0 / self.dt_s))
-        self._c_dt = np.array(np.complex128(self.dt_s))
-        self._c_tiny = np.array(f(1e-300))
-        self._c_zero = np.array(f(0.0))
-        self._c_one = np.array(f(1.0))
-        self._c_vmax = np.array(f(self.p.max_speed_m_s))
-
     def step(self, pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray) -> None:
         """Advance ``pos_m`` and ``vel_m_s`` in place by one control period under command ``cmd_m_s``."""
-        if getattr(self, "_bufs_for", None) is not self._kp:
-            self._buffers()
-            self._bufs_for = self._kp
         b, cb = self._bufs, self._cbufs
         e, lin, root, tmp, c, dan = b["e"], b["lin"], b["root"], b["tmp"], b["c"], b["dan"]
         w, da, cw = cb["w"], cb["da"], cb["cw"]
@@ -385,7 +380,7 @@ class GuidedStepper:
             np.abs(w, out=e)
             if self.lag:
                 np.maximum(e, self._c_tiny, out=tmp)
-                np.divide(self._amax * self.dt_s, tmp, out=tmp)
+                np.divide(self._amax_dt, tmp, out=tmp)
                 np.minimum(tmp, self._gain, out=tmp)
                 np.multiply(w, tmp, out=da)
                 np.add(vel, da, out=vel)

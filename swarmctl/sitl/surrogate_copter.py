@@ -336,7 +336,7 @@ class SurrogateCopter:
         self._stepper: GuidedStepper | None = None
         self._stepper_key: tuple[float, float] | None = None
         self._delay_line: list[tuple[float, np.ndarray]] = []
-        self._delayed_cmd: np.ndarray | None = None
+        self._delayed_cmd = np.zeros((1, 2))  # before the first command is old enough: hover
         # Boot timeline in vehicle seconds, proportioned like ArduCopter 4.7.0-dev SITL at speedup 1 (measured,
         # docs/sitl.md): GPS fix 10 s, EKF origin 20 s, EKF using GPS 42 s, and the pre-arm bit with it
         # ("PreArm: Need Position Estimate" until then; 4.5.7 had set it earlier, at ~24 s).
@@ -855,11 +855,9 @@ class SurrogateCopter:
             return cmd_en
         line = self._delay_line
         line.append((now_s, cmd_en.copy()))
-        out = np.zeros((1, 2))
-        while line and line[0][0] <= now_s - delay_s + 1e-9:
-            out = line.pop(0)[1]
-            self._delayed_cmd = out
-        return self._delayed_cmd if self._delayed_cmd is not None else out
+        while line and line[0][0] <= now_s - delay_s + 1e-9:  # the newest command old enough is in force
+            self._delayed_cmd = line.pop(0)[1]
+        return self._delayed_cmd
 
     def tick(self, dt: float, now_s: float) -> None:
         """Advance the vehicle by ``dt`` vehicle seconds."""
