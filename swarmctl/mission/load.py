@@ -1,22 +1,140 @@
 """The one function that turns a mission file into a ``Mission``.
 
 Every way a file can be bad becomes one ``MissionError`` naming the file: unreadable, invalid YAML (with
-the line and column), or invalid fields (all of them at once, each with its dotted path such as
+the line and column), larger than 1 MiB, or invalid fields (all of them at once, each with its dotted path such as
 ``drones[2].start_m``).
+
+The YAML is read by ``MissionYamlLoader``, PyYAML's safe loader made strict for mission files: a key given twice
+in one mapping is an error (PyYAML keeps the last one silently), nesting deeper than ``MAX_DEPTH`` or aliases that
+expand past ``MAX_NODES`` nodes (a "billion laughs" file) are refused before anything is built, and a value
+Python can't build (a 5,000-digit integer, a 13th month) is an error at its line, not a traceback.
 """
 
 from __future__ import annotations
 
+import math
+import re
 from pathlib import Path
 from typing import Any
 
 import yaml
 from pydantic import ValidationError
+from yaml.composer import ComposerError
+from yaml.constructor import ConstructorError
 
 from swarmctl.errors import MissionError
 from swarmctl.mission.models import Mission
 
 FIELD_HINT = "see docs/missions.md for every field, or run `swarmctl mission schema`"
+MAX_DEPTH = 32
+"""Deepest nesting a mission file may have (a real one is 5 deep: mission > formation > targets_m > point > x)."""
+MAX_NODES = 100_000
+"""Most YAML nodes a mission file may have once aliases are expanded (254 drones take about 2,000)."""
+MAX_FILE_BYTES = 1 << 20
+"""Largest mission file read: 1 MiB (a resolved 254-drone mission is about 13 kB; pure-Python PyYAML parses on the
+order of 100 kB/s)."""
+
+_MERGE_TAG = "tag:yaml.org,2002:merge"
+
+
+class MissionYamlLoader(yaml.SafeLoader):
+    """PyYAML's ``SafeLoader`` made strict for mission files (see the module docstring).
+
+    It also reads ``5e-4`` and ``1.0e3`` as floats, as YAML 1.2 does: PyYAML's YAML 1.1 rules read a float
+    without a dot or without an exponent sign as a string, and a string is not a number in a mission.
+    """
+
+    _depth = 0
+
+    def compose_node(self, parent: yaml.Node | None, index: object) -> yaml.Node:
+        """Refuse nesting deeper than ``MAX_DEPTH`` before PyYAML's recursive composer runs out of stack."""
+        if self._depth >= MAX_DEPTH:
+            raise ComposerError(None, None, f"nested deeper than {MAX_DEPTH} levels", self.peek_event().start_mark)
+        self._depth += 1
+        try:
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def construct_document(self, node: yaml.Node) -> Any:
+        """Check the document's size with its aliases expanded, then build it."""
+        _check_expanded_size(node)
+        return super().construct_document(node)
+
+    def construct_object(self, node: yaml.Node, deep: bool = False) -> Any:
+        """Build one node; a value Python refuses (``ValueError``, ``OverflowError``) becomes a YAML error there."""
+        try:
+            return super().construct_object(node, deep=deep)
+        except (ValueError, OverflowError) as err:
+            raise ConstructorError(None, None, f"can't read this value ({err})", node.start_mark) from None
+
+    def construct_mapping(self, node: yaml.Node, deep: bool = False) -> dict[Any, Any]:
+        """A key given twice in one mapping is an error naming both lines (keys merged in with ``<<`` may be
+        overridden, which is what merging is for)."""
+        if isinstance(node, yaml.MappingNode):
+            first_line: dict[Any, int] = {}
+            for key_node, _ in node.value:
+                if key_node.tag == _MERGE_TAG:
+                    continue
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    if key in first_line:
+                        raise ConstructorError(None, None, f"duplicate key {key!r} (first given at line "
+                                               f"{first_line[key]})", key_node.start_mark)
+                    first_line[key] = key_node.start_mark.line + 1
+                except TypeError:  # an unhashable key: PyYAML's own check below reports it
+                    continue
+        return super().construct_mapping(node, deep=deep)
+
+
+MissionYamlLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9][0-9_]*)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."),
+)
+
+
+def _children(node: yaml.Node) -> list[yaml.Node]:
+    if isinstance(node, yaml.MappingNode):
+        return [n for pair in node.value for n in pair]
+    if isinstance(node, yaml.SequenceNode):
+        return list(node.value)
+    return []
+
+
+def _check_expanded_size(root: yaml.Node) -> None:
+    """Count the nodes and the depth of the document as the constructor would expand it (an alias counts its
+    whole target again), without expanding anything: iterative, memoized per node.
+
+    Raises:
+        ComposerError: more than ``MAX_NODES`` nodes, deeper than ``MAX_DEPTH``, or an alias inside its own anchor.
+    """
+    size: dict[int, int] = {}
+    depth: dict[int, int] = {}
+    open_nodes: set[int] = set()
+    stack: list[tuple[yaml.Node, bool]] = [(root, False)]
+    while stack:
+        node, children_done = stack.pop()
+        key = id(node)
+        if children_done:
+            kids = _children(node)
+            size[key] = 1 + sum(size[id(k)] for k in kids)
+            depth[key] = 1 + max((depth[id(k)] for k in kids), default=0)
+            open_nodes.discard(key)
+            if size[key] > MAX_NODES:
+                raise ComposerError(None, None, f"the document expands to more than {MAX_NODES} nodes "
+                                    "(through its aliases)", node.start_mark)
+            if depth[key] > MAX_DEPTH:
+                raise ComposerError(None, None, f"the document nests deeper than {MAX_DEPTH} levels "
+                                    "(through its aliases)", node.start_mark)
+            continue
+        if key in size:
+            continue
+        if key in open_nodes:
+            raise ComposerError(None, None, "an alias refers to a node that contains it", node.start_mark)
+        open_nodes.add(key)
+        stack.append((node, True))
+        stack.extend((k, False) for k in _children(node) if id(k) not in size)
 
 
 def format_loc(loc: tuple[int | str, ...]) -> str:
@@ -30,6 +148,19 @@ def format_loc(loc: tuple[int | str, ...]) -> str:
     return out or "(top level)"
 
 
+def yaml_repr(value: object) -> str:
+    """A value as a mission file spells it: ``.inf``, ``-.inf``, ``.nan``, ``true``, or Python's repr."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float) and not math.isfinite(value):
+        return ".nan" if math.isnan(value) else (".inf" if value > 0 else "-.inf")
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+_BOUND_ERRORS = ("greater_than", "greater_than_equal", "less_than", "less_than_equal", "finite_number")
+
+
 def validation_lines(err: ValidationError) -> list[str]:
     """One ``path: message`` line per field error, in file order."""
     lines = []
@@ -37,8 +168,17 @@ def validation_lines(err: ValidationError) -> list[str]:
         # Drop pydantic's tagged-union / function-name noise from the path.
         loc = tuple(p for p in e["loc"] if not (isinstance(p, str) and ("[" in p or p.startswith("function-"))))
         msg = e["msg"].removeprefix("Value error, ")
+        value = e.get("input")
         if e["type"] == "extra_forbidden":
             msg = "unknown field (check the spelling)"
+        elif e["type"] in ("float_type", "int_type") and isinstance(value, bool):
+            msg = f"{msg}: {yaml_repr(value)} is a boolean, not a number"
+        elif e["type"] == "bool_type" and isinstance(value, int | float):
+            msg = f"{msg}: write true or false, not {yaml_repr(value)}"
+        elif e["type"] in ("float_type", "int_type") and isinstance(value, str):
+            msg = f"{msg}, got the string {yaml_repr(value)}"
+        elif e["type"] in _BOUND_ERRORS:
+            msg = f"{msg}, got {yaml_repr(value)}"
         lines.append(f"{format_loc(loc)}: {msg}")
     return lines
 
@@ -60,6 +200,29 @@ def mission_from_dict(data: Any, source: str = "<mission>") -> Mission:
         ) from None
 
 
+def parse_mission_yaml(text: str, source: str = "<mission>") -> Any:
+    """Parse mission YAML with ``MissionYamlLoader`` (the data, not yet validated); errors name ``source``.
+
+    Raises:
+        MissionError: invalid YAML, a duplicate key, too deep or too large, or a value that can't be built.
+    """
+    loader = MissionYamlLoader(text)
+    try:
+        return loader.get_single_data()
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(err, "problem", None) or str(err)
+        raise MissionError(f"{source}: invalid YAML{where}: {problem}", hint="fix the YAML there") from None
+    finally:
+        loader.dispose()
+
+
+def mission_from_yaml(text: str, source: str = "<mission>") -> Mission:
+    """Parse and validate mission YAML text; errors name ``source``."""
+    return mission_from_dict(parse_mission_yaml(text, source), source=source)
+
+
 def load_mission(path: str | Path) -> Mission:
     """Read and validate a mission YAML file.
 
@@ -68,21 +231,19 @@ def load_mission(path: str | Path) -> Mission:
     """
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        with p.open("rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)
+        if len(raw) > MAX_FILE_BYTES:
+            raise MissionError(f"{p}: the file is larger than {MAX_FILE_BYTES >> 20} MiB; it can't be a mission",
+                               hint="check the path; a mission file is a few kilobytes of YAML")
+        text = raw.decode("utf-8")
     except FileNotFoundError:
         raise MissionError(f"{p}: no such mission file", hint="check the path; shipped missions are in missions/") from None
     except IsADirectoryError:
         raise MissionError(f"{p}: is a directory, not a mission file") from None
     except (OSError, UnicodeDecodeError) as err:
         raise MissionError(f"{p}: can't read the mission file ({err})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        problem = getattr(err, "problem", None) or str(err)
-        raise MissionError(f"{p}: invalid YAML{where}: {problem}", hint="fix the YAML syntax there") from None
-    return mission_from_dict(data, source=str(p))
+    return mission_from_yaml(text, source=str(p))
 
 
 def dump_mission(mission: Mission) -> str:

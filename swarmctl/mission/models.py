@@ -3,6 +3,12 @@
 A mission file (YAML) becomes a ``Mission`` in exactly one function, ``swarmctl.mission.load.load_mission``.
 Nothing past it sees a dict. Every field carries its unit in its name; the mission frame is ENU metres
 (x east, y north) about ``origin``. The reference for every field is ``docs/missions.md``.
+
+Every number in a mission is finite (the models' ``allow_inf_nan=False``) and strictly typed: a number field is
+a ``Real``, ``Coord`` or ``Count`` (a YAML ``true`` is not 1, a quoted ``"5"`` is not 5) and a switch is a
+``Flag`` (1 is not ``true``); ints are fine where a float is expected. Each field also has a range that a copter
+can fly, so nothing past the loader sees NaN, infinity or an absurd value. The limits are the constants below;
+``docs/missions.md`` lists each field's.
 """
 
 from __future__ import annotations
@@ -14,29 +20,107 @@ from functools import cached_property
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from annotated_types import Ge, Gt, Le
+from pydantic import BaseModel, ConfigDict, Field, Strict, model_validator
 
 from swarmctl.mission.formations import resolve_targets
 
-Vec2 = tuple[float, float]
+# -- limits: what a copter swarm can physically fly (docs/missions.md lists each field's) --------------------
+MAX_DRONES = 254
+"""Drone i has MAVLink sysid i + 1, and sysids are 1..255 with 255 the ground station's by convention."""
+MAX_COORD_M = 10_000.0
+"""Mission-frame coordinates (starts, targets, arena, geofence) and lengths stay within 10 km of the origin:
+far beyond visual line of sight, and where the flat ENU frame is still accurate to centimetres."""
+MAX_ALTITUDE_M = 120.0
+"""Flight altitude above the origin: 120 m (400 ft) is the legal ceiling for small drones in the EU, UK, US
+(FAA Part 107) and many other countries."""
+ORIGIN_ALT_RANGE_M = (-500.0, 9_000.0)
+"""Origin altitude (WGS-84): from the Dead Sea shore (-430 m) to above Everest (8,849 m)."""
+CONTROL_PERIOD_RANGE_S = (0.01, 5.0)
+"""A policy step: 100 Hz (faster than a MAVLink velocity target is useful) to one step per 5 s."""
+MAX_SPEED_M_S = 30.0
+"""Horizontal speed: ArduCopter's WPNAV_SPEED tops out at 20 m/s; 30 m/s leaves a margin above it."""
+MAX_ACCEL_M_S2 = 20.0
+"""Horizontal acceleration: about 2 g, well above what a multicopter's WPNAV_ACCEL is set to."""
+TIME_CONSTANT_RANGE_S = (0.005, 20.0)
+"""The velocity loop's time constant: the range ``swarmctl sitl-identify`` searches (its fits always load)."""
+MAX_DELAY_S = 2.0
+"""Command-to-motion latency: a link slower than 2 s is not one a formation can be flown over."""
+MAX_SEPARATION_M = 100.0
+"""Separation and collision distances (min_separation_m, s1_m, s2_m)."""
+MAX_JITTER_M = 100.0
+"""Half-width of the start jitter."""
+MAX_NOISE = 10.0
+"""Standard deviation of observation noise, metres or m/s: a GPS that bad cannot hold a formation."""
+MAX_TELEMETRY_TIMEOUT_S = 60.0
+"""Stale telemetry: flying blind for more than a minute is not a timeout."""
+MAX_GRACE_S = 600.0
+"""Hover time before landing after a hold: 10 minutes, about a multicopter's reserve."""
+MAX_COMMAND_WINDOW_S = 600.0
+"""Age (or clock skew) of a signed operator command: beyond 10 minutes it is a replay, not a late command."""
+MAX_SIGMA = 10.0
+"""Exploration noise standard deviation, action units (actions are in [-1, 1], so 10 is pure noise)."""
+MAX_HOLD_S = 3_600.0
+"""Hold times and windows measured in seconds (an hour; a battery lasts well under one)."""
+MAX_REWARD = 1e6
+"""Magnitude of any reward coefficient (unitless): far beyond any useful scale, and finite in float32 sums."""
+MAX_EPISODES = 1_000_000
+"""Episode counts (stage limits, windows, warm-up, decay)."""
+MAX_STEPS = 100_000
+"""Control periods in one episode (8 hours at 0.3 s)."""
+MAX_ENVS = 4_096
+"""Surrogate envs collected from in parallel."""
+MAX_BATCH = 65_536
+"""Minibatch size."""
+MAX_TRANSITIONS = 10_000_000
+"""Replay buffer capacity and warm-up transitions."""
+MAX_WIDTH = 4_096
+"""Width of a hidden layer."""
+MAX_LAYERS = 16
+"""Hidden layers per network."""
+MAX_SEED = 2**32 - 1
+"""Seeds are 0..2^32-1 (numpy's SeedSequence refuses negative ones)."""
+MAX_QUEUE = 1_000_000
+"""Telemetry publisher queue bound, messages."""
+MAX_STAGES = 100
+"""Curriculum stages."""
+
+Real = Annotated[float, Strict()]
+"""A finite number (an int is fine; a bool or a string is not). Fields add their own range with ``Field``."""
+Count = Annotated[int, Strict()]
+"""A whole number (not a bool, not 3.0). Fields add their own range with ``Field``."""
+Flag = Annotated[bool, Strict()]
+"""A switch: YAML true/false (yes/no), never a number."""
+Coord = Annotated[float, Strict(), Ge(-MAX_COORD_M), Le(MAX_COORD_M)]
+"""One mission-frame coordinate, metres, within ``MAX_COORD_M`` of the origin."""
+Vec2 = tuple[Coord, Coord]
+Accel = Annotated[float, Strict(), Gt(0), Le(MAX_ACCEL_M_S2)]
+"""An acceleration, m/s^2 (a randomize range's end)."""
+TimeConstant = Annotated[float, Strict(), Ge(TIME_CONSTANT_RANGE_S[0]), Le(TIME_CONSTANT_RANGE_S[1])]
+"""A velocity-loop time constant, seconds (a randomize range's end)."""
+Delay = Annotated[float, Strict(), Ge(0), Le(MAX_DELAY_S)]
+"""A command delay, seconds (a randomize range's end)."""
+Width = Annotated[int, Strict(), Ge(1), Le(MAX_WIDTH)]
+"""A hidden layer's width."""
 ObservationMode = Literal["joint", "local", "relative"]
 StartMode = Literal["fixed", "jitter", "random"]
 
 
 class Frozen(BaseModel):
-    """Base for every mission model: immutable, unknown keys are errors, docstrings become descriptions."""
+    """Base for every mission model: immutable, unknown keys are errors, every float finite, docstrings become
+    descriptions."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True)
+    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True, allow_inf_nan=False)
 
 
 class Origin(Frozen):
     """The geodetic origin of the mission frame (WGS-84)."""
 
-    lat_deg: Annotated[float, Field(ge=-90, le=90)]
+    lat_deg: Annotated[Real, Field(ge=-90, le=90)]
     """Latitude of the mission frame's origin, degrees north."""
-    lon_deg: Annotated[float, Field(ge=-180, le=180)]
+    lon_deg: Annotated[Real, Field(ge=-180, le=180)]
     """Longitude of the mission frame's origin, degrees east."""
-    alt_m: float = 0.0
+    alt_m: Real = Field(default=0.0, ge=ORIGIN_ALT_RANGE_M[0], le=ORIGIN_ALT_RANGE_M[1])
     """Altitude of the origin above the WGS-84 ellipsoid (AMSL in SITL's --home), metres."""
 
 
@@ -57,17 +141,17 @@ class FormationSpec(Frozen):
     """Explicit target points [x, y] (mission frame, metres), one per drone. Excludes ``shape``."""
     shape: Literal["triangle", "line", "circle", "grid"] | None = None
     """A generated shape instead of ``targets_m``: triangle (3 drones), line, circle (regular polygon), grid."""
-    circumradius_m: float | None = Field(default=None, gt=0)
+    circumradius_m: Real | None = Field(default=None, gt=0, le=MAX_COORD_M)
     """triangle/circle: distance from the centre to every slot, metres."""
-    side_m: float | None = Field(default=None, gt=0)
+    side_m: Real | None = Field(default=None, gt=0, le=MAX_COORD_M)
     """triangle/circle: side length of the regular polygon, metres (alternative to ``circumradius_m``)."""
-    spacing_m: float | None = Field(default=None, gt=0)
+    spacing_m: Real | None = Field(default=None, gt=0, le=MAX_COORD_M)
     """line/grid: distance between neighbouring slots, metres."""
-    columns: int | None = Field(default=None, ge=1)
+    columns: Count | None = Field(default=None, ge=1, le=MAX_DRONES)
     """grid: number of columns (default: ceil(sqrt(n)))."""
     center_m: Vec2 = (0.0, 0.0)
     """Centre of the generated shape in the mission frame, metres."""
-    rotation_deg: float = 0.0
+    rotation_deg: Real = Field(default=0.0, ge=-360, le=360)
     """Counter-clockwise rotation of the generated shape about its centre, degrees. At 0 a triangle or
     circle has a vertex due south of the centre (the paper's (0, -5))."""
     assignment: Literal["fixed", "optimal"] = "fixed"
@@ -89,13 +173,13 @@ class FormationSpec(Frozen):
 class Bounds(Frozen):
     """An axis-aligned rectangle in the mission frame."""
 
-    x_min_m: float = -10.0
+    x_min_m: Coord = -10.0
     """West edge, metres."""
-    x_max_m: float = 10.0
+    x_max_m: Coord = 10.0
     """East edge, metres."""
-    y_min_m: float = -10.0
+    y_min_m: Coord = -10.0
     """South edge, metres."""
-    y_max_m: float = 10.0
+    y_max_m: Coord = 10.0
     """North edge, metres."""
 
     @model_validator(mode="after")
@@ -120,7 +204,7 @@ class Bounds(Frozen):
 class ArenaSpec(Bounds):
     """The area the drones may use: the boundary penalty, and the default geofence."""
 
-    terminate_on_exit: bool = False
+    terminate_on_exit: Flag = False
     """End the episode (as terminated) when a drone leaves the arena, besides the penalty."""
 
 
@@ -129,23 +213,23 @@ class RandomizationSpec(Frozen):
     these ranges at each of its episode starts, and its observations get Gaussian noise. Off by default (each
     range ``None``: the ``dynamics:`` value itself). See docs/surrogate.md."""
 
-    max_accel_m_s2: tuple[float, float] | None = None
+    max_accel_m_s2: tuple[Accel, Accel] | None = None
     """Range (low, high) of ``max_accel_m_s2``, m/s^2."""
-    time_constant_s: tuple[float, float] | None = None
+    time_constant_s: tuple[TimeConstant, TimeConstant] | None = None
     """Range of ``time_constant_s`` (the guided model's accel / jerk), seconds."""
-    delay_s: tuple[float, float] | None = None
+    delay_s: tuple[Delay, Delay] | None = None
     """Range of ``delay_s``, seconds."""
-    obs_noise_m: float = Field(default=0.0, ge=0)
+    obs_noise_m: Real = Field(default=0.0, ge=0, le=MAX_NOISE)
     """Standard deviation of the noise added to observed positions (dx, dy), metres (GPS/EKF jitter)."""
-    obs_noise_m_s: float = Field(default=0.0, ge=0)
+    obs_noise_m_s: Real = Field(default=0.0, ge=0, le=MAX_NOISE)
     """Standard deviation of the noise added to observed velocities, m/s."""
 
     @model_validator(mode="after")
     def _ranges(self) -> RandomizationSpec:
         for name in ("max_accel_m_s2", "time_constant_s", "delay_s"):
             r = getattr(self, name)
-            if r is not None and not (0 <= r[0] <= r[1] and (name == "delay_s" or r[0] > 0)):
-                raise ValueError(f"{name} must be a range [low, high] with 0 < low <= high (delay: 0 <= low), got {list(r)}")
+            if r is not None and not r[0] <= r[1]:
+                raise ValueError(f"{name} must be a range [low, high] with low <= high, got {list(r)}")
         return self
 
     @property
@@ -166,18 +250,18 @@ class DynamicsSpec(Frozen):
     """``guided``: ArduCopter's position-controller shaping of a velocity target (square-root controller,
     acceleration and jerk limits, acceleration as state) behind a command delay; ``lag``: an
     acceleration-limited first-order lag (the first wave's model). docs/surrogate.md has both."""
-    max_speed_m_s: float = Field(default=2.0, gt=0)
+    max_speed_m_s: Real = Field(default=2.0, gt=0, le=MAX_SPEED_M_S)
     """Horizontal speed at action magnitude 1 per axis (the action is scaled by this), and the speed cap. The
     surrogate also caps at ``safety.max_speed_m_s``, as the flight's clamp does."""
-    max_accel_m_s2: float = Field(default=2.54, gt=0)
+    max_accel_m_s2: Real = Field(default=2.54, gt=0, le=MAX_ACCEL_M_S2)
     """Acceleration limit of the velocity loop, m/s^2 (ArduCopter: ``WPNAV_ACCEL`` / ``WP_ACC``)."""
-    time_constant_s: float = Field(default=0.46, gt=0)
+    time_constant_s: Real = Field(default=0.46, ge=TIME_CONSTANT_RANGE_S[0], le=TIME_CONSTANT_RANGE_S[1])
     """``lag``: time constant of the first-order lag. ``guided``: the shaping's time constant ``accel / jerk``
     (ArduCopter: ``WPNAV_ACCEL / PSC_JERK_XY``), so the jerk limit is ``max_accel_m_s2 / time_constant_s``."""
-    delay_s: float = Field(default=0.19, ge=0, le=2.0)
+    delay_s: Real = Field(default=0.19, ge=0, le=MAX_DELAY_S)
     """Time from sending a velocity command to the copter acting on it, seconds (link, scheduling and
     telemetry latency, as ``sitl-identify`` measures it from setpoint to telemetry)."""
-    substeps: int = Field(default=4, ge=1, le=100)
+    substeps: Count = Field(default=4, ge=1, le=100)
     """Integration substeps per control period."""
     randomize: RandomizationSpec = Field(default_factory=RandomizationSpec)
     """Domain randomization for training (off by default)."""
@@ -186,34 +270,34 @@ class DynamicsSpec(Frozen):
 class RewardSpec(Frozen):
     """Coefficients of the paper's shaped reward table. The paper gives no values; these are swarmctl's own."""
 
-    c1: float = Field(default=0.1, ge=0)
+    c1: Real = Field(default=0.1, ge=0, le=MAX_REWARD)
     """Target distance term: reward -c1 * (|dx| + |dy|) per step (metres)."""
-    c2: float = Field(default=2.0, ge=0)
+    c2: Real = Field(default=2.0, ge=0, le=MAX_REWARD)
     """Collision term slope (a magnitude): for s2 < d_ij < s1 each drone of the pair gets -c2 * (s1 - d_ij).
     The paper's Eq. 1 writes c2 * (s1 - d_ij); with c2 >= 0 that is a penalty only if applied with a minus."""
-    s1_m: float = Field(default=1.5, gt=0)
+    s1_m: Real = Field(default=1.5, gt=0, le=MAX_SEPARATION_M)
     """Distance at which pairwise repulsion starts, metres."""
-    s2_m: float = Field(default=0.5, gt=0)
+    s2_m: Real = Field(default=0.5, gt=0, le=MAX_SEPARATION_M)
     """Collision distance, metres: d_ij <= s2 is a crash and terminates the episode."""
-    r_crash: float = Field(default=50.0, ge=0)
+    r_crash: Real = Field(default=50.0, ge=0, le=MAX_REWARD)
     """Crash penalty (subtracted), per drone of the colliding pair."""
-    r_done: float = Field(default=20.0, ge=0)
+    r_done: Real = Field(default=20.0, ge=0, le=MAX_REWARD)
     """Formation success bonus, per drone inside d_done (d_done is the curriculum stage's threshold)."""
-    r_bound: float = Field(default=5.0, ge=0)
+    r_bound: Real = Field(default=5.0, ge=0, le=MAX_REWARD)
     """Boundary penalty (subtracted) per step a drone is outside the arena."""
-    near_radius_m: float | None = Field(default=None, gt=0)
+    near_radius_m: Real | None = Field(default=None, gt=0, le=MAX_COORD_M)
     """Radius of the 'near target' zone for the near term; None means the stage's d_done."""
-    near_enter: float = 1.0
+    near_enter: Real = Field(default=1.0, ge=-MAX_REWARD, le=MAX_REWARD)
     """Near term: reward on the step a drone enters the near zone."""
-    near_stay: float = 0.2
+    near_stay: Real = Field(default=0.2, ge=-MAX_REWARD, le=MAX_REWARD)
     """Near term: reward per step a drone stays inside the near zone."""
-    near_leave: float = -1.0
+    near_leave: Real = Field(default=-1.0, ge=-MAX_REWARD, le=MAX_REWARD)
     """Near term: reward on the step a drone leaves the near zone (negative)."""
-    progress_improving: float = 0.05
+    progress_improving: Real = Field(default=0.05, ge=-MAX_REWARD, le=MAX_REWARD)
     """Progress term: reward when the distance to target shrank this step."""
-    progress_worsening: float = -0.05
+    progress_worsening: Real = Field(default=-0.05, ge=-MAX_REWARD, le=MAX_REWARD)
     """Progress term: reward when the distance to target grew this step (negative)."""
-    c_settle: float = Field(default=0.0, ge=0)
+    c_settle: Real = Field(default=0.0, ge=0, le=MAX_REWARD)
     """Settle term (swarmctl's addition; 0, the paper, turns it off): reward -c_settle * speed (m/s) per step
     while a drone is within the stage's d_done, so arriving slowly and staying put pays."""
 
@@ -227,13 +311,13 @@ class RewardSpec(Frozen):
 class StageSpec(Frozen):
     """One curriculum stage."""
 
-    threshold_m: float = Field(gt=0)
+    threshold_m: Real = Field(gt=0, le=MAX_COORD_M)
     """Success radius d_done of this stage, metres: every drone within it at once is a success."""
-    max_episodes: int = Field(default=600, ge=1)
+    max_episodes: Count = Field(default=600, ge=1, le=MAX_EPISODES)
     """Episodes after which the stage ends even if it has not converged (recorded as not converged)."""
-    success_window: int = Field(default=20, ge=1)
+    success_window: Count = Field(default=20, ge=1, le=MAX_EPISODES)
     """Episodes in the sliding window the promotion rule looks at."""
-    promote_success_rate: float = Field(default=0.9, gt=0, le=1)
+    promote_success_rate: Real = Field(default=0.9, gt=0, le=1)
     """Promote when the success rate over the window reaches this."""
 
 
@@ -243,9 +327,10 @@ class CurriculumSpec(Frozen):
     stages: list[StageSpec] = Field(
         default_factory=lambda: [StageSpec(threshold_m=3.0), StageSpec(threshold_m=2.0), StageSpec(threshold_m=1.0)],
         min_length=1,
+        max_length=MAX_STAGES,
     )
     """The stages, loosest first. The last stage's threshold is the mission's final success radius."""
-    warmup_episodes: int = Field(default=10, ge=0)
+    warmup_episodes: Count = Field(default=10, ge=0, le=MAX_EPISODES)
     """Episodes at the start of every stage with exploration noise and no network updates."""
 
     @model_validator(mode="after")
@@ -266,74 +351,74 @@ class NoiseSpec(Frozen):
 
     kind: Literal["gaussian", "ou"] = "gaussian"
     """Gaussian (independent per step) or Ornstein-Uhlenbeck (correlated) noise."""
-    sigma_start: float = Field(default=0.3, ge=0)
+    sigma_start: Real = Field(default=0.3, ge=0, le=MAX_SIGMA)
     """Noise standard deviation at the start of each stage (action units, actions are in [-1, 1])."""
-    sigma_end: float = Field(default=0.05, ge=0)
+    sigma_end: Real = Field(default=0.05, ge=0, le=MAX_SIGMA)
     """Noise standard deviation at the end of the decay."""
-    decay_episodes: int = Field(default=50, ge=1)
+    decay_episodes: Count = Field(default=50, ge=1, le=MAX_EPISODES)
     """Episodes over which sigma decays linearly from sigma_start to sigma_end, per stage (swarmctl's default 50:
     promotion is judged on these noisy episodes, so the noise must be small by then; docs/results.md)."""
-    ou_theta: float = Field(default=0.15, ge=0)
+    ou_theta: Real = Field(default=0.15, ge=0, le=1)
     """OU mean-reversion rate (per step), ``kind: ou`` only."""
 
 
 class TrainingSpec(Frozen):
     """MADDPG hyperparameters (the paper's table as defaults), network sizes and collection."""
 
-    batch_size: int = Field(default=64, ge=1)
+    batch_size: Count = Field(default=64, ge=1, le=MAX_BATCH)
     """Minibatch size per update."""
-    lr_actor: float = Field(default=5e-4, gt=0)
+    lr_actor: Real = Field(default=5e-4, gt=0, le=1)
     """Actor learning rate (Adam)."""
-    lr_critic: float = Field(default=1e-3, gt=0)
+    lr_critic: Real = Field(default=1e-3, gt=0, le=1)
     """Critic learning rate (Adam)."""
-    gamma: float = Field(default=0.85, gt=0, lt=1)
+    gamma: Real = Field(default=0.85, gt=0, lt=1)
     """Discount factor."""
-    buffer_size: int = Field(default=15000, ge=1)
+    buffer_size: Count = Field(default=15000, ge=1, le=MAX_TRANSITIONS)
     """Replay buffer capacity, in joint transitions."""
-    tau: float = Field(default=0.005, gt=0, le=1)
+    tau: Real = Field(default=0.005, gt=0, le=1)
     """Soft target-network update rate."""
-    actor_hidden: list[int] = Field(default_factory=lambda: [64, 32, 16], min_length=1)
+    actor_hidden: list[Width] = Field(default_factory=lambda: [64, 32, 16], min_length=1, max_length=MAX_LAYERS)
     """Actor hidden layer widths (the paper: [obs, 64, 32, 16, 2])."""
-    critic_hidden: list[int] = Field(default_factory=lambda: [64, 32, 32], min_length=1)
+    critic_hidden: list[Width] = Field(default_factory=lambda: [64, 32, 32], min_length=1, max_length=MAX_LAYERS)
     """Critic hidden layer widths (the paper: [joint obs + joint action, 64, 32, 32, 1])."""
     noise: NoiseSpec = Field(default_factory=NoiseSpec)
     """Exploration noise."""
-    max_steps_per_episode: int = Field(default=100, ge=1)
+    max_steps_per_episode: Count = Field(default=100, ge=1, le=MAX_STEPS)
     """Time limit: an episode is truncated after this many control periods."""
-    success_hold_s: float = Field(default=0.0, ge=0)
+    success_hold_s: Real = Field(default=0.0, ge=0, le=MAX_HOLD_S)
     """A training episode succeeds (and ends) once every drone has been within the stage's threshold for this
     long without a break, seconds of vehicle time. 0 (the paper): at the first step they all are. A hold time
     teaches the policy to arrive and stay, not to fly through the formation."""
-    seed: int = 0
+    seed: Count = Field(default=0, ge=0, le=MAX_SEED)
     """Seed for networks, noise, starts and sampling."""
-    num_envs: int = Field(default=8, ge=1)
+    num_envs: Count = Field(default=8, ge=1, le=MAX_ENVS)
     """Surrogate envs collected from in parallel (swarmctl's default 8: measured in docs/results.md)."""
-    updates_per_step: float = Field(default=2.0, gt=0)
+    updates_per_step: Real = Field(default=2.0, gt=0, le=1000)
     """Gradient updates per batched env step (fractions allowed); with ``num_envs`` E the update-to-data ratio
     is ``updates_per_step / E`` updates per transition (default 2/8 = 0.25, swarmctl's own)."""
-    actor_preact_l2: float = Field(default=1e-3, ge=0)
+    actor_preact_l2: Real = Field(default=1e-3, ge=0, le=1000)
     """Actor regulariser: this times the mean squared pre-tanh output is added to each actor's loss (as in
     OpenAI's MADDPG code); it keeps the tanh out of saturation. 0 disables it. swarmctl's own default."""
-    learning_starts: int = Field(default=256, ge=0)
+    learning_starts: Count = Field(default=256, ge=0, le=MAX_TRANSITIONS)
     """Transitions in the buffer before the first update."""
     starts: StartMode = "fixed"
     """Episode start positions: the mission's ``start_m`` (fixed), those plus uniform jitter, or random."""
-    start_jitter_m: float = Field(default=0.5, ge=0)
+    start_jitter_m: Real = Field(default=0.5, ge=0, le=MAX_JITTER_M)
     """Half-width of the uniform jitter added to each start, metres (``starts: jitter``)."""
 
 
 class SafetySpec(Frozen):
     """Limits the flight runtime's safety monitor enforces (see docs/safety.md)."""
 
-    min_separation_m: float = Field(default=1.0, gt=0)
+    min_separation_m: Real = Field(default=1.0, gt=0, le=MAX_SEPARATION_M)
     """The separation shield slows or stops any pair predicted to come closer than this, metres."""
-    max_speed_m_s: float = Field(default=2.0, gt=0)
+    max_speed_m_s: Real = Field(default=2.0, gt=0, le=MAX_SPEED_M_S)
     """Commanded horizontal speed is clamped to this, m/s."""
     geofence: Bounds | None = None
     """Horizontal geofence in the mission frame; None means the arena."""
-    telemetry_timeout_s: float = Field(default=1.0, gt=0)
+    telemetry_timeout_s: Real = Field(default=1.0, gt=0, le=MAX_TELEMETRY_TIMEOUT_S)
     """Telemetry older than this (any drone) makes all drones hold, seconds."""
-    hold_grace_s: float = Field(default=5.0, ge=0)
+    hold_grace_s: Real = Field(default=5.0, ge=0, le=MAX_GRACE_S)
     """After a hold caused by stale telemetry or a lost link, land after this many seconds, seconds."""
 
 
@@ -345,11 +430,11 @@ class TelemetrySpec(Frozen):
     """Broker URL, ``mqtt://user@host:1883/prefix`` or ``mqtts://...``; None means no telemetry unless
     ``--mqtt`` or ``$SWARMCTL_MQTT_URL`` is given. Keep passwords out of mission files: a URL with a user
     and no password takes ``$SWARMCTL_MQTT_PASSWORD``."""
-    rate_hz: float = Field(default=5.0, gt=0, le=100)
+    rate_hz: Real = Field(default=5.0, gt=0, le=100)
     """Per-drone state and swarm status are published at most this often, messages per second."""
-    queue_size: int = Field(default=1000, ge=1)
+    queue_size: Count = Field(default=1000, ge=1, le=MAX_QUEUE)
     """Publisher queue bound; when full the oldest message is dropped (and counted)."""
-    command_window_s: float = Field(default=10.0, gt=0)
+    command_window_s: Real = Field(default=10.0, gt=0, le=MAX_COMMAND_WINDOW_S)
     """Operator commands signed longer ago than this (or this far in the future) are refused, seconds."""
 
     @model_validator(mode="after")
@@ -366,11 +451,11 @@ class Mission(Frozen):
     """Short name, used for run directories and logs."""
     origin: Origin = Field(default_factory=lambda: Origin(lat_deg=-35.363262, lon_deg=149.165237, alt_m=584.0))
     """Geodetic origin of the mission frame (default: ArduPilot's SITL home at CMAC, Canberra)."""
-    altitude_m: float = Field(default=5.0, gt=0)
+    altitude_m: Real = Field(default=5.0, gt=0, le=MAX_ALTITUDE_M)
     """Fixed flight altitude of the 2-D formation plane, metres above the origin."""
-    control_period_s: float = Field(default=0.3, gt=0)
+    control_period_s: Real = Field(default=0.3, ge=CONTROL_PERIOD_RANGE_S[0], le=CONTROL_PERIOD_RANGE_S[1])
     """One policy step, seconds of vehicle time (the paper: 0.3 s)."""
-    drones: list[DroneSpec] = Field(min_length=1)
+    drones: list[DroneSpec] = Field(min_length=1, max_length=MAX_DRONES)
     """The drones, one entry each; drone i has MAVLink sysid i+1 and agent name uav_i."""
     formation: FormationSpec
     """The target formation."""
