@@ -9,7 +9,14 @@ import typer
 
 from swarmctl.cli.boundary import reports_user_errors
 from swarmctl.cli.mqtt_options import MqttCaOption, MqttCertOption, MqttKeyOption, MqttUrlOption
-from swarmctl.cli.options import CheckpointOption, LiveRunDirOption, MissionFile, one_policy, policy_option
+from swarmctl.cli.options import (
+    CheckpointOption,
+    LiveRunDirOption,
+    MissionFile,
+    check_number,
+    one_policy,
+    policy_option,
+)
 
 
 def eval_cmd(
@@ -59,12 +66,15 @@ def eval_cmd(
     from swarmctl.cli.render import eval_table, print_notes, sim_gap_table
     from swarmctl.errors import MissionError
     from swarmctl.mission import load_mission
+    from swarmctl.mission.models import MAX_EPISODES, MAX_SEED
     from swarmctl.pipeline.evaluate import EvalOptions, evaluate_live, evaluate_surrogate
     from swarmctl.pipeline.events import fan_out, publish_events
     from swarmctl.pipeline.policy import resolve_policy
     from swarmctl.pipeline.train import setup_torch
     from swarmctl.telemetry.sink import NullSink
 
+    check_number("--episodes", episodes, ge=1, le=MAX_EPISODES)
+    check_number("--seed", seed, ge=0, le=MAX_SEED)
     opts = EvalOptions(episodes=episodes, starts=starts, seed=seed,
                        after_formation=after_formation)  # type: ignore[arg-type]  # checked inside
     spec = one_policy(policy, checkpoint)

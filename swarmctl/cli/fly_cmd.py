@@ -12,8 +12,8 @@ import typer
 
 from swarmctl.cli.boundary import reports_user_errors
 from swarmctl.cli.mqtt_options import MqttCaOption, MqttCertOption, MqttKeyOption, MqttUrlOption
-from swarmctl.cli.options import CheckpointOption, policy_option
-from swarmctl.errors import MissionError, SwarmctlError
+from swarmctl.cli.options import MAX_WAIT_S, CheckpointOption, check_number, policy_option
+from swarmctl.errors import SwarmctlError
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -147,11 +147,13 @@ def fly_command(
     from rich.console import Console
 
     from swarmctl.fly.runtime import FlyOptions
+    from swarmctl.mission.models import MAX_COORD_M, MAX_HOLD_S, MAX_STEPS
 
-    if hold_s < 0:
-        raise MissionError(f"--hold-s must be >= 0, got {hold_s}")
-    if max_steps < 1:
-        raise MissionError(f"--max-steps must be >= 1, got {max_steps}")
+    check_number("--hold-s", hold_s, ge=0, le=MAX_HOLD_S)
+    check_number("--max-steps", max_steps, ge=1, le=MAX_STEPS)
+    check_number("--start-tolerance-m", start_tolerance_m, ge=0, le=MAX_COORD_M)
+    check_number("--connect-timeout-s", connect_timeout_s, gt=0, le=MAX_WAIT_S)
+    check_number("--ready-timeout-s", ready_timeout_s, gt=0, le=MAX_WAIT_S)
     console = Console(highlight=False, soft_wrap=True)
     opts = FlyOptions(hold_s=hold_s, end=end.value, max_steps=max_steps)
     from swarmctl.cli.mqtt_options import open_sink_from_options, sink_summary

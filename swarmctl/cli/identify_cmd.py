@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from swarmctl.cli.boundary import cancel_on_stop_signals, reports_user_errors
+from swarmctl.cli.options import MAX_WAIT_S, check_number
 from swarmctl.errors import Interrupted, MissionError, SwarmctlError, VehicleError
 
 if TYPE_CHECKING:
@@ -46,9 +47,14 @@ def sitl_identify(
     from rich.console import Console
 
     from swarmctl.mission import load_mission
+    from swarmctl.mission.models import MAX_SPEED_M_S
     from swarmctl.sim.dynamics import DynamicsParams
     from swarmctl.sim.identify import fit_dynamics
 
+    check_number("--speed-m-s", speed_m_s, gt=0, le=2 * MAX_SPEED_M_S)
+    check_number("--step-s", step_s, gt=0, le=60.0)
+    check_number("--connect-timeout-s", connect_timeout_s, gt=0, le=MAX_WAIT_S)
+    check_number("--ready-timeout-s", ready_timeout_s, gt=0, le=MAX_WAIT_S)
     console = Console(width=120)
     m = load_mission(mission)
     start = DynamicsParams.from_mission(m)

@@ -9,6 +9,7 @@ from typing import Annotated
 import typer
 
 from swarmctl.cli.boundary import reports_user_errors
+from swarmctl.cli.options import check_number
 from swarmctl.errors import MissionError
 
 mission_app = typer.Typer(help="Check, show and create mission files.", no_args_is_help=True)
@@ -85,14 +86,15 @@ def new(
     assignment: Annotated[str, typer.Option(help="fixed or optimal.")] = "optimal",
 ) -> None:
     """Print a commented mission template: `swarmctl mission new --shape triangle -n 3 > m.yaml`."""
-    from swarmctl.mission import mission_from_dict
+    from swarmctl.mission import mission_from_yaml
+    from swarmctl.mission.models import MAX_COORD_M, MAX_DRONES
 
+    check_number("-n", n, ge=1, le=MAX_DRONES)
+    check_number("--size-m", size_m, gt=0, le=MAX_COORD_M)
     if shape not in ("triangle", "line", "circle", "grid"):
         raise MissionError(f"--shape {shape!r} is not a shape", hint="use triangle, line, circle or grid")
     if shape == "triangle" and n != 3:
         raise MissionError(f"--shape triangle needs -n 3, got {n}", hint="use --shape circle for other counts")
-    if n < 1:
-        raise MissionError(f"-n must be at least 1, got {n}")
     if assignment not in ("fixed", "optimal"):
         raise MissionError(f"--assignment {assignment!r} is not fixed or optimal")
     # Starts on a line along y through the origin, 2.5 m apart: clear of every generated slot spacing.
@@ -106,9 +108,7 @@ def new(
     text = TEMPLATE.format(
         n=n, shape=shape, name=name, drones=drones, formation=formation, assignment=assignment, half=round(extent)
     )
-    import yaml
-
-    mission_from_dict(yaml.safe_load(text), source="<generated template>")  # never print a template that fails
+    mission_from_yaml(text, source="<generated template>")  # never print a template that fails
     typer.echo(text, nl=False)
 
 

@@ -12,6 +12,7 @@ import typer
 
 from swarmctl.cli.boundary import reports_user_errors
 from swarmctl.cli.mqtt_options import MqttCaOption, MqttCertOption, MqttKeyOption, config_from_options
+from swarmctl.cli.options import MAX_WAIT_S, check_number
 from swarmctl.errors import MissionError, SwarmctlError, VehicleError
 
 if TYPE_CHECKING:
@@ -160,6 +161,10 @@ async def _monitor(cfg: MqttConfig, mission: str | None, duration_s: float, live
         )
 
 
+MAX_MONITOR_S = 7 * 86_400.0
+"""--duration: a week (0 runs until Ctrl-C)."""
+
+
 @reports_user_errors
 def monitor(
     mqtt: MqttRequired = None,
@@ -177,6 +182,7 @@ def monitor(
 
     from rich.console import Console
 
+    check_number("--duration", duration_s, ge=0, le=MAX_MONITOR_S)
     if plain and duration_s <= 0:
         raise MissionError("--plain needs --duration", hint="e.g. --plain --duration 5")
     cfg = _require_config(mqtt, mqtt_ca, mqtt_cert, mqtt_key)
@@ -204,6 +210,7 @@ def mqtt_command(
 
     from swarmctl.telemetry.commands import load_secret, send_command, sign_command
 
+    check_number("--wait", wait_s, ge=0, le=MAX_WAIT_S)
     name = _mission_name(mission) if mission else None
     if not name:
         raise MissionError("--mission is required", hint="give the mission name or its file")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated
 
@@ -41,3 +42,37 @@ def one_policy(policy: str | None, checkpoint: Path | None, default: str | None 
     if spec is None:
         raise MissionError("no policy given", hint=f"pass --policy: {POLICY_SPEC_HELP}")
     return spec
+
+
+MAX_WAIT_S = 3_600.0
+"""Upper limit of every wall-clock timeout, wait or grace flag: an hour."""
+
+
+def _num(x: float) -> str:
+    return f"{x:,}" if isinstance(x, int) else f"{x:g}"
+
+
+def check_number(flag: str, value: float | None, *, le: float, ge: float | None = None,
+                 gt: float | None = None) -> None:
+    """Refuse a numeric flag that is not finite or lies outside its range (``None``, an unset flag, passes).
+
+    Commands call it for each numeric flag before they read or start anything, so ``--hold-s nan`` or
+    ``--speedup 1e300`` is one plain error naming the flag, never a value that reaches a vehicle.
+
+    Raises:
+        MissionError: naming the flag, the value and the range.
+    """
+    from swarmctl.errors import MissionError
+
+    if value is None:
+        return
+    lo = f"{_num(gt)} < " if gt is not None else (f"{_num(ge)} <= " if ge is not None else "")
+    hint = f"give {flag} a number with {lo}x <= {_num(le)}"
+    if not math.isfinite(value):
+        raise MissionError(f"{flag} must be a finite number, got {value}", hint=hint)
+    if gt is not None and not value > gt:
+        raise MissionError(f"{flag} must be > {_num(gt)}, got {_num(value)}", hint=hint)
+    if ge is not None and not value >= ge:
+        raise MissionError(f"{flag} must be >= {_num(ge)}, got {_num(value)}", hint=hint)
+    if not value <= le:
+        raise MissionError(f"{flag} must be <= {_num(le)}, got {_num(value)}", hint=hint)

@@ -10,7 +10,7 @@ import numpy as np
 import typer
 
 from swarmctl.cli.boundary import reports_user_errors
-from swarmctl.cli.options import policy_option
+from swarmctl.cli.options import check_number, policy_option
 from swarmctl.errors import MissionError
 
 
@@ -48,12 +48,13 @@ def _run(mission_path: Path, policy: str, plot: Path | None, seed: int | None,
     from rich.table import Table
 
     from swarmctl.mission import load_mission
+    from swarmctl.mission.models import MAX_COORD_M, MAX_SEED
     from swarmctl.pipeline.episode import run_episode
     from swarmctl.pipeline.policy import resolve_policy
 
+    check_number("--seed", seed, ge=0, le=MAX_SEED)
+    check_number("--threshold-m", threshold_m, gt=0, le=MAX_COORD_M)
     m = load_mission(mission_path)
-    if threshold_m is not None and not threshold_m > 0:
-        raise MissionError(f"--threshold-m must be > 0, got {threshold_m}", hint="e.g. --threshold-m 1.0")
     if plot is not None and not plot.parent.exists():
         raise MissionError(f"cannot write the plot {str(plot)!r}: folder {str(plot.parent)!r} does not exist",
                            hint="create the folder or pick another --plot path")

@@ -11,12 +11,18 @@ import typer
 
 from swarmctl.cli.boundary import cancel_on_stop_signals, reports_user_errors
 from swarmctl.cli.mqtt_options import MqttCaOption, MqttCertOption, MqttKeyOption, MqttUrlOption
+from swarmctl.cli.options import MAX_WAIT_S, check_number
 from swarmctl.errors import Interrupted
 
 if TYPE_CHECKING:
     from rich.table import Table
 
     from swarmctl.sitl.launcher import FleetState, InstanceStatus
+
+MIN_SPEEDUP, MAX_SPEEDUP = 0.01, 1_000.0
+"""--speedup: vehicle time per wall time (ArduPilot SITL runs up to a few hundred times real time)."""
+MAX_INSTANCE_BASE = 5_000
+"""--instance-base: arducopter -I I listens on TCP 5760 + 10 I, which must stay a port."""
 
 RunDir = Annotated[
     Path | None,
@@ -105,8 +111,14 @@ def sitl_up(
 
     from swarmctl.errors import MissionError
     from swarmctl.mission import load_mission
+    from swarmctl.mission.models import MAX_DRONES
     from swarmctl.sitl.launcher import SitlFleet
 
+    check_number("--speedup", speedup, ge=MIN_SPEEDUP, le=MAX_SPEEDUP)
+    check_number("--timeout-s", timeout_s, gt=0, le=MAX_WAIT_S)
+    check_number("--base-port", base_port, ge=1024, le=65535 - 100 - MAX_DRONES)
+    check_number("--instance-base", instance_base, ge=0, le=MAX_INSTANCE_BASE)
+    check_number("--boot-delay-s", boot_delay_s, ge=0, le=MAX_WAIT_S)
     if surrogate and binary is not None:
         raise MissionError("--surrogate and --binary exclude each other", hint="pick one")
     m = load_mission(mission)
@@ -193,6 +205,7 @@ def sitl_status(
 
     from swarmctl.sitl.launcher import query_fleet, read_state
 
+    check_number("--timeout-s", timeout_s, gt=0, le=MAX_WAIT_S)
     rd = _run_dir(run_dir)
     state = read_state(rd)
     reports = asyncio.run(query_fleet(state, timeout_s=timeout_s))
@@ -229,6 +242,7 @@ def sitl_down(
     """
     from swarmctl.sitl.launcher import state_path, stop_fleet
 
+    check_number("--grace-s", grace_s, ge=0, le=MAX_WAIT_S)
     rd = _run_dir(run_dir)
     if not state_path(rd).exists():
         typer.echo(f"no SITL swarm in {rd}; nothing to stop")

@@ -22,6 +22,7 @@ from rich.progress import (
 )
 
 from swarmctl.cli.boundary import reports_user_errors
+from swarmctl.cli.options import MAX_WAIT_S, check_number
 
 
 class RichDownloadProgress:
@@ -107,6 +108,7 @@ def sitl_fetch(
     """
     from swarmctl.sitl.binaries import fetch_binary
 
+    check_number("--timeout-s", timeout_s, gt=0, le=MAX_WAIT_S)
     with RichDownloadProgress() as progress:
         resolved = fetch_binary(
             version,

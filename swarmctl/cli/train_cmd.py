@@ -15,7 +15,7 @@ import typer
 
 from swarmctl.cli.boundary import reports_user_errors
 from swarmctl.cli.mqtt_options import MqttCaOption, MqttCertOption, MqttKeyOption, MqttUrlOption
-from swarmctl.cli.options import LiveRunDirOption, MissionFile
+from swarmctl.cli.options import LiveRunDirOption, MissionFile, check_number
 
 
 class StopOnSignal:
@@ -102,10 +102,16 @@ def train(
     from swarmctl.cli.mqtt_options import open_sink_from_options, sink_summary
     from swarmctl.cli.render import TrainingView, eval_table
     from swarmctl.mission import load_mission
+    from swarmctl.mission.models import MAX_EPISODES, MAX_SEED
     from swarmctl.pipeline.events import TrainingDone, TrainingStarted, fan_out, publish_events
     from swarmctl.pipeline.train import TrainOptions, default_run_dir, train_mission
     from swarmctl.telemetry.sink import NullSink
 
+    check_number("--seed", seed, ge=0, le=MAX_SEED)
+    check_number("--episodes", episodes, ge=1, le=MAX_EPISODES)
+    check_number("--eval-episodes", eval_episodes, ge=0, le=MAX_EPISODES)
+    check_number("--checkpoint-every", checkpoint_every, ge=1, le=MAX_EPISODES)
+    check_number("--warmup-episodes", warmup_episodes, ge=0, le=MAX_EPISODES)
     console = Console(stderr=False)
     m = load_mission(mission)
     opts = TrainOptions(seed=seed, curriculum=not no_curriculum, episodes=episodes, warmup_episodes=warmup_episodes,
