@@ -20,17 +20,19 @@ from typing import Any
 
 import numpy as np
 
+from swarmctl.mission.models import MAX_ACCEL_M_S2, MAX_SPEED_M_S
 from swarmctl.sim.dynamics import DynamicsParams, make_stepper
 
 PARAM_NAMES = ("max_speed_m_s", "max_accel_m_s2", "time_constant_s")
 """The fitted fields of ``DynamicsParams`` / the mission's ``dynamics:`` block, in vector order."""
 
 DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
-    "max_speed_m_s": (0.05, 50.0),
-    "max_accel_m_s2": (0.05, 100.0),
+    "max_speed_m_s": (0.05, MAX_SPEED_M_S),
+    "max_accel_m_s2": (0.05, MAX_ACCEL_M_S2),
     "time_constant_s": (0.005, 20.0),
 }
-"""Search bounds of the fit, per parameter (the mission model requires each to be > 0)."""
+"""Search bounds of the fit, per parameter: inside the mission model's limits (docs/missions.md), so a fitted
+``dynamics:`` block always loads."""
 
 
 @dataclass(frozen=True)
