@@ -18,7 +18,7 @@ from swarmctl.errors import MissionError, SwarmctlError
 if TYPE_CHECKING:
     from rich.console import Console
 
-    from swarmctl.fly.runtime import FlyOptions, Preflight
+    from swarmctl.fly.runtime import FlightResult, FlyOptions, Preflight
     from swarmctl.mission import Mission
     from swarmctl.telemetry.sink import TelemetrySink
     from swarmctl.vehicles.swarm import Swarm
@@ -140,8 +140,9 @@ def fly_command(
 ) -> None:
     """Fly a formation: preflight, take off, fly to the starts, run the policy through the safety monitor until
     the formation is reached, hold, land. The last stdout line is a JSON summary. Exit codes: 0 formed,
-    1 formation not reached, 2 bad mission/policy, 3 vehicle/preflight problem, 4 a safety monitor ended the
-    flight (drones landed), 130 interrupted (drones landed)."""
+    1 formation not reached, 2 bad mission/policy (refused before anything connects), 3 vehicle/preflight
+    problem, 4 a safety monitor ended the flight, or the control loop failed (the policy raised or proposed
+    NaN: outcome fault; drones landed), 130 interrupted (drones landed)."""
     import asyncio
 
     from rich.console import Console
@@ -171,10 +172,18 @@ def fly_command(
         if not out["preflight_ok"]:
             raise typer.Exit(3)
         return
-    result = out["result"]
+    report_flight(out["result"])
+
+
+def report_flight(result: FlightResult) -> None:
+    """Print a flown flight's JSON summary as the last stdout line, then end with its exit code: its error (a
+    ``SwarmctlError``, for the boundary to print) or ``typer.Exit``. A flight that ran always gets here, whatever
+    ended it: ``fly`` returns a result for every failure, and lands first."""
     typer.echo(json.dumps(result.summary()))
     if result.error is not None:
         raise result.error
+    if result.exit_code != 0:
+        raise typer.Exit(result.exit_code)
 
 
 def register(app: typer.Typer) -> None:

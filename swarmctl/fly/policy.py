@@ -5,14 +5,23 @@
 sizes, mission name and fingerprint, curriculum stage). Loading never unpickles (``allow_pickle=False``).
 ``NumpyPolicy.act`` computes ``tanh(... relu(o @ W0 + b0) ...)`` per agent, matching the torch actors within
 1e-5 (tested). This module imports numpy only.
+
+A policy is checked whole when it is built or loaded (``check_policy_arrays``), so a bad file is refused before
+anything connects or arms, never in the control loop: the recorded layout is self-consistent (``obs_dim`` is
+what ``observation_mode`` gives for ``num_drones``; ``actor_sizes``, where recorded, is the layer chain), every
+array has the shape of the layer chain (``w0`` takes ``obs_dim`` inputs, each layer takes what the previous one
+gives, the last gives 2 actions, every array has one row per drone), a floating dtype, and only finite values.
+A file with arrays the format does not name is refused too. Every refusal is a ``CheckpointError`` naming the
+file and the key.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import zipfile
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeGuard
 
 import numpy as np
 
@@ -23,6 +32,108 @@ if TYPE_CHECKING:
 
 POLICY_FORMAT = "swarmctl-numpy-policy"
 POLICY_VERSION = 1
+ACT_DIM = 2
+"""Actions per drone: a horizontal velocity (east, north), normalized to [-1, 1]."""
+REEXPORT_HINT = "re-export it from its checkpoint: swarmctl export --checkpoint runs/NAME/final.pt --out policy.npz"
+
+
+def _is_int(v: object) -> TypeGuard[int | np.integer]:
+    return isinstance(v, int | np.integer) and not isinstance(v, bool | np.bool_)
+
+
+def check_policy_metadata(meta: object, source: str) -> None:
+    """``CheckpointError`` unless ``meta`` records a usable, self-consistent observation/action layout.
+
+    Args:
+        meta: the policy's metadata (the ``.npz``'s ``metadata`` JSON, or what a checkpoint records).
+        source: the file it came from, for the message.
+    """
+    from swarmctl.sim.observations import OBSERVATION_MODES, obs_dim
+
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"policy {source}: metadata is a {type(meta).__name__}, not a JSON object",
+                              hint=REEXPORT_HINT)
+    for key in ("observation_mode", "num_drones", "obs_dim", "max_speed_m_s"):
+        if key not in meta:
+            raise CheckpointError(f"policy {source}: metadata lacks '{key}'", hint=REEXPORT_HINT)
+    mode, a, d = meta["observation_mode"], meta["num_drones"], meta["obs_dim"]
+    if mode not in OBSERVATION_MODES:
+        raise CheckpointError(f"policy {source}: metadata 'observation_mode' is {mode!r}, not one of "
+                              f"{', '.join(OBSERVATION_MODES)}", hint=REEXPORT_HINT)
+    for key, v in (("num_drones", a), ("obs_dim", d)):
+        if not _is_int(v) or int(v) < 1:
+            raise CheckpointError(f"policy {source}: metadata '{key}' is {v!r}, not a positive integer",
+                                  hint=REEXPORT_HINT)
+    want = obs_dim(mode, int(a))
+    if int(d) != want:
+        raise CheckpointError(
+            f"policy {source}: metadata says '{mode}' observations of size {d} for {a} drones, but that layout "
+            f"has size {want}", hint=REEXPORT_HINT)
+    speed = meta["max_speed_m_s"]
+    if isinstance(speed, bool) or not isinstance(speed, int | float) or not math.isfinite(speed) or speed <= 0:
+        raise CheckpointError(f"policy {source}: metadata 'max_speed_m_s' is {speed!r}, not a positive finite "
+                              "number", hint=REEXPORT_HINT)
+    if "act_dim" in meta and meta["act_dim"] != ACT_DIM:
+        raise CheckpointError(f"policy {source}: metadata 'act_dim' is {meta['act_dim']!r}, swarmctl flies "
+                              f"{ACT_DIM} actions per drone", hint=REEXPORT_HINT)
+    if "joint_obs_dim" in meta and meta["joint_obs_dim"] != 4 * int(a):
+        raise CheckpointError(f"policy {source}: metadata 'joint_obs_dim' is {meta['joint_obs_dim']!r}, "
+                              f"{a} drones give {4 * int(a)}", hint=REEXPORT_HINT)
+
+
+def check_policy_arrays(layers: list[tuple[np.ndarray, np.ndarray]], meta: dict[str, Any], source: str) -> None:
+    """``CheckpointError`` unless the layers are the whole, finite actor chain the metadata records.
+
+    ``w{l}`` must be ``(A, in_l, out_l)`` and ``b{l}`` ``(A, out_l)``, with ``in_0 = obs_dim``,
+    ``in_l = out_{l-1}`` and a last ``out`` of 2; floating dtypes; finite values; and ``actor_sizes``, where
+    the metadata records it, equal to ``[in_0, out_0, ..., out_last]``.
+
+    Args:
+        layers: ``(w, b)`` per layer, input layer first (``b`` as stored: ``(A, out)``).
+        meta: the checked metadata (``check_policy_metadata``).
+        source: the file they came from, for the message.
+    """
+    a, d = int(meta["num_drones"]), int(meta["obs_dim"])
+    if not layers:
+        raise CheckpointError(f"policy {source} has no layers", hint=REEXPORT_HINT)
+    sizes = [d]
+    for i, (w, b) in enumerate(layers):
+        for key, arr, ndim in ((f"w{i}", w, 3), (f"b{i}", b, 2)):
+            if not isinstance(arr, np.ndarray) or arr.dtype.kind != "f":
+                what = type(arr).__name__ if not isinstance(arr, np.ndarray) else f"dtype {arr.dtype}"
+                raise CheckpointError(f"policy {source}: '{key}' has {what}, not floating-point weights "
+                                      "(float32)", hint=REEXPORT_HINT)
+            if arr.ndim != ndim or arr.shape[0] != a:
+                want = f"({a}, in, out)" if ndim == 3 else f"({a}, out)"
+                raise CheckpointError(f"policy {source}: '{key}' has shape {arr.shape}, expected {want}: one "
+                                      f"row per drone of {a}", hint=REEXPORT_HINT)
+        if w.shape[1] != sizes[-1]:
+            feeds = "the observation" if i == 0 else f"'w{i - 1}'"
+            raise CheckpointError(
+                f"policy {source}: 'w{i}' has shape {w.shape}, so it takes {w.shape[1]} inputs, but {feeds} "
+                f"gives {sizes[-1]}", hint=REEXPORT_HINT)
+        if b.shape[1] != w.shape[2]:
+            raise CheckpointError(f"policy {source}: 'b{i}' has shape {b.shape}, but 'w{i}' {w.shape} gives "
+                                  f"{w.shape[2]} outputs", hint=REEXPORT_HINT)
+        sizes.append(int(w.shape[2]))
+    if sizes[-1] != ACT_DIM:
+        last = len(layers) - 1
+        raise CheckpointError(f"policy {source}: the last layer 'w{last}' {layers[last][0].shape} gives "
+                              f"{sizes[-1]} outputs, not {ACT_DIM} actions", hint=REEXPORT_HINT)
+    recorded = meta.get("actor_sizes")
+    if recorded is not None and (not isinstance(recorded, list | tuple)
+                                 or [int(s) if _is_int(s) else s for s in recorded] != sizes):
+        raise CheckpointError(f"policy {source}: metadata 'actor_sizes' is {recorded!r}, the arrays are {sizes}",
+                              hint=REEXPORT_HINT)
+    for i, (w, b) in enumerate(layers):
+        for key, arr in ((f"w{i}", w), (f"b{i}", b)):
+            bad = ~np.isfinite(arr)
+            if bad.any():
+                first = tuple(int(x) for x in np.argwhere(bad)[0])
+                raise CheckpointError(
+                    f"policy {source}: '{key}' holds {int(bad.sum())} non-finite value(s) of {arr.size} "
+                    f"(first at {first}: {arr[first]}); such a policy would fly NaN or infinite commands",
+                    hint="the training diverged or the file was damaged; use an earlier checkpoint, or retrain")
 
 
 class NumpyPolicy:
@@ -37,7 +148,20 @@ class NumpyPolicy:
         act(obs (E, A, obs_dim)) -> (E, A, 2) in [-1, 1].
     """
 
-    def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]], metadata: dict[str, Any]) -> None:
+    def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]], metadata: dict[str, Any],
+                 source: str = "policy") -> None:
+        """Check the layers whole (``check_policy_arrays``) and keep them.
+
+        Args:
+            layers: ``(w (A, in, out), b (A, out))`` per layer, input layer first.
+            metadata: the layout and provenance (see the module docstring).
+            source: the file they came from, for error messages.
+
+        Raises:
+            CheckpointError: the layers or the metadata are not a whole, finite actor chain.
+        """
+        check_policy_metadata(metadata, source)
+        check_policy_arrays(layers, metadata, source)
         self.layers = [
             (np.ascontiguousarray(w, np.float32), np.ascontiguousarray(b, np.float32)[:, None, :])
             for w, b in layers
@@ -47,12 +171,6 @@ class NumpyPolicy:
         self.num_drones: int = int(metadata["num_drones"])
         self.obs_dim: int = int(metadata["obs_dim"])
         self.max_speed_m_s: float = float(metadata["max_speed_m_s"])
-        w0 = self.layers[0][0]
-        if w0.shape[0] != self.num_drones or w0.shape[1] != self.obs_dim:
-            raise CheckpointError(
-                f"policy weights {w0.shape} do not fit {self.num_drones} drones x {self.obs_dim} inputs",
-                hint="re-export the policy with swarmctl export",
-            )
 
     @classmethod
     def load(cls, path: str | Path) -> NumpyPolicy:
@@ -64,20 +182,36 @@ class NumpyPolicy:
         try:
             with np.load(path, allow_pickle=False) as z:
                 meta = json.loads(str(z["metadata"]))
-                n = int(meta["num_layers"])
-                layers = [(z[f"w{i}"], z[f"b{i}"]) for i in range(n)]
+                if not isinstance(meta, dict):
+                    raise ValueError("metadata is not a JSON object")
+                if meta.get("format") != POLICY_FORMAT or meta.get("version") != POLICY_VERSION:
+                    raise CheckpointError(
+                        f"{path} is not a swarmctl numpy policy of version {POLICY_VERSION} "
+                        f"(format {meta.get('format')!r}, version {meta.get('version')!r})",
+                        hint=hint,
+                    )
+                n = meta.get("num_layers")
+                if not _is_int(n) or int(n) < 1:
+                    raise CheckpointError(f"policy {path}: metadata 'num_layers' is {n!r}, not a positive integer",
+                                          hint=REEXPORT_HINT)
+                names = {"metadata", *(f"{k}{i}" for i in range(int(n)) for k in "wb")}
+                missing = sorted(names - set(z.files))
+                extra = sorted(set(z.files) - names)
+                if missing or extra:
+                    raise CheckpointError(
+                        f"policy {path} records {n} layers but "
+                        + ("lacks " + ", ".join(f"'{k}'" for k in missing) if missing else "")
+                        + (" and " if missing and extra else "")
+                        + ("has arrays it does not name: " + ", ".join(f"'{k}'" for k in extra) if extra else ""),
+                        hint=REEXPORT_HINT,
+                    )
+                layers = [(z[f"w{i}"], z[f"b{i}"]) for i in range(int(n))]
         except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError, json.JSONDecodeError) as err:
             raise CheckpointError(
                 f"policy file {path} is corrupt or not a swarmctl policy ({type(err).__name__}: {str(err)[:120]})",
                 hint=hint,
             ) from None
-        if meta.get("format") != POLICY_FORMAT or meta.get("version") != POLICY_VERSION:
-            raise CheckpointError(
-                f"{path} is not a swarmctl numpy policy of version {POLICY_VERSION} "
-                f"(format {meta.get('format')!r}, version {meta.get('version')!r})",
-                hint=hint,
-            )
-        return cls(layers, meta)
+        return cls(layers, meta, str(path))
 
     def save(self, path: str | Path) -> Path:
         """Write the ``.npz`` (see the module docstring)."""
@@ -101,6 +235,9 @@ class NumpyPolicy:
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic actions for every drone.
 
+        Finite weights can still overflow float32 on large inputs: the actions are then NaN or inf, silently;
+        callers that fly them check (``swarmctl.fly.runtime`` treats them as a policy fault).
+
         Shapes:
             obs: (E, A, obs_dim) (or (A, obs_dim) for one swarm). Returns the same leading shape with 2 actions.
         """
@@ -114,11 +251,14 @@ class NumpyPolicy:
             )
         h = np.swapaxes(x, 0, 1)  # (A, E, D)
         last = len(self.layers) - 1
-        for i, (w, b) in enumerate(self.layers):
-            h = np.matmul(h, w) + b
-            if i < last:
-                np.maximum(h, 0.0, out=h)
-        np.tanh(h, out=h)
+        # Weights that overflow float32 give inf/NaN actions; the caller checks them (the flight runtime lands on
+        # them as a policy fault), so numpy's warnings would only be noise on the operator's terminal.
+        with np.errstate(over="ignore", invalid="ignore"):
+            for i, (w, b) in enumerate(self.layers):
+                h = np.matmul(h, w) + b
+                if i < last:
+                    np.maximum(h, 0.0, out=h)
+            np.tanh(h, out=h)
         out = np.swapaxes(h, 0, 1)
         return out[0] if single else out
 

@@ -9,10 +9,16 @@ Shape of a flight (``fly``)::
     finally:                               # outside the task group: always runs
         land (or RTL) every drone, wait until they are down
 
-Ctrl-C and SIGTERM cancel the flying task (the ``finally`` lands). The ``Watchdog`` thread watches the control
-loop's heartbeat; when it stalls (a hung policy, a blocked event loop) it zeroes every setpoint through the
-blocking MAVSDK calls, and lands after ``hold_grace_s`` if the loop does not come back. MAVSDK re-sends the last
-setpoint at 20 Hz, so without this a hung controller would keep a copter flying its last velocity.
+Ctrl-C and SIGTERM cancel the flying task (the ``finally`` lands). A policy that raises, or proposes non-finite
+or misshaped actions, is a fault the safety monitor answers with LAND (``evaluate(policy_fault=...)``): none of
+its commands is sent. Any other exception out of a control step ends the flight the same way: the drones land,
+the summary says ``outcome: fault`` and the error is a ``FlightAborted`` (exit 4) whose message names the
+exception; its traceback is in the flight log. No exception but a ``SwarmctlError`` leaves ``fly``.
+
+The ``Watchdog`` thread watches the control loop's heartbeat; when it stalls (a hung policy, a blocked event
+loop) it zeroes every setpoint through the blocking MAVSDK calls, and lands after ``hold_grace_s`` if the loop
+does not come back. MAVSDK re-sends the last setpoint at 20 Hz, so without this a hung controller would keep a
+copter flying its last velocity.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ import itertools
 import math
 import signal
 import time
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -166,7 +173,7 @@ class FlyOptions:
 
 @dataclass
 class FlightResult:
-    outcome: str = "failed"  # formed | aborted | failed
+    outcome: str = "failed"  # formed | aborted | failed | fault
     formation_reached: bool = False
     time_to_formation_s: float | None = None
     steps: int = 0
@@ -315,10 +322,47 @@ class _Flight:
         self.result.trips.extend(reasons)
         for r in reasons:
             self.log.event(self.t(), "trip", r)
-        if verdict.aborted:
+        if any(t.monitor == "policy" for t in verdict.trips):
+            self.result.outcome = "fault"
+            self.result.error = FlightAborted(
+                "; ".join(reasons), hint=f"nothing of the faulty step was sent; the flight log has every step and "
+                f"any traceback: {self.log.path}. Fix or retrain the policy (an earlier checkpoint may be sound)")
+        elif verdict.aborted:
             self.result.outcome = "aborted"
             self.result.error = FlightAborted("; ".join(reasons) or "safety monitor ended the flight",
                                               hint=f"the flight log has every step: {self.log.path}")
+        elif self.result.formation_reached:
+            # An operator land/RTL during the hold: the formation was reached, the flight ends as planned, early.
+            self.result.outcome = "formed"
+        else:
+            self.result.outcome = "failed"
+            self.result.error = SwarmctlError(
+                "; ".join(reasons) + " before the formation was reached",
+                hint=f"the drones landed (or returned); the flight log has every step: {self.log.path}")
+
+    def _propose(self, step: int, snap: SwarmSnapshot) -> tuple[np.ndarray, str | None]:
+        """The policy's commands (m/s), or zeros and the reason it gave none (it raised, or proposed non-finite
+        or misshaped actions): the safety monitor lands on such a fault."""
+        a = self.swarm.num_drones
+        zeros = np.zeros((a, 2))
+        # What the policy sees is finite (a missing sample reads as zero), so a NaN out of it is its own.
+        pos, vel = np.nan_to_num(snap.pos_m), np.nan_to_num(snap.vel_m_s)
+        c0 = time.perf_counter()
+        try:
+            actions = np.asarray(self.policy.act(pos, vel), dtype=np.float64)
+        except Exception as err:  # a policy is user code; whatever it raises, the monitor lands
+            self.log.event(self.t(), "error", f"policy raised at step {step}", traceback=traceback.format_exc())
+            return zeros, f"{self.policy.label} raised {type(err).__name__} at step {step}: {str(err)[:200]}"
+        finally:
+            self.policy_ms.append((time.perf_counter() - c0) * 1e3)
+        if actions.shape != (a, 2):
+            return zeros, (f"{self.policy.label} returned actions of shape {actions.shape} at step {step}, "
+                           f"expected {(a, 2)}")
+        bad = ~np.isfinite(actions).all(axis=-1)
+        if bad.any():
+            names = ", ".join(f"uav_{i}" for i in np.flatnonzero(bad))
+            return zeros, f"{self.policy.label} proposed non-finite actions for {names} at step {step}"
+        return np.clip(actions, -1.0, 1.0) * self.mission.dynamics.max_speed_m_s, None
 
     async def control(self) -> None:
         """Take off, fly to the starts, run the policy until the formation is reached, hold."""
@@ -348,19 +392,16 @@ class _Flight:
             prev_now = now
             snap, alt = swarm.state()
             holding = held_since is not None
+            fault = None
             if holding:
                 proposed = np.zeros((swarm.num_drones, 2))
             else:
-                pos = np.nan_to_num(snap.pos_m)
-                c0 = time.perf_counter()
-                actions = self.policy.act(pos, snap.vel_m_s)
-                self.policy_ms.append((time.perf_counter() - c0) * 1e3)
-                proposed = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0) * self.mission.dynamics.max_speed_m_s
+                proposed, fault = self._propose(step, snap)
             # The shields predict over the time these commands will really be in force: a control loop that
             # ran late (a busy computer, or SITL at speedup) is expected to be late again.
             horizon_s = shield_horizon_s(self.params, last_step_s)
             verdict, self.state = evaluate(self.state, snap, proposed, now, self.params, self._operator_commands(),
-                                           horizon_s)
+                                           horizon_s, policy_fault=fault)
             if verdict.action == Action.FLY and counts_as_intervention([t.monitor for t in verdict.trips]):
                 self.result.shield_interventions += 1  # geofence or separation; a speed clamp alone is not one
             elif verdict.action == Action.HOLD and verdict.trips:
@@ -432,6 +473,10 @@ class _Flight:
         except SwarmctlError as err:  # a broken link must not stop the others from landing
             self.log.event(self.t(), "error", str(err))
             landed = swarm.landed()
+        except Exception as err:  # a bug here must not hide the flight's own outcome: log it, report who is down
+            self.log.event(self.t(), "error", f"landing: {type(err).__name__}: {err}",
+                           traceback=traceback.format_exc())
+            landed = swarm.landed()
         self.result.landed_per_drone = [bool(x) for x in landed]
         self.result.landed = bool(np.all(landed))
         self.log.event(self.t(), "landed", f"landed: {self.result.landed_per_drone}")
@@ -450,8 +495,10 @@ async def fly(
 
     ``operator`` is an optional queue of accepted operator commands (``hold|resume|land|rtl|abort`` strings, or
     objects with a ``kind``). Returns the result; ``result.error`` holds the ``SwarmctlError`` that ended the
-    flight (FlightAborted for a monitor trip, Interrupted for a signal, VehicleError for a broken link),
-    which the CLI raises after printing the summary.
+    flight (FlightAborted for a monitor trip, a policy fault or a bug in a control step, Interrupted for a
+    signal, VehicleError for a broken link, a plain SwarmctlError for a formation not reached), which the CLI
+    raises after printing the summary. ``result.outcome`` is ``formed``, ``failed``, ``aborted`` (a monitor,
+    the watchdog, an operator abort, a signal) or ``fault`` (a policy fault, or a bug in a control step).
     """
     flight = _Flight(swarm, policy, opts, log, sink or NullSink(), operator)
     m = swarm.mission
@@ -494,6 +541,20 @@ async def fly(
         flight.result.outcome = "aborted" if isinstance(err, FlightAborted) else "failed"
         flight.result.trips.append(str(err))
         log.event(flight.t(), "error", f"{type(err).__name__}: {err}")
+    except* Exception as group:
+        # Not a user error: a bug, or a library raising what it should not. The drones still land (finally),
+        # the summary still prints; the traceback goes to the flight log instead of the operator's terminal.
+        bug = group.exceptions[0]
+        while isinstance(bug, ExceptionGroup):
+            bug = bug.exceptions[0]
+        log.event(flight.t(), "error", f"control loop: {type(bug).__name__}: {bug}",
+                  traceback="".join(traceback.format_exception(bug)))
+        if flight.result.error is None:
+            flight.result.outcome = "fault"
+            flight.result.error = FlightAborted(
+                f"control loop failed: {type(bug).__name__}: {str(bug)[:300]}; drones landed",
+                hint=f"this is a bug; the traceback is in the flight log {log.path}. Please report it with that log")
+            flight.result.trips.append(f"control loop: {type(bug).__name__}: {str(bug)[:300]}")
     finally:
         landing = True
         if task is not None and task.cancelling():

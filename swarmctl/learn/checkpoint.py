@@ -14,12 +14,23 @@ A checkpoint is a ``torch.save`` of a dict of plain values and tensors (never pi
 
 A file that is not a checkpoint, is truncated or corrupt, or does not fit the mission (another drone count or
 observation layout) raises ``CheckpointError`` (exit code 2) naming the file and the mismatch.
+
+``load_checkpoint`` checks the file whole (``check_checkpoint``) before anything uses it: the recorded layout
+is self-consistent (``obs_dim`` is what ``observation_mode`` gives for ``num_drones``; the actor chain runs from
+``obs_dim`` to 2 actions, the critic chain from the joint observation and every drone's actions to 1 value),
+and every tensor of ``learner`` (online and target networks, Adam moments) is a floating tensor of the shape
+those chains give, holding only finite values. The refusal names the file and the key (``learner.actor_params``).
+A file holding pickled Python objects (a legacy or foreign ``.pt``) gets swarmctl's own message: swarmctl never
+unpickles objects, and never suggests loading such a file with ``weights_only=False``.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import pickle
+import re
+import warnings
 import zipfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -107,8 +118,15 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     if path.is_dir():
         raise CheckpointError(f"checkpoint {path} is a directory", hint=hint)
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, pickle.UnpicklingError, EOFError, zipfile.BadZipFile, ValueError, OSError) as err:
+        with warnings.catch_warnings():
+            # torch 2.x warns about the pickle protocol of a foreign file before refusing it: the refusal is ours
+            warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        raise _pickled_objects_error(path, err) from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError) as err:
+        if "weights only load failed" in str(err).lower():
+            raise _pickled_objects_error(path, err) from None
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise CheckpointError(
             f"checkpoint {path} is corrupt, truncated or not a swarmctl checkpoint ({first[:200]})", hint=hint
@@ -123,7 +141,133 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     for key in ("learner", "observation_mode", "num_drones", "obs_dim", "actor_sizes", "max_speed_m_s"):
         if key not in ckpt:
             raise CheckpointError(f"checkpoint {path} lacks '{key}' (corrupt or hand-edited)", hint=hint)
+    check_checkpoint(ckpt, path)
     return ckpt
+
+
+def _pickled_objects_error(path: Path, err: BaseException) -> CheckpointError:
+    """swarmctl's message for a file torch's weights-only reader refused. torch's own text tells the user to
+    load it with ``weights_only=False``, which would run any code in the file, so none of it is quoted except
+    the name of a pickled object's class."""
+    found = re.search(r"GLOBAL ([\w.]+)", str(err))
+    if found is None:
+        return CheckpointError(
+            f"checkpoint {path} is corrupt, truncated or not a swarmctl checkpoint (it is not a file of plain "
+            "values and tensors)",
+            hint="pass a .pt file written by `swarmctl train` (runs/NAME/final.pt), or the run directory",
+        )
+    return CheckpointError(
+        f"checkpoint {path} holds pickled Python objects ({found.group(1)}), not a swarmctl checkpoint's plain "
+        "values and tensors; swarmctl never unpickles objects, because unpickling a file can run any code in it",
+        hint="use a checkpoint written by this swarmctl (`swarmctl train`, runs/NAME/final.pt), or retrain",
+    )
+
+
+_BAD_WEIGHTS_HINT = "the checkpoint is corrupt or was edited; use another one (an earlier stageN.pt) or retrain"
+
+
+def _positive_int(ckpt: dict[str, Any], key: str, path: Path) -> int:
+    v = ckpt[key]
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise CheckpointError(f"checkpoint {path}: '{key}' is {v!r}, not a positive integer", hint=_BAD_WEIGHTS_HINT)
+    return v
+
+
+def _chain(ckpt: dict[str, Any], key: str, first: int, last: int, path: Path) -> tuple[int, ...]:
+    """The recorded layer widths ``ckpt[key]``, checked to run from ``first`` inputs to ``last`` outputs."""
+    sizes = ckpt.get(key)
+    if (not isinstance(sizes, list | tuple) or len(sizes) < 2
+            or any(isinstance(x, bool) or not isinstance(x, int) or x < 1 for x in sizes)):
+        raise CheckpointError(f"checkpoint {path}: '{key}' is {sizes!r}, not a list of layer widths",
+                              hint=_BAD_WEIGHTS_HINT)
+    if sizes[0] != first or sizes[-1] != last:
+        raise CheckpointError(
+            f"checkpoint {path}: '{key}' is {list(sizes)}, but its layout needs {first} inputs and {last} outputs",
+            hint=_BAD_WEIGHTS_HINT)
+    return tuple(sizes)
+
+
+def _check_tensor(t: object, key: str, shape: tuple[int, ...] | None, path: Path) -> None:
+    import torch
+
+    if not isinstance(t, torch.Tensor) or not t.is_floating_point():
+        what = f"dtype {t.dtype}" if isinstance(t, torch.Tensor) else type(t).__name__
+        raise CheckpointError(f"checkpoint {path}: '{key}' is {what}, not a floating-point tensor",
+                              hint=_BAD_WEIGHTS_HINT)
+    if shape is not None and tuple(t.shape) != shape:
+        raise CheckpointError(f"checkpoint {path}: '{key}' has shape {tuple(t.shape)}, the recorded networks "
+                              f"need {shape}", hint=_BAD_WEIGHTS_HINT)
+    bad = ~torch.isfinite(t)
+    if bool(bad.any()):
+        raise CheckpointError(
+            f"checkpoint {path}: '{key}' holds {int(bad.sum())} non-finite value(s) of {t.numel()}; a policy "
+            "from it would fly NaN or infinite commands",
+            hint="the training diverged or the file was damaged; use an earlier checkpoint (stageN.pt) or retrain")
+
+
+def check_checkpoint(ckpt: dict[str, Any], path: str | Path = "checkpoint") -> None:
+    """``CheckpointError`` unless the checkpoint is whole: a self-consistent layout, and every learner tensor
+    finite, floating and of the shape its recorded networks give (see the module docstring).
+
+    Args:
+        ckpt: the loaded dict (``load_checkpoint`` calls this).
+        path: the file, for the message.
+    """
+    import torch
+
+    from swarmctl.learn.networks import actor_spec, critic_spec
+    from swarmctl.sim.observations import OBSERVATION_MODES, obs_dim
+
+    path = Path(path)
+    mode = ckpt["observation_mode"]
+    if mode not in OBSERVATION_MODES:
+        raise CheckpointError(f"checkpoint {path}: 'observation_mode' is {mode!r}, not one of "
+                              f"{', '.join(OBSERVATION_MODES)}", hint=_BAD_WEIGHTS_HINT)
+    a = _positive_int(ckpt, "num_drones", path)
+    d = _positive_int(ckpt, "obs_dim", path)
+    if d != obs_dim(mode, a):
+        raise CheckpointError(f"checkpoint {path}: 'obs_dim' is {d}, but '{mode}' observations of {a} drones have "
+                              f"size {obs_dim(mode, a)}", hint=_BAD_WEIGHTS_HINT)
+    joint = ckpt.get("joint_obs_dim", 4 * a)
+    if joint != 4 * a:
+        raise CheckpointError(f"checkpoint {path}: 'joint_obs_dim' is {joint!r}, {a} drones give {4 * a}",
+                              hint=_BAD_WEIGHTS_HINT)
+    act = ckpt.get("act_dim", 2)
+    if act != 2:
+        raise CheckpointError(f"checkpoint {path}: 'act_dim' is {act!r}, swarmctl flies 2 actions per drone",
+                              hint=_BAD_WEIGHTS_HINT)
+    speed = ckpt["max_speed_m_s"]
+    if isinstance(speed, bool) or not isinstance(speed, int | float) or not math.isfinite(speed) or speed <= 0:
+        raise CheckpointError(f"checkpoint {path}: 'max_speed_m_s' is {speed!r}, not a positive finite number",
+                              hint=_BAD_WEIGHTS_HINT)
+    actor = _chain(ckpt, "actor_sizes", d, 2, path)
+    learner = ckpt["learner"]
+    if not isinstance(learner, dict):
+        raise CheckpointError(f"checkpoint {path}: 'learner' is a {type(learner).__name__}, not the learner's "
+                              "state", hint=_BAD_WEIGHTS_HINT)
+    n_actor = actor_spec(a, d, actor[1:-1], 2).num_params
+    shapes: dict[str, int | None] = {"actor_params": n_actor, "actor_target": n_actor}
+    if "critic_sizes" in ckpt:
+        critic = _chain(ckpt, "critic_sizes", joint + 2 * a, 1, path)
+        n_critic = critic_spec(a, joint, critic[1:-1], 2).num_params
+        shapes |= {"critic_params": n_critic, "critic_target": n_critic}
+    for name, n in shapes.items():
+        if name not in learner:
+            raise CheckpointError(f"checkpoint {path} lacks 'learner.{name}'", hint=_BAD_WEIGHTS_HINT)
+        _check_tensor(learner[name], f"learner.{name}", None if n is None else (n,), path)
+    # Everything else the learner saved (Adam moments and steps): moments the size of the parameters they belong
+    # to, and every floating tensor finite. Other values (integer tensors, plain numbers) are left to the learner.
+    for name, value in learner.items():
+        if name in shapes:
+            continue
+        n = shapes.get(name.replace("_opt", "_params"))
+        subs = value.items() if isinstance(value, dict) else [("", value)]
+        for sub, t in subs:
+            key = f"learner.{name}.{sub}" if sub else f"learner.{name}"
+            if sub in ("exp_avg", "exp_avg_sq"):
+                _check_tensor(t, key, None if n is None else (n,), path)
+            elif isinstance(t, torch.Tensor) and t.is_floating_point():
+                _check_tensor(t, key, None, path)
 
 
 def check_compatible(ckpt: dict[str, Any], mission: Mission, path: str | Path = "checkpoint") -> list[str]:

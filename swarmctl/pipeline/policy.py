@@ -11,8 +11,11 @@
 | ``FILE.pt`` | a checkpoint's online actors | yes |
 | ``RUN_DIR`` | its ``final.pt`` (else ``last.pt``); its ``policy.npz`` when that is the same policy | only without it |
 
-Loading never writes a file. A checkpoint is checked against the mission (drone count, observation layout,
-network sizes) before anything flies; a mismatch is a ``CheckpointError`` (exit 2) that names the file.
+Loading never writes a file. A policy file is checked whole when it is loaded (``NumpyPolicy`` and
+``swarmctl.learn.checkpoint.check_checkpoint``: every array's shape along the layer chain, dtypes, finite
+weights, the recorded observation layout), then against the mission (drone count, observation layout), and
+finally its actions at the mission's starts must be finite. All of it happens before anything connects or
+flies; a refusal is a ``CheckpointError`` (exit 2) that names the file and the array or key.
 """
 
 from __future__ import annotations
@@ -181,7 +184,7 @@ def policy_from_checkpoint(ckpt: dict[str, Any], source: str = "checkpoint",
     meta = {k: ckpt[k] for k in METADATA_KEYS if k in ckpt}
     if source_sha256 is not None:
         meta["checkpoint_sha256"] = source_sha256
-    return NumpyPolicy(layers, meta)
+    return NumpyPolicy(layers, meta, source)
 
 
 def _checkpoint_policy(path: Path, mission: Mission | None) -> tuple[NumpyPolicy, list[str]]:
@@ -244,7 +247,25 @@ def resolve_policy(spec: str | Path, mission: Mission) -> ResolvedPolicy:
         return ResolvedPolicy("zero", "zero", zero_controller, mission)
     kind, label, pol, checkpoint, notes = _load(_existing_path(spec), mission)
     pol.check_mission(mission)
-    return ResolvedPolicy(kind, label, policy_controller(pol), mission, pol, checkpoint, notes)
+    resolved = ResolvedPolicy(kind, label, policy_controller(pol), mission, pol, checkpoint, notes)
+    check_actions_at_starts(resolved)
+    return resolved
+
+
+def check_actions_at_starts(policy: ResolvedPolicy) -> None:
+    """``CheckpointError`` unless the policy gives finite actions of shape (A, 2) at the mission's starts, at rest.
+
+    Finite weights can still overflow (weights near float32's limit); this catches that before anything flies.
+    """
+    m = policy.mission
+    pos = np.asarray(m.starts_m, dtype=np.float64)[None]
+    actions = np.asarray(policy.act(pos, np.zeros_like(pos)))
+    if actions.shape != pos.shape or not np.isfinite(actions).all():
+        raise CheckpointError(
+            f"{policy.label} gives {'non-finite ' if actions.shape == pos.shape else ''}actions of shape "
+            f"{actions.shape} at mission {m.name!r}'s starts (expected finite, {pos.shape[1:]})",
+            hint="its weights overflow float32: the training diverged or the file was edited; use another one",
+        )
 
 
 def export_policy(spec: str | Path, out: str | Path, mission: Mission | None = None) -> tuple[Path, NumpyPolicy]:

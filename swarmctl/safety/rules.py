@@ -10,6 +10,8 @@ a hung controller would otherwise keep a copter flying its last velocity and GUI
 
 The monitors, in the order ``evaluate`` applies them (docs/safety.md has the table):
 
+0. a policy fault (the policy raised, or proposed non-finite or misshaped actions; the runtime reports it)
+   -> all land, and the flight ends: a broken policy's commands are never sent;
 1. operator commands (hold / resume / land / rtl / abort);
 2. lost link and stale telemetry -> all hold, then land after ``hold_grace_s``;
 3. geofence breach (a drone outside the fence) -> all land;
@@ -58,7 +60,7 @@ class Trip:
     """One monitor firing: which monitor, why, and which drones (0-based ids)."""
 
     monitor: str
-    """``operator``, ``link``, ``telemetry``, ``geofence``, ``speed``, ``separation``, ``watchdog``."""
+    """``policy``, ``operator``, ``link``, ``telemetry``, ``geofence``, ``speed``, ``separation``, ``watchdog``."""
     reason: str
     """Plain words with the numbers, e.g. ``uav_1 telemetry 1.42 s old > 1.00 s``."""
     drone_ids: tuple[int, ...] = ()
@@ -395,6 +397,7 @@ def evaluate(
     p: SafetyParams,
     operator: tuple[str, ...] = (),
     horizon_s: float | None = None,
+    policy_fault: str | None = None,
 ) -> tuple[Verdict, MonitorState]:
     """Run every monitor on one control period's proposed commands.
 
@@ -406,6 +409,9 @@ def evaluate(
         p: the limits.
         operator: operator commands accepted since the last call, oldest first.
         horizon_s: how long these commands will be in force (default, and at least: one control period).
+        policy_fault: why the policy produced no usable commands this period (it raised, or proposed
+            non-finite or misshaped actions), else None. A fault lands every drone and ends the flight
+            (aborted), whatever ``cmd_m_s`` holds.
 
     Returns:
         The verdict and the next state.
@@ -416,6 +422,10 @@ def evaluate(
     a = snapshot.pos_m.shape[0]
     if state.latched is not None:
         return Verdict(state.latched, np.zeros((a, 2)), state.latched_trips, state.latched_aborted), state
+
+    # 0. a policy fault: no command of a policy that raised or proposed NaN/inf is worth sending
+    if policy_fault is not None:
+        return _end(state, Action.LAND, (Trip("policy", f"{policy_fault}: landing all", (), Action.LAND),), True, a)
 
     # 1. operator commands
     for kind in operator:

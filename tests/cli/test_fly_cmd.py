@@ -6,6 +6,7 @@ import socket
 from pathlib import Path
 
 import yaml
+from swarmctl_testing.policy_files import all_nan_checkpoint, all_nan_npz, wrong_inner_shape_npz
 from typer.testing import CliRunner
 
 from swarmctl.cli.app import app
@@ -104,3 +105,28 @@ def test_flight_path_never_imports_torch():
             "swarmctl.vehicles.mavsdk_link, swarmctl.fly.policy; print(json.dumps(sorted(sys.modules)))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert "torch" not in {m.split(".")[0] for m in json.loads(out.stdout)}
+
+
+def _no_fleet_dry_run(tmp_path, spec):
+    return runner.invoke(app, ["fly", str(REPO / "missions" / "triangle.yaml"), "--policy", str(spec), "--dry-run",
+                               "--run-dir", str(tmp_path / "nothing")])
+
+
+def test_fly_dry_run_refuses_a_wrong_inner_shape_npz_exit_2_naming_the_key(tmp_path):
+    res = _no_fleet_dry_run(tmp_path, wrong_inner_shape_npz(tmp_path / "inner.npz"))
+    assert res.exit_code == 2, res.output
+    assert "inner.npz: 'w1' has shape (3, 48, 32)" in res.output and "hint:" in res.output
+    # refused at load, before looking for a swarm (there is none here: that error would come next)
+    assert "no running SITL fleet" not in res.output and "Traceback" not in res.output
+
+
+def test_fly_dry_run_refuses_an_all_nan_checkpoint_exit_2(tmp_path):
+    from swarmctl.mission import load_mission
+
+    nan_pt = all_nan_checkpoint(load_mission(REPO / "missions" / "triangle.yaml"), tmp_path / "nan.pt")
+    res = _no_fleet_dry_run(tmp_path, nan_pt)
+    assert res.exit_code == 2, res.output
+    assert "nan.pt: 'learner.actor_params' holds" in res.output and "non-finite" in res.output
+    assert "no running SITL fleet" not in res.output and "Traceback" not in res.output
+    res = _no_fleet_dry_run(tmp_path, all_nan_npz(tmp_path / "nan.npz"))
+    assert res.exit_code == 2 and "nan.npz: 'w0' holds" in res.output, res.output

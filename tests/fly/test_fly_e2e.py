@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from swarmctl_testing.policy_files import overflowing_npz
 
 from swarmctl.telemetry.flightlog import read_flightlog
 
@@ -98,6 +99,28 @@ def test_triangle_forms_with_the_exported_policy_and_lands(fleet, mission_path, 
     assert res.exit_code == 0, res.output
     assert "outcome formed" in res.output
     assert out.stat().st_size > 10_000
+
+
+def test_policy_blowing_up_mid_flight_lands_all_prints_summary_exit_4(fleet, mission_path, tmp_path):
+    # Finite weights, so the file loads and the preflight passes; once a drone flies faster than ~1.1 m/s its
+    # actions overflow to NaN. The safety monitor lands on the first NaN; nothing of it is sent.
+    log = tmp_path / "flight.jsonl"
+    policy = overflowing_npz(tmp_path / "blowup.npz")
+    proc = subprocess.run(fly_argv(mission_path, fleet.run_dir, log, "--policy", str(policy)),
+                          capture_output=True, text=True, timeout=120, cwd=REPO, env=ENV)
+    assert proc.returncode == 4, proc.stderr[-3000:]
+    summary = last_json(proc.stdout)
+    assert summary["outcome"] == "fault" and summary["exit_code"] == 4 and not summary["formation_reached"]
+    assert summary["landed"] and summary["landed_per_drone"] == [True, True, True]
+    assert "proposed non-finite actions" in summary["error"]
+    assert "error: policy: policy " in proc.stderr and "hint: " in proc.stderr
+    for noise in ("Traceback", "ExceptionGroup", "RuntimeWarning"):
+        assert noise not in proc.stderr, proc.stderr[-3000:]
+    rec = read_flightlog(log)
+    assert rec.actions[-1] == "LAND" and all(a == "FLY" for a in rec.actions[:-1]), rec.actions
+    assert len(rec.actions) >= 2  # it flew (finite) before it blew up
+    assert np.isfinite(rec.cmd_m_s).all() and not rec.cmd_m_s[-1].any()
+    assert rec.summary["outcome"] == "fault"
 
 
 def test_killed_vehicle_others_hold_then_land_exit_4(fleet, mission_path, tmp_path):

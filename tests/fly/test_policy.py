@@ -4,9 +4,15 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import tempfile
+import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from swarmctl_testing.policy_files import all_nan_npz, overflowing_npz, write_npz, wrong_inner_shape_npz
 
 from swarmctl.errors import CheckpointError
 from swarmctl.fly.policy import NumpyPolicy
@@ -113,3 +119,101 @@ def test_numpy_policy_does_not_import_torch() -> None:
     code = "import sys, swarmctl.fly.policy; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+# ------------------------------------------------------------------------------------ a policy is checked whole
+def _layers(sizes=(12, 8, 6, 2), a=3, seed=0):
+    rng = np.random.default_rng(seed)
+    return {
+        **{f"w{i}": rng.normal(size=(a, n_in, n_out)).astype(np.float32)
+           for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True))},
+        **{f"b{i}": rng.normal(size=(a, o)).astype(np.float32) for i, o in enumerate(sizes[1:])},
+    }
+
+
+def _meta(sizes=(12, 8, 6, 2), **kw):
+    return {"format": "swarmctl-numpy-policy", "version": 1, "num_layers": len(sizes) - 1,
+            "observation_mode": "joint", "num_drones": 3, "obs_dim": sizes[0], "joint_obs_dim": 12, "act_dim": 2,
+            "actor_sizes": list(sizes), "max_speed_m_s": 2.0, **kw}
+
+
+def test_a_valid_hand_written_file_loads(tmp_path) -> None:
+    # the fixture the refusals below start from: without it they could pass by refusing everything
+    pol = NumpyPolicy.load(write_npz(tmp_path / "ok.npz", _meta(), _layers()))
+    assert pol.act(np.zeros((3, 12))).shape == (3, 2)
+
+
+def test_wrong_inner_shape_is_refused_at_load_naming_the_key(tmp_path) -> None:
+    # The hostile tester's file: a hidden layer of the wrong size, the input and output sizes right. It used to
+    # load, and the matmul failed in the air.
+    path = wrong_inner_shape_npz(tmp_path / "inner.npz")
+    with pytest.raises(CheckpointError, match=r"inner.npz: 'w1' has shape \(3, 48, 32\), so it takes 48 inputs, "
+                                              r"but 'w0' gives 64") as err:
+        NumpyPolicy.load(path)
+    assert "swarmctl export" in (err.value.hint or "")
+
+
+def test_all_nan_policy_is_refused_at_load_naming_the_key(tmp_path) -> None:
+    with pytest.raises(CheckpointError, match=r"nan.npz: 'w0' holds 2304 non-finite value\(s\) of 2304"):
+        NumpyPolicy.load(all_nan_npz(tmp_path / "nan.npz"))
+
+
+CORRUPTIONS = ("nan", "inf", "-inf", "int dtype", "one more drone", "one less input", "one more output", "extra axis")
+
+
+@settings(max_examples=60, deadline=None)
+@given(key=st.sampled_from(["w0", "b0", "w1", "b1", "w2", "b2"]), how=st.sampled_from(CORRUPTIONS), data=st.data())
+def test_any_single_corrupted_array_is_refused_naming_it(key: str, how: str, data: st.DataObject) -> None:
+    arrays = _layers()
+    arr = arrays[key]
+    if how in ("nan", "inf", "-inf"):
+        arr = arr.copy()
+        idx = tuple(data.draw(st.integers(0, n - 1)) for n in arr.shape)
+        arr[idx] = float(how)
+    elif how == "int dtype":
+        arr = arr.astype(np.int32)
+    elif how == "one more drone":
+        arr = np.concatenate([arr, arr[:1]], axis=0)
+    elif how == "one less input":
+        arr = arr[:, :-1]  # w: one input fewer; b: one output fewer
+    elif how == "one more output":
+        arr = np.concatenate([arr, arr[..., :1]], axis=-1)
+    else:
+        arr = arr[..., None]
+    arrays[key] = arr
+    with tempfile.TemporaryDirectory() as d:
+        path = write_npz(Path(d) / "p.npz", _meta(), arrays)
+        with pytest.raises(CheckpointError) as err:
+            NumpyPolicy.load(path)
+    assert f"'{key}'" in str(err.value) and "p.npz" in str(err.value)
+
+
+@pytest.mark.parametrize(("change", "match"), [
+    ({"obs_dim": 8, "actor_sizes": [8, 8, 6, 2]}, "'joint' observations of size 8 for 3 drones"),
+    ({"observation_mode": "sideways"}, "'observation_mode' is 'sideways'"),
+    ({"num_drones": 0}, "'num_drones' is 0"),
+    ({"max_speed_m_s": float("nan")}, "'max_speed_m_s' is nan"),
+    ({"act_dim": 3}, "'act_dim' is 3"),
+    ({"actor_sizes": [12, 64, 6, 2]}, r"'actor_sizes' is \[12, 64, 6, 2\], the arrays are \[12, 8, 6, 2\]"),
+    ({"num_layers": 2}, "has arrays it does not name: 'b2', 'w2'"),
+    ({"num_layers": 4}, "lacks 'b3', 'w3'"),
+])
+def test_metadata_that_contradicts_the_file_is_refused(tmp_path, change, match) -> None:
+    with pytest.raises(CheckpointError, match=match):
+        NumpyPolicy.load(write_npz(tmp_path / "p.npz", _meta(**change), _layers()))
+
+
+def test_last_layer_must_give_two_actions(tmp_path) -> None:
+    with pytest.raises(CheckpointError, match="the last layer 'w1' .* gives 3 outputs, not 2 actions"):
+        NumpyPolicy.load(write_npz(tmp_path / "p.npz", _meta((12, 8, 3)), _layers((12, 8, 3))))
+
+
+def test_finite_weights_that_overflow_give_nan_actions_without_warnings(tmp_path) -> None:
+    # NumpyPolicy.act does not hide the NaN: the flight runtime must see it (and land, tests/fly/).
+    pol = NumpyPolicy.load(overflowing_npz(tmp_path / "o.npz"))
+    obs = np.zeros((3, 12))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert np.isfinite(pol.act(obs)).all()
+        obs[:, 2] = 1.2  # uav_0 east at 1.2 m/s
+        assert np.isnan(pol.act(obs)[0]).all()

@@ -9,6 +9,15 @@ import numpy as np
 import pytest
 import yaml
 from swarmctl_testing.missions import TINY
+from swarmctl_testing.policy_files import (
+    REPO,
+    all_nan_checkpoint,
+    all_nan_npz,
+    overflowing_npz,
+    read_npz,
+    write_npz,
+    wrong_inner_shape_npz,
+)
 
 from swarmctl.errors import CheckpointError, MissionError
 from swarmctl.mission import load_mission
@@ -77,3 +86,43 @@ def test_bad_specs_are_plain_errors(run: tuple[Path, Path], tmp_path: Path) -> N
         export_policy("greedy", tmp_path / "x.npz")
     out, pol = export_policy(run_dir, tmp_path / "copy.npz", m)
     assert out.is_file() and pol.num_drones == m.n_drones
+
+
+def test_every_route_refuses_a_bad_policy_file_before_anything_flies(tmp_path: Path) -> None:
+    # resolve_policy is the one loader (sim, eval, fly, train --init); export goes through the same _load.
+    m = load_mission(REPO / "missions" / "triangle.yaml")
+    inner = wrong_inner_shape_npz(tmp_path / "inner.npz")
+    nan_npz = all_nan_npz(tmp_path / "nan.npz")
+    nan_pt = all_nan_checkpoint(m, tmp_path / "nan.pt")
+    for spec, key in ((inner, "'w1'"), (nan_npz, "'w0'"), (nan_pt, "'learner.actor_params'")):
+        with pytest.raises(CheckpointError, match=key) as err:
+            resolve_policy(spec, m)
+        assert spec.name in str(err.value)
+        with pytest.raises(CheckpointError, match=key):
+            export_policy(spec, tmp_path / "out.npz")
+        assert not (tmp_path / "out.npz").exists()
+    # a run directory whose final.pt is NaN: no policy.npz is exported from it, and none is flown
+    bad_run = tmp_path / "bad_run"
+    bad_run.mkdir()
+    os.link(nan_pt, bad_run / "final.pt")
+    with pytest.raises(CheckpointError, match="final.pt: 'learner.actor_params'"):
+        resolve_policy(bad_run, m)
+    with pytest.raises(CheckpointError, match="final.pt: 'learner.actor_params'"):
+        export_policy(bad_run, bad_run / "policy.npz")
+    assert not (bad_run / "policy.npz").exists()
+
+
+def test_finite_weights_that_overflow_at_the_starts_are_refused(tmp_path: Path) -> None:
+    m = load_mission(REPO / "missions" / "triangle.yaml")
+    # 3e38 * dy overflows float32 at the starts (dy is metres there), so the first control step would be NaN
+    path = overflowing_npz(tmp_path / "o.npz")
+    meta, arrays = read_npz(path)
+    arrays["w0"][:, 1, 4] = 3.0e38  # uav_0's dy (5 m at its start) into an overflowing pair of units
+    arrays["w0"][:, 1, 5] = 3.0e38
+    write_npz(path, meta, arrays)
+    with pytest.raises(CheckpointError, match=r"gives non-finite actions of shape \(1, 3, 2\) at mission "
+                                              "'triangle''s starts"):
+        resolve_policy(path, m)
+    # the same file without that edit flies finite actions from rest (it blows up only in flight: tests/fly/)
+    assert np.isfinite(resolve_policy(overflowing_npz(tmp_path / "ok.npz"), m).act(
+        np.asarray(m.starts_m)[None], np.zeros((1, 3, 2)))).all()

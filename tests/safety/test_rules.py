@@ -85,6 +85,24 @@ def test_nan_and_inf_commands_become_zero():
     np.testing.assert_array_equal(verdict.cmd_m_s, 0.0)
 
 
+@given(a=st.integers(1, 5), data=st.data())
+def test_a_policy_fault_lands_all_whatever_else_holds_and_latches(a, data):
+    # A policy that raised or proposed NaN: none of its commands is sent, the swarm lands, the flight ends
+    # (aborted), and no later command (operator resume, a good-looking proposal) brings it back.
+    pos = data.draw(arrays(a))
+    cmd = data.draw(cmds(a, -2, 2))
+    operator = tuple(data.draw(st.lists(st.sampled_from(["hold", "resume"]), max_size=2)))
+    stale = data.draw(st.booleans())
+    s = snap(pos, stamp=np.full(a, 0.0 if stale else 10.0))
+    verdict, state = evaluate(MonitorState(), s, cmd, 10.0, P, operator, policy_fault="policy p raised at step 3")
+    assert verdict.action == Action.LAND and verdict.ends_flight and verdict.aborted
+    assert [t.monitor for t in verdict.trips] == ["policy"]
+    assert verdict.reasons == ["policy: policy p raised at step 3: landing all"]
+    assert not verdict.cmd_m_s.any()
+    again, _ = evaluate(state, snap(pos), cmd, 10.3, P, ("resume",))
+    assert again.action == Action.LAND and again.aborted and not again.cmd_m_s.any()
+
+
 @given(a=st.integers(2, 5), data=st.data())
 def test_after_shield_no_pair_is_predicted_to_close_in(a, data):
     pos = data.draw(arrays(a))
