@@ -435,6 +435,19 @@ class _Flight:
         self.result.landed_per_drone = [bool(x) for x in landed]
         self.result.landed = bool(np.all(landed))
         self.log.event(self.t(), "landed", f"landed: {self.result.landed_per_drone}")
+        lost = [i for i, ok in enumerate(landed) if not ok]
+        if lost:
+            # A drone nobody can confirm on the ground is never a success, whatever the formation did.
+            live = swarm.responsive()
+            reasons = [f"uav_{i}: not confirmed landed ("
+                       + ("still reporting, not down" if live[i] else "link lost or telemetry stale") + ")"
+                       for i in lost]
+            self.result.trips.extend(r for r in reasons if r not in self.result.trips)
+            for r in reasons:
+                self.log.event(self.t(), "trip", r)
+            if self.result.error is None:
+                self.result.error = VehicleError(
+                    "; ".join(reasons), hint=f"check those drones now (sitl-status, or by eye); flight log {self.log.path}")
 
 
 async def fly(

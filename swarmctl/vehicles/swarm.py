@@ -159,6 +159,39 @@ class Swarm:
         if errors:
             raise VehicleError(f"{what}: " + "; ".join(str(e) for e in errors))
 
+    def check_links(self, what: str) -> None:
+        """Raise ``FlightAborted`` when a drone's link is lost or its telemetry is older than
+        ``safety.telemetry_timeout_s`` (vehicle seconds): the phases before the policy (arming, takeoff, transit)
+        act on a stale drone as soon as the control loop's monitor would."""
+        timeout_s = self.mission.safety.telemetry_timeout_s
+        ages = self.telemetry_ages_s()
+        for i, link in enumerate(self.links):
+            if not link.snapshot().connected:
+                raise FlightAborted(f"uav_{i}: link lost during {what}; landing all", hint=f"check {link.url}")
+            if not ages[i] <= timeout_s:
+                raise FlightAborted(
+                    f"uav_{i}: telemetry {ages[i]:.2f} s old > {timeout_s:g} s during {what}; landing all",
+                    hint=f"check {link.url}",
+                )
+
+    async def _phase(self, what: str, coros: Iterable[Awaitable[Any]]) -> None:
+        """``_all`` for a flight phase's commands, watched by ``check_links`` every 0.1 vehicle seconds: a drone
+        that dies while the commands wait for their acknowledgements aborts the phase at once, rather than when
+        the command's own timeout ends (a SIGKILLed copter never acknowledges its arm)."""
+        task = asyncio.ensure_future(self._all(what, coros))
+        try:
+            while True:
+                done, _ = await asyncio.wait({task}, timeout=self.clock.wall_s(0.1))
+                if task in done:
+                    task.result()
+                    return
+                self.check_links(what)
+        finally:
+            if not task.done():
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):  # the abort is what matters
+                    await task
+
     async def send_velocities(self, cmd_m_s: np.ndarray, alt_target_m: float | None = None) -> None:
         """Horizontal velocity per drone (mission frame) with an altitude hold at ``alt_target_m``."""
         state, alt = self.state()
@@ -254,9 +287,9 @@ class Swarm:
         flying = self.in_air()
         todo = [i for i in range(self.num_drones) if not flying[i]]
         if todo:
-            await self._all("arm", [self.links[i].arm() for i in todo])
+            await self._phase("arm", [self.links[i].arm() for i in todo])
             # Take off to the mission altitude above each vehicle's home; the transit corrects the rest.
-            await self._all("takeoff", [self.links[i].takeoff(self.altitude_m) for i in todo])
+            await self._phase("takeoff", [self.links[i].takeoff(self.altitude_m) for i in todo])
             await self._wait(
                 "takeoff",
                 lambda: np.asarray([
@@ -265,7 +298,7 @@ class Swarm:
                 ]),
                 timeout_s,
             )
-        await self._all("guided control", [link.start_guided_control() for link in self.links])
+        await self._phase("guided control", [link.start_guided_control() for link in self.links])
         self._guided = True
 
     async def goto(self, xy_m: np.ndarray, alt_m: np.ndarray, timeout_s: float = 90.0, what: str = "transit") -> None:
@@ -274,7 +307,7 @@ class Swarm:
         for i, link in enumerate(self.links):
             ned = mission_to_vehicle_ned(np.array([xy_m[i, 0], xy_m[i, 1], alt_m[i]]), self.mission.origin, self._origin(i))
             coros.append(link.goto_ned(float(ned[0]), float(ned[1]), float(ned[2])))
-        await self._all(what, coros)
+        await self._phase(what, coros)
 
         def arrived() -> np.ndarray:
             snap, alt = self.state()
@@ -316,22 +349,15 @@ class Swarm:
         await self.goto(starts_m, plane, timeout_s, "descend onto the starts")
 
     async def _wait(self, what: str, done: Callable[[], np.ndarray], timeout_s: float) -> None:
-        """Poll ``done()`` (A,) bool until all True; vehicle-time timeout; aborts on a lost or stale drone."""
+        """Poll ``done()`` (A,) bool until all True; vehicle-time timeout; aborts on a lost or stale drone
+        (``check_links``)."""
         start = self.clock.now_s()
-        timeout_tel = self.mission.safety.telemetry_timeout_s + self.mission.safety.hold_grace_s
         while True:
             ok = done()
             if ok.all():
                 return
             now = self.clock.now_s()
-            ages = self.telemetry_ages_s()
-            for i, link in enumerate(self.links):
-                s = link.snapshot()
-                if not s.connected or not (ages[i] <= timeout_tel):
-                    raise FlightAborted(
-                        f"uav_{i}: link lost or telemetry {ages[i]:.1f} s old during {what}; landing all",
-                        hint=f"check {link.url}",
-                    )
+            self.check_links(what)
             if now - start > timeout_s:
                 late = ", ".join(f"uav_{i}" for i in np.flatnonzero(~ok))
                 raise VehicleError(f"{what}: {late} not there after {timeout_s:g} s (vehicle time)")
