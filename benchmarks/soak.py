@@ -18,16 +18,12 @@ The first flight is clean. Each later flight draws one fault (``--schedule rando
 ``--faults`` in order) and a time, uniform over the last clean flight's span from the ``takeoff`` event to
 the ``land`` event, so faults hit arming, takeoff, transit, the policy and the hold:
 
-==================  ==================================================================  =========
-fault               what the soak does                                                  expected
-==================  ==================================================================  =========
-``none``            nothing                                                             exit 0
-``kill_vehicle``    SIGKILL one copter (random drone)                                   exit 4
-``stop_vehicle``    SIGSTOP one copter; SIGCONT once ``fly`` has exited                 exit 4
-``broker_restart``  SIGKILL the broker, start it again 1 s (wall) later on the same port exit 0
-``mqtt_drop``       the relay drops the flight's MQTT connection and refuses it for 2 s   exit 0
-``sigint``          SIGINT to ``fly`` (Ctrl-C)                                          exit 130
-==================  ==================================================================  =========
+- ``none``: nothing; expects exit 0.
+- ``kill_vehicle``: SIGKILL one copter's process group (a random drone); expects exit 4.
+- ``stop_vehicle``: SIGSTOP one copter's process group, SIGCONT once ``fly`` has exited; expects exit 4.
+- ``broker_restart``: SIGKILL the broker, start it again 1 s (wall) later on the same port; expects exit 0.
+- ``mqtt_drop``: the relay drops the flight's MQTT connection and refuses it for 2 s; expects exit 0.
+- ``sigint``: SIGINT to ``fly`` (Ctrl-C); expects exit 130.
 
 A fault drawn for a time after ``fly`` has already ended is reported with ``"applied": false``. The expected
 codes follow the phase (docs/safety.md): a copter lost during the formation hold is exit 4 if the hold grace
@@ -332,6 +328,10 @@ class Swarm:
         state = json.loads((self.run_dir / "state.json").read_text())
         return [int(i["pid"]) for i in state["instances"]]
 
+    def pgids(self) -> list[int]:
+        state = json.loads((self.run_dir / "state.json").read_text())
+        return [int(i["pgid"]) for i in state["instances"]]
+
     def status(self) -> list[dict[str, Any]]:
         p = self.cli("sitl-status", "--run-dir", str(self.run_dir), "--json", timeout_s=60)
         if p.returncode not in (0, 3):
@@ -404,7 +404,7 @@ def fly_once(k: int, fault: str, rng: random.Random, args: argparse.Namespace, s
             "--mqtt", f"mqtt://127.0.0.1:{relay.port}"]
     victim = rng.randrange(swarm.n) if fault in VEHICLE_FAULTS else None
     delay_s = rng.uniform(0.0, span_s)
-    pids = swarm.pids()
+    pgids = swarm.pgids()
     t_start = time.monotonic()
     with out_path.open("w") as fout, err_path.open("w") as ferr:
         proc = subprocess.Popen(argv, stdout=fout, stderr=ferr, text=True, cwd=REPO, start_new_session=True,
@@ -420,10 +420,11 @@ def fly_once(k: int, fault: str, rng: random.Random, args: argparse.Namespace, s
         t_takeoff = tail.first_event("takeoff")
         if t_fault is None and fault != "none" and t_takeoff is not None and now >= t_takeoff + delay_s:
             t_fault = now
+            # The whole process group: a real arducopter runs under sitl-up's parent-keeper process.
             if fault == "kill_vehicle":
-                os.kill(pids[victim], signal.SIGKILL)  # type: ignore[index]
+                os.killpg(pgids[victim], signal.SIGKILL)  # type: ignore[index]
             elif fault == "stop_vehicle":
-                os.kill(pids[victim], signal.SIGSTOP)  # type: ignore[index]
+                os.killpg(pgids[victim], signal.SIGSTOP)  # type: ignore[index]
             elif fault == "broker_restart":
                 broker.kill()
                 restart_at = now + 1.0
@@ -445,7 +446,7 @@ def fly_once(k: int, fault: str, rng: random.Random, args: argparse.Namespace, s
         time.sleep(max(0.0, restart_at - time.monotonic()))
         broker.start()
     if fault == "stop_vehicle" and t_fault is not None:
-        os.kill(pids[victim], signal.SIGCONT)  # type: ignore[index]
+        os.killpg(pgids[victim], signal.SIGCONT)  # type: ignore[index]
     tail.poll()
     leaked = [p for p in session_members(proc.pid) if p != proc.pid]
     for p in leaked:  # report them, then clean up what is ours
