@@ -582,7 +582,8 @@ async def fly(
             loop.remove_signal_handler(sig)
     if flight.result.interrupted:
         flight.result.outcome = "aborted"
-        flight.result.error = Interrupted(f"{flight.result.interrupted}: flight stopped, drones landed",
+        landed_note = "drones landed" if flight.result.landed else "NOT every drone confirmed landed (see trips)"
+        flight.result.error = Interrupted(f"{flight.result.interrupted}: flight stopped, {landed_note}",
                                           hint=f"flight log: {log.path}")
     if flight.policy_ms:
         a = np.asarray(flight.policy_ms)
