@@ -41,3 +41,20 @@ def one_policy(policy: str | None, checkpoint: Path | None, default: str | None 
     if spec is None:
         raise MissionError("no policy given", hint=f"pass --policy: {POLICY_SPEC_HELP}")
     return spec
+
+
+def directory_option(path: Path, flag: str) -> Path:
+    """``path`` as given to ``flag`` (e.g. ``--out``), if it is a directory or could be created as one.
+
+    Raises:
+        MissionError: ``path``, or the nearest of its parents that exists, is not a directory (exit 2).
+    """
+    from swarmctl.errors import MissionError
+
+    for p in (path, *path.absolute().parents):
+        if p.exists():
+            if not p.is_dir():
+                what = "is a file, not a directory" if p == path else f"cannot be created: {p} is not a directory"
+                raise MissionError(f"{flag} {path} {what}", hint=f"pass {flag} a directory (a missing one is created)")
+            break
+    return path

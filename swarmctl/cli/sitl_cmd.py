@@ -30,9 +30,10 @@ RunDir = Annotated[
 
 
 def _run_dir(run_dir: Path | None) -> Path:
-    from swarmctl.sitl.launcher import default_run_dir
+    """The run directory (absolute); a path that is, or lies under, a file is a MissionError (exit 2)."""
+    from swarmctl.sitl.launcher import check_run_dir, default_run_dir
 
-    return (run_dir or default_run_dir()).absolute()
+    return check_run_dir((run_dir or default_run_dir()).absolute())
 
 
 def _status_table(statuses: Iterable[InstanceStatus], title: str) -> Table:
@@ -226,6 +227,9 @@ def sitl_down(
     """Stop the swarm in the run dir and remove its state file.
 
     Each process group sitl-up started (and nothing else) gets SIGTERM, then SIGKILL after the grace period.
+    Before any signal every instance is checked: its pid, start time, process group and command line must be
+    the ones sitl-up started. One that is not is named and left alone; the others are still stopped, the state
+    file is kept, and the exit code is 3. Instances that had already exited are reported, not errors.
     """
     from swarmctl.sitl.launcher import state_path, stop_fleet
 
@@ -233,10 +237,11 @@ def sitl_down(
     if not state_path(rd).exists():
         typer.echo(f"no SITL swarm in {rd}; nothing to stop")
         return
-    state, notes = stop_fleet(rd, grace_s)
-    for note in notes:
+    state, result = stop_fleet(rd, grace_s)
+    for note in result.notes:
         typer.echo(note)
-    typer.echo(f"stopped {len(state.instances)} instances of {state.mission_name}; removed {state_path(rd)}")
+    exited = f" ({len(result.exited)} had already exited)" if result.exited else ""
+    typer.echo(f"stopped {len(result.stopped)} instances of {state.mission_name}{exited}; removed {state_path(rd)}")
 
 
 def register(app: typer.Typer) -> None:

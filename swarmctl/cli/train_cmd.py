@@ -15,7 +15,7 @@ import typer
 
 from swarmctl.cli.boundary import reports_user_errors
 from swarmctl.cli.mqtt_options import MqttCaOption, MqttCertOption, MqttKeyOption, MqttUrlOption
-from swarmctl.cli.options import LiveRunDirOption, MissionFile
+from swarmctl.cli.options import LiveRunDirOption, MissionFile, directory_option
 
 
 class StopOnSignal:
@@ -116,7 +116,7 @@ def train(
         from swarmctl.vehicles.swarm import endpoints as find_endpoints
 
         endpoints = find_endpoints(m, run_dir)
-    out_dir = out if out is not None else default_run_dir(m.name, resume)
+    out_dir = directory_option(out, "--out") if out is not None else default_run_dir(m.name, resume)
     sink = open_sink_from_options(mqtt, mission=m, role="train", ca=mqtt_ca, cert=mqtt_cert, key=mqtt_key)
     publish = None if isinstance(sink, NullSink) else sink
     view = TrainingView(console)

@@ -2,11 +2,14 @@
 
 - ``build_argv`` / ``surrogate_argv`` are pure: the command line of instance i.
 - ``plan_fleet`` decides every instance's directory, ports, home and sysid; ``write_param_files`` writes
-  the per-instance parameter file; ``check_ports`` finds ports in use before anything starts.
+  the per-instance parameter file; ``check_ports`` refuses ports in use before anything starts
+  (``swarmctl.sitl.ports``: bind probes, and other vehicles already sending to a link).
 - ``SitlFleet`` is the async context manager that starts the processes (each in its own session and
   process group), waits until every instance is ready, writes the state file, and tears everything down on
   exit unless ``detach()`` was called.
-- ``read_state`` / ``stop_fleet`` serve ``sitl-status`` and ``sitl-down`` in later processes.
+- ``read_state`` (``swarmctl.sitl.state``) / ``stop_fleet`` serve ``sitl-status`` and ``sitl-down`` in later
+  processes; nothing is signalled before ``swarmctl.sitl.processes.check_instance`` has shown it is the
+  process ``sitl-up`` started.
 
 Links (docs/sitl.md): instance i sends MAVLink to ``udpclient:127.0.0.1:<flight port>`` on SERIAL0 (flight
 clients: ``udpin://127.0.0.1:<flight port>``) and to ``udpclient:127.0.0.1:<status port>`` on SERIAL1
@@ -18,17 +21,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import errno
-import json
 import os
 import random
-import signal
-import socket
 import subprocess
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, NotRequired, TypedDict, Unpack
 from urllib.parse import urlparse
@@ -36,31 +35,59 @@ from urllib.parse import urlparse
 from swarmctl.errors import MissionError, VehicleError
 from swarmctl.sim.dynamics import DynamicsParams
 from swarmctl.sitl.params import instance_params, write_param_file
+from swarmctl.sitl.ports import PortUse, port_problems
+from swarmctl.sitl.processes import (
+    PARENT_KEEPER,
+    TERM_GRACE_S,
+    InstanceCheck,
+    StopResult,
+    check_fleet,
+    check_instance,
+    group_alive,
+    pid_alive,
+    proc_start_ticks,
+    stop_instances,
+)
+from swarmctl.sitl.state import (
+    STATE_NAME,
+    STATE_SCHEMA,
+    FleetState,
+    InstanceState,
+    check_run_dir,
+    read_state,
+    remove_state,
+    state_path,
+    write_state,
+)
 
 if TYPE_CHECKING:
     from swarmctl.mission import Mission
     from swarmctl.sitl.binaries import ResolvedBinary
     from swarmctl.sitl.probe import StatusLink
 
-STATE_NAME = "state.json"
-STATE_SCHEMA = 1
+# Re-exported: the state file (swarmctl.sitl.state) and process checks (swarmctl.sitl.processes) lived here first,
+# and sitl-status/sitl-down/fly and the tests reach them through the launcher.
+__all__ = [
+    "PARENT_KEEPER", "STATE_NAME", "STATE_SCHEMA", "TERM_GRACE_S", "FleetState", "InstanceCheck", "InstanceState",
+    "SitlFleet", "StopResult", "build_argv", "check_fleet", "check_instance", "check_ports", "check_run_dir",
+    "group_alive", "pid_alive", "plan_fleet", "proc_start_ticks", "query_fleet", "read_state", "remove_state",
+    "state_path", "stop_fleet", "stop_instances", "surrogate_argv", "write_state",
+]
+
 DEFAULT_FLIGHT_BASE_PORT = 14540
 STATUS_PORT_OFFSET = 100  # status port of drone i = flight base + 100 + i
 DEFAULT_SPEEDUP = 1.0
 DEFAULT_TIMEOUT_S = 120.0
 DEFAULT_SURROGATE_BOOT_DELAY_S = 20.0
-TERM_GRACE_S = 5.0
 AUTO_PORT_TRIES = 20
 """``SitlFleet(flight_base_port=None)``: random port bases tried before giving up."""
 # Shipped inside the package (so a non-editable install has it); the repo's sitl/swarm.parm links to it.
 SWARM_PARM = Path(__file__).resolve().parents[1] / "data" / "swarm.parm"
 
 COPTER_GUIDED = 4
-# ArduPilot's SITL exits when its parent process is gone (SITL_State::_fdm_input_step: "make sure we die if our
-# parent dies", kill(parent_pid, 0) on every physics step). A detached swarm outlives sitl-up, so each real
-# instance runs under a /bin/sh that stays its parent and exits with the binary's status (128 + N if signal N
-# killed it). The shell leads the instance's process group; sitl-down signals the whole group.
-PARENT_KEEPER = ("/bin/sh", "-c", '"$@"; exit $?', "swarmctl-sitl-parent")
+# What a stock `arducopter -I n` opens itself (ArduPilot's SITL: RC input, and SERIAL0's default TCP listener).
+SITL_RC_IN_PORT = 5501
+SITL_MAVLINK_TCP_PORT = 5760
 COPTER_STABILIZE = 0
 
 
@@ -76,11 +103,6 @@ def default_run_dir(env: Mapping[str, str] | None = None) -> Path:
     env = os.environ if env is None else env
     base = env.get("XDG_STATE_HOME") or str(Path(env.get("HOME", str(Path.home()))) / ".local" / "state")
     return Path(base) / "swarmctl" / "sitl"
-
-
-def state_path(run_dir: Path) -> Path:
-    """Where the state file of a swarm in ``run_dir`` lives."""
-    return Path(run_dir) / STATE_NAME
 
 
 # ---------------------------------------------------------------------------------------------- planning
@@ -256,6 +278,19 @@ def plan_fleet(
     if not speedup > 0:
         raise MissionError(f"--speedup must be positive, got {speedup:g}")
     status_base = flight_base_port + STATUS_PORT_OFFSET if status_base_port is None else status_base_port
+    n = mission.n_drones
+    flight, status = range(flight_base_port, flight_base_port + n), range(status_base, status_base + n)
+    if min(flight.start, status.start) < 1 or max(flight[-1], status[-1]) > 65535 or set(flight) & set(status):
+        raise MissionError(
+            f"--base-port {flight_base_port} gives ports outside 1-65535 or overlapping links for {n} drones "
+            f"(flight links {flight.start}-{flight[-1]}, status links {status.start}-{status[-1]})",
+            hint="pick a base port between 1024 and 65000 (default 14540)",
+        )
+    if binary is not None and (instance_base < 0 or SITL_MAVLINK_TCP_PORT + 10 * (instance_base + n - 1) > 65535):
+        raise MissionError(f"--instance-base {instance_base} is outside 0-{(65535 - SITL_MAVLINK_TCP_PORT) // 10 - n + 1}",
+                           hint="arducopter -I n uses ports 5501 + 10n and 5760 + 10n")
+    if instance_base < 0:
+        raise MissionError(f"--instance-base {instance_base} is negative", hint="use 0 or more")
     gcs_spec = gcs_serial_spec(gcs) if gcs else None
     run_dir = Path(run_dir).absolute()
     plans: list[InstancePlan] = []
@@ -293,231 +328,76 @@ def write_param_files(mission: Mission, plans: Sequence[InstancePlan], speedup: 
         )
 
 
-def _port_free(kind: int, port: int, host: str) -> bool:
-    s = socket.socket(socket.AF_INET, kind)
-    try:
-        s.bind((host, port))
-    except OSError as err:
-        if err.errno in (errno.EADDRINUSE, errno.EACCES):
-            return False
-        raise
-    finally:
-        s.close()
-    return True
+def ports_needed(plans: Sequence[InstancePlan], *, real_binary: bool) -> list[PortUse]:
+    """Every port the planned swarm uses on this machine.
+
+    Each drone's flight and status links (UDP 127.0.0.1, which its instance sends to: ``client_link``). For a
+    real binary, what a stock ``arducopter -I n`` still opens itself (docs/sitl.md, "Ports and directories"):
+    its RC input, UDP 5501 + 10n on all interfaces; and TCP 5760 + 10n on all interfaces, SERIAL0's default
+    listener, which ``build_argv`` replaces, but which a listener there shows is another SITL with that ``-I``.
+    SERIAL1/SERIAL2 are replaced or ``none``, the built-in ``quad`` model opens no physics ports, and ``--gcs``
+    is a destination that many vehicles may share, so none of those is checked.
+    """
+    uses: list[PortUse] = []
+    for p in plans:
+        uses.append(PortUse(p.label, "udp", "127.0.0.1", p.flight_port, "flight link", client_link=True))
+        uses.append(PortUse(p.label, "udp", "127.0.0.1", p.status_port, "status link", client_link=True))
+        if real_binary:
+            n = p.instance
+            uses.append(PortUse(f"{p.label} (-I {n})", "udp", "0.0.0.0", SITL_RC_IN_PORT + 10 * n,
+                                f"arducopter -I {n} RC input"))
+            uses.append(PortUse(f"{p.label} (-I {n})", "tcp", "0.0.0.0", SITL_MAVLINK_TCP_PORT + 10 * n,
+                                f"arducopter -I {n} SERIAL0 default, TCP MAVLink"))
+    return uses
 
 
 def check_ports(plans: Sequence[InstancePlan], *, real_binary: bool) -> None:
-    """Find every port the swarm needs that is already taken, before anything starts.
-
-    Checks each drone's flight and status UDP ports on 127.0.0.1, and for real binaries the port a stock
-    arducopter still opens itself with ``-I n``: RC input UDP 5501 + 10n on all interfaces (SERIAL0..2 are
-    overridden by ``build_argv``, so no TCP listener is left).
+    """Refuse, before anything starts, every port in ``ports_needed`` that is taken: bound by another socket
+    (a real bind probe), or a flight/status port another process's vehicle already sends to
+    (``swarmctl.sitl.ports``).
 
     Raises:
-        VehicleError: one message listing every drone and port in use (exit 3).
+        VehicleError: one message listing every drone, port and (when readable) owner (exit 3).
     """
-    problems: list[str] = []
-    for p in plans:
-        for port, what in ((p.flight_port, "flight link"), (p.status_port, "status link")):
-            if not _port_free(socket.SOCK_DGRAM, port, "127.0.0.1"):
-                problems.append(f"{p.label}: udp 127.0.0.1:{port} ({what}) is in use")
-        if real_binary:
-            rc_port = 5501 + 10 * p.instance
-            if not _port_free(socket.SOCK_DGRAM, rc_port, "0.0.0.0"):
-                problems.append(f"{p.label}: udp {rc_port} (arducopter -I {p.instance} RC input) is in use")
+    problems = port_problems(ports_needed(plans, real_binary=real_binary))
     if problems:
         raise VehicleError(
             "ports in use, nothing was started:\n  " + "\n  ".join(problems),
-            hint="stop the other swarm (`swarmctl sitl-down`), or pick other ports with --base-port "
-            "(and --instance-base for a second real-SITL swarm)",
+            hint="stop the other swarm (`swarmctl sitl-down --run-dir DIR`), or pick other ports with --base-port "
+            "(flight links BASE+i, status links BASE+100+i), and --instance-base for a second real-SITL swarm "
+            "(its own ports move by 10 per -I)",
         )
 
 
-# ---------------------------------------------------------------------------------------------- state file
-@dataclass
-class InstanceState:
-    """One running instance, as the state file records it."""
+# ---------------------------------------------------------------------------------------------- sitl-down
+def stop_fleet(run_dir: Path, grace_s: float = TERM_GRACE_S) -> tuple[FleetState, StopResult]:
+    """``sitl-down``: check every recorded instance, stop the verified ones, then remove the state file.
 
-    drone_id: int
-    sysid: int
-    pid: int
-    pgid: int
-    pid_start_ticks: int | None
-    instance: int
-    workdir: str
-    log_path: str
-    flight_port: int
-    status_port: int
-    mavsdk_url: str
-    pymavlink_url: str
-    status_url: str
-    home: tuple[float, float, float]
-    argv: list[str] = field(default_factory=list)
-
-
-@dataclass
-class FleetState:
-    """A launched swarm: what ``sitl-status``, ``sitl-down`` and ``fly`` read from ``run_dir/state.json``."""
-
-    run_dir: str
-    binary: str
-    version: str
-    speedup: float
-    surrogate: bool
-    mission_path: str | None
-    mission_name: str
-    origin: tuple[float, float, float]
-    detached: bool
-    owner_pid: int
-    created_unix: float
-    instances: list[InstanceState]
-    stopping: bool = False
-    schema: int = STATE_SCHEMA
-
-    def to_json(self) -> str:
-        return json.dumps(asdict(self), indent=2)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> FleetState:
-        inst = [InstanceState(**{**i, "home": tuple(i["home"])}) for i in d["instances"]]
-        return cls(**{**d, "instances": inst, "origin": tuple(d["origin"])})
-
-
-def write_state(run_dir: Path, state: FleetState) -> Path:
-    """Write the state file atomically (temp file + rename)."""
-    path = state_path(run_dir)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(state.to_json())
-    os.replace(tmp, path)
-    return path
-
-
-def read_state(run_dir: Path) -> FleetState:
-    """Read ``run_dir/state.json``.
+    Instances that fail the check (``swarmctl.sitl.processes.check_instance``) are never signalled. If any did,
+    or a verified one survived SIGKILL, the ones that verified are still stopped, the state file is kept (marked
+    ``stopping``), and the error lists what happened to each instance.
 
     Raises:
-        VehicleError: no swarm there, or an unreadable state file (names the path, exit 3).
+        MissionError: ``run_dir`` is not a directory (exit 2).
+        VehicleError: no or an unreadable state file; or an instance that was not stopped (exit 3).
     """
-    path = state_path(run_dir)
-    try:
-        raw = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise VehicleError(
-            f"no SITL swarm state in {Path(run_dir)}",
-            hint="start one with `swarmctl sitl-up MISSION --detach` (pass the same --run-dir)",
-        ) from None
-    except (OSError, json.JSONDecodeError) as err:
-        raise VehicleError(f"cannot read the SITL state file {path}: {err}", hint="remove it by hand") from None
-    try:
-        return FleetState.from_dict(raw)
-    except (KeyError, TypeError) as err:
-        raise VehicleError(f"the SITL state file {path} is not one this swarmctl wrote: {err}",
-                           hint="stop those processes by hand and remove the file") from None
-
-
-def remove_state(run_dir: Path) -> None:
-    """Remove the state file if it is there."""
-    with contextlib.suppress(FileNotFoundError):
-        state_path(run_dir).unlink()
-
-
-# ---------------------------------------------------------------------------------------------- processes
-def proc_start_ticks(pid: int) -> int | None:
-    """The start time of ``pid`` (clock ticks since boot, /proc/PID/stat field 22), None if it is gone."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    fields = stat.rsplit(")", 1)[1].split()
-    return int(fields[19])
-
-
-def pid_alive(pid: int, start_ticks: int | None = None) -> bool:
-    """Whether ``pid`` is a live (not zombie) process, and the same one if ``start_ticks`` is given."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    fields = stat.rsplit(")", 1)[1].split()
-    if fields[0] in ("Z", "X"):
-        return False
-    return start_ticks is None or int(fields[19]) == start_ticks
-
-
-def group_alive(pgid: int) -> bool:
-    """Whether any live (not zombie) process is in process group ``pgid``."""
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-        except OSError:
-            continue
-        fields = stat.rsplit(")", 1)[1].split()
-        if int(fields[2]) == pgid and fields[0] not in ("Z", "X"):
-            return True
-    return False
-
-
-def _ours(inst: InstanceState) -> bool:
-    """Whether the process group recorded for ``inst`` is still the one swarmctl started.
-
-    The leader present with the recorded start time: ours. The leader gone: a group with that id can only be
-    what is left of ours (the id of a live group is never reused). Another process under the pid: not ours.
-    """
-    ticks = proc_start_ticks(inst.pid)
-    if ticks is None:
-        return True
-    return inst.pid_start_ticks is None or ticks == inst.pid_start_ticks
-
-
-def _bare_instance(proc: subprocess.Popen) -> InstanceState:
-    """Just enough of an InstanceState to stop a process this process started (its own group leader)."""
-    return InstanceState(drone_id=-1, sysid=0, pid=proc.pid, pgid=proc.pid, pid_start_ticks=None, instance=-1,
-                         workdir="", log_path="", flight_port=0, status_port=0, mavsdk_url="", pymavlink_url="",
-                         status_url="", home=(0.0, 0.0, 0.0))
-
-
-def stop_instances(instances: Sequence[InstanceState], grace_s: float = TERM_GRACE_S) -> list[str]:
-    """SIGTERM each instance's process group, SIGKILL what is left after ``grace_s``; returns what was done."""
-    notes: list[str] = []
-    targets = [i for i in instances if _ours(i) and group_alive(i.pgid)]
-    for inst in targets:
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(inst.pgid, signal.SIGTERM)
-    deadline = time.monotonic() + grace_s
-    pending = list(targets)
-    while pending and time.monotonic() < deadline:
-        time.sleep(0.05)
-        pending = [i for i in pending if group_alive(i.pgid)]
-    for inst in pending:
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(inst.pgid, signal.SIGKILL)
-        notes.append(f"uav_{inst.drone_id}: pid {inst.pid} ignored SIGTERM for {grace_s:g} s, killed")
-    kill_deadline = time.monotonic() + 2.0
-    while any(group_alive(i.pgid) for i in pending) and time.monotonic() < kill_deadline:
-        time.sleep(0.05)
-    for inst in targets:
-        if inst not in pending:
-            notes.append(f"uav_{inst.drone_id}: pid {inst.pid} stopped")
-    return notes
-
-
-def stop_fleet(run_dir: Path, grace_s: float = TERM_GRACE_S) -> tuple[FleetState, list[str]]:
-    """``sitl-down``: stop every process group in the state file, then remove the state file."""
     state = read_state(run_dir)
-    state.stopping = True  # a foreground sitl-up watching this swarm then ends quietly
-    write_state(run_dir, state)
-    notes = stop_instances(state.instances, grace_s)
-    still = [i for i in state.instances if _ours(i) and group_alive(i.pgid)]
-    if still:
+    checks = check_fleet(state)
+    if any(c.verdict == "ours" for c in checks):
+        state = replace(state, stopping=True)  # a foreground sitl-up watching this swarm then ends quietly
+        write_state(run_dir, state)
+    result = stop_instances(state.instances, surrogate=state.surrogate, binary=state.binary, grace_s=grace_s)
+    if not result.complete:
+        left = len(result.refused) + len(result.survived)
         raise VehicleError(
-            "could not stop " + ", ".join(f"uav_{i.drone_id} (pgid {i.pgid})" for i in still),
-            hint="they may belong to another user; the state file was kept",
+            f"sitl-down stopped {len(result.stopped)} of the {len(state.instances)} instances in {run_dir} and left "
+            f"{left} alone:\n  " + "\n  ".join(result.notes),
+            hint=f"the state file {state_path(run_dir)} was kept. sitl-down only signals the processes sitl-up "
+            "started (same pid, start time, process group and command line); check the others with "
+            "`ps -o pid,pgid,lstart,args -p PID`, stop them by hand if they are yours, then remove the state file",
         )
     remove_state(run_dir)
-    return state, notes
+    return state, result
 
 
 def tail_lines(path: Path, n: int = 12) -> list[str]:
@@ -596,11 +476,16 @@ class SitlFleet:
         self._resolve = resolve
         self.plans: list[InstancePlan] = []
         self.procs: list[subprocess.Popen] = []
+        self.launched: list[InstanceState] = []
+        """What was started, recorded right after each start (the state file's instances once all are up)."""
         self.status: list[InstanceStatus] = []
         self.state: FleetState | None = None
         self._links: list[StatusLink] = []
+        self.stop_result: StopResult | None = None
+        """What ``close()`` did (None before)."""
         self._detached = False
         self._closed = False
+        self._binary_text = sys.executable
 
     # -------------------------------------------------------------- lifecycle
     async def __aenter__(self) -> SitlFleet:
@@ -621,16 +506,24 @@ class SitlFleet:
         """Leave the instances running when the context exits; the state file stays for sitl-status/down."""
         self._detached = True
         if self.state is not None:
-            self.state.detached = True
+            self.state = replace(self.state, detached=True)
             write_state(self.run_dir, self.state)
 
     async def start(self) -> FleetState:
-        """Plan, check ports, write parameter files, start every instance, wait until all are ready."""
+        """Plan, check ports, write parameter files, start every instance, wait until all are ready.
+
+        Raises:
+            MissionError: the run directory is not a directory, or bad ports/flags (exit 2).
+            VehicleError: a swarm from the run directory still runs, a port is taken, an instance could not start,
+                exited or was not ready in time; everything started is stopped again (exit 3).
+        """
         if state_path(self.run_dir).exists():
             old = read_state(self.run_dir)
-            if any(_ours(i) and group_alive(i.pgid) for i in old.instances):
+            running = [c for c in check_fleet(old) if c.verdict == "ours"]
+            if running:
                 raise VehicleError(
-                    f"a swarm from {self.run_dir} is still running ({len(old.instances)} instances)",
+                    f"a swarm from {self.run_dir} is still running ({len(running)} of its {len(old.instances)} "
+                    "instances)",
                     hint="stop it with `swarmctl sitl-down` (same --run-dir), or use another --run-dir",
                 )
             remove_state(self.run_dir)
@@ -651,6 +544,7 @@ class SitlFleet:
                     hint="put ArduPilot's Tools/autotest/default_params/copter.parm beside the binary, or use the "
                     "downloaded binary (`swarmctl sitl-fetch`), which comes with it; see docs/sitl-binaries.md",
                 )
+        self._binary_text = str(binary_path or sys.executable)
         auto_ports = self.flight_base_port is None
         pick = random.SystemRandom()
         for attempt in range(AUTO_PORT_TRIES if auto_ports else 1):
@@ -668,7 +562,11 @@ class SitlFleet:
             except VehicleError:
                 if not auto_ports or attempt == AUTO_PORT_TRIES - 1:
                     raise
-        write_param_files(self.mission, self.plans, self.speedup)
+        try:
+            write_param_files(self.mission, self.plans, self.speedup)
+        except OSError as err:
+            raise MissionError(f"cannot write the run directory {self.run_dir}: {err.strerror} ({err.filename})",
+                               hint="pass --run-dir a directory you can write to") from None
         self.status = [InstanceStatus(p.drone_id, p.sysid) for p in self.plans]
         # Bind the status ports before the instances start, so no early message is lost.
         from swarmctl.sitl.probe import StatusLink
@@ -690,22 +588,22 @@ class SitlFleet:
                         hint="is it an arducopter SITL binary for this machine? (see docs/sitl-binaries.md)",
                     ) from None
             self.procs.append(proc)
+            # Recorded at once: the child is not reaped yet, so its pid (and /proc entry) cannot belong to another.
+            self.launched.append(InstanceState(
+                drone_id=p.drone_id, sysid=p.sysid, pid=proc.pid, pgid=proc.pid,
+                pid_start_ticks=proc_start_ticks(proc.pid), instance=p.instance, workdir=str(p.workdir),
+                log_path=str(p.log_path), flight_port=p.flight_port, status_port=p.status_port,
+                mavsdk_url=p.mavsdk_url, pymavlink_url=p.pymavlink_url,
+                status_url=f"udpin:127.0.0.1:{p.status_port}", home=(p.home[0], p.home[1], p.home[2]),
+                argv=p.argv,
+            ))
             st.pid = proc.pid
         self.state = FleetState(
-            run_dir=str(self.run_dir), binary=str(binary_path or sys.executable), version=version,
+            run_dir=str(self.run_dir), binary=self._binary_text, version=version,
             speedup=self.speedup, surrogate=self.surrogate,
             mission_path=str(self.mission_path) if self.mission_path else None, mission_name=self.mission.name,
             origin=mission_origin(self.mission), detached=False, owner_pid=os.getpid(), created_unix=time.time(),
-            instances=[
-                InstanceState(
-                    drone_id=p.drone_id, sysid=p.sysid, pid=proc.pid, pgid=proc.pid,
-                    pid_start_ticks=proc_start_ticks(proc.pid), instance=p.instance, workdir=str(p.workdir),
-                    log_path=str(p.log_path), flight_port=p.flight_port, status_port=p.status_port,
-                    mavsdk_url=p.mavsdk_url, pymavlink_url=p.pymavlink_url,
-                    status_url=f"udpin:127.0.0.1:{p.status_port}", home=p.home[:3], argv=list(p.argv),
-                )
-                for p, proc in zip(self.plans, self.procs, strict=True)
-            ],
+            instances=tuple(self.launched),
         )
         write_state(self.run_dir, self.state)
         await self.wait_ready()
@@ -717,19 +615,21 @@ class SitlFleet:
         self._links = []
 
     async def close(self) -> None:
-        """Stop every instance this fleet started (SIGTERM, then SIGKILL), remove the state file. Idempotent."""
+        """Stop every instance this fleet started (SIGTERM, then SIGKILL), remove the state file. Idempotent.
+
+        Like ``sitl-down`` it signals only what ``check_instance`` verifies against the records made at start.
+        """
         if self._closed:
             return
         self._closed = True
         self._release_links()
-        if self.state is not None:
-            await asyncio.to_thread(stop_instances, self.state.instances)
-        else:  # failed while starting them: stop the ones that did start
-            await asyncio.to_thread(stop_instances, [_bare_instance(proc) for proc in self.procs])
+        self.stop_result = await asyncio.to_thread(
+            stop_instances, self.launched, surrogate=self.surrogate, binary=self._binary_text,
+        )
         for proc in self.procs:
             with contextlib.suppress(subprocess.TimeoutExpired):
                 proc.wait(timeout=2.0)
-        if self.state is not None:
+        if self.state is not None and self.stop_result.complete:
             remove_state(self.run_dir)
 
     # -------------------------------------------------------------- readiness and watching
@@ -866,16 +766,22 @@ class _ReportBase(TypedDict):
 
 
 async def query_fleet(state: FleetState, timeout_s: float = 3.0) -> list[InstanceReport]:
-    """Listen on every live instance's status port until it reported position (or ``timeout_s`` passed)."""
+    """Listen on every live instance's status port until it reported position (or ``timeout_s`` passed).
+
+    An instance counts as alive only when ``check_instance`` shows its pid is still the process sitl-up started.
+    """
     from swarmctl.sitl.probe import StatusLink
 
     async def one(inst: InstanceState) -> InstanceReport:
-        alive = pid_alive(inst.pid, inst.pid_start_ticks)
+        check = check_instance(inst, surrogate=state.surrogate, binary=state.binary)
+        alive = check.verdict == "ours"
         base = _ReportBase(drone_id=inst.drone_id, sysid=inst.sysid, pid=inst.pid, alive=alive,
                     mavsdk_url=inst.mavsdk_url, log_path=inst.log_path)
         if not alive:
+            stage = "process not running" if check.verdict == "exited" else \
+                "not the process sitl-up started: " + check.detail.removeprefix(f"{inst.label}: ")
             return InstanceReport(**base, ready=False, link="down", mode=None, armed=None, pos_m=None, alt_m=None,
-                                  stage="process not running")
+                                  stage=stage)
         try:
             link = await StatusLink.open(inst.status_port, f"uav_{inst.drone_id}")
         except VehicleError:

@@ -241,7 +241,7 @@ class ParamStore:
 
 @dataclass
 class Link:
-    """One MAVLink channel: a UDP client socket sending to ``dest`` (ArduPilot's ``udpclient:ip:port``)."""
+    """One MAVLink channel: a UDP client socket connected to ``dest`` (ArduPilot's ``udpclient:ip:port``)."""
 
     index: int
     spec: str
@@ -354,6 +354,10 @@ class SurrogateCopter:
                 continue
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             sock.bind(("127.0.0.1" if dest[0].startswith("127.") else "", 0))
+            # Connected, as ArduPilot's udpclient is (HALSITL::UARTDriver::_udp_start_client): the socket then
+            # shows the destination in /proc/net/udp (sitl-up's port check sees this copter there), and only
+            # the client at that address is heard.
+            sock.connect(dest)
             sock.setblocking(False)
             m = mav.MAVLink(None, srcSystem=self.sysid, srcComponent=mav.MAV_COMP_ID_AUTOPILOT1)
             m.robust_parsing = True
@@ -391,7 +395,7 @@ class SurrogateCopter:
     # ------------------------------------------------------------------ sending
     def _send(self, link: Link, msg: mav.MAVLink_message) -> None:
         try:
-            link.sock.sendto(msg.pack(link.mav), link.dest)
+            link.sock.send(msg.pack(link.mav))
         except OSError as err:  # nobody listening yet, or a full buffer: ArduPilot drops too
             log.debug("send on serial%d failed: %s", link.index, err)
 

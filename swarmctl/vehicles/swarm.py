@@ -364,11 +364,20 @@ async def open_swarm(
 ) -> AsyncIterator[Swarm]:
     """Connect every drone over one MAVSDK instance, check sysids, wait for health; yields the ``Swarm``.
 
+    Before MAVSDK opens anything, every UDP link is listened to for a moment (``vehicles.heartbeats``): two
+    vehicles answering as one sysid on one link are refused (MAVSDK would merge them into one system).
+
     Timeouts are wall seconds. Closing stops the telemetry pumps and destroys the MAVSDK instance; it does not
     land anything (the flight runtime does that in its own ``finally``).
+
+    Raises:
+        VehicleError: two vehicles on one link, a link that cannot be opened, a wrong or missing sysid, or a
+            vehicle not ready in time.
     """
+    from swarmctl.vehicles.heartbeats import check_one_vehicle_per_link
     from swarmctl.vehicles.mavsdk_link import MavsdkHub
 
+    await check_one_vehicle_per_link(eps.drones, eps.speedup)
     clock = VehicleClock(eps.speedup)
     async with MavsdkHub(clock) as hub:
         links = []

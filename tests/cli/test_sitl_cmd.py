@@ -3,6 +3,7 @@ subprocesses for detach -> status -> down and for Ctrl-C in the foreground."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -10,14 +11,23 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from swarmctl_testing.flying import free_base_port
-from typer.testing import CliRunner
+from typer.testing import CliRunner, Result
 
 from swarmctl.cli.app import app
-from swarmctl.sitl.launcher import pid_alive, read_state, state_path
+from swarmctl.sitl.launcher import (
+    FleetState,
+    InstanceState,
+    pid_alive,
+    proc_start_ticks,
+    read_state,
+    state_path,
+    write_state,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 TRIANGLE = REPO / "missions" / "triangle.yaml"
@@ -154,3 +164,175 @@ def test_foreground_ends_quietly_when_sitl_down_stops_it(tmp_path: Path) -> None
     out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 0 and "stopped by sitl-down" in out
     assert not any(pid_alive(p) for p in pids)
+
+
+# ------------------------------------------------------------------------------------------ sitl-down stops only its own
+SURROGATE = (sys.executable, "-m", "swarmctl.sitl.surrogate_copter")
+
+
+@contextlib.contextmanager
+def victims(*argvs: list[str]) -> Iterator[list[subprocess.Popen]]:
+    """Harmless processes, each in its own session, that sitl-down must not signal; killed here at the end."""
+    procs = [subprocess.Popen(a, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+             for a in argvs]
+    try:
+        yield procs
+    finally:
+        for p in procs:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGKILL)  # its own group (start_new_session): nothing else is in it
+            p.wait()
+
+
+def _record(pid: int, drone_id: int = 0, **fields: object) -> InstanceState:
+    values: dict = dict(drone_id=drone_id, sysid=drone_id + 1, pid=pid, pgid=pid, pid_start_ticks=proc_start_ticks(pid),
+                        instance=drone_id, workdir="/w", log_path="/w/sitl.log", flight_port=14540 + drone_id,
+                        status_port=14640 + drone_id, mavsdk_url="udpin://127.0.0.1:14540", pymavlink_url="x",
+                        status_url="x", home=(0.0, 0.0, 0.0), argv=(*SURROGATE, "-I", str(drone_id)))
+    return InstanceState(**{**values, **fields})
+
+
+def _write_fleet(run_dir: Path, *instances: InstanceState) -> None:
+    write_state(run_dir, FleetState(str(run_dir), sys.executable, "surrogate copter (swarmctl)", 10.0, True, None,
+                                    "triangle", (0.0, 0.0, 0.0), True, 999999, 0.0, tuple(instances)))
+
+
+def _assert_refused(r: Result, run_dir: Path, *fragments: str) -> None:
+    assert r.exit_code == 3, r.output
+    assert "Traceback" not in r.output
+    for fragment in fragments:
+        assert fragment in r.stderr, r.stderr
+    assert state_path(run_dir).exists(), "the state file is kept for what was not stopped"
+
+
+def test_sitl_down_refuses_a_pid_with_null_start_ticks(tmp_path: Path) -> None:
+    with victims(["sleep", "60"]) as (victim,):
+        _write_fleet(tmp_path, _record(victim.pid, pid_start_ticks=None))
+        r = runner.invoke(app, ["sitl-down", "--run-dir", str(tmp_path), "--grace-s", "0.2"])
+        _assert_refused(r, tmp_path, f"uav_0: the state file records no start time for pid {victim.pid}",
+                        "not stopping it")
+        time.sleep(0.2)
+        assert victim.poll() is None and pid_alive(victim.pid), "the victim is still alive"
+
+
+@pytest.mark.parametrize("recorded_argv", ["a-surrogate-argv", "the-victims-own-argv"])
+def test_sitl_down_refuses_an_unrelated_process_with_its_correct_start_ticks(tmp_path: Path, recorded_argv: str) -> None:
+    with victims(["sleep", "60"]) as (victim,):
+        argv = ("sleep", "60") if recorded_argv == "the-victims-own-argv" else (*SURROGATE, "-I", "0")
+        _write_fleet(tmp_path, _record(victim.pid, argv=argv))
+        r = runner.invoke(app, ["sitl-down", "--run-dir", str(tmp_path), "--grace-s", "0.2"])
+        _assert_refused(r, tmp_path, f"uav_0: pid {victim.pid} is not the SITL copter sitl-up started (argv sleep 60)"
+                        "; not stopping it")
+        time.sleep(0.2)
+        assert victim.poll() is None and pid_alive(victim.pid), "the victim is still alive"
+
+
+def test_sitl_down_refuses_a_foreign_process_group(tmp_path: Path) -> None:
+    # The pid is a real (idle) surrogate copter with its true start time and argv; the recorded pgid is another
+    # process's group. Neither may be signalled, and nothing says "stopped".
+    copter_argv = [*SURROGATE, "-I", "0", "--serial0", "none"]
+    with victims(copter_argv, ["sleep", "60"]) as (copter, bystander):
+        _write_fleet(tmp_path, _record(copter.pid, pgid=bystander.pid, argv=tuple(copter_argv)))
+        r = runner.invoke(app, ["sitl-down", "--run-dir", str(tmp_path), "--grace-s", "0.2"])
+        _assert_refused(r, tmp_path, f"uav_0: the state file puts pid {copter.pid} in process group {bystander.pid}",
+                        "not stopping it")
+        assert "stopped\n" not in r.output and f"pid {copter.pid} stopped" not in r.output
+        time.sleep(0.2)
+        assert copter.poll() is None and bystander.poll() is None, "both victims are still alive"
+
+
+def test_sitl_down_stops_what_verifies_and_names_what_it_left(tmp_path: Path) -> None:
+    copter_argv = [*SURROGATE, "-I", "0", "--serial0", "none"]
+    with victims(copter_argv, ["sleep", "60"], ["true"]) as (copter, victim, gone):
+        gone.wait()
+        _write_fleet(tmp_path, _record(copter.pid, argv=tuple(copter_argv)),
+                     _record(victim.pid, drone_id=1, pid_start_ticks=None),
+                     _record(gone.pid, drone_id=2, pid_start_ticks=12345))
+        r = runner.invoke(app, ["sitl-down", "--run-dir", str(tmp_path), "--grace-s", "3"])
+        _assert_refused(r, tmp_path, "sitl-down stopped 1 of the 3 instances", "left 1 alone",
+                        f"uav_0: pid {copter.pid} stopped", f"uav_1: the state file records no start time for pid "
+                        f"{victim.pid}", f"uav_2: pid {gone.pid} had already exited")
+        assert copter.wait(5) is not None, "the verified copter was stopped"
+        assert victim.poll() is None, "the unverified one is still alive"
+        again = runner.invoke(app, ["sitl-down", "--run-dir", str(tmp_path), "--grace-s", "0.2"])
+        _assert_refused(again, tmp_path, f"uav_0: pid {copter.pid} had already exited")
+
+
+def test_sitl_down_reports_exited_instances_as_such_and_succeeds(tmp_path: Path) -> None:
+    with victims(["true"]) as (gone,):
+        gone.wait()
+        _write_fleet(tmp_path, _record(gone.pid, pid_start_ticks=1))
+    r = runner.invoke(app, ["sitl-down", "--run-dir", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    assert f"uav_0: pid {gone.pid} had already exited" in r.stdout
+    assert "stopped 0 instances of triangle (1 had already exited)" in r.stdout and not state_path(tmp_path).exists()
+
+
+@pytest.mark.parametrize("cmd", [["sitl-down"], ["sitl-status"], ["sitl-up", str(TRIANGLE), *FAST],
+                                 ["fly", str(TRIANGLE), "--policy", "greedy", "--dry-run"],
+                                 ["sitl-identify", str(TRIANGLE), "--yes"]], ids=lambda c: c[0])
+def test_random_bytes_in_the_state_file_are_a_plain_error(tmp_path: Path, cmd: list[str]) -> None:
+    state_path(tmp_path).write_bytes(b"\xff\xfe\x00" + os.urandom(200))
+    r = runner.invoke(app, [*cmd, "--run-dir", str(tmp_path)])
+    assert r.exit_code == 3, r.output
+    assert f"error: cannot read the SITL state file {state_path(tmp_path)}: it is not JSON" in r.stderr
+    assert "Traceback" not in r.output and r.exception is None or isinstance(r.exception, SystemExit)
+
+
+_RUN_DIR_COMMANDS = {
+    "sitl-up": ["sitl-up", str(TRIANGLE), *FAST, "--run-dir"],
+    "sitl-down": ["sitl-down", "--run-dir"],
+    "sitl-status": ["sitl-status", "--run-dir"],
+    "fly": ["fly", str(TRIANGLE), "--policy", "greedy", "--dry-run", "--run-dir"],
+    "sitl-identify": ["sitl-identify", str(TRIANGLE), "--yes", "--run-dir"],
+    "eval": ["eval", str(TRIANGLE), "--policy", "greedy", "--backend", "sitl", "--run-dir"],
+    "train": ["train", str(TRIANGLE), "--episodes", "1", "--out"],
+}
+
+
+@pytest.mark.parametrize("under", [False, True], ids=["the-file", "a-path-under-it"])
+@pytest.mark.parametrize("name", sorted(_RUN_DIR_COMMANDS))
+def test_a_run_dir_that_is_a_file_is_a_plain_error(tmp_path: Path, name: str, under: bool) -> None:
+    f = tmp_path / "not-a-dir"
+    f.write_text("x")
+    path = f / "sub" if under else f
+    r = runner.invoke(app, [*_RUN_DIR_COMMANDS[name], str(path)])
+    assert r.exit_code == 2, r.output
+    assert "Traceback" not in r.output and not isinstance(r.exception, OSError)
+    assert (f"{path} cannot be created: {f} is not a directory" if under else f"{path} is a file, not a directory") \
+        in r.stderr
+    assert f.read_text() == "x" and not (tmp_path / "uav_0").exists()
+
+
+def test_a_second_sitl_up_on_the_same_base_port_is_refused_and_leaks_nothing(tmp_path: Path) -> None:
+    base = free_base_port()
+    first, second = tmp_path / "first", tmp_path / "second"
+    up = subprocess.run([*swarmctl(), "sitl-up", str(TRIANGLE), *FAST, "--detach", "--base-port", str(base),
+                         "--run-dir", str(first)], capture_output=True, text=True, timeout=60)
+    assert up.returncode == 0, up.stderr
+    pids = [i.pid for i in read_state(first).instances]
+    try:
+        again = subprocess.run([*swarmctl(), "sitl-up", str(TRIANGLE), *FAST, "--detach", "--base-port", str(base),
+                                "--run-dir", str(second)], capture_output=True, text=True, timeout=60)
+        assert again.returncode == 3, again.stdout + again.stderr
+        assert "ports in use, nothing was started" in again.stderr and "Traceback" not in again.stderr
+        for i, pid in enumerate(pids):
+            for port, link in ((base + i, "flight link"), (base + 100 + i, "status link")):
+                assert (f"uav_{i}: udp 127.0.0.1:{port} ({link}) is in use: another vehicle already sends to it from "
+                        f"pid {pid} (") in again.stderr, again.stderr
+        assert f"run dir {first}" in again.stderr, "the owner's run dir, for sitl-down --run-dir"
+        assert not state_path(second).exists() and not (second / "uav_0").exists(), "the second wrote nothing"
+        same_dir = runner.invoke(app, ["sitl-up", str(TRIANGLE), *FAST, "--run-dir", str(first), "--base-port",
+                                       str(free_base_port())])
+        assert same_dir.exit_code == 3 and "is still running (3 of its 3 instances)" in same_dir.stderr
+        # the first swarm is untouched
+        assert [i.pid for i in read_state(first).instances] == pids and all(pid_alive(p) for p in pids)
+        st = runner.invoke(app, ["sitl-status", "--json", "--run-dir", str(first)])
+        assert st.exit_code == 0 and json.loads(st.stdout)["all_ready"] is True, st.output
+        down = runner.invoke(app, ["sitl-down", "--run-dir", str(first)])
+        assert down.exit_code == 0 and "stopped 3 instances of triangle" in down.stdout, down.output
+        assert not any(pid_alive(p) for p in pids)
+    finally:
+        for p in pids:
+            if pid_alive(p):
+                os.killpg(p, signal.SIGKILL)

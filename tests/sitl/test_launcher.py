@@ -15,6 +15,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pymap3d
@@ -153,38 +154,23 @@ def test_state_round_trip_and_errors(tmp_path: Path) -> None:
     with pytest.raises(VehicleError, match="no SITL swarm state in"):
         L.read_state(tmp_path / "nothing")
     L.state_path(tmp_path).write_text("{not json")
-    with pytest.raises(VehicleError, match="cannot read the SITL state file"):
+    with pytest.raises(VehicleError, match="cannot read the SITL state file .*: it is not JSON"):
         L.read_state(tmp_path)
 
 
-def test_zombie_is_not_alive_and_reused_pid_is_left_alone() -> None:
+def test_zombie_is_not_alive() -> None:
     z = subprocess.Popen(["true"])
     time.sleep(0.3)  # exited, not reaped: a zombie, which os.kill(pid, 0) still finds
     os.kill(z.pid, 0)
     assert not L.pid_alive(z.pid)
     z.wait()
-    other = subprocess.Popen(["sleep", "30"], start_new_session=True)
-    try:
-        ticks = L.proc_start_ticks(other.pid)
-        assert L.pid_alive(other.pid, ticks)
-        impostor = L.InstanceState(drone_id=0, sysid=1, pid=other.pid, pgid=other.pid, pid_start_ticks=ticks - 1,
-                                   instance=0, workdir="", log_path="", flight_port=0, status_port=0, mavsdk_url="",
-                                   pymavlink_url="", status_url="", home=(0, 0, 0))
-        assert L.stop_instances([impostor], grace_s=0.2) == []
-        assert L.pid_alive(other.pid), "a process that is not the one recorded is never signalled"
-        mine = L.InstanceState(**{**impostor.__dict__, "pid_start_ticks": ticks})
-        assert L.stop_instances([mine], grace_s=2) == [f"uav_0: pid {other.pid} stopped"]
-        other.wait(2)
-    finally:
-        if other.poll() is None:
-            other.kill()
-            other.wait()
 
 
 def _instance(pid: int, ticks: int | None, drone_id: int = 0, status_port: int = 1) -> L.InstanceState:
     return L.InstanceState(drone_id=drone_id, sysid=drone_id + 1, pid=pid, pgid=pid, pid_start_ticks=ticks,
                            instance=drone_id, workdir="", log_path="", flight_port=1, status_port=status_port,
-                           mavsdk_url="udpin://127.0.0.1:1", pymavlink_url="", status_url="", home=(0, 0, 0))
+                           mavsdk_url="udpin://127.0.0.1:1", pymavlink_url="", status_url="", home=(0, 0, 0),
+                           argv=(sys.executable, "-m", "swarmctl.sitl.surrogate_copter", "-I", str(drone_id)))
 
 
 def _state(tmp_path: Path, instances: list[L.InstanceState]) -> L.FleetState:
@@ -193,17 +179,45 @@ def _state(tmp_path: Path, instances: list[L.InstanceState]) -> L.FleetState:
                         created_unix=0.0, instances=instances)
 
 
+def _idle_surrogate(instance: int = 0) -> subprocess.Popen:
+    """A surrogate copter with no links: a process that passes sitl-up's identity checks, in its own session."""
+    argv = [sys.executable, "-m", "swarmctl.sitl.surrogate_copter", "-I", str(instance), "--serial0", "none"]
+    return subprocess.Popen(argv, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
 def test_a_running_swarm_in_the_run_dir_is_not_overwritten(triangle, tmp_path: Path) -> None:
-    live = subprocess.Popen(["sleep", "30"], start_new_session=True)
+    live = _idle_surrogate()
     try:
-        L.write_state(tmp_path, _state(tmp_path, [_instance(live.pid, L.proc_start_ticks(live.pid))]))
+        inst = replace(_instance(live.pid, L.proc_start_ticks(live.pid)), argv=tuple(live.args))
+        L.write_state(tmp_path, _state(tmp_path, [inst]))
         fleet = L.SitlFleet(triangle, run_dir=tmp_path, surrogate=True, flight_base_port=free_base_port())
-        with pytest.raises(VehicleError, match="is still running"):
+        with pytest.raises(VehicleError, match=r"is still running \(1 of its 1 instances\)"):
             asyncio.run(fleet.start())
         assert fleet.procs == [] and L.state_path(tmp_path).exists()
     finally:
         live.kill()
         live.wait()
+
+
+def test_a_stale_state_file_naming_other_processes_is_replaced(triangle, tmp_path: Path) -> None:
+    # The recorded pid is alive but is not a copter sitl-up started: it does not count as a running swarm, and
+    # starting the new swarm signals nothing.
+    other = subprocess.Popen(["sleep", "60"], start_new_session=True)
+    try:
+        L.write_state(tmp_path, _state(tmp_path, [_instance(other.pid, L.proc_start_ticks(other.pid))]))
+        fleet = L.SitlFleet(triangle, run_dir=tmp_path, surrogate=True, flight_base_port=free_base_port(),
+                            speedup=10, boot_delay_s=1, timeout_s=30)
+
+        async def go() -> list[int]:
+            async with fleet:
+                return [i.pid for i in L.read_state(tmp_path).instances]
+
+        pids = asyncio.run(go())
+        assert other.pid not in pids and other.poll() is None, "the stranger was left alone"
+        assert not any(L.pid_alive(p) for p in pids) and not L.state_path(tmp_path).exists()
+    finally:
+        other.kill()
+        other.wait()
 
 
 def test_status_of_a_dead_instance(tmp_path: Path) -> None:
