@@ -276,7 +276,8 @@ def test_random_bytes_in_the_state_file_are_a_plain_error(tmp_path: Path, cmd: l
     r = runner.invoke(app, [*cmd, "--run-dir", str(tmp_path)])
     assert r.exit_code == 3, r.output
     assert f"error: cannot read the SITL state file {state_path(tmp_path)}: it is not JSON" in r.stderr
-    assert "Traceback" not in r.output and r.exception is None or isinstance(r.exception, SystemExit)
+    assert "Traceback" not in r.output
+    assert r.exception is None or isinstance(r.exception, SystemExit), "a user error, not a crash"
 
 
 _RUN_DIR_COMMANDS = {
