@@ -19,19 +19,28 @@ from swarmctl.cli.options import LiveRunDirOption, MissionFile
 
 
 class StopOnSignal:
-    """The first Ctrl-C or SIGTERM asks the training loop to stop after its current step (the core then lands,
-    saves last.pt and raises ``Interrupted``); a second Ctrl-C gives up at once. Installed only while the loop
-    runs: a Ctrl-C while connecting or during the final evaluation interrupts at once."""
+    """Ctrl-C (SIGINT) and SIGTERM, handled the same way while ``train_mission`` runs.
+
+    While the training loop runs (``arm``), the first signal asks it to stop at the end of its current batched
+    step: the core then saves ``last.pt``, a complete resume state, lands a live swarm and raises
+    ``Interrupted``. A second signal gives up at once (``KeyboardInterrupt``: nothing more is saved, and the
+    last periodic ``last.pt`` is still a resume point). Outside the loop (loading a resume state, connecting,
+    taking off, the final evaluation) either signal interrupts at once, as a ``KeyboardInterrupt``.
+
+    Installed explicitly, also for SIGINT: a process started in the background by a non-interactive shell
+    inherits SIGINT as ignored, and Python then installs no Ctrl-C handler of its own.
+    """
 
     def __init__(self) -> None:
         self.requested = False
+        self.armed = False
         self._previous: dict[int, Any] = {}
 
     def __call__(self) -> bool:
         return self.requested
 
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:
-        if self.requested and signum == signal.SIGINT:
+        if not self.armed or self.requested:
             raise KeyboardInterrupt
         self.requested = True
 
@@ -39,6 +48,14 @@ class StopOnSignal:
         if threading.current_thread() is threading.main_thread() and not self._previous:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 self._previous[sig] = signal.signal(sig, self._on_signal)
+
+    def arm(self) -> None:
+        """The training loop runs: a signal now stops it at the end of the step."""
+        self.armed = True
+
+    def disarm(self) -> None:
+        """The training loop ended: a signal now interrupts at once."""
+        self.armed = False
 
     def restore(self) -> None:
         for sig, handler in self._previous.items():
@@ -89,7 +106,8 @@ def train(
     Writes to the run directory: mission.yaml and fingerprint, metrics.csv (one row per episode), a checkpoint at
     each stage end (stageK.pt) and every --checkpoint-every episodes (last.pt), final.pt and policy.npz (the
     torch-free actors), a training-curve PNG per stage, eval.json and a trajectory PNG. Ctrl-C (or SIGTERM)
-    saves last.pt and exits (code 130); --resume continues from it.
+    finishes the current step, saves last.pt and exits (code 130); --resume continues from it exactly as the
+    run would have gone on.
 
     --backend sitl --init C fine-tunes C on the live swarm: one stage at the final threshold (default
     20 episodes, 2 of them warm-up), constant exploration sigma (the mission's noise.sigma_end), updates from the first
@@ -122,14 +140,15 @@ def train(
     view = TrainingView(console)
     stop = StopOnSignal()
 
-    def on_loop(event: Any) -> None:  # the stop handler lives exactly as long as the training loop
+    def on_loop(event: Any) -> None:  # a signal stops the loop at a step's end only while the loop runs
         if isinstance(event, TrainingStarted):
-            stop.install()
+            stop.arm()
         elif isinstance(event, TrainingDone):
-            stop.restore()
+            stop.disarm()
 
     handler = fan_out(view, on_loop, publish_events(publish) if publish is not None else None)
     try:
+        stop.install()
         result = train_mission(m, out_dir, opts, mission_path=mission, endpoints=endpoints, on_event=handler,
                                sink=publish, should_stop=stop)
     finally:

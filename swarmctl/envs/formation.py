@@ -15,12 +15,12 @@ Semantics (docs/surrogate.md):
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 from swarmctl.envs.surrogate import SurrogateWorld
-from swarmctl.envs.world import World
+from swarmctl.envs.world import ResumableWorld, World
 from swarmctl.errors import MissionError
 from swarmctl.sim.dynamics import DynamicsParams
 from swarmctl.sim.observations import obs_dim, observe
@@ -112,6 +112,15 @@ def sample_starts(
     )
 
 
+def _as_resumable(world: World) -> ResumableWorld | None:
+    """``world`` if its class has ``state_dict`` and ``load_state_dict`` (looked up on the class: an ``isinstance``
+    against a runtime protocol would read every property of a live world, on Python 3.11), else None."""
+    cls = type(world)
+    if callable(getattr(cls, "state_dict", None)) and callable(getattr(cls, "load_state_dict", None)):
+        return cast(ResumableWorld, world)
+    return None
+
+
 class FormationEnv:
     """E formation episodes over one ``World`` (default: the vectorized surrogate), stepped at once.
 
@@ -153,6 +162,7 @@ class FormationEnv:
                 f"the world has {world.num_drones} drones but mission {mission.name!r} has {self.num_agents}"
             )
         self.world = world
+        self._resumable_world = _as_resumable(world)
         self.num_envs = world.num_envs
         self.reward_params = RewardParams.from_mission(mission)
         self._c_settle = float(mission.reward.c_settle)
@@ -334,6 +344,69 @@ class FormationEnv:
     def episode_steps(self) -> np.ndarray:
         """Steps taken so far in each env's current episode, (E,)."""
         return self._steps.copy()
+
+    # -- state (an exact resume) ---------------------------------------------------------------------------
+    @property
+    def resumable(self) -> bool:
+        """Whether ``state_dict`` saves the episodes in flight: the world is a ``ResumableWorld``."""
+        return self._resumable_world is not None
+
+    def state_dict(self) -> dict[str, Any]:
+        """The env's state (plain values and numpy arrays, copies): the start sampler's and the telemetry noise's
+        RNGs, the threshold and targets, and, if the world is a ``ResumableWorld``, the episodes in flight (the
+        world's state, step counters, formation-hold counters, the reward's previous distances, the current
+        joint observation; else ``world`` is None)."""
+        state: dict[str, Any] = {
+            "num_envs": self.num_envs,
+            "seed": self.seed,
+            "rng": self.rng.bit_generator.state,
+            "noise_rng": self._noise_rng.bit_generator.state,
+            "threshold_m": self._threshold_m,
+            "targets_m": self._targets_m.copy(),
+            "world": None,
+        }
+        if self._resumable_world is not None:
+            state.update({
+                "world": self._resumable_world.state_dict(),
+                "in_formation": self._in_formation.copy(),
+                "prev_dist": self._prev_dist.copy(),
+                "prev_near": self._prev_near.copy(),
+                "steps": self._steps.copy(),
+                "return": self._return.copy(),
+                "joint": None if self._joint is None else self._joint.copy(),
+            })
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore ``state_dict()`` into an env built for the same mission and number of envs. A state without the
+        world's (``world`` None) restores the RNGs, threshold and targets only, and ``reset`` must start new
+        episodes before ``step``. ValueError if the state does not fit this env."""
+        if int(state["num_envs"]) != self.num_envs or np.shape(state["targets_m"]) != self._targets_m.shape:
+            raise ValueError(f"env state of shape {np.shape(state['targets_m'])} does not fit this env's "
+                             f"{self._targets_m.shape} ({self.num_envs} envs of {self.num_agents} drones)")
+        world, resumable = state["world"], self._resumable_world
+        if world is not None and resumable is None:
+            raise ValueError(f"a {type(self.world).__name__} cannot restore a saved world state")
+        self.seed = int(state["seed"])
+        self.rng.bit_generator.state = state["rng"]
+        self._noise_rng.bit_generator.state = state["noise_rng"]
+        targets = np.array(state["targets_m"], dtype=np.float64)
+        targets.setflags(write=False)
+        self._targets_m = targets
+        self.set_threshold(float(state["threshold_m"]))
+        if world is None:
+            self._joint = None  # no episodes in flight: step() refuses to run before reset()
+            return
+        assert resumable is not None  # checked above
+        resumable.load_state_dict(world)
+        # Fresh contiguous arrays where step() replaces them anyway, in place where it updates them in place.
+        self._prev_dist = np.array(state["prev_dist"], dtype=np.float64)
+        self._prev_near = np.array(state["prev_near"], dtype=bool)
+        self._in_formation[...] = np.asarray(state["in_formation"])
+        self._steps[...] = np.asarray(state["steps"])
+        self._return[...] = np.asarray(state["return"])
+        joint = state["joint"]
+        self._joint = None if joint is None else np.array(joint, dtype=np.float64)
 
     # -- internals -----------------------------------------------------------------------------------------
     def _observe(self) -> np.ndarray:

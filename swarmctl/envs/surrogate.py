@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -86,3 +86,34 @@ class SurrogateWorld:
     def step(self, cmd_m_s: np.ndarray) -> None:
         """Track the commanded velocities (clipped to max speed) for one control period, in place."""
         self._stepper.step(self._pos, self._vel, cmd_m_s)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything the next steps depend on (copies): positions, velocities, the dynamics model's state (delay
+        line, acceleration), each env's randomized constants and the RNG that draws them. Implements
+        ``ResumableWorld``."""
+        state: dict[str, Any] = {
+            "pos_m": self._pos.copy(),
+            "vel_m_s": self._vel.copy(),
+            "rng": self._rng.bit_generator.state,
+            "stepper": self._stepper.state_dict(),
+        }
+        if self._ranges is not None:
+            state["env_params"] = {n: v.copy() for n, v in self._env_params.items()}
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore ``state_dict()`` in place; ValueError if it is for another shape or randomization."""
+        pos, vel = np.asarray(state["pos_m"]), np.asarray(state["vel_m_s"])
+        if pos.shape != self._pos.shape or vel.shape != self._vel.shape:
+            raise ValueError(f"world state of shape {pos.shape} does not fit this world's {self._pos.shape}")
+        if ("env_params" in state) != (self._ranges is not None):
+            raise ValueError("world state and this world differ in dynamics randomization")
+        self._pos[...] = pos  # in place: the reward kernel and the stepper cache views of these arrays
+        self._vel[...] = vel
+        self._rng.bit_generator.state = state["rng"]
+        if self._ranges is not None:
+            for name, values in self._env_params.items():
+                values[...] = np.asarray(state["env_params"][name])
+            assert isinstance(self._stepper, GuidedStepper)  # randomized worlds always have one (__init__)
+            self._stepper.set_env_params(**self._env_params)
+        self._stepper.load_state_dict(state["stepper"])

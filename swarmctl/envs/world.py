@@ -6,7 +6,7 @@ policy trained on one world runs on the others and a reward is never written twi
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -45,4 +45,17 @@ class World(Protocol):
 
     def step(self, cmd_m_s: np.ndarray) -> None:
         """Command every drone's horizontal velocity and advance one control period."""
+        ...
+
+
+class ResumableWorld(World, Protocol):
+    """A ``World`` whose whole state can be saved and restored, so an episode in flight continues exactly
+    (the surrogate; a live swarm cannot be put back where it was)."""
+
+    def state_dict(self) -> dict[str, Any]:
+        """The world's state: plain values and numpy arrays (copies)."""
+        ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore ``state_dict()``."""
         ...

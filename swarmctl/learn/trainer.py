@@ -14,11 +14,17 @@ Curriculum (``swarmctl.learn.curriculum``): each stage sets the envs' success ra
 (rewards and terminations depend on the radius), resets the noise schedule, runs the warm-up, then trains until
 promotion or ``max_episodes``. The networks, targets and Adam states carry over from stage to stage.
 
-Interruption and resume: ``run(should_stop=...)`` checks the callback after every batched step and returns
-early; a checkpoint (``state_dict``) holds the weights, optimisers, buffer, counters, stage windows and every
-RNG. Episodes in flight when a checkpoint is taken are dropped (their transitions stay in the buffer): every
-``run`` call starts fresh episodes in all envs from the trainer's RNG, so a trainer restored from a checkpoint
-continues exactly as the interrupted trainer itself would have.
+Interruption and resume: ``run(should_stop=...)`` checks the callback after every batched step, at the step's
+*boundary*: the step's transitions are stored, its updates done, its finished episodes recorded and, if a stage
+ended, the next stage's episodes started. There ``state_dict()`` is a complete resume state: weights, targets,
+Adam states, the replay buffer (rows and write position), counters, the stage's window, every RNG (noise, start
+sampling, minibatch indices, dynamics randomization, telemetry noise), the exploration noise's state, and the
+episodes in flight in every env (the world's positions, velocities and dynamics state, step counters, the
+episodes' running returns). A trainer restored from it with ``load_state_dict`` continues bit-for-bit as the
+uninterrupted run: the same weights, metrics and stage ends. ``on_stage_end`` and ``on_step_end`` are called at
+the boundary too, so checkpoints saved from them are resume states. A ``state_dict()`` taken anywhere else (an
+exception escaped ``run`` mid-step), or for a world that cannot be saved (a live swarm), holds no episodes in
+flight: a trainer restored from it starts fresh episodes in every env.
 
 Fine-tuning on a live swarm (``swarmctl train --backend sitl --init C``): pass ``world`` (a
 ``swarmctl.vehicles.live.LiveWorld``, E = 1), ``init_learner_state`` (the checkpoint's learner), and usually a
@@ -32,9 +38,9 @@ from __future__ import annotations
 import csv
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -96,6 +102,31 @@ class EpisodeRecord:
     def row(self) -> list:
         return [getattr(self, f) for f in METRIC_FIELDS]
 
+    @classmethod
+    def from_row(cls, row: dict[str, str]) -> EpisodeRecord:
+        """A ``metrics.csv`` row (``read_metrics``) back as a record (floats round-trip exactly through ``repr``)."""
+        values: dict[str, Any] = {}
+        for f in fields(cls):
+            text = row[f.name]
+            values[f.name] = (text == "True") if f.type == "bool" else int(text) if f.type == "int" else float(text)
+        return cls(**values)
+
+
+@dataclass
+class InFlight:
+    """The episodes in flight in every env, as the training loop carries them from step to step.
+
+    Shapes:
+        obs: (E, A, obs_dim), the actors' current observations. ep_return: (E, A); ep_len, ep_crash,
+        ep_minsep: (E,).
+    """
+
+    obs: np.ndarray
+    ep_return: np.ndarray
+    ep_len: np.ndarray
+    ep_crash: np.ndarray
+    ep_minsep: np.ndarray
+
 
 @dataclass
 class TrainResult:
@@ -119,7 +150,10 @@ class Trainer:
         curriculum: False trains directly at the final threshold.
         max_episodes: overrides every stage's ``max_episodes``.
         on_episode: called with every ``EpisodeRecord`` (the CLI's progress display and CSV writer).
-        on_stage_end: called with each ``StageOutcome`` when a stage ends (the CLI saves a checkpoint and plot).
+        on_stage_end: called with each ``StageOutcome`` when a stage ends (the CLI saves a checkpoint and plot),
+            at the end of that step, once the next stage's episodes have started (a resume point).
+        on_step_end: called after every batched step, where ``state_dict()`` is a complete resume state (the
+            place to save periodic checkpoints).
         world: collect from this world instead of ``training.num_envs`` surrogate envs (a live swarm).
         init_learner_state: start from these networks, targets and Adam states (``MADDPG.state_dict()``, as in a
             checkpoint's ``learner``) instead of a fresh initialisation.
@@ -139,6 +173,7 @@ class Trainer:
         max_episodes: int | None = None,
         on_episode: Callable[[EpisodeRecord], None] | None = None,
         on_stage_end: Callable[[StageOutcome], None] | None = None,
+        on_step_end: Callable[[], None] | None = None,
         world: World | None = None,
         init_learner_state: dict | None = None,
         sigma: float | None = None,
@@ -153,6 +188,7 @@ class Trainer:
         self.stages: list[Stage] = plan_stages(mission, curriculum, max_episodes, warmup_episodes)
         self.on_episode = on_episode
         self.on_stage_end = on_stage_end
+        self.on_step_end = on_step_end
         self.env = FormationEnv(
             mission,
             num_envs=None if world is not None else t.num_envs,
@@ -196,6 +232,10 @@ class Trainer:
         self.update_credit = 0.0
         self.last_losses: tuple[float, ...] = (float("nan"), float("nan"))
         self._check_env: FormationEnv | None = None
+        self.in_flight: InFlight | None = None
+        """The episodes in flight (None: the next ``run`` starts fresh ones in every env)."""
+        self._at_boundary = True  # False while a step runs: state_dict() then saves no episodes in flight
+        self._ended: list[StageOutcome] = []  # stage ends of the current step, reported at its boundary
 
     # ------------------------------------------------------------------ properties
     @property
@@ -213,8 +253,9 @@ class Trainer:
     ) -> TrainResult:
         """Train until every stage ends, ``should_stop()`` returns True, or ``max_wall_s`` of training time passed.
 
-        Each call starts fresh episodes in every env (see the module docstring), so calling ``run`` again, or on a
-        trainer restored with ``load_state_dict``, continues the same training.
+        A call continues the episodes in flight (the first call, or one after restoring a state without them,
+        starts fresh episodes in every env), so calling ``run`` again, or on a trainer restored with
+        ``load_state_dict``, continues the same training exactly (see the module docstring).
 
         While it runs, subnormal floats are flushed to zero (``torch.set_flush_denormal``): Adam's second moments
         underflow to subnormals, which are far slower on x86 (measured here: 85 us vs 3 us for one ``sqrt`` of
@@ -226,26 +267,34 @@ class Trainer:
         finally:
             torch.set_flush_denormal(False)
 
+    def _start_episodes(self) -> InFlight:
+        """Fresh episodes in every env at the current stage's radius (the reset seed comes from the trainer's RNG)."""
+        assert self.stage is not None  # only called while a stage runs
+        e, a = self.num_envs, self.mission.n_drones
+        self.env.set_threshold(self.stage.threshold_m)
+        obs, _ = self.env.reset(seed=int(self.rng.integers(2**31 - 1)))
+        self.noise.reset(np.ones(e, dtype=bool))
+        return InFlight(obs, np.zeros((e, a)), np.zeros(e, dtype=np.int64), np.zeros(e, dtype=bool),
+                        np.full(e, np.inf))
+
     def _run(self, should_stop: Callable[[], bool] | None, max_wall_s: float | None) -> TrainResult:
         records: list[EpisodeRecord] = []
         if self.finished:
             return TrainResult(list(self.outcomes), True, self.episodes, self.updates, self.wall_s, records)
         env, learner, buf, batch = self.env, self.learner, self.buffer, self.batch
-        assert self.stage is not None  # not finished: returned above
-        env.set_threshold(self.stage.threshold_m)
-        obs, _ = env.reset(seed=int(self.rng.integers(2**31 - 1)))
+        if self.in_flight is None:
+            self.in_flight = self._start_episodes()
+        fl = self.in_flight
+        # Updated in place from here on (so fl always holds them); only fl.obs is replaced, every step.
+        obs, ep_return, ep_len, ep_crash, ep_minsep = fl.obs, fl.ep_return, fl.ep_len, fl.ep_crash, fl.ep_minsep
         joint = env.joint_obs()
-        e, a = self.num_envs, self.mission.n_drones
-        self.noise.reset(np.ones(e, dtype=bool))
-        ep_return = np.zeros((e, a))
-        ep_len = np.zeros(e, dtype=np.int64)
-        ep_crash = np.zeros(e, dtype=bool)
-        ep_minsep = np.full(e, np.inf)
+        e = self.num_envs
         rate_t0, rate_n0 = time.perf_counter(), self.updates
         updates_per_s = 0.0
         t_prev = time.perf_counter()
 
         while not self.finished:
+            self._at_boundary = False
             tracker = self.tracker
             sigma = self.schedule.sigma(tracker.episodes)
             actions = noisy_actions(learner.act(obs), self.noise.sample(sigma))
@@ -323,19 +372,23 @@ class Trainer:
                 self.noise.reset(ended)
                 if self.tracker.done:
                     self._end_stage()
-                    if self.finished:
-                        break
-                    # New stage: new threshold, fresh episodes everywhere.
-                    assert self.stage is not None  # not finished: checked just above
-                    env.set_threshold(self.stage.threshold_m)
-                    next_obs, _ = env.reset(seed=int(self.rng.integers(2**31 - 1)))
-                    self.noise.reset(np.ones(e, dtype=bool))
-                    ep_return[:] = 0.0
-                    ep_len[:] = 0
-                    ep_crash[:] = False
-                    ep_minsep[:] = np.inf
-            obs = next_obs
+                    if not self.finished:
+                        # New stage: new threshold, fresh episodes everywhere.
+                        assert self.stage is not None  # not finished: checked just above
+                        env.set_threshold(self.stage.threshold_m)
+                        next_obs, _ = env.reset(seed=int(self.rng.integers(2**31 - 1)))
+                        self.noise.reset(np.ones(e, dtype=bool))
+                        ep_return[:] = 0.0
+                        ep_len[:] = 0
+                        ep_crash[:] = False
+                        ep_minsep[:] = np.inf
+            fl.obs = obs = next_obs
             joint = env.joint_obs()
+            # The step's boundary: everything above is done, so state_dict() is a resume state from here.
+            self._at_boundary = True
+            self._boundary()
+            if self.finished:
+                break
             if should_stop is not None and should_stop():
                 break
             if max_wall_s is not None and self.wall_s >= max_wall_s:
@@ -343,6 +396,15 @@ class Trainer:
         return TrainResult(
             list(self.outcomes), self.finished, self.episodes, self.updates, self.wall_s, records
         )
+
+    def _boundary(self) -> None:
+        """The end of a step: report the stages that ended in it, then ``on_step_end``."""
+        while self._ended:
+            outcome = self._ended.pop(0)
+            if self.on_stage_end is not None:
+                self.on_stage_end(outcome)
+        if self.on_step_end is not None:
+            self.on_step_end()
 
     def _policy_check(self) -> float:
         """Success rate of the noise-free policy on ``success_window`` fresh episodes at the stage's radius.
@@ -404,8 +466,7 @@ class Trainer:
             # Rewards and terminations in the buffer were computed with the old radius: start the new task's data.
             self.buffer.size = 0
             self.buffer.pos = 0
-        if self.on_stage_end is not None:
-            self.on_stage_end(outcome)
+        self._ended.append(outcome)  # reported at the step's boundary (_boundary)
 
     # ------------------------------------------------------------------ state
     def state_dict(self, include_buffer: bool = True) -> dict:
@@ -431,6 +492,19 @@ class Trainer:
         }
         if include_buffer:
             state["buffer"] = self.buffer.state_dict()
+        state["env"] = _to_tensors(self.env.state_dict())  # its RNGs, and the world's state where it has one
+        fl = self.in_flight
+        if fl is not None and self._at_boundary and self.env.resumable:
+            state["in_flight"] = _to_tensors({
+                "obs": fl.obs,
+                "ep_return": fl.ep_return,
+                "ep_len": fl.ep_len,
+                "ep_crash": fl.ep_crash,
+                "ep_minsep": fl.ep_minsep,
+                "noise": self.noise.state,
+            })
+        if self._check_env is not None:
+            state["check_env"] = _to_tensors(self._check_env.state_dict())
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -460,6 +534,46 @@ class Trainer:
         self.sample_gen.set_state(state["sample_gen"])
         if "buffer" in state:
             self.buffer.load_state_dict(state["buffer"])
+        self._ended = []
+        self._at_boundary = True
+        self.in_flight = None  # without a saved one, the next run starts fresh episodes
+        if "env" in state:  # (checkpoints before exact resume lack it)
+            env_state = _to_arrays(state["env"])
+            if not self.env.resumable:
+                env_state["world"] = None  # a state taken on the surrogate, resumed on a live world: RNGs only
+            self.env.load_state_dict(env_state)
+        if "in_flight" in state and "env" in state and self.env.resumable and not self.finished:
+            fl = _to_arrays(state["in_flight"])
+            self.noise.state[...] = fl["noise"]
+            self.in_flight = InFlight(fl["obs"], fl["ep_return"], fl["ep_len"], fl["ep_crash"], fl["ep_minsep"])
+        self._check_env = None
+        if "check_env" in state:
+            check = _to_arrays(state["check_env"])
+            self._check_env = FormationEnv(self.mission, num_envs=int(check["num_envs"]),
+                                           starts=self.mission.training.starts, seed=self.seed)
+            self._check_env.load_state_dict(check)
+
+
+def _to_tensors(obj: Any) -> Any:
+    """numpy arrays (in nested dicts and lists) as tensors, so a checkpoint loads weights-only."""
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(np.array(obj))  # a writable, contiguous copy
+    if isinstance(obj, dict):
+        return {k: _to_tensors(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_to_tensors(v) for v in obj]
+    return obj
+
+
+def _to_arrays(obj: Any) -> Any:
+    """``_to_tensors`` undone: tensors back as numpy arrays (copies)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.numpy().copy()
+    if isinstance(obj, dict):
+        return {k: _to_arrays(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_to_arrays(v) for v in obj]
+    return obj
 
 
 def write_metrics_header(path: Path) -> None:

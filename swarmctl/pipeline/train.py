@@ -6,6 +6,10 @@
     RUN_DIR/metrics.csv                   one row per episode
     RUN_DIR/stageK.pt                     the checkpoint at the end of stage K
     RUN_DIR/last.pt                       every ``checkpoint_every`` episodes, and on Ctrl-C or a monitor trip
+
+Every checkpoint is written at the end of a batched step (``Trainer``'s ``on_step_end`` and ``on_stage_end``),
+where the trainer's state is a complete resume state: ``opts.resume`` then continues bit-for-bit as the run
+would have without the interruption (docs/training.md, "Interrupting and resuming").
     RUN_DIR/final.pt, policy.npz          the trained networks, and their torch-free actors
     RUN_DIR/curve_stageK_Dm.png           a training curve per stage
     RUN_DIR/eval.json, trajectory.png     the final evaluation on the surrogate
@@ -187,6 +191,7 @@ class _RunFiles:
         self.last_path = run_dir / "last.pt"
         self.records: list[EpisodeRecord] = []
         self.pending: list[EpisodeRecord] = []
+        self.save_due = False  # last.pt is due at the end of the current step
 
     def create(self, mission_path: Path | None) -> None:
         from swarmctl.learn.trainer import write_metrics_header
@@ -235,6 +240,7 @@ class _RunFiles:
 
     def save_last(self, tr: Trainer) -> Path:
         self.flush()
+        self.save_due = False
         return self.save(tr, "last.pt")
 
 
@@ -252,7 +258,7 @@ def _resume(trainer: Trainer, mission: Mission, files: _RunFiles, backend: str) 
     """Restore the trainer from the run's last.pt (or final.pt); rewrite metrics.csv to match. Returns the
     checkpoint's provenance."""
     from swarmctl.learn.checkpoint import load_checkpoint
-    from swarmctl.learn.trainer import METRIC_FIELDS, read_metrics, write_metrics_header
+    from swarmctl.learn.trainer import METRIC_FIELDS, EpisodeRecord, read_metrics, write_metrics_header
 
     run_dir = files.run_dir
     path = run_dir / "last.pt"
@@ -286,6 +292,8 @@ def _resume(trainer: Trainer, mission: Mission, files: _RunFiles, backend: str) 
         w = csv.writer(f)
         for r in kept:
             w.writerow([r[k] for k in METRIC_FIELDS])
+    # ... and the stage plots of the stages still to end draw the episodes before the interruption too.
+    files.records = [EpisodeRecord.from_row(r) for r in kept]
     return dict(ckpt.get("provenance", {}))
 
 
@@ -357,6 +365,10 @@ def train_mission(
         files.pending.append(rec)
         emit(on_event, EpisodeDone(rec))
         if rec.episode % opts.checkpoint_every == 0:
+            files.save_due = True  # at the end of this step (on_step_end), where the state is a resume point
+
+    def on_step_end() -> None:
+        if files.save_due:
             files.save_last(trainer_ref[0])
 
     def on_stage_end(outcome: StageOutcome) -> None:
@@ -379,7 +391,7 @@ def train_mission(
         t = mission.training
         trainer = Trainer(
             mission, seed=opts.seed, curriculum=curriculum, max_episodes=episodes, on_episode=on_episode,
-            on_stage_end=on_stage_end, world=world, init_learner_state=init_state,
+            on_stage_end=on_stage_end, on_step_end=on_step_end, world=world, init_learner_state=init_state,
             sigma=t.noise.sigma_end if live else None, learning_starts=t.batch_size if live else None,
             policy_check=not live, warmup_episodes=warmup,
         )

@@ -20,7 +20,7 @@ Both clip the command to ``max_speed_m_s`` first. ``DynamicsStepper`` runs ``lag
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -70,6 +70,12 @@ class Stepper(Protocol):
     def step(self, pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray) -> None: ...
 
     def reset(self, mask: np.ndarray | None = None) -> None: ...
+
+    def state_dict(self) -> dict[str, Any]:
+        """The state beyond position and velocity (plain values and arrays), for an exact resume."""
+        ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
 
 
 def make_stepper(p: DynamicsParams, batch_shape: tuple[int, ...]) -> Stepper:
@@ -160,6 +166,13 @@ class DynamicsStepper:
 
     def reset(self, mask: np.ndarray | None = None) -> None:
         """The lag model has no state besides position and velocity."""
+
+    def state_dict(self) -> dict[str, Any]:
+        """Nothing: the lag model has no state besides position and velocity."""
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Nothing to restore (``state_dict``)."""
 
     def _complex_views(self, pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray) -> tuple:
         # The world passes the same arrays every step: build their complex views once.
@@ -343,6 +356,20 @@ class GuidedStepper:
         else:
             self._acc[mask] = 0.0
             self._hist[:, mask] = 0.0
+
+    def state_dict(self) -> dict[str, Any]:
+        """The delay line, its write position and the acceleration state (copies), for an exact resume. The
+        per-env constants are not included: whoever set them (``set_env_params``) restores them."""
+        return {"hist": self._hist.copy(), "ptr": int(self._ptr), "acc": self._acc.copy()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore ``state_dict()`` in place; ValueError if it is for another batch shape or delay line."""
+        hist, acc = np.asarray(state["hist"]), np.asarray(state["acc"])
+        if hist.shape != self._hist.shape or acc.shape != self._acc.shape:
+            raise ValueError(f"stepper state of shape {hist.shape} does not fit this stepper's {self._hist.shape}")
+        self._hist[...] = hist
+        self._acc[...] = acc
+        self._ptr = int(state["ptr"])
 
     def _command(self, j: int) -> np.ndarray:
         """The command flown in substep ``j`` of this period, (batch) complex."""

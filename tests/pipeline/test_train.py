@@ -4,6 +4,7 @@ surrogate-copter fleet), with events instead of printing."""
 from __future__ import annotations
 
 import csv
+import json
 from pathlib import Path
 
 import numpy as np
@@ -57,19 +58,97 @@ def test_train_mission_writes_the_run_and_reports_through_events(tiny_path: Path
     assert again.summary()["success_rate"] == out.evaluation.summary()["success_rate"]
 
 
-def test_should_stop_saves_last_and_resume_continues(tiny_path: Path, tmp_path: Path) -> None:
-    m = load_mission(tiny_path)
-    calls = {"n": 0}
+RESUMED = {**TINY, "training": {**TINY["training"], "batch_size": 8, "starts": "jitter"},
+           "dynamics": {"randomize": {"max_accel_m_s2": [2.0, 3.0], "time_constant_s": [0.35, 0.6],
+                                      "delay_s": [0.1, 0.35], "obs_noise_m": 0.05, "obs_noise_m_s": 0.05}}}
+"""The tiny mission with every source of randomness the surrogate has (starts, dynamics, telemetry)."""
+TIMING_COLUMNS = ("wall_s", "updates_per_s")
+RESUME_OPTS = dict(seed=3, eval_episodes=4, checkpoint_every=2)
 
-    def stop_soon() -> bool:
-        calls["n"] += 1
-        return calls["n"] > 40
 
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """The resume mission's file, and the run directory of its uninterrupted training."""
+    root = tmp_path_factory.mktemp("uninterrupted")
+    path = root / "resumed.yaml"
+    path.write_text(yaml.safe_dump(RESUMED))
+    out = train_mission(load_mission(path), root / "run", TrainOptions(**RESUME_OPTS), mission_path=path)
+    assert out.trainer.finished and out.trainer.updates > 0
+    return path, out.run_dir
+
+
+def _metrics(run_dir: Path) -> list[dict[str, str]]:
+    with open(run_dir / "metrics.csv") as f:
+        return [{k: v for k, v in row.items() if k not in TIMING_COLUMNS} for row in csv.DictReader(f)]
+
+
+def _assert_same_run(got: Path, want: Path) -> None:
+    """Everything a run produces is the same, except measured time and the run directory's own name."""
+    assert _metrics(got) == _metrics(want)
+    names = sorted(p.name for p in want.iterdir())
+    assert sorted(p.name for p in got.iterdir()) == names
+    for name in [n for n in names if n.endswith(".pt")]:
+        a, b = (torch.load(d / name, weights_only=True) for d in (got, want))
+        for key, value in b["learner"].items():
+            if isinstance(value, torch.Tensor):
+                assert torch.equal(a["learner"][key], value), (name, key)
+            else:  # Adam states
+                for k, v in value.items():
+                    assert torch.equal(a["learner"][key][k], v), (name, key, k)
+        strip = [{k: v for k, v in o.items() if k != "wall_s"} for o in b["trainer"]["outcomes"]]
+        assert [{k: v for k, v in o.items() if k != "wall_s"} for o in a["trainer"]["outcomes"]] == strip, name
+    with np.load(got / "policy.npz") as a, np.load(want / "policy.npz") as b:
+        for key in b.files:
+            if key != "metadata":  # it names the checkpoint file and its hash
+                np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    untimed = [{k: v for k, v in json.loads((d / "eval.json").read_text()).items()
+                if k not in ("eval_wall_s", "checkpoint")} for d in (got, want)]
+    assert untimed[0] == untimed[1]
+    for png in [n for n in names if n.startswith("curve_stage")]:
+        assert (got / png).read_bytes() == (want / png).read_bytes(), png
+
+
+@pytest.mark.parametrize("stop_after_episode", [1, 5, 9])  # in the first stage's warm-up, mid-stage, the second
+def test_stopped_and_resumed_run_is_the_uninterrupted_run(uninterrupted: tuple[Path, Path], tmp_path: Path,
+                                                           stop_after_episode: int) -> None:
+    path, want = uninterrupted
+    m = load_mission(path)
+    seen = {"episode": 0}
+
+    def count(event: ev.Event) -> None:
+        if isinstance(event, ev.EpisodeDone):
+            seen["episode"] = event.record.episode
+
+    run = tmp_path / "run"
     with pytest.raises(Interrupted, match="checkpoint saved to"):
-        train_mission(m, tmp_path / "run", TrainOptions(eval_episodes=0), should_stop=stop_soon)
-    assert (tmp_path / "run" / "last.pt").is_file()
-    done = train_mission(m, tmp_path / "run", TrainOptions(eval_episodes=0, resume=True))
-    assert done.trainer.finished and done.final_checkpoint.is_file()
+        train_mission(m, run, TrainOptions(**RESUME_OPTS), mission_path=path, on_event=count,
+                      should_stop=lambda: seen["episode"] >= stop_after_episode)
+    assert (run / "last.pt").is_file() and not (run / "final.pt").exists()
+    done = train_mission(m, run, TrainOptions(**RESUME_OPTS, resume=True), mission_path=path)
+    assert done.trainer.finished
+    _assert_same_run(run, want)
+
+
+def test_a_hard_interrupt_mid_step_resumes_exactly_from_the_last_periodic_checkpoint(
+        uninterrupted: tuple[Path, Path], tmp_path: Path) -> None:
+    # A KeyboardInterrupt in the middle of a step (a second Ctrl-C; the first only asks the loop to stop) saves
+    # nothing: the last.pt written at the end of an earlier step (every 2 episodes here) is the resume point.
+    path, want = uninterrupted
+    m = load_mission(path)
+
+    def ctrl_c_at_episode_7(event: ev.Event) -> None:
+        if isinstance(event, ev.EpisodeDone) and event.record.episode == 7:
+            raise KeyboardInterrupt
+
+    run = tmp_path / "run"
+    with pytest.raises(Interrupted, match="training interrupted"):
+        train_mission(m, run, TrainOptions(**RESUME_OPTS), mission_path=path, on_event=ctrl_c_at_episode_7)
+    saved = torch.load(run / "last.pt", weights_only=True)["trainer"]
+    assert 4 <= saved["episodes"] < 7 and "in_flight" in saved  # written at the end of the step of episode 6 (or 4)
+    assert len(_metrics(run)) >= 7  # the rows after it were written too, and are dropped on resume
+    done = train_mission(m, run, TrainOptions(**RESUME_OPTS, resume=True), mission_path=path)
+    assert done.trainer.finished
+    _assert_same_run(run, want)
 
 
 def test_bad_options_and_inits_are_plain_errors(tiny_path: Path, tmp_path: Path) -> None:
