@@ -28,7 +28,8 @@ the ``land`` event, so faults hit arming, takeoff, transit, the policy and the h
 A fault drawn for a time after ``fly`` has already ended is reported with ``"applied": false``. The expected
 codes follow the phase (docs/safety.md): a copter lost during the formation hold is exit 4 if the hold grace
 runs out first, else 3 (the flight ends on time with that drone not confirmed landed); after the ``land``
-event a lost copter is exit 3, and SIGINT is ignored (the landing goes on, exit 0). After a vehicle
+event a lost copter is exit 3, and SIGINT is ignored (the landing goes on, exit 0); after ``landed`` nothing
+changes the outcome. After a vehicle
 fault the swarm is relaunched (``sitl-down``, ``sitl-up``) before the next flight; the line says so.
 
 One JSON line per flight::
@@ -52,8 +53,9 @@ then a summary line (``"summary": true``) with the totals and, per fault, the me
   swarm's and the broker's processes and every port after the final ``sitl-down``.
 - ``detect_wall_s``: wall seconds from the fault to the first flight-log line that acts on it (a trip, hold,
   signal or land event, or a step that holds or lands); ``detect_vehicle_s`` is that times ``--speedup``.
-  For the MQTT faults ``telemetry_gap_s`` is the longest gap, in wall seconds, between drone states the
-  subscriber received around the fault.
+  For the MQTT faults ``telemetry_gap_s`` is the longest time, in wall seconds, from one second before the
+  fault to the end of the flight, in which the subscriber received no drone state (the outage itself plus
+  the reconnect: the broker is down for 1 s, the relay refuses for 2 s).
 """
 
 from __future__ import annotations
@@ -88,7 +90,9 @@ def expected_exit(fault: str, applied: bool, phase: str | None) -> list[int]:
         # The monitor holds; exit 4 if the hold grace runs out before the formation hold ends, else the flight
         # ends on time with that drone not confirmed landed: exit 3.
         return [3, 4]
-    if phase in ("land", "landed", "rtl"):  # the flight's work was done; the landing is what is left
+    if phase == "landed":  # every drone was confirmed down before the fault: nothing left to go wrong
+        return [0]
+    if phase in ("land", "rtl"):  # the flight's work was done; the landing is what is left
         return {"kill_vehicle": [3], "stop_vehicle": [3], "sigint": [0]}.get(fault, [0])
     return [EXPECTED_EXIT[fault]]
 
@@ -282,11 +286,11 @@ class StateClock:
         with self.lock:
             self.times.append(time.monotonic())
 
-    def longest_gap(self, t0: float, t1: float) -> float | None:
+    def longest_gap(self, t0: float, t1: float) -> float:
+        """The longest wall interval within [t0, t1] with no drone state received (the ends count: a link
+        that never came back is a gap to the end of the flight)."""
         with self.lock:
-            ts = [t for t in self.times if t0 <= t <= t1]
-        if len(ts) < 2:
-            return None
+            ts = [t0, *(t for t in self.times if t0 <= t <= t1), t1]
         return max(b - a for a, b in zip(ts, ts[1:], strict=False))
 
     def close(self) -> None:

@@ -32,6 +32,8 @@ from typing import Any, Literal
 
 from swarmctl.errors import MissionError
 from swarmctl.telemetry.mqtt import (
+    CONNECT_TIMEOUT_S,
+    RECONNECT_BACKOFF_MAX_S,
     MqttConfig,
     client_kwargs,
     connect_failure,
@@ -323,7 +325,7 @@ async def command_stream(
     clock: Callable[[], float] = time.time,
     ack: bool = True,
     backoff_initial_s: float = 0.25,
-    backoff_max_s: float = 10.0,
+    backoff_max_s: float = RECONNECT_BACKOFF_MAX_S,
     keepalive_s: int = 10,
     on_subscribed: Callable[[], None] | None = None,
 ) -> AsyncIterator[OperatorCommand]:
@@ -354,7 +356,7 @@ async def command_stream(
     failures = 0
     while True:
         try:
-            async with aiomqtt.Client(**client_kwargs(cfg), keepalive=keepalive_s, timeout=5.0) as client:
+            async with aiomqtt.Client(**client_kwargs(cfg), keepalive=keepalive_s, timeout=CONNECT_TIMEOUT_S) as client:
                 await client.subscribe(topics.cmd, qos=1)
                 if failures:
                     log.warning("commands: reconnected to %s", cfg.redacted_url())

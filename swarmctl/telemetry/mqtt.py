@@ -40,6 +40,14 @@ ENV_PASSWORD = "SWARMCTL_MQTT_PASSWORD"
 ENV_CA, ENV_CERT, ENV_KEY = "SWARMCTL_MQTT_CA", "SWARMCTL_MQTT_CERT", "SWARMCTL_MQTT_KEY"
 """TLS files for ``mqtts://`` when no ``--mqtt-ca/--mqtt-cert/--mqtt-key`` flag is given."""
 DEFAULT_PREFIX = "swarmctl"
+CONNECT_TIMEOUT_S = 2.0
+"""How long one connection attempt may wait for the broker's CONNACK, seconds. A broker on the ground station's
+network answers in milliseconds; a longer wait only delays the next attempt (a relay that accepts and closes
+the connection, or a link that drops SYNs, leaves an attempt hanging until this timeout: with aiomqtt's 5 s
+a 2 s outage cost 6 s of telemetry, benchmarks/soak.py)."""
+RECONNECT_BACKOFF_MAX_S = 2.0
+"""Reconnect delays double from 0.25 s up to this, seconds: after an outage, telemetry and operator commands
+are back within about this plus one connect timeout."""
 
 
 class BrokerError(VehicleError):
@@ -464,7 +472,7 @@ class MqttSink:
         rate_hz: float = 5.0,
         queue_size: int = 1000,
         backoff_initial_s: float = 0.25,
-        backoff_max_s: float = 10.0,
+        backoff_max_s: float = RECONNECT_BACKOFF_MAX_S,
         keepalive_s: int = 10,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
@@ -667,7 +675,7 @@ class MqttSink:
                 identifier=self.client_id,
                 will=will,
                 keepalive=self._keepalive_s,
-                timeout=5.0,
+                timeout=CONNECT_TIMEOUT_S,
             )
             try:
                 async with client:

@@ -54,7 +54,12 @@ def test_soak_one_flight_per_fault_leaves_nothing_flying_or_running(tmp_path: Pa
         assert summary[key] == 0, (key, summary)
     # the monitor acted on the vehicle faults and the signal; the MQTT faults did not stop the flight
     assert all(r["detect_wall_s"] is not None for r in rows if r["fault"] in ("kill_vehicle", "stop_vehicle", "sigint"))
-    assert all(r["outcome"] == "formed" for r in rows if r["fault"] in ("broker_restart", "mqtt_drop"))
+    for r in rows:
+        if r["fault"] in ("broker_restart", "mqtt_drop"):
+            assert r["outcome"] == "formed", r
+            # telemetry is back soon after the outage (1 s broker restart, 2 s refused link): the reconnect
+            # waits at most one 2 s connect timeout and one 2 s backoff (it once took 6 s for the 2 s drop)
+            assert r["telemetry_gap_s"] < 5.0, r
 
 
 @needs_broker
