@@ -406,6 +406,8 @@ def fly_once(k: int, fault: str, rng: random.Random, args: argparse.Namespace, s
     argv = [sys.executable, "-m", "swarmctl", "fly", str(args.mission), "--run-dir", str(swarm.run_dir), "--yes",
             "--policy", args.policy, "--hold-s", f"{args.hold_s:g}", "--log", str(log), "--start-tolerance-m", "30",
             "--mqtt", f"mqtt://127.0.0.1:{relay.port}"]
+    for stale in (log, out_path, err_path):  # a rerun in the same --work-dir must not read the last run's log
+        stale.unlink(missing_ok=True)
     victim = rng.randrange(swarm.n) if fault in VEHICLE_FAULTS else None
     delay_s = rng.uniform(0.0, span_s)
     pgids = swarm.pgids()
