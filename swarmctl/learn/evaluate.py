@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from swarmctl.errors import CheckpointError
 from swarmctl.sim.rewards import distances_to_targets
 
 if TYPE_CHECKING:
@@ -294,7 +295,16 @@ def rollout(
             hold_at[new] = pos[new]
             formed |= new
         obs, _ = observe(pos, vel, tg, mission.observation)
-        cmd = np.clip(np.asarray(controller(obs, pos, vel), dtype=np.float64), -1.0, 1.0) * vmax
+        raw = np.asarray(controller(obs, pos, vel), dtype=np.float64)
+        if not np.isfinite(raw).all():
+            # Never fly (or score) a NaN: on the surrogate it would poison the metrics, and on a live swarm the
+            # speed clamp would quietly turn it into a zero command. The live world lands in its own cleanup.
+            env_i, drone_i = (int(k) for k in np.argwhere(~np.isfinite(raw))[0][:2])
+            raise CheckpointError(
+                f"the policy returned a non-finite action for uav_{drone_i} at step {t} of episode {env_i}",
+                hint="its weights overflow for that observation: retrain it, or evaluate another checkpoint",
+            )
+        cmd = np.clip(raw, -1.0, 1.0) * vmax
         if formed.any():  # the position hold fly uses (GUIDED position target), as velocity commands
             cmd[formed] = clip_norm(HOLD_GAIN_1_S * (hold_at[formed] - pos[formed]), vmax)
         world.step(cmd)

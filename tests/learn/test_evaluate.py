@@ -158,3 +158,26 @@ def test_the_surrogate_evaluation_flies_through_the_flight_shields() -> None:
     assert free.shield_interventions is None
     rep = evaluate_rollouts(m, fenced).summary()
     assert rep["shield_interventions_per_episode"] == float(fenced.shield_interventions.mean())
+
+
+def test_a_policy_that_turns_nan_mid_episode_is_a_plain_error_not_a_metric() -> None:
+    from swarmctl.errors import CheckpointError
+    from swarmctl.learn.evaluate import rollout_surrogate
+    from swarmctl.mission import mission_from_dict
+    from swarmctl.pipeline.policy import greedy_controller
+
+    m = mission_from_dict({"name": "n", "drones": [{"start_m": [0.0, 0.0]}, {"start_m": [0.0, 3.0]}],
+                           "formation": {"targets_m": [[0.0, -5.0], [5.0, 3.0]]}})
+    greedy = greedy_controller(m)
+    calls = {"n": 0}
+
+    def nan_at_step_4(obs, pos, vel):
+        calls["n"] += 1
+        out = greedy(obs, pos, vel)
+        if calls["n"] == 5:
+            out = out.copy()
+            out[0, 1, 0] = np.nan
+        return out
+
+    with pytest.raises(CheckpointError, match="non-finite action for uav_1 at step 4 of episode 0"):
+        rollout_surrogate(m, nan_at_step_4, 2, starts="fixed", seed=0)
