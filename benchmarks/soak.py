@@ -26,8 +26,8 @@ the ``land`` event, so faults hit arming, takeoff, transit, the policy and the h
 - ``sigint``: SIGINT to ``fly`` (Ctrl-C); expects exit 130.
 
 A fault drawn for a time after ``fly`` has already ended is reported with ``"applied": false``. The expected
-codes follow the phase (docs/safety.md): a copter lost during the formation hold is exit 4 if the hold grace
-runs out first, else 3 (the flight ends on time with that drone not confirmed landed); after the ``land``
+codes follow the phase (docs/safety.md): a copter lost in a flight that still reaches the formation is exit 4
+if the hold grace runs out first, else 3 (the flight ends on time with that drone not confirmed landed); after the ``land``
 event a lost copter is exit 3, and SIGINT is ignored (the landing goes on, exit 0); after ``landed`` nothing
 changes the outcome. After a vehicle
 fault the swarm is relaunched (``sitl-down``, ``sitl-up``) before the next flight; the line says so.
@@ -82,18 +82,18 @@ VEHICLE_FAULTS = ("kill_vehicle", "stop_vehicle")
 ACTING_EVENTS = ("trip", "hold", "signal", "land", "error")
 
 
-def expected_exit(fault: str, applied: bool, phase: str | None) -> list[int]:
-    """``fly``'s documented exit codes for a fault applied in a phase (the flight-log event before it)."""
-    if not applied:
-        return [0]
-    if fault in VEHICLE_FAULTS and phase == "formed":
-        # The monitor holds; exit 4 if the hold grace runs out before the formation hold ends, else the flight
-        # ends on time with that drone not confirmed landed: exit 3.
-        return [3, 4]
-    if phase == "landed":  # every drone was confirmed down before the fault: nothing left to go wrong
+def expected_exit(fault: str, applied: bool, phase: str | None, formed: bool) -> list[int]:
+    """``fly``'s documented exit codes for a fault applied in a phase (the flight-log event seen before it),
+    given whether the flight log reached the formation at all."""
+    if not applied or phase == "landed":  # after ``landed`` every drone was confirmed down: nothing can change
         return [0]
     if phase in ("land", "rtl"):  # the flight's work was done; the landing is what is left
         return {"kill_vehicle": [3], "stop_vehicle": [3], "sigint": [0]}.get(fault, [0])
+    if fault in VEHICLE_FAULTS and formed:
+        # The formation was reached (a copter lost just before it still counts by its last position, at most
+        # telemetry_timeout_s old), and the monitor holds: exit 4 if the hold grace runs out before the
+        # formation hold ends, else the flight ends on time with that drone not confirmed landed: exit 3.
+        return [3, 4]
     return [EXPECTED_EXIT[fault]]
 
 
@@ -508,7 +508,7 @@ def fly_once(k: int, fault: str, rng: random.Random, args: argparse.Namespace, s
         "victim": None if victim is None else f"uav_{victim}",
         "outcome": None if summary is None else summary.get("outcome"),
         "exit_code": proc.returncode,
-        "expected_exit_codes": expected_exit(fault, t_fault is not None, phase),
+        "expected_exit_codes": expected_exit(fault, t_fault is not None, phase, tail.first_event("formed") is not None),
         "hung": hung,
         "landed_or_dead": landed_or_dead,
         "drones_left_flying": len(up),
