@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/soak.py [MISSION] [--flights 50] [--binary ARDUCOPTER] [--speedup 8]
         [--seed 0] [--faults kill_vehicle,stop_vehicle,...] [--schedule random|cycle] [--work-dir DIR]
         [--out soak.jsonl]
+    .venv/bin/python benchmarks/soak.py --report soak.jsonl     # the per-fault table docs/reliability.md shows
 
 It starts what a user would, as real processes, and only those (everything is stopped by PID at the end):
 
@@ -526,7 +527,66 @@ def fly_once(k: int, fault: str, rng: random.Random, args: argparse.Namespace, s
     }
 
 
+def detector(message: str) -> str:
+    """Which check acted first, from the flight-log line ``detected_by`` quotes."""
+    if "not confirmed landed" in message or "land got no answer" in message:
+        return "landing check"
+    if "while landing" in message:
+        return "signal (ignored while landing)"
+    if "SIGINT" in message or "SIGTERM" in message:
+        return "signal"
+    if "telemetry" in message and "during" in message:
+        return "telemetry age (phase)"
+    if "telemetry" in message:
+        return "telemetry age (monitor)"
+    if "link lost" in message:
+        return "link lost"
+    return message.split(":")[0]
+
+
+def report(path: Path) -> str:
+    """A markdown table per fault from a ``--out`` JSONL file (what docs/reliability.md quotes)."""
+    rows, summary = [], None
+    for ln in path.read_text().splitlines():
+        if ln.startswith("{"):
+            obj = json.loads(ln)
+            if obj.get("summary"):
+                summary = obj
+            else:
+                rows.append(obj)
+    out = ["| fault | flights (applied) | exit codes seen | as documented | detected after, vehicle s (mean / max) "
+           "| telemetry gap, wall s (max) | by |", "|---|---|---|---|---|---|---|"]
+    for f in FAULTS:
+        mine = [r for r in rows if r["fault"] == f]
+        if not mine:
+            continue
+        codes = sorted({r["exit_code"] for r in mine})
+        det = [r["detect_vehicle_s"] for r in mine if r["detect_vehicle_s"] is not None and r["phase"] != "land"]
+        gaps = [r["telemetry_gap_s"] for r in mine if r["telemetry_gap_s"] is not None]
+        by = sorted({detector(str(r["detected_by"])) for r in mine
+                     if r["detected_by"] and r["fault"] not in ("broker_restart", "mqtt_drop")})
+        out.append(f"| `{f}` | {len(mine)} ({sum(r['applied'] for r in mine)}) | {', '.join(map(str, codes))} "
+                   f"| {sum(r['exit_code'] in r['expected_exit_codes'] for r in mine)}/{len(mine)} "
+                   f"| {f'{sum(det) / len(det):.2f} / {max(det):.2f}' if det else '-'} "
+                   f"| {f'{max(gaps):.2f}' if gaps else '-'} | {', '.join(by) or '-'} |")
+    if summary is not None:
+        totals = ", ".join(f"{k.replace('_', ' ')} {summary[k]}" for k in (
+            "drones_left_flying", "not_landed_or_dead", "incomplete_logs", "tracebacks", "hung",
+            "leaked_processes", "leaked_ports", "unexpected_exit_codes", "relaunches"))
+        out.append("")
+        out.append(f"{summary['flights']} flights, {summary['version']}, speedup {summary['speedup']:g}, seed "
+                   f"{summary['seed']}, {summary['wall_s']:.0f} s wall: {totals}.")
+    return "\n".join(out)
+
+
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv[:1] == ["--report"]:
+        if len(argv) != 2:
+            raise SystemExit("usage: soak.py --report SOAK.jsonl")
+        print(report(Path(argv[1])))
+        return 0
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("mission", nargs="?", type=Path, default=REPO / "missions" / "triangle.yaml")
     ap.add_argument("--flights", type=int, default=50)
