@@ -52,8 +52,9 @@ then a summary line (``"summary": true``) with the totals and, per fault, the me
 - ``leaked_processes``: processes left in ``fly``'s session after it exited (it runs in a session of its own);
   ``leaked_ports``: ``fly``'s flight-link UDP ports that cannot be bound once it has exited. The summary adds the
   swarm's and the broker's processes and every port after the final ``sitl-down``.
-- ``detect_wall_s``: wall seconds from the fault to the first flight-log line that acts on it (a trip, hold,
-  signal or land event, or a step that holds or lands); ``detect_vehicle_s`` is that times ``--speedup``.
+- ``detect_wall_s``: wall seconds from the fault to the first flight-log line that acts on it (for a vehicle
+  fault a trip, hold or error naming the victim, or a step held or landed for a trip on it; for SIGINT the
+  signal event); ``detect_vehicle_s`` is that times ``--speedup``.
   For the MQTT faults ``telemetry_gap_s`` is the longest time, in wall seconds, from one second before the
   fault to the end of the flight, in which the subscriber received no drone state (the outage itself plus
   the reconnect: the broker is down for 1 s, the relay refuses for 2 s).
@@ -389,14 +390,23 @@ class LogTail:
         kinds = [o["kind"] for tt, o in self.lines if o.get("type") == "event" and tt <= t]
         return kinds[-1] if kinds else None
 
-    def first_acting(self, after: float) -> tuple[float, dict[str, Any]] | None:
+    def first_acting(self, after: float, victim: int | None) -> tuple[float, dict[str, Any]] | None:
+        """The first line after ``after`` that acts on the fault: for a vehicle fault, a trip, hold or error
+        naming the victim, or a step whose verdict holds or lands for a trip on the victim; for a signal, the
+        signal event."""
+        name = None if victim is None else f"uav_{victim}"
         for t, o in self.lines:
             if t < after:
                 continue
             if o.get("type") == "event" and o.get("kind") in ACTING_EVENTS:
-                return t, o
-            if o.get("type") == "step" and (o.get("verdict") or {}).get("action") in ("HOLD", "LAND"):
-                return t, o
+                msg = str(o.get("message", ""))
+                if (name is None and o.get("kind") == "signal") or (name is not None and name in msg):
+                    return t, o
+            if name is not None and o.get("type") == "step":
+                verdict = o.get("verdict") or {}
+                if verdict.get("action") in ("HOLD", "LAND") and any(
+                        victim in (trip.get("drones") or []) for trip in verdict.get("trips") or []):
+                    return t, o
         return None
 
 
@@ -492,7 +502,7 @@ def fly_once(k: int, fault: str, rng: random.Random, args: argparse.Namespace, s
             break
         time.sleep(1.0)
 
-    acting = tail.first_acting(t_fault) if t_fault is not None else None
+    acting = tail.first_acting(t_fault, victim) if t_fault is not None else None
     detect_wall_s = None if acting is None or t_fault is None or fault in ("broker_restart", "mqtt_drop") \
         else round(acting[0] - t_fault, 3)
     gap = clock.longest_gap(t_fault - 1.0, t_end) if t_fault is not None and fault in ("broker_restart", "mqtt_drop") \
