@@ -31,7 +31,10 @@ codes follow the phase (docs/safety.md): a copter lost in a flight that still re
 if the hold grace runs out first, else 3 (the flight ends on time with that drone not confirmed landed); after the ``land``
 event a lost copter is exit 3, and SIGINT is ignored (the landing goes on, exit 0); after ``landed`` nothing
 changes the outcome. After a vehicle
-fault the swarm is relaunched (``sitl-down``, ``sitl-up``) before the next flight; the line says so.
+fault the swarm is relaunched (``sitl-down``, ``sitl-up``) before the next flight; the line says so
+(``relaunched``). SITL's simulated batteries run down over many flights and ``fly``'s preflight then refuses
+them (exit 3, nothing armed): the soak relaunches the swarm, as an operator would swap batteries, and flies
+that flight again (``recharged``).
 
 One JSON line per flight::
 
@@ -39,7 +42,7 @@ One JSON line per flight::
      "phase": the flight-log event before the fault, "victim": "uav_i"|null, "outcome": ..., "exit_code": ...,
      "expected_exit_codes": [...], "landed_or_dead": bool, "drones_left_flying": n, "log_complete": bool,
      "tracebacks": n, "leaked_processes": n, "leaked_ports": n, "detect_wall_s": x|null,
-     "detect_vehicle_s": x|null, "telemetry_gap_s": x|null, "relaunched": bool, "wall_s": x}
+     "detect_vehicle_s": x|null, "telemetry_gap_s": x|null, "relaunched": bool, "recharged": bool, "wall_s": x}
 
 then a summary line (``"summary": true``) with the totals and, per fault, the mean and max detection time.
 
@@ -537,6 +540,13 @@ def fly_once(k: int, fault: str, rng: random.Random, args: argparse.Namespace, s
     }
 
 
+def battery_refusal(err_path: Path) -> bool:
+    """Whether ``fly`` refused at preflight, nothing armed, because of the batteries only."""
+    err = err_path.read_text()
+    line = next((ln for ln in err.splitlines() if ln.startswith("error: preflight failed")), "")
+    return bool(line) and all("battery" in part for part in line.split(":", 2)[-1].split(";"))
+
+
 def detector(message: str) -> str:
     """Which check acted first, from the flight-log line ``detected_by`` quotes."""
     if "not confirmed landed" in message or "land got no answer" in message:
@@ -582,7 +592,7 @@ def report(path: Path) -> str:
     if summary is not None:
         totals = ", ".join(f"{k.replace('_', ' ')} {summary[k]}" for k in (
             "drones_left_flying", "not_landed_or_dead", "incomplete_logs", "tracebacks", "hung",
-            "leaked_processes", "leaked_ports", "unexpected_exit_codes", "relaunches"))
+            "leaked_processes", "leaked_ports", "unexpected_exit_codes", "relaunches", "recharges"))
         out.append("")
         out.append(f"{summary['flights']} flights, {summary['version']}, speedup {summary['speedup']:g}, seed "
                    f"{summary['seed']}, {summary['wall_s']:.0f} s wall: {totals}.")
@@ -656,6 +666,15 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 fault = faults[(k - 1) % len(faults)] if args.schedule == "cycle" else rng.choice(faults)
             row = fly_once(k, fault, rng, args, swarm, broker, relay, clock, span_s, workdir)
+            recharged = False
+            if row["exit_code"] == 3 and battery_refusal(workdir / f"flight{k:03d}.err"):
+                # SITL's simulated batteries run down over many flights, and fly's preflight refuses them (as it
+                # should). A real operator swaps batteries: relaunch the swarm and fly this flight again.
+                swarm.down()
+                swarm.up()
+                row = fly_once(k, fault, rng, args, swarm, broker, relay, clock, span_s, workdir)
+                recharged = True
+            row["recharged"] = recharged
             takeoff, land = row.pop("_span")
             if not row["applied"] or row["fault"] in ("none", "broker_restart", "mqtt_drop"):
                 if takeoff is not None and land is not None and row["exit_code"] == 0:
@@ -719,6 +738,7 @@ def main(argv: list[str] | None = None) -> int:
         "leaked_processes": sum(r["leaked_processes"] for r in rows) + len(end_procs),
         "leaked_ports": sum(r["leaked_ports"] for r in rows) + len(end_ports),
         "relaunches": sum(r["relaunched"] for r in rows),
+        "recharges": sum(r["recharged"] for r in rows),
         "by_fault": by_fault,
         "wall_s": round(time.monotonic() - t0, 1),
         "work_dir": str(workdir),
