@@ -141,7 +141,7 @@ def fly_command(
     """Fly a formation: preflight, take off, fly to the starts, run the policy through the safety monitor until
     the formation is reached, hold, land. The last stdout line is a JSON summary. Exit codes: 0 formed,
     1 formation not reached, 2 bad mission/policy (refused before anything connects), 3 vehicle/preflight
-    problem, 4 a safety monitor ended the flight, or the control loop failed (the policy raised or proposed
+    problem, or a drone not confirmed landed at the end, 4 a safety monitor ended the flight, or the control loop failed (the policy raised or proposed
     NaN: outcome fault; drones landed), 130 interrupted (drones landed)."""
     import asyncio
 
