@@ -549,7 +549,8 @@ def battery_refusal(err_path: Path) -> bool:
 
 def detector(message: str) -> str:
     """Which check acted first, from the flight-log line ``detected_by`` quotes."""
-    if "not confirmed landed" in message or "land got no answer" in message:
+    if any(k in message for k in ("not confirmed landed", "land got no answer", "land failed", "RTL failed",
+                                  "RTL got no answer")):
         return "landing check"
     if "while landing" in message:
         return "signal (ignored while landing)"
@@ -581,7 +582,10 @@ def report(path: Path) -> str:
         if not mine:
             continue
         codes = sorted({r["exit_code"] for r in mine})
-        det = [r["detect_vehicle_s"] for r in mine if r["detect_vehicle_s"] is not None and r["phase"] != "land"]
+        # A fault that falls into the landing (by the phase, or because the landing check is what reported it:
+        # the phase is read by wall time and lags the log) is not a detection time of the monitor.
+        det = [r["detect_vehicle_s"] for r in mine if r["detect_vehicle_s"] is not None and r["phase"] != "land"
+               and detector(str(r["detected_by"])) != "landing check"]
         gaps = [r["telemetry_gap_s"] for r in mine if r["telemetry_gap_s"] is not None]
         by = sorted({detector(str(r["detected_by"])) for r in mine
                      if r["detected_by"] and r["fault"] not in ("broker_restart", "mqtt_drop")})
