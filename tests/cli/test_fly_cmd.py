@@ -28,8 +28,10 @@ def mission_with(tmp_path: Path, connect: list[str | None]) -> Path:
 def test_fly_help_lists_options_and_exit_codes():
     res = runner.invoke(app, ["fly", "--help"])
     assert res.exit_code == 0
-    for word in ("--policy", "--checkpoint", "--dry-run", "--yes", "--hold-s", "--end", "--run-dir", "4 a safety"):
-        assert word in res.output
+    text = " ".join(res.output.replace("│", " ").split())  # the help wraps at the terminal's width
+    for word in ("--policy", "--checkpoint", "--dry-run", "--yes", "--hold-s", "--end", "--run-dir", "4 a safety",
+                 "3 vehicle/preflight problem, or a drone not confirmed landed"):
+        assert word in text
 
 
 def test_fly_needs_exactly_one_policy(tmp_path):
