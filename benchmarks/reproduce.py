@@ -16,6 +16,11 @@ Experiments:
 - ``robustness``: gamma 0.8 / 0.9 / 0.95; actor and critic learning rates halved / doubled.
 - ``generalization``: 4 random target sets (seeded), same starts.
 - ``greedy``: the classical baseline's eval on the same 200 starts.
+
+The training experiments are also sweep files, run in parallel on Ray (docs/sweeps.md, docs/results.md):
+``swarmctl sweep sweeps/paper_curriculum.yaml`` (curriculum, direct), ``sweeps/paper_robustness.yaml`` and
+``sweeps/paper_generalization.yaml``; they train the same missions with the same seeds and score them on the same
+starts (``tests/sweep/test_shipped.py``). This script stays for the second, no-hold evaluation and the greedy row.
 """
 
 from __future__ import annotations

@@ -31,7 +31,7 @@ PACKAGE = "swarmctl"
 
 # Bottom to top. A layer may import itself and the layers strictly below it.
 LAYERS: tuple[str, ...] = (
-    "mission", "sim", "envs", "safety", "telemetry", "sitl", "vehicles", "learn", "fly", "pipeline", "cli",
+    "mission", "sim", "envs", "safety", "telemetry", "sitl", "vehicles", "learn", "fly", "pipeline", "sweep", "cli",
 )
 
 # Leaf units: which units each may import (besides itself), and which units may import it (None: anyone).
@@ -45,7 +45,7 @@ LEAF_USERS: dict[str, frozenset[str] | None] = {
     "root": None,
     "errors": None,
     "geo": None,
-    "plots": frozenset({"pipeline", "cli"}),
+    "plots": frozenset({"pipeline", "sweep", "cli"}),
 }
 
 # Modules outside any subpackage: the package root (`__version__` only) is a leaf; `__main__` runs the CLI.
@@ -85,6 +85,7 @@ EXTERNAL_RULES: tuple[ExternalRule, ...] = (
     *(ExternalRule(lib, never_in=_PURE, why="sim, envs, learn, mission and safety are vehicle- and broker-free")
       for lib in ("mavsdk", "pymavlink", "aiomqtt")),
     ExternalRule("torch", never_in=(f"{PACKAGE}.fly.policy",), why="the flight policy runs on numpy alone"),
+    ExternalRule("ray", only_in=(f"{PACKAGE}.sweep",), why="only sweep/ talks to Ray"),
 )
 
 

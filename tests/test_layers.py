@@ -154,6 +154,7 @@ def test_leaves_and_third_party_rules(tmp_path: Path) -> None:
         "swarmctl/cli/monitor.py": "import aiomqtt\nfrom swarmctl import plots, geo\n",
         "swarmctl/vehicles/mavsdk_link.py": "from mavsdk import System\n",
         "swarmctl/extras/thing.py": "",
+        "swarmctl/learn/farm.py": "import ray\n",
     })
     found = ig.all_violations(root)
     assert found["imports against the layer direction"] == [
@@ -162,7 +163,7 @@ def test_leaves_and_third_party_rules(tmp_path: Path) -> None:
         "swarmctl/extras/thing.py: swarmctl.extras.thing is in unit `extras`, which is in no layer: "
         "add it to tests/import_graph.py",
         "swarmctl/fly/policy.py:2: swarmctl.fly.policy -> swarmctl.plots (fly -> plots): "
-        "leaf `plots` may be imported only by cli, pipeline",
+        "leaf `plots` may be imported only by cli, pipeline, sweep",
         "swarmctl/geo.py:2: swarmctl.geo -> swarmctl.sim (geo -> sim): leaf `geo` may import errors",
         "swarmctl/plots.py:1: swarmctl.plots -> swarmctl.errors (plots -> errors): "
         "leaf `plots` may import nothing from swarmctl",
@@ -170,6 +171,7 @@ def test_leaves_and_third_party_rules(tmp_path: Path) -> None:
     assert found["forbidden third-party imports"] == [
         "swarmctl/cli/monitor.py:1: swarmctl.cli.monitor imports aiomqtt: only telemetry/ talks MQTT",
         "swarmctl/fly/policy.py:1: swarmctl.fly.policy imports torch: the flight policy runs on numpy alone",
+        "swarmctl/learn/farm.py:1: swarmctl.learn.farm imports ray: only sweep/ talks to Ray",
         "swarmctl/sim/dynamics.py:4: swarmctl.sim.dynamics imports pymavlink: "
         "sim, envs, learn, mission and safety are vehicle- and broker-free",
         "swarmctl/sim/dynamics.py:5: swarmctl.sim.dynamics imports mavsdk: only vehicles/mavsdk_link.py talks "

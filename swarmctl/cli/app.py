@@ -44,6 +44,7 @@ from swarmctl.cli import (  # noqa: E402
     sim_cmd,
     sitl_cmd,
     sitl_fetch_cmd,
+    sweep_cmd,
     train_cmd,
 )
 
@@ -52,6 +53,7 @@ for _module in (
     sim_cmd,
     train_cmd,
     eval_cmd,
+    sweep_cmd,
     sitl_fetch_cmd,
     sitl_cmd,
     identify_cmd,

@@ -96,6 +96,11 @@ def train(
                      "sitl-up swarm (or the mission's connect URLs), through the safety monitor; slow."),
     ] = "surrogate",
     run_dir: LiveRunDirOption = None,
+    tensorboard: Annotated[
+        Path | None,
+        typer.Option("--tensorboard", help="Log the training curves and the final evaluation as TensorBoard "
+                     "events in this directory (view: tensorboard --logdir DIR).", show_default=False),
+    ] = None,
     mqtt: MqttUrlOption = None,
     mqtt_ca: MqttCaOption = None,
     mqtt_cert: MqttCertOption = None,
@@ -141,6 +146,11 @@ def train(
 
         endpoints = find_endpoints(m, run_dir)
     out_dir = directory_option(out, "--out") if out is not None else default_run_dir(m.name, resume)
+    tb = None
+    if tensorboard is not None:
+        from swarmctl.pipeline.tracking import TensorboardLogger
+
+        tb = TensorboardLogger(directory_option(tensorboard, "--tensorboard"), {"mission": m.name, "seed": seed})
     sink = open_sink_from_options(mqtt, mission=m, role="train", ca=mqtt_ca, cert=mqtt_cert, key=mqtt_key)
     publish = None if isinstance(sink, NullSink) else sink
     view = TrainingView(console)
@@ -152,7 +162,7 @@ def train(
         elif isinstance(event, TrainingDone):
             stop.disarm()
 
-    handler = fan_out(view, on_loop, publish_events(publish) if publish is not None else None)
+    handler = fan_out(view, on_loop, publish_events(publish) if publish is not None else None, tb)
     try:
         stop.install()
         result = train_mission(m, out_dir, opts, mission_path=mission, endpoints=endpoints, on_event=handler,
@@ -161,6 +171,8 @@ def train(
         stop.restore()
         view.stop()
         sink.close()
+        if tb is not None:
+            tb.close()
         if (line := sink_summary(sink)) is not None:
             typer.echo(line, err=True)
     if result.evaluation is not None:
@@ -173,6 +185,8 @@ def train(
     console.print(f"numpy policy: {result.policy_path}")
     console.print(f"plots: {out_dir}/ ({curves}{', trajectory.png' if result.evaluation is not None else ''})")
     console.print(f"metrics: {result.metrics_path}")
+    if tb is not None:
+        console.print(f"tensorboard: {tb.log_dir} (tensorboard --logdir {tb.log_dir})")
     if opts.live:
         console.print(f"evaluate it on the swarm: swarmctl eval {mission} --policy {out_dir} --backend sitl")
 
