@@ -216,7 +216,8 @@ def _drive(sweep: Sweep, out_dir: Path, pending: list, result: SweepResult,
     refs: dict[Any, str] = {}
     for t in pending:
         task = TrialTask(t.trial_id, t.params, t.seed, t.mission, (out_dir / t.trial_id).absolute(), spec.run,
-                         t.train_options or options, policy=sweep.policy_spec, binary=sweep.binary,
+                         t.train_options if spec.run == "train" and t.train_options else options,
+                         policy=sweep.policy_spec, binary=sweep.binary,
                          tensorboard_dir=(out_dir / "tensorboard" / t.trial_id).absolute() if spec.tensorboard
                          else None)
         refs[remote.remote(task)] = t.trial_id
@@ -265,8 +266,11 @@ def _collect(ref: Any, trial_id: str, result: SweepResult, left: int,
         cause = getattr(err, "cause", None)
         if isinstance(cause, Interrupted | KeyboardInterrupt):
             return  # cancelled while running: not a failure, the rerun runs it
+        user = isinstance(cause, SwarmctlError)
         text = cause.message if isinstance(cause, SwarmctlError) else f"{type(cause or err).__name__}: {cause or err}"
-        rec = {"trial": trial_id, "status": "failed", "error": text, "time": time.time()}
+        rec: dict[str, Any] = {"trial": trial_id, "status": "failed", "error": text, "time": time.time()}
+        if not user:
+            rec["traceback"] = str(err)  # a bug in a trial: its traceback, as Ray reports it
         _append(result.results_path, rec)
         result.failed.append(rec)
         if on_event:
