@@ -190,7 +190,12 @@ def run_sweep(
             ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, log_to_driver=False,
                      configure_logging=False)
         else:
-            ray.init(address=address, log_to_driver=False, configure_logging=False)
+            import swarmctl
+
+            # The driver's swarmctl travels to every node (Ray's py_modules): the cluster's workers run the same
+            # code as the driver, whatever swarmctl (if any) the nodes have installed.
+            ray.init(address=address, log_to_driver=False, configure_logging=False,
+                     runtime_env={"py_modules": [str(Path(swarmctl.__file__).parent)]})
     try:
         return _drive(sweep, out_dir, pending, result, on_event, should_stop, address)
     finally:

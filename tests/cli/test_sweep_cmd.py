@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 
+import pytest
 from swarmctl_testing.sweeps import write_sweep
 from typer.testing import CliRunner
 
@@ -70,3 +71,60 @@ def test_help_names_both_commands():
     assert "sweep" in r.output and "sweep-report" in r.output
     r = runner.invoke(app, ["sweep", "--help"], env={"COLUMNS": "200"})
     assert r.exit_code == 0 and "--address" in r.output and "results.jsonl" in r.output
+
+
+def _ray_pids() -> set[int]:
+    """Live Ray processes on this machine (raylet, gcs_server, workers), zombies left out."""
+    from pathlib import Path
+
+    out = set()
+    for p in Path("/proc").iterdir():
+        if not p.name.isdigit():
+            continue
+        try:
+            cmd = (p / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            if "\nState:\tZ" in (p / "status").read_text():
+                continue
+        except OSError:
+            continue
+        if "ray::" in cmd or "/ray/core/src/ray/" in cmd or "ray/_private/" in cmd or "ray/dashboard/" in cmd:
+            out.add(int(p.name))
+    return out
+
+
+@pytest.mark.slow
+def test_ctrl_c_keeps_finished_trials_leaves_no_ray_and_the_rerun_finishes_the_rest(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    path = write_sweep(tmp_path, name="sigint", parameters={"training.gamma": {"grid": [0.8, 0.85, 0.9]}},
+                       seeds=[0, 1], train={"eval_episodes": 5, "episodes": 10})
+    out = tmp_path / "out"
+    before = _ray_pids()
+    proc = subprocess.Popen([sys.executable, "-m", "swarmctl", "sweep", str(path), "--out", str(out), "--num-cpus",
+                             "2"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        results = out / "results.jsonl"
+        end = time.monotonic() + 120
+        while time.monotonic() < end and not (results.exists() and results.read_text().strip()):
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        text = proc.communicate(timeout=120)[0].decode(errors="replace")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, text
+    assert "interrupted" in text and "run the same command again" in text
+    done = [json.loads(x) for x in results.read_text().splitlines()]
+    assert 1 <= len(done) < 6 and all(x["status"] == "ok" for x in done)
+    end = time.monotonic() + 15
+    while time.monotonic() < end and _ray_pids() - before:
+        time.sleep(0.5)
+    assert not _ray_pids() - before, "the sweep's Ray outlived it"
+    r = runner.invoke(app, ["sweep", str(path), "--out", str(out), "--num-cpus", "2"], env={"COLUMNS": "200"})
+    assert r.exit_code == 0, r.output
+    assert f"{6 - len(done)} ran now, {len(done)} done before" in r.output
+    ids = [json.loads(x)["trial"] for x in results.read_text().splitlines()]
+    assert len(ids) == 6 == len(set(ids))

@@ -75,7 +75,7 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def test_two_sitl_eval_trials_fly_in_parallel_on_their_own_ports_and_leave_no_process(tmp_path):
+def _sitl_sweep(tmp_path, seeds):
     import yaml
     from swarmctl_testing.sweeps import TINY
 
@@ -85,19 +85,45 @@ def test_two_sitl_eval_trials_fly_in_parallel_on_their_own_ports_and_leave_no_pr
     raw["training"]["success_hold_s"] = 0.0
     mp = tmp_path / "fleet.yaml"
     mp.write_text(yaml.safe_dump(raw))
-    s = load_sweep(write_sweep(tmp_path, name="sitl", mission=str(mp), run="eval", parameters={}, seeds=[0, 1],
+    s = load_sweep(write_sweep(tmp_path, name="sitl", mission=str(mp), run="eval", parameters={}, seeds=seeds,
                                eval={"policy": "greedy", "backend": "sitl", "episodes": 1, "steps": 20,
                                      "speedup": 8.0}, metrics=["success_rate", "sim_gap_rms_m"]))
     assert s.cpus_per_trial == 1.0  # surrogate copters: 1 CPU a trial, so 2 run at once on 2 CPUs
     out = tmp_path / "runs" / s.name
     res = run_sweep(s, out)
     assert not res.failed, res.failed
-    a, b = sorted(_ok(out), key=lambda r: r["started_at"])
-    assert b["started_at"] < a["started_at"] + a["wall_s"]  # they overlapped: 2 at a time
-    ports = [set(r["swarm"]["flight_ports"]) | set(r["swarm"]["status_ports"]) for r in (a, b)]
-    assert len(ports[0]) == len(ports[1]) == 6 and ports[0].isdisjoint(ports[1])
-    for r in (a, b):
+    lines = sorted(_ok(out), key=lambda r: r["started_at"])
+    assert len(lines) == len(seeds)
+    for r in lines:
         assert r["metrics"]["success_rate"] is not None and r["metrics"]["sim_gap_rms_m"] is not None
         assert r["swarm"]["surrogate_copters"] is True
         assert not [p for p in r["swarm"]["pids"] if _alive(p)]  # every copter stopped
         assert not (out / r["trial"] / "sitl" / "state.json").exists()
+    for i, a in enumerate(lines):  # trials that overlapped in time used disjoint ports
+        for b in lines[i + 1:]:
+            if b["started_at"] < a["started_at"] + a["wall_s"]:
+                pa = set(a["swarm"]["flight_ports"]) | set(a["swarm"]["status_ports"])
+                pb = set(b["swarm"]["flight_ports"]) | set(b["swarm"]["status_ports"])
+                assert len(pa) == len(pb) == 6 and pa.isdisjoint(pb)
+    return lines
+
+
+def _max_concurrent(lines) -> int:
+    edges = sorted([(r["started_at"], 1) for r in lines] + [(r["started_at"] + r["wall_s"], -1) for r in lines],
+                   key=lambda e: (e[0], e[1]))
+    cur = best = 0
+    for _, d in edges:
+        cur += d
+        best = max(best, cur)
+    return best
+
+
+def test_two_sitl_eval_trials_fly_in_parallel_on_their_own_ports_and_leave_no_process(tmp_path):
+    lines = _sitl_sweep(tmp_path, [0, 1])
+    assert _max_concurrent(lines) == 2  # they overlapped: 2 at a time
+
+
+@pytest.mark.slow
+def test_four_sitl_eval_trials_run_two_at_a_time(tmp_path):
+    lines = _sitl_sweep(tmp_path, [0, 1, 2, 3])
+    assert _max_concurrent(lines) == 2  # 2 CPUs, 1 per trial: never more than 2 swarms at once
