@@ -1,7 +1,8 @@
 """A sweep's results for a person: mean ± std over seeds per parameter combination, and metric-vs-parameter
 PNGs (``swarmctl sweep-report SWEEP_DIR``).
 
-Reads ``SWEEP_DIR/results.jsonl`` (the last ``ok`` line of each trial; failed lines are counted, not averaged)
+Reads ``SWEEP_DIR/results.jsonl`` (the last ``ok`` line of each trial of ``trials.json``, the sweep file as last
+run; failed lines are counted, not averaged)
 and ``SWEEP_DIR/sweep.yaml`` for the metrics to show. Prints nothing: the CLI renders ``SweepReport``.
 """
 
@@ -14,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from swarmctl.errors import MissionError
-from swarmctl.sweep.run import RESULTS, read_results
+from swarmctl.sweep.run import RESULTS, TRIALS, read_results
 from swarmctl.sweep.spec import is_metric
 
 DEFAULT_METRICS = ("success_rate", "time_to_formation_s", "final_rms_error_m")
@@ -88,6 +89,10 @@ def build_report(sweep_dir: Path, metrics: tuple[str, ...] | None = None) -> Swe
         raise MissionError(f"{sweep_dir}: no {RESULTS} (is it a sweep directory?)",
                            hint="run `swarmctl sweep SWEEP.yaml` first; it writes runs/NAME/results.jsonl")
     records = read_results(path)
+    current = sweep_dir / TRIALS
+    if current.exists():  # only the trials of the sweep file as last run (an edited file gives new ids)
+        ids = {t["trial"] for t in json.loads(current.read_text())}
+        records = [r for r in records if r["trial"] in ids]
     ok: dict[str, dict[str, Any]] = {}
     failed = set()
     for r in records:

@@ -2,7 +2,8 @@
 
 ``SWEEP_DIR`` (``runs/NAME`` by default)::
 
-    sweep.yaml        the sweep file as given (what a rerun resumes)
+    sweep.yaml        the sweep file as given
+    trials.json       its trials (id, params, seed): what sweep-report counts
     results.jsonl     one line per finished trial: params, seed, metrics, wall time, node (failures too)
     TRIAL/            each trial's run directory (train_mission's files, or eval.json and sitl/)
     tensorboard/TRIAL the trial's TensorBoard events (``tensorboard: true``)
@@ -108,6 +109,18 @@ def done_trials(out_dir: Path) -> set[str]:
     return {r["trial"] for r in read_results(out_dir / RESULTS) if r.get("status") == "ok"}
 
 
+TRIALS = "trials.json"
+
+
+def write_trials(sweep: Sweep, out_dir: Path) -> Path:
+    """``trials.json``: the current sweep file's trials (id, params, seed), what ``sweep-report`` counts (lines
+    of an earlier version of the sweep stay in results.jsonl but are not this sweep's)."""
+    path = out_dir / TRIALS
+    path.write_text(json.dumps([{"trial": t.trial_id, "params": t.params, "seed": t.seed} for t in sweep.trials],
+                               indent=1, default=str) + "\n")
+    return path
+
+
 def _append(path: Path, record: dict[str, Any]) -> None:
     with path.open("a") as f:
         f.write(json.dumps(record, sort_keys=True, default=str) + "\n")
@@ -168,6 +181,7 @@ def run_sweep(
     out_dir.mkdir(parents=True, exist_ok=True)
     _check_out_dir(sweep, out_dir)
     (out_dir / "sweep.yaml").write_text(sweep.path.read_text())
+    write_trials(sweep, out_dir)
     results_path = out_dir / RESULTS
     result = SweepResult(out_dir, results_path)
     done = done_trials(out_dir)

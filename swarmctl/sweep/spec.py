@@ -245,10 +245,29 @@ def load_sweep(path: str | Path) -> Sweep:
     mp = Path(spec.mission).expanduser()
     mission_path = mp if mp.is_absolute() else p.parent / mp
     base = load_mission(mission_path)
-    sweep = Sweep(spec, p, mission_path, expand_trials(spec, base, source=str(p)))
+    policy_id = _policy_identity(p, spec) if spec.run == "eval" else ""
+    sweep = Sweep(spec, p, mission_path, expand_trials(spec, base, source=str(p), policy_id=policy_id))
     if spec.run == "eval":
         _check_policy(sweep)
     return sweep
+
+
+def _policy_identity(path: Path, spec: SweepFile) -> str:
+    """The policy spec, and the SHA-256 of its file (a run directory's ``final.pt``): part of each trial's id."""
+    pol = spec.eval.policy
+    if pol in ("greedy", "zero"):
+        return pol
+    rel = Path(pol).expanduser()
+    f = rel if rel.is_absolute() else path.parent / rel
+    if f.is_dir():
+        f = f / "final.pt"
+    if not f.is_file():
+        return pol  # missing: resolve_policy names it below
+    h = hashlib.sha256()
+    with f.open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return f"{pol} sha256:{h.hexdigest()}"
 
 
 def _check_policy(sweep: Sweep) -> None:
@@ -296,9 +315,11 @@ def _set(data: Any, dotted: str, value: Any) -> None:
         cur[last] = value
 
 
-def trial_id(params: dict[str, Any], seed: int) -> str:
-    """``seedS-HASH``: a hash of the parameters and seed, so the same trial has the same id in every rerun."""
-    blob = json.dumps({"params": params, "seed": seed}, sort_keys=True, default=str)
+def trial_id(params: dict[str, Any], seed: int, config: dict[str, Any] | None = None) -> str:
+    """``seedS-HASH``: a hash of the parameters, the seed and what the trial runs (``config``: its mission's
+    fingerprint, its options, the policy file's hash), so the same trial has the same id in every rerun, and a
+    changed sweep file (another episode budget, an edited base mission, a retrained policy) gives new ids."""
+    blob = json.dumps({"params": params, "seed": seed, "config": config}, sort_keys=True, default=str)
     return f"seed{seed}-{hashlib.sha256(blob.encode()).hexdigest()[:10]}"
 
 
@@ -337,7 +358,7 @@ def _variant_train(spec: SweepFile, v: Variant, i: int, source: str) -> dict[str
         raise MissionError(f"{source}: variants[{i}] ({v.name}).set: train.{lines}", hint=SWEEP_HINT) from None
 
 
-def expand_trials(spec: SweepFile, base: Mission, source: str = "<sweep>") -> tuple[Trial, ...]:
+def expand_trials(spec: SweepFile, base: Mission, source: str = "<sweep>", policy_id: str = "") -> tuple[Trial, ...]:
     """The trials of ``spec`` over ``base``: variants x grid product x random samples x seeds, each mission
     validated.
 
@@ -383,18 +404,21 @@ def expand_trials(spec: SweepFile, base: Mission, source: str = "<sweep>") -> tu
                     if not k.startswith("train."):
                         _set(data, k, copy.deepcopy(val))
                 for seed in spec.seeds:
-                    tid = trial_id(params, seed)
-                    if tid in seen:
-                        continue  # the same values twice in a grid: one trial
-                    seen.add(tid)
                     if spec.run == "train":
                         data_s = copy.deepcopy(data)
                         _set(data_s, "training.seed", seed)
                     else:
                         data_s = data
                     desc = ", ".join(f"{k}={val!r}" for k, val in params.items()) or "the base mission"
-                    trials.append(Trial(tid, params, seed, mission_from_dict(
-                        data_s, source=f"{source}: trial {tid} ({desc}, seed {seed})"), train_opts))
+                    mission = mission_from_dict(data_s, source=f"{source}: trial ({desc}, seed {seed})")
+                    config = {"mission": mission.fingerprint(), "run": spec.run,
+                              "options": train_opts if spec.run == "train" else spec.eval.model_dump(),
+                              "policy": policy_id}
+                    tid = trial_id(params, seed, config)
+                    if tid in seen:
+                        continue  # the same values twice in a grid: one trial
+                    seen.add(tid)
+                    trials.append(Trial(tid, params, seed, mission, train_opts))
     return tuple(trials)
 
 

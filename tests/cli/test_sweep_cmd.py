@@ -44,6 +44,17 @@ def test_sweep_report_tabulates_mean_and_std_over_seeds_and_draws_pngs(tmp_path)
     assert not (d / "plots" / "time_to_formation_s_vs_training_gamma.png").exists()  # no value to plot
 
 
+def test_sweep_report_counts_only_the_current_sweep_files_trials(tmp_path):
+    d = tmp_path / "s"
+    d.mkdir()
+    lines = [_line("old", 0.8, 0, 0.0), _line("new", 0.8, 0, 1.0)]  # "old": an earlier version of the file
+    (d / "results.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + "\n")
+    (d / "trials.json").write_text(json.dumps([{"trial": "new", "params": {"training.gamma": 0.8}, "seed": 0}]))
+    r = runner.invoke(app, ["sweep-report", str(d), "--no-plots"], env={"COLUMNS": "200"})
+    assert r.exit_code == 0, r.output
+    assert "1 trials" in r.output and "1 ± 0" in r.output
+
+
 def test_sweep_report_without_results_exits_2(tmp_path):
     r = runner.invoke(app, ["sweep-report", str(tmp_path)])
     assert r.exit_code == 2 and "no results.jsonl" in r.output and "swarmctl sweep" in r.output

@@ -136,3 +136,25 @@ def test_a_bad_variant_exits_2_naming_it(tmp_path, variant, needle):
                        parameters={"training.gamma": {"grid": [0.8]}} if "also" in needle else {})
     r = runner.invoke(app, ["sweep", str(path), "--dry-run"])
     assert r.exit_code == 2 and needle in r.output.replace("\n", " "), r.output
+
+
+def test_a_changed_budget_base_mission_or_policy_gives_new_trial_ids(tmp_path):
+    ids = lambda s: {t.trial_id for t in s.trials}  # noqa: E731
+    base = load_sweep(write_sweep(tmp_path, name="a"))
+    assert ids(load_sweep(write_sweep(tmp_path, name="a"))) == ids(base)  # same file: same ids
+    assert ids(load_sweep(write_sweep(tmp_path, name="a", train={"eval_episodes": 6}))).isdisjoint(ids(base))
+    raw = yaml.safe_load(TINY.read_text())
+    raw["training"]["max_steps_per_episode"] = 16
+    edited = tmp_path / "edited.yaml"
+    edited.write_text(yaml.safe_dump(raw))
+    assert ids(load_sweep(write_sweep(tmp_path, name="a", mission=str(edited)))).isdisjoint(ids(base))
+    # a retrained policy (same path, other bytes) changes the identity that goes into every eval trial's id
+    from swarmctl.sweep.spec import SweepFile, _policy_identity
+
+    run = tmp_path / "run"
+    run.mkdir()
+    spec = SweepFile.model_validate({"name": "e", "mission": str(TINY), "run": "eval", "eval": {"policy": "run"}})
+    (run / "final.pt").write_bytes(b"one")
+    first = _policy_identity(tmp_path / "s.yaml", spec)
+    (run / "final.pt").write_bytes(b"two")
+    assert _policy_identity(tmp_path / "s.yaml", spec) != first and first.startswith("run sha256:")

@@ -1,0 +1,71 @@
+"""A 6-trial triangle sweep on a local Ray against the same 6 trials one after another, in one run: the ratio.
+
+    .venv/bin/python benchmarks/sweep_speedup.py [--episodes N] [--eval-episodes 50] [--out runs/sweep_speedup]
+
+The trials: ``missions/triangle.yaml`` with seeds 0-5 (``--episodes N`` caps each stage's episodes, for a
+quicker measurement), each trained by ``swarmctl.pipeline.train.train_mission`` and scored on ``--eval-episodes``
+jittered starts. "Sequential" calls ``swarmctl.sweep.trial.run_trial`` for each, one after another, in this
+process; "sweep" runs the same trials with ``swarmctl.sweep.run.run_sweep`` on a local Ray with every core
+(its start-up and shutdown included in the time). One JSON line: both wall times, the ratio sweep/sequential
+(the target on a 2-core machine: <= 0.6), the cores, and the load average before and after.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import yaml
+
+from swarmctl.sweep.run import run_sweep
+from swarmctl.sweep.spec import load_sweep
+from swarmctl.sweep.trial import TrialTask, run_trial
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=None, help="max episodes per stage (default: the mission's)")
+    ap.add_argument("--eval-episodes", type=int, default=50)
+    ap.add_argument("--trials", type=int, default=6)
+    ap.add_argument("--out", type=Path, default=Path("runs/sweep_speedup"))
+    args = ap.parse_args()
+    shutil.rmtree(args.out, ignore_errors=True)
+    args.out.mkdir(parents=True)
+    sweep_file = args.out / "sweep.yaml"
+    sweep_file.write_text(yaml.safe_dump({
+        "name": "sweep_speedup", "mission": str(ROOT / "missions" / "triangle.yaml"), "run": "train",
+        "seeds": list(range(args.trials)),
+        "train": {"episodes": args.episodes, "eval_episodes": args.eval_episodes},
+    }))
+    sweep = load_sweep(sweep_file)
+    load_before = os.getloadavg()
+
+    t0 = time.perf_counter()
+    seq_dir = args.out / "sequential"
+    options = sweep.spec.train.model_dump()
+    for t in sweep.trials:
+        run_trial(TrialTask(t.trial_id, t.params, t.seed, t.mission, seq_dir / t.trial_id, "train", options))
+    sequential_s = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    res = run_sweep(sweep, args.out / "sweep")
+    sweep_s = time.perf_counter() - t0
+    assert len(res.ran) == len(sweep.trials) and not res.failed, res.failed
+
+    print(json.dumps({
+        "trials": len(sweep.trials), "episodes_per_stage": args.episodes, "eval_episodes": args.eval_episodes,
+        "cpus": os.cpu_count(), "sequential_s": round(sequential_s, 1), "sweep_s": round(sweep_s, 1),
+        "ratio": round(sweep_s / sequential_s, 3), "target": 0.6,
+        "loadavg_before": [round(x, 2) for x in load_before],
+        "loadavg_after": [round(x, 2) for x in os.getloadavg()],
+    }), flush=True)
+
+
+if __name__ == "__main__":
+    main()
