@@ -144,6 +144,23 @@ def _check_out_dir(sweep: Sweep, out_dir: Path) -> None:
                                hint="pass another --out, or remove that directory")
 
 
+def _check_address(address: str) -> None:
+    """Refuse a ``HOST:PORT`` where nothing listens (Ray itself would retry for minutes); ``auto`` and
+    ``ray://`` addresses are left to Ray."""
+    import socket
+
+    host, sep, port = address.rpartition(":")
+    if address == "auto" or "://" in address or not sep or not port.isdigit():
+        return
+    try:
+        with socket.create_connection((host, int(port)), timeout=5.0):
+            pass
+    except OSError as err:
+        raise MissionError(f"--address {address}: no Ray head answers there ({err.strerror or err})",
+                           hint="start one with `ray start --head --port PORT` and pass its HOST:PORT, or leave "
+                           "--address out for a local Ray") from None
+
+
 def _trial_remote(task: TrialTask) -> dict[str, Any]:
     """The Ray task: the trial, plus the node it ran on."""
     import ray
@@ -196,7 +213,11 @@ def run_sweep(
         return result
 
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no usage report to the internet
-    import ray
+    try:
+        import ray
+    except ImportError as err:
+        raise MissionError(f"swarmctl sweep needs Ray ({err})",
+                           hint='install it: .venv/bin/pip install "ray[default]" (or pip install -e ".[sweep]")') from None
 
     started = not ray.is_initialized()
     if started:
@@ -204,6 +225,7 @@ def run_sweep(
             ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, log_to_driver=False,
                      configure_logging=False)
         else:
+            _check_address(address)
             import swarmctl
 
             # The driver's swarmctl travels to every node (Ray's py_modules): the cluster's workers run the same
@@ -212,6 +234,9 @@ def run_sweep(
                      runtime_env={"py_modules": [str(Path(swarmctl.__file__).parent)]})
     try:
         return _drive(sweep, out_dir, pending, result, on_event, should_stop, address)
+    except KeyboardInterrupt:  # a second Ctrl-C outside the wait (while a line was written): it was written
+        raise Interrupted(f"sweep {sweep.name!r} interrupted: {len(result.ran)} trial(s) finished in this run",
+                          hint="run the same command again: it skips the finished trials") from None
     finally:
         if started:
             ray.shutdown()

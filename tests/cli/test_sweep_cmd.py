@@ -139,3 +139,17 @@ def test_ctrl_c_keeps_finished_trials_leaves_no_ray_and_the_rerun_finishes_the_r
     assert f"{6 - len(done)} ran now, {len(done)} done before" in r.output
     ids = [json.loads(x)["trial"] for x in results.read_text().splitlines()]
     assert len(ids) == 6 == len(set(ids))
+
+
+def test_an_address_where_no_ray_listens_exits_2_at_once(tmp_path):
+    import socket
+
+    import ray
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed again below: nothing listens there
+    r = runner.invoke(app, ["sweep", str(write_sweep(tmp_path)), "--out", str(tmp_path / "o"), "--address",
+                            f"127.0.0.1:{port}"])
+    assert r.exit_code == 2 and f"--address 127.0.0.1:{port}: no Ray head answers there" in r.output, r.output
+    assert not ray.is_initialized()
