@@ -69,6 +69,9 @@ def run_trial(task: TrialTask, on_event: EventHandler | None = None) -> dict[str
     from swarmctl.pipeline.train import setup_torch
 
     setup_torch()  # one torch thread per trial: each trial holds one CPU
+    import torch
+
+    threads = torch.get_num_threads()
     if task.trial_dir.exists():
         shutil.rmtree(task.trial_dir)  # left by a killed or failed run of this trial: it starts again
     task.trial_dir.mkdir(parents=True)
@@ -93,7 +96,7 @@ def run_trial(task: TrialTask, on_event: EventHandler | None = None) -> dict[str
             logger.close()
     record = {"trial": task.trial_id, "status": "ok", "params": task.params, "seed": task.seed,
               "metrics": metrics, "wall_s": round(time.perf_counter() - t0, 3), "started_at": started_at, "dir": str(task.trial_dir),
-              "host": socket.gethostname(), **extra}
+              "host": socket.gethostname(), "torch_threads": threads, **extra}
     (task.trial_dir / "trial.json").write_text(json.dumps(record, indent=2, sort_keys=True, default=str) + "\n")
     return record
 

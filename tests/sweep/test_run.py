@@ -32,6 +32,7 @@ def test_four_trial_sweep_writes_every_trial_and_a_rerun_skips_them(tmp_path):
         assert set(r["params"]) == {"training.gamma"} and r["seed"] in (0, 1)
         assert 0.0 <= r["metrics"]["success_rate"] <= 1.0 and r["metrics"]["train_episodes"] > 0
         assert r["wall_s"] > 0 and r["node"]["id"]
+        assert r["torch_threads"] == 1  # one torch thread per 1-CPU trial (setup_torch; Ray also sets OMP_NUM_THREADS)
         d = out / r["trial"]
         assert (d / "final.pt").exists() and (d / "eval.json").exists()
         assert json.loads((d / "eval.json").read_text())["episodes"] == 5  # the sweep's train.eval_episodes
