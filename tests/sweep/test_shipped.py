@@ -52,3 +52,13 @@ def test_the_paper_sweeps_train_the_missions_reproduce_py_trains():
             assert t.train_options["eval_episodes"] == rep.EVAL_EPISODES
         direct = [t for t in s.trials if t.params["variant"] == "direct"]
         assert all(not t.train_options["curriculum"] and t.train_options["episodes"] == 1500 for t in direct)
+
+
+def test_docs_sweeps_md_names_every_field_of_a_sweep_file():
+    from swarmctl.sweep.spec import EvalSpec, SweepFile, TrainSpec
+
+    doc = (ROOT / "docs" / "sweeps.md").read_text()
+    missing = [f for f in SweepFile.model_fields if f"`{f}" not in doc]
+    missing += [f"train.{f}" for f in TrainSpec.model_fields if f"`train.{f}`" not in doc]
+    missing += [f"eval.{f}" for f in EvalSpec.model_fields if f"`eval.{f}`" not in doc]
+    assert not missing, f"docs/sweeps.md does not describe: {missing}"
