@@ -153,3 +153,18 @@ def test_an_address_where_no_ray_listens_exits_2_at_once(tmp_path):
                             f"127.0.0.1:{port}"])
     assert r.exit_code == 2 and f"--address 127.0.0.1:{port}: no Ray head answers there" in r.output, r.output
     assert not ray.is_initialized()
+
+
+def test_sweep_report_plots_a_category_such_as_a_variant_or_a_target_set(tmp_path):
+    d = tmp_path / "s"
+    d.mkdir()
+    sets = [[[0.0, -5.0], [-4.33, 2.5], [4.33, 2.5]], [[1.0, 1.0], [2.0, 2.0], [3.0, 3.0]]]
+    lines = [{**_line(f"t{i}", 0.8, i % 2, 0.5 * (i % 2)), "params": {"variant": f"v{i // 2}",
+                                                                    "formation.targets_m": sets[i // 2]}}
+             for i in range(4)]
+    (d / "results.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + "\n")
+    r = runner.invoke(app, ["sweep-report", str(d)], env={"COLUMNS": "200"})
+    assert r.exit_code == 0, r.output
+    assert "0.25 ± 0.354" in r.output
+    for name in ("success_rate_vs_variant.png", "success_rate_vs_formation_targets_m.png"):
+        assert (d / "plots" / name).read_bytes()[:4] == b"\x89PNG"
