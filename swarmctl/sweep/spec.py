@@ -164,7 +164,8 @@ class SweepFile(_Frozen):
 
 @dataclass(frozen=True)
 class Trial:
-    """One trial: its id (a hash of its parameters and seed, so a rerun finds it), parameters, seed, mission."""
+    """One trial: its id (``trial_id``: a hash of its parameters, seed and what it runs, so a rerun finds it),
+    parameters, seed, mission."""
 
     trial_id: str
     params: dict[str, Any]
@@ -188,9 +189,10 @@ class Sweep:
         return self.spec.name
 
     def resolve(self, rel: str) -> Path:
-        """A path given in the sweep file, relative to the file's directory."""
+        """A path given in the sweep file, relative to the file's directory; absolute (a Ray worker's working
+        directory is not the driver's)."""
         p = Path(rel).expanduser()
-        return p if p.is_absolute() else (self.path.parent / p)
+        return (p if p.is_absolute() else (self.path.parent / p)).absolute()
 
     @property
     def policy_spec(self) -> str:
