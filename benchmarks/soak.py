@@ -80,6 +80,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from swarmctl.mission import load_mission
+from swarmctl.sitl.ports import probe
+from swarmctl.sitl.processes import pid_alive, proc_stat
+
 REPO = Path(__file__).resolve().parents[1]
 FAULTS = ("none", "kill_vehicle", "stop_vehicle", "broker_restart", "mqtt_drop", "sigint")
 EXPECTED_EXIT = {"none": 0, "kill_vehicle": 4, "stop_vehicle": 4, "broker_restart": 0, "mqtt_drop": 0, "sigint": 130}
@@ -109,14 +113,7 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
 
 
 def port_free(port: int, kind: int) -> bool:
-    with socket.socket(socket.AF_INET, kind) as s:
-        if kind == socket.SOCK_STREAM:
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-        return True
+    return probe("tcp" if kind == socket.SOCK_STREAM else "udp", "127.0.0.1", port) is None
 
 
 def free_base_port(n: int) -> int:
@@ -129,30 +126,10 @@ def free_base_port(n: int) -> int:
     raise SystemExit("soak: no free port range")
 
 
-def pid_alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
-            state = f.read().rsplit(")", 1)[1].split()[0]
-    except (FileNotFoundError, ProcessLookupError):
-        return False
-    return state != "Z"
-
-
 def session_members(sid: int) -> list[int]:
     """Live (non-zombie) processes whose session id is ``sid``."""
-    out = []
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            with open(f"/proc/{d}/stat", encoding="ascii") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        # after ")": state ppid pgrp session ...
-        if fields[0] != "Z" and int(fields[3]) == sid:
-            out.append(int(d))
-    return out
+    return [int(d) for d in os.listdir("/proc")
+            if d.isdigit() and (st := proc_stat(int(d))) is not None and st.alive and st.sid == sid]
 
 
 def find_mosquitto() -> str:
@@ -634,9 +611,6 @@ def main(argv: list[str] | None = None) -> int:
     workdir = (args.work_dir or REPO / "runs" / "soak" / time.strftime("%Y%m%d-%H%M%S")).resolve()
     workdir.mkdir(parents=True, exist_ok=True)
     rng = random.Random(args.seed)
-
-    sys.path.insert(0, str(REPO))
-    from swarmctl.mission import load_mission
 
     mission = load_mission(args.mission)
     n = mission.n_drones

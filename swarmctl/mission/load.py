@@ -223,6 +223,29 @@ def mission_from_yaml(text: str, source: str = "<mission>") -> Mission:
     return mission_from_dict(parse_mission_yaml(text, source), source=source)
 
 
+def read_yaml_file(path: Path, kind: str = "mission", shipped: str = "missions/") -> str:
+    """The text of a YAML config file (a mission, a sweep), at most ``MAX_FILE_BYTES`` of it.
+
+    Raises:
+        MissionError: the file is missing, a directory, unreadable, not UTF-8, or larger than the limit; the
+            message names the file and its ``kind``.
+    """
+    try:
+        with path.open("rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)
+        if len(raw) > MAX_FILE_BYTES:
+            raise MissionError(f"{path}: the file is larger than {MAX_FILE_BYTES >> 20} MiB; it can't be a {kind}",
+                               hint=f"check the path; a {kind} file is a few kilobytes of YAML")
+        return raw.decode("utf-8")
+    except FileNotFoundError:
+        raise MissionError(f"{path}: no such {kind} file",
+                           hint=f"check the path; shipped {kind}s are in {shipped}") from None
+    except IsADirectoryError:
+        raise MissionError(f"{path}: is a directory, not a {kind} file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise MissionError(f"{path}: can't read the {kind} file ({err})") from None
+
+
 def load_mission(path: str | Path) -> Mission:
     """Read and validate a mission YAML file.
 
@@ -230,19 +253,7 @@ def load_mission(path: str | Path) -> Mission:
         MissionError: the file can't be read, isn't valid YAML, or has invalid fields (all listed).
     """
     p = Path(path)
-    try:
-        with p.open("rb") as f:
-            raw = f.read(MAX_FILE_BYTES + 1)
-        if len(raw) > MAX_FILE_BYTES:
-            raise MissionError(f"{p}: the file is larger than {MAX_FILE_BYTES >> 20} MiB; it can't be a mission",
-                               hint="check the path; a mission file is a few kilobytes of YAML")
-        text = raw.decode("utf-8")
-    except FileNotFoundError:
-        raise MissionError(f"{p}: no such mission file", hint="check the path; shipped missions are in missions/") from None
-    except IsADirectoryError:
-        raise MissionError(f"{p}: is a directory, not a mission file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise MissionError(f"{p}: can't read the mission file ({err})") from None
+    text = read_yaml_file(p)
     return mission_from_yaml(text, source=str(p))
 
 

@@ -24,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, fiel
 
 from swarmctl.errors import MissionError
 from swarmctl.mission import Mission, dump_mission, load_mission, mission_from_dict
-from swarmctl.mission.load import MAX_FILE_BYTES, parse_mission_yaml, validation_lines
+from swarmctl.mission.load import parse_mission_yaml, read_yaml_file, validation_lines
 
 SWEEP_HINT = "see docs/sweeps.md for every field of a sweep file"
 SEED_PATHS = {"train": "training.seed", "eval": "eval.seed"}
@@ -223,17 +223,7 @@ def load_sweep(path: str | Path) -> Sweep:
             have, a value the mission refuses (named by trial and path), or a policy that does not fit.
     """
     p = Path(path)
-    try:
-        raw = p.read_bytes()[: MAX_FILE_BYTES + 1]
-        text = raw.decode("utf-8")
-    except FileNotFoundError:
-        raise MissionError(f"{p}: no such sweep file", hint="check the path; shipped sweeps are in sweeps/") from None
-    except IsADirectoryError:
-        raise MissionError(f"{p}: is a directory, not a sweep file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise MissionError(f"{p}: can't read the sweep file ({err})") from None
-    if len(raw) > MAX_FILE_BYTES:
-        raise MissionError(f"{p}: the file is larger than 1 MiB; it can't be a sweep file")
+    text = read_yaml_file(p, "sweep", "sweeps/")
     data = parse_mission_yaml(text, source=str(p))
     if not isinstance(data, dict):
         raise MissionError(f"{p}: a sweep file must be a YAML mapping (key: value)", hint=SWEEP_HINT)
