@@ -70,6 +70,29 @@ def plot_trajectories(
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 6.4), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    _draw_trajectories(ax, pos_m, starts_m, targets_m, threshold_m, bounds_m, agent_names)
+    ax.legend(loc="best", fontsize=8)
+    if title:
+        ax.set_title(title)
+    out = Path(path)
+    fig.savefig(out)
+    return out
+
+
+def _draw_trajectories(
+    ax: Axes,
+    pos_m: np.ndarray,
+    starts_m: np.ndarray,
+    targets_m: np.ndarray,
+    threshold_m: float,
+    bounds_m: tuple[float, float, float, float] | None,
+    agent_names: list[str] | None,
+) -> None:
+    """One episode's paths, starts, targets, success radii and final positions on ``ax`` (legend entries too)."""
     from matplotlib.patches import Circle, Rectangle
 
     pos_m = np.asarray(pos_m, dtype=np.float64)
@@ -77,10 +100,6 @@ def plot_trajectories(
     targets_m = np.asarray(targets_m, dtype=np.float64)
     num_drones = starts_m.shape[0]
     names = agent_names or [f"uav_{i}" for i in range(num_drones)]
-
-    fig = Figure(figsize=(6.4, 6.4), dpi=110)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
     colors = [f"C{i % 10}" for i in range(num_drones)]
     if bounds_m is not None:
         x0, x1, y0, y1 = bounds_m
@@ -101,9 +120,51 @@ def plot_trajectories(
     ax.set_xlabel("x east (m)")
     ax.set_ylabel("y north (m)")
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+
+
+def plot_episode_panels(
+    path: str | Path,
+    pos_m: list[np.ndarray],
+    starts_m: list[np.ndarray],
+    captions: list[str],
+    targets_m: np.ndarray,
+    threshold_m: float,
+    title: str = "",
+    *,
+    bounds_m: tuple[float, float, float, float] | None = None,
+    agent_names: list[str] | None = None,
+) -> Path:
+    """Several episodes side by side (up to two per row), each as ``plot_trajectories`` draws one, captioned.
+
+    Args:
+        path: output image file.
+        pos_m: each episode's positions over time; starts_m: each episode's starts; captions: each panel's title.
+        targets_m, threshold_m, bounds_m, agent_names: as ``plot_trajectories``.
+        title: the figure's title.
+
+    Shapes:
+        pos_m[k]: (T, A, 2); starts_m[k], targets_m: (A, 2).
+
+    Returns:
+        The path written.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    n = max(1, len(pos_m))
+    cols = 1 if n == 1 else 2
+    rows = (n + cols - 1) // cols
+    fig = Figure(figsize=(5.2 * cols, 5.2 * rows + 0.6), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = [fig.add_subplot(rows, cols, k + 1) for k in range(len(pos_m))]
+    for ax, pos, starts, caption in zip(axes, pos_m, starts_m, captions, strict=True):
+        _draw_trajectories(ax, pos, starts, targets_m, threshold_m, bounds_m, agent_names)
+        ax.set_title(caption, fontsize=10)
+    if axes:
+        handles, labels = axes[0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="outside lower center", ncol=min(6, len(labels)), fontsize=8)
     if title:
-        ax.set_title(title)
+        fig.suptitle(title, fontsize=11)
     out = Path(path)
     fig.savefig(out)
     return out

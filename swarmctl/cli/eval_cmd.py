@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -17,6 +17,11 @@ from swarmctl.cli.options import (
     one_policy,
     policy_option,
 )
+
+if TYPE_CHECKING:
+    from rich.console import Console
+
+    from swarmctl.pipeline.evaluate import GoNoGo
 
 
 def eval_cmd(
@@ -48,9 +53,26 @@ def eval_cmd(
     mqtt_ca: MqttCaOption = None,
     mqtt_cert: MqttCertOption = None,
     mqtt_key: MqttKeyOption = None,
+    safety: Annotated[
+        bool,
+        typer.Option("--safety/--no-safety",
+                     help="Fly the flight's safety monitor in the loop (speed clamp, geofence and separation "
+                     "shields), as `swarmctl fly` does; --no-safety scores the raw policy (surrogate only)."),
+    ] = True,
+    compare: Annotated[
+        str | None,
+        typer.Option("--compare", help="A second policy spec (e.g. greedy), evaluated from the same starts and "
+                     "printed side by side; the exit code stays the first policy's.", show_default=False),
+    ] = None,
 ) -> None:
     """Evaluate a policy (a trained one, or the greedy baseline) on the surrogate: success, timing, separation,
-    overshoot.
+    overshoot, shield interventions and deadlocks, and a verdict.
+
+    The table ends with a verdict: GO (exit 0), or NO-GO (exit 1) with each reason: any collision, any pass
+    below safety.min_separation_m, a drone outside the geofence, a deadlock (the shields holding drones still
+    with no progress), or a success rate below the mission's bar (the last curriculum stage's
+    promote_success_rate). By default the flight's safety monitor flies in the loop, so what `swarmctl fly`
+    will do is what the table shows. The plot shows the worst episodes.
 
     Episodes run the mission's full time limit. By default the drones hold once the formation is reached (as
     `swarmctl fly` does); --after-formation policy keeps the policy flying them. On the deterministic surrogate,
@@ -63,7 +85,7 @@ def eval_cmd(
     from rich.console import Console
 
     from swarmctl.cli.mqtt_options import open_sink_from_options, sink_summary
-    from swarmctl.cli.render import eval_table, print_notes, sim_gap_table
+    from swarmctl.cli.render import compare_table, eval_table, print_notes, sim_gap_table, verdict_lines
     from swarmctl.errors import MissionError
     from swarmctl.mission import load_mission
     from swarmctl.mission.models import MAX_EPISODES, MAX_SEED
@@ -75,15 +97,22 @@ def eval_cmd(
 
     check_number("--episodes", episodes, ge=1, le=MAX_EPISODES)
     check_number("--seed", seed, ge=0, le=MAX_SEED)
-    opts = EvalOptions(episodes=episodes, starts=starts, seed=seed,
+    opts = EvalOptions(episodes=episodes, starts=starts, seed=seed, safety=safety,
                        after_formation=after_formation)  # type: ignore[arg-type]  # checked inside
     spec = one_policy(policy, checkpoint)
     m = load_mission(mission)
     if backend not in ("surrogate", "sitl"):
         raise MissionError(f"--backend {backend!r} is not surrogate or sitl")
-    if spec not in ("greedy", "zero"):
+    if backend == "sitl" and not safety:
+        raise MissionError("--no-safety is for the surrogate only: a live swarm always flies through the safety "
+                           "monitor", hint=f"swarmctl eval {mission} --policy {spec} --backend sitl")
+    if backend == "sitl" and compare is not None:
+        raise MissionError("--compare runs on the surrogate only (it would fly every episode twice)",
+                           hint=f"swarmctl eval {mission} --policy {spec} --compare {compare}")
+    if spec not in ("greedy", "zero") or compare not in (None, "greedy", "zero"):
         setup_torch()
     pol = resolve_policy(spec, m)  # before any link opens: a bad policy never touches a vehicle
+    other = resolve_policy(compare, m) if compare is not None else None
     console = Console()
     sink = open_sink_from_options(mqtt, mission=m, role="eval", ca=mqtt_ca, cert=mqtt_cert, key=mqtt_key)
     publish = None if isinstance(sink, NullSink) else sink
@@ -93,7 +122,8 @@ def eval_cmd(
             from swarmctl.vehicles.swarm import endpoints
 
             result = evaluate_live(m, pol, opts, endpoints(m, run_dir), sink=publish, on_event=handler)
-            console.print(eval_table(result.report, f"evaluation on the live swarm ({result.backend})"))
+            console.print(eval_table(result.report, f"evaluation on the live swarm ({result.backend})",
+                                     result.verdict))
             assert result.gap is not None
             console.print(sim_gap_table(result.gap, m.agent_names))
             g = result.gap.summary()
@@ -102,22 +132,53 @@ def eval_cmd(
                           f"{100 * g['success_rate_surrogate']:.0f} % vs live {100 * g['success_rate_live']:.0f} %")
             if json_path is not None:
                 result.write_json(json_path)
+            _end_with_verdict(console, result.verdict, mission, spec)
             return
         result = evaluate_surrogate(m, pol, opts, sink=publish, on_event=handler)
+        against = evaluate_surrogate(m, other, opts, on_event=handler) if other is not None else None
     finally:
         sink.close()
         if (line := sink_summary(sink)) is not None:
             typer.echo(line, err=True)
-    console.print(eval_table(result.report, f"{m.name}: {pol.label}, {episodes} episodes, {starts} starts"))
+    title = f"{m.name}: {pol.label}, {episodes} episodes, {starts} starts"
+    if against is not None and other is not None:
+        console.print(compare_table([(pol.label, result.report, result.verdict),
+                                     (other.label, against.report, against.verdict)],
+                                    f"{m.name}: {episodes} episodes from the same {starts} starts (seed {seed})"))
+        assert against.verdict is not None
+        for line in verdict_lines(against.verdict, other.label):
+            console.print(line)
+    else:
+        console.print(eval_table(result.report, title, result.verdict))
     if json_path is not None:
+        if against is not None:
+            result.extra["compare"] = against.summary()
         console.print(f"metrics: {result.write_json(json_path)}")
     if plot is None:
         if pol.checkpoint_path is not None:
             plot = pol.checkpoint_path.parent / f"eval_{starts}.png"
         else:
             plot = Path(f"eval_{m.name}_{pol.kind}_{starts}.png")
-    path = result.plot(m, plot, f"{m.name}: {pol.label}, first of {episodes} episodes ({starts} starts)")
-    console.print(f"trajectory plot: {path}")
+    path = result.plot(m, plot, f"{m.name}: {pol.label}, the worst of {episodes} episodes ({starts} starts)")
+    console.print(f"trajectory plot (worst episodes): {path}")
+    _end_with_verdict(console, result.verdict, mission, spec, pol.label if against is not None else "")
+
+
+def _end_with_verdict(console: Console, verdict: GoNoGo | None, mission: Path, spec: str, who: str = "") -> None:
+    """Print the verdict and its reasons; a NO-GO exits 1."""
+    from swarmctl.cli.render import verdict_lines
+
+    if verdict is None:
+        return
+    for line in verdict_lines(verdict, who):
+        console.print(line)
+    if not verdict.go:
+        if not verdict.safety:
+            console.print(f"check it as fly flies it: swarmctl eval {mission} --policy {spec} --safety")
+        elif spec != "greedy":
+            console.print(f"compare the baseline from the same starts: swarmctl eval {mission} --policy {spec} "
+                          "--compare greedy")
+        raise typer.Exit(verdict.exit_code)
 
 
 def export_cmd(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shlex
 from datetime import UTC, datetime
 from enum import StrEnum
 from pathlib import Path
@@ -81,7 +82,8 @@ async def _fly_async(
 
     m = load_mission(mission_path)
     # Before connecting: a bad policy never touches a vehicle. A run directory flies its torch-free policy.npz.
-    resolved = resolve_policy(one_policy(policy, checkpoint), m)
+    spec = one_policy(policy, checkpoint)
+    resolved = resolve_policy(spec, m)
     for note in resolved.notes:
         console.print(f"[yellow]note:[/] {note}")
     pol = LoadedPolicy(lambda pos, vel: resolved.act(pos[None], vel[None])[0], resolved.label,
@@ -111,7 +113,8 @@ async def _fly_async(
         from swarmctl.cli.mqtt_options import operator_commands, sink_config
 
         async with operator_commands(sink_config(sink), m) as operator:  # None without a broker or a secret
-            result = await fly(swarm, pol, opts, log, sink=sink, operator=operator, header={"backend": eps.source})
+            result = await fly(swarm, pol, opts, log, sink=sink, operator=operator, header={"backend": eps.source},
+                               eval_command=f"swarmctl eval {shlex.quote(str(mission_path))} --policy {shlex.quote(spec)}")
         return {"result": result}
 
 

@@ -10,7 +10,7 @@ if TYPE_CHECKING:
     from rich.table import Table
 
     from swarmctl.learn.evaluate import EvalReport
-    from swarmctl.pipeline.evaluate import SimGap
+    from swarmctl.pipeline.evaluate import GoNoGo, SimGap
     from swarmctl.pipeline.events import Event
 
 
@@ -18,29 +18,74 @@ def _fmt(v: float | None, unit: str = "", digits: int = 2) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}{unit}"
 
 
-def eval_table(report: EvalReport, title: str = "evaluation") -> Table:
-    """The evaluation summary as a table."""
+def eval_rows(report: EvalReport, verdict: GoNoGo | None = None) -> list[tuple[str, str]]:
+    """The evaluation summary as (metric, value) rows, the verdict last."""
+    s = report.summary()
+    rows = [
+        ("episodes", str(s["episodes"])),
+        (f"success rate (all within {report.threshold_m:g} m)", f"{100 * s['success_rate']:.1f} %"),
+        ("time to formation (successful)", _fmt(s["time_to_formation_s"], " s")),
+        ("final formation RMS error", _fmt(s["final_rms_error_m"], " m", 3)),
+        ("in formation at the end", f"{100 * s['in_formation_at_end_rate']:.1f} %"),
+        ("min pairwise separation (worst / mean)", f"{s['min_separation_m']:.2f} / {s['min_separation_mean_m']:.2f} m"),
+        ("collisions (episodes)", str(s["collisions"])),
+        ("near-misses (episodes)", str(s["near_misses"])),
+        ("boundary exits (episodes)", str(s["boundary_exits"])),
+        ("overshoot (mean / max)", f"{s['overshoot_m']:.2f} / {s['overshoot_max_m']:.2f} m"),
+    ]
+    if s.get("shield_interventions_per_episode") is not None:
+        rows.append(("shield interventions per episode (mean / max)",
+                     f"{s['shield_interventions_per_episode']:.1f} / {s['shield_interventions_max']}"))
+    if s.get("deadlocks") is not None:
+        rows.append(("deadlocks (episodes; longest stall)", f"{s['deadlocks']} ({s['longest_stall_s']:.1f} s)"))
+    rows.append(("path length per drone", _fmt(s["path_length_m"], " m")))
+    if verdict is not None:
+        rows.append(("safety monitor in the loop", "on (clamp + shields, as fly)" if verdict.safety
+                     else "off (raw policy; fly flies with it)"))
+        rows.append((f"verdict (success bar {100 * verdict.success_bar:g} %)", verdict.label))
+    return rows
+
+
+def eval_table(report: EvalReport, title: str = "evaluation", verdict: GoNoGo | None = None) -> Table:
+    """The evaluation summary as a table, ending with the verdict when one is given (its reasons:
+    ``verdict_lines``)."""
     from rich.table import Table
 
-    s = report.summary()
     t = Table(title=title, show_header=True, header_style="bold")
     t.add_column("metric")
     t.add_column("value", justify="right")
-    t.add_row("episodes", str(s["episodes"]))
-    t.add_row(f"success rate (all within {report.threshold_m:g} m)", f"{100 * s['success_rate']:.1f} %")
-    t.add_row("time to formation (successful)", _fmt(s["time_to_formation_s"], " s"))
-    t.add_row("final formation RMS error", _fmt(s["final_rms_error_m"], " m", 3))
-    t.add_row("in formation at the end", f"{100 * s['in_formation_at_end_rate']:.1f} %")
-    t.add_row("min pairwise separation (worst / mean)",
-              f"{s['min_separation_m']:.2f} / {s['min_separation_mean_m']:.2f} m")
-    t.add_row("collisions (episodes)", str(s["collisions"]))
-    t.add_row("near-misses (episodes)", str(s["near_misses"]))
-    t.add_row("boundary exits (episodes)", str(s["boundary_exits"]))
-    t.add_row("overshoot (mean / max)", f"{s['overshoot_m']:.2f} / {s['overshoot_max_m']:.2f} m")
-    if s.get("shield_interventions_per_episode") is not None:
-        t.add_row("shield interventions per episode", f"{s['shield_interventions_per_episode']:.1f}")
-    t.add_row("path length per drone", _fmt(s["path_length_m"], " m"))
+    for metric, value in eval_rows(report, verdict):
+        t.add_row(metric, _verdict_style(value) if metric.startswith("verdict") else value)
     return t
+
+
+def compare_table(columns: list[tuple[str, EvalReport, GoNoGo | None]], title: str = "comparison") -> Table:
+    """Several evaluations side by side (the same metrics, one column each, the verdicts last)."""
+    from rich.table import Table
+
+    t = Table(title=title, show_header=True, header_style="bold")
+    t.add_column("metric")
+    rows = [eval_rows(report, verdict) for _, report, verdict in columns]
+    for label, _, _ in columns:
+        t.add_column(label, justify="right")
+    for i, (metric, _) in enumerate(rows[0]):
+        values = [r[i][1] for r in rows]
+        t.add_row(metric, *(_verdict_style(v) if metric.startswith("verdict") else v for v in values))
+    return t
+
+
+def _verdict_style(label: str) -> str:
+    return "[bold green]GO[/]" if label == "GO" else "[bold red]NO-GO[/]" if label == "NO-GO" else label
+
+
+def verdict_lines(verdict: GoNoGo, who: str = "") -> list[str]:
+    """The verdict and every reason, one line each (for under the table)."""
+    head = f"verdict{' for ' + who if who else ''}: {_verdict_style(verdict.label)}"
+    if verdict.go:
+        extra = "" if verdict.safety else " (without the safety monitor: fly flies with it; check again with it on)"
+        return [f"{head}: no collision, no pass below the minimum separation, no deadlock, success at or above "
+                f"{100 * verdict.success_bar:g} %{extra}"]
+    return [head, *(f"  - {r}" for r in verdict.reasons)]
 
 
 def sim_gap_table(gap: SimGap, agent_names: list[str]) -> Table:

@@ -123,7 +123,7 @@ def train(
     from rich.console import Console
 
     from swarmctl.cli.mqtt_options import open_sink_from_options, sink_summary
-    from swarmctl.cli.render import TrainingView, eval_table
+    from swarmctl.cli.render import TrainingView, eval_table, verdict_lines
     from swarmctl.mission import load_mission
     from swarmctl.mission.models import MAX_EPISODES, MAX_SEED
     from swarmctl.pipeline.events import TrainingDone, TrainingStarted, fan_out, publish_events
@@ -177,7 +177,11 @@ def train(
             typer.echo(line, err=True)
     if result.evaluation is not None:
         console.print(eval_table(result.evaluation.report, f"final policy on the surrogate: {eval_episodes} episodes, "
-                                 f"{eval_starts} starts, success at {m.final_threshold_m:g} m"))
+                                 f"{eval_starts} starts, success at {m.final_threshold_m:g} m",
+                                 result.evaluation.verdict))
+        if result.evaluation.verdict is not None:  # the same verdict `swarmctl eval` gives; training itself worked
+            for line in verdict_lines(result.evaluation.verdict):
+                console.print(line)
         console.print(f"metrics: {out_dir / 'eval.json'}")
         console.print(f"trajectory plot: {out_dir / 'trajectory.png'}")
     curves = ", ".join(p.name for p in result.curve_paths)

@@ -43,6 +43,7 @@ from swarmctl.errors import (
     SwarmctlError,
     VehicleError,
 )
+from swarmctl.safety.deadlock import StallTracker
 from swarmctl.safety.rules import (
     Action,
     MonitorState,
@@ -185,6 +186,10 @@ class FlightResult:
     trips: list[str] = field(default_factory=list)
     """Reasons of the trips that ended or held the flight (shield interventions are only in the log)."""
     shield_interventions: int = 0
+    deadlock: str | None = None
+    """Set when the shields held drones still with no progress for ``swarmctl.safety.deadlock.DEADLOCK_S`` or
+    longer before the formation was reached, in plain words (``the separation shield held uav_1 and uav_2 for
+    50.1 s with no progress``)."""
     error: SwarmctlError | None = None
     interrupted: str | None = None
     policy_ms_per_step: dict[str, float] = field(default_factory=dict)
@@ -203,6 +208,7 @@ class FlightResult:
             "log": self.log,
             "trips": self.trips,
             "shield_interventions": self.shield_interventions,
+            "deadlock": self.deadlock,
             "interrupted": self.interrupted,
             "error": None if self.error is None else str(self.error),
             "exit_code": self.exit_code,
@@ -220,7 +226,7 @@ class _Flight:
     """One flight's mutable state; ``fly`` is the entry point."""
 
     def __init__(self, swarm: Swarm, policy: LoadedPolicy, opts: FlyOptions, log: FlightLog, sink: TelemetrySink,
-                 operator: asyncio.Queue | None) -> None:
+                 operator: asyncio.Queue | None, eval_command: str | None = None) -> None:
         self.swarm = swarm
         self.mission = swarm.mission
         self.policy = policy
@@ -243,6 +249,8 @@ class _Flight:
         self.policy_ms: list[float] = []
         self._hold_broken = False
         self._hold_keys: set[tuple[str, tuple[int, ...]]] = set()
+        self.stalls = StallTracker(1, self.mission.n_drones)
+        self.eval_command = eval_command
 
     def t(self) -> float:
         return self.clock.now_s() - self.t0
@@ -414,6 +422,7 @@ class _Flight:
                         self.log.event(self.t(), "hold", f"{trip.monitor}: {trip.reason}")
             if verdict.action == Action.FLY:
                 self._hold_keys.clear()
+            self._follow_stalls(snap, verdict, active=not holding)
             worst = self._record(step, "hold" if holding else "policy", snap, alt, proposed, verdict)
             self.result.steps = step + 1
             if verdict.ends_flight:
@@ -447,17 +456,50 @@ class _Flight:
                 return
             if not holding and step + 1 >= self.opts.max_steps:
                 self.result.outcome = "failed"
-                self.result.error = SwarmctlError(
-                    f"formation not reached within {self.opts.max_steps} control periods "
-                    f"(worst drone {worst:.2f} m from its target, threshold {self.threshold_m:g} m)",
-                    hint="raise --max-steps, or train the policy further",
-                )
+                self.result.error = self._not_formed_error(worst)
                 return
             next_s += period
             if self.clock.now_s() > next_s + period:  # overran by more than a period: don't try to catch up
                 self.log.event(self.t(), "overrun", f"control step {step} overran by {self.clock.now_s() - next_s:.3f} s")
                 next_s = self.clock.now_s()
             await self._wait_until(next_s)
+
+    def _follow_stalls(self, snap: SwarmSnapshot, verdict: Verdict, *, active: bool) -> None:
+        """Feed the deadlock rule (``swarmctl.safety.deadlock``): which drones the shields acted on this period."""
+        a = self.swarm.num_drones
+        sep = np.zeros((1, a), dtype=bool)
+        fence = np.zeros((1, a), dtype=bool)
+        if verdict.action == Action.FLY:
+            for trip in verdict.trips:
+                if trip.monitor == "separation":
+                    sep[0, list(trip.drone_ids)] = True
+                elif trip.monitor == "geofence":
+                    fence[0, list(trip.drone_ids)] = True
+        err = rms(np.linalg.norm(np.nan_to_num(snap.pos_m) - self.targets, axis=-1))
+        self.stalls.update(sep, fence, np.asarray([err]), np.asarray([active]))
+
+    def _not_formed_error(self, worst_m: float) -> SwarmctlError:
+        """Why the flight ended unformed, and what to do: a deadlock says so (more steps would not help);
+        otherwise the policy was too slow."""
+        what = (f"formation not reached within {self.opts.max_steps} control periods "
+                f"(worst drone {worst_m:.2f} m from its target, threshold {self.threshold_m:g} m)")
+        stalls = self.stalls.longest()
+        period = float(self.mission.control_period_s)
+        if not bool(stalls.deadlocked(period)[0]):
+            return SwarmctlError(what, hint="raise --max-steps, or train the policy further")
+        self.result.deadlock = stalls.describe(0, period)
+        self.log.event(self.t(), "deadlock", self.result.deadlock)
+        check = self.eval_command or f"swarmctl eval MISSION --policy {self.policy.label}"
+        if self.policy.label == "greedy":
+            todo = "move the mission's starts or targets so that no pair has to pass head-on"
+        else:
+            todo = (f"`{check} --compare greedy` compares the baseline (its swirl steers around a head-on pair) "
+                    "from the same starts; fly --policy greedy, or train the policy further until eval says GO")
+        return SwarmctlError(
+            f"{what}: {self.result.deadlock}, a deadlock, not a slow policy",
+            hint=f"raising --max-steps will not help. `{check}` flies the same safety monitor on the surrogate "
+                 f"and shows the deadlock; {todo}",
+        )
 
     async def land(self) -> None:
         """Land (or RTL) every drone and wait for them (runs in ``finally``; never raises)."""
@@ -503,8 +545,12 @@ async def fly(
     sink: TelemetrySink | None = None,
     operator: asyncio.Queue | None = None,
     header: dict[str, Any] | None = None,
+    eval_command: str | None = None,
 ) -> FlightResult:
     """Fly one formation flight on ``swarm``; always lands (or RTLs) before returning.
+
+    ``eval_command`` is the ``swarmctl eval ...`` command line that evaluates this mission and policy; the hint of
+    a flight that ended in a deadlock (``swarmctl.safety.deadlock``) prints it.
 
     ``operator`` is an optional queue of accepted operator commands (``hold|resume|land|rtl|abort`` strings, or
     objects with a ``kind``). Returns the result; ``result.error`` holds the ``SwarmctlError`` that ended the
@@ -513,7 +559,7 @@ async def fly(
     raises after printing the summary. ``result.outcome`` is ``formed``, ``failed``, ``aborted`` (a monitor,
     the watchdog, an operator abort, a signal) or ``fault`` (a policy fault, or a bug in a control step).
     """
-    flight = _Flight(swarm, policy, opts, log, sink or NullSink(), operator)
+    flight = _Flight(swarm, policy, opts, log, sink or NullSink(), operator, eval_command)
     m = swarm.mission
     log.header(
         mission=m.name, fingerprint=m.fingerprint(), agent_names=m.agent_names, starts_m=m.starts_m,

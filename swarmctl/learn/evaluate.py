@@ -18,6 +18,9 @@ rollouts and for SITL or real flights (``swarmctl.pipeline.evaluate``), from epi
 - ``path_length_m``: distance flown, averaged over the drones.
 - ``shield_interventions``: control periods in which the geofence or separation shield changed a command
   (``swarmctl.safety.shielded``; the surrogate evaluation flies through the same shields as a live swarm).
+- ``deadlock``: the shields held drones still for at least ``swarmctl.safety.deadlock.DEADLOCK_S`` with no
+  progress toward the formation (``stall_s``: the episode's longest such stall; the rule is
+  ``swarmctl.safety.deadlock``'s, the one ``swarmctl fly`` uses).
 
 Surrogate evaluation rolls out the full time limit (``training.max_steps_per_episode``). By default the drones
 hold their positions once the formation is reached (held for ``training.success_hold_s``), as ``swarmctl fly``
@@ -40,6 +43,7 @@ from swarmctl.sim.rewards import distances_to_targets
 if TYPE_CHECKING:
     from swarmctl.envs.world import World
     from swarmctl.mission import Mission
+    from swarmctl.safety.deadlock import Stalls, StallTracker
 
 Controller = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 """``controller(obs (E, A, D), pos_m (E, A, 2), vel_m_s (E, A, 2)) -> actions (E, A, 2)`` in [-1, 1]."""
@@ -137,6 +141,10 @@ class EpisodeMetrics:
     shield_interventions: np.ndarray | None = None
     """Control periods in which the geofence or separation shield changed a command, per episode (None: the
     world had no shields)."""
+    stall_s: np.ndarray | None = None
+    """The longest stall per episode, seconds (``swarmctl.safety.deadlock``; None: the world had no shields)."""
+    deadlock: np.ndarray | None = None
+    """Episodes whose longest stall is a deadlock, (N,) bool (None: the world had no shields)."""
 
 
 def episode_metrics(
@@ -221,6 +229,10 @@ class EvalReport:
             "in_formation_at_end": float(m.in_formation_at_end.mean()),
             "shield_interventions_per_episode": (None if m.shield_interventions is None
                                                  else float(np.mean(m.shield_interventions))),
+            "shield_interventions_max": (None if m.shield_interventions is None
+                                         else int(np.max(m.shield_interventions))),
+            "deadlocks": None if m.deadlock is None else int(m.deadlock.sum()),
+            "longest_stall_s": None if m.stall_s is None else round(float(m.stall_s.max()), 3),
             "overshoot_m": float(m.overshoot_m.mean()),
             "overshoot_max_m": float(m.overshoot_m.max()),
             "path_length_m": float(m.path_length_m.mean()),
@@ -237,12 +249,14 @@ class Rollouts:
 
     Shapes:
         pos_m: (N, T + 1, A, 2), the first step being the start; starts_m: (N, A, 2);
-        shield_interventions: (N,) (``swarmctl.safety.shielded``), or None for a world without shields.
+        shield_interventions: (N,) (``swarmctl.safety.shielded``), or None for a world without shields;
+        stalls: each episode's longest stall (``swarmctl.safety.deadlock``), or None for a world without shields.
     """
 
     pos_m: np.ndarray
     starts_m: np.ndarray
     shield_interventions: np.ndarray | None = None
+    stalls: Stalls | None = None
 
 
 HOLD_GAIN_1_S = 1.0
@@ -259,6 +273,7 @@ def rollout(
     *,
     hold_after_formation: bool = True,
     threshold_m: float | None = None,
+    stalls: StallTracker | None = None,
 ) -> np.ndarray:
     """Fly one batch of episodes on any ``World`` (surrogate or live), recording positions.
 
@@ -269,13 +284,23 @@ def rollout(
     that ends a training episode; one step by default). Otherwise the controller keeps flying them. The same loop runs on every backend, so the metrics mean the
     same thing on each.
 
+    With ``stalls`` (a ``StallTracker`` for this batch) the shields' stalls are followed while no env has formed:
+    ``world`` must then report which drones its shields acted on (``swarmctl.safety.deadlock.ReportsShields``,
+    e.g. a ``ShieldedWorld``).
+
     Shapes:
         starts_m: (E, A, 2) with E = world.num_envs. Returns (E, steps + 1, A, 2).
     """
+    from swarmctl.safety.deadlock import ReportsShields
     from swarmctl.sim.dynamics import clip_norm
     from swarmctl.sim.observations import observe
 
     e, a = world.num_envs, world.num_drones
+    reporter: ReportsShields | None = None
+    if stalls is not None:
+        if not isinstance(world, ReportsShields):
+            raise TypeError(f"stalls need a world that reports its shields, not {type(world).__name__}")
+        reporter = world
     tg = np.broadcast_to(np.asarray(mission.targets_m, dtype=np.float64), (e, a, 2))
     vmax = float(mission.dynamics.max_speed_m_s)
     thr = float(mission.final_threshold_m if threshold_m is None else threshold_m)
@@ -307,8 +332,12 @@ def rollout(
         cmd = np.clip(raw, -1.0, 1.0) * vmax
         if formed.any():  # the position hold fly uses (GUIDED position target), as velocity commands
             cmd[formed] = clip_norm(HOLD_GAIN_1_S * (hold_at[formed] - pos[formed]), vmax)
+        active = ~(formed | (np.linalg.norm(pos - tg, axis=-1) < thr).all(axis=-1))
         world.step(cmd)
         out[:, t + 1] = world.pos_m
+        if stalls is not None and reporter is not None:
+            err = np.sqrt((np.linalg.norm(world.pos_m - tg, axis=-1) ** 2).mean(axis=-1))
+            stalls.update(reporter.separation_now, reporter.geofence_now, err, active)
     return out
 
 
@@ -350,9 +379,11 @@ def rollout_surrogate(
     """``rollout`` on the vectorized surrogate, ``batch`` episodes at a time, from ``eval_starts``.
 
     With ``shield`` (the default) every command goes through the flight's speed clamp and shields
-    (``swarmctl.safety.shielded.ShieldedWorld``), as on a live swarm, and the interventions are counted.
+    (``swarmctl.safety.shielded.ShieldedWorld``), as on a live swarm, and the interventions and the stalls
+    (``swarmctl.safety.deadlock``) are counted.
     """
     from swarmctl.envs.surrogate import SurrogateWorld
+    from swarmctl.safety.deadlock import Stalls, StallTracker
     from swarmctl.safety.rules import SafetyParams
     from swarmctl.safety.shielded import ShieldedWorld
     from swarmctl.sim.dynamics import DynamicsParams
@@ -363,16 +394,22 @@ def rollout_surrogate(
     safety = SafetyParams.from_mission(mission)
     out = np.empty((episodes, steps + 1, mission.n_drones, 2))
     counts = np.zeros(episodes, dtype=np.int64)
+    stalls: list[Stalls] = []
     for lo in range(0, episodes, batch):
         hi = min(episodes, lo + batch)
         world: World = SurrogateWorld(params, hi - lo, mission.n_drones)
+        tracker = None
         if shield:
             world = ShieldedWorld(world, safety)
+            tracker = StallTracker(hi - lo, mission.n_drones)
         out[lo:hi] = rollout(mission, world, controller, all_starts[lo:hi], steps,
-                             hold_after_formation=hold_after_formation, threshold_m=threshold_m)
+                             hold_after_formation=hold_after_formation, threshold_m=threshold_m, stalls=tracker)
         if isinstance(world, ShieldedWorld):
             counts[lo:hi] = world.interventions
-    return Rollouts(pos_m=out, starts_m=all_starts, shield_interventions=counts if shield else None)
+        if tracker is not None:
+            stalls.append(tracker.longest())
+    return Rollouts(pos_m=out, starts_m=all_starts, shield_interventions=counts if shield else None,
+                    stalls=Stalls.concat(stalls) if stalls else None)
 
 
 def evaluate_rollouts(
@@ -397,4 +434,7 @@ def evaluate_rollouts(
     )
     if rollouts.shield_interventions is not None:
         m = replace(m, shield_interventions=np.asarray(rollouts.shield_interventions))
+    if rollouts.stalls is not None:
+        period = float(mission.control_period_s)
+        m = replace(m, stall_s=rollouts.stalls.seconds(period), deadlock=rollouts.stalls.deadlocked(period))
     return EvalReport(metrics=m, threshold_m=thr, context=dict(context or {}))

@@ -5,6 +5,15 @@ the same loop (``swarmctl.learn.evaluate.rollout``) and score them with the same
 the same thing on each. A live evaluation also flies the surrogate from the very same starts and compares the
 trajectories (``SimGap``).
 
+Every evaluation ends with a **verdict** (``judge``): GO, or NO-GO with each reason: a collision, a pass below
+``safety.min_separation_m`` (a near-miss), a drone outside the geofence (the flight's monitor would land the
+swarm), a deadlock (the shields held drones still with no progress, ``swarmctl.safety.deadlock``), or a success
+rate below the mission's bar (``success_bar``: the last curriculum stage's ``promote_success_rate``).
+
+By default the surrogate evaluation flies the flight's safety monitor in the loop (the speed clamp and the
+geofence and separation shields, ``swarmctl.safety.shielded.ShieldedWorld``, the code ``swarmctl fly`` runs), so
+what ``fly`` will do is what the evaluation shows; ``EvalOptions(safety=False)`` scores the raw policy instead.
+
 These functions print nothing: they return typed results and report progress through ``on_event``
 (``swarmctl.pipeline.events``), which the CLI draws and ``publish_events`` sends to MQTT.
 """
@@ -27,6 +36,7 @@ from swarmctl.learn.evaluate import (
     eval_starts,
     evaluate_rollouts,
     first_formation_step,
+    outside,
     rollout,
     rollout_surrogate,
 )
@@ -54,6 +64,8 @@ class EvalOptions:
         seed: seed of the starts.
         after_formation: ``hold`` (zero velocity once formed, as ``fly`` does) or ``policy`` (keep flying it).
         steps: control periods per episode (default: the mission's ``training.max_steps_per_episode``).
+        safety: fly the flight's safety monitor in the loop (speed clamp, geofence and separation shields), as
+            ``fly`` does; False scores the raw policy (surrogate only: a live swarm always flies through it).
     """
 
     episodes: int = 200
@@ -61,6 +73,7 @@ class EvalOptions:
     seed: int = 0
     after_formation: AfterFormation = "hold"
     steps: int | None = None
+    safety: bool = True
 
     def __post_init__(self) -> None:
         if self.starts not in STARTS:
@@ -120,6 +133,104 @@ def sim_gap(mission: Mission, sur_pos_m: np.ndarray, live_pos_m: np.ndarray) -> 
     return SimGap(rms, out[0][0], out[1][0], out[0][1], out[1][1])
 
 
+def success_bar(mission: Mission) -> float:
+    """The success rate a policy needs for a GO: the last curriculum stage's ``promote_success_rate`` (the rate at
+    which training calls the mission's own threshold learnt; 0.9 by default)."""
+    return float(mission.curriculum.stages[-1].promote_success_rate)
+
+
+@dataclass(frozen=True)
+class GoNoGo:
+    """An evaluation's verdict: GO, or NO-GO with every reason (plain words with the numbers).
+
+    Attributes:
+        go: no reason against flying.
+        reasons: why not, one line each (empty for GO).
+        success_bar: the success rate it needed (``success_bar``).
+        safety: whether the flight's safety monitor flew in the loop.
+    """
+
+    go: bool
+    reasons: tuple[str, ...]
+    success_bar: float
+    safety: bool
+
+    @property
+    def label(self) -> str:
+        """``GO`` or ``NO-GO``."""
+        return "GO" if self.go else "NO-GO"
+
+    @property
+    def exit_code(self) -> int:
+        """0 for GO, 1 for NO-GO (``swarmctl eval``'s exit status)."""
+        return 0 if self.go else 1
+
+    def to_json(self) -> dict[str, Any]:
+        return {"verdict": self.label, "verdict_reasons": list(self.reasons), "success_bar": self.success_bar,
+                "safety_monitor": self.safety}
+
+
+def _episodes(mask: np.ndarray) -> str:
+    n = int(np.count_nonzero(mask))
+    return f"{n} of {mask.shape[0]} episode{'s' if mask.shape[0] != 1 else ''}"
+
+
+def judge(mission: Mission, report: EvalReport, rollouts: Rollouts, *, safety: bool) -> GoNoGo:
+    """The verdict on an evaluation (the module docstring's rules). Episode numbers in the reasons are 0-based,
+    in the order of the starts (``eval_starts``)."""
+    m = report.metrics
+    reasons: list[str] = []
+    sep = m.min_separation_m
+    if m.collision.any():
+        k = int(np.argmin(sep))
+        reasons.append(f"collisions: {_episodes(m.collision)} had a pair within reward.s2_m = "
+                       f"{mission.reward.s2_m:g} m (closest {sep[k]:.2f} m, episode {k})")
+    if m.near_miss.any():
+        k = int(np.flatnonzero(m.near_miss)[np.argmin(sep[m.near_miss])])
+        reasons.append(f"near-misses: {_episodes(m.near_miss)} passed below safety.min_separation_m = "
+                       f"{mission.safety.min_separation_m:g} m (closest {sep[k]:.2f} m, episode {k})")
+    g = mission.geofence
+    fence = outside(rollouts.pos_m, (g.x_min_m, g.y_min_m), (g.x_max_m, g.y_max_m))
+    if fence.any():
+        reasons.append(f"geofence: in {_episodes(fence)} a drone left the geofence (the flight's monitor lands "
+                       f"every drone then, exit 4; first: episode {int(np.argmax(fence))})")
+    if m.deadlock is not None and m.deadlock.any() and rollouts.stalls is not None:
+        k = int(np.argmax(m.stall_s)) if m.stall_s is not None else int(np.argmax(m.deadlock))
+        reasons.append(f"deadlocks: in {_episodes(m.deadlock)} "
+                       f"{rollouts.stalls.describe(k, float(mission.control_period_s))} (longest: episode {k}): "
+                       "a deadlock, not a slow policy")
+    bar = success_bar(mission)
+    rate = float(m.success.mean())
+    if rate < bar:
+        reasons.append(f"success: {100 * rate:.1f} % is below the mission's bar of {100 * bar:g} % "
+                       f"(curriculum.stages[-1].promote_success_rate)")
+    return GoNoGo(not reasons, tuple(reasons), bar, safety)
+
+
+def worst_episodes(report: EvalReport, k: int = 4) -> list[int]:
+    """The ``k`` worst episodes, worst first: collisions, then deadlocks, failures and near-misses, each by the
+    smallest separation (a tie keeps the start order)."""
+    m = report.metrics
+    n = report.episodes
+    dead = m.deadlock if m.deadlock is not None else np.zeros(n, dtype=bool)
+    order = np.lexsort((np.arange(n), m.min_separation_m, ~m.near_miss, m.success, ~dead, ~m.collision))
+    return [int(i) for i in order[: max(0, k)]]
+
+
+def episode_caption(report: EvalReport, k: int) -> str:
+    """What went wrong in episode ``k`` (or that it formed), for the plot's panel titles."""
+    m = report.metrics
+    what = []
+    if m.collision[k]:
+        what.append("collision")
+    elif m.near_miss[k]:
+        what.append("near-miss")
+    if m.deadlock is not None and m.deadlock[k]:
+        what.append("deadlock")
+    what.append("formed" if m.success[k] else "not formed")
+    return f"episode {k}: {', '.join(what)}, min sep {m.min_separation_m[k]:.2f} m"
+
+
 @dataclass
 class EvalResult:
     """An evaluation: the report (metrics and context), the recorded episodes, and for a live one the sim gap.
@@ -129,6 +240,7 @@ class EvalResult:
         rollouts: the recorded episodes.
         backend: ``surrogate``, or the live swarm's source (``sitl-up``, ``mission``).
         gap: surrogate vs live from the same starts (live evaluations only).
+        verdict: GO or NO-GO with the reasons (``judge``).
     """
 
     report: EvalReport
@@ -136,10 +248,13 @@ class EvalResult:
     backend: str = "surrogate"
     gap: SimGap | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    verdict: GoNoGo | None = None
 
     def summary(self) -> dict[str, Any]:
-        """What ``--json`` writes: the summary, the context, and for a live evaluation the sim gap."""
+        """What ``--json`` writes: the summary, the context, the verdict, and for a live evaluation the sim gap."""
         out = {**self.report.summary(), **self.report.context, **self.extra}
+        if self.verdict is not None:
+            out.update(self.verdict.to_json())
         if self.gap is not None:
             out["sim_gap"] = self.gap.summary()
         return out
@@ -149,14 +264,17 @@ class EvalResult:
         path.write_text(json.dumps(self.summary(), indent=2, sort_keys=True) + "\n")
         return path
 
-    def plot(self, mission: Mission, path: Path, title: str) -> Path:
-        """Trajectory PNG of the first episode."""
-        from swarmctl.plots import plot_trajectories
+    def plot(self, mission: Mission, path: Path, title: str, worst: int = 4) -> Path:
+        """Trajectory PNG of the ``worst`` worst episodes (``worst_episodes``), one panel each, captioned with
+        what went wrong."""
+        from swarmctl.plots import plot_episode_panels
 
         path.parent.mkdir(parents=True, exist_ok=True)
         a = mission.arena
-        plot_trajectories(path, self.rollouts.pos_m[0], self.rollouts.starts_m[0], mission.targets_m,
-                          self.report.threshold_m, title=title, bounds_m=(a.x_min_m, a.x_max_m, a.y_min_m, a.y_max_m))
+        picks = worst_episodes(self.report, worst)
+        plot_episode_panels(path, [self.rollouts.pos_m[k] for k in picks], [self.rollouts.starts_m[k] for k in picks],
+                            [episode_caption(self.report, k) for k in picks], mission.targets_m,
+                            self.report.threshold_m, title=title, bounds_m=(a.x_min_m, a.x_max_m, a.y_min_m, a.y_max_m))
         return path
 
 
@@ -189,10 +307,11 @@ def evaluate_surrogate(
         controller = SurrogateEvalPublisher(sink, mission, opts.steps_for(mission)).wrap(controller)
     t0 = time.perf_counter()
     rollouts = rollout_surrogate(mission, controller, opts.episodes, starts=opts.starts, seed=opts.seed,
-                                 steps=opts.steps, hold_after_formation=opts.after_formation == "hold")
+                                 steps=opts.steps, hold_after_formation=opts.after_formation == "hold",
+                                 shield=opts.safety)
     report = evaluate_rollouts(mission, rollouts, context=context)
     report.context["eval_wall_s"] = round(time.perf_counter() - t0, 3)
-    result = EvalResult(report, rollouts)
+    result = EvalResult(report, rollouts, verdict=judge(mission, report, rollouts, safety=opts.safety))
     emit(on_event, EvalProgress(report.episodes, opts.episodes, int(report.metrics.success.sum()),
                                 report.threshold_m, "surrogate", result.summary()))
     return result
@@ -216,6 +335,9 @@ def evaluate_live(
     """
     from swarmctl.vehicles.live import LiveWorld
 
+    if not opts.safety:
+        raise MissionError("--no-safety is for the surrogate only: a live swarm always flies through the safety "
+                           "monitor", hint="drop --no-safety, or evaluate with --backend surrogate")
     steps = opts.steps_for(mission)
     hold = opts.after_formation == "hold"
     starts_m = eval_starts(mission, opts.starts, opts.episodes, opts.seed)
@@ -253,7 +375,8 @@ def evaluate_live(
     live = Rollouts(live_pos, starts_m, shielded)
     report = evaluate_rollouts(mission, live, context=context)
     gap = sim_gap(mission, sur.pos_m, live_pos)
-    result = EvalResult(report, live, endpoints.source, gap, extra={"sim_gap_rms_m": float(gap.traj_rms_m.mean())})
+    result = EvalResult(report, live, endpoints.source, gap, extra={"sim_gap_rms_m": float(gap.traj_rms_m.mean())},
+                        verdict=judge(mission, report, live, safety=True))
     emit(on_event, EvalProgress(report.episodes, opts.episodes, int(report.metrics.success.sum()),
                                 report.threshold_m, "sitl", result.summary()))
     return result

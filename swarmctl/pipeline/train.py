@@ -460,7 +460,7 @@ def _final_eval(mission: Mission, pol: Any, opts: TrainOptions, seed: int, run_d
                             sink=sink, on_event=on_event)
     ev.write_json(run_dir / "eval.json")
     ev.plot(mission, run_dir / "trajectory.png",
-            f"{mission.name}: maddpg, first of {opts.eval_episodes} episodes ({opts.eval_starts} starts)")
+            f"{mission.name}: maddpg, the worst of {opts.eval_episodes} episodes ({opts.eval_starts} starts)")
     return ev
 
 

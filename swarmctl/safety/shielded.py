@@ -44,6 +44,8 @@ class ShieldedWorld:
     Attributes:
         interventions: shield interventions per env since the env's last reset, (E,) int.
         total_interventions: over the whole life of the world.
+        separation_now, geofence_now: the drones whose command the separation (geofence) shield changed in the
+            last ``step``, (E, A) bool (what ``swarmctl.safety.deadlock.StallTracker`` follows).
 
     Shapes:
         pos_m, vel_m_s: (E, A, 2); reset(mask (E,), starts_m (E, A, 2)); step(cmd_m_s (E, A, 2)).
@@ -56,6 +58,8 @@ class ShieldedWorld:
         e, a = world.num_envs, world.num_drones
         self.interventions = np.zeros(e, dtype=np.int64)
         self.total_interventions = 0
+        self.separation_now = np.zeros((e, a), dtype=bool)
+        self.geofence_now = np.zeros((e, a), dtype=bool)
         self._last_cmd = np.zeros((e, a, 2))
         self._cmd = np.zeros((e, a, 2))
         # Drones closer than this (or this close to the fence) may be shielded within one period: min
@@ -107,12 +111,18 @@ class ShieldedWorld:
         cmd = self._cmd
         flat = np.asarray(cmd_m_s, dtype=np.float64).reshape(e * a, 2)
         cmd[...] = clamp_speed(flat, p.max_speed_m_s).reshape(e, a, 2)
+        self.separation_now[...] = False
+        self.geofence_now[...] = False
         for i in np.flatnonzero(self._near(pos)):
             c, gt = geofence_shield(pos[i], cmd[i], p, self.horizon_s, vel[i])
             c, st = separation_shield(pos[i], vel[i], c, p, self.horizon_s, self._last_cmd[i])
             if gt or st:
                 self.interventions[i] += 1
                 self.total_interventions += 1
+                for trip in gt:
+                    self.geofence_now[i, list(trip.drone_ids)] = True
+                for trip in st:
+                    self.separation_now[i, list(trip.drone_ids)] = True
             cmd[i] = clamp_speed(c, p.max_speed_m_s)
         self._last_cmd[...] = cmd
         self.world.step(cmd)

@@ -66,6 +66,9 @@ def test_train_smoke_writes_the_run_directory(trained) -> None:
     assert rows[0]["warmup"] == "True" and rows[-1]["warmup"] == "False"
     ev = json.loads((out / "eval.json").read_text())
     assert ev["episodes"] == 6 and ev["policy"] == "maddpg" and ev["starts"] == "jitter"
+    # The final eval ends with the verdict `swarmctl eval` gives (eval.json carries it); train still exited 0.
+    assert ev["verdict"] in ("GO", "NO-GO") and f"verdict: {ev['verdict']}" in output
+    assert ev["safety_monitor"] is True and "safety monitor in the loop" in output
 
 
 def test_eval_json_keys_and_greedy_baseline(trained, tmp_path) -> None:
@@ -88,8 +91,10 @@ def test_eval_json_keys_and_greedy_baseline(trained, tmp_path) -> None:
             "random",
         ],
     )
-    assert r.exit_code == 0, r.output
     d = json.loads(js.read_text())
+    # The exit status is the verdict's (a tiny training run is rarely a GO), and the JSON carries it.
+    assert d["verdict"] in ("GO", "NO-GO") and r.exit_code == (0 if d["verdict"] == "GO" else 1), r.output
+    assert (d["verdict"] == "GO") == (d["verdict_reasons"] == []) and f"verdict: {d['verdict']}" in r.output
     for key in (
         "success_rate",
         "collisions",
@@ -116,8 +121,9 @@ def test_eval_json_keys_and_greedy_baseline(trained, tmp_path) -> None:
             str(png),
         ],
     )
-    assert g.exit_code == 0, g.output
-    assert "greedy" in g.output and json.loads(js.read_text())["policy"] == "greedy"
+    dg = json.loads(js.read_text())
+    assert g.exit_code == (0 if dg["verdict"] == "GO" else 1), g.output
+    assert "greedy" in g.output and dg["policy"] == "greedy"
 
 
 def test_export_then_numpy_policy_matches(trained, tmp_path) -> None:
