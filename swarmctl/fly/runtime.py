@@ -48,6 +48,7 @@ from swarmctl.safety.rules import (
     Action,
     MonitorState,
     SafetyParams,
+    clamp_speed,
     evaluate,
     min_separation_m,
     shield_horizon_s,
@@ -422,7 +423,7 @@ class _Flight:
                         self.log.event(self.t(), "hold", f"{trip.monitor}: {trip.reason}")
             if verdict.action == Action.FLY:
                 self._hold_keys.clear()
-            self._follow_stalls(snap, verdict, active=not holding)
+            self._follow_stalls(snap, proposed, verdict, active=not holding)
             worst = self._record(step, "hold" if holding else "policy", snap, alt, proposed, verdict)
             self.result.steps = step + 1
             if verdict.ends_flight:
@@ -464,7 +465,7 @@ class _Flight:
                 next_s = self.clock.now_s()
             await self._wait_until(next_s)
 
-    def _follow_stalls(self, snap: SwarmSnapshot, verdict: Verdict, *, active: bool) -> None:
+    def _follow_stalls(self, snap: SwarmSnapshot, proposed: np.ndarray, verdict: Verdict, *, active: bool) -> None:
         """Feed the deadlock rule (``swarmctl.safety.deadlock``): which drones the shields acted on this period."""
         a = self.swarm.num_drones
         sep = np.zeros((1, a), dtype=bool)
@@ -475,6 +476,10 @@ class _Flight:
                     sep[0, list(trip.drone_ids)] = True
                 elif trip.monitor == "geofence":
                     fence[0, list(trip.drone_ids)] = True
+            # Only the drones whose command a shield really changed (a pair's other drone may be at rest).
+            changed = (np.abs(verdict.cmd_m_s - clamp_speed(proposed, self.params.max_speed_m_s)) > 1e-9).any(axis=-1)
+            sep &= changed
+            fence &= changed
         err = rms(np.linalg.norm(np.nan_to_num(snap.pos_m) - self.targets, axis=-1))
         self.stalls.update(sep, fence, np.asarray([err]), np.asarray([active]))
 

@@ -22,6 +22,7 @@ import numpy as np
 from swarmctl.envs.world import World
 from swarmctl.safety.rules import (
     SafetyParams,
+    Trip,
     clamp_speed,
     geofence_shield,
     separation_shield,
@@ -31,6 +32,14 @@ from swarmctl.sim.rewards import pairwise_distances
 
 SHIELD_MONITORS = ("geofence", "separation")
 """The monitors whose trips count as shield interventions."""
+
+
+def _named(trips: tuple[Trip, ...], num_drones: int) -> np.ndarray:
+    """The drones any of ``trips`` names, (A,) bool."""
+    out = np.zeros(num_drones, dtype=bool)
+    for trip in trips:
+        out[list(trip.drone_ids)] = True
+    return out
 
 
 def counts_as_intervention(monitors: list[str] | tuple[str, ...]) -> bool:
@@ -114,15 +123,14 @@ class ShieldedWorld:
         self.separation_now[...] = False
         self.geofence_now[...] = False
         for i in np.flatnonzero(self._near(pos)):
-            c, gt = geofence_shield(pos[i], cmd[i], p, self.horizon_s, vel[i])
-            c, st = separation_shield(pos[i], vel[i], c, p, self.horizon_s, self._last_cmd[i])
+            c0, gt = geofence_shield(pos[i], cmd[i], p, self.horizon_s, vel[i])
+            c, st = separation_shield(pos[i], vel[i], c0, p, self.horizon_s, self._last_cmd[i])
             if gt or st:
                 self.interventions[i] += 1
                 self.total_interventions += 1
-                for trip in gt:
-                    self.geofence_now[i, list(trip.drone_ids)] = True
-                for trip in st:
-                    self.separation_now[i, list(trip.drone_ids)] = True
+                # The drones a trip names whose command it really changed (a pair's other drone may be at rest).
+                self.geofence_now[i] = _named(gt, a) & (np.abs(c0 - cmd[i]) > 1e-9).any(axis=-1)
+                self.separation_now[i] = _named(st, a) & (np.abs(c - c0) > 1e-9).any(axis=-1)
             cmd[i] = clamp_speed(c, p.max_speed_m_s)
         self._last_cmd[...] = cmd
         self.world.step(cmd)

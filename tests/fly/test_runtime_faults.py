@@ -48,6 +48,9 @@ async def test_shield_stops_drones_steered_at_each_other(fleet, mission_path, tm
     assert any('"monitor": "separation"' in ln and '"drones": [0, 1]' in ln for ln in steps)
     assert result.outcome == "failed" and not result.formation_reached  # the policy never formed anything
     assert result.landed
+    # 25 periods (7.5 s) are too short a stop to be a deadlock (swarmctl.safety.deadlock.DEADLOCK_S): the hint
+    # stays the slow policy's.
+    assert result.deadlock is None and result.error is not None and "raise --max-steps" in (result.error.hint or "")
 
 
 async def test_watchdog_zeroes_setpoints_when_the_loop_hangs(fleet, mission_path, tmp_path):

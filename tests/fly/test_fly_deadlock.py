@@ -1,0 +1,46 @@
+"""Issue #15, problem 1: a flight that ends because the separation shield held two drones still (a deadlock)
+says so, names the drones and prints the eval command that shows it, instead of "raise --max-steps". Flown
+in-process on a surrogate-copter fleet with a policy that steers uav_0 and uav_1 straight at each other."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from swarmctl.fly.runtime import FlyOptions, LoadedPolicy, fly
+from swarmctl.mission import load_mission
+from swarmctl.safety.deadlock import DEADLOCK_S
+from swarmctl.telemetry.flightlog import FlightLog, read_flightlog
+from swarmctl.vehicles.swarm import endpoints, open_swarm
+
+
+def _head_on(pos, vel):  # noqa: ARG001
+    """uav_0 (starts at (0, 0)) flies south and uav_1 (at (0, -3)) north, at full speed, forever."""
+    a = np.zeros((3, 2))
+    a[0] = (0.0, -1.0)
+    a[1] = (0.0, 1.0)
+    return a
+
+
+async def test_a_deadlocked_flight_says_deadlock_and_prints_the_eval_command(fleet, mission_path, tmp_path):
+    m = load_mission(mission_path)
+    steps = int(np.ceil(1.6 * DEADLOCK_S / m.control_period_s))  # long enough for a stall past DEADLOCK_S
+    log_path = tmp_path / "deadlock.jsonl"
+    check = "swarmctl eval fly-test.yaml --policy head_on.npz"
+    async with open_swarm(m, endpoints(m, fleet.run_dir)) as swarm:
+        result = await fly(swarm, LoadedPolicy(_head_on, "head-on"), FlyOptions(hold_s=0.0, max_steps=steps),
+                           FlightLog(log_path), eval_command=check)
+    assert result.outcome == "failed" and result.exit_code == 1 and result.landed
+    err = result.error
+    assert err is not None and err.hint is not None
+    assert "a deadlock, not a slow policy" in str(err), str(err)
+    assert "the separation shield held uav_0 and uav_1 for" in str(err), str(err)
+    assert "raise --max-steps" not in err.hint and "will not help" in err.hint
+    assert f"`{check}`" in err.hint and f"`{check} --compare greedy`" in err.hint
+    summary = result.summary()
+    assert summary["deadlock"] is not None and summary["deadlock"].startswith("the separation shield held uav_0 and uav_1")
+    held_s = float(summary["deadlock"].split(" for ")[1].split(" s ")[0])
+    assert DEADLOCK_S <= held_s <= steps * m.control_period_s
+    rec = read_flightlog(log_path)
+    assert any(e["kind"] == "deadlock" for e in rec.events)
+    sep01 = np.linalg.norm(rec.pos_m[:, 0] - rec.pos_m[:, 1], axis=-1)
+    assert sep01.min() >= m.safety.min_separation_m  # the shield held them apart all along
