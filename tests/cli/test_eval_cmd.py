@@ -4,9 +4,8 @@ monitor in the loop, and ``--compare`` (issue #15, problem 1)."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import json
+from pathlib import Path
 
 import torch
 from swarmctl_testing.head_on import straight_line_npz, write_diamond_swap

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+
 from swarmctl_testing.policy_files import write_npz
 
 DIAMOND_SWAP = {
