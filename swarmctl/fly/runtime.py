@@ -43,12 +43,11 @@ from swarmctl.errors import (
     SwarmctlError,
     VehicleError,
 )
-from swarmctl.safety.deadlock import StallTracker
+from swarmctl.safety.deadlock import StallTracker, shielded_drones
 from swarmctl.safety.rules import (
     Action,
     MonitorState,
     SafetyParams,
-    clamp_speed,
     evaluate,
     min_separation_m,
     shield_horizon_s,
@@ -467,21 +466,9 @@ class _Flight:
 
     def _follow_stalls(self, snap: SwarmSnapshot, proposed: np.ndarray, verdict: Verdict, *, active: bool) -> None:
         """Feed the deadlock rule (``swarmctl.safety.deadlock``): which drones the shields acted on this period."""
-        a = self.swarm.num_drones
-        sep = np.zeros((1, a), dtype=bool)
-        fence = np.zeros((1, a), dtype=bool)
-        if verdict.action == Action.FLY:
-            for trip in verdict.trips:
-                if trip.monitor == "separation":
-                    sep[0, list(trip.drone_ids)] = True
-                elif trip.monitor == "geofence":
-                    fence[0, list(trip.drone_ids)] = True
-            # Only the drones whose command a shield really changed (a pair's other drone may be at rest).
-            changed = (np.abs(verdict.cmd_m_s - clamp_speed(proposed, self.params.max_speed_m_s)) > 1e-9).any(axis=-1)
-            sep &= changed
-            fence &= changed
+        sep, fence = shielded_drones(verdict, proposed, self.params.max_speed_m_s)
         err = rms(np.linalg.norm(np.nan_to_num(snap.pos_m) - self.targets, axis=-1))
-        self.stalls.update(sep, fence, np.asarray([err]), np.asarray([active]))
+        self.stalls.update(sep[None], fence[None], np.asarray([err]), np.asarray([active]))
 
     def _not_formed_error(self, worst_m: float) -> SwarmctlError:
         """Why the flight ended unformed, and what to do: a deadlock says so (more steps would not help);

@@ -318,7 +318,8 @@ class StageSpec(Frozen):
     success_window: Count = Field(default=20, ge=1, le=MAX_EPISODES)
     """Episodes in the sliding window the promotion rule looks at."""
     promote_success_rate: Real = Field(default=0.9, gt=0, le=1)
-    """Promote when the success rate over the window reaches this."""
+    """Promote when the success rate over the window reaches this. The last stage's is also the mission's bar for
+    a GO from ``swarmctl eval`` (docs/training.md)."""
 
 
 class CurriculumSpec(Frozen):

@@ -42,6 +42,7 @@ from swarmctl.learn.evaluate import (
 )
 from swarmctl.pipeline.events import EvalProgress, EventHandler, Note, emit
 from swarmctl.pipeline.policy import ResolvedPolicy
+from swarmctl.safety.deadlock import Stalls, StallTracker
 from swarmctl.sim.rewards import distances_to_targets
 
 if TYPE_CHECKING:
@@ -349,6 +350,7 @@ def evaluate_live(
     world = LiveWorld(mission, endpoints, on_step=live_step_publisher(mission, sink))
     live_pos = np.empty_like(sur.pos_m)
     shielded = np.zeros(opts.episodes, dtype=np.int64)
+    stalls: list[Stalls] = []
     landed: list[bool] = []
     successes = 0
     thr = float(mission.final_threshold_m)
@@ -356,9 +358,11 @@ def evaluate_live(
         for k in range(opts.episodes):
             world.episode = k
             before = world.shield_interventions
+            tracker = StallTracker(1, mission.n_drones)
             live_pos[k] = rollout(mission, world, policy.controller, starts_m[k][None], steps,
-                                  hold_after_formation=hold)[0]
+                                  hold_after_formation=hold, stalls=tracker)[0]
             shielded[k] = world.shield_interventions - before
+            stalls.append(tracker.longest())
             world.hold()
             dist = distances_to_targets(live_pos[k][None], np.asarray(mission.targets_m))
             successes += int(first_formation_step(dist, thr)[0] >= 0)
@@ -372,7 +376,7 @@ def evaluate_live(
     context = {"mission": mission.name, "policy": policy.label, "starts": opts.starts, "seed": opts.seed,
                "backend": endpoints.source, "speedup": endpoints.speedup, "landed": landed,
                "shield_interventions": world.shield_interventions, "monitor_trips": world.trips}
-    live = Rollouts(live_pos, starts_m, shielded)
+    live = Rollouts(live_pos, starts_m, shielded, Stalls.concat(stalls) if len(stalls) == opts.episodes else None)
     report = evaluate_rollouts(mission, live, context=context)
     gap = sim_gap(mission, sur.pos_m, live_pos)
     result = EvalResult(report, live, endpoints.source, gap, extra={"sim_gap_rms_m": float(gap.traj_rms_m.mean())},

@@ -18,9 +18,14 @@ ends unformed, ``swarmctl.fly.runtime``) use this one tracker, so the two name t
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
+
+from swarmctl.safety.rules import Action, clamp_speed
+
+if TYPE_CHECKING:
+    from swarmctl.safety.rules import Verdict
 
 DEADLOCK_S = 10.0
 """A stall at least this long (seconds of vehicle time: control periods x the control period) is a deadlock."""
@@ -28,9 +33,32 @@ DEADLOCK_PROGRESS_M = 0.1
 """The formation error must fall by more than this (metres) during a stall for it to count as progress."""
 
 
+def shielded_drones(verdict: Verdict, proposed_m_s: np.ndarray, max_speed_m_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Which drones the separation and the geofence shield acted on in one monitor verdict: those a trip of
+    theirs names whose command it really changed (the proposal, clamped, against what was sent; a pair's
+    other drone may be at rest). Nothing for a verdict that holds or lands.
+
+    Shapes:
+        proposed_m_s: (A, 2). Returns (separation (A,) bool, geofence (A,) bool).
+    """
+    a = np.asarray(proposed_m_s).shape[0]
+    sep = np.zeros(a, dtype=bool)
+    fence = np.zeros(a, dtype=bool)
+    if verdict.action != Action.FLY:
+        return sep, fence
+    for trip in verdict.trips:
+        if trip.monitor == "separation":
+            sep[list(trip.drone_ids)] = True
+        elif trip.monitor == "geofence":
+            fence[list(trip.drone_ids)] = True
+    changed = (np.abs(verdict.cmd_m_s - clamp_speed(np.asarray(proposed_m_s, dtype=np.float64), max_speed_m_s))
+               > 1e-9).any(axis=-1)
+    return sep & changed, fence & changed
+
+
 @runtime_checkable
 class ReportsShields(Protocol):
-    """A world that says which drones its shields acted on in its last step (``ShieldedWorld``).
+    """A world that says which drones its shields acted on in its last step (``ShieldedWorld``, the live world).
 
     Shapes:
         separation_now, geofence_now: (E, A) bool.

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import numpy as np
 
 from swarmctl.errors import FlightAborted
+from swarmctl.safety.deadlock import shielded_drones
 from swarmctl.safety.rules import Action, MonitorState, SafetyParams, evaluate, shield_horizon_s
 from swarmctl.safety.shielded import counts_as_intervention
 from swarmctl.safety.watchdog import Watchdog, stall_timeout_wall_s
@@ -92,6 +93,10 @@ class LiveWorld:
         self._last_step_s = self.period_s
         self.trips: list[str] = []
         self.shield_interventions = 0
+        self.separation_now = np.zeros((1, mission.n_drones), dtype=bool)
+        self.geofence_now = np.zeros((1, mission.n_drones), dtype=bool)
+        """The drones whose command the separation (geofence) shield changed in the last step
+        (``swarmctl.safety.deadlock.ReportsShields``)."""
         self.watchdog = Watchdog(
             stall_timeout_wall_s(self.period_s, self.clock.wall_s),
             self.clock.wall_s(self.params.hold_grace_s),
@@ -160,6 +165,7 @@ class LiveWorld:
         snap, _ = self.swarm.state()
         verdict, self._state = evaluate(self._state, snap, cmd, now, self.params,
                                         horizon_s=shield_horizon_s(self.params, self._last_step_s))
+        self.separation_now[0], self.geofence_now[0] = shielded_drones(verdict, cmd, self.params.max_speed_m_s)
         if self.on_step is not None:  # e.g. eval --mqtt: every control period (the sink rate-limits)
             if self._episode_t0_s is None:
                 self._episode_t0_s = now
