@@ -35,7 +35,7 @@ def eval_cmd(
     json_path: Annotated[Path | None, typer.Option("--json", help="Write the metrics as JSON here.")] = None,
     plot: Annotated[
         Path | None,
-        typer.Option("--plot", help="Trajectory PNG of the first episode (default: next to the checkpoint)."),
+        typer.Option("--plot", help="Trajectory PNG of the worst episodes (default: next to the checkpoint)."),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the start positions.")] = 0,
     after_formation: Annotated[
