@@ -203,8 +203,9 @@ def judge(mission: Mission, report: EvalReport, rollouts: Rollouts, *, safety: b
     bar = success_bar(mission)
     rate = float(m.success.mean())
     if rate < bar:
-        reasons.append(f"success: {100 * rate:.1f} % is below the mission's bar of {100 * bar:g} % "
-                       f"(curriculum.stages[-1].promote_success_rate)")
+        reasons.append(f"success: {int(m.success.sum())} of {report.episodes} episodes reached the formation "
+                       f"({100 * rate:.1f} %), below the mission's bar of {100 * bar:g} % "
+                       "(curriculum.stages[-1].promote_success_rate)")
     return GoNoGo(not reasons, tuple(reasons), bar, safety)
 
 

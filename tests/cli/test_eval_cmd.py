@@ -126,10 +126,10 @@ def test_success_below_the_missions_bar_is_no_go(tmp_path):
     res = runner.invoke(app, ["eval", str(TRIANGLE), "--policy", "zero", "--episodes", "2", "--json", str(js),
                               "--plot", str(tmp_path / "eval.png")])
     assert res.exit_code == 1, res.output
-    assert ("success: 0.0 % is below the mission's bar of 90 % (curriculum.stages[-1].promote_success_rate)"
-            in _flat(res.output)), res.output
-    assert json.loads(js.read_text())["verdict_reasons"] == [
-        "success: 0.0 % is below the mission's bar of 90 % (curriculum.stages[-1].promote_success_rate)"]
+    reason = ("success: 0 of 2 episodes reached the formation (0.0 %), below the mission's bar of 90 % "
+              "(curriculum.stages[-1].promote_success_rate)")
+    assert reason in _flat(res.output), res.output
+    assert json.loads(js.read_text())["verdict_reasons"] == [reason]
 
 
 def test_compare_greedy_prints_both_from_the_same_starts(tmp_path):

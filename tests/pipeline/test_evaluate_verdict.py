@@ -57,7 +57,7 @@ def test_each_rule_gives_its_reason() -> None:
     assert "1 of 4 episodes had a pair within reward.s2_m = 0.5 m (closest 0.30 m, episode 0)" in got["collisions"]
     assert "1 of 4 episodes passed below safety.min_separation_m = 1 m (closest 0.80 m, episode 1)" in got["near-misses"]
     assert "episode 2" in got["geofence"]
-    assert "50.0 % is below the mission's bar of 75 %" in got["success"]
+    assert "2 of 4 episodes reached the formation (50.0 %), below the mission's bar of 75 %" in got["success"]
     # The collision, the failures (episode 2 flew 8 m east of its targets too; a tie keeps the start order),
     # then the near-miss.
     assert worst_episodes(rep, 4) == [0, 2, 3, 1]
