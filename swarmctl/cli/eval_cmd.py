@@ -175,7 +175,7 @@ def _end_with_verdict(console: Console, verdict: GoNoGo | None, mission: Path, s
     if not verdict.go:
         if not verdict.safety:
             console.print(f"check it as fly flies it: swarmctl eval {mission} --policy {spec} --safety")
-        elif spec != "greedy":
+        elif spec != "greedy" and not who:  # who: a --compare already ran
             console.print(f"compare the baseline from the same starts: swarmctl eval {mission} --policy {spec} "
                           "--compare greedy")
         raise typer.Exit(verdict.exit_code)
