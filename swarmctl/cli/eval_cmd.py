@@ -92,7 +92,10 @@ def eval_cmd(
         if backend == "sitl":
             from swarmctl.vehicles.swarm import endpoints
 
-            result = evaluate_live(m, pol, opts, endpoints(m, run_dir), sink=publish, on_event=handler)
+            eps = endpoints(m, run_dir, mission_path=mission)
+            for note in eps.notes:
+                console.print(f"[dim]{note}[/]")
+            result = evaluate_live(m, pol, opts, eps, sink=publish, on_event=handler)
             console.print(eval_table(result.report, f"evaluation on the live swarm ({result.backend})"))
             assert result.gap is not None
             console.print(sim_gap_table(result.gap, m.agent_names))

@@ -68,7 +68,7 @@ def render_plan(mission: Mission, swarm: Swarm, policy_label: str, opts: FlyOpti
 async def _fly_async(
     mission_path: Path, policy: str | None, checkpoint: Path | None, dry_run: bool, yes: bool, opts: FlyOptions,
     run_dir: Path | None, log_path: Path | None, start_tolerance_m: float, connect_timeout_s: float,
-    ready_timeout_s: float, console: Console, sink: TelemetrySink | None = None,
+    ready_timeout_s: float, console: Console, sink: TelemetrySink | None = None, return_to_start: bool | None = None,
 ) -> dict:
     import asyncio
 
@@ -86,10 +86,15 @@ async def _fly_async(
         console.print(f"[yellow]note:[/] {note}")
     pol = LoadedPolicy(lambda pos, vel: resolved.act(pos[None], vel[None])[0], resolved.label,
                        resolved.numpy_policy.observation_mode if resolved.numpy_policy is not None else None)
-    eps = endpoints(m, run_dir)
+    eps = endpoints(m, run_dir, mission_path=mission_path)
+    for note in eps.notes:
+        console.print(f"[dim]{note}[/]")
     console.print(f"swarm: {len(eps.drones)} drones from {eps.source} (speedup {eps.speedup:g})")
+    # A sitl-up swarm flies back to its starts by default (its copters land where the last flight ended);
+    # real copters (the mission's connect: URLs) only when asked.
+    back = eps.run_dir is not None if return_to_start is None else return_to_start
     async with open_swarm(m, eps, connect_timeout_s=connect_timeout_s, ready_timeout_s=ready_timeout_s) as swarm:
-        pre = await preflight(swarm, start_tolerance_m=start_tolerance_m)
+        pre = await preflight(swarm, start_tolerance_m=start_tolerance_m, return_to_start=back)
         render_preflight(pre, console)
         render_plan(m, swarm, pol.label, opts, console)
         if dry_run:
@@ -100,19 +105,55 @@ async def _fly_async(
 
             bad = "; ".join(f"{r.drone} {r.check}: {r.value}" for r in pre.failures())
             raise VehicleError(f"preflight failed, nothing armed: {bad}",
-                               hint="fix the vehicles or parameters (see docs/flying.md), or --dry-run to re-check")
+                               hint=_preflight_hint(pre, mission_path, policy, checkpoint, run_dir, back,
+                                                    start_tolerance_m))
         if not yes:
             ok = await asyncio.to_thread(typer.confirm, f"arm and fly {m.n_drones} drones?", default=False)
             if not ok:
                 raise SwarmctlError("not confirmed: nothing armed", hint="pass --yes to skip the question")
         if log_path is None:
-            log_path = _default_log(m.name, run_dir if eps.source.startswith("sitl") else None)
+            log_path = _default_log(m.name, eps.run_dir)
         log = FlightLog(log_path)
         from swarmctl.cli.mqtt_options import operator_commands, sink_config
 
         async with operator_commands(sink_config(sink), m) as operator:  # None without a broker or a secret
             result = await fly(swarm, pol, opts, log, sink=sink, operator=operator, header={"backend": eps.source})
         return {"result": result}
+
+
+def _preflight_hint(pre: Preflight, mission_path: Path, policy: str | None, checkpoint: Path | None,
+                    run_dir: Path | None, return_to_start: bool, start_tolerance_m: float) -> str:
+    """The hint of a failed preflight, with the exact command to run next. Drones away from their starts (where
+    the last flight landed them): the return-to-start flag, a wider --start-tolerance-m, and --end rtl for the
+    next flights."""
+    import math
+    import re
+    import shlex
+
+    from swarmctl.fly.runtime import DISTANCE_TO_START
+
+    again = ["swarmctl", "fly", str(mission_path),
+             *(["--policy", policy] if policy is not None else ["--checkpoint", str(checkpoint)] if checkpoint else []),
+             *(["--run-dir", str(run_dir)] if run_dir is not None else [])]
+    away = [r for r in pre.failures() if r.check == DISTANCE_TO_START]
+    others = [r for r in pre.failures() if r.check != DISTANCE_TO_START]
+    parts = []
+    if away and not return_to_start:
+        worst_m = max(float(m.group(1)) if (m := re.match(r"([0-9.]+) m", r.value)) else 0.0 for r in away)
+        wider = max(math.ceil(worst_m + 0.5), math.ceil(start_tolerance_m) + 1)
+        parts.append(
+            f"{', '.join(r.drone for r in away)} {'is' if len(away) == 1 else 'are'} not at the mission start (where "
+            f"the last flight landed them?): fly them back first with `{shlex.join([*again, '--return-to-start'])}`, "
+            f"or accept where they are with `{shlex.join([*again, '--start-tolerance-m', str(wider)])}`; "
+            "flights ended with --end rtl land at their starts")
+    elif away:
+        parts.append(f"{', '.join(r.drone for r in away)}: outside the geofence, so not flown back; move "
+                     "them inside it (on SITL: `swarmctl sitl-down`, then `swarmctl sitl-up "
+                     f"{mission_path} --surrogate --detach` starts them at their starts)")
+    if others or not parts:
+        parts.append(f"fix the vehicles or parameters (see docs/flying.md), then re-check with "
+                     f"`{shlex.join([*again, '--dry-run'])}`")
+    return "; ".join(parts)
 
 
 @reports_user_errors
@@ -127,10 +168,16 @@ def fly_command(
     end: Annotated[EndAction, typer.Option("--end", help="How the flight ends: land where they are, or RTL.")] = EndAction.land,
     max_steps: Annotated[int, typer.Option("--max-steps", help="Control periods allowed to reach the formation.")] = 200,
     run_dir: Annotated[Path | None, typer.Option("--run-dir", help="The sitl-up run directory to find a detached "
-                                                  "fleet in (default: sitl-up's).", show_default=False)] = None,
+                                                  "fleet in (default: the current swarm, else sitl-up's default).",
+                                                  show_default=False)] = None,
     log: Annotated[Path | None, typer.Option("--log", help="Flight log path (default: RUN_DIR/flights/ or "
                                               "runs/flights/).", show_default=False)] = None,
     start_tolerance_m: Annotated[float, typer.Option(help="Preflight: each drone within this of its mission start.")] = 2.0,
+    return_to_start: Annotated[bool | None, typer.Option(
+        "--return-to-start/--no-return-to-start",
+        help="Take off where the drones are and fly them back to their starts (layered transit, the same "
+        "monitors) when they are farther than --start-tolerance-m from them (default: on for a sitl-up swarm, "
+        "off for real copters).", show_default=False)] = None,
     connect_timeout_s: Annotated[float, typer.Option(help="Per-drone connection timeout, wall seconds.")] = 15.0,
     ready_timeout_s: Annotated[float, typer.Option(help="Health (GPS, EKF, armable) timeout, wall seconds.")] = 120.0,
     mqtt: MqttUrlOption = None,
@@ -139,10 +186,16 @@ def fly_command(
     mqtt_key: MqttKeyOption = None,
 ) -> None:
     """Fly a formation: preflight, take off, fly to the starts, run the policy through the safety monitor until
-    the formation is reached, hold, land. The last stdout line is a JSON summary. Exit codes: 0 formed,
-    1 formation not reached, 2 bad mission/policy (refused before anything connects), 3 vehicle/preflight
-    problem, or a drone not confirmed landed at the end, 4 a safety monitor ended the flight, or the control loop failed (the policy raised or proposed
-    NaN: outcome fault; drones landed), 130 interrupted (drones landed)."""
+    the formation is reached, hold, land. The last stdout line is a JSON summary.
+
+    The swarm: --run-dir, else the current swarm (the one sitl-up started last), else sitl-up's default run
+    dir, else the mission's drones[i].connect URLs (real copters); the first lines say which. A sitl-up swarm
+    flies back to its starts first when the last flight left it elsewhere (--no-return-to-start turns that off).
+
+    Exit codes: 0 formed, 1 formation not reached, 2 bad mission/policy (refused before anything connects),
+    3 vehicle/preflight problem, or a drone not confirmed landed at the end, or no swarm found (as sitl-status),
+    4 a safety monitor ended the flight, or the control loop failed (the policy raised or proposed NaN: outcome
+    fault; drones landed), 130 interrupted (drones landed)."""
     import asyncio
 
     from rich.console import Console
@@ -164,7 +217,8 @@ def fly_command(
                                   key=mqtt_key)
     try:
         out = asyncio.run(_fly_async(mission, policy, checkpoint, dry_run, yes, opts, run_dir, log,
-                                     start_tolerance_m, connect_timeout_s, ready_timeout_s, console, sink=sink))
+                                     start_tolerance_m, connect_timeout_s, ready_timeout_s, console, sink=sink,
+                                     return_to_start=return_to_start))
     finally:
         sink.close()
         if (line := sink_summary(sink)) is not None:

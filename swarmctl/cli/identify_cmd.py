@@ -9,7 +9,7 @@ import typer
 
 from swarmctl.cli.boundary import cancel_on_stop_signals, reports_user_errors
 from swarmctl.cli.options import MAX_WAIT_S, check_number
-from swarmctl.errors import Interrupted, MissionError, SwarmctlError, VehicleError
+from swarmctl.errors import Interrupted, MissionError, SwarmctlError
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -27,7 +27,8 @@ MissionArg = Annotated[Path, typer.Argument(help="Mission YAML file (its dynamic
 def sitl_identify(
     mission: MissionArg,
     run_dir: Annotated[Path | None, typer.Option(
-        "--run-dir", help="The sitl-up run directory of the swarm (default: sitl-up's default).")] = None,
+        "--run-dir", help="The sitl-up run directory of the swarm (default: the current swarm, else sitl-up's "
+        "default).")] = None,
     speed_m_s: Annotated[float | None, typer.Option(
         "--speed-m-s", help="Step speed, m/s; above the speed cap so the cap is measured "
         "(default: 1.25 x the mission's dynamics.max_speed_m_s).")] = None,
@@ -103,6 +104,8 @@ def _fly(m: Mission, mission_path: Path, run_dir: Path | None, speed_m_s: float 
     speed = 1.25 * m.dynamics.max_speed_m_s if speed_m_s is None else speed_m_s
     plan = plan_for_mission(m, speed, step_s)  # a plan that cannot fit the geofence fails before connecting
     eps, status_ports = _sitl_endpoints(m, mission_path, run_dir)
+    for note in eps.notes:
+        console.print(f"[dim]{note}[/]")
     console.print(f"swarm: {len(eps.drones)} drones from {eps.source} (speedup {eps.speedup:g}"
                   f"{', surrogate copters' if eps.surrogate else ''})")
     console.print(f"plan: take off to {m.altitude_m:g} m, fly to the starts, then {len(plan.steps_m_s)} steps of "
@@ -145,16 +148,14 @@ async def _fly_async(m: Mission, eps: Endpoints, status_ports: list[int], plan: 
 
 
 def _sitl_endpoints(m: Mission, mission_path: Path, run_dir: Path | None) -> tuple[Endpoints, list[int]]:
+    """The swarm's flight endpoints and status ports: --run-dir, else the current swarm, else the default run dir
+    (no swarm there: the same VehicleError as sitl-status and fly, exit 3)."""
     from swarmctl.sitl import launcher
     from swarmctl.vehicles.swarm import endpoints
 
-    rd = Path(run_dir) if run_dir is not None else launcher.default_run_dir()
-    hint = f"start one with `swarmctl sitl-up {mission_path} --surrogate --detach" + (
-        f" --run-dir {rd}`" if run_dir is not None else "`")
-    if not launcher.state_path(rd).exists():
-        raise VehicleError(f"no SITL swarm is running in {rd} (no {launcher.state_path(rd).name} there)", hint=hint)
-    eps = endpoints(m, rd, prefer="sitl")
-    state = launcher.read_state(rd)
+    eps = endpoints(m, run_dir, prefer="sitl", mission_path=mission_path)
+    assert eps.run_dir is not None  # prefer="sitl" returns a sitl-up swarm or raises
+    state = launcher.read_state(eps.run_dir)
     ports = [inst.status_port for inst in sorted(state.instances, key=lambda inst: inst.drone_id)]
     return eps, ports
 

@@ -13,7 +13,8 @@ POLICY_SPEC_HELP = "greedy, zero, a policy .npz, a .pt checkpoint, or a run dire
 MissionFile = Annotated[Path, typer.Argument(help="Mission YAML file.", show_default=False)]
 LiveRunDirOption = Annotated[
     Path | None,
-    typer.Option("--run-dir", help="--backend sitl: the sitl-up run directory (default: sitl-up's)."),
+    typer.Option("--run-dir", help="--backend sitl: the sitl-up run directory (default: the current swarm, "
+                 "else sitl-up's default)."),
 ]
 CheckpointOption = Annotated[
     Path | None,

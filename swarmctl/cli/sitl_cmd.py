@@ -17,6 +17,7 @@ from swarmctl.errors import Interrupted
 if TYPE_CHECKING:
     from rich.table import Table
 
+    from swarmctl.sitl.current import RunDirChoice
     from swarmctl.sitl.launcher import FleetState, InstanceStatus
 
 MIN_SPEEDUP, MAX_SPEEDUP = 0.01, 1_000.0
@@ -28,18 +29,30 @@ RunDir = Annotated[
     Path | None,
     typer.Option(
         "--run-dir",
-        help="Where the instances' directories, logs and state file live "
-        "(default: $XDG_STATE_HOME/swarmctl/sitl, i.e. ~/.local/state/swarmctl/sitl).",
+        help="Where the instances' directories, logs and state file live (default: sitl-up's current swarm, "
+        "else $XDG_STATE_HOME/swarmctl/sitl, i.e. ~/.local/state/swarmctl/sitl; $SWARMCTL_STATE_DIR moves both).",
         show_default=False,
     ),
 ]
 
 
 def _run_dir(run_dir: Path | None) -> Path:
-    """The run directory (absolute); a path that is, or lies under, a file is a MissionError (exit 2)."""
+    """sitl-up's run directory (absolute): ``--run-dir``, else the default one (a new swarm never goes into the
+    current swarm's); a path that is, or lies under, a file is a MissionError (exit 2)."""
     from swarmctl.sitl.launcher import check_run_dir, default_run_dir
 
     return check_run_dir((run_dir or default_run_dir()).absolute())
+
+
+def _choose(run_dir: Path | None) -> RunDirChoice:
+    """The run dir of an existing swarm (``--run-dir``, the current swarm, or the default), said on stderr."""
+    from swarmctl.sitl.current import resolve_run_dir
+
+    choice = resolve_run_dir(run_dir)
+    for note in choice.notes:
+        typer.echo(f"note: {note}", err=True)
+    typer.echo(choice.describe(), err=True)
+    return choice
 
 
 def _status_table(statuses: Iterable[InstanceStatus], title: str) -> Table:
@@ -99,6 +112,9 @@ def sitl_up(
     In the foreground Ctrl-C stops every instance. With --detach the swarm keeps running;
     sitl-status and sitl-down find it through the state file in the run dir.
 
+    Once ready, the swarm is recorded as the current swarm ($XDG_STATE_HOME/swarmctl/current.json):
+    sitl-status, sitl-down, fly, eval --backend sitl and sitl-identify use it when --run-dir is not given.
+
     Flight clients connect to each drone's mavsdk_url, udpin://127.0.0.1:BASE+i. See docs/sitl.md.
 
     With --mqtt, the foreground publishes each instance's state (from its status link) at the mission's
@@ -154,12 +170,14 @@ def sitl_up(
                 for inst in state.instances:
                     typer.echo(f"uav_{inst.drone_id}  sysid {inst.sysid}  pid {inst.pid}  {inst.mavsdk_url}  "
                                f"log {inst.log_path}")
+                _record_current(state, detach, rd)
+                finds = (f"It is the current swarm: `swarmctl sitl-status`, `swarmctl fly {mission} --policy POLICY` "
+                         "and `swarmctl sitl-down` find it without --run-dir.")
                 if detach:
                     fleet.detach()
-                    typer.echo(f"ready: {m.n_drones} {kind} detached; state file {rd / 'state.json'}. "
-                               "`swarmctl sitl-status` / `swarmctl sitl-down` find them.")
+                    typer.echo(f"ready: {m.n_drones} {kind} detached; state file {rd / 'state.json'}. {finds}")
                     return state
-                typer.echo(f"ready: {m.n_drones} {kind}; state file {rd / 'state.json'}. Ctrl-C stops them.")
+                typer.echo(f"ready: {m.n_drones} {kind}; state file {rd / 'state.json'}. {finds} Ctrl-C stops them.")
                 await watch_publishing(fleet, sink, m.telemetry.rate_hz, publishing, on_error=telemetry_warning)
                 typer.echo("the swarm was stopped by sitl-down")
         return None
@@ -184,9 +202,31 @@ def sitl_up(
                 telemetry_warning("no heartbeat on the status link of " + ", ".join(f"uav_{i}" for i in missing)
                                   + "; published no state for them")
     finally:
+        if not detach:  # the foreground swarm is gone (stopped here, or by sitl-down): forget it
+            from swarmctl.sitl.current import clear_current
+
+            clear_current(rd)
         sink.close()
         if (line := sink_summary(sink)) is not None:
             typer.echo(line, err=True)
+
+
+def _record_current(state: FleetState, detached: bool, rd: Path) -> None:
+    """Record the swarm as the current one; say so on stderr if another swarm was current and still runs."""
+    from swarmctl.sitl.current import read_current, record_current
+    from swarmctl.sitl.launcher import state_path
+
+    before, _ = read_current()
+    try:
+        record_current(state, detached=detached)
+    except OSError as err:  # the swarm runs regardless; only the shortcut is lost
+        typer.echo(f"warning: could not record the current swarm ({err}); pass --run-dir {rd} to later commands",
+                   err=True)
+        return
+    old = None if before is None else Path(before.run_dir)
+    if old is not None and old != rd and old.is_dir() and state_path(old).exists():
+        typer.echo(f"note: the swarm in {old} ({before.mission_name if before else ''}) was the current one and "
+                   f"still has a state file; stop it with `swarmctl sitl-down --run-dir {old}`", err=True)
 
 
 @reports_user_errors
@@ -200,14 +240,22 @@ def sitl_status(
     Positions are in the mission frame (x east, y north, metres).
 
     It listens on each instance's status link (UDP 127.0.0.1:BASE+100+i), not on the flight links.
+
+    Without --run-dir it shows the current swarm (the one sitl-up started last), else the one in the default
+    run dir, and says which on stderr. No swarm there is exit 3, as for fly.
     """
     import asyncio
     from dataclasses import asdict
 
-    from swarmctl.sitl.launcher import query_fleet, read_state
+    from swarmctl.sitl.launcher import query_fleet, read_state, state_path
 
     check_number("--timeout-s", timeout_s, gt=0, le=MAX_WAIT_S)
-    rd = _run_dir(run_dir)
+    choice = _choose(run_dir)
+    rd = choice.path
+    if not state_path(rd).exists():
+        from swarmctl.sitl.current import no_swarm_error
+
+        raise no_swarm_error(choice)
     state = read_state(rd)
     reports = asyncio.run(query_fleet(state, timeout_s=timeout_s))
     if as_json:
@@ -230,6 +278,10 @@ def sitl_status(
                   r.mode or "-", "-" if r.armed is None else ("yes" if r.armed else "no"),
                   "yes" if r.ready else r.stage, pos, "-" if r.alt_m is None else f"{r.alt_m:.2f}")
     Console(width=max(120, Console().width)).print(t)
+    dead = [r for r in reports if not r.alive]
+    if dead:
+        typer.echo(f"{len(dead)} of {len(reports)} instances are not running; `swarmctl sitl-down{choice.flag()}` "
+                   "clears the swarm", err=True)
 
 
 @reports_user_errors
@@ -243,15 +295,31 @@ def sitl_down(
     Before any signal every instance is checked: its pid, start time, process group and command line must be
     the ones sitl-up started. One that is not is named and left alone; the others are still stopped, the state
     file is kept, and the exit code is 3. Instances that had already exited are reported, not errors.
+
+    Without --run-dir it stops the current swarm (the one sitl-up started last), else the one in the default
+    run dir, and says which on stderr. With nothing to stop it says where it looked and lists any swarmctl
+    copters running elsewhere on this machine (found in /proc), each with the command that stops them; that
+    is exit 0, since no swarm is left there.
     """
+    from swarmctl.sitl.current import clear_current, swarms_elsewhere
     from swarmctl.sitl.launcher import state_path, stop_fleet
 
     check_number("--grace-s", grace_s, ge=0, le=MAX_WAIT_S)
-    rd = _run_dir(run_dir)
+    choice = _choose(run_dir)
+    rd = choice.path
     if not state_path(rd).exists():
-        typer.echo(f"no SITL swarm in {rd}; nothing to stop")
+        clear_current(rd)
+        typer.echo(f"no SITL swarm in {rd} ({choice.how}): no {state_path(rd).name} there; nothing to stop")
+        elsewhere = swarms_elsewhere(rd)
+        if elsewhere:
+            typer.echo("swarmctl copters are running elsewhere:")
+            for line in elsewhere:
+                typer.echo(f"  {line}")
+        else:
+            typer.echo("no swarmctl copters are running on this machine (searched /proc)")
         return
     state, result = stop_fleet(rd, grace_s)
+    clear_current(rd)
     for note in result.notes:
         typer.echo(note)
     exited = f" ({len(result.exited)} had already exited)" if result.exited else ""

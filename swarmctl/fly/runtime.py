@@ -48,6 +48,7 @@ from swarmctl.safety.rules import (
     MonitorState,
     SafetyParams,
     evaluate,
+    fence_breaches,
     min_separation_m,
     shield_horizon_s,
 )
@@ -101,11 +102,20 @@ MAVSDK_GCS_SYSID = 245
 """The sysid MAVSDK's ground-station configuration sends heartbeats as."""
 
 
-async def preflight(swarm: Swarm, start_tolerance_m: float = 2.0, max_guid_timeout_s: float = 3.0) -> Preflight:
+DISTANCE_TO_START = "distance to start"
+"""The preflight check a drone fails when it is not at its mission start (``fly`` names the flags that fix it)."""
+
+
+async def preflight(swarm: Swarm, start_tolerance_m: float = 2.0, max_guid_timeout_s: float = 3.0,
+                    *, return_to_start: bool = False) -> Preflight:
     """Per drone: connected, armable, GPS fix, battery, distance to its mission start, and the parameters
-    swarmctl relies on (GUID_TIMEOUT, fence, GCS failsafe), reading either parameter family (4.5 or 4.7)."""
+    swarmctl relies on (GUID_TIMEOUT, fence, GCS failsafe), reading either parameter family (4.5 or 4.7).
+
+    With ``return_to_start`` a drone farther than ``start_tolerance_m`` from its start passes as long as it is
+    inside the geofence: the flight takes off where it is and flies it back (``Swarm.fly_to``, layered)."""
     mission = swarm.mission
     snap, _ = swarm.state()
+    outside = fence_breaches(snap.pos_m, SafetyParams.from_mission(mission))
     rows: list[CheckRow] = []
     families: list[str] = []
 
@@ -131,8 +141,14 @@ async def preflight(swarm: Swarm, start_tolerance_m: float = 2.0, max_guid_timeo
         else:
             rows.append(CheckRow(name, "battery", "not reported", "warn"))
         d = float(np.linalg.norm(snap.pos_m[i] - mission.starts_m[i]))
-        rows.append(CheckRow(name, "distance to start", f"{d:.2f} m (max {start_tolerance_m:g})",
-                             "ok" if d <= start_tolerance_m else "fail"))
+        if d <= start_tolerance_m:
+            rows.append(CheckRow(name, DISTANCE_TO_START, f"{d:.2f} m (max {start_tolerance_m:g})", "ok"))
+        elif return_to_start and not outside[i]:
+            rows.append(CheckRow(name, DISTANCE_TO_START, f"{d:.2f} m: flies back to its start first", "ok"))
+        elif return_to_start:
+            rows.append(CheckRow(name, DISTANCE_TO_START, f"{d:.2f} m, outside the geofence: cannot fly back", "fail"))
+        else:
+            rows.append(CheckRow(name, DISTANCE_TO_START, f"{d:.2f} m (max {start_tolerance_m:g})", "fail"))
         if p["MAV_SYSID"] is not None:
             fam, gcs = "4.7+", p["MAV_GCS_SYSID"]
         elif p["SYSID_THISMAV"] is not None:
@@ -369,8 +385,10 @@ class _Flight:
         swarm = self.swarm
         self.log.event(self.t(), "takeoff", f"arming and taking off to {self.mission.altitude_m:g} m")
         await swarm.takeoff()
-        self.log.event(self.t(), "transit", "flying to the starts (layered)")
-        await swarm.fly_to(np.asarray(self.mission.starts_m))
+        starts = np.asarray(self.mission.starts_m, dtype=np.float64)
+        away_m = float(np.nan_to_num(np.linalg.norm(swarm.state()[0].pos_m - starts, axis=-1), nan=math.inf).max())
+        self.log.event(self.t(), "transit", f"flying to the starts (layered), the farthest {away_m:.2f} m away")
+        await swarm.fly_to(starts)
         self.log.event(self.t(), "starts", "at the starts; policy on")
         period = float(self.mission.control_period_s)
         self.watchdog.beat()

@@ -34,6 +34,7 @@ from urllib.parse import urlparse
 
 from swarmctl.errors import MissionError, VehicleError
 from swarmctl.sim.dynamics import DynamicsParams
+from swarmctl.sitl import current
 from swarmctl.sitl.params import instance_params, write_param_file
 from swarmctl.sitl.ports import PortUse, port_problems
 from swarmctl.sitl.processes import (
@@ -99,10 +100,9 @@ def swarm_parm_path() -> Path:
 
 
 def default_run_dir(env: Mapping[str, str] | None = None) -> Path:
-    """``$XDG_STATE_HOME/swarmctl/sitl``, default ``~/.local/state/swarmctl/sitl``."""
-    env = os.environ if env is None else env
-    base = env.get("XDG_STATE_HOME") or str(Path(env.get("HOME", str(Path.home()))) / ".local" / "state")
-    return Path(base) / "swarmctl" / "sitl"
+    """``$SWARMCTL_STATE_DIR/sitl`` if set, else ``$XDG_STATE_HOME/swarmctl/sitl``, default
+    ``~/.local/state/swarmctl/sitl`` (``swarmctl.sitl.current.default_run_dir``)."""
+    return current.default_run_dir(env)
 
 
 # ---------------------------------------------------------------------------------------------- planning

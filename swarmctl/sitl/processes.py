@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from swarmctl.sitl.state import FleetState, InstanceState
+from swarmctl.sitl.state import STATE_NAME, FleetState, InstanceState
 
 TERM_GRACE_S = 5.0
 KILL_WAIT_S = 2.0
@@ -288,3 +288,67 @@ def stop_instances(
             result.stopped.append(inst)
             result.notes.append(f"{inst.label}: pid {inst.pid} stopped")
     return result
+
+
+# ---------------------------------------------------------------------------------------------- finding copters
+@dataclass(frozen=True)
+class FoundCopter:
+    """A SITL copter swarmctl started, found in ``/proc`` by its command line (``find_copters``)."""
+
+    pid: int
+    pgid: int
+    kind: Literal["surrogate", "arducopter"]
+    instance: int | None
+    run_dir: Path | None
+    """The run dir its per-instance parameter file lies in (``RUN_DIR/uav_i/swarmctl.parm``), if it says."""
+    argv: tuple[str, ...]
+
+    @property
+    def has_state(self) -> bool:
+        """Whether its run dir still holds a state file (so ``sitl-down --run-dir`` can stop it)."""
+        return self.run_dir is not None and (self.run_dir / STATE_NAME).is_file()
+
+
+def _copter_kind(argv: Sequence[str]) -> Literal["surrogate", "arducopter"] | None:
+    """``surrogate`` for ``PYTHON -m swarmctl.sitl.surrogate_copter ...``, ``arducopter`` for a binary under
+    ``PARENT_KEEPER`` (a real instance ``sitl-up`` started), else None."""
+    if len(argv) >= 3 and tuple(argv[1:3]) == ("-m", SURROGATE_MODULE):
+        return "surrogate"
+    if len(argv) > len(PARENT_KEEPER) and tuple(argv[: len(PARENT_KEEPER)]) == PARENT_KEEPER:
+        return "arducopter"
+    return None
+
+
+def _flag(argv: Sequence[str], name: str) -> str | None:
+    with_value = [argv[k + 1] for k in range(len(argv) - 1) if argv[k] == name]
+    return with_value[0] if with_value else None
+
+
+def _run_dir_of(argv: Sequence[str]) -> Path | None:
+    """``RUN_DIR`` from ``--defaults ...,RUN_DIR/uav_i/swarmctl.parm`` (``launcher.plan_fleet``'s layout)."""
+    for item in (_flag(argv, "--defaults") or "").split(","):
+        p = Path(item)
+        if p.name == "swarmctl.parm" and p.parent.name.startswith("uav_"):
+            return p.parent.parent
+    return None
+
+
+def find_copters() -> list[FoundCopter]:
+    """Every live process (of any swarm, state file or not) whose command line is a SITL copter ``sitl-up``
+    starts: a surrogate copter, or an ``arducopter`` under swarmctl's parent-keeping shell. Reads ``/proc`` only;
+    processes whose command line cannot be read (another user's, on a hardened ``/proc``) are not listed."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        pid = int(entry.name)
+        argv = proc_cmdline(pid)
+        kind = None if argv is None else _copter_kind(argv)
+        st = proc_stat(pid) if kind is not None else None
+        if argv is None or kind is None or st is None or not st.alive:
+            continue
+        instance = _flag(argv, "-I")
+        out.append(FoundCopter(pid=pid, pgid=st.pgid, kind=kind,
+                               instance=int(instance) if instance is not None and instance.isdigit() else None,
+                               run_dir=_run_dir_of(argv), argv=argv))
+    return sorted(out, key=lambda c: (str(c.run_dir), c.instance if c.instance is not None else -1, c.pid))

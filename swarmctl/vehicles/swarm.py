@@ -28,7 +28,7 @@ from swarmctl.geo import (
     vehicle_ned_to_mission,
     vehicle_vel_ned_to_mission,
 )
-from swarmctl.safety.rules import SwarmSnapshot
+from swarmctl.safety.rules import SafetyParams, SwarmSnapshot, fence_breaches
 from swarmctl.vehicles.link import VehicleClock, VehicleLink
 
 if TYPE_CHECKING:
@@ -56,47 +56,77 @@ class Endpoint:
 
 @dataclass(frozen=True, slots=True)
 class Endpoints:
-    """Every drone's endpoint, plus the vehicle-time speedup (1 for real copters) and where they came from."""
+    """Every drone's endpoint, plus the vehicle-time speedup (1 for real copters) and where they came from.
+
+    ``run_dir`` is the ``sitl-up`` run dir they were read from (None for the mission's URLs), and ``notes``
+    what the user should be told about how it was chosen (``swarmctl.sitl.current``): the run dir and why
+    (``--run-dir``, the current swarm, or the default), and a stale current-swarm record that was forgotten.
+    """
 
     drones: tuple[Endpoint, ...]
     speedup: float
     source: str
     surrogate: bool = False
+    run_dir: Path | None = None
+    notes: tuple[str, ...] = ()
 
 
-def endpoints(mission: Mission, run_dir: Path | None, *, prefer: str = "auto") -> Endpoints:
-    """Find the swarm: ``sitl-up``'s state file in ``run_dir`` (default: its default run dir), or the
-    mission's ``drones[i].connect`` URLs.
+def endpoints(
+    mission: Mission, run_dir: Path | None, *, prefer: str = "auto", mission_path: Path | str | None = None,
+) -> Endpoints:
+    """Find the swarm: ``sitl-up``'s state file in ``run_dir`` (default: the current swarm that ``sitl-up``
+    recorded, else its default run dir; ``swarmctl.sitl.current.resolve_run_dir``), or the mission's
+    ``drones[i].connect`` URLs.
 
     Args:
         prefer: ``auto`` (a state file if one exists, else the mission's URLs), ``sitl`` or ``mission``.
+        mission_path: the mission's file, for the commands the errors print.
 
     Raises:
-        MissionError: neither source gives a URL for every drone, or the fleet has another drone count.
+        VehicleError: no state file (``sitl``), or none and not every drone has a URL (``auto``): one message
+            naming where it looked and the command that starts a swarm there (exit 3, as ``sitl-status``); a
+            state file that cannot be read; or a swarm whose copters are not running any more.
+        MissionError: the fleet has another drone count than the mission, or only some drones have a URL.
     """
-    from swarmctl.sitl import launcher
+    from swarmctl.sitl import current, launcher
 
-    rd = Path(run_dir) if run_dir is not None else launcher.default_run_dir()
+    choice = current.resolve_run_dir(run_dir)
     if prefer in ("auto", "sitl"):
-        state = None
-        if prefer == "sitl" or launcher.state_path(rd).exists():
-            state = launcher.read_state(rd)  # a missing (sitl) or unreadable file is a VehicleError naming it
-        if state is not None:
+        rd = choice.path
+        notes = (*choice.notes, choice.describe())
+        if launcher.state_path(rd).exists():
+            state = launcher.read_state(rd)  # an unreadable file is a VehicleError naming it
+            gone = [c for c in launcher.check_fleet(state) if c.verdict != "ours"]
+            if gone:
+                raise VehicleError(
+                    f"the SITL swarm in {rd} ({choice.how}) is not running: " + "; ".join(c.detail for c in gone),
+                    hint=f"clear it with `swarmctl sitl-down{choice.flag()}`, then start one with `swarmctl sitl-up "
+                    f"{mission_path or 'MISSION'} --surrogate --detach{choice.flag()}`",
+                )
             if len(state.instances) != mission.n_drones:
                 raise MissionError(
                     f"the SITL fleet in {rd} has {len(state.instances)} drones but mission {mission.name!r} has "
                     f"{mission.n_drones}",
-                    hint="start the fleet from the same mission: swarmctl sitl-up MISSION --detach",
+                    hint=f"fly mission {state.mission_name!r} on it, or stop it (`swarmctl sitl-down{choice.flag()}`) "
+                    f"and start one from this mission: `swarmctl sitl-up {mission_path or 'MISSION'} --surrogate "
+                    f"--detach{choice.flag()}`",
                 )
             drones = tuple(Endpoint(i.drone_id, i.mavsdk_url) for i in sorted(state.instances, key=lambda i: i.drone_id))
-            return Endpoints(drones, float(state.speedup), f"sitl-up state in {rd}", bool(state.surrogate))
+            return Endpoints(drones, float(state.speedup), f"sitl-up state in {rd}", bool(state.surrogate), rd, notes)
+        if prefer == "sitl":
+            raise current.no_swarm_error(choice, mission=str(mission_path) if mission_path else None)
     urls = [d.connect for d in mission.drones]
     missing = [i for i, u in enumerate(urls) if not u]
-    if missing:
+    if missing and len(missing) < len(urls):
         raise MissionError(
-            f"no running SITL fleet in {rd} and drones[{missing[0]}].connect is not set in mission {mission.name!r}",
-            hint="start one with `swarmctl sitl-up MISSION --detach` (or pass its --run-dir), or give every drone a "
-            "connect: URL for real copters",
+            f"drones[{missing[0]}].connect is not set in mission {mission.name!r}, though other drones have one",
+            hint=f"give every drone a connect: URL in {mission_path or 'the mission file'}, or none to fly a SITL "
+            "swarm",
+        )
+    if missing:
+        raise current.no_swarm_error(
+            choice, mission=str(mission_path) if mission_path else None,
+            also=f", and drones[{missing[0]}].connect is not set in mission {mission.name!r} for real copters",
         )
     # `if u` drops nothing (every URL is set, checked above); it narrows `str | None` for the type checker
     return Endpoints(tuple(Endpoint(i, u) for i, u in enumerate(urls) if u), 1.0, "mission drones[i].connect")
@@ -116,6 +146,7 @@ class Swarm:
         self.num_drones = len(self.links)
         self.altitude_m = float(mission.altitude_m)
         self._guided = False
+        self._safety = SafetyParams.from_mission(mission)
 
     # ----------------------------------------------------------------------------------------- frames
     def _origin(self, i: int) -> GeoPoint:
@@ -173,6 +204,23 @@ class Swarm:
                     f"uav_{i}: telemetry {ages[i]:.2f} s old > {timeout_s:g} s during {what}; landing all",
                     hint=f"check {link.url}",
                 )
+
+    def check_fence(self, what: str) -> None:
+        """Raise ``FlightAborted`` when a drone with a known position is outside the mission's geofence: the
+        phases before the policy (takeoff, the layered transit, including the flight back to the starts from
+        where the last flight landed) end on a breach, as the control loop's monitor does."""
+        snap, _ = self.state()
+        known = np.isfinite(snap.pos_m).all(axis=-1)
+        out = fence_breaches(np.where(known[:, None], snap.pos_m, 0.0), self._safety) & known
+        if out.any():
+            i = int(np.flatnonzero(out)[0])
+            x, y = snap.pos_m[i]
+            g = self.mission.geofence
+            raise FlightAborted(
+                f"uav_{i}: at ({x:.2f}, {y:.2f}) m, outside the geofence x [{g.x_min_m:g}, {g.x_max_m:g}] "
+                f"y [{g.y_min_m:g}, {g.y_max_m:g}] during {what}; landing all",
+                hint=f"check uav_{i}'s position (`swarmctl sitl-status` on SITL) and the mission's geofence",
+            )
 
     async def _phase(self, what: str, coros: Iterable[Awaitable[Any]]) -> None:
         """``_all`` for a flight phase's commands, watched by ``check_links`` every 0.1 vehicle seconds: a drone
@@ -350,7 +398,7 @@ class Swarm:
 
     async def _wait(self, what: str, done: Callable[[], np.ndarray], timeout_s: float) -> None:
         """Poll ``done()`` (A,) bool until all True; vehicle-time timeout; aborts on a lost or stale drone
-        (``check_links``)."""
+        (``check_links``) or one outside the geofence (``check_fence``)."""
         start = self.clock.now_s()
         while True:
             ok = done()
@@ -358,6 +406,7 @@ class Swarm:
                 return
             now = self.clock.now_s()
             self.check_links(what)
+            self.check_fence(what)
             if now - start > timeout_s:
                 late = ", ".join(f"uav_{i}" for i in np.flatnonzero(~ok))
                 raise VehicleError(f"{what}: {late} not there after {timeout_s:g} s (vehicle time)")

@@ -51,11 +51,13 @@ def test_fly_missing_policy_file(tmp_path):
 
 
 def test_fly_without_a_fleet_or_urls_says_how_to_get_one(tmp_path):
-    res = runner.invoke(app, ["fly", str(REPO / "missions" / "triangle.yaml"), "--policy", "greedy",
-                              "--run-dir", str(tmp_path / "nothing")])
-    assert res.exit_code == 2
-    assert "no running SITL fleet in" in res.output and "drones[0].connect is not set" in res.output
-    assert "sitl-up" in res.output
+    # #15 problem 2: the same mistake as `sitl-status` without a swarm, so the same exit code (3), not 2.
+    mission = REPO / "missions" / "triangle.yaml"
+    res = runner.invoke(app, ["fly", str(mission), "--policy", "greedy", "--run-dir", str(tmp_path / "nothing")])
+    assert res.exit_code == 3
+    assert f"no SITL swarm is running in {tmp_path / 'nothing'} (--run-dir" in res.output
+    assert "drones[0].connect is not set" in res.output
+    assert f"`swarmctl sitl-up {mission} --surrogate --detach --run-dir {tmp_path / 'nothing'}`" in res.output
     assert "Traceback" not in res.output
 
 

@@ -21,7 +21,14 @@ from swarmctl.cli.app import app
 from swarmctl.mission import load_mission
 from swarmctl.sim.dynamics import DynamicsParams, make_stepper
 from swarmctl.sim.identify import StepRecord
-from swarmctl.sitl.launcher import FleetState, InstanceState, pid_alive, read_state, write_state
+from swarmctl.sitl.launcher import (
+    FleetState,
+    InstanceState,
+    pid_alive,
+    proc_start_ticks,
+    read_state,
+    write_state,
+)
 from swarmctl.vehicles.step_response import default_plan, write_step_log
 
 REPO = Path(__file__).resolve().parents[2]
@@ -96,12 +103,23 @@ def test_a_step_test_that_leaves_the_geofence_is_refused_before_connecting(tmp_p
 
 
 def test_without_yes_a_no_arms_nothing(tmp_path: Path) -> None:
-    # A state file for a fleet that is not there: the command must ask before it connects to anything.
-    instances = [InstanceState(i, i + 1, 999999, 999999, None, i, str(tmp_path), str(tmp_path / "log"), 1, 2,
-                               f"udpin://127.0.0.1:{40000 + i}", "x", "x", (0.0, 0.0, 0.0)) for i in range(3)]
-    write_state(tmp_path, FleetState(str(tmp_path), "surrogate", "v", 5.0, True, str(TRIANGLE), "triangle",
-                                     (0.0, 0.0, 0.0), True, 999999, 0.0, instances))
-    r = runner.invoke(app, ["sitl-identify", str(TRIANGLE), "--run-dir", str(tmp_path)], input="n\n")
+    # A state file for a fleet that runs (surrogate copters the checks verify as sitl-up's) but has no links: the
+    # command must ask before it connects to anything. (A fleet whose copters are gone is refused before that.)
+    argvs = [(sys.executable, "-m", "swarmctl.sitl.surrogate_copter", "-I", str(i), "--serial0", "none", "--serial1",
+              "none") for i in range(3)]
+    procs = [subprocess.Popen(a, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+             for a in argvs]
+    try:
+        instances = [InstanceState(i, i + 1, p.pid, p.pid, proc_start_ticks(p.pid), i, str(tmp_path),
+                                   str(tmp_path / "log"), 1, 2, f"udpin://127.0.0.1:{40000 + i}", "x", "x",
+                                   (0.0, 0.0, 0.0), a) for i, (p, a) in enumerate(zip(procs, argvs, strict=True))]
+        write_state(tmp_path, FleetState(str(tmp_path), "surrogate", "v", 5.0, True, str(TRIANGLE), "triangle",
+                                         (0.0, 0.0, 0.0), True, 999999, 0.0, tuple(instances)))
+        r = runner.invoke(app, ["sitl-identify", str(TRIANGLE), "--run-dir", str(tmp_path)], input="n\n")
+    finally:
+        for p in procs:
+            os.killpg(p.pid, signal.SIGKILL)  # its own group (start_new_session): nothing else is in it
+            p.wait()
     assert r.exit_code == 1, r.output
     assert "arm and fly 3 drones?" in r.stdout and "12 steps of 2.1 s at up to 2.5 m/s" in r.stdout
     assert "error: not confirmed: nothing armed" in r.stderr and "--yes" in r.stderr

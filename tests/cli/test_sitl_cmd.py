@@ -51,7 +51,117 @@ def test_help(cmd: str) -> None:
 def test_status_without_a_swarm_is_exit_3(tmp_path: Path) -> None:
     r = runner.invoke(app, ["sitl-status", "--run-dir", str(tmp_path)])
     assert r.exit_code == 3
-    assert f"error: no SITL swarm state in {tmp_path}" in r.stderr and "sitl-up MISSION --detach" in r.stderr
+    assert f"error: no SITL swarm is running in {tmp_path} (--run-dir: no state.json there)" in r.stderr
+    assert f"`swarmctl sitl-up MISSION --surrogate --detach --run-dir {tmp_path}`" in r.stderr
+
+
+# ------------------------------------------------------------------------------------------ the current swarm (#15, 2)
+def _plain(*args: str) -> subprocess.CompletedProcess:
+    """A swarmctl command in a subprocess with this test's state dir (``$SWARMCTL_STATE_DIR``, tests/conftest.py)."""
+    return subprocess.run([*swarmctl(), *args], capture_output=True, text=True, env=dict(os.environ), timeout=90)
+
+
+def test_no_swarm_is_one_message_and_exit_3_for_status_fly_eval_and_identify() -> None:
+    # #15 problem 2: sitl-status said exit 3, fly exit 2. Nothing recorded, nothing in the default run dir.
+    default = Path(os.environ["SWARMCTL_STATE_DIR"]) / "sitl"
+    expected = f"error: no SITL swarm is running in {default} (the default run dir; no current swarm is recorded"
+    for cmd in (["sitl-status"], ["fly", str(TRIANGLE), "--policy", "greedy", "--yes"],
+                ["eval", str(TRIANGLE), "--policy", "greedy", "--backend", "sitl"], ["sitl-identify", str(TRIANGLE), "--yes"]):
+        r = runner.invoke(app, cmd)
+        assert r.exit_code == 3, (cmd, r.output)
+        assert expected in r.stderr, (cmd, r.stderr)
+        mission = "MISSION" if cmd[0] == "sitl-status" else str(TRIANGLE)
+        assert f"start one with `swarmctl sitl-up {mission} --surrogate --detach`" in r.stderr, (cmd, r.stderr)
+        assert "Traceback" not in r.output
+
+
+def test_sitl_up_with_a_run_dir_is_the_current_swarm_for_status_fly_and_down(tmp_path: Path) -> None:
+    # #15 problem 2: `sitl-up --run-dir D` said status/down find it; plain sitl-status then exited 3 and plain
+    # sitl-down said "nothing to stop" while the copters kept running.
+    from swarmctl.mission import load_mission
+    from swarmctl.sitl.current import current_path, read_current
+    from swarmctl.vehicles.swarm import endpoints
+
+    run_dir = tmp_path / "swarm-d"
+    up = _plain("sitl-up", str(TRIANGLE), *FAST, "--detach", "--run-dir", str(run_dir), "--base-port",
+                str(free_base_port()))
+    assert up.returncode == 0, up.stderr
+    pids = [i.pid for i in read_state(run_dir).instances]
+    try:
+        assert "It is the current swarm" in up.stdout
+        rec, problem = read_current()
+        assert problem is None and rec is not None and Path(rec.run_dir) == run_dir and rec.n_drones == 3
+        st = _plain("sitl-status", "--json")
+        assert st.returncode == 0, st.stderr
+        assert json.loads(st.stdout)["run_dir"] == str(run_dir)
+        assert f"run dir: {run_dir} (the current swarm, started by sitl-up at " in st.stderr
+        eps = endpoints(load_mission(TRIANGLE), None)  # what fly, eval --backend sitl and sitl-identify call
+        assert eps.run_dir == run_dir and eps.surrogate and any(str(run_dir) in n for n in eps.notes)
+        down = _plain("sitl-down")
+        assert down.returncode == 0, down.stderr
+        assert "stopped 3 instances of triangle" in down.stdout and f"run dir: {run_dir} (the current swarm" in down.stderr
+        assert not any(pid_alive(p) for p in pids) and not current_path().exists(), "sitl-down forgets the swarm"
+        again = _plain("sitl-status")
+        assert again.returncode == 3 and "no current swarm is recorded" in again.stderr
+    finally:
+        for p in pids:
+            if pid_alive(p):
+                os.killpg(p, signal.SIGKILL)
+
+
+def test_a_stale_current_swarm_is_forgotten_with_a_note(tmp_path: Path) -> None:
+    from swarmctl.sitl.current import current_path, read_current, record_current
+
+    gone_dir = tmp_path / "stopped"
+    with victims(["true"]) as (gone,):
+        gone.wait()
+        _write_fleet(gone_dir, _record(gone.pid, pid_start_ticks=1))
+    record_current(read_state(gone_dir), detached=True)
+    # Its processes are dead: status says so and names the command that clears it; fly refuses plainly.
+    st = runner.invoke(app, ["sitl-status", "--timeout-s", "0.2"])
+    assert st.exit_code == 0, st.output
+    assert f"1 of 1 instances are not running; `swarmctl sitl-down --run-dir {gone_dir}` clears the swarm" in st.stderr
+    fly = runner.invoke(app, ["fly", str(TRIANGLE), "--policy", "greedy", "--yes"])
+    assert fly.exit_code == 3
+    assert f"error: the SITL swarm in {gone_dir} (the current swarm" in fly.stderr
+    assert f"uav_0: pid {gone.pid} had already exited" in fly.stderr and f"`swarmctl sitl-down --run-dir {gone_dir}`" in fly.stderr
+    # Its folder lost the state file (stopped behind swarmctl's back): the record is forgotten with a note.
+    state_path(gone_dir).unlink()
+    r = runner.invoke(app, ["sitl-status"])
+    assert r.exit_code == 3
+    assert f"note: the current swarm recorded by sitl-up (triangle, {gone_dir}) is gone (no state file there" in r.stderr
+    assert read_current() == (None, None) and not current_path().exists()
+    # A record that is not one swarmctl wrote is ignored, said so, and left for the next sitl-up to replace.
+    current_path().write_text("{not json")
+    r = runner.invoke(app, ["sitl-down"])
+    assert r.exit_code == 0 and f"the current-swarm record {current_path()} is not one this swarmctl wrote" in r.stderr
+
+
+def test_sitl_down_with_nothing_to_stop_names_the_swarms_running_elsewhere(tmp_path: Path) -> None:
+    run_dir, empty = tmp_path / "running", tmp_path / "empty"
+    up = _plain("sitl-up", str(TRIANGLE), *FAST, "--detach", "--run-dir", str(run_dir), "--base-port",
+                str(free_base_port()))
+    assert up.returncode == 0, up.stderr
+    state = read_state(run_dir)
+    pids = [i.pid for i in state.instances]
+    try:
+        r = runner.invoke(app, ["sitl-down", "--run-dir", str(empty)])
+        assert r.exit_code == 0, r.output
+        assert f"no SITL swarm in {empty} (--run-dir): no state.json there; nothing to stop" in r.stdout
+        assert f"in {run_dir} (pids {', '.join(map(str, pids))}): `swarmctl sitl-status --run-dir {run_dir}`, " \
+               f"`swarmctl sitl-down --run-dir {run_dir}`" in r.stdout
+        # Without its state file sitl-down cannot stop them: it prints the kill of their process groups.
+        state_path(run_dir).rename(run_dir / "state.json.aside")
+        r = runner.invoke(app, ["sitl-down", "--run-dir", str(empty)])
+        groups = " ".join(f"-{p}" for p in sorted(pids))  # each instance leads its own group
+        assert f"3 surrogate copters from {run_dir}, whose state file is gone" in r.stdout
+        assert f"`kill -TERM -- {groups}`" in r.stdout
+        (run_dir / "state.json.aside").rename(state_path(run_dir))
+        assert runner.invoke(app, ["sitl-down", "--run-dir", str(run_dir)]).exit_code == 0
+    finally:
+        for p in pids:
+            if pid_alive(p):
+                os.killpg(p, signal.SIGKILL)
 
 
 def test_down_without_a_swarm_is_a_no_op(tmp_path: Path) -> None:
@@ -82,7 +192,8 @@ def test_port_in_use_is_exit_3_naming_drone_and_port(tmp_path: Path) -> None:
 
 
 def test_detach_then_status_then_down_in_separate_processes(tmp_path: Path) -> None:
-    env = {**os.environ, "XDG_STATE_HOME": str(tmp_path / "state")}  # status and down find it without --run-dir
+    # status and down find it without --run-dir; $XDG_STATE_HOME places it ($SWARMCTL_STATE_DIR would override)
+    env = {**{k: v for k, v in os.environ.items() if k != "SWARMCTL_STATE_DIR"}, "XDG_STATE_HOME": str(tmp_path / "state")}
     base = free_base_port()
     up = subprocess.run([*swarmctl(), "sitl-up", str(TRIANGLE), *FAST, "--detach", "--base-port", str(base)],
                         capture_output=True, text=True, env=env, timeout=60)
@@ -104,7 +215,8 @@ def test_detach_then_status_then_down_in_separate_processes(tmp_path: Path) -> N
             assert inst["pid"] == pid and inst["alive"] and inst["ready"] and inst["sysid"] == inst["drone_id"] + 1
             assert inst["mode"] == "STABILIZE" and inst["armed"] is False
             assert abs(inst["pos_m"][0] - x) < 0.05 and abs(inst["pos_m"][1] - y) < 0.05
-        table = runner.invoke(app, ["sitl-status"], env={"XDG_STATE_HOME": env["XDG_STATE_HOME"]})
+        table = runner.invoke(app, ["sitl-status"], env={"XDG_STATE_HOME": env["XDG_STATE_HOME"],
+                                                          "SWARMCTL_STATE_DIR": None})
         assert table.exit_code == 0 and "uav_2" in table.stdout and "STABILIZE" in table.stdout
         down = subprocess.run([*swarmctl(), "sitl-down"], capture_output=True, text=True, env=env, timeout=60)
         assert down.returncode == 0, down.stderr

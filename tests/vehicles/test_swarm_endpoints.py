@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from swarmctl.errors import MissionError
+from swarmctl.errors import MissionError, VehicleError
 from swarmctl.mission import load_mission
 from swarmctl.vehicles.swarm import endpoints
 
@@ -25,6 +25,16 @@ def test_endpoints_from_mission_urls_when_no_fleet(tmp_path):
     assert eps.speedup == 1.0 and eps.source == "mission drones[i].connect"
 
 
-def test_endpoints_without_fleet_or_urls_is_a_mission_error(tmp_path):
-    with pytest.raises(MissionError, match=r"no running SITL fleet in .* and drones\[0\]\.connect is not set"):
+def test_endpoints_without_fleet_or_urls_is_the_no_swarm_vehicle_error(tmp_path):
+    # exit 3, as sitl-status for the same mistake (#15 problem 2; it was a MissionError, exit 2)
+    with pytest.raises(VehicleError, match=r"no SITL swarm is running in .* and drones\[0\]\.connect is not set"):
         endpoints(load_mission(REPO / "missions" / "triangle.yaml"), tmp_path)
+
+
+def test_endpoints_with_only_some_urls_is_a_mission_error(tmp_path):
+    raw = yaml.safe_load((REPO / "missions" / "triangle.yaml").read_text())
+    raw["drones"][0]["connect"] = "udpin://0.0.0.0:14541"
+    p = tmp_path / "partial.yaml"
+    p.write_text(yaml.safe_dump(raw))
+    with pytest.raises(MissionError, match=r"drones\[1\]\.connect is not set .* though other drones have one"):
+        endpoints(load_mission(p), tmp_path / "no-fleet")
