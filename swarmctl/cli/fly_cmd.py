@@ -142,10 +142,11 @@ def _preflight_hint(pre: Preflight, mission_path: Path, policy: str | None, chec
         worst_m = max(float(m.group(1)) if (m := re.match(r"([0-9.]+) m", r.value)) else 0.0 for r in away)
         wider = max(math.ceil(worst_m + 0.5), math.ceil(start_tolerance_m) + 1)
         parts.append(
-            f"{', '.join(r.drone for r in away)} {'is' if len(away) == 1 else 'are'} not at the mission start (where "
-            f"the last flight landed them?): fly them back first with `{shlex.join([*again, '--return-to-start'])}`, "
-            f"or accept where they are with `{shlex.join([*again, '--start-tolerance-m', str(wider)])}`; "
-            "flights ended with --end rtl land at their starts")
+            f"{', '.join(r.drone for r in away)} {'is not at its' if len(away) == 1 else 'are not at their'} mission "
+            f"start (where the last flight landed?): fly back to the starts first with "
+            f"`{shlex.join([*again, '--return-to-start'])}`, or accept where they are with "
+            f"`{shlex.join([*again, '--start-tolerance-m', str(wider)])}`; a flight ended with --end rtl lands "
+            "at the starts (a SITL copter's home)")
     elif away:
         parts.append(f"{', '.join(r.drone for r in away)}: outside the geofence, so not flown back; move "
                      "them inside it (on SITL: `swarmctl sitl-down`, then `swarmctl sitl-up "

@@ -144,7 +144,9 @@ def train(
     if opts.live:
         from swarmctl.vehicles.swarm import endpoints as find_endpoints
 
-        endpoints = find_endpoints(m, run_dir)
+        endpoints = find_endpoints(m, run_dir, mission_path=mission)
+        for note in endpoints.notes:
+            console.print(f"[dim]{note}[/]")
     out_dir = directory_option(out, "--out") if out is not None else default_run_dir(m.name, resume)
     tb = None
     if tensorboard is not None:
