@@ -524,7 +524,8 @@ class SitlFleet:
                 raise VehicleError(
                     f"a swarm from {self.run_dir} is still running ({len(running)} of its {len(old.instances)} "
                     "instances)",
-                    hint="stop it with `swarmctl sitl-down` (same --run-dir), or use another --run-dir",
+                    hint=f"stop it with `swarmctl sitl-down --run-dir {self.run_dir}`, or start this one in another "
+                    "--run-dir",
                 )
             remove_state(self.run_dir)
         binary_path, version, copter_defaults = None, "surrogate copter (swarmctl)", None

@@ -157,7 +157,8 @@ def read_state(run_dir: Path) -> FleetState:
     except FileNotFoundError:
         raise VehicleError(
             f"no SITL swarm state in {Path(run_dir)}",
-            hint="start one with `swarmctl sitl-up MISSION --detach` (pass the same --run-dir)",
+            hint=f"start one with `swarmctl sitl-up MISSION --surrogate --detach --run-dir {Path(run_dir)}` (drop "
+            "--surrogate for ArduPilot SITL)",
         ) from None
     except OSError as err:
         raise VehicleError(f"cannot read the SITL state file {path}: {err.strerror}", hint=hint) from None

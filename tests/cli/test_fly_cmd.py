@@ -121,7 +121,7 @@ def test_fly_dry_run_refuses_a_wrong_inner_shape_npz_exit_2_naming_the_key(tmp_p
     assert res.exit_code == 2, res.output
     assert "inner.npz: 'w1' has shape (3, 48, 32)" in res.output and "hint:" in res.output
     # refused at load, before looking for a swarm (there is none here: that error would come next)
-    assert "no running SITL fleet" not in res.output and "Traceback" not in res.output
+    assert "no SITL swarm is running" not in res.output and "Traceback" not in res.output
 
 
 def test_fly_dry_run_refuses_an_all_nan_checkpoint_exit_2(tmp_path):
@@ -131,6 +131,6 @@ def test_fly_dry_run_refuses_an_all_nan_checkpoint_exit_2(tmp_path):
     res = _no_fleet_dry_run(tmp_path, nan_pt)
     assert res.exit_code == 2, res.output
     assert "nan.pt: 'learner.actor_params' holds" in res.output and "non-finite" in res.output
-    assert "no running SITL fleet" not in res.output and "Traceback" not in res.output
+    assert "no SITL swarm is running" not in res.output and "Traceback" not in res.output
     res = _no_fleet_dry_run(tmp_path, all_nan_npz(tmp_path / "nan.npz"))
     assert res.exit_code == 2 and "nan.npz: 'w0' holds" in res.output, res.output

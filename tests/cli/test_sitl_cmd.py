@@ -65,8 +65,8 @@ def test_no_swarm_is_one_message_and_exit_3_for_status_fly_eval_and_identify() -
     # #15 problem 2: sitl-status said exit 3, fly exit 2. Nothing recorded, nothing in the default run dir.
     default = Path(os.environ["SWARMCTL_STATE_DIR"]) / "sitl"
     expected = f"error: no SITL swarm is running in {default} (the default run dir; no current swarm is recorded"
-    for cmd in (["sitl-status"], ["fly", str(TRIANGLE), "--policy", "greedy", "--yes"],
-                ["eval", str(TRIANGLE), "--policy", "greedy", "--backend", "sitl"], ["sitl-identify", str(TRIANGLE), "--yes"]):
+    for cmd in (["fly", str(TRIANGLE), "--policy", "greedy", "--yes"], ["eval", str(TRIANGLE), "--policy", "greedy",
+                "--backend", "sitl"], ["sitl-identify", str(TRIANGLE), "--yes"], ["sitl-status"]):
         r = runner.invoke(app, cmd)
         assert r.exit_code == 3, (cmd, r.output)
         assert expected in r.stderr, (cmd, r.stderr)
@@ -79,7 +79,6 @@ def test_sitl_up_with_a_run_dir_is_the_current_swarm_for_status_fly_and_down(tmp
     # #15 problem 2: `sitl-up --run-dir D` said status/down find it; plain sitl-status then exited 3 and plain
     # sitl-down said "nothing to stop" while the copters kept running.
     from swarmctl.mission import load_mission
-    from swarmctl.sitl.current import current_path, read_current
     from swarmctl.vehicles.swarm import endpoints
 
     run_dir = tmp_path / "swarm-d"
@@ -88,15 +87,17 @@ def test_sitl_up_with_a_run_dir_is_the_current_swarm_for_status_fly_and_down(tmp
     assert up.returncode == 0, up.stderr
     pids = [i.pid for i in read_state(run_dir).instances]
     try:
-        assert "It is the current swarm" in up.stdout
-        rec, problem = read_current()
-        assert problem is None and rec is not None and Path(rec.run_dir) == run_dir and rec.n_drones == 3
         st = _plain("sitl-status", "--json")
         assert st.returncode == 0, st.stderr
         assert json.loads(st.stdout)["run_dir"] == str(run_dir)
         assert f"run dir: {run_dir} (the current swarm, started by sitl-up at " in st.stderr
         eps = endpoints(load_mission(TRIANGLE), None)  # what fly, eval --backend sitl and sitl-identify call
         assert eps.run_dir == run_dir and eps.surrogate and any(str(run_dir) in n for n in eps.notes)
+        assert "It is the current swarm" in up.stdout
+        from swarmctl.sitl.current import current_path, read_current
+
+        rec, problem = read_current()
+        assert problem is None and rec is not None and Path(rec.run_dir) == run_dir and rec.n_drones == 3
         down = _plain("sitl-down")
         assert down.returncode == 0, down.stderr
         assert "stopped 3 instances of triangle" in down.stdout and f"run dir: {run_dir} (the current swarm" in down.stderr

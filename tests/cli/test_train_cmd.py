@@ -242,10 +242,12 @@ def test_backend_and_init_flags_are_checked_before_anything_starts(trained, tmp_
     r = runner.invoke(app, ["train", str(narrow), "--init", str(out), "--out", str(tmp_path / "b")])
     assert r.exit_code == 2 and f"cannot start from {out / 'final.pt'}" in r.output and "do not fit" in r.output
     assert not (tmp_path / "b").exists()
-    # sitl with a good --init but no swarm: a clear error naming where it looked, nothing written
+    # sitl with a good --init but no swarm: a clear error naming where it looked, nothing written; exit 3, as
+    # sitl-status and fly for the same mistake (#15)
     r = runner.invoke(app, ["train", str(mission), "--backend", "sitl", "--init", str(out), "--run-dir",
                             str(tmp_path / "no-swarm"), "--out", str(tmp_path / "c")])
-    assert r.exit_code == 2 and "no running SITL fleet in" in r.output and "Traceback" not in r.output
+    assert r.exit_code == 3 and f"no SITL swarm is running in {tmp_path / 'no-swarm'}" in r.output
+    assert "Traceback" not in r.output
     assert not (tmp_path / "c").exists()
 
 
