@@ -154,6 +154,8 @@ def sitl_up(
     def telemetry_warning(text: str) -> None:
         typer.echo(f"warning: telemetry: {text}", err=True)
 
+    recorded: list[bool] = []  # whether this sitl-up recorded its swarm as the current one
+
     async def main() -> FleetState | None:
         cancel_on_stop_signals(asyncio.current_task())
         live = Live(console=err_console, refresh_per_second=4, transient=False)
@@ -170,7 +172,7 @@ def sitl_up(
                 for inst in state.instances:
                     typer.echo(f"uav_{inst.drone_id}  sysid {inst.sysid}  pid {inst.pid}  {inst.mavsdk_url}  "
                                f"log {inst.log_path}")
-                _record_current(state, detach, rd)
+                recorded.append(_record_current(state, detach, rd))
                 finds = (f"It is the current swarm: `swarmctl sitl-status`, `swarmctl fly {mission} --policy POLICY` "
                          "and `swarmctl sitl-down` find it without --run-dir.")
                 if detach:
@@ -202,7 +204,7 @@ def sitl_up(
                 telemetry_warning("no heartbeat on the status link of " + ", ".join(f"uav_{i}" for i in missing)
                                   + "; published no state for them")
     finally:
-        if not detach:  # the foreground swarm is gone (stopped here, or by sitl-down): forget it
+        if any(recorded) and not detach:  # the foreground swarm is gone (stopped here, or by sitl-down): forget it
             from swarmctl.sitl.current import clear_current
 
             clear_current(rd)
@@ -211,8 +213,9 @@ def sitl_up(
             typer.echo(line, err=True)
 
 
-def _record_current(state: FleetState, detached: bool, rd: Path) -> None:
-    """Record the swarm as the current one; say so on stderr if another swarm was current and still runs."""
+def _record_current(state: FleetState, detached: bool, rd: Path) -> bool:
+    """Record the swarm as the current one (False if that failed: a warning); say so on stderr if another swarm was
+    current and still has a state file."""
     from swarmctl.sitl.current import read_current, record_current
     from swarmctl.sitl.launcher import state_path
 
@@ -222,11 +225,12 @@ def _record_current(state: FleetState, detached: bool, rd: Path) -> None:
     except OSError as err:  # the swarm runs regardless; only the shortcut is lost
         typer.echo(f"warning: could not record the current swarm ({err}); pass --run-dir {rd} to later commands",
                    err=True)
-        return
+        return False
     old = None if before is None else Path(before.run_dir)
     if old is not None and old != rd and old.is_dir() and state_path(old).exists():
         typer.echo(f"note: the swarm in {old} ({before.mission_name if before else ''}) was the current one and "
                    f"still has a state file; stop it with `swarmctl sitl-down --run-dir {old}`", err=True)
+    return True
 
 
 @reports_user_errors

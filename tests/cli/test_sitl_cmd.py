@@ -252,14 +252,19 @@ def _start_foreground(tmp_path: Path, sigint_ignored: bool = False) -> tuple[sub
 
 @pytest.mark.parametrize("sigint_ignored", [False, True], ids=["sigint-default", "sigint-inherited-ignored"])
 def test_foreground_ctrl_c_tears_everything_down(tmp_path: Path, sigint_ignored: bool) -> None:
+    from swarmctl.sitl.current import current_path, read_current
+
     proc, pids = _start_foreground(tmp_path, sigint_ignored)
     try:
         assert all(pid_alive(p) for p in pids)
         assert read_state(tmp_path).detached is False, "the state file exists in the foreground too (for fly)"
+        rec, _ = read_current()
+        assert rec is not None and Path(rec.run_dir) == tmp_path and not rec.detached, "fly finds it as current"
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=30)
         assert proc.returncode == 130 and "every instance" in err
         assert not any(pid_alive(p) for p in pids) and not state_path(tmp_path).exists()
+        assert not current_path().exists(), "the stopped foreground swarm is forgotten"
     finally:  # a failed test leaves nothing running
         if proc.poll() is None:
             proc.kill()
@@ -416,6 +421,20 @@ def test_a_run_dir_that_is_a_file_is_a_plain_error(tmp_path: Path, name: str, un
     assert (f"{path} cannot be created: {f} is not a directory" if under else f"{path} is a file, not a directory") \
         in r.stderr
     assert f.read_text() == "x" and not (tmp_path / "uav_0").exists()
+
+
+def test_a_refused_sitl_up_keeps_the_running_current_swarm(tmp_path: Path) -> None:
+    from swarmctl.sitl.current import read_current, record_current
+
+    with victims([*SURROGATE, "-I", "0", "--serial0", "none", "--serial1", "none"]) as (copter,):
+        inst = _record(copter.pid, argv=(*SURROGATE, "-I", "0", "--serial0", "none", "--serial1", "none"))
+        _write_fleet(tmp_path, inst)
+        record_current(read_state(tmp_path), detached=True)
+        r = runner.invoke(app, ["sitl-up", str(TRIANGLE), *FAST, "--run-dir", str(tmp_path)])
+        assert r.exit_code == 3 and f"a swarm from {tmp_path} is still running" in r.stderr, r.output
+        assert f"`swarmctl sitl-down --run-dir {tmp_path}`" in r.stderr
+        rec, _ = read_current()
+        assert rec is not None and Path(rec.run_dir) == tmp_path, "the running swarm is still the current one"
 
 
 def test_a_second_sitl_up_on_the_same_base_port_is_refused_and_leaks_nothing(tmp_path: Path) -> None:
