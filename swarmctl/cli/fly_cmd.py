@@ -98,8 +98,11 @@ async def _fly_async(
         render_preflight(pre, console)
         render_plan(m, swarm, pol.label, opts, console)
         if dry_run:
-            return {"outcome": "dry-run", "preflight_ok": pre.ok, "failures": [f"{r.drone} {r.check}: {r.value}"
-                                                                                for r in pre.failures()]}
+            out: dict = {"outcome": "dry-run", "preflight_ok": pre.ok,
+                         "failures": [f"{r.drone} {r.check}: {r.value}" for r in pre.failures()]}
+            if not pre.ok:
+                out["hint"] = _preflight_hint(pre, mission_path, policy, checkpoint, run_dir, back, start_tolerance_m)
+            return out
         if not pre.ok:
             from swarmctl.errors import VehicleError
 
@@ -227,6 +230,7 @@ def fly_command(
     if "result" not in out:
         typer.echo(json.dumps(out))
         if not out["preflight_ok"]:
+            typer.echo(f"preflight failed: {'; '.join(out['failures'])}\n  hint: {out['hint']}", err=True)
             raise typer.Exit(3)
         return
     report_flight(out["result"])

@@ -134,3 +134,26 @@ def test_fly_dry_run_refuses_an_all_nan_checkpoint_exit_2(tmp_path):
     assert "no SITL swarm is running" not in res.output and "Traceback" not in res.output
     res = _no_fleet_dry_run(tmp_path, all_nan_npz(tmp_path / "nan.npz"))
     assert res.exit_code == 2 and "nan.npz: 'w0' holds" in res.output, res.output
+
+
+def test_a_failed_distance_to_start_names_the_flags_that_fix_it():
+    # #15 problem 3: the hint said "fix the vehicles or parameters" to drones that had only landed elsewhere.
+    from swarmctl.cli.fly_cmd import _preflight_hint
+    from swarmctl.fly.runtime import DISTANCE_TO_START, CheckRow, Preflight
+
+    mission = Path("m.yaml")
+    away = Preflight([CheckRow("uav_0", DISTANCE_TO_START, "7.11 m (max 2)", "fail"),
+                      CheckRow("uav_1", DISTANCE_TO_START, "0.10 m (max 2)", "ok")], [])
+    hint = _preflight_hint(away, mission, "greedy", None, Path("/r"), False, 2.0)
+    assert "`swarmctl fly m.yaml --policy greedy --run-dir /r --return-to-start`" in hint
+    assert "`swarmctl fly m.yaml --policy greedy --run-dir /r --start-tolerance-m 8`" in hint and "--end rtl" in hint
+    assert "uav_0 is not at its mission start" in hint and "uav_1" not in hint
+    # Flying back was on: the drone is outside the geofence, which no flag fixes.
+    outside = Preflight([CheckRow("uav_0", DISTANCE_TO_START, "12.00 m, outside the geofence: cannot fly back",
+                                  "fail")], [])
+    hint = _preflight_hint(outside, mission, None, Path("c.pt"), None, True, 2.0)
+    assert "uav_0: outside the geofence" in hint and "--return-to-start`" not in hint
+    other = Preflight([CheckRow("uav_2", "GPS fix", "NO_FIX (0 sats)", "fail")], [])
+    assert _preflight_hint(other, mission, None, Path("c.pt"), None, True, 2.0) == (
+        "fix the vehicles or parameters (see docs/flying.md), then re-check with "
+        "`swarmctl fly m.yaml --checkpoint c.pt --dry-run`")
