@@ -264,7 +264,7 @@ def sitl_status(
     reports = asyncio.run(query_fleet(state, timeout_s=timeout_s))
     if as_json:
         typer.echo(json.dumps({
-            "run_dir": str(rd), "mission": state.mission_name, "surrogate": state.surrogate,
+            "run_dir": str(rd), "run_dir_source": choice.source, "mission": state.mission_name, "surrogate": state.surrogate,
             "version": state.version, "speedup": state.speedup, "detached": state.detached,
             "all_ready": all(r.ready and r.alive for r in reports),
             "instances": [asdict(r) for r in reports],

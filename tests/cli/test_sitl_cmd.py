@@ -89,7 +89,8 @@ def test_sitl_up_with_a_run_dir_is_the_current_swarm_for_status_fly_and_down(tmp
     try:
         st = _plain("sitl-status", "--json")
         assert st.returncode == 0, st.stderr
-        assert json.loads(st.stdout)["run_dir"] == str(run_dir)
+        report = json.loads(st.stdout)
+        assert report["run_dir"] == str(run_dir) and report["run_dir_source"] == "current"
         assert f"run dir: {run_dir} (the current swarm, started by sitl-up at " in st.stderr
         eps = endpoints(load_mission(TRIANGLE), None)  # what fly, eval --backend sitl and sitl-identify call
         assert eps.run_dir == run_dir and eps.surrogate and any(str(run_dir) in n for n in eps.notes)
