@@ -34,6 +34,7 @@ from urllib.parse import urlparse
 
 from swarmctl.errors import MissionError, VehicleError
 from swarmctl.sim.dynamics import DynamicsParams
+from swarmctl.sitl import current
 from swarmctl.sitl.params import instance_params, write_param_file
 from swarmctl.sitl.ports import PortUse, port_problems
 from swarmctl.sitl.processes import (
@@ -99,10 +100,9 @@ def swarm_parm_path() -> Path:
 
 
 def default_run_dir(env: Mapping[str, str] | None = None) -> Path:
-    """``$XDG_STATE_HOME/swarmctl/sitl``, default ``~/.local/state/swarmctl/sitl``."""
-    env = os.environ if env is None else env
-    base = env.get("XDG_STATE_HOME") or str(Path(env.get("HOME", str(Path.home()))) / ".local" / "state")
-    return Path(base) / "swarmctl" / "sitl"
+    """``$SWARMCTL_STATE_DIR/sitl`` if set, else ``$XDG_STATE_HOME/swarmctl/sitl``, default
+    ``~/.local/state/swarmctl/sitl`` (``swarmctl.sitl.current.default_run_dir``)."""
+    return current.default_run_dir(env)
 
 
 # ---------------------------------------------------------------------------------------------- planning
@@ -524,7 +524,8 @@ class SitlFleet:
                 raise VehicleError(
                     f"a swarm from {self.run_dir} is still running ({len(running)} of its {len(old.instances)} "
                     "instances)",
-                    hint="stop it with `swarmctl sitl-down` (same --run-dir), or use another --run-dir",
+                    hint=f"stop it with `swarmctl sitl-down --run-dir {self.run_dir}`, or start this one in another "
+                    "--run-dir",
                 )
             remove_state(self.run_dir)
         binary_path, version, copter_defaults = None, "surrogate copter (swarmctl)", None

@@ -51,11 +51,13 @@ def test_fly_missing_policy_file(tmp_path):
 
 
 def test_fly_without_a_fleet_or_urls_says_how_to_get_one(tmp_path):
-    res = runner.invoke(app, ["fly", str(REPO / "missions" / "triangle.yaml"), "--policy", "greedy",
-                              "--run-dir", str(tmp_path / "nothing")])
-    assert res.exit_code == 2
-    assert "no running SITL fleet in" in res.output and "drones[0].connect is not set" in res.output
-    assert "sitl-up" in res.output
+    # #15 problem 2: the same mistake as `sitl-status` without a swarm, so the same exit code (3), not 2.
+    mission = REPO / "missions" / "triangle.yaml"
+    res = runner.invoke(app, ["fly", str(mission), "--policy", "greedy", "--run-dir", str(tmp_path / "nothing")])
+    assert res.exit_code == 3
+    assert f"no SITL swarm is running in {tmp_path / 'nothing'} (--run-dir" in res.output
+    assert "drones[0].connect is not set" in res.output
+    assert f"`swarmctl sitl-up {mission} --surrogate --detach --run-dir {tmp_path / 'nothing'}`" in res.output
     assert "Traceback" not in res.output
 
 
@@ -119,7 +121,7 @@ def test_fly_dry_run_refuses_a_wrong_inner_shape_npz_exit_2_naming_the_key(tmp_p
     assert res.exit_code == 2, res.output
     assert "inner.npz: 'w1' has shape (3, 48, 32)" in res.output and "hint:" in res.output
     # refused at load, before looking for a swarm (there is none here: that error would come next)
-    assert "no running SITL fleet" not in res.output and "Traceback" not in res.output
+    assert "no SITL swarm is running" not in res.output and "Traceback" not in res.output
 
 
 def test_fly_dry_run_refuses_an_all_nan_checkpoint_exit_2(tmp_path):
@@ -129,6 +131,29 @@ def test_fly_dry_run_refuses_an_all_nan_checkpoint_exit_2(tmp_path):
     res = _no_fleet_dry_run(tmp_path, nan_pt)
     assert res.exit_code == 2, res.output
     assert "nan.pt: 'learner.actor_params' holds" in res.output and "non-finite" in res.output
-    assert "no running SITL fleet" not in res.output and "Traceback" not in res.output
+    assert "no SITL swarm is running" not in res.output and "Traceback" not in res.output
     res = _no_fleet_dry_run(tmp_path, all_nan_npz(tmp_path / "nan.npz"))
     assert res.exit_code == 2 and "nan.npz: 'w0' holds" in res.output, res.output
+
+
+def test_a_failed_distance_to_start_names_the_flags_that_fix_it():
+    # #15 problem 3: the hint said "fix the vehicles or parameters" to drones that had only landed elsewhere.
+    from swarmctl.cli.fly_cmd import _preflight_hint
+    from swarmctl.fly.runtime import DISTANCE_TO_START, CheckRow, Preflight
+
+    mission = Path("m.yaml")
+    away = Preflight([CheckRow("uav_0", DISTANCE_TO_START, "7.11 m (max 2)", "fail"),
+                      CheckRow("uav_1", DISTANCE_TO_START, "0.10 m (max 2)", "ok")], [])
+    hint = _preflight_hint(away, mission, "greedy", None, Path("/r"), False, 2.0)
+    assert "`swarmctl fly m.yaml --policy greedy --run-dir /r --return-to-start`" in hint
+    assert "`swarmctl fly m.yaml --policy greedy --run-dir /r --start-tolerance-m 8`" in hint and "--end rtl" in hint
+    assert "uav_0 is not at its mission start" in hint and "uav_1" not in hint
+    # Flying back was on: the drone is outside the geofence, which no flag fixes.
+    outside = Preflight([CheckRow("uav_0", DISTANCE_TO_START, "12.00 m, outside the geofence: cannot fly back",
+                                  "fail")], [])
+    hint = _preflight_hint(outside, mission, None, Path("c.pt"), None, True, 2.0)
+    assert "uav_0: outside the geofence" in hint and "--return-to-start`" not in hint
+    other = Preflight([CheckRow("uav_2", "GPS fix", "NO_FIX (0 sats)", "fail")], [])
+    assert _preflight_hint(other, mission, None, Path("c.pt"), None, True, 2.0) == (
+        "fix the vehicles or parameters (see docs/flying.md), then re-check with "
+        "`swarmctl fly m.yaml --checkpoint c.pt --dry-run`")
