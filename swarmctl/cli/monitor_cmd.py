@@ -43,38 +43,56 @@ def render_view(view: SwarmView, now_unix_s: float, connection: str) -> Any:
 
 
 def _mission_items(name: str, view: MissionView, now_unix_s: float) -> list[Any]:
-    """One mission's drone table, then a line each for the swarm status, training and the last command."""
+    """One mission's drone table, then a line each for the swarm status, training and the last command.
+
+    Nothing stale is shown as current: a drone state older than ``STALE_AFTER_S`` has its age marked STALE and
+    its armed state shown as ``?`` (the vehicle may have disarmed since), and so has an old swarm status.
+    """
     from rich.table import Table
     from rich.text import Text
+
+    from swarmctl.telemetry.watch import armed_now, is_stale, message_age_s
 
     st = view.status or {}
     title = f"{name}: {st.get('state', '?')}"
     if st:
         title += f" ({st.get('role', '?')}, {st.get('reason', '?')})"
+    if view.swarm is not None:
+        title += f"  phase {view.phase or '-'}  step {'-' if view.step is None else view.step}"
+        if view.flight_id:
+            title += f"  flight {view.flight_id}"
     table = Table(title=title, title_justify="left", expand=False)
     for col in ("drone", "pos_m", "vel_m_s", "mode", "armed", "battery %", "link age s", "msg age s"):
         table.add_column(col, justify="left" if col == "mode" else "right")
     yes_no: dict[bool | None, str] = {True: "yes", False: "no"}
     for drone_id, d in sorted(view.drones.items()):
+        stale = is_stale(d, now_unix_s)
+        armed = armed_now(d, now_unix_s)
+        armed_text = "?" if stale and isinstance(d.get("armed"), bool) else yes_no.get(armed, "-")
+        age = _num(message_age_s(d, now_unix_s), 1)
         table.add_row(
             f"uav_{drone_id}",
             _vec(d.get("pos_m")),
             _vec(d.get("vel_m_s")),
             str(d.get("mode") or "-"),
-            yes_no.get(d.get("armed"), "-"),
+            armed_text,
             _num(d.get("battery"), 0),
             _num(d.get("link_age_s"), 2),
-            _num(_age(d, now_unix_s), 1),
+            f"{age} STALE" if stale else age,
+            style="dim" if stale else None,
         )
     items: list[Any] = [table]
     if view.swarm:
         s = view.swarm
-        items.append(
-            Text(
-                f"  swarm: formation error {_num(s.get('formation_error_m'), 2)} m, "
-                f"min separation {_num(s.get('min_separation_m'), 2)} m, verdict {_verdict(s.get('verdict'))}"
-            )
-        )
+        line = (f"  swarm: formation error {_num(s.get('formation_error_m'), 2)} m, "
+                f"min separation {_num(s.get('min_separation_m'), 2)} m, verdict {_verdict(s.get('verdict'))}")
+        if is_stale(s, now_unix_s):
+            line += f" (STALE, {_num(message_age_s(s, now_unix_s), 1)} s old)"
+        items.append(Text(line, style="dim" if is_stale(s, now_unix_s) else ""))
+    elif view.drones:
+        items.append(Text("  swarm: no status yet for this flight", style="dim"))
+    if view.trips:
+        items.append(Text("  trips: " + "; ".join(f"{t.get('monitor')}: {t.get('reason')}" for t in view.trips[-3:])))
     if view.training:
         t = view.training
         items.append(
@@ -100,11 +118,6 @@ def _verdict(v: Any) -> str:
             text += " (aborted)"
         return text + (f": {'; '.join(reasons)}" if reasons else "")
     return str(v) if v else "-"
-
-
-def _age(d: dict[str, Any], now_unix_s: float) -> float | None:
-    stamp = d.get("stamp_unix_s")
-    return now_unix_s - stamp if isinstance(stamp, int | float) else None
 
 
 def _num(x: Any, digits: int) -> str:

@@ -30,6 +30,7 @@ import math
 import signal
 import time
 import traceback
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -60,6 +61,9 @@ from swarmctl.vehicles.swarm import Swarm, rms
 if TYPE_CHECKING:
     from swarmctl.safety.rules import SwarmSnapshot, Verdict
     from swarmctl.vehicles.link import VehicleLink
+
+DISARM_WAIT_WALL_S = 5.0
+"""After landing, how long (wall seconds) a flight that publishes telemetry waits for the drones to disarm."""
 
 PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """(pos_m (A, 2), vel_m_s (A, 2)) -> normalized actions (A, 2) in [-1, 1]."""
@@ -241,6 +245,12 @@ class _Flight:
         self.watchdog = Watchdog(wd_s, self.clock.wall_s(self.params.hold_grace_s),
                                  on_stall=self._watchdog_hold, on_grace=self._watchdog_land)
         self.policy_ms: list[float] = []
+        self.flight_id = f"{datetime.now(UTC).strftime('%Y%m%dT%H%M%SZ')}-{uuid.uuid4().hex[:6]}"
+        """Published with every swarm status: a monitor drops the flight before's state when it changes."""
+        self.phase = "takeoff"
+        """takeoff, transit, control, hold, land, landed: published with every swarm status."""
+        self.step: int | None = None
+        """Control steps run so far (None before the policy starts)."""
         self._hold_broken = False
         self._hold_keys: set[tuple[str, tuple[int, ...]]] = set()
 
@@ -289,8 +299,9 @@ class _Flight:
         )
         self.result.trajectory_m.append(snap.pos_m.copy())
         self._publish_drone_states(snap, alt, ages)
+        self.phase, self.step = ("hold" if phase == "hold" else "control"), step + 1
         self.sink.swarm_status({"time_s": self.t(), "formation_error_m": err, "min_separation_m": sep,
-                                "verdict": verdict.to_json()})
+                                "verdict": verdict.to_json(), **self._flight_fields()})
         self.result.final_rms_error_m = err
         return float(dist.max()) if dist.size else math.inf
 
@@ -302,14 +313,46 @@ class _Flight:
                                       "armed": ls.armed if ls.connected else None, "battery": ls.battery_percent,
                                       "link_age_s": ages[i]})
 
+    def _flight_fields(self) -> dict[str, Any]:
+        return {"phase": self.phase, "step": self.step, "flight_id": self.flight_id}
+
     async def publish_states(self) -> None:
         """Drone states through the whole flight (takeoff, transit, landing too), at the mission's telemetry rate;
-        the sink rate-limits them together with the control loop's own."""
+        the sink rate-limits them together with the control loop's own. Outside the control loop (which
+        publishes its own, with the monitor's verdict) a swarm status too, so a monitor sees the phase."""
         period_s = 1.0 / float(self.mission.telemetry.rate_hz)
         while True:
             await asyncio.sleep(period_s)
             snap, alt = self.swarm.state()
             self._publish_drone_states(snap, alt, self.clock.now_s() - snap.stamp_s)
+            if self.phase not in ("control", "hold"):
+                self._publish_phase_status(snap)
+
+    def _publish_phase_status(self, snap: SwarmSnapshot) -> None:
+        """A swarm status outside the control loop: where the drones are, no verdict (no monitor is deciding)."""
+        self.sink.swarm_status({
+            "time_s": self.t(), "formation_error_m": rms(np.linalg.norm(snap.pos_m - self.targets, axis=-1)),
+            "min_separation_m": min_separation_m(snap.pos_m), "verdict": None, **self._flight_fields(),
+        })
+
+    def _enter(self, phase: str) -> None:
+        """Enter a phase outside the control loop, and say so at once (the sink's rate limit permitting)."""
+        self.phase = phase
+        with contextlib.suppress(Exception):  # runs in landing too, which must never raise
+            self._publish_phase_status(self.swarm.state()[0])
+
+    async def wait_disarmed(self, timeout_wall_s: float) -> None:
+        """After landing: give the drones ``timeout_wall_s`` to disarm (ArduCopter does once LAND is complete)
+        while the state pump keeps publishing, then one telemetry period more, so the last state a monitor
+        gets says what the vehicle says now, not 'armed' from the moment it touched down."""
+        period_s = 1.0 / float(self.mission.telemetry.rate_hz)
+        deadline = time.monotonic() + timeout_wall_s
+        while time.monotonic() < deadline:
+            links = [link.snapshot() for link in self.swarm.links]
+            if not any(s.armed and s.connected for s in links):
+                break
+            await asyncio.sleep(min(period_s, 0.1))
+        await asyncio.sleep(2.0 * period_s)
 
     async def _apply(self, verdict: Verdict) -> None:
         if verdict.action == Action.FLY:
@@ -367,10 +410,13 @@ class _Flight:
     async def control(self) -> None:
         """Take off, fly to the starts, run the policy until the formation is reached, hold."""
         swarm = self.swarm
+        self._enter("takeoff")
         self.log.event(self.t(), "takeoff", f"arming and taking off to {self.mission.altitude_m:g} m")
         await swarm.takeoff()
+        self._enter("transit")
         self.log.event(self.t(), "transit", "flying to the starts (layered)")
         await swarm.fly_to(np.asarray(self.mission.starts_m))
+        self.phase, self.step = "control", 0
         self.log.event(self.t(), "starts", "at the starts; policy on")
         period = float(self.mission.control_period_s)
         self.watchdog.beat()
@@ -441,6 +487,7 @@ class _Flight:
                 self.log.event(self.t(), "formed", f"every drone within {self.threshold_m:g} m of its target; "
                                f"holding that position {self.opts.hold_s:g} s")
                 held_since = self.clock.now_s()
+                self.phase = "hold"
                 await swarm.hold_at(np.nan_to_num(snap.pos_m))
             if holding and held_since is not None and self.clock.now_s() - held_since >= self.opts.hold_s:
                 self.result.outcome = "formed"
@@ -463,6 +510,7 @@ class _Flight:
         """Land (or RTL) every drone and wait for them (runs in ``finally``; never raises)."""
         self.watchdog.disarm()
         swarm = self.swarm
+        self._enter("land")
         what = "rtl" if self.opts.end == "rtl" else "land"
         self.log.event(self.t(), what, f"{what} all")
         try:
@@ -479,6 +527,7 @@ class _Flight:
             landed = swarm.landed()
         self.result.landed_per_drone = [bool(x) for x in landed]
         self.result.landed = bool(np.all(landed))
+        self._enter("landed")
         self.log.event(self.t(), "landed", f"landed: {self.result.landed_per_drone}")
         lost = [i for i, ok in enumerate(landed) if not ok]
         if lost:
@@ -520,7 +569,7 @@ async def fly(
         targets_m=m.targets_m, threshold_m=m.final_threshold_m, min_separation_m=m.safety.min_separation_m,
         control_period_s=m.control_period_s, altitude_m=m.altitude_m, policy=policy.label,
         speedup=swarm.clock.speedup, started_utc=datetime.now(UTC).isoformat(timespec="seconds"),
-        geofence=m.geofence.as_array(), **(header or {}),
+        geofence=m.geofence.as_array(), flight_id=flight.flight_id, **(header or {}),
     )
     loop = asyncio.get_running_loop()
     flight.watchdog.start()
@@ -575,6 +624,8 @@ async def fly(
         await asyncio.shield(flight.land())
         flight.watchdog.stop()
         if pump is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.shield(flight.wait_disarmed(DISARM_WAIT_WALL_S))
             pump.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await pump

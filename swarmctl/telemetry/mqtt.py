@@ -393,6 +393,9 @@ SWARM_FIELDS: dict[str, Callable[[Any], Any]] = {
     "time_s": _num,
     "formation_error_m": _num,
     "min_separation_m": _num,
+    "phase": _str,
+    "step": _int,
+    "flight_id": _str,
     "verdict": _verdict,
 }
 TRAINING_FIELDS: dict[str, Callable[[Any], Any]] = {

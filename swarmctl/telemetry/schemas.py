@@ -82,6 +82,19 @@ SWARM_STATUS_SCHEMA: dict[str, Any] = _message_schema(
             **_NUM_OR_NULL,
             "description": "Smallest pairwise distance between drones, m; null when unknown, or when there is no pair (one drone).",
         },
+        "phase": {
+            "type": ["string", "null"],
+            "description": "Where the flight is: takeoff, transit, control, hold, land, landed (null: not a flight).",
+        },
+        "step": {
+            "type": ["integer", "null"],
+            "minimum": 0,
+            "description": "Control steps run so far in this flight (null before the policy starts).",
+        },
+        "flight_id": {
+            "type": ["string", "null"],
+            "description": "One id per flight: a monitor drops what it kept of a flight when a new id appears.",
+        },
         "verdict": {
             "type": ["object", "string", "null"],
             "description": "The safety monitor's verdict: its to_json() object (action, aborted, trips), or a word.",
