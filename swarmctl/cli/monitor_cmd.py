@@ -189,8 +189,18 @@ def monitor(
     mqtt_ca: MqttCaOption = None,
     mqtt_cert: MqttCertOption = None,
     mqtt_key: MqttKeyOption = None,
+    web: Annotated[
+        bool, typer.Option("--web", help="Serve a live web map on 127.0.0.1 instead of the terminal view (docs/monitor.md).")
+    ] = False,
+    port: Annotated[int, typer.Option(help="The web map's port (0: any free one; it is printed).")] = 8765,
+    replay: Annotated[
+        Path | None,
+        typer.Option(help="Serve the web map replaying this flight log (FLIGHTLOG.jsonl from fly); no broker needed.",
+                     show_default=False),
+    ] = None,
 ) -> None:
-    """Live terminal view of running swarms (drone states, swarm status, training, commands), read from MQTT."""
+    """Live terminal view of running swarms (drone states, swarm status, training, commands), read from MQTT;
+    with --web a live web map of one, or with --replay a flight log replayed on the same map."""
     import asyncio
 
     from rich.console import Console
@@ -198,6 +208,13 @@ def monitor(
     check_number("--duration", duration_s, ge=0, le=MAX_MONITOR_S)
     if plain and duration_s <= 0:
         raise MissionError("--plain needs --duration", hint="e.g. --plain --duration 5")
+    if web or replay is not None:
+        check_number("--port", port, ge=0, le=65535)
+        if plain:
+            raise MissionError("--plain is the terminal view's; --web and --replay serve a page",
+                               hint="drop --plain, or drop --web/--replay")
+        _serve_web(mqtt, mission, duration_s, port, replay, mqtt_ca, mqtt_cert, mqtt_key)
+        return
     cfg = _require_config(mqtt, mqtt_ca, mqtt_cert, mqtt_key)
     try:
         view = asyncio.run(_monitor(cfg, _mission_name(mission), duration_s, live=not plain))
@@ -205,6 +222,34 @@ def monitor(
         return
     if plain:
         Console(width=120).print(render_view(view, time.time(), f"snapshot from {cfg.redacted_url()}"))
+
+
+def _serve_web(mqtt: str | None, mission: str | None, duration_s: float, port: int, replay: Path | None,
+               ca: Path | None, cert: Path | None, key: Path | None) -> None:
+    """``monitor --web`` / ``--replay``: serve the page until --duration or Ctrl-C, printing its URL."""
+    import asyncio
+
+    from swarmctl.telemetry.web.run import mission_map_info, serve_live, serve_replay
+
+    def ready(server: Any) -> None:
+        what = f"replaying {replay}" if replay is not None else "live"
+        typer.echo(f"web map ({what}): {server.url}  (Ctrl-C stops)", err=True)
+
+    try:
+        if replay is not None:
+            asyncio.run(serve_replay(replay, port=port, duration_s=duration_s, on_ready=ready))
+            return
+        cfg = _require_config(mqtt, ca, cert, key)
+        loaded = None
+        if mission is not None and Path(mission).suffix in (".yaml", ".yml"):
+            from swarmctl.mission import load_mission
+
+            loaded = load_mission(Path(mission))
+        name = loaded.name if loaded is not None else mission
+        asyncio.run(serve_live(cfg, name, mission_map_info(loaded, name), port=port, duration_s=duration_s,
+                               on_ready=ready))
+    except KeyboardInterrupt:
+        return
 
 
 @reports_user_errors
