@@ -189,7 +189,7 @@ function setupCommands() {
   const c = S.config;
   if (!c.commands) { $('cmd-why').textContent = c.mode === 'live' ? 'View only: start the monitor with --mission to send commands.' : 'View only (replay).'; return; }
   if (!(window.crypto && window.crypto.subtle)) {
-    $('cmd-why').textContent = 'View only: signing needs a secure context (open the page as http://127.0.0.1:PORT, e.g. through ssh -L).';
+    $('cmd-why').textContent = 'View only: signing needs a secure context: open the page on 127.0.0.1 (from elsewhere through ssh -L).';
     return;
   }
   $('cmd-why').textContent = 'View only until unlocked with the command secret.';
