@@ -46,7 +46,8 @@ def _mission_items(name: str, view: MissionView, now_unix_s: float) -> list[Any]
     """One mission's drone table, then a line each for the swarm status, training and the last command.
 
     Nothing stale is shown as current: a drone state older than ``STALE_AFTER_S`` has its age marked STALE and
-    its armed state shown as ``?`` (the vehicle may have disarmed since), and so has an old swarm status.
+    its last armed state marked ``(stale)`` (the vehicle may have disarmed since), and an old swarm status says
+    how old it is.
     """
     from rich.table import Table
     from rich.text import Text
@@ -68,7 +69,8 @@ def _mission_items(name: str, view: MissionView, now_unix_s: float) -> list[Any]
     for drone_id, d in sorted(view.drones.items()):
         stale = is_stale(d, now_unix_s)
         armed = armed_now(d, now_unix_s)
-        armed_text = "?" if stale and isinstance(d.get("armed"), bool) else yes_no.get(armed, "-")
+        last = d.get("armed")
+        armed_text = f"{yes_no[last]} (stale)" if stale and isinstance(last, bool) else yes_no.get(armed, "-")
         age = _num(message_age_s(d, now_unix_s), 1)
         table.add_row(
             f"uav_{drone_id}",

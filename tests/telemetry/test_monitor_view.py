@@ -96,7 +96,7 @@ def test_after_landing_the_monitor_shows_disarmed_not_the_touchdown_armed_state(
     # uav_1's last word came after it disarmed.
     _feed(view, "drone/1/state", _drone(1, NOW - 0.2, armed=False, mode="LAND"))
     screen = _screen(view)
-    assert _armed_cell(screen, "uav_0") == "?", screen  # stale: the vehicle may have disarmed since
+    assert _armed_cell(screen, "uav_0") == "yes (stale)", screen  # the vehicle may have disarmed since
     assert _armed_cell(screen, "uav_1") == "no", screen
 
 

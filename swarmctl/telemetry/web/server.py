@@ -7,7 +7,8 @@ Routes (all on one host and port, 127.0.0.1 by default):
 - ``GET /api/config``: what the page needs once: the mission name, targets, starts, geofence, whether signed
   commands can be forwarded, the staleness threshold, live or replay.
 - ``GET /api/events``: Server-Sent Events, one ``snapshot`` (JSON) every ``tick_s``: every drone (position,
-  velocity, mode, armed as a monitor may state it, age, stale), its trail, the swarm status with the phase and
+  velocity, mode, ``armed`` as a monitor may state it (null when stale), ``armed_last`` (the last value
+  heard), age, stale), its trail, the swarm status with the phase and
   step, the formation error and minimum separation of this flight so far, the trips, the last command's ack.
 - ``POST /api/command``: a command the page signed (HMAC in the browser, WebCrypto); the server checks its
   shape and mission, publishes it on ``.../cmd`` and answers with the vehicle's acknowledgement. It never
@@ -110,6 +111,7 @@ def snapshot(view: SwarmView, mission: str | None, now_unix_s: float, *, connect
             "vel_m_s": _round(d.get("vel_m_s")),
             "mode": d.get("mode"),
             "armed": armed_now(d, now_unix_s, stale_after_s),
+            "armed_last": d.get("armed") if isinstance(d.get("armed"), bool) else None,
             "battery": d.get("battery"),
             "age_s": None if age is None else round(age, 2),
             "stale": is_stale(d, now_unix_s, stale_after_s),

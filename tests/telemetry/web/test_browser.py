@@ -235,3 +235,18 @@ def test_replay_draws_a_flight_log(chrome: Any, tmp_path: Path) -> None:
         _wait(lambda: all(d["stale"] for d in js("return window.swarmctl.drones()")), 5.0, "the drones to go stale")
     finally:
         _stop(proc)
+
+
+def test_the_page_signs_over_the_same_canonical_json_as_the_vehicle(chrome: Any) -> None:
+    """The HMAC covers ``canonical_bytes``; the page's ``canonical()`` must give the very same text, for any
+    mission or operator name (non-ASCII, astral, control characters, quotes)."""
+    from swarmctl.telemetry.commands import canonical_bytes
+    from swarmctl.telemetry.web.server import static_file
+
+    chrome.get("about:blank")
+    code = static_file("app.js").decode()
+    for mission in ["tri", "drönen-ü", "swarm 😀", 'q"uo\\te', "tab\tnew\nline\x7f\x01"]:
+        fields = {"v": 1, "kind": "hold", "mission": mission, "operator": "op.1", "issued_ms": 1_800_000_000_123,
+                  "nonce": "ab" * 16}
+        got = chrome.execute_script(code + "\n; return canonical(arguments[0]);", fields)
+        assert got.encode() == canonical_bytes(fields), mission

@@ -169,7 +169,7 @@ function panels() {
   }
   const body = $('drones').tBodies[0];
   const rows = (s.drones || []).map((d) => '<tr data-drone="' + d.id + '" class="' + (d.stale ? 'stale' : 'fresh') + '"><td>uav_' +
-    d.id + '</td><td>' + esc(d.mode || '-') + '</td><td>' + (d.armed === true ? 'yes' : d.armed === false ? 'no' : '?') +
+    d.id + '</td><td>' + esc(d.mode || '-') + '</td><td>' + armedText(d) +
     '</td><td>' + num(d.age_s, 1) + '</td><td>' + (d.stale ? 'STALE' : 'ok') + '</td></tr>');
   body.innerHTML = rows.join('');
   const trips = s.trips || [];
@@ -178,6 +178,12 @@ function panels() {
   if (s.last_ack) {
     $('cmd-result').textContent = 'last ack: ' + s.last_ack.kind + ' ' + (s.last_ack.accepted ? 'accepted' : 'REJECTED (' + s.last_ack.reason + ')');
   }
+}
+
+// A fresh armed state as it is; a stale one as the last value heard, marked: the vehicle may have changed since.
+function armedText(d) {
+  const yn = (v) => (v === true ? 'yes' : v === false ? 'no' : '-');
+  return d.stale ? (d.armed_last === null || d.armed_last === undefined ? '-' : yn(d.armed_last) + ' (stale)') : yn(d.armed);
 }
 
 function esc(t) { return t.replace(/[&<>"']/g, (ch) => '&#' + ch.charCodeAt(0) + ';'); }
@@ -245,8 +251,9 @@ async function send(kind) {
 // ------------------------------------------------------------------------------------------------ for tests
 window.swarmctl = {
   ready: () => S.snap !== null,
-  drones: () => (S.snap ? S.snap.drones.map((d) => ({ id: d.id, pos_m: d.pos_m, stale: d.stale, age_s: d.age_s, armed: d.armed })) : []),
+  drones: () => (S.snap ? S.snap.drones.map((d) => ({ id: d.id, pos_m: d.pos_m, stale: d.stale, age_s: d.age_s, armed: d.armed, armed_last: d.armed_last })) : []),
   phase: () => (S.snap && S.snap.swarm ? S.snap.swarm.phase : null),
+  snapshot: () => S.snap,
   stats: () => {
     const now = performance.now(), span = 5000;
     const d = S.draws.filter((r) => r[0] > now - span), n = S.snapshots.filter((t) => t > now - span).length;
