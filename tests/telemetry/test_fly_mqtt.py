@@ -135,5 +135,9 @@ async def test_fly_with_mqtt_survives_a_broker_restart(broker: Broker, paho_subs
         s for s in states if not (s["mode"] and s["armed"] is not None and s["battery"] is not None)][:3]
     # drone states cover the whole flight, not only the control loop: the landing is seen too
     assert any(s["mode"] == "LAND" for s in states), sorted({s["mode"] for s in states})
-    hold = [b["verdict"] for _, t, b in msgs if t.endswith("/swarm") and b["verdict"]["action"] == "HOLD"]
+    swarm = [b for _, t, b in msgs if t.endswith("/swarm")]
+    # a verdict only from the control loop; takeoff, transit and landing say where the drones are, no verdict
+    assert all(isinstance(b["verdict"], dict) for b in swarm if b["phase"] in ("control", "hold"))
+    assert all(b["verdict"] is None for b in swarm if b["phase"] not in ("control", "hold"))
+    hold = [b["verdict"] for b in swarm if isinstance(b["verdict"], dict) and b["verdict"]["action"] == "HOLD"]
     assert any("operator hold" in trip["reason"] for trip in hold[0]["trips"]), hold[0]
