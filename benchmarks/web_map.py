@@ -8,7 +8,7 @@ drew per second, how long a draw took, and how many position updates per drone p
 count is "live at 5 Hz" when the page drew at least 95 % of the 5 updates per drone per second.
 
     python benchmarks/web_map.py                         # N = 10 25 50 100 200
-    python benchmarks/web_map.py --drones 50 --screenshot docs/img/monitor_web_50.png
+    python benchmarks/web_map.py --screenshot docs/img/monitor_web_50synthetic.png   # the page at 50 drones
 
 Prints one line per N and the largest N drawn live at 5 Hz; docs/monitor.md quotes its output.
 """
@@ -105,7 +105,8 @@ def main() -> None:
     ap.add_argument("--drones", type=int, nargs="+", default=[10, 25, 50, 100, 200])
     ap.add_argument("--mqtt", help="broker URL (default: a throw-away mosquitto on 127.0.0.1)")
     ap.add_argument("--warmup-s", type=float, default=3.0)
-    ap.add_argument("--screenshot", type=Path, help="save the page (at the last drone count) as this PNG")
+    ap.add_argument("--screenshot", type=Path, help="save the page, at --screenshot-at drones, as this PNG")
+    ap.add_argument("--screenshot-at", type=int, default=50)
     args = ap.parse_args()
     why = browser.missing()
     if why:
@@ -154,10 +155,10 @@ def main() -> None:
                   f"{st['draw_ms_mean'] or 0:>7.2f} {st['draw_ms_p95'] or 0:>6.2f} "
                   f"{st['updates_per_drone_per_s']:>15.2f} {100 * (c1 - c0) / (t1 - t0):>13.0f}  "
                   f"{'yes' if ok else 'NO'} ({st['drones']} drawn)")
-            if args.screenshot and n == args.drones[-1]:
+            if args.screenshot and n == args.screenshot_at:
                 args.screenshot.parent.mkdir(parents=True, exist_ok=True)
                 driver.save_screenshot(str(args.screenshot))
-                print(f"screenshot: {args.screenshot}")
+                print(f"screenshot at {n} drones: {args.screenshot}")
             pub.stop.set()
             pub.join(5)
         print(f"largest drone count drawn live at {RATE_HZ:g} Hz: {max(live) if live else 'none'}")
