@@ -147,9 +147,12 @@ def test_drones_appear_move_and_go_stale_in_the_browser(broker: Broker, chrome: 
               "uav_2 to go stale", proc)
         now = {d["id"]: d for d in js("return window.swarmctl.drones()")}
         assert not now[0]["stale"] and not now[1]["stale"] and now[2]["armed"] is None, now
-        row = chrome.find_element("css selector", 'tr[data-drone="2"]')
-        assert "stale" in row.get_attribute("class") and "STALE" in row.text
-        assert "STALE" not in chrome.find_element("css selector", 'tr[data-drone="0"]').text
+        # the table is redrawn with every snapshot: read a row's class and text in one go
+        row = 'const r = document.querySelector(`tr[data-drone="${arguments[0]}"]`); return [r.className, r.innerText];'
+        cls, text = js(row, 2)
+        assert cls == "stale" and "STALE" in text and "yes (stale)" in text, (cls, text)
+        cls, text = js(row, 0)
+        assert cls == "fresh" and "STALE" not in text, (cls, text)
         # the page fetched nothing from anywhere but this server
         origins = js("return performance.getEntriesByType('resource').map(e => new URL(e.name).origin)")
         assert set(origins) <= {url.rstrip("/")}, origins

@@ -176,7 +176,7 @@ function panels() {
   $('trips').innerHTML = trips.length ? trips.slice().reverse().map((t) => '<li>step ' + esc(String(t.step ?? '-')) + ': ' +
     esc(String(t.monitor)) + ': ' + esc(String(t.reason)) + '</li>').join('') : '<li class="dim">none</li>';
   if (s.last_ack) {
-    $('cmd-result').textContent = 'last ack: ' + s.last_ack.kind + ' ' + (s.last_ack.accepted ? 'accepted' : 'REJECTED (' + s.last_ack.reason + ')');
+    $('last-ack').textContent = 'last acknowledgement on the broker: ' + s.last_ack.kind + ' ' + (s.last_ack.accepted ? 'accepted' : 'REJECTED (' + s.last_ack.reason + ')');
   }
 }
 
