@@ -1,8 +1,11 @@
 """Reading swarms back from the broker: what ``swarmctl monitor`` shows.
 
 ``SwarmView`` keeps the newest message of every kind, per mission, from the topics under ``<prefix>/swarm/``
-(the layout of docs/mqtt.md). ``watch_swarm`` subscribes, feeds the view every message, and reconnects when
-the broker goes away after the first connection; rendering the view is the caller's business.
+(the layout of docs/mqtt.md), and the current flight's trails, plot history and trips; it drops a flight's
+state when the next flight starts. ``is_stale`` and ``armed_now`` say what a monitor may still show as
+current (docs/monitor.md). ``watch_swarm`` subscribes, feeds the view every message, and reconnects when the
+broker goes away after the first connection; rendering the view is the caller's business (the terminal
+table in ``swarmctl.cli.monitor_cmd``, the web map in ``swarmctl.telemetry.web``).
 
 aiomqtt is imported only inside ``watch_swarm``, so importing this module stays cheap.
 """
