@@ -208,10 +208,10 @@ def monitor(
     from rich.console import Console
 
     check_number("--duration", duration_s, ge=0, le=MAX_MONITOR_S)
+    check_number("--port", port, ge=0, le=65535)
     if plain and duration_s <= 0:
         raise MissionError("--plain needs --duration", hint="e.g. --plain --duration 5")
     if web or replay is not None:
-        check_number("--port", port, ge=0, le=65535)
         if plain:
             raise MissionError("--plain is the terminal view's; --web and --replay serve a page",
                                hint="drop --plain, or drop --web/--replay")
