@@ -43,38 +43,58 @@ def render_view(view: SwarmView, now_unix_s: float, connection: str) -> Any:
 
 
 def _mission_items(name: str, view: MissionView, now_unix_s: float) -> list[Any]:
-    """One mission's drone table, then a line each for the swarm status, training and the last command."""
+    """One mission's drone table, then a line each for the swarm status, training and the last command.
+
+    Nothing stale is shown as current: a drone state older than ``STALE_AFTER_S`` has its age marked STALE and
+    its last armed state marked ``(stale)`` (the vehicle may have disarmed since), and an old swarm status says
+    how old it is.
+    """
     from rich.table import Table
     from rich.text import Text
+
+    from swarmctl.telemetry.watch import armed_now, is_stale, message_age_s
 
     st = view.status or {}
     title = f"{name}: {st.get('state', '?')}"
     if st:
         title += f" ({st.get('role', '?')}, {st.get('reason', '?')})"
+    if view.swarm is not None:
+        title += f"  phase {view.phase or '-'}  step {'-' if view.step is None else view.step}"
+        if view.flight_id:
+            title += f"  flight {view.flight_id}"
     table = Table(title=title, title_justify="left", expand=False)
     for col in ("drone", "pos_m", "vel_m_s", "mode", "armed", "battery %", "link age s", "msg age s"):
         table.add_column(col, justify="left" if col == "mode" else "right")
     yes_no: dict[bool | None, str] = {True: "yes", False: "no"}
     for drone_id, d in sorted(view.drones.items()):
+        stale = is_stale(d, now_unix_s)
+        armed = armed_now(d, now_unix_s)
+        last = d.get("armed")
+        armed_text = f"{yes_no[last]} (stale)" if stale and isinstance(last, bool) else yes_no.get(armed, "-")
+        age = _num(message_age_s(d, now_unix_s), 1)
         table.add_row(
             f"uav_{drone_id}",
             _vec(d.get("pos_m")),
             _vec(d.get("vel_m_s")),
             str(d.get("mode") or "-"),
-            yes_no.get(d.get("armed"), "-"),
+            armed_text,
             _num(d.get("battery"), 0),
             _num(d.get("link_age_s"), 2),
-            _num(_age(d, now_unix_s), 1),
+            f"{age} STALE" if stale else age,
+            style="dim" if stale else None,
         )
     items: list[Any] = [table]
     if view.swarm:
         s = view.swarm
-        items.append(
-            Text(
-                f"  swarm: formation error {_num(s.get('formation_error_m'), 2)} m, "
-                f"min separation {_num(s.get('min_separation_m'), 2)} m, verdict {_verdict(s.get('verdict'))}"
-            )
-        )
+        line = (f"  swarm: formation error {_num(s.get('formation_error_m'), 2)} m, "
+                f"min separation {_num(s.get('min_separation_m'), 2)} m, verdict {_verdict(s.get('verdict'))}")
+        if is_stale(s, now_unix_s):
+            line += f" (STALE, {_num(message_age_s(s, now_unix_s), 1)} s old)"
+        items.append(Text(line, style="dim" if is_stale(s, now_unix_s) else ""))
+    elif view.drones:
+        items.append(Text("  swarm: no status yet for this flight", style="dim"))
+    if view.trips:
+        items.append(Text("  trips: " + "; ".join(f"{t.get('monitor')}: {t.get('reason')}" for t in view.trips[-3:])))
     if view.training:
         t = view.training
         items.append(
@@ -100,11 +120,6 @@ def _verdict(v: Any) -> str:
             text += " (aborted)"
         return text + (f": {'; '.join(reasons)}" if reasons else "")
     return str(v) if v else "-"
-
-
-def _age(d: dict[str, Any], now_unix_s: float) -> float | None:
-    stamp = d.get("stamp_unix_s")
-    return now_unix_s - stamp if isinstance(stamp, int | float) else None
 
 
 def _num(x: Any, digits: int) -> str:
@@ -176,15 +191,32 @@ def monitor(
     mqtt_ca: MqttCaOption = None,
     mqtt_cert: MqttCertOption = None,
     mqtt_key: MqttKeyOption = None,
+    web: Annotated[
+        bool, typer.Option("--web", help="Serve a live web map on 127.0.0.1 instead of the terminal view (docs/monitor.md).")
+    ] = False,
+    port: Annotated[int, typer.Option(help="The web map's port (0: any free one; it is printed).")] = 8765,
+    replay: Annotated[
+        Path | None,
+        typer.Option(help="Serve the web map replaying this flight log (FLIGHTLOG.jsonl from fly); no broker needed.",
+                     show_default=False),
+    ] = None,
 ) -> None:
-    """Live terminal view of running swarms (drone states, swarm status, training, commands), read from MQTT."""
+    """Live terminal view of running swarms (drone states, swarm status, training, commands), read from MQTT;
+    with --web a live web map of one, or with --replay a flight log replayed on the same map."""
     import asyncio
 
     from rich.console import Console
 
     check_number("--duration", duration_s, ge=0, le=MAX_MONITOR_S)
+    check_number("--port", port, ge=0, le=65535)
     if plain and duration_s <= 0:
         raise MissionError("--plain needs --duration", hint="e.g. --plain --duration 5")
+    if web or replay is not None:
+        if plain:
+            raise MissionError("--plain is the terminal view's; --web and --replay serve a page",
+                               hint="drop --plain, or drop --web/--replay")
+        _serve_web(mqtt, mission, duration_s, port, replay, mqtt_ca, mqtt_cert, mqtt_key)
+        return
     cfg = _require_config(mqtt, mqtt_ca, mqtt_cert, mqtt_key)
     try:
         view = asyncio.run(_monitor(cfg, _mission_name(mission), duration_s, live=not plain))
@@ -192,6 +224,34 @@ def monitor(
         return
     if plain:
         Console(width=120).print(render_view(view, time.time(), f"snapshot from {cfg.redacted_url()}"))
+
+
+def _serve_web(mqtt: str | None, mission: str | None, duration_s: float, port: int, replay: Path | None,
+               ca: Path | None, cert: Path | None, key: Path | None) -> None:
+    """``monitor --web`` / ``--replay``: serve the page until --duration or Ctrl-C, printing its URL."""
+    import asyncio
+
+    from swarmctl.telemetry.web.run import mission_map_info, serve_live, serve_replay
+
+    def ready(server: Any) -> None:
+        what = f"replaying {replay}" if replay is not None else "live"
+        typer.echo(f"web map ({what}): {server.url}  (Ctrl-C stops)", err=True)
+
+    try:
+        if replay is not None:
+            asyncio.run(serve_replay(replay, port=port, duration_s=duration_s, on_ready=ready))
+            return
+        cfg = _require_config(mqtt, ca, cert, key)
+        loaded = None
+        if mission is not None and Path(mission).suffix in (".yaml", ".yml"):
+            from swarmctl.mission import load_mission
+
+            loaded = load_mission(Path(mission))
+        name = loaded.name if loaded is not None else mission
+        asyncio.run(serve_live(cfg, name, mission_map_info(loaded, name), port=port, duration_s=duration_s,
+                               on_ready=ready))
+    except KeyboardInterrupt:
+        return
 
 
 @reports_user_errors
