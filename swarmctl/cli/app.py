@@ -8,6 +8,7 @@ from __future__ import annotations
 import typer
 
 from swarmctl import __version__
+from swarmctl.cli.grammar import SwarmctlGroup, apply_grammar
 
 app = typer.Typer(
     name="swarmctl",
@@ -16,6 +17,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    cls=SwarmctlGroup,
 )
 
 
@@ -62,6 +64,7 @@ for _module in (
     monitor_cmd,
 ):
     _module.register(app)
+apply_grammar(app)  # every command, a new one too, draws its help in one grammar (docs/cli.md)
 
 
 def main() -> None:
