@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 
 from swarmctl.cli.boundary import reports_user_errors
 from swarmctl.cli.mqtt_options import MqttCaOption, MqttCertOption, MqttKeyOption, MqttUrlOption
 from swarmctl.cli.options import (
+    Backend,
     CheckpointOption,
     LiveRunDirOption,
     MissionFile,
+    SeedOption,
+    StartsOption,
     check_number,
     one_policy,
     policy_option,
@@ -24,22 +27,20 @@ def eval_cmd(
     policy: Annotated[str | None, policy_option("Required (or --checkpoint).")] = None,
     checkpoint: CheckpointOption = None,
     episodes: Annotated[int, typer.Option(min=1, help="Episodes to roll out.")] = 200,
-    starts: Annotated[
-        str, typer.Option(help="fixed (the mission's starts), jitter (+-training.start_jitter_m) or random.")
-    ] = "jitter",
+    starts: StartsOption = None,
     json_path: Annotated[Path | None, typer.Option("--json", help="Write the metrics as JSON here.")] = None,
     plot: Annotated[
         Path | None,
         typer.Option("--plot", help="Trajectory PNG of the first episode (default: next to the checkpoint)."),
     ] = None,
-    seed: Annotated[int, typer.Option(help="Seed of the start positions.")] = 0,
+    seed: SeedOption = None,
     after_formation: Annotated[
-        str,
+        Literal["hold", "policy"],
         typer.Option(help="hold: stop the drones once the formation is reached (as `swarmctl fly` does); "
                      "policy: keep flying the policy to the end of the episode."),
     ] = "hold",
     backend: Annotated[
-        str,
+        Backend,
         typer.Option(help="surrogate, or sitl: fly the episodes on a running sitl-up swarm (or real copters) "
                      "and print a sim-gap report against the surrogate."),
     ] = "surrogate",
@@ -53,20 +54,20 @@ def eval_cmd(
     overshoot.
 
     Episodes run the mission's full time limit. By default the drones hold once the formation is reached (as
-    `swarmctl fly` does); --after-formation policy keeps the policy flying them. On the deterministic surrogate,
-    --starts fixed repeats one episode; jitter is the default.
+    `swarmctl fly` does); --after-formation policy keeps the policy flying them. The starts and their seed default
+    to the mission's training.starts and training.seed + 1000, as train's final evaluation; the table prints both.
+    On the deterministic surrogate, --starts fixed repeats one episode.
 
     With --mqtt it publishes swarm status and drone states (surrogate: the first episode, sampled at the
     mission's telemetry rate; sitl: every episode, with the safety monitor's verdict), and the progress
     and result on the training topic (phase "eval"). See docs/mqtt.md.
     """
-    from rich.console import Console
-
     from swarmctl.cli.mqtt_options import open_sink_from_options, sink_summary
-    from swarmctl.cli.render import eval_table, print_notes, sim_gap_table
+    from swarmctl.cli.render import eval_table, make_console, print_notes, sim_gap_table
     from swarmctl.errors import MissionError
     from swarmctl.mission import load_mission
     from swarmctl.mission.models import MAX_EPISODES, MAX_SEED
+    from swarmctl.pipeline.episode import eval_seed, eval_starts
     from swarmctl.pipeline.evaluate import EvalOptions, evaluate_live, evaluate_surrogate
     from swarmctl.pipeline.events import fan_out, publish_events
     from swarmctl.pipeline.policy import resolve_policy
@@ -75,16 +76,16 @@ def eval_cmd(
 
     check_number("--episodes", episodes, ge=1, le=MAX_EPISODES)
     check_number("--seed", seed, ge=0, le=MAX_SEED)
-    opts = EvalOptions(episodes=episodes, starts=starts, seed=seed,
-                       after_formation=after_formation)  # type: ignore[arg-type]  # checked inside
     spec = one_policy(policy, checkpoint)
     m = load_mission(mission)
+    opts = EvalOptions(episodes=episodes, starts=eval_starts(m, starts), seed=eval_seed(m) if seed is None else seed,
+                       after_formation=after_formation)
     if backend not in ("surrogate", "sitl"):
         raise MissionError(f"--backend {backend!r} is not surrogate or sitl")
     if spec not in ("greedy", "zero"):
         setup_torch()
     pol = resolve_policy(spec, m)  # before any link opens: a bad policy never touches a vehicle
-    console = Console()
+    console = make_console()
     sink = open_sink_from_options(mqtt, mission=m, role="eval", ca=mqtt_ca, cert=mqtt_cert, key=mqtt_key)
     publish = None if isinstance(sink, NullSink) else sink
     handler = fan_out(print_notes(console), publish_events(publish) if publish is not None else None)
@@ -108,15 +109,16 @@ def eval_cmd(
         sink.close()
         if (line := sink_summary(sink)) is not None:
             typer.echo(line, err=True)
-    console.print(eval_table(result.report, f"{m.name}: {pol.label}, {episodes} episodes, {starts} starts"))
+    console.print(eval_table(result.report, f"{m.name}: {pol.label}, {episodes} episodes, {opts.starts} starts, "
+                                            f"seed {opts.seed}"))
     if json_path is not None:
         console.print(f"metrics: {result.write_json(json_path)}")
     if plot is None:
         if pol.checkpoint_path is not None:
-            plot = pol.checkpoint_path.parent / f"eval_{starts}.png"
+            plot = pol.checkpoint_path.parent / f"eval_{opts.starts}.png"
         else:
-            plot = Path(f"eval_{m.name}_{pol.kind}_{starts}.png")
-    path = result.plot(m, plot, f"{m.name}: {pol.label}, first of {episodes} episodes ({starts} starts)")
+            plot = Path(f"eval_{m.name}_{pol.kind}_{opts.starts}.png")
+    path = result.plot(m, plot, f"{m.name}: {pol.label}, first of {episodes} episodes ({opts.starts} starts)")
     console.print(f"trajectory plot: {path}")
 
 

@@ -4,13 +4,25 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 
 POLICY_SPEC_HELP = "greedy, zero, a policy .npz, a .pt checkpoint, or a run directory (its final.pt)"
 
 MissionFile = Annotated[Path, typer.Argument(help="Mission YAML file.", show_default=False)]
+
+Backend = Literal["surrogate", "sitl"]
+"""Where ``train`` and ``eval`` fly: the vectorized surrogate, or a running sitl-up swarm (or real copters)."""
+Starts = Literal["fixed", "jitter", "random"]
+"""Start modes (``swarmctl.envs.formation.sample_starts``; docs/surrogate.md)."""
+STARTS_HELP = ("fixed (the mission's starts), jitter (each +-training.start_jitter_m) or random (anywhere in the "
+               "arena); default: the mission's training.starts")
+SEED_HELP = "Seed of the start positions (default: training.seed + 1000, as train's final evaluation)"
+
+StartsOption = Annotated[Starts | None, typer.Option("--starts", help=f"Start positions: {STARTS_HELP}.",
+                                                     show_default=False)]
+SeedOption = Annotated[int | None, typer.Option("--seed", help=f"{SEED_HELP}.", show_default=False)]
 LiveRunDirOption = Annotated[
     Path | None,
     typer.Option("--run-dir", help="--backend sitl: the sitl-up run directory (default: sitl-up's)."),

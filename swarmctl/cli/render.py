@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -12,6 +13,22 @@ if TYPE_CHECKING:
     from swarmctl.learn.evaluate import EvalReport
     from swarmctl.pipeline.evaluate import SimGap
     from swarmctl.pipeline.events import Event
+
+
+PIPE_WIDTH = 400
+"""Columns a console draws into when its stream is not a terminal (a pipe, a file, a CI log), and no $COLUMNS is
+set: wide enough that no table or line is wrapped or cut off at rich's default of 80 (docs/cli.md)."""
+
+
+def make_console(*, stderr: bool = False, min_width: int = 0, **kwargs: Any) -> Console:
+    """The console a command prints with: the terminal's width on a terminal (at least ``min_width``), and
+    ``PIPE_WIDTH`` with no soft wrapping when its output goes to a pipe or file (unless $COLUMNS says otherwise)."""
+    from rich.console import Console
+
+    probe = Console(stderr=stderr)
+    if probe.is_terminal or os.environ.get("COLUMNS"):
+        return Console(stderr=stderr, width=max(min_width, probe.width), **kwargs)
+    return Console(stderr=stderr, width=PIPE_WIDTH, soft_wrap=True, **kwargs)
 
 
 def _fmt(v: float | None, unit: str = "", digits: int = 2) -> str:
@@ -27,6 +44,9 @@ def eval_table(report: EvalReport, title: str = "evaluation") -> Table:
     t.add_column("metric")
     t.add_column("value", justify="right")
     t.add_row("episodes", str(s["episodes"]))
+    ctx = report.context
+    if "starts" in ctx or "seed" in ctx:
+        t.add_row("starts (seed)", f"{ctx.get('starts', '-')} (seed {ctx.get('seed', '-')})")
     t.add_row(f"success rate (all within {report.threshold_m:g} m)", f"{100 * s['success_rate']:.1f} %")
     t.add_row("time to formation (successful)", _fmt(s["time_to_formation_s"], " s"))
     t.add_row("final formation RMS error", _fmt(s["final_rms_error_m"], " m", 3))
@@ -84,6 +104,8 @@ class TrainingView:
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
         self.console = console
+        self.live = console.is_terminal
+        """On a terminal the bars redraw in place; to a pipe each stage's bar prints once, with its stage line."""
         self.progress = Progress(
             TextColumn("[bold]{task.description}"),
             BarColumn(bar_width=24),
@@ -92,6 +114,7 @@ class TrainingView:
             TimeElapsedColumn(),
             console=console,
             transient=False,
+            disable=not self.live,
         )
         self._tasks: dict[int, Any] = {}
         self._stages: tuple[tuple[float, int], ...] = ()
@@ -131,7 +154,11 @@ class TrainingView:
             o = event.outcome
             verdict = (f"converged after {o.episodes_to_converge} episodes" if o.converged
                        else f"NOT converged within {o.episodes} episodes")
-            self.progress.update(self._task(o.index), total=o.episodes, completed=o.episodes)
+            task = self._task(o.index)
+            self.progress.update(task, total=o.episodes, completed=o.episodes)
+            self.progress.stop_task(task)
+            if not self.live:
+                out.print(self.progress.make_tasks_table([t for t in self.progress.tasks if t.id == task]))
             out.print(f"stage {o.index + 1} (d_done {o.threshold_m:g} m): {verdict}, final window success "
                       f"{100 * o.final_success_rate:.0f}%, {o.updates} updates, {o.wall_s:.1f} s -> {event.checkpoint}")
         elif isinstance(event, ev.Landed):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
@@ -10,30 +9,17 @@ import numpy as np
 import typer
 
 from swarmctl.cli.boundary import reports_user_errors
-from swarmctl.cli.options import check_number, policy_option
+from swarmctl.cli.options import MissionFile, SeedOption, StartsOption, check_number, policy_option
 from swarmctl.errors import MissionError
-
-
-class StartsName(StrEnum):
-    """Start position modes (see docs/surrogate.md)."""
-
-    fixed = "fixed"
-    jitter = "jitter"
-    random = "random"
-
-
-MissionArg = Annotated[Path, typer.Argument(help="Mission YAML file.", show_default=False)]
 
 
 @reports_user_errors
 def sim(
-    mission: MissionArg,
+    mission: MissionFile,
     policy: Annotated[str, policy_option("greedy: P-control + APF repulsion; zero: hover.")] = "greedy",
     plot: Annotated[Path | None, typer.Option(help="Write a trajectory plot here (PNG, SVG, PDF).")] = None,
-    seed: Annotated[int | None, typer.Option(help="Seed for the start positions (default: training.seed).")] = None,
-    starts: Annotated[
-        StartsName | None, typer.Option(help="Start positions (default: training.starts).")
-    ] = None,
+    seed: SeedOption = None,
+    starts: StartsOption = None,
     threshold_m: Annotated[
         float | None, typer.Option("--threshold-m", help="Success radius, m (default: the last stage's).")
     ] = None,
@@ -43,13 +29,14 @@ def sim(
 
 
 def _run(mission_path: Path, policy: str, plot: Path | None, seed: int | None,
-         starts: StartsName | None, threshold_m: float | None) -> None:
-    from rich.console import Console
+         starts: str | None, threshold_m: float | None) -> None:
     from rich.table import Table
+
+    from swarmctl.cli.render import make_console
 
     from swarmctl.mission import load_mission
     from swarmctl.mission.models import MAX_COORD_M, MAX_SEED
-    from swarmctl.pipeline.episode import run_episode
+    from swarmctl.pipeline.episode import eval_seed, eval_starts, run_episode
     from swarmctl.pipeline.policy import resolve_policy
 
     check_number("--seed", seed, ge=0, le=MAX_SEED)
@@ -63,14 +50,16 @@ def _run(mission_path: Path, policy: str, plot: Path | None, seed: int | None,
 
         setup_torch()
     pol = resolve_policy(policy, m)
-    rec = run_episode(m, pol, seed=seed, starts=starts.value if starts else None,
-                      threshold_m=threshold_m)
+    seed = eval_seed(m) if seed is None else seed
+    starts = eval_starts(m, starts)
+    rec = run_episode(m, pol, seed=seed, starts=starts, threshold_m=threshold_m)
 
-    console = Console(width=120)
+    console = make_console()
     elapsed_s = rec.steps * rec.control_period_s
-    summary = Table(title=f"{m.name}: policy {pol.label}, {m.n_drones} drones", show_header=False)
+    summary = Table(title=f"{m.name}: {pol.label}, {m.n_drones} drones", show_header=False)
     summary.add_column("key", style="bold")
     summary.add_column("value")
+    summary.add_row("starts (seed)", f"{starts} (seed {seed})")
     summary.add_row("outcome", rec.outcome)
     summary.add_row("steps", f"{rec.steps} x {rec.control_period_s:g} s = {elapsed_s:.1f} s")
     summary.add_row("time to formation", f"{elapsed_s:.1f} s" if rec.success else "not reached")

@@ -15,7 +15,15 @@ import typer
 
 from swarmctl.cli.boundary import reports_user_errors
 from swarmctl.cli.mqtt_options import MqttCaOption, MqttCertOption, MqttKeyOption, MqttUrlOption
-from swarmctl.cli.options import LiveRunDirOption, MissionFile, check_number, directory_option
+from swarmctl.cli.options import (
+    STARTS_HELP,
+    Backend,
+    LiveRunDirOption,
+    MissionFile,
+    Starts,
+    check_number,
+    directory_option,
+)
 
 
 class StopOnSignal:
@@ -69,7 +77,9 @@ def train(
         Path | None,
         typer.Option("--out", help="Run directory (default runs/<mission name>, or -2, -3... if taken)."),
     ] = None,
-    seed: Annotated[int | None, typer.Option(help="Seed (default: the mission's training.seed).")] = None,
+    seed: Annotated[int | None, typer.Option(
+        help="Seed of the run: networks, noise, training starts (default: the mission's training.seed). The final "
+             "evaluation's starts use it + 1000, as eval's default.", show_default=False)] = None,
     no_curriculum: Annotated[
         bool, typer.Option("--no-curriculum", help="Train directly at the final threshold (the paper's ablation).")
     ] = False,
@@ -78,7 +88,8 @@ def train(
         int | None, typer.Option("--episodes", min=1, help="Max episodes per stage (overrides the mission's).")
     ] = None,
     eval_episodes: Annotated[int, typer.Option(min=0, help="Episodes of the final evaluation (0: skip).")] = 200,
-    eval_starts: Annotated[str, typer.Option(help="Starts of the final evaluation: fixed, jitter or random.")] = "jitter",
+    eval_starts: Annotated[Starts | None, typer.Option(
+        help=f"Starts of the final evaluation: {STARTS_HELP}.", show_default=False)] = None,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="Write last.pt every this many episodes.")] = 100,
     warmup_episodes: Annotated[
         int | None,
@@ -91,7 +102,7 @@ def train(
                      "instead of fresh ones."),
     ] = None,
     backend: Annotated[
-        str,
+        Backend,
         typer.Option(help="surrogate: the vectorized surrogate sim. sitl: fine-tune --init's policy on a running "
                      "sitl-up swarm (or the mission's connect URLs), through the safety monitor; slow."),
     ] = "surrogate",
@@ -120,10 +131,8 @@ def train(
     ends the flight (exit 4) or a failed link (exit 3) lands all and saves last.pt. The drones land when training ends. See
     docs/training.md.
     """
-    from rich.console import Console
-
     from swarmctl.cli.mqtt_options import open_sink_from_options, sink_summary
-    from swarmctl.cli.render import TrainingView, eval_table
+    from swarmctl.cli.render import TrainingView, eval_table, make_console
     from swarmctl.mission import load_mission
     from swarmctl.mission.models import MAX_EPISODES, MAX_SEED
     from swarmctl.pipeline.events import TrainingDone, TrainingStarted, fan_out, publish_events
@@ -135,10 +144,10 @@ def train(
     check_number("--eval-episodes", eval_episodes, ge=0, le=MAX_EPISODES)
     check_number("--checkpoint-every", checkpoint_every, ge=1, le=MAX_EPISODES)
     check_number("--warmup-episodes", warmup_episodes, ge=0, le=MAX_EPISODES)
-    console = Console(stderr=False)
+    console = make_console()
     m = load_mission(mission)
     opts = TrainOptions(seed=seed, curriculum=not no_curriculum, episodes=episodes, warmup_episodes=warmup_episodes,
-                        init=init, resume=resume, backend=backend,  # type: ignore[arg-type]  # checked inside
+                        init=init, resume=resume, backend=backend,
                         checkpoint_every=checkpoint_every, eval_episodes=eval_episodes, eval_starts=eval_starts)
     endpoints = None
     if opts.live:
@@ -176,8 +185,9 @@ def train(
         if (line := sink_summary(sink)) is not None:
             typer.echo(line, err=True)
     if result.evaluation is not None:
+        ctx = result.evaluation.report.context
         console.print(eval_table(result.evaluation.report, f"final policy on the surrogate: {eval_episodes} episodes, "
-                                 f"{eval_starts} starts, success at {m.final_threshold_m:g} m"))
+                                 f"{ctx['starts']} starts, seed {ctx['seed']}, success at {m.final_threshold_m:g} m"))
         console.print(f"metrics: {out_dir / 'eval.json'}")
         console.print(f"trajectory plot: {out_dir / 'trajectory.png'}")
     curves = ", ".join(p.name for p in result.curve_paths)

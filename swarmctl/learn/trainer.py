@@ -73,8 +73,8 @@ METRIC_FIELDS = (
     "actor_loss",
     "wall_s",
 )
-"""Columns of ``metrics.csv``: one row per finished episode. ``reward`` is the episode return averaged over the
-agents; ``success_rate`` the stage's windowed rate after this episode; ``wall_s`` training time so far."""
+"""Columns of ``metrics.csv``: one row per finished episode. ``stage`` counts from 1, as the console does (the
+record's own ``stage`` is the 0-based index). ``reward`` is the episode return averaged over the agents; ``success_rate`` the stage's windowed rate after this episode; ``wall_s`` training time so far."""
 
 
 @dataclass
@@ -100,7 +100,8 @@ class EpisodeRecord:
     wall_s: float
 
     def row(self) -> list:
-        return [getattr(self, f) for f in METRIC_FIELDS]
+        """The ``metrics.csv`` row: ``stage`` written from 1, as the console counts."""
+        return [self.stage + 1 if f == "stage" else getattr(self, f) for f in METRIC_FIELDS]
 
     @classmethod
     def from_row(cls, row: dict[str, str]) -> EpisodeRecord:
@@ -109,6 +110,7 @@ class EpisodeRecord:
         for f in fields(cls):
             text = row[f.name]
             values[f.name] = (text == "True") if f.type == "bool" else int(text) if f.type == "int" else float(text)
+        values["stage"] -= 1  # the file counts from 1
         return cls(**values)
 
 

@@ -13,6 +13,22 @@ if TYPE_CHECKING:
     from swarmctl.mission import Mission
 
 
+EVAL_SEED_OFFSET = 1000
+"""An evaluation's starts are seeded ``training seed + 1000`` unless told otherwise: held out from the starts the
+policy trained on, and the same in ``sim``, ``eval``, ``train``'s final evaluation and a sweep's (docs/cli.md)."""
+
+
+def eval_seed(mission: Mission, training_seed: int | None = None) -> int:
+    """The default starts seed of an evaluation: ``training_seed`` (default: the mission's ``training.seed``)
+    + ``EVAL_SEED_OFFSET``."""
+    return int(mission.training.seed if training_seed is None else training_seed) + EVAL_SEED_OFFSET
+
+
+def eval_starts(mission: Mission, starts: str | None = None) -> str:
+    """The start mode of an evaluation: ``starts``, or the mission's ``training.starts``."""
+    return str(mission.training.starts if starts is None else starts)
+
+
 @dataclass(frozen=True)
 class SimEpisode:
     """One recorded episode of ``FormationEnv`` (it ends at success, a crash, the arena's edge or the time limit).

@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from swarmctl.errors import CheckpointError, FlightAborted, Interrupted, MissionError, VehicleError
+from swarmctl.pipeline.episode import eval_seed, eval_starts
 from swarmctl.pipeline.evaluate import EvalOptions, EvalResult, evaluate_surrogate, live_step_publisher
 from swarmctl.pipeline.events import (
     EpisodeDone,
@@ -76,7 +77,8 @@ class TrainOptions:
         backend: ``surrogate`` or ``sitl`` (fine-tune ``init`` on a live swarm; needs ``endpoints``).
         checkpoint_every: write ``last.pt`` every this many episodes.
         eval_episodes: episodes of the final evaluation on the surrogate (0: skip).
-        eval_starts: its starts (``fixed``, ``jitter``, ``random``).
+        eval_starts: its starts (``fixed``, ``jitter``, ``random``; default: the mission's ``training.starts``).
+            Its seed is the training seed + 1000 (``swarmctl.pipeline.episode.eval_seed``), as ``eval``'s default.
     """
 
     seed: int | None = None
@@ -88,7 +90,7 @@ class TrainOptions:
     backend: Backend = "surrogate"
     checkpoint_every: int = 100
     eval_episodes: int = 200
-    eval_starts: str = "jitter"
+    eval_starts: str | None = None
 
     def __post_init__(self) -> None:
         if self.backend not in ("surrogate", "sitl"):
@@ -98,7 +100,8 @@ class TrainOptions:
                 "--init and --resume exclude each other",
                 hint="--resume continues a run from its own last.pt; --init starts a new run from another run's weights",
             )
-        EvalOptions(starts=self.eval_starts)  # the same check as eval's --starts
+        if self.eval_starts is not None:
+            EvalOptions(starts=self.eval_starts)  # the same check as eval's --starts
         if self.live and self.init is None and not self.resume:
             raise MissionError(
                 "--backend sitl fine-tunes a trained policy: it needs --init CHECKPOINT",
@@ -456,11 +459,12 @@ def _final_eval(mission: Mission, pol: Any, opts: TrainOptions, seed: int, run_d
 
     resolved = ResolvedPolicy("checkpoint", f"checkpoint {final_path}", policy_controller(pol), mission, pol,
                               final_path)
-    ev = evaluate_surrogate(mission, resolved, EvalOptions(opts.eval_episodes, opts.eval_starts, seed + 1000),
+    starts = eval_starts(mission, opts.eval_starts)
+    ev = evaluate_surrogate(mission, resolved, EvalOptions(opts.eval_episodes, starts, eval_seed(mission, seed)),
                             sink=sink, on_event=on_event)
     ev.write_json(run_dir / "eval.json")
     ev.plot(mission, run_dir / "trajectory.png",
-            f"{mission.name}: maddpg, first of {opts.eval_episodes} episodes ({opts.eval_starts} starts)")
+            f"{mission.name}: maddpg, first of {opts.eval_episodes} episodes ({starts} starts)")
     return ev
 
 

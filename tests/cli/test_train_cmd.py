@@ -62,10 +62,11 @@ def test_train_smoke_writes_the_run_directory(trained) -> None:
     assert "stage 1 (d_done 3 m)" in output and "success rate" in output
     rows = list(csv.DictReader(open(out / "metrics.csv")))
     assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
-    assert {r["stage"] for r in rows} == {"0", "1"} and len(rows) <= 12
+    assert {r["stage"] for r in rows} == {"1", "2"} and len(rows) <= 12  # from 1, as the console counts
     assert rows[0]["warmup"] == "True" and rows[-1]["warmup"] == "False"
     ev = json.loads((out / "eval.json").read_text())
-    assert ev["episodes"] == 6 and ev["policy"] == "maddpg" and ev["starts"] == "jitter"
+    assert ev["episodes"] == 6 and ev["policy"] == "maddpg"
+    assert ev["starts"] == "fixed" and ev["seed"] == 1001  # the mission's training.starts; --seed 1, + 1000
 
 
 def test_eval_json_keys_and_greedy_baseline(trained, tmp_path) -> None:
@@ -234,8 +235,8 @@ def test_backend_and_init_flags_are_checked_before_anything_starts(trained, tmp_
     r = runner.invoke(app, ["train", str(mission), "--backend", "sitl", "--out", str(tmp_path / "a")])
     assert r.exit_code == 2 and "--backend sitl fine-tunes a trained policy: it needs --init" in r.output
     assert "Traceback" not in r.output and not (tmp_path / "a").exists()
-    r = runner.invoke(app, ["train", str(mission), "--backend", "gazebo"])
-    assert r.exit_code == 2 and "--backend 'gazebo' is not surrogate or sitl" in r.output
+    r = runner.invoke(app, ["train", str(mission), "--backend", "gazebo"], env={"COLUMNS": "200"})
+    assert r.exit_code == 2 and "'gazebo' is not one of 'surrogate', 'sitl'" in r.output  # a choice, parsed by typer
     r = runner.invoke(app, ["train", str(mission), "--init", str(out), "--resume", "--out", str(out)])
     assert r.exit_code == 2 and "--init and --resume exclude each other" in r.output
     narrow = _write(tmp_path, dict(TINY, training={**TINY["training"], "actor_hidden": [32, 16]}), "narrow.yaml")
@@ -259,3 +260,23 @@ def test_init_on_the_surrogate_records_where_the_weights_came_from(trained, tmp_
     assert "training tiny on the surrogate" in r.output
     ckpt = torch.load(tmp_path / "warm" / "final.pt", weights_only=True)
     assert ckpt["provenance"] == {"backend": "surrogate", "init": str(out / "final.pt")}
+
+
+def test_train_final_eval_and_default_eval_agree(tmp_path) -> None:
+    """Issue #15, problem 4: `train`'s final evaluation and `eval` with default flags use one starts rule and one
+    seed rule, so they print the same numbers for the same checkpoint, and both tables name the seed."""
+    mission = _write(tmp_path, dict(TINY, training=dict(TINY["training"], seed=3, starts="jitter")))
+    out = tmp_path / "run"
+    r = runner.invoke(app, ["train", str(mission), "--out", str(out), "--eval-episodes", "8"])
+    assert r.exit_code == 0, r.output
+    assert "jitter starts, seed 1003" in r.output.replace("\n", " ")
+    js = tmp_path / "e.json"
+    e = runner.invoke(app, ["eval", str(mission), "--policy", str(out), "--episodes", "8", "--json", str(js),
+                            "--plot", str(tmp_path / "e.png")])
+    assert e.exit_code == 0, e.output
+    assert "jitter (seed 1003)" in e.output
+    trained, evaluated = json.loads((out / "eval.json").read_text()), json.loads(js.read_text())
+    assert evaluated["seed"] == trained["seed"] == 1003 and evaluated["starts"] == trained["starts"] == "jitter"
+    for key in ("success_rate", "collisions", "near_misses", "min_separation_m", "final_rms_error_m",
+                "time_to_formation_s", "path_length_m"):
+        assert evaluated[key] == trained[key], key
