@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import typer
 
@@ -18,6 +18,9 @@ from swarmctl.errors import MissionError, SwarmctlError, VehicleError
 if TYPE_CHECKING:
     from swarmctl.telemetry.mqtt import MqttConfig
     from swarmctl.telemetry.watch import MissionView, SwarmView
+
+CommandKind = Literal["hold", "resume", "land", "rtl", "abort"]
+"""The operator commands (``swarmctl.telemetry.commands``)."""
 
 MqttRequired = Annotated[
     str | None,
@@ -162,17 +165,16 @@ async def _monitor(cfg: MqttConfig, mission: str | None, duration_s: float, live
 
 
 MAX_MONITOR_S = 7 * 86_400.0
-"""--duration: a week (0 runs until Ctrl-C)."""
+"""--duration-s: a week (0 runs until Ctrl-C)."""
 
 
 @reports_user_errors
 def monitor(
+    mission: Annotated[str | None, typer.Argument(
+        help="Only this mission: a mission file, or its name (default: every mission).", show_default=False)] = None,
     mqtt: MqttRequired = None,
-    mission: Annotated[
-        str | None, typer.Option(help="Only this mission (a name or a mission file); default: every mission.")
-    ] = None,
-    duration_s: Annotated[float, typer.Option("--duration", help="Stop after this many seconds (0: run until Ctrl-C).")] = 0.0,
-    plain: Annotated[bool, typer.Option(help="No live view: print one snapshot when --duration ends.")] = False,
+    duration_s: Annotated[float, typer.Option("--duration-s", help="Stop after this many seconds (0: run until Ctrl-C).")] = 0.0,
+    plain: Annotated[bool, typer.Option("--plain", help="No live view: print one snapshot when --duration-s ends.")] = False,
     mqtt_ca: MqttCaOption = None,
     mqtt_cert: MqttCertOption = None,
     mqtt_key: MqttKeyOption = None,
@@ -182,9 +184,9 @@ def monitor(
 
     from rich.console import Console
 
-    check_number("--duration", duration_s, ge=0, le=MAX_MONITOR_S)
+    check_number("--duration-s", duration_s, ge=0, le=MAX_MONITOR_S)
     if plain and duration_s <= 0:
-        raise MissionError("--plain needs --duration", hint="e.g. --plain --duration 5")
+        raise MissionError("--plain needs --duration-s", hint="e.g. --plain --duration-s 5")
     cfg = _require_config(mqtt, mqtt_ca, mqtt_cert, mqtt_key)
     try:
         view = asyncio.run(_monitor(cfg, _mission_name(mission), duration_s, live=not plain))
@@ -196,11 +198,11 @@ def monitor(
 
 @reports_user_errors
 def mqtt_command(
-    kind: Annotated[str, typer.Argument(help="hold, resume, land, rtl or abort.", show_default=False)],
+    mission: Annotated[str, typer.Argument(help="The mission: its file, or its name.", show_default=False)],
+    kind: Annotated[CommandKind, typer.Argument(help="The command.", show_default=False)],
     mqtt: MqttRequired = None,
-    mission: Annotated[str, typer.Option(help="Mission name, or a mission file to take the name from.")] = "",
     operator: Annotated[str, typer.Option(help="Operator name recorded in the command.")] = "operator",
-    wait_s: Annotated[float, typer.Option("--wait", help="Seconds to wait for the acknowledgement (0: don't).")] = 5.0,
+    wait_s: Annotated[float, typer.Option("--wait-s", help="Seconds to wait for the acknowledgement (0: don't).")] = 5.0,
     mqtt_ca: MqttCaOption = None,
     mqtt_cert: MqttCertOption = None,
     mqtt_key: MqttKeyOption = None,
@@ -210,10 +212,10 @@ def mqtt_command(
 
     from swarmctl.telemetry.commands import load_secret, send_command, sign_command
 
-    check_number("--wait", wait_s, ge=0, le=MAX_WAIT_S)
+    check_number("--wait-s", wait_s, ge=0, le=MAX_WAIT_S)
     name = _mission_name(mission) if mission else None
     if not name:
-        raise MissionError("--mission is required", hint="give the mission name or its file")
+        raise MissionError("no mission given", hint="swarmctl mqtt-command MISSION KIND: the mission file or its name")
     cfg = _require_config(mqtt, mqtt_ca, mqtt_cert, mqtt_key)
     secret = load_secret()
     payload = sign_command(kind, name, secret, now_s=time.time(), operator=operator)
@@ -224,7 +226,7 @@ def mqtt_command(
     elif ack is None:
         raise VehicleError(
             f"no vehicle acknowledged the command on {cfg.topics(name).ack} within {wait_s:g} s",
-            hint="is `swarmctl fly` running with --mqtt for this mission? (--wait 0 sends without waiting)",
+            hint="is `swarmctl fly` running with --mqtt for this mission? (--wait-s 0 sends without waiting)",
         )
     elif ack.get("accepted"):
         typer.echo(f"accepted: {kind} (nonce {nonce})")

@@ -89,7 +89,7 @@ FLAGS = _numeric_flags()
 def _required_args(path: list[str]) -> list[str]:
     """Values for a command's required arguments: the triangle for a mission or log file, hold for a command."""
     if path == ["mqtt-command"]:
-        return ["hold"]
+        return ["tri", "hold"]
     if path in (["sim"], ["train"], ["eval"], ["sitl-up"], ["sitl-identify"], ["fly"], ["mission", "validate"]):
         return [str(TRIANGLE)]
     return []
@@ -98,7 +98,7 @@ def _required_args(path: list[str]) -> list[str]:
 def test_the_walk_finds_the_numeric_flags() -> None:
     names = {(" ".join(p), o[-1]) for p, o, _ in FLAGS}
     for expected in (("sitl-up", "--speedup"), ("fly", "--max-steps"), ("fly", "--hold-s"), ("sim", "--threshold-m"),
-                     ("sitl-identify", "--step-s"), ("monitor", "--duration"), ("mission new", "--size-m")):
+                     ("sitl-identify", "--step-s"), ("monitor", "--duration-s"), ("mission new", "--size-m")):
         assert expected in names
     assert len(FLAGS) >= 28
 

@@ -136,19 +136,19 @@ async def test_mqtt_command_cli(broker: Broker) -> None:
     try:
         await asyncio.wait_for(listener.subscribed.wait(), 5.0)
         url = broker.url("operator")
-        ok = await asyncio.to_thread(_cli, ["mqtt-command", "hold", "--mqtt", url, "--mission", "tri"], SECRET.decode())
+        ok = await asyncio.to_thread(_cli, ["mqtt-command", "tri", "hold", "--mqtt", url], SECRET.decode())
         assert ok.exit_code == 0, ok.output
         assert "accepted: hold" in ok.output
         bad = await asyncio.to_thread(
-            _cli, ["mqtt-command", "land", "--mqtt", url, "--mission", "tri"], "some-other-secret-value"
+            _cli, ["mqtt-command", "tri", "land", "--mqtt", url], "some-other-secret-value"
         )
         assert bad.exit_code == 1 and "the vehicle side rejected land: bad-signature" in bad.output
         nobody = await asyncio.to_thread(
-            _cli, ["mqtt-command", "land", "--mqtt", url, "--mission", "nobody", "--wait", "0.5"], SECRET.decode()
+            _cli, ["mqtt-command", "nobody", "land", "--mqtt", url, "--wait-s", "0.5"], SECRET.decode()
         )
         assert nobody.exit_code == 3 and "no vehicle acknowledged" in nobody.output
         wrong_pw = await asyncio.to_thread(
-            _cli, ["mqtt-command", "land", "--mqtt", broker.url("operator", "nope"), "--mission", "tri"], SECRET.decode()
+            _cli, ["mqtt-command", "tri", "land", "--mqtt", broker.url("operator", "nope")], SECRET.decode()
         )
         assert wrong_pw.exit_code == 3 and "refused the connection" in wrong_pw.output and "nope" not in wrong_pw.output
     finally:

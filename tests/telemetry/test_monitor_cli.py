@@ -47,7 +47,7 @@ def test_monitor_shows_a_running_swarm(broker: Broker, sim_loop) -> None:
         t.start()
     try:
         assert stepping.wait(30.0), "the surrogate loop never started"
-        result = _run(["monitor", "--mqtt", broker.url("monitor"), "--duration", "1.5", "--plain"])
+        result = _run(["monitor", "--mqtt", broker.url("monitor"), "--duration-s", "1.5", "--plain"])
     finally:
         stop.set()
         for t in threads:
@@ -65,24 +65,24 @@ def test_monitor_shows_a_running_swarm(broker: Broker, sim_loop) -> None:
 
 @pytest.mark.mqtt
 def test_monitor_refused(broker: Broker) -> None:
-    result = _run(["monitor", "--mqtt", broker.url("monitor", "bad-password"), "--duration", "1", "--plain"])
+    result = _run(["monitor", "--mqtt", broker.url("monitor", "bad-password"), "--duration-s", "1", "--plain"])
     assert result.exit_code == 3
     assert "refused the connection" in result.output and "bad-password" not in result.output
 
 
 def test_monitor_user_errors() -> None:
-    assert "no broker given" in (r := _run(["monitor", "--duration", "1", "--plain"])).output and r.exit_code == 2
-    r = _run(["monitor", "--mqtt", "http://x", "--duration", "1", "--plain"])
+    assert "no broker given" in (r := _run(["monitor", "--duration-s", "1", "--plain"])).output and r.exit_code == 2
+    r = _run(["monitor", "--mqtt", "http://x", "--duration-s", "1", "--plain"])
     assert r.exit_code == 2 and "--mqtt 'http://x': the scheme must be mqtt:// or mqtts://" in r.output
     r = _run(["monitor", "--mqtt", "mqtt://127.0.0.1:1", "--plain"])
-    assert r.exit_code == 2 and "--plain needs --duration" in r.output
+    assert r.exit_code == 2 and "--plain needs --duration-s" in r.output
 
 
 def test_monitor_unreachable_broker() -> None:
     with socket.socket() as s:  # a port nothing listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    r = _run(["monitor", "--mqtt", f"mqtt://127.0.0.1:{port}", "--duration", "1", "--plain"])
+    r = _run(["monitor", "--mqtt", f"mqtt://127.0.0.1:{port}", "--duration-s", "1", "--plain"])
     assert r.exit_code == 3 and f"MQTT broker mqtt://127.0.0.1:{port}/swarmctl" in r.output
 
 
@@ -110,14 +110,18 @@ def test_swarm_view_renders_what_it_got() -> None:
 def test_mqtt_command_user_errors() -> None:
     runner = CliRunner()
     base = ["mqtt-command", "--mqtt", "mqtt://127.0.0.1:1/p"]
-    env = {"SWARMCTL_CMD_SECRET": "x" * 20, "SWARMCTL_MQTT_URL": ""}
-    r = runner.invoke(app, [*base, "explode", "--mission", "tri"], env=env)
-    assert r.exit_code == 2 and "unknown command 'explode'" in r.output and "hold, resume, land, rtl, abort" in r.output
+    env = {"SWARMCTL_CMD_SECRET": "x" * 20, "SWARMCTL_MQTT_URL": "", "COLUMNS": "200"}
+    r = runner.invoke(app, [*base, "tri", "explode"], env=env)
+    assert r.exit_code == 2 and "'explode' is not one of 'hold', 'resume', 'land', 'rtl', 'abort'" in r.output
+    r = runner.invoke(app, [*base, "tri", "hlod"], env=env)
+    assert r.exit_code == 2 and "did you mean `hold`?" in r.output
     r = runner.invoke(app, [*base, "hold"], env=env)
-    assert r.exit_code == 2 and "--mission is required" in r.output
-    r = runner.invoke(app, [*base, "hold", "--mission", "tri"], env={**env, "SWARMCTL_CMD_SECRET": ""})
+    assert r.exit_code == 2 and "Missing argument 'KIND'" in r.output  # the mission comes first, as everywhere
+    r = runner.invoke(app, [*base, "", "hold"], env=env)
+    assert r.exit_code == 2 and "no mission given" in r.output
+    r = runner.invoke(app, [*base, "tri", "hold"], env={**env, "SWARMCTL_CMD_SECRET": ""})
     assert r.exit_code == 2 and "SWARMCTL_CMD_SECRET is not set" in r.output
-    r = runner.invoke(app, [*base, "hold", "--mission", "tri", "--operator", "bad name"], env=env)
+    r = runner.invoke(app, [*base, "tri", "hold", "--operator", "bad name"], env=env)
     assert r.exit_code == 2 and "--operator 'bad name'" in r.output
 
 
@@ -144,6 +148,6 @@ def test_open_sink_warns_when_the_broker_is_not_up(capsys, monkeypatch) -> None:
 
 @pytest.mark.mqtt
 def test_monitor_live_view_runs_and_stops(broker: Broker) -> None:
-    result = _run(["monitor", "--mqtt", broker.url("monitor"), "--duration", "0.5"])
+    result = _run(["monitor", "--mqtt", broker.url("monitor"), "--duration-s", "0.5"])
     assert result.exit_code == 0, result.output
     assert "waiting for messages" in result.output and "topic swarmctl/swarm/+/#" in result.output
