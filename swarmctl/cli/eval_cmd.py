@@ -123,14 +123,13 @@ def eval_cmd(
 
 
 def export_cmd(
+    mission: Annotated[Path | None, typer.Argument(
+        help="Check the policy against this mission file first (optional).", show_default=False)] = None,
     policy: Annotated[str | None, typer.Option(
         "--policy", help="The trained policy: a .pt checkpoint, a run directory (its final.pt) or a .npz.",
         show_default=False)] = None,
     checkpoint: CheckpointOption = None,
     out: Annotated[Path | None, typer.Option("--out", help="Output .npz (default: policy.npz next to it).")] = None,
-    mission: Annotated[
-        Path | None, typer.Option("--mission", help="Check the policy against this mission file first.")
-    ] = None,
 ) -> None:
     """Write a checkpoint's actors as a torch-free numpy policy (.npz) for `swarmctl fly` / a Raspberry Pi."""
     from swarmctl.mission import load_mission

@@ -9,21 +9,14 @@ without doing anything.
 
 from __future__ import annotations
 
-import difflib
 import re
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import typer
 from typer.core import TyperArgument, TyperCommand, TyperGroup, TyperOption
 
 _NOT_ONE_OF = re.compile(r"(?P<value>'(?:[^'\\]|\\.)*'|\"(?:[^\"\\]|\\.)*\") is not one of ")
-
-
-def did_you_mean(word: str, candidates: Iterable[str]) -> str:
-    """`` (did you mean `x`?)`` for the closest of ``candidates`` to ``word``, or ``""`` when none is close."""
-    close = difflib.get_close_matches(word, list(candidates), n=1, cutoff=0.6)
-    return f" (did you mean `{close[0]}`?)" if close else ""
 
 
 def _choices(param: Any) -> list[str]:
@@ -55,6 +48,8 @@ def _usage_pieces(cmd: typer.core.TyperCommand | TyperGroup, ctx: Any) -> list[s
 
 def _suggest(err: typer.BadParameter) -> None:
     """Append "did you mean" to a bad choice's message, in place."""
+    from swarmctl.mission.load import did_you_mean  # the mission loader's rule; imported only on an error
+
     choices = _choices(err.param)
     match = _NOT_ONE_OF.search(err.message or "")
     if not choices or match is None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 
@@ -79,11 +79,12 @@ safety:
 @mission_app.command()
 @reports_user_errors
 def new(
-    shape: Annotated[str, typer.Option(help="triangle, line, circle or grid.")] = "triangle",
+    shape: Annotated[Literal["triangle", "line", "circle", "grid"], typer.Option(help="The formation's shape.")] = "triangle",
     n: Annotated[int, typer.Option("-n", "--drones", help="Number of drones.")] = 3,
     size_m: Annotated[float, typer.Option(help="Circumradius (triangle/circle) or spacing (line/grid), metres.")] = 5.0,
     name: Annotated[str, typer.Option(help="Mission name.")] = "my-formation",
-    assignment: Annotated[str, typer.Option(help="fixed or optimal.")] = "optimal",
+    assignment: Annotated[Literal["fixed", "optimal"], typer.Option(
+        help="fixed: drone i flies to slot i; optimal: the slots are assigned to minimise the total distance.")] = "optimal",
 ) -> None:
     """Print a commented mission template: `swarmctl mission new --shape triangle -n 3 > m.yaml`."""
     from swarmctl.mission import mission_from_yaml
@@ -91,12 +92,8 @@ def new(
 
     check_number("-n", n, ge=1, le=MAX_DRONES)
     check_number("--size-m", size_m, gt=0, le=MAX_COORD_M)
-    if shape not in ("triangle", "line", "circle", "grid"):
-        raise MissionError(f"--shape {shape!r} is not a shape", hint="use triangle, line, circle or grid")
     if shape == "triangle" and n != 3:
         raise MissionError(f"--shape triangle needs -n 3, got {n}", hint="use --shape circle for other counts")
-    if assignment not in ("fixed", "optimal"):
-        raise MissionError(f"--assignment {assignment!r} is not fixed or optimal")
     # Starts on a line along y through the origin, 2.5 m apart: clear of every generated slot spacing.
     starts = [(0.0, round((i - (n - 1) / 2) * 2.5, 3)) for i in range(n)]
     drones = "\n".join(f"  - start_m: [{x}, {y}]" for x, y in starts)

@@ -33,7 +33,6 @@ def _run(mission_path: Path, policy: str, plot: Path | None, seed: int | None,
     from rich.table import Table
 
     from swarmctl.cli.render import make_console
-
     from swarmctl.mission import load_mission
     from swarmctl.mission.models import MAX_COORD_M, MAX_SEED
     from swarmctl.pipeline.episode import eval_seed, eval_starts, run_episode

@@ -12,13 +12,16 @@ Python can't build (a 5,000-digit integer, a 13th month) is an error at its line
 
 from __future__ import annotations
 
+import difflib
 import math
 import re
+import types
+import typing
 from pathlib import Path
 from typing import Any
 
 import yaml
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 from yaml.composer import ComposerError
 from yaml.constructor import ConstructorError
 
@@ -158,6 +161,39 @@ def yaml_repr(value: object) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
+def did_you_mean(word: str, candidates: typing.Iterable[str]) -> str:
+    """`` (did you mean `x`?)`` for the closest of ``candidates`` to ``word`` (difflib), or ``""`` when none is
+    close. The mission loader's unknown keys and bad choices, and the CLI's bad choice values, all use it."""
+    close = difflib.get_close_matches(word, list(candidates), n=1, cutoff=0.6)
+    return f" (did you mean `{close[0]}`?)" if close else ""
+
+
+def _models_in(annotation: Any) -> list[type[BaseModel]]:
+    """The pydantic models an annotation can hold (through Optional, unions, lists, dicts and Annotated)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    out: list[type[BaseModel]] = []
+    if typing.get_origin(annotation) is not None or isinstance(annotation, types.UnionType):
+        for arg in typing.get_args(annotation):
+            out.extend(_models_in(arg))
+    return out
+
+
+def _keys_at(loc: tuple[int | str, ...]) -> set[str]:
+    """The field names (and aliases) a mission file may write at ``loc``, the path of a mapping."""
+    models: list[type[BaseModel]] = [Mission]
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        nxt: list[type[BaseModel]] = []
+        for m in models:
+            f = m.model_fields.get(part)
+            if f is not None:
+                nxt.extend(_models_in(f.annotation))
+        models = nxt
+    return {name for m in models for k, f in m.model_fields.items() for name in (k, f.alias) if name}
+
+
 _BOUND_ERRORS = ("greater_than", "greater_than_equal", "less_than", "less_than_equal", "finite_number")
 
 
@@ -170,7 +206,11 @@ def validation_lines(err: ValidationError) -> list[str]:
         msg = e["msg"].removeprefix("Value error, ")
         value = e.get("input")
         if e["type"] == "extra_forbidden":
-            msg = "unknown field (check the spelling)"
+            hint = did_you_mean(str(loc[-1]), _keys_at(loc[:-1])) if loc else ""
+            msg = f"unknown field{hint or ' (check the spelling)'}"
+        elif e["type"] == "literal_error" and isinstance(value, str):
+            choices = re.findall(r"'((?:[^'\\]|\\.)*)'", str((e.get("ctx") or {}).get("expected", "")))
+            msg = f"{msg}, got {yaml_repr(value)}{did_you_mean(value, choices)}"
         elif e["type"] in ("float_type", "int_type") and isinstance(value, bool):
             msg = f"{msg}: {yaml_repr(value)} is a boolean, not a number"
         elif e["type"] == "bool_type" and isinstance(value, int | float):

@@ -68,9 +68,11 @@ def test_new_template_validates(tmp_path: Path, shape: str, n: int) -> None:
 
 
 def test_new_rejects_bad_shape() -> None:
-    r = runner.invoke(app, ["mission", "new", "--shape", "star"])
+    r = runner.invoke(app, ["mission", "new", "--shape", "star"], env={"COLUMNS": "200"})
     assert r.exit_code == 2
-    assert "--shape 'star' is not a shape" in r.stderr
+    assert "'star' is not one of 'triangle', 'line', 'circle', 'grid'" in r.stderr
+    r = runner.invoke(app, ["mission", "new", "--shape", "cirlce"], env={"COLUMNS": "200"})
+    assert r.exit_code == 2 and "did you mean `circle`?" in r.stderr
 
 
 def installed_script() -> str:
