@@ -32,7 +32,7 @@ def sitl_identify(
         "--speed-m-s", help="Step speed, m/s; above the speed cap so the cap is measured "
         "(default: 1.25 x the mission's dynamics.max_speed_m_s).")] = None,
     step_s: Annotated[float, typer.Option("--step-s", help="How long each step is held, vehicle seconds.")] = 2.0,
-    yes: Annotated[bool, typer.Option("--yes", help="Arm and fly without asking.")] = False,
+    yes: Annotated[bool, typer.Option("--yes", "-y", help="Arm and fly without asking.")] = False,
     out: Annotated[Path | None, typer.Option(
         "--out", help="Write a copy of the mission with the fitted dynamics here (YAML).")] = None,
     log: Annotated[Path | None, typer.Option(
