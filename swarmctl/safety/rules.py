@@ -434,11 +434,11 @@ def evaluate(
         elif kind == "resume":
             state = replace(state, operator_hold=False)
         elif kind == "land":
-            return _end(state, Action.LAND, (Trip("operator", "operator commanded land", (), Action.LAND),), False, a)
+            return _end(state, Action.LAND, (Trip("operator", "commanded land", (), Action.LAND),), False, a)
         elif kind == "rtl":
-            return _end(state, Action.RTL, (Trip("operator", "operator commanded RTL", (), Action.RTL),), False, a)
+            return _end(state, Action.RTL, (Trip("operator", "commanded RTL", (), Action.RTL),), False, a)
         elif kind == "abort":
-            return _end(state, Action.LAND, (Trip("operator", "operator abort: landing all", (), Action.LAND),), True, a)
+            return _end(state, Action.LAND, (Trip("operator", "abort: landing all", (), Action.LAND),), True, a)
         else:
             raise ValueError(f"unknown operator command {kind!r}; expected one of {OPERATOR_KINDS}")
 
@@ -476,7 +476,7 @@ def evaluate(
         return _end(state, Action.LAND, bt, True, a)
 
     if state.operator_hold:
-        return (Verdict(Action.HOLD, np.zeros((a, 2)), (Trip("operator", "operator hold", (), Action.HOLD),)),
+        return (Verdict(Action.HOLD, np.zeros((a, 2)), (Trip("operator", "hold", (), Action.HOLD),)),
                 replace(state, last_cmd_m_s=np.zeros((a, 2))))
 
     # 4-7. shields

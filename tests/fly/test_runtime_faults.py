@@ -209,7 +209,7 @@ async def test_operator_land_after_the_formation_was_reached_is_formed(fleet, mi
     assert result.formation_reached, result.summary()
     assert result.outcome == "formed" and result.exit_code == 0 and result.error is None, result.summary()
     assert result.landed and result.landed_per_drone == [True, True, True]
-    assert "operator: operator commanded land" in result.trips
+    assert "operator: commanded land" in result.trips  # the monitor's name once (issue #15, problem 6)
     ev = {e["kind"]: e["t_s"] for e in _events(log_path)}
     assert ev["formed"] < ev["operator"] < ev["land"] < ev["formed"] + 60.0  # the 600 s hold was cut short
     res = _cli_report(result)

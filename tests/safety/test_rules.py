@@ -250,6 +250,14 @@ def test_operator_commands():
         evaluate(s, snap(pos), cmd, 10.9, P, operator=("explode",))
 
 
+@pytest.mark.parametrize("kind", ["hold", "land", "rtl", "abort"])
+def test_an_operator_trip_names_the_monitor_once(kind: str) -> None:
+    """Issue #15, problem 6: the summary's ``monitor: reason`` read "operator: operator hold"."""
+    v, _ = evaluate(MonitorState(), snap([[0.0, 0.0], [5.0, 0.0]]), np.zeros((2, 2)), 10.0, P, operator=(kind,))
+    (line,) = v.reasons
+    assert line.startswith("operator: ") and line.count("operator") == 1, line
+
+
 def test_speed_clamp_is_reported():
     v, _ = evaluate(MonitorState(), snap([[0.0, 0.0], [5.0, 5.0]]), np.array([[3.0, 4.0], [0.0, 0.0]]), 10.0, P)
     np.testing.assert_allclose(v.cmd_m_s[0], [1.2, 1.6])

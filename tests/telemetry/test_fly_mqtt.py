@@ -136,4 +136,4 @@ async def test_fly_with_mqtt_survives_a_broker_restart(broker: Broker, paho_subs
     # drone states cover the whole flight, not only the control loop: the landing is seen too
     assert any(s["mode"] == "LAND" for s in states), sorted({s["mode"] for s in states})
     hold = [b["verdict"] for _, t, b in msgs if t.endswith("/swarm") and b["verdict"]["action"] == "HOLD"]
-    assert any("operator hold" in trip["reason"] for trip in hold[0]["trips"]), hold[0]
+    assert any(trip["monitor"] == "operator" and trip["reason"] == "hold" for trip in hold[0]["trips"]), hold[0]

@@ -85,7 +85,7 @@ def test_messages_are_normalised_to_the_schemas() -> None:
     pos[:] = 99.0  # the caller reuses its array: the queued message must not change
     sink.swarm_status({"formation_error_m": np.float32(0.25), "verdict": "ok", "pairs": np.ones((2, 2))})
     verdict = {"action": "HOLD", "aborted": False,
-               "trips": [{"monitor": "operator", "reason": "operator hold", "drones": (), "action": "HOLD"}]}
+               "trips": [{"monitor": "operator", "reason": "hold", "drones": (), "action": "HOLD"}]}
     sink.swarm_status({"verdict": verdict})  # the flight runtime's Verdict.to_json()
     sink.training_progress({"stage": 1, "episode": 40, "success_rate": 1.5, "mean_reward": -3.0})
     drone, swarm, swarm2, training = _queued(sink)
