@@ -204,6 +204,22 @@ def _run_dir_npz(run_dir: Path, checkpoint: Path) -> NumpyPolicy | None:
     return pol if pol.metadata.get("checkpoint_sha256") == file_sha256(checkpoint) else None
 
 
+def _npz_notes(pol: NumpyPolicy, mission: Mission | None, what: str) -> list[str]:
+    """The notes ``check_compatible`` gives a checkpoint, for an exported policy's recorded metadata: another
+    mission fingerprint, another action scale."""
+    if mission is None:
+        return []
+    meta = pol.metadata
+    notes = []
+    if meta.get("mission_fingerprint") != mission.fingerprint():
+        notes.append(f"{what} trained on mission {meta.get('mission_name')!r} (fingerprint "
+                     f"{meta.get('mission_fingerprint')}), this is {mission.name!r} ({mission.fingerprint()})")
+    if abs(float(pol.max_speed_m_s) - float(mission.dynamics.max_speed_m_s)) > 1e-9:
+        notes.append(f"{what}'s action scale is {pol.max_speed_m_s:g} m/s, the mission's "
+                     f"{mission.dynamics.max_speed_m_s:g} m/s")
+    return notes
+
+
 def _load(path: Path, mission: Mission | None) -> tuple[PolicyKind, str, NumpyPolicy, Path | None, list[str]]:
     """A path spec -> (kind, label, actors, checkpoint path, notes)."""
     if path.is_dir():
@@ -211,12 +227,14 @@ def _load(path: Path, mission: Mission | None) -> tuple[PolicyKind, str, NumpyPo
 
         checkpoint = resolve_checkpoint_path(path)
         pol = _run_dir_npz(path, checkpoint)
-        notes: list[str] = []
         if pol is None:
             pol, notes = _checkpoint_policy(checkpoint, mission)
+        else:
+            notes = _npz_notes(pol, mission, "checkpoint")
         return "checkpoint", f"checkpoint {checkpoint}", pol, checkpoint, notes
     if path.suffix == ".npz":
-        return "npz", f"policy {path}", NumpyPolicy.load(path), None, []
+        pol = NumpyPolicy.load(path)
+        return "npz", f"policy {path}", pol, None, _npz_notes(pol, mission, "policy")
     pol, notes = _checkpoint_policy(path, mission)
     return "checkpoint", f"checkpoint {path}", pol, path, notes
 

@@ -132,3 +132,22 @@ def test_fly_dry_run_refuses_an_all_nan_checkpoint_exit_2(tmp_path):
     assert "no running SITL fleet" not in res.output and "Traceback" not in res.output
     res = _no_fleet_dry_run(tmp_path, all_nan_npz(tmp_path / "nan.npz"))
     assert res.exit_code == 2 and "nan.npz: 'w0' holds" in res.output, res.output
+
+
+def test_fly_of_a_policy_from_another_mission_prints_the_fingerprint_note(tmp_path):
+    """Issue #15, problem 6: `eval` noted a policy trained on another mission (a .pt), `fly` of its .npz said
+    nothing. The note comes before any connection, as eval's does."""
+    raw = yaml.safe_load((REPO / "missions" / "triangle.yaml").read_text())
+    raw["name"], raw["formation"] = "other", {"targets_m": [[0.0, -6.0], [-5.0, 3.0], [5.0, 3.0]]}
+    other = tmp_path / "other.yaml"
+    other.write_text(yaml.safe_dump(raw))
+    policy = REPO / "tests" / "fly" / "data" / "triangle_policy.npz"
+    res = runner.invoke(app, ["fly", str(other), "--policy", str(policy), "--run-dir", str(tmp_path / "none")],
+                        env={"COLUMNS": "300"})
+    assert res.exit_code == 2  # no fleet: refused after the policy was read
+    text = " ".join(res.output.split())
+    assert "note: policy trained on mission 'triangle' (fingerprint" in text and "this is 'other'" in text
+    e = runner.invoke(app, ["eval", str(other), "--policy", str(policy), "--episodes", "1", "--plot",
+                            str(tmp_path / "e.png")], env={"COLUMNS": "300"})
+    assert e.exit_code == 0, e.output
+    assert "note: policy trained on mission 'triangle' (fingerprint" in " ".join(e.output.split())
