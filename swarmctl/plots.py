@@ -13,6 +13,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 
 class FlightRecordLike(Protocol):
@@ -120,9 +121,16 @@ def plot_flightlog(path: str | Path, record: FlightRecordLike, title: str = "") 
     Returns:
         The path written.
     """
+    out = Path(path)
+    flightlog_figure(record, title).savefig(out)
+    return out
+
+
+def flightlog_figure(record: FlightRecordLike, title: str = "") -> Figure:
+    """``plot_flightlog``'s figure, drawn but not saved. Each panel's title fits over its panel."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
-    from matplotlib.patches import Circle, Rectangle
+    from matplotlib.patches import Circle, Patch, Rectangle
 
     h = record.header
     pos = np.asarray(record.pos_m, dtype=np.float64)
@@ -182,15 +190,16 @@ def plot_flightlog(path: str | Path, record: FlightRecordLike, title: str = "") 
     shade(ax3)
     ax3.set_xlabel("vehicle time (s)")
     ax3.set_ylabel("separation (m)")
-    ax3.set_title("minimum separation (red: monitor held/landed)")
+    ax3.set_title("minimum separation")  # what the red shading means is in the legend: the title has to fit
     ax3.grid(True, alpha=0.3)
-    ax3.legend(loc="best", fontsize=7)
+    handles, _ = ax3.get_legend_handles_labels()
+    if any(a != "FLY" for a in record.actions):
+        handles.append(Patch(color="tab:red", alpha=0.15, label="monitor held/landed"))
+    ax3.legend(handles=handles, loc="best", fontsize=7)
     summary = record.summary or {}
     fig.suptitle(title or f"{h.get('mission', '?')}: {h.get('policy', '?')} -> {summary.get('outcome', 'no summary')}")
     fig.tight_layout()
-    out = Path(path)
-    fig.savefig(out)
-    return out
+    return fig
 
 
 def plot_training_curves(
