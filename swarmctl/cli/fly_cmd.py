@@ -145,8 +145,6 @@ def fly_command(
     NaN: outcome fault; drones landed), 130 interrupted (drones landed)."""
     import asyncio
 
-    from rich.console import Console
-
     from swarmctl.fly.runtime import FlyOptions
     from swarmctl.mission.models import MAX_COORD_M, MAX_HOLD_S, MAX_STEPS
 
@@ -155,7 +153,9 @@ def fly_command(
     check_number("--start-tolerance-m", start_tolerance_m, ge=0, le=MAX_COORD_M)
     check_number("--connect-timeout-s", connect_timeout_s, gt=0, le=MAX_WAIT_S)
     check_number("--ready-timeout-s", ready_timeout_s, gt=0, le=MAX_WAIT_S)
-    console = Console(highlight=False, soft_wrap=True)
+    from swarmctl.cli.render import make_console
+
+    console = make_console(highlight=False, soft_wrap=True)
     opts = FlyOptions(hold_s=hold_s, end=end.value, max_steps=max_steps)
     from swarmctl.cli.mqtt_options import open_sink_from_options, sink_summary
     from swarmctl.mission import load_mission

@@ -44,8 +44,7 @@ def sitl_identify(
 ) -> None:
     """Fly velocity step tests on the SITL swarm, fit the surrogate's max speed, acceleration limit and time
     constant by least squares, and print the fitted dynamics: block with the fit error before and after."""
-    from rich.console import Console
-
+    from swarmctl.cli.render import make_console
     from swarmctl.mission import load_mission
     from swarmctl.mission.models import MAX_SPEED_M_S
     from swarmctl.sim.dynamics import DynamicsParams
@@ -55,7 +54,7 @@ def sitl_identify(
     check_number("--step-s", step_s, gt=0, le=60.0)
     check_number("--connect-timeout-s", connect_timeout_s, gt=0, le=MAX_WAIT_S)
     check_number("--ready-timeout-s", ready_timeout_s, gt=0, le=MAX_WAIT_S)
-    console = Console(width=120)
+    console = make_console(min_width=120)
     m = load_mission(mission)
     start = DynamicsParams.from_mission(m)
     if out is not None and not out.parent.exists():

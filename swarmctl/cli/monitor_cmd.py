@@ -182,7 +182,7 @@ def monitor(
     """Live terminal view of running swarms (drone states, swarm status, training, commands), read from MQTT."""
     import asyncio
 
-    from rich.console import Console
+    from swarmctl.cli.render import make_console
 
     check_number("--duration-s", duration_s, ge=0, le=MAX_MONITOR_S)
     if plain and duration_s <= 0:
@@ -193,7 +193,7 @@ def monitor(
     except KeyboardInterrupt:
         return
     if plain:
-        Console(width=120).print(render_view(view, time.time(), f"snapshot from {cfg.redacted_url()}"))
+        make_console(min_width=120).print(render_view(view, time.time(), f"snapshot from {cfg.redacted_url()}"))
 
 
 @reports_user_errors

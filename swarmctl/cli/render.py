@@ -28,7 +28,7 @@ def make_console(*, stderr: bool = False, min_width: int = 0, **kwargs: Any) -> 
     probe = Console(stderr=stderr)
     if probe.is_terminal or os.environ.get("COLUMNS"):
         return Console(stderr=stderr, width=max(min_width, probe.width), **kwargs)
-    return Console(stderr=stderr, width=PIPE_WIDTH, soft_wrap=True, **kwargs)
+    return Console(stderr=stderr, width=PIPE_WIDTH, **{"soft_wrap": True, **kwargs})
 
 
 def _fmt(v: float | None, unit: str = "", digits: int = 2) -> str:

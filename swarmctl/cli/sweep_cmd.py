@@ -49,11 +49,10 @@ def sweep(
     trial lands and stops its swarm), keeps every finished trial and exits 130; the same command resumes.
     Summarise with `swarmctl sweep-report OUT`.
     """
-    from rich.console import Console
-
+    from swarmctl.cli.render import make_console
     from swarmctl.sweep.spec import load_sweep
 
-    console = Console()
+    console = make_console()
     s = load_sweep(sweep_file)
     if out is not None:
         out_dir = directory_option(out, "--out")
@@ -169,11 +168,10 @@ def sweep_report(
     """
     import json
 
-    from rich.console import Console
-
+    from swarmctl.cli.render import make_console
     from swarmctl.sweep.report import build_report, plot_report
 
-    console = Console()
+    console = make_console()
     report = build_report(sweep_dir)
     render_report(console, report)
     if json_out is not None:
