@@ -87,17 +87,20 @@ def test_enumerated_options_list_their_choices(path: list[str], cmd: Any) -> Non
 
 @pytest.mark.parametrize(("path", "cmd"), LEAVES, ids=[" ".join(p) for p, _ in LEAVES])
 def test_durations_end_in_s_and_the_mission_is_positional(path: list[str], cmd: Any) -> None:
+    wrong = []
     for p in _params(cmd):
         if not isinstance(p, TyperOption) or p.is_flag:
             continue
         long = [o for o in p.opts if o.startswith("--")]
-        assert "--mission" not in long, f"{' '.join(path)}: the mission is a positional MISSION, not --mission"
+        if "--mission" in long:
+            wrong.append("the mission is a positional MISSION, not --mission")
         number = p.type_descriptor.annotation in (float, int, float | None, int | None)
-        if number and long and DURATION_WORDS.search(f"{long[0]} {p.help or ''}"):
-            assert long[0].endswith("-s"), f"{' '.join(path)} {long[0]} is a duration: name it {long[0]}-s"
+        if number and long and DURATION_WORDS.search(f"{long[0]} {p.help or ''}") and not long[0].endswith("-s"):
+            wrong.append(f"{long[0]} is a duration: name it {long[0]}-s")
     args = [p for p in _params(cmd) if isinstance(p, TyperArgument)]
-    if any(a.name == "mission" for a in args):
-        assert args[0].name == "mission", f"{' '.join(path)}: MISSION comes first"
+    if any(a.name == "mission" for a in args) and args[0].name != "mission":
+        wrong.append("MISSION comes first")
+    assert not wrong, f"swarmctl {' '.join(path)}: {'; '.join(wrong)}"
 
 
 @pytest.mark.parametrize(("path", "cmd"), LEAVES, ids=[" ".join(p) for p, _ in LEAVES])

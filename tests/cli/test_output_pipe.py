@@ -12,7 +12,6 @@ import yaml
 from typer.testing import CliRunner
 
 from swarmctl.cli.app import app
-from swarmctl.cli.render import PIPE_WIDTH, make_console
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = yaml.safe_load((ROOT / "tests" / "learn" / "tiny_mission.yaml").read_text())
@@ -20,6 +19,8 @@ PIPED = {"COLUMNS": None}  # CliRunner's stdout is no terminal; without $COLUMNS
 
 
 def test_a_console_to_a_pipe_is_wide_and_one_to_columns_obeys_them(monkeypatch) -> None:
+    from swarmctl.cli.render import PIPE_WIDTH, make_console
+
     monkeypatch.delenv("COLUMNS", raising=False)
     assert make_console().width == PIPE_WIDTH  # pytest's captured stdout is no terminal
     monkeypatch.setenv("COLUMNS", "100")

@@ -10,7 +10,6 @@ from hypothesis import strategies as st
 
 from swarmctl.errors import MissionError
 from swarmctl.mission import load_mission, mission_from_dict
-from swarmctl.mission.load import did_you_mean
 
 BASE = {
     "name": "t",
@@ -57,6 +56,8 @@ def test_a_mistyped_choice_names_the_choice_it_meant() -> None:
 @given(st.sampled_from(["rotation_deg", "min_separation_m", "start_jitter_m", "circumradius_m"]),
        st.integers(min_value=0, max_value=30))
 def test_one_dropped_letter_is_always_recovered(name: str, at: int) -> None:
+    from swarmctl.mission.load import did_you_mean
+
     i = at % len(name)
     assert did_you_mean(name[:i] + name[i + 1:], ["rotation_deg", "min_separation_m", "start_jitter_m",
                                                   "circumradius_m", "seed"]) == f" (did you mean `{name}`?)"
