@@ -89,7 +89,8 @@ class TrainSpec(_Frozen):
     warmup_episodes: Annotated[int, Strict(), Field(ge=0)] | None = None
     eval_episodes: Annotated[int, Strict(), Field(ge=0)] = 200
     """Episodes of the final surrogate evaluation (its numbers are the trial's metrics)."""
-    eval_starts: Literal["fixed", "jitter", "random"] = "jitter"
+    eval_starts: Literal["fixed", "jitter", "random"] | None = None
+    """Starts of the final evaluation (default: the mission's ``training.starts``, as ``swarmctl train``)."""
     eval_seed: Annotated[int, Strict(), Field(ge=0)] | None = None
     """Seed of the evaluation's starts (default: the trial's seed + 1000, as ``swarmctl train``); one seed for
     every trial scores them all on the same starts."""

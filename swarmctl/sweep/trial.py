@@ -111,12 +111,14 @@ def _train(task: TrialTask, on_event: EventHandler) -> dict[str, float | None]:
     res = train_mission(task.mission, task.trial_dir, opts, on_event=on_event)
     evaluation = res.evaluation
     if own_eval and o["eval_episodes"] > 0:  # the sweep's own starts seed or after-formation rule
+        from swarmctl.pipeline.episode import eval_seed, eval_starts
         from swarmctl.pipeline.evaluate import EvalOptions, evaluate_surrogate
         from swarmctl.pipeline.policy import resolve_policy
 
-        seed = o["eval_seed"] if o["eval_seed"] is not None else res.trainer.seed + 1000
+        seed = o["eval_seed"] if o["eval_seed"] is not None else eval_seed(task.mission, res.trainer.seed)
         evaluation = evaluate_surrogate(task.mission, resolve_policy(res.final_checkpoint, task.mission),
-                                        EvalOptions(o["eval_episodes"], o["eval_starts"], seed,
+                                        EvalOptions(o["eval_episodes"], eval_starts(task.mission, o["eval_starts"]),
+                                                    seed,
                                                     after_formation=o["eval_after_formation"]), on_event=on_event)
         evaluation.write_json(task.trial_dir / "eval.json")
     metrics = numeric_metrics(evaluation.summary()) if evaluation is not None else {}
