@@ -51,7 +51,7 @@ def render_plan(mission: Mission, swarm: Swarm, policy_label: str, opts: FlyOpti
     import numpy as np
 
     layers = swarm.layer_altitudes_m()
-    console.print(f"plan: {mission.n_drones} drones, policy {policy_label}, control period {mission.control_period_s:g} s, "
+    console.print(f"plan: {mission.n_drones} drones flying {policy_label}, control period {mission.control_period_s:g} s, "
                   f"at most {opts.max_steps} steps, hold {opts.hold_s:g} s, then {opts.end}")
     for i in range(mission.n_drones):
         s = np.asarray(mission.starts_m[i])

@@ -222,8 +222,8 @@ def evaluate_live(
     sur = rollout_surrogate(mission, policy.controller, opts.episodes, starts=opts.starts, seed=opts.seed,
                             steps=steps, hold_after_formation=hold)
     emit(on_event, Note(f"live swarm: {len(endpoints.drones)} drones from {endpoints.source} (speedup "
-                        f"{endpoints.speedup:g}); {opts.episodes} episode(s) of {steps} steps, policy {policy.label}, "
-                        f"starts {opts.starts}"))
+                        f"{endpoints.speedup:g}); {opts.episodes} episode(s) of {steps} steps, flying {policy.label}, "
+                        f"starts {opts.starts}, seed {opts.seed}"))
     world = LiveWorld(mission, endpoints, on_step=live_step_publisher(mission, sink))
     live_pos = np.empty_like(sur.pos_m)
     shielded = np.zeros(opts.episodes, dtype=np.int64)

@@ -73,3 +73,33 @@ def test_every_flight_plot_panel_title_fits_over_its_panel(tmp_path: Path) -> No
         assert 0 <= title.x0 and title.x1 <= fig.bbox.x1, ax.get_title()
     legend = fig.axes[2].get_legend()
     assert legend is not None and "monitor held/landed" in [t.get_text() for t in legend.get_texts()]
+
+
+POLICY_NPZ = ROOT / "tests" / "fly" / "data" / "triangle_policy.npz"
+TRIANGLE = ROOT / "missions" / "triangle.yaml"
+
+
+class _Layers:
+    """What ``render_plan`` reads of a swarm."""
+
+    def layer_altitudes_m(self) -> list[float]:
+        return [10.0, 12.0, 14.0]
+
+
+def test_a_policy_is_named_once_in_the_plan_and_the_sim_table() -> None:
+    """`fly`'s plan read "policy policy tests/fly/data/triangle_policy.npz", and so did `sim`'s table title."""
+    from rich.console import Console
+
+    from swarmctl.cli.fly_cmd import render_plan
+    from swarmctl.fly.runtime import FlyOptions
+    from swarmctl.mission import load_mission
+    from swarmctl.pipeline.policy import resolve_policy
+
+    m = load_mission(TRIANGLE)
+    console = Console(record=True, width=300)
+    render_plan(m, _Layers(), resolve_policy(POLICY_NPZ, m).label, FlyOptions(), console)  # type: ignore[arg-type]
+    plan = console.export_text()
+    assert f"plan: 3 drones flying policy {POLICY_NPZ}," in plan and "policy policy" not in plan
+    r = CliRunner().invoke(app, ["sim", str(TRIANGLE), "--policy", str(POLICY_NPZ)], env=PIPED)
+    assert r.exit_code == 0, r.output
+    assert f"triangle: policy {POLICY_NPZ}, 3 drones" in r.output and "policy policy" not in r.output
