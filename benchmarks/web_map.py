@@ -121,7 +121,7 @@ def main() -> None:
     cfg = parse_mqtt_url(url, env={})
     sink = MqttSink(cfg, "bench", role="fly", rate_hz=2 * RATE_HZ, queue_size=100_000).start()
     port = free_port()
-    monitor = subprocess.Popen([sys.executable, "-m", "swarmctl", "monitor", "--mqtt", url, "--mission", "bench",
+    monitor = subprocess.Popen([sys.executable, "-m", "swarmctl", "monitor", "bench", "--mqtt", url,
                                 "--web", "--port", str(port)], cwd=REPO, stderr=subprocess.DEVNULL,
                                env={**os.environ, "SWARMCTL_MQTT_URL": ""})
     page = f"http://127.0.0.1:{port}/"

@@ -33,7 +33,7 @@ def sitl_identify(
         "--speed-m-s", help="Step speed, m/s; above the speed cap so the cap is measured "
         "(default: 1.25 x the mission's dynamics.max_speed_m_s).")] = None,
     step_s: Annotated[float, typer.Option("--step-s", help="How long each step is held, vehicle seconds.")] = 2.0,
-    yes: Annotated[bool, typer.Option("--yes", help="Arm and fly without asking.")] = False,
+    yes: Annotated[bool, typer.Option("--yes", "-y", help="Arm and fly without asking.")] = False,
     out: Annotated[Path | None, typer.Option(
         "--out", help="Write a copy of the mission with the fitted dynamics here (YAML).")] = None,
     log: Annotated[Path | None, typer.Option(
@@ -45,8 +45,7 @@ def sitl_identify(
 ) -> None:
     """Fly velocity step tests on the SITL swarm, fit the surrogate's max speed, acceleration limit and time
     constant by least squares, and print the fitted dynamics: block with the fit error before and after."""
-    from rich.console import Console
-
+    from swarmctl.cli.render import make_console
     from swarmctl.mission import load_mission
     from swarmctl.mission.models import MAX_SPEED_M_S
     from swarmctl.sim.dynamics import DynamicsParams
@@ -56,7 +55,7 @@ def sitl_identify(
     check_number("--step-s", step_s, gt=0, le=60.0)
     check_number("--connect-timeout-s", connect_timeout_s, gt=0, le=MAX_WAIT_S)
     check_number("--ready-timeout-s", ready_timeout_s, gt=0, le=MAX_WAIT_S)
-    console = Console(width=120)
+    console = make_console(min_width=120)
     m = load_mission(mission)
     start = DynamicsParams.from_mission(m)
     if out is not None and not out.parent.exists():

@@ -157,3 +157,22 @@ def test_a_failed_distance_to_start_names_the_flags_that_fix_it():
     assert _preflight_hint(other, mission, None, Path("c.pt"), None, True, 2.0) == (
         "fix the vehicles or parameters (see docs/flying.md), then re-check with "
         "`swarmctl fly m.yaml --checkpoint c.pt --dry-run`")
+
+
+def test_fly_of_a_policy_from_another_mission_prints_the_fingerprint_note(tmp_path):
+    """Issue #15, problem 6: `eval` noted a policy trained on another mission (a .pt), `fly` of its .npz said
+    nothing. The note comes before any connection, as eval's does."""
+    raw = yaml.safe_load((REPO / "missions" / "triangle.yaml").read_text())
+    raw["name"], raw["formation"] = "other", {"targets_m": [[0.0, -6.0], [-5.0, 3.0], [5.0, 3.0]]}
+    other = tmp_path / "other.yaml"
+    other.write_text(yaml.safe_dump(raw))
+    policy = REPO / "tests" / "fly" / "data" / "triangle_policy.npz"
+    res = runner.invoke(app, ["fly", str(other), "--policy", str(policy), "--run-dir", str(tmp_path / "none")],
+                        env={"COLUMNS": "300"})
+    assert res.exit_code == 3  # no fleet (one exit code for 'no swarm'): refused after the policy was read
+    text = " ".join(res.output.split())
+    assert "note: policy trained on mission 'triangle' (fingerprint" in text and "this is 'other'" in text
+    e = runner.invoke(app, ["eval", str(other), "--policy", str(policy), "--episodes", "1", "--plot",
+                            str(tmp_path / "e.png")], env={"COLUMNS": "300"})
+    assert e.exit_code == 0, e.output
+    assert "note: policy trained on mission 'triangle' (fingerprint" in " ".join(e.output.split())

@@ -140,4 +140,4 @@ async def test_fly_with_mqtt_survives_a_broker_restart(broker: Broker, paho_subs
     assert all(isinstance(b["verdict"], dict) for b in swarm if b["phase"] in ("control", "hold"))
     assert all(b["verdict"] is None for b in swarm if b["phase"] not in ("control", "hold"))
     hold = [b["verdict"] for b in swarm if isinstance(b["verdict"], dict) and b["verdict"]["action"] == "HOLD"]
-    assert any("operator hold" in trip["reason"] for trip in hold[0]["trips"]), hold[0]
+    assert any(trip["monitor"] == "operator" and trip["reason"] == "hold" for trip in hold[0]["trips"]), hold[0]

@@ -125,7 +125,7 @@ def test_drones_appear_move_and_go_stale_in_the_browser(broker: Broker, chrome: 
     assert sink.wait_connected(5.0)
     pub = Publisher(sink, 3)
     pub.thread.start()
-    proc, url = _monitor(["--mqtt", broker.url("monitor"), "--mission", "webtest", "--web"])
+    proc, url = _monitor(["webtest", "--mqtt", broker.url("monitor"), "--web"])
     try:
         chrome.get(url)
         js = chrome.execute_script
@@ -182,7 +182,7 @@ def test_a_command_signed_in_the_page_is_verified_by_the_vehicle_side(broker: Br
     thread = threading.Thread(target=run_vehicle, daemon=True)
     thread.start()
     assert ready.wait(10.0)
-    proc, url = _monitor(["--mqtt", broker.url("operator"), "--mission", mission, "--web"])
+    proc, url = _monitor([mission, "--mqtt", broker.url("operator"), "--web"])
     try:
         chrome.get(url)
         _wait(lambda: chrome.execute_script("return window.swarmctl.ready()"), 10.0, "the first snapshot", proc)

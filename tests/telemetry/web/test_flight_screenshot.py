@@ -51,7 +51,7 @@ async def test_web_map_of_a_12_drone_surrogate_flight(broker: Broker, tmp_path: 
     fleet = await flying.start_surrogate_fleet(mission_path, tmp_path / "sitl", speedup=1.0)
     driver: Any = None
     fly: subprocess.Popen[str] | None = None
-    monitor, url = _monitor(["--mqtt", broker.url("monitor"), "--mission", str(mission_path), "--web"])
+    monitor, url = _monitor([str(mission_path), "--mqtt", broker.url("monitor"), "--web"])
     try:
         driver = browser.chrome(1400, 900)
         driver.get(url)

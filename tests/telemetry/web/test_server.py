@@ -138,14 +138,14 @@ def _run(args: list[str]):
 
 
 def test_cli_user_errors(tmp_path: Path) -> None:
-    r = _run(["monitor", "--replay", str(tmp_path / "nope.jsonl"), "--port", "0", "--duration", "1"])
+    r = _run(["monitor", "--replay", str(tmp_path / "nope.jsonl"), "--port", "0", "--duration-s", "1"])
     assert r.exit_code == 2 and "no such file" in r.output
     (tmp_path / "bad.jsonl").write_text('{"type": "step"}\n')
-    r = _run(["monitor", "--replay", str(tmp_path / "bad.jsonl"), "--port", "0", "--duration", "1"])
+    r = _run(["monitor", "--replay", str(tmp_path / "bad.jsonl"), "--port", "0", "--duration-s", "1"])
     assert r.exit_code == 2 and "no header line" in r.output
-    r = _run(["monitor", "--web", "--port", "0", "--duration", "1"])
+    r = _run(["monitor", "--web", "--port", "0", "--duration-s", "1"])
     assert r.exit_code == 2 and "no broker given" in r.output
-    r = _run(["monitor", "--web", "--plain", "--duration", "1", "--mqtt", "mqtt://127.0.0.1:1"])
+    r = _run(["monitor", "--web", "--plain", "--duration-s", "1", "--mqtt", "mqtt://127.0.0.1:1"])
     assert r.exit_code == 2 and "--plain is the terminal view's" in r.output
     r = _run(["monitor", "--web", "--port", "70000", "--mqtt", "mqtt://127.0.0.1:1"])
     assert r.exit_code == 2 and "--port" in r.output
@@ -156,5 +156,5 @@ def test_cli_user_errors(tmp_path: Path) -> None:
         path = tmp_path / "ok.jsonl"
         with FlightLog(path) as log:
             log.header(mission="x")
-        r = _run(["monitor", "--replay", str(path), "--port", str(taken), "--duration", "1"])
+        r = _run(["monitor", "--replay", str(path), "--port", str(taken), "--duration-s", "1"])
     assert r.exit_code == 2 and f"cannot listen on 127.0.0.1:{taken}" in r.output and "--port 0" in r.output
