@@ -2,12 +2,15 @@
 
     .venv/bin/python benchmarks/sweep_speedup.py [--episodes N] [--eval-episodes 50] [--out runs/sweep_speedup]
 
-The trials: ``missions/triangle.yaml`` with seeds 0-5 (``--episodes N`` caps each stage's episodes, for a
-quicker measurement), each trained by ``swarmctl.pipeline.train.train_mission`` and scored on ``--eval-episodes``
-jittered starts. "Sequential" calls ``swarmctl.sweep.trial.run_trial`` for each, one after another, in this
+The trials: ``missions/triangle.yaml`` with seeds 0-5 and a sweep file's defaults (``--episodes N`` caps each
+stage's episodes, for a quicker measurement; ``--eval-episodes N`` changes the final evaluation's 200 episodes),
+each trained by ``swarmctl.pipeline.train.train_mission`` and scored on jittered starts. "Sequential" calls ``swarmctl.sweep.trial.run_trial`` for each, one after another, in this
 process; "sweep" runs the same trials with ``swarmctl.sweep.run.run_sweep`` on a local Ray with every core
 (its start-up and shutdown included in the time). One JSON line: both wall times, the ratio sweep/sequential
-(the target on a 2-core machine: <= 0.6), the cores, and the load average before and after.
+(the target on a 2-core machine: <= 0.6), the cores, the load average before and after, and where the sweep's
+time went: ``trials_span_s`` from the first trial's start to the last one's end (in the workers), the rest
+(``ray_overhead_s``: Ray's start, the workers' first imports before a trial starts, Ray's shutdown), and
+``trial_s_sequential`` / ``trial_s_sweep``, each trial's own wall time alone and beside another.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=None, help="max episodes per stage (default: the mission's)")
-    ap.add_argument("--eval-episodes", type=int, default=50)
+    ap.add_argument("--eval-episodes", type=int, default=None, help="final evaluation episodes (default: 200, a sweep's)")
     ap.add_argument("--trials", type=int, default=6)
     ap.add_argument("--out", type=Path, default=Path("runs/sweep_speedup"))
     args = ap.parse_args()
@@ -41,7 +44,8 @@ def main() -> None:
     sweep_file.write_text(yaml.safe_dump({
         "name": "sweep_speedup", "mission": str(ROOT / "missions" / "triangle.yaml"), "run": "train",
         "seeds": list(range(args.trials)),
-        "train": {"episodes": args.episodes, "eval_episodes": args.eval_episodes},
+        "train": {"episodes": args.episodes,
+                  **({} if args.eval_episodes is None else {"eval_episodes": args.eval_episodes})},
     }))
     sweep = load_sweep(sweep_file)
     load_before = os.getloadavg()
@@ -49,19 +53,26 @@ def main() -> None:
     t0 = time.perf_counter()
     seq_dir = args.out / "sequential"
     options = sweep.spec.train.model_dump()
+    seq_trial_s = []
     for t in sweep.trials:
-        run_trial(TrialTask(t.trial_id, t.params, t.seed, t.mission, seq_dir / t.trial_id, "train", options))
+        rec = run_trial(TrialTask(t.trial_id, t.params, t.seed, t.mission, seq_dir / t.trial_id, "train", options))
+        seq_trial_s.append(rec["wall_s"])
     sequential_s = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     res = run_sweep(sweep, args.out / "sweep")
     sweep_s = time.perf_counter() - t0
     assert len(res.ran) == len(sweep.trials) and not res.failed, res.failed
+    by_id = {r["trial"]: r for r in res.ran}
+    recs = [by_id[t.trial_id] for t in sweep.trials]
+    span_s = max(r["started_at"] + r["wall_s"] for r in recs) - min(r["started_at"] for r in recs)
 
     print(json.dumps({
-        "trials": len(sweep.trials), "episodes_per_stage": args.episodes, "eval_episodes": args.eval_episodes,
+        "trials": len(sweep.trials), "episodes_per_stage": args.episodes, "eval_episodes": sweep.spec.train.eval_episodes,
         "cpus": os.cpu_count(), "sequential_s": round(sequential_s, 1), "sweep_s": round(sweep_s, 1),
         "ratio": round(sweep_s / sequential_s, 3), "target": 0.6,
+        "trials_span_s": round(span_s, 1), "ray_overhead_s": round(sweep_s - span_s, 1),
+        "trial_s_sequential": [round(x, 1) for x in seq_trial_s], "trial_s_sweep": [round(r["wall_s"], 1) for r in recs],
         "loadavg_before": [round(x, 2) for x in load_before],
         "loadavg_after": [round(x, 2) for x in os.getloadavg()],
     }), flush=True)
