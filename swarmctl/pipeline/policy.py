@@ -211,9 +211,13 @@ def _npz_notes(pol: NumpyPolicy, mission: Mission | None, what: str) -> list[str
         return []
     meta = pol.metadata
     notes = []
-    if meta.get("mission_fingerprint") != mission.fingerprint():
+    recorded = meta.get("mission_fingerprint")
+    if recorded is None:
+        notes.append(f"{what} records no mission fingerprint (not written by `swarmctl export`): its layout fits "
+                     f"mission {mission.name!r}, what it was trained on is unknown")
+    elif recorded != mission.fingerprint():
         notes.append(f"{what} trained on mission {meta.get('mission_name')!r} (fingerprint "
-                     f"{meta.get('mission_fingerprint')}), this is {mission.name!r} ({mission.fingerprint()})")
+                     f"{recorded}), this is {mission.name!r} ({mission.fingerprint()})")
     if abs(float(pol.max_speed_m_s) - float(mission.dynamics.max_speed_m_s)) > 1e-9:
         notes.append(f"{what}'s action scale is {pol.max_speed_m_s:g} m/s, the mission's "
                      f"{mission.dynamics.max_speed_m_s:g} m/s")

@@ -137,7 +137,8 @@ def test_compare_greedy_prints_both_from_the_same_starts(tmp_path):
     npz = straight_line_npz(tmp_path / "straight.npz")
     js = tmp_path / "eval.json"
     res = runner.invoke(app, ["eval", str(mission), "--policy", str(npz), "--compare", "greedy", "--episodes", "4",
-                              "--json", str(js), "--plot", str(tmp_path / "eval.png")])
+                              "--starts", "jitter", "--seed", "0", "--json", str(js), "--plot",
+                              str(tmp_path / "eval.png")])
     assert res.exit_code == 1, res.output  # the first policy's verdict
     out = _flat(res.output)
     assert "4 episodes from the same jitter starts (seed 0)" in out, out

@@ -281,9 +281,10 @@ def test_train_final_eval_and_default_eval_agree(tmp_path) -> None:
     js = tmp_path / "e.json"
     e = runner.invoke(app, ["eval", str(mission), "--policy", str(out), "--episodes", "8", "--json", str(js),
                             "--plot", str(tmp_path / "e.png")])
-    assert e.exit_code == 0, e.output
     assert "jitter (seed 1003)" in e.output
     trained, evaluated = json.loads((out / "eval.json").read_text()), json.loads(js.read_text())
+    assert e.exit_code == (0 if evaluated["verdict"] == "GO" else 1), e.output  # a tiny run is usually NO-GO
+    assert evaluated["verdict"] == trained["verdict"] and evaluated["verdict_reasons"] == trained["verdict_reasons"]
     assert evaluated["seed"] == trained["seed"] == 1003 and evaluated["starts"] == trained["starts"] == "jitter"
     for key in ("success_rate", "collisions", "near_misses", "min_separation_m", "final_rms_error_m",
                 "time_to_formation_s", "path_length_m"):
