@@ -21,6 +21,10 @@ training:
   # fly start holding) only once every drone has stayed within the threshold for 3 s, so the policy must
   # arrive and stay, not fly through (docs/training.md).
   success_hold_s: 3.0
+# swarmctl's addition: each actor also sees the last velocity command sent to every drone, the command still in
+# flight behind ArduCopter's delay. Without it a delayed copter's state is not Markov: the policy cannot tell what
+# it has already asked for, and it oscillates around its target (docs/training.md, "The last command").
+observation_last_command: true
 dynamics:
   # The dynamics themselves are the defaults, fitted to stock ArduCopter 4.7.0-dev SITL (docs/surrogate.md).
   # Training draws each episode's acceleration, time constant and delay from these ranges, and adds telemetry

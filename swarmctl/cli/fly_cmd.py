@@ -16,6 +16,7 @@ from swarmctl.cli.options import MAX_WAIT_S, CheckpointOption, check_number, pol
 from swarmctl.errors import SwarmctlError
 
 if TYPE_CHECKING:
+    import numpy as np
     from rich.console import Console
 
     from swarmctl.fly.runtime import FlightResult, FlyOptions, Preflight
@@ -84,8 +85,12 @@ async def _fly_async(
     resolved = resolve_policy(one_policy(policy, checkpoint), m)
     for note in resolved.notes:
         console.print(f"[yellow]note:[/] {note}")
-    pol = LoadedPolicy(lambda pos, vel: resolved.act(pos[None], vel[None])[0], resolved.label,
-                       resolved.numpy_policy.observation_mode if resolved.numpy_policy is not None else None)
+    def act(pos: np.ndarray, vel: np.ndarray, last_cmd: np.ndarray | None = None) -> np.ndarray:
+        return resolved.act(pos[None], vel[None], None if last_cmd is None else last_cmd[None])[0]
+
+    pol = LoadedPolicy(act, resolved.label,
+                       resolved.numpy_policy.observation_mode if resolved.numpy_policy is not None else None,
+                       last_command=m.observation_last_command)
     eps = endpoints(m, run_dir)
     console.print(f"swarm: {len(eps.drones)} drones from {eps.source} (speedup {eps.speedup:g})")
     async with open_swarm(m, eps, connect_timeout_s=connect_timeout_s, ready_timeout_s=ready_timeout_s) as swarm:

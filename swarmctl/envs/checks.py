@@ -15,7 +15,7 @@ from collections.abc import Callable
 import numpy as np
 
 from swarmctl.envs.formation import FormationEnv
-from swarmctl.sim.observations import actor_obs, drone_features, joint_obs
+from swarmctl.sim.observations import actor_obs, drone_features, joint_obs, with_last_command
 
 INFO_KEYS = ("success", "crashed", "out_of_bounds", "min_separation_m", "dist_m", "pos_m", "vel_m_s",
              "reward_terms", "ended", "final_obs", "final_joint_obs")
@@ -37,10 +37,15 @@ def _shape(name: str, a: np.ndarray, shape: tuple[int, ...], dtype: type | None 
         _require(a.dtype == dtype, f"{name} has dtype {a.dtype}, expected {np.dtype(dtype)}")
 
 
-def _check_obs_matches_world(env: FormationEnv, obs: np.ndarray, where: str) -> None:
+def _check_obs_matches_world(env: FormationEnv, obs: np.ndarray, where: str, last_cmd: np.ndarray) -> None:
+    """``last_cmd``: the commands the observation must carry (``observation_last_command``): the clipped actions
+    of the step, zeros for envs that (re)started."""
     pos, vel = env.world.pos_m, env.world.vel_m_s
     feats = drone_features(pos, vel, env.targets_m)
     want = actor_obs(feats, env.observation_mode, pos, vel)
+    want_joint = joint_obs(feats)
+    if env.last_command:
+        want, want_joint = with_last_command(want, want_joint, last_cmd, env.observation_mode)
     noise = max(env.obs_noise_m, env.obs_noise_m_s)
     if noise > 0:  # telemetry noise (dynamics.randomize): within 8 sigma of the exact observation, not equal
         _require(bool(np.abs(obs - want).max() <= 8 * noise), f"{where}: obs is further from observations of the "
@@ -50,7 +55,7 @@ def _check_obs_matches_world(env: FormationEnv, obs: np.ndarray, where: str) -> 
     _require(np.array_equal(obs, want), f"{where}: obs differs from observations of the world's state "
                                          f"(max abs diff {np.abs(obs - want).max():.3g})")
     joint = env.joint_obs()
-    _require(np.array_equal(joint, joint_obs(feats)), f"{where}: joint_obs() differs from the world's state")
+    _require(np.array_equal(joint, want_joint), f"{where}: joint_obs() differs from the world's state")
 
 
 def rollout(env: FormationEnv, actions: np.ndarray, seed: int) -> list[tuple[np.ndarray, ...]]:
@@ -79,7 +84,7 @@ def check_env(make_env: Callable[[], FormationEnv], num_steps: int = 300, seed: 
     _shape("reset obs", obs, (num_envs, num_agents, dim), np.float64)
     _require(np.isfinite(obs).all(), "reset obs has non-finite values")
     _shape("reset info['pos_m']", info["pos_m"], (num_envs, num_agents, 2))
-    _check_obs_matches_world(env, obs, "after reset")
+    _check_obs_matches_world(env, obs, "after reset", np.zeros((num_envs, num_agents, 2)))
     _shape("joint_obs()", env.joint_obs(), (num_envs, env.joint_obs_dim), np.float64)
     _require(np.array_equal(env.episode_steps, np.zeros(num_envs)), "episode_steps must be 0 after reset")
 
@@ -117,7 +122,13 @@ def check_env(make_env: Callable[[], FormationEnv], num_steps: int = 300, seed: 
         live = ~ended
         _require(np.array_equal(final_obs[live], obs[live]),
                  f"step {t}: final_obs must equal obs for envs that did not end")
-        _check_obs_matches_world(env, obs, f"step {t}")
+        sent = np.clip(actions[t], -1.0, 1.0)
+        sent[ended] = 0.0  # a new episode starts with no command sent
+        _check_obs_matches_world(env, obs, f"step {t}", sent)
+        if env.last_command:  # an ended episode's last observation carries the step's commands, not zeros
+            want_cmd = np.clip(actions[t], -1.0, 1.0).reshape(num_envs, -1)
+            _require(np.array_equal(info["final_joint_obs"][:, -2 * num_agents:], want_cmd),
+                     f"step {t}: final_joint_obs lacks the step's commands")
         steps_now = env.episode_steps
         _require(np.array_equal(steps_now[ended], np.zeros(int(ended.sum()))),
                  f"step {t}: ended envs must restart at step 0, got {steps_now[ended].tolist()}")

@@ -11,6 +11,8 @@ Semantics (docs/surrogate.md):
 - envs that ended are reset inside ``step``: the returned obs is the new episode's first obs and
   ``info["final_obs"]`` / ``info["final_joint_obs"]`` hold the ended episode's last obs (equal to obs for envs
   that did not end), so a learner can bootstrap truncated episodes correctly.
+- with ``mission.observation_last_command`` every observation also carries each drone's last command (the
+  clipped action of the step before; zeros at an episode's start): ``swarmctl.sim.observations.with_last_command``.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from swarmctl.envs.surrogate import SurrogateWorld
 from swarmctl.envs.world import ResumableWorld, World
 from swarmctl.errors import MissionError
 from swarmctl.sim.dynamics import DynamicsParams
-from swarmctl.sim.observations import obs_dim, observe
+from swarmctl.sim.observations import joint_obs_dim, obs_dim, observe, with_last_command
 from swarmctl.sim.rewards import (
     TERM_NAMES,
     RewardKernel,
@@ -170,8 +172,9 @@ class FormationEnv:
         self.max_steps = int(mission.training.max_steps_per_episode)
         self.control_period_s = float(mission.control_period_s)
         self.observation_mode = mission.observation
-        self.obs_dim = obs_dim(self.observation_mode, self.num_agents)
-        self.joint_obs_dim = 4 * self.num_agents
+        self.last_command = bool(mission.observation_last_command)
+        self.obs_dim = obs_dim(self.observation_mode, self.num_agents, self.last_command)
+        self.joint_obs_dim = joint_obs_dim(self.num_agents, self.last_command)
         self.action_dim = 2
         self.term_names = TERM_NAMES
         self.terminate_on_exit = bool(mission.arena.terminate_on_exit)
@@ -192,6 +195,7 @@ class FormationEnv:
 
         shape = (self.num_envs, self.num_agents)
         self._cmd = np.empty(shape + (2,), dtype=np.float64)
+        self._last_cmd = np.zeros(shape + (2,), dtype=np.float64)  # normalized, as the actions
         # Agent-major (A, E), contiguous, owned here: the reward kernel's layout (see RewardKernel).
         self._prev_dist = np.full(shape[::-1], np.inf)
         self._prev_near = np.zeros(shape[::-1], dtype=bool)
@@ -264,9 +268,14 @@ class FormationEnv:
         cmd = self._cmd
         np.maximum(actions, self._lo, out=cmd)
         np.minimum(cmd, self._hi, out=cmd)
+        applied = cmd.copy() if self.last_command else None
         np.multiply(cmd, self._vmax, out=cmd)
         world = self.world
         world.step(cmd)
+        if applied is not None:  # what was really sent: a shielded or live world's monitor may have changed it
+            sent = getattr(world, "last_command_m_s", None)
+            if sent is not None:
+                applied = np.asarray(sent, dtype=np.float64) / self._vmax
         pos, vel = world.pos_m, world.vel_m_s
 
         r = self._rewards(pos, self._targets_m, self._prev_dist.T, self._prev_near.T, self._threshold_m)
@@ -308,6 +317,9 @@ class FormationEnv:
         obs, self._joint = observe(pos, vel, self._targets_m, self.observation_mode, r.delta)
         if self.obs_noise_m > 0 or self.obs_noise_m_s > 0:
             obs, self._joint = self._noisy(obs, self._joint)
+        if applied is not None:
+            obs, self._joint = with_last_command(obs, self._joint, applied, self.observation_mode)
+            self._last_cmd = applied
         if b"\x01" in ended.tobytes():  # ended.any() without its Python-level wrapper (a bool is one byte)
             info["final_obs"] = obs
             info["final_joint_obs"] = self._joint
@@ -322,6 +334,9 @@ class FormationEnv:
                 new_obs, new_joint = observe(pos[idx], vel[idx], self.targets_m[idx], self.observation_mode)
                 if self.obs_noise_m > 0 or self.obs_noise_m_s > 0:
                     new_obs, new_joint = self._noisy(new_obs, new_joint)
+                if applied is not None:  # a new episode starts with no command sent
+                    new_obs, new_joint = with_last_command(new_obs, new_joint, self._last_cmd[idx],
+                                                           self.observation_mode)
                 obs = obs.copy()
                 obs[idx] = new_obs
                 if self.observation_mode == "joint":
@@ -374,6 +389,7 @@ class FormationEnv:
                 "steps": self._steps.copy(),
                 "return": self._return.copy(),
                 "joint": None if self._joint is None else self._joint.copy(),
+                "last_cmd": self._last_cmd.copy(),
             })
         return state
 
@@ -407,12 +423,16 @@ class FormationEnv:
         self._return[...] = np.asarray(state["return"])
         joint = state["joint"]
         self._joint = None if joint is None else np.array(joint, dtype=np.float64)
+        if "last_cmd" in state:  # absent in states saved before observation_last_command existed (all zeros then)
+            self._last_cmd = np.array(state["last_cmd"], dtype=np.float64)
 
     # -- internals -----------------------------------------------------------------------------------------
     def _observe(self) -> np.ndarray:
         obs, self._joint = observe(self.world.pos_m, self.world.vel_m_s, self.targets_m, self.observation_mode)
         if self.obs_noise_m > 0 or self.obs_noise_m_s > 0:
             obs, self._joint = self._noisy(obs, self._joint)
+        if self.last_command:
+            obs, self._joint = with_last_command(obs, self._joint, self._last_cmd, self.observation_mode)
         return obs
 
     def _noisy(self, obs: np.ndarray, joint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -447,6 +467,7 @@ class FormationEnv:
             starts[mask] = new
         self.world.reset(mask, starts)
         self._in_formation[mask] = 0
+        self._last_cmd[mask] = 0.0
         pos = self.world.pos_m
         if n == self.num_envs:
             self._prev_dist = np.ascontiguousarray(distances_to_targets(pos, self.targets_m).T)

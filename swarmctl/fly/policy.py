@@ -48,7 +48,7 @@ def check_policy_metadata(meta: object, source: str) -> None:
         meta: the policy's metadata (the ``.npz``'s ``metadata`` JSON, or what a checkpoint records).
         source: the file it came from, for the message.
     """
-    from swarmctl.sim.observations import OBSERVATION_MODES, obs_dim
+    from swarmctl.sim.observations import OBSERVATION_MODES, joint_obs_dim, obs_dim
 
     if not isinstance(meta, dict):
         raise CheckpointError(f"policy {source}: metadata is a {type(meta).__name__}, not a JSON object",
@@ -64,11 +64,16 @@ def check_policy_metadata(meta: object, source: str) -> None:
         if not _is_int(v) or int(v) < 1:
             raise CheckpointError(f"policy {source}: metadata '{key}' is {v!r}, not a positive integer",
                                   hint=REEXPORT_HINT)
-    want = obs_dim(mode, int(a))
+    last = meta.get("observation_last_command", False)  # absent in policies exported before the field existed
+    if not isinstance(last, bool):
+        raise CheckpointError(f"policy {source}: metadata 'observation_last_command' is {last!r}, not true or "
+                              "false", hint=REEXPORT_HINT)
+    want = obs_dim(mode, int(a), last)
     if int(d) != want:
+        with_cmd = " with the last commands" if last else ""
         raise CheckpointError(
-            f"policy {source}: metadata says '{mode}' observations of size {d} for {a} drones, but that layout "
-            f"has size {want}", hint=REEXPORT_HINT)
+            f"policy {source}: metadata says '{mode}' observations{with_cmd} of size {d} for {a} drones, but that "
+            f"layout has size {want}", hint=REEXPORT_HINT)
     speed = meta["max_speed_m_s"]
     if isinstance(speed, bool) or not isinstance(speed, int | float) or not math.isfinite(speed) or speed <= 0:
         raise CheckpointError(f"policy {source}: metadata 'max_speed_m_s' is {speed!r}, not a positive finite "
@@ -76,9 +81,9 @@ def check_policy_metadata(meta: object, source: str) -> None:
     if "act_dim" in meta and meta["act_dim"] != ACT_DIM:
         raise CheckpointError(f"policy {source}: metadata 'act_dim' is {meta['act_dim']!r}, swarmctl flies "
                               f"{ACT_DIM} actions per drone", hint=REEXPORT_HINT)
-    if "joint_obs_dim" in meta and meta["joint_obs_dim"] != 4 * int(a):
+    if "joint_obs_dim" in meta and meta["joint_obs_dim"] != joint_obs_dim(int(a), last):
         raise CheckpointError(f"policy {source}: metadata 'joint_obs_dim' is {meta['joint_obs_dim']!r}, "
-                              f"{a} drones give {4 * int(a)}", hint=REEXPORT_HINT)
+                              f"{a} drones give {joint_obs_dim(int(a), last)}", hint=REEXPORT_HINT)
 
 
 def check_policy_arrays(layers: list[tuple[np.ndarray, np.ndarray]], meta: dict[str, Any], source: str) -> None:
@@ -170,6 +175,7 @@ class NumpyPolicy:
         self.observation_mode: str = metadata["observation_mode"]
         self.num_drones: int = int(metadata["num_drones"])
         self.obs_dim: int = int(metadata["obs_dim"])
+        self.last_command: bool = bool(metadata.get("observation_last_command", False))
         self.max_speed_m_s: float = float(metadata["max_speed_m_s"])
 
     @classmethod
@@ -271,10 +277,15 @@ class NumpyPolicy:
                 f"policy was trained for {self.num_drones} drones, mission {mission.name!r} has {mission.n_drones}",
                 hint="use a policy exported from a checkpoint trained on this mission",
             )
-        want = obs_dim(mission.observation, mission.n_drones)
-        if mission.observation != self.observation_mode or want != self.obs_dim:
+        want = obs_dim(mission.observation, mission.n_drones, mission.observation_last_command)
+        if (mission.observation != self.observation_mode or mission.observation_last_command != self.last_command
+                or want != self.obs_dim):
+            def layout(mode: str, last: bool) -> str:
+                return f"'{mode}'" + (" with the last commands" if last else "")
+
             raise CheckpointError(
-                f"policy expects '{self.observation_mode}' observations of size {self.obs_dim}, mission "
-                f"{mission.name!r} gives '{mission.observation}' of size {want}",
-                hint="set the mission's `observation:` to the policy's, or retrain",
+                f"policy expects {layout(self.observation_mode, self.last_command)} observations of size "
+                f"{self.obs_dim}, mission {mission.name!r} gives "
+                f"{layout(mission.observation, mission.observation_last_command)} of size {want}",
+                hint="set the mission's `observation:` and `observation_last_command:` to the policy's, or retrain",
             )

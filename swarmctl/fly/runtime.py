@@ -61,7 +61,9 @@ if TYPE_CHECKING:
     from swarmctl.safety.rules import SwarmSnapshot, Verdict
     from swarmctl.vehicles.link import VehicleLink
 
-PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+PolicyFn = Callable[..., np.ndarray]
+"""``act(pos_m (A, 2), vel_m_s (A, 2))`` -> actions (A, 2) in [-1, 1]; with ``LoadedPolicy.last_command`` also the
+last commands sent, ``act(pos_m, vel_m_s, last_cmd (A, 2))``."""
 """(pos_m (A, 2), vel_m_s (A, 2)) -> normalized actions (A, 2) in [-1, 1]."""
 
 
@@ -73,6 +75,9 @@ class LoadedPolicy:
     act: PolicyFn
     label: str
     observation_mode: str | None = None
+    last_command: bool = False
+    """The policy also takes the last commands sent (``mission.observation_last_command``): ``act(pos, vel,
+    last_cmd)`` with ``last_cmd`` (A, 2) normalized as actions, what the safety monitor let through."""
 
 
 # --------------------------------------------------------------------------------------------------- preflight
@@ -241,6 +246,7 @@ class _Flight:
         self.watchdog = Watchdog(wd_s, self.clock.wall_s(self.params.hold_grace_s),
                                  on_stall=self._watchdog_hold, on_grace=self._watchdog_land)
         self.policy_ms: list[float] = []
+        self._last_sent_m_s = np.zeros((swarm.num_drones, 2))  # what the monitor let through last step
         self._hold_broken = False
         self._hold_keys: set[tuple[str, tuple[int, ...]]] = set()
 
@@ -313,8 +319,10 @@ class _Flight:
 
     async def _apply(self, verdict: Verdict) -> None:
         if verdict.action == Action.FLY:
+            self._last_sent_m_s = np.array(verdict.cmd_m_s, dtype=np.float64)
             await self.swarm.send_velocities(verdict.cmd_m_s)
         elif verdict.action == Action.HOLD:
+            self._last_sent_m_s = np.zeros_like(self._last_sent_m_s)
             await self.swarm.hold_all()
 
     def _end_by_verdict(self, verdict: Verdict) -> None:
@@ -349,7 +357,11 @@ class _Flight:
         pos, vel = np.nan_to_num(snap.pos_m), np.nan_to_num(snap.vel_m_s)
         c0 = time.perf_counter()
         try:
-            actions = np.asarray(self.policy.act(pos, vel), dtype=np.float64)
+            if self.policy.last_command:
+                actions = np.asarray(self.policy.act(pos, vel, self._last_sent_m_s / self.mission.dynamics.max_speed_m_s),
+                                     dtype=np.float64)
+            else:
+                actions = np.asarray(self.policy.act(pos, vel), dtype=np.float64)
         except Exception as err:  # a policy is user code; whatever it raises, the monitor lands
             self.log.event(self.t(), "error", f"policy raised at step {step}", traceback=traceback.format_exc())
             return zeros, f"{self.policy.label} raised {type(err).__name__} at step {step}: {str(err)[:200]}"

@@ -46,14 +46,16 @@ VERSION = 1
 
 def layout_of(mission: Mission) -> dict[str, Any]:
     """The observation/action layout a policy for ``mission`` must have."""
-    from swarmctl.sim.observations import obs_dim
+    from swarmctl.sim.observations import joint_obs_dim, obs_dim
 
     a = mission.n_drones
+    last = mission.observation_last_command
     return {
         "observation_mode": mission.observation,
+        "observation_last_command": last,
         "num_drones": a,
-        "obs_dim": obs_dim(mission.observation, a),
-        "joint_obs_dim": 4 * a,
+        "obs_dim": obs_dim(mission.observation, a, last),
+        "joint_obs_dim": joint_obs_dim(a, last),
         "act_dim": 2,
     }
 
@@ -216,7 +218,7 @@ def check_checkpoint(ckpt: dict[str, Any], path: str | Path = "checkpoint") -> N
     import torch
 
     from swarmctl.learn.networks import actor_spec, critic_spec
-    from swarmctl.sim.observations import OBSERVATION_MODES, obs_dim
+    from swarmctl.sim.observations import OBSERVATION_MODES, joint_obs_dim, obs_dim
 
     path = Path(path)
     mode = ckpt["observation_mode"]
@@ -225,13 +227,18 @@ def check_checkpoint(ckpt: dict[str, Any], path: str | Path = "checkpoint") -> N
                               f"{', '.join(OBSERVATION_MODES)}", hint=_BAD_WEIGHTS_HINT)
     a = _positive_int(ckpt, "num_drones", path)
     d = _positive_int(ckpt, "obs_dim", path)
-    if d != obs_dim(mode, a):
-        raise CheckpointError(f"checkpoint {path}: 'obs_dim' is {d}, but '{mode}' observations of {a} drones have "
-                              f"size {obs_dim(mode, a)}", hint=_BAD_WEIGHTS_HINT)
-    joint = ckpt.get("joint_obs_dim", 4 * a)
-    if joint != 4 * a:
-        raise CheckpointError(f"checkpoint {path}: 'joint_obs_dim' is {joint!r}, {a} drones give {4 * a}",
+    last = ckpt.get("observation_last_command", False)  # absent before the field existed: the paper's layout
+    if not isinstance(last, bool):
+        raise CheckpointError(f"checkpoint {path}: 'observation_last_command' is {last!r}, not true or false",
                               hint=_BAD_WEIGHTS_HINT)
+    with_cmd = " with the last commands" if last else ""
+    if d != obs_dim(mode, a, last):
+        raise CheckpointError(f"checkpoint {path}: 'obs_dim' is {d}, but '{mode}' observations{with_cmd} of {a} "
+                              f"drones have size {obs_dim(mode, a, last)}", hint=_BAD_WEIGHTS_HINT)
+    joint = ckpt.get("joint_obs_dim", joint_obs_dim(a, last))
+    if joint != joint_obs_dim(a, last):
+        raise CheckpointError(f"checkpoint {path}: 'joint_obs_dim' is {joint!r}, {a} drones give "
+                              f"{joint_obs_dim(a, last)}", hint=_BAD_WEIGHTS_HINT)
     act = ckpt.get("act_dim", 2)
     if act != 2:
         raise CheckpointError(f"checkpoint {path}: 'act_dim' is {act!r}, swarmctl flies 2 actions per drone",

@@ -273,7 +273,7 @@ def rollout(
         starts_m: (E, A, 2) with E = world.num_envs. Returns (E, steps + 1, A, 2).
     """
     from swarmctl.sim.dynamics import clip_norm
-    from swarmctl.sim.observations import observe
+    from swarmctl.sim.observations import observe_mission
 
     e, a = world.num_envs, world.num_drones
     tg = np.broadcast_to(np.asarray(mission.targets_m, dtype=np.float64), (e, a, 2))
@@ -285,6 +285,7 @@ def rollout(
     formed = np.zeros(e, dtype=bool)
     streak = np.zeros(e, dtype=np.int64)
     hold_at = np.zeros((e, a, 2))
+    last_cmd = np.zeros((e, a, 2))  # normalized, as actions: nothing sent before the first step
     need = mission.formation_hold_steps
     for t in range(steps):
         pos, vel = world.pos_m, world.vel_m_s
@@ -294,7 +295,7 @@ def rollout(
             new = (streak >= need) & ~formed
             hold_at[new] = pos[new]
             formed |= new
-        obs, _ = observe(pos, vel, tg, mission.observation)
+        obs, _ = observe_mission(mission, pos, vel, last_cmd)
         raw = np.asarray(controller(obs, pos, vel), dtype=np.float64)
         if not np.isfinite(raw).all():
             # Never fly (or score) a NaN: on the surrogate it would poison the metrics, and on a live swarm the
@@ -308,6 +309,9 @@ def rollout(
         if formed.any():  # the position hold fly uses (GUIDED position target), as velocity commands
             cmd[formed] = clip_norm(HOLD_GAIN_1_S * (hold_at[formed] - pos[formed]), vmax)
         world.step(cmd)
+        # What the drones were really sent (a shielded world's clamp and shields included), as the flight feeds
+        # its policy (observation_last_command).
+        last_cmd = getattr(world, "last_command_m_s", cmd) / vmax
         out[:, t + 1] = world.pos_m
     return out
 

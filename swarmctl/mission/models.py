@@ -473,6 +473,10 @@ class Mission(Frozen):
     """What each actor sees: ``joint`` (all drones' [dx, dy, vx, vy], the paper), ``local`` (own 4-D only;
     such a drone cannot see the others, so it cannot learn avoidance), or ``relative`` (own 4-D plus the
     other drones' relative positions and velocities)."""
+    observation_last_command: Flag = False
+    """swarmctl's addition (false: the paper's observation): each actor also sees the last velocity command sent
+    to the drones it observes (normalized as actions), the command still in flight behind the autopilot's delay,
+    and the critic sees every drone's. ``fly`` feeds the command it last sent, after the safety monitor."""
     safety: SafetySpec = Field(default_factory=SafetySpec)
     """Flight safety limits."""
     telemetry: TelemetrySpec = Field(default_factory=TelemetrySpec)

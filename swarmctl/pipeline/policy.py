@@ -43,6 +43,7 @@ METADATA_KEYS = (
     "mission_name",
     "mission_fingerprint",
     "observation_mode",
+    "observation_last_command",
     "num_drones",
     "obs_dim",
     "joint_obs_dim",
@@ -81,12 +82,16 @@ class ResolvedPolicy:
     checkpoint_path: Path | None = None
     notes: list[str] = field(default_factory=list)
 
-    def act(self, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
-        """Actions from state alone (the observation is built from the mission's targets and layout)."""
-        from swarmctl.sim.observations import observe
+    def act(self, pos_m: np.ndarray, vel_m_s: np.ndarray, last_cmd: np.ndarray | None = None) -> np.ndarray:
+        """Actions from state (the observation is built from the mission's targets and layout) and, for a mission
+        with ``observation_last_command``, the last commands sent (normalized as actions; None: none sent yet).
 
-        targets = np.broadcast_to(np.asarray(self.mission.targets_m, dtype=np.float64), pos_m.shape)
-        obs, _ = observe(pos_m, vel_m_s, targets, self.mission.observation)
+        Shapes:
+            pos_m, vel_m_s, last_cmd: (E, A, 2). Returns (E, A, 2).
+        """
+        from swarmctl.sim.observations import observe_mission
+
+        obs, _ = observe_mission(self.mission, pos_m, vel_m_s, last_cmd)
         return np.asarray(self.controller(obs, pos_m, vel_m_s), dtype=np.float64)
 
     def learner_state(self) -> dict[str, Any]:

@@ -72,6 +72,11 @@ class ShieldedWorld:
         self._fence_hi = np.asarray(params.fence_max_m) - params.fence_margin_m - fence_reach
 
     @property
+    def last_command_m_s(self) -> np.ndarray:
+        """The commands last sent to the world, after the clamp and shields (zeros after a reset), (E, A, 2)."""
+        return self._last_cmd.copy()
+
+    @property
     def num_envs(self) -> int:
         return self.world.num_envs
 

@@ -10,28 +10,76 @@ normalised here (a learner may scale them). Three actor layouts exist (``Mission
   ``[x_j - x_i, y_j - y_i, vx_j - vx_i, vy_j - vy_i]`` (4 + 4(A-1) values).
 
 The critic's input is always the joint vector (``joint_obs``).
+
+With ``Mission.observation_last_command`` (swarmctl's addition; off in the paper) every layout also carries the
+last velocity command sent to the drones it shows, normalized as actions (m/s over ``dynamics.max_speed_m_s``,
+in [-1, 1]): ``joint`` appends all A commands in agent order, ``local`` the drone's own, ``relative`` its own then
+the others' in the ``relative`` order; the critic's joint vector appends all A. The command is the one still in
+flight behind the autopilot's delay, which position and velocity cannot show: without it the observation is not
+Markov under a delay, and the policy cannot tell what it has already asked for (docs/training.md).
 """
 
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+if TYPE_CHECKING:
+    from swarmctl.mission import Mission
+
 OBSERVATION_MODES = ("joint", "local", "relative")
 FEATURES_PER_DRONE = 4
+COMMAND_DIM = 2
+"""Values per drone of the last command (``observation_last_command``): the normalized velocity command."""
 _C128 = np.dtype(np.complex128)  # a dtype object: view() resolves a type object on every call
 
 
-def obs_dim(mode: str, num_drones: int) -> int:
-    """Length of one actor observation for ``mode`` and ``num_drones`` drones."""
+def obs_dim(mode: str, num_drones: int, last_command: bool = False) -> int:
+    """Length of one actor observation for ``mode`` and ``num_drones`` drones (plus the last commands)."""
     if mode == "joint":
-        return FEATURES_PER_DRONE * num_drones
+        return (FEATURES_PER_DRONE + COMMAND_DIM * last_command) * num_drones
     if mode == "local":
-        return FEATURES_PER_DRONE
+        return FEATURES_PER_DRONE + COMMAND_DIM * last_command
     if mode == "relative":
-        return FEATURES_PER_DRONE * num_drones
+        return (FEATURES_PER_DRONE + COMMAND_DIM * last_command) * num_drones
     raise ValueError(f"unknown observation mode {mode!r}; expected one of {OBSERVATION_MODES}")
+
+
+def joint_obs_dim(num_drones: int, last_command: bool = False) -> int:
+    """Length of the joint (critic) observation: 4A, plus 2A with the last commands."""
+    return (FEATURES_PER_DRONE + COMMAND_DIM * last_command) * num_drones
+
+
+def with_last_command(
+    obs: np.ndarray, joint: np.ndarray, last_cmd: np.ndarray, mode: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Append the last commands to actor observations and the joint observation (module docstring).
+
+    Args:
+        obs, joint: ``observe``'s output (without commands).
+        last_cmd: the last velocity command each drone was sent, normalized as actions (zeros at an
+            episode's start).
+        mode: the layout of ``obs``.
+
+    Shapes:
+        obs: (E, A, obs_dim(mode, A)); joint: (E, 4A); last_cmd: (E, A, 2).
+        Returns obs (E, A, obs_dim(mode, A, True)) and joint (E, 6A), both fresh.
+    """
+    e, a = last_cmd.shape[0], last_cmd.shape[1]
+    flat = last_cmd.reshape(e, COMMAND_DIM * a)
+    joint_out = np.concatenate([joint, flat], axis=-1)
+    if mode == "joint":
+        own_first = np.broadcast_to(flat[:, None, :], (e, a, COMMAND_DIM * a))
+    elif mode == "local":
+        own_first = last_cmd
+    elif mode == "relative":
+        order = np.concatenate([np.arange(a)[:, None], _others_index(a)], axis=1)  # (A, A): self, then others
+        own_first = last_cmd[:, order].reshape(e, a, COMMAND_DIM * a)
+    else:
+        raise ValueError(f"unknown observation mode {mode!r}; expected one of {OBSERVATION_MODES}")
+    return np.concatenate([obs, own_first], axis=-1), joint_out
 
 
 def drone_features(
@@ -154,3 +202,20 @@ def _complex(xy: np.ndarray) -> np.ndarray:
     if xy.flags.c_contiguous and xy.dtype == np.float64:
         return xy.view(_C128)[..., 0]
     return np.ascontiguousarray(xy, dtype=np.float64).view(np.complex128)[..., 0]
+
+
+def observe_mission(
+    mission: Mission, pos_m: np.ndarray, vel_m_s: np.ndarray, last_cmd: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``observe`` in ``mission``'s layout toward its targets, with the last commands where the mission asks for
+    them (``observation_last_command``; None: no command sent yet, zeros). What every backend's policy sees.
+
+    Shapes:
+        pos_m, vel_m_s, last_cmd: (E, A, 2). Returns obs (E, A, obs_dim) and joint (E, joint_obs_dim).
+    """
+    targets = np.broadcast_to(np.asarray(mission.targets_m, dtype=np.float64), pos_m.shape)
+    obs, joint = observe(pos_m, vel_m_s, targets, mission.observation)
+    if mission.observation_last_command:
+        cmd = np.zeros(pos_m.shape) if last_cmd is None else np.asarray(last_cmd, dtype=np.float64)
+        obs, joint = with_last_command(obs, joint, cmd, mission.observation)
+    return obs, joint

@@ -72,6 +72,7 @@ class LiveWorld:
         self.on_step = on_step
         self.episode = 0
         self._episode_t0_s: float | None = None
+        self._last_sent_m_s: np.ndarray | None = None  # (A, 2), after the safety monitor
         self._loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self._loop.run_forever, name="swarmctl-live-world", daemon=True)
         self._thread.start()
@@ -141,11 +142,18 @@ class LiveWorld:
             await self.swarm.fly_to(np.asarray(starts_m[0], dtype=np.float64))
 
         self._run(go())
+        self._last_sent_m_s = None
         self._state = MonitorState()
         self._episode_t0_s = None
         self._next_s = None
         self._last_step_s = self.period_s
         self._refresh()
+
+    @property
+    def last_command_m_s(self) -> np.ndarray:
+        """The velocity commands last sent, after the safety monitor (zeros for a hold or before any), (1, A, 2)."""
+        sent = self._last_sent_m_s
+        return np.zeros((1, self.num_drones, 2)) if sent is None else sent[None].copy()
 
     def step(self, cmd_m_s: np.ndarray) -> None:
         """Send the monitored commands and let one control period of vehicle time pass."""
@@ -175,8 +183,10 @@ class LiveWorld:
         if verdict.ends_flight:
             raise FlightAborted("; ".join(verdict.reasons) or "safety monitor ended the flight")
         if verdict.action == Action.FLY:
+            self._last_sent_m_s = np.array(verdict.cmd_m_s, dtype=np.float64)
             await self.swarm.send_velocities(verdict.cmd_m_s)
         else:
+            self._last_sent_m_s = np.zeros_like(cmd)
             await self.swarm.hold_all()
         start = self._next_s if self._next_s is not None else now
         self._next_s = max(start + self.period_s, now)

@@ -312,3 +312,32 @@ def test_batched_env_equals_each_env_alone(observation):
             assert te1[0] == term[k] and tr1[0] == trunc[k]
             assert np.array_equal(i1["final_obs"][0], info["final_obs"][k])
             assert np.array_equal(i1["final_joint_obs"][0], info["final_joint_obs"][k])
+
+
+@pytest.mark.parametrize("observation", ["joint", "local", "relative"])
+def test_contract_holds_with_the_last_command(observation):
+    m = mission(observation=observation, observation_last_command=True, training={"max_steps_per_episode": 30})
+    check_env(lambda: FormationEnv(m, num_envs=8, starts="jitter", seed=3), num_steps=80)
+
+
+def test_the_last_command_is_the_clipped_action_and_zero_at_an_episode_start():
+    m = mission(observation_last_command=True, training={"max_steps_per_episode": 3})
+    env = FormationEnv(m, num_envs=2, starts="fixed")
+    assert env.obs_dim == 6 * 3 and env.joint_obs_dim == 6 * 3
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_array_equal(obs[..., 12:], 0.0)
+    act = np.array([[[2.0, -0.5], [0.1, 0.2], [-3.0, 0.0]]] * 2)
+    obs, *_ = env.step(act)
+    want = np.clip(act, -1, 1).reshape(2, 6)
+    np.testing.assert_array_equal(obs[:, 0, 12:], want)  # joint layout: every agent sees every command
+    np.testing.assert_array_equal(env.joint_obs()[:, 12:], want)
+    env.step(act)
+    obs, _, _, trunc, info = env.step(act)  # the time limit: both envs end and restart
+    assert trunc.all()
+    np.testing.assert_array_equal(info["final_joint_obs"][:, 12:], want)
+    np.testing.assert_array_equal(obs[..., 12:], 0.0)
+
+
+def test_without_the_field_the_observation_is_the_papers():
+    env = FormationEnv(mission(), num_envs=1)
+    assert env.obs_dim == 12 and env.joint_obs_dim == 12 and not env.last_command

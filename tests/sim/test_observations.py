@@ -81,3 +81,61 @@ def test_observe_with_a_precomputed_delta_is_the_same():
     b = observe(POS, VEL, TARGETS, "joint", delta)
     np.testing.assert_array_equal(a[0], b[0])
     np.testing.assert_array_equal(a[1], b[1])
+
+
+def _reference_with_commands(obs, joint, cmd, mode):
+    """A plain loop over envs and drones: the layout of the module docstring."""
+    e, a = cmd.shape[:2]
+    out_obs, out_joint = [], []
+    for k in range(e):
+        out_joint.append(np.concatenate([joint[k], cmd[k].ravel()]))
+        rows = []
+        for i in range(a):
+            if mode == "joint":
+                extra = cmd[k].ravel()
+            elif mode == "local":
+                extra = cmd[k, i]
+            else:
+                extra = np.concatenate([cmd[k, i]] + [cmd[k, j] for j in range(a) if j != i])
+            rows.append(np.concatenate([obs[k, i], extra]))
+        out_obs.append(rows)
+    return np.array(out_obs), np.array(out_joint)
+
+
+@given(
+    st.integers(1, 4).flatmap(
+        lambda a: st.tuples(
+            arrays(np.float64, st.tuples(st.integers(1, 3), st.just(a), st.just(2)), elements=st.floats(-20, 20)),
+            arrays(np.float64, (a, 2), elements=st.floats(-20, 20)),
+        )
+    ),
+    st.sampled_from(["joint", "local", "relative"]),
+)
+def test_last_commands_follow_the_documented_layout(pos_targets, mode):
+    from swarmctl.sim.observations import joint_obs_dim, with_last_command
+
+    pos, targets = pos_targets
+    vel = pos[..., ::-1] * 0.1
+    cmd = np.tanh(pos * 0.3)
+    obs, joint = observe(pos, vel, targets, mode)
+    got_obs, got_joint = with_last_command(obs, joint, cmd, mode)
+    want_obs, want_joint = _reference_with_commands(obs, joint, cmd, mode)
+    np.testing.assert_array_equal(got_obs, want_obs)
+    np.testing.assert_array_equal(got_joint, want_joint)
+    assert got_obs.shape[-1] == obs_dim(mode, pos.shape[1], True)
+    assert got_joint.shape[-1] == joint_obs_dim(pos.shape[1], True)
+
+
+def test_observe_mission_adds_commands_only_where_the_mission_asks():
+    from swarmctl.sim.observations import observe_mission
+    from swarmctl_testing.missions import tiny_mission
+
+    pos = np.zeros((1, 3, 2))
+    plain = tiny_mission()
+    assert observe_mission(plain, pos, pos, np.ones((1, 3, 2)))[0].shape[-1] == 12
+    m = tiny_mission(observation_last_command=True)
+    obs, joint = observe_mission(m, pos, pos)
+    assert obs.shape[-1] == 18 and joint.shape[-1] == 18
+    np.testing.assert_array_equal(obs[..., 12:], 0.0)  # nothing sent yet
+    obs, _ = observe_mission(m, pos, pos, np.full((1, 3, 2), 0.5))
+    np.testing.assert_array_equal(obs[..., 12:], 0.5)
