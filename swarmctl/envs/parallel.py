@@ -29,7 +29,7 @@ class FormationParallelEnv(ParallelEnv):
         threshold_m, starts, seed, world: as for ``FormationEnv`` (``world`` must have one env).
 
     Shapes:
-        observations[agent]: (obs_dim,); actions[agent]: (2,) in [-1, 1]; state(): (4A,).
+        observations[agent]: (obs_dim,); actions[agent]: (2,) in [-1, 1]; state(): (joint_obs_dim,): 4A, or 6A with the last commands.
     """
 
     metadata = {"name": "swarmctl_formation_v0", "render_modes": [], "is_parallelizable": True}

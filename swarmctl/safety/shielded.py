@@ -3,7 +3,7 @@
 ``swarmctl fly`` and the live world send only what ``swarmctl.safety.rules.evaluate`` allows: each command
 clamped to ``max_speed_m_s``, its outward part removed near the fence, pairs predicted too close slowed or
 stopped. ``ShieldedWorld`` applies the same three rules, in the same order and with the same code, to any
-world, the vectorized surrogate included, so a surrogate evaluation (and, with ``training.shield``, training)
+world, the vectorized surrogate included, so a surrogate evaluation
 sees the limits a flight imposes, and counts shield interventions the way a live evaluation does.
 
 A **shield intervention** is one control period of one env in which the geofence or the separation shield
