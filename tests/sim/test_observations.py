@@ -127,8 +127,9 @@ def test_last_commands_follow_the_documented_layout(pos_targets, mode):
 
 
 def test_observe_mission_adds_commands_only_where_the_mission_asks():
-    from swarmctl.sim.observations import observe_mission
     from swarmctl_testing.missions import tiny_mission
+
+    from swarmctl.sim.observations import observe_mission
 
     pos = np.zeros((1, 3, 2))
     plain = tiny_mission()
