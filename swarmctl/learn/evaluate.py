@@ -293,7 +293,7 @@ def rollout(
     """
     from swarmctl.safety.deadlock import ReportsShields
     from swarmctl.sim.dynamics import clip_norm
-    from swarmctl.sim.observations import observe
+    from swarmctl.sim.observations import observe_mission
 
     e, a = world.num_envs, world.num_drones
     reporter: ReportsShields | None = None
@@ -310,6 +310,7 @@ def rollout(
     formed = np.zeros(e, dtype=bool)
     streak = np.zeros(e, dtype=np.int64)
     hold_at = np.zeros((e, a, 2))
+    last_cmd = np.zeros((e, a, 2))  # normalized, as actions: nothing sent before the first step
     need = mission.formation_hold_steps
     for t in range(steps):
         pos, vel = world.pos_m, world.vel_m_s
@@ -319,7 +320,7 @@ def rollout(
             new = (streak >= need) & ~formed
             hold_at[new] = pos[new]
             formed |= new
-        obs, _ = observe(pos, vel, tg, mission.observation)
+        obs, _ = observe_mission(mission, pos, vel, last_cmd)
         raw = np.asarray(controller(obs, pos, vel), dtype=np.float64)
         if not np.isfinite(raw).all():
             # Never fly (or score) a NaN: on the surrogate it would poison the metrics, and on a live swarm the
@@ -334,6 +335,9 @@ def rollout(
             cmd[formed] = clip_norm(HOLD_GAIN_1_S * (hold_at[formed] - pos[formed]), vmax)
         active = ~(formed | (np.linalg.norm(pos - tg, axis=-1) < thr).all(axis=-1))
         world.step(cmd)
+        # What the drones were really sent (a shielded world's clamp and shields included), as the flight feeds
+        # its policy (observation_last_command).
+        last_cmd = getattr(world, "last_command_m_s", cmd) / vmax
         out[:, t + 1] = world.pos_m
         if stalls is not None and reporter is not None:
             err = np.sqrt((np.linalg.norm(world.pos_m - tg, axis=-1) ** 2).mean(axis=-1))

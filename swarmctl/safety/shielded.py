@@ -3,7 +3,7 @@
 ``swarmctl fly`` and the live world send only what ``swarmctl.safety.rules.evaluate`` allows: each command
 clamped to ``max_speed_m_s``, its outward part removed near the fence, pairs predicted too close slowed or
 stopped. ``ShieldedWorld`` applies the same three rules, in the same order and with the same code, to any
-world, the vectorized surrogate included, so a surrogate evaluation (and, with ``training.shield``, training)
+world, the vectorized surrogate included, so a surrogate evaluation
 sees the limits a flight imposes, and counts shield interventions the way a live evaluation does.
 
 A **shield intervention** is one control period of one env in which the geofence or the separation shield
@@ -83,6 +83,11 @@ class ShieldedWorld:
                        + vf**2 / (2.0 * params.max_accel_m_s2))
         self._fence_lo = np.asarray(params.fence_min_m) + params.fence_margin_m + fence_reach
         self._fence_hi = np.asarray(params.fence_max_m) - params.fence_margin_m - fence_reach
+
+    @property
+    def last_command_m_s(self) -> np.ndarray:
+        """The commands last sent to the world, after the clamp and shields (zeros after a reset), (E, A, 2)."""
+        return self._last_cmd.copy()
 
     @property
     def num_envs(self) -> int:
