@@ -212,12 +212,12 @@ def with_model(mission: Mission, model: str) -> Mission:
 
 def as_torch_port(mission: Mission) -> Mission:
     """What the torch port implements: the paper's env on the lag model (no delay, no randomization, an
-    episode ends at the first step in formation)."""
+    episode ends at the first step in formation, the paper's observation without the last commands)."""
     from swarmctl.mission.models import RandomizationSpec
 
     dyn = mission.dynamics.model_copy(update={"model": "lag", "delay_s": 0.0, "randomize": RandomizationSpec()})
     training = mission.training.model_copy(update={"success_hold_s": 0.0})
-    return mission.model_copy(update={"dynamics": dyn, "training": training})
+    return mission.model_copy(update={"dynamics": dyn, "training": training, "observation_last_command": False})
 
 
 def check_torch_port(mission: Mission) -> None:

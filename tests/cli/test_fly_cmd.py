@@ -164,6 +164,7 @@ def test_fly_of_a_policy_from_another_mission_prints_the_fingerprint_note(tmp_pa
     nothing. The note comes before any connection, as eval's does."""
     raw = yaml.safe_load((REPO / "missions" / "triangle.yaml").read_text())
     raw["name"], raw["formation"] = "other", {"targets_m": [[0.0, -6.0], [-5.0, 3.0], [5.0, 3.0]]}
+    raw["observation_last_command"] = False  # the fixture policy's layout (the paper's)
     other = tmp_path / "other.yaml"
     other.write_text(yaml.safe_dump(raw))
     policy = REPO / "tests" / "fly" / "data" / "triangle_policy.npz"

@@ -53,8 +53,30 @@ class StaleObs(FormationEnv):
     ],
 )
 def test_broken_envs_are_caught(cls, message):
+    paper = TRIANGLE.model_copy(update={"observation_last_command": False})  # each rule on its own
     with pytest.raises(EnvContractError, match=message):
-        check_env(lambda: cls(TRIANGLE, num_envs=4, starts="random", seed=0), num_steps=400)
+        check_env(lambda: cls(paper, num_envs=4, starts="random", seed=0), num_steps=400)
+
+
+def test_unclipped_actions_show_in_the_last_commands():
+    # With the last commands observed (the shipped triangle), unclipped actions are caught where they show first.
+    with pytest.raises(EnvContractError, match="final_joint_obs lacks the step's commands"):
+        check_env(lambda: NoClip(TRIANGLE, num_envs=4, starts="random", seed=0), num_steps=400)
+
+
+class ForgetsTheCommands(FormationEnv):
+    """Observes zeros for the last commands all along."""
+
+    def step(self, actions):
+        obs, rew, term, trunc, info = super().step(actions)
+        obs = obs.copy()
+        obs[..., -6:] = 0.0
+        return obs, rew, term, trunc, info
+
+
+def test_an_env_that_forgets_the_last_commands_is_caught():
+    with pytest.raises(EnvContractError, match="obs differs from observations of the world's state|final_obs"):
+        check_env(lambda: ForgetsTheCommands(TRIANGLE, num_envs=4, starts="random", seed=0), num_steps=50)
 
 
 def test_the_real_env_passes():

@@ -26,9 +26,10 @@ def test_agents_spaces_and_state():
     assert env.possible_agents == ["uav_0", "uav_1", "uav_2"]
     obs, infos = env.reset(seed=0)
     assert env.agents == env.possible_agents and set(infos) == set(env.agents)
-    assert env.observation_space("uav_0").shape == (12,)
+    # the shipped triangle observes the last commands too: 6 values per drone (docs/surrogate.md)
+    assert env.observation_space("uav_0").shape == (18,)
     assert env.action_space("uav_1").shape == (2,)
-    assert env.state().shape == env.state_space.shape == (12,)
+    assert env.state().shape == env.state_space.shape == (18,)
     np.testing.assert_array_equal(env.state(), obs["uav_0"])  # joint mode: every agent sees the joint obs
 
 

@@ -23,6 +23,7 @@ def write_mission(tmp_path: Path, name: str = "fly-test", success_hold_s: float 
     (test_fly_e2e.py)."""
     raw = yaml.safe_load((REPO / "missions" / "triangle.yaml").read_text())
     raw["name"] = name
+    raw["observation_last_command"] = False  # the paper's layout, which tests/fly/data/triangle_policy.npz has
     raw["safety"] = {"telemetry_timeout_s": 4.0, "hold_grace_s": 3.0, **safety}
     raw["training"] = {**raw.get("training", {}), "success_hold_s": success_hold_s}
     path = tmp_path / f"{name}.yaml"

@@ -235,3 +235,22 @@ async def test_operator_land_before_the_formation_is_failed_exit_1(fleet, missio
     # the CLI exits 1 too (it used to exit 0: no error object, only the summary's exit_code said 1)
     res = _cli_report(result)
     assert res.exit_code == 1 and json.loads(res.stdout.strip().splitlines()[-1])["exit_code"] == 1
+
+
+async def test_a_last_command_policy_is_fed_what_the_monitor_sent(fleet, mission_path, tmp_path):
+    """observation_last_command: the flight hands the policy the commands it sent the step before (after the
+    safety monitor; zeros before the first), normalized as actions, as the env and eval do."""
+    m = load_mission(mission_path)
+    seen: list[np.ndarray] = []
+
+    def east(pos, vel, last_cmd):  # noqa: ARG001
+        seen.append(np.array(last_cmd))
+        return np.tile([0.3, 0.0], (3, 1))  # 0.6 m/s east for every drone: no shield, no clamp acts
+
+    async with open_swarm(m, endpoints(m, fleet.run_dir)) as swarm:
+        await fly(swarm, LoadedPolicy(east, "east", last_command=True), FlyOptions(hold_s=0.0, max_steps=6),
+                  FlightLog(tmp_path / "east.jsonl"))
+    assert len(seen) == 6
+    np.testing.assert_array_equal(seen[0], np.zeros((3, 2)))
+    for last in seen[1:]:
+        np.testing.assert_allclose(last, np.tile([0.3, 0.0], (3, 1)), atol=1e-12)

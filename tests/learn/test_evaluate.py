@@ -181,3 +181,34 @@ def test_a_policy_that_turns_nan_mid_episode_is_a_plain_error_not_a_metric() -> 
 
     with pytest.raises(CheckpointError, match="non-finite action for uav_1 at step 4 of episode 0"):
         rollout_surrogate(m, nan_at_step_4, 2, starts="fixed", seed=0)
+
+
+def test_the_rollout_feeds_a_last_command_policy_what_was_sent():
+    """observation_last_command: every step's observation carries the commands sent the step before (zeros
+    first), after the flight's clamp and shields, normalized as actions."""
+    from swarmctl.envs.surrogate import SurrogateWorld
+    from swarmctl.learn.evaluate import rollout
+    from swarmctl.safety.rules import SafetyParams
+    from swarmctl.safety.shielded import ShieldedWorld
+    from swarmctl.sim.dynamics import DynamicsParams
+    from swarmctl_testing.missions import tiny_mission
+
+    m = tiny_mission(observation_last_command=True)
+    world = ShieldedWorld(SurrogateWorld(DynamicsParams.as_flown(m), 2, 3), SafetyParams.from_mission(m))
+    vmax = m.dynamics.max_speed_m_s
+    checked = {"steps": 0, "changed": 0}
+    asked = np.zeros((2, 3, 2))
+    asked[:, 0], asked[:, 1] = (0.0, -1.0), (0.0, 1.0)  # uav_0 and uav_1 head-on: the shield must act
+
+    def at_each_other(obs, pos, vel):  # noqa: ARG001
+        fed = obs[:, 0, 12:].reshape(2, 3, 2)  # the joint layout: every agent sees every command
+        want = world.last_command_m_s / vmax if checked["steps"] else np.zeros((2, 3, 2))
+        np.testing.assert_allclose(fed, want, atol=1e-12)
+        checked["steps"] += 1
+        checked["changed"] += int(checked["steps"] > 1 and not np.allclose(fed, asked))
+        return asked
+
+    starts = np.broadcast_to(np.asarray(m.starts_m), (2, 3, 2)).copy()
+    rollout(m, world, at_each_other, starts, 12, hold_after_formation=False)
+    assert checked["steps"] == 12
+    assert world.total_interventions > 0 and checked["changed"] > 0  # what the shield sent, not what was asked

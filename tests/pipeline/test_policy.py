@@ -113,7 +113,8 @@ def test_every_route_refuses_a_bad_policy_file_before_anything_flies(tmp_path: P
 
 
 def test_finite_weights_that_overflow_at_the_starts_are_refused(tmp_path: Path) -> None:
-    m = load_mission(REPO / "missions" / "triangle.yaml")
+    # the hand-made policy has the paper's layout: the triangle without the last commands
+    m = load_mission(REPO / "missions" / "triangle.yaml").model_copy(update={"observation_last_command": False})
     # 3e38 * dy overflows float32 at the starts (dy is metres there), so the first control step would be NaN
     path = overflowing_npz(tmp_path / "o.npz")
     meta, arrays = read_npz(path)
