@@ -31,7 +31,8 @@ PACKAGE = "swarmctl"
 
 # Bottom to top. A layer may import itself and the layers strictly below it.
 LAYERS: tuple[str, ...] = (
-    "mission", "sim", "envs", "safety", "telemetry", "sitl", "vehicles", "learn", "fly", "pipeline", "sweep", "cli",
+    "mission", "sim", "envs", "safety", "telemetry", "sitl", "vehicles", "learn", "fly", "agent", "pipeline", "sweep",
+    "cli",
 )
 
 # Leaf units: which units each may import (besides itself), and which units may import it (None: anyone).

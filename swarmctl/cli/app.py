@@ -35,6 +35,7 @@ def _root(
 # Command groups register themselves, in the order a user meets them: mission -> surrogate -> training ->
 # SITL -> flight -> telemetry. `swarmctl --help` lists them in this order.
 from swarmctl.cli import (  # noqa: E402
+    agent_cmd,
     eval_cmd,
     fly_cmd,
     identify_cmd,
@@ -58,6 +59,7 @@ for _module in (
     sitl_cmd,
     identify_cmd,
     fly_cmd,
+    agent_cmd,
     plot_cmd,
     monitor_cmd,
 ):

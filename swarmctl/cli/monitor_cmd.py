@@ -196,11 +196,16 @@ def monitor(
 
 @reports_user_errors
 def mqtt_command(
-    kind: Annotated[str, typer.Argument(help="hold, resume, land, rtl or abort.", show_default=False)],
+    kind: Annotated[str, typer.Argument(help="start (onboard agents), hold, resume, land, rtl or abort.",
+                                        show_default=False)],
     mqtt: MqttRequired = None,
     mission: Annotated[str, typer.Option(help="Mission name, or a mission file to take the name from.")] = "",
     operator: Annotated[str, typer.Option(help="Operator name recorded in the command.")] = "operator",
     wait_s: Annotated[float, typer.Option("--wait", help="Seconds to wait for the acknowledgement (0: don't).")] = 5.0,
+    start_in_s: Annotated[float | None, typer.Option("--start-in", help="start only: the agents begin the "
+                                                     "formation this many seconds after signing (wall clock; "
+                                                     "time to take off and reach the starts).",
+                                                     show_default=False)] = None,
     mqtt_ca: MqttCaOption = None,
     mqtt_cert: MqttCertOption = None,
     mqtt_key: MqttKeyOption = None,
@@ -216,7 +221,18 @@ def mqtt_command(
         raise MissionError("--mission is required", hint="give the mission name or its file")
     cfg = _require_config(mqtt, mqtt_ca, mqtt_cert, mqtt_key)
     secret = load_secret()
-    payload = sign_command(kind, name, secret, now_s=time.time(), operator=operator)
+    if kind == "start" and start_in_s is None:
+        raise MissionError("start needs --start-in SECONDS", hint="e.g. --start-in 30: time to take off and reach "
+                           "the starts (docs/onboard.md)")
+    if kind != "start" and start_in_s is not None:
+        raise MissionError(f"--start-in goes with start only, not {kind}")
+    if start_in_s is not None:
+        from swarmctl.telemetry.commands import MAX_START_AHEAD_S
+
+        check_number("--start-in", start_in_s, ge=0, le=MAX_START_AHEAD_S)
+    now = time.time()
+    payload = sign_command(kind, name, secret, now_s=now, operator=operator,
+                           start_unix_s=None if start_in_s is None else now + start_in_s)
     nonce = json.loads(payload)["nonce"]
     ack = asyncio.run(send_command(cfg, name, payload, wait_s=wait_s))
     if wait_s <= 0:

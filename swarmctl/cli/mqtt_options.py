@@ -95,6 +95,7 @@ def open_sink_from_options(
     cert: Path | None = None,
     key: Path | None = None,
     connect_timeout_s: float = 3.0,
+    rate_hz: float | None = None,
 ) -> TelemetrySink:
     """A started ``MqttSink`` when a broker is configured, else a ``NullSink``.
 
@@ -120,7 +121,7 @@ def open_sink_from_options(
         cfg,
         name,
         role=role,
-        rate_hz=spec.rate_hz if spec else 5.0,
+        rate_hz=rate_hz if rate_hz is not None else spec.rate_hz if spec else 5.0,
         queue_size=spec.queue_size if spec else 1000,
     ).start()
     if not sink.wait_connected(connect_timeout_s):

@@ -44,6 +44,7 @@ from swarmctl.errors import (
     VehicleError,
 )
 from swarmctl.safety.rules import (
+    OPERATOR_KINDS,
     Action,
     MonitorState,
     SafetyParams,
@@ -101,9 +102,14 @@ MAVSDK_GCS_SYSID = 245
 """The sysid MAVSDK's ground-station configuration sends heartbeats as."""
 
 
-async def preflight(swarm: Swarm, start_tolerance_m: float = 2.0, max_guid_timeout_s: float = 3.0) -> Preflight:
+async def preflight(swarm: Swarm, start_tolerance_m: float = 2.0, max_guid_timeout_s: float = 3.0,
+                    require_gcs_failsafe: bool = False) -> Preflight:
     """Per drone: connected, armable, GPS fix, battery, distance to its mission start, and the parameters
-    swarmctl relies on (GUID_TIMEOUT, fence, GCS failsafe), reading either parameter family (4.5 or 4.7)."""
+    swarmctl relies on (GUID_TIMEOUT, fence, GCS failsafe), reading either parameter family (4.5 or 4.7).
+
+    ``require_gcs_failsafe`` (onboard agents: the companion computer is the GCS, and if it dies only the
+    autopilot's lost-link failsafe stops the drone) makes an off or missing ``FS_GCS_ENABLE`` a failure, not a
+    warning."""
     mission = swarm.mission
     snap, _ = swarm.state()
     rows: list[CheckRow] = []
@@ -117,10 +123,11 @@ async def preflight(swarm: Swarm, start_tolerance_m: float = 2.0, max_guid_timeo
         return {n: await link.get_param(n) for n in names}
 
     all_params = await asyncio.gather(*(params(link) for link in swarm.links))
-    for i, link in enumerate(swarm.links):
+    for k, link in enumerate(swarm.links):
+        i = link.drone_id  # the mission's index: a swarm of one onboard agent holds drone i only
         s = link.snapshot()
         name = f"uav_{i}"
-        p = all_params[i]
+        p = all_params[k]
         rows.append(CheckRow(name, "connected", link.url, "ok" if s.connected else "fail"))
         rows.append(CheckRow(name, "armable", str(s.health.get("armable", False)), "ok" if s.health.get("armable") else "fail"))
         fix_ok = s.gps_fix in ("FIX_3D", "FIX_DGPS", "RTK_FLOAT", "RTK_FIXED")
@@ -130,7 +137,7 @@ async def preflight(swarm: Swarm, start_tolerance_m: float = 2.0, max_guid_timeo
             rows.append(CheckRow(name, "battery", f"{pct:.0f} %", "ok" if pct >= 30 else "fail"))
         else:
             rows.append(CheckRow(name, "battery", "not reported", "warn"))
-        d = float(np.linalg.norm(snap.pos_m[i] - mission.starts_m[i]))
+        d = float(np.linalg.norm(snap.pos_m[k] - mission.starts_m[i]))
         rows.append(CheckRow(name, "distance to start", f"{d:.2f} m (max {start_tolerance_m:g})",
                              "ok" if d <= start_tolerance_m else "fail"))
         if p["MAV_SYSID"] is not None:
@@ -151,12 +158,13 @@ async def preflight(swarm: Swarm, start_tolerance_m: float = 2.0, max_guid_timeo
                              "ok" if fe else "warn"))
         fs = p["FS_GCS_ENABLE"]
         if fs is None:
-            rows.append(CheckRow(name, "FS_GCS_ENABLE", "missing", "warn"))
+            rows.append(CheckRow(name, "FS_GCS_ENABLE", "missing", "fail" if require_gcs_failsafe else "warn"))
         elif fs and gcs is not None and int(gcs) != MAVSDK_GCS_SYSID:
             rows.append(CheckRow(name, "FS_GCS_ENABLE", f"{fs:g} but GCS sysid {gcs:g} != swarmctl's {MAVSDK_GCS_SYSID}",
                                  "fail"))
         else:
-            rows.append(CheckRow(name, "FS_GCS_ENABLE", f"{fs:g}", "ok" if fs else "warn"))
+            rows.append(CheckRow(name, "FS_GCS_ENABLE", f"{fs:g}",
+                                 "ok" if fs else ("fail" if require_gcs_failsafe else "warn")))
     return Preflight(rows, families)
 
 
@@ -216,13 +224,19 @@ class FlightResult:
         return 0 if self.outcome == "formed" else 1
 
 
-class _Flight:
-    """One flight's mutable state; ``fly`` is the entry point."""
+class Flight:
+    """One flight's mutable state; ``fly`` is the entry point.
+
+    The steps a flight takes on its vehicles are methods (``to_starts``, ``observe``, ``_apply``, ``_hold``,
+    ``_hold_at``, ``before_policy``), so an onboard agent (``swarmctl.agent``) flies the same loop, monitor and
+    landing on its one drone, seeing its peers through MQTT."""
 
     def __init__(self, swarm: Swarm, policy: LoadedPolicy, opts: FlyOptions, log: FlightLog, sink: TelemetrySink,
                  operator: asyncio.Queue | None) -> None:
         self.swarm = swarm
         self.mission = swarm.mission
+        self.own_ids = [link.drone_id for link in swarm.links]
+        """The mission's drones this flight commands (all of them on the ground; one for an onboard agent)."""
         self.policy = policy
         self.opts = opts
         self.log = log
@@ -265,6 +279,9 @@ class _Flight:
             except asyncio.QueueEmpty:
                 break
             kind = getattr(cmd, "kind", cmd)
+            if str(kind) not in OPERATOR_KINDS:  # e.g. an agents' `start`: not for the safety monitor
+                self.log.event(self.t(), "operator", f"operator command {kind} ignored: not a flight command")
+                continue
             out.append(str(kind))
             self.log.event(self.t(), "operator", f"operator command {kind}")
         return tuple(out)
@@ -311,11 +328,36 @@ class _Flight:
             snap, alt = self.swarm.state()
             self._publish_drone_states(snap, alt, self.clock.now_s() - snap.stamp_s)
 
+    def observe(self) -> tuple[SwarmSnapshot, np.ndarray]:
+        """What the monitor and the policy see this step: every drone of the mission (and altitudes)."""
+        return self.swarm.state()
+
     async def _apply(self, verdict: Verdict) -> None:
         if verdict.action == Action.FLY:
-            await self.swarm.send_velocities(verdict.cmd_m_s)
+            await self.swarm.send_velocities(verdict.cmd_m_s[self.own_ids])
         elif verdict.action == Action.HOLD:
-            await self.swarm.hold_all()
+            await self._hold()
+
+    async def _hold(self) -> None:
+        """Zero velocity on every drone this flight commands."""
+        await self.swarm.hold_all()
+
+    async def _hold_at(self, xy_m: np.ndarray) -> None:
+        """Position targets at ``xy_m`` (every drone of the mission, (A, 2)) for the drones this flight commands."""
+        await self.swarm.hold_at(xy_m[self.own_ids])
+
+    async def to_starts(self) -> None:
+        """Take off and fly to the mission's starts (layered)."""
+        self.log.event(self.t(), "takeoff", f"arming and taking off to {self.mission.altitude_m:g} m")
+        await self.swarm.takeoff()
+        self.log.event(self.t(), "transit", "flying to the starts (layered)")
+        await self.swarm.fly_to(np.asarray(self.mission.starts_m)[self.own_ids])
+        self.log.event(self.t(), "starts", "at the starts; policy on")
+
+    async def before_policy(self) -> bool:
+        """Called at the starts, before the policy's first step; False ends the flight there (``result`` says
+        why). A ground flight starts at once."""
+        return True
 
     def _end_by_verdict(self, verdict: Verdict) -> None:
         reasons = verdict.reasons
@@ -343,7 +385,7 @@ class _Flight:
     def _propose(self, step: int, snap: SwarmSnapshot) -> tuple[np.ndarray, str | None]:
         """The policy's commands (m/s), or zeros and the reason it gave none (it raised, or proposed non-finite
         or misshaped actions): the safety monitor lands on such a fault."""
-        a = self.swarm.num_drones
+        a = snap.pos_m.shape[0]
         zeros = np.zeros((a, 2))
         # What the policy sees is finite (a missing sample reads as zero), so a NaN out of it is its own.
         pos, vel = np.nan_to_num(snap.pos_m), np.nan_to_num(snap.vel_m_s)
@@ -366,12 +408,9 @@ class _Flight:
 
     async def control(self) -> None:
         """Take off, fly to the starts, run the policy until the formation is reached, hold."""
-        swarm = self.swarm
-        self.log.event(self.t(), "takeoff", f"arming and taking off to {self.mission.altitude_m:g} m")
-        await swarm.takeoff()
-        self.log.event(self.t(), "transit", "flying to the starts (layered)")
-        await swarm.fly_to(np.asarray(self.mission.starts_m))
-        self.log.event(self.t(), "starts", "at the starts; policy on")
+        await self.to_starts()
+        if not await self.before_policy():
+            return
         period = float(self.mission.control_period_s)
         self.watchdog.beat()
         t_policy0 = self.clock.now_s()
@@ -390,11 +429,11 @@ class _Flight:
             if prev_now is not None:
                 last_step_s = now - prev_now
             prev_now = now
-            snap, alt = swarm.state()
+            snap, alt = self.observe()
             holding = held_since is not None
             fault = None
             if holding:
-                proposed = np.zeros((swarm.num_drones, 2))
+                proposed = np.zeros_like(snap.pos_m)
             else:
                 proposed, fault = self._propose(step, snap)
             # The shields predict over the time these commands will really be in force: a control loop that
@@ -426,7 +465,7 @@ class _Flight:
                     # A shield fired while holding position (e.g. a drone drifting toward another): brake
                     # instead, and stay braking for the rest of the hold.
                     self._hold_broken = True
-                    await swarm.hold_all()
+                    await self._hold()
             else:
                 await self._apply(verdict)
                 if holding:  # a monitor hold (zero velocity) replaced the position hold
@@ -441,7 +480,7 @@ class _Flight:
                 self.log.event(self.t(), "formed", f"every drone within {self.threshold_m:g} m of its target; "
                                f"holding that position {self.opts.hold_s:g} s")
                 held_since = self.clock.now_s()
-                await swarm.hold_at(np.nan_to_num(snap.pos_m))
+                await self._hold_at(np.nan_to_num(snap.pos_m))
             if holding and held_since is not None and self.clock.now_s() - held_since >= self.opts.hold_s:
                 self.result.outcome = "formed"
                 return
@@ -513,12 +552,18 @@ async def fly(
     raises after printing the summary. ``result.outcome`` is ``formed``, ``failed``, ``aborted`` (a monitor,
     the watchdog, an operator abort, a signal) or ``fault`` (a policy fault, or a bug in a control step).
     """
-    flight = _Flight(swarm, policy, opts, log, sink or NullSink(), operator)
+    return await run_flight(Flight(swarm, policy, opts, log, sink or NullSink(), operator), header)
+
+
+async def run_flight(flight: Flight, header: dict[str, Any] | None = None) -> FlightResult:
+    """Fly ``flight`` (``fly``'s body, for any ``Flight``): signals, the task group, landing in ``finally``,
+    the summary. Always lands (or RTLs) before returning."""
+    swarm, log = flight.swarm, flight.log
     m = swarm.mission
     log.header(
         mission=m.name, fingerprint=m.fingerprint(), agent_names=m.agent_names, starts_m=m.starts_m,
         targets_m=m.targets_m, threshold_m=m.final_threshold_m, min_separation_m=m.safety.min_separation_m,
-        control_period_s=m.control_period_s, altitude_m=m.altitude_m, policy=policy.label,
+        control_period_s=m.control_period_s, altitude_m=m.altitude_m, policy=flight.policy.label,
         speedup=swarm.clock.speedup, started_utc=datetime.now(UTC).isoformat(timespec="seconds"),
         geofence=m.geofence.as_array(), **(header or {}),
     )

@@ -1,4 +1,4 @@
-"""Operator commands over MQTT (hold, resume, land, rtl, abort), authenticated twice.
+"""Operator commands over MQTT (start, hold, resume, land, rtl, abort), authenticated twice.
 
 1. The broker: the operator's user may publish to ``.../cmd``, the vehicle's user may only read it
    (``swarmctl.telemetry.mqtt.example_acl``).
@@ -13,6 +13,11 @@ runtime, which passes them through its safety monitor like every other input. Ve
 function of the message, the secret and ``now_s`` (plus the nonces seen), so tests are deterministic.
 
 The operator side signs with ``sign_command`` and publishes with ``send_command``, which waits for the ack.
+
+``start`` is for onboard agents (``swarmctl agent``): it carries ``start_ms``, the Unix time at which every agent
+begins the formation (after taking off and flying to its start), covered by the HMAC like every field. Only a
+``start`` has it, and it must lie between its ``issued_ms`` and ``MAX_START_AHEAD_S`` after it. The ground
+runtime (``swarmctl fly``) ignores a ``start``.
 """
 
 from __future__ import annotations
@@ -48,11 +53,14 @@ ENV_SECRET = "SWARMCTL_CMD_SECRET"
 """Environment variable with the shared command secret (at least ``MIN_SECRET_CHARS`` characters)."""
 MIN_SECRET_CHARS = 16
 
-CommandKind = Literal["hold", "resume", "land", "rtl", "abort"]
+CommandKind = Literal["start", "hold", "resume", "land", "rtl", "abort"]
+MAX_START_AHEAD_S = 3600.0
+"""A ``start`` may name a formation start at most this long after it was signed."""
 _NONCE = re.compile(r"^[0-9a-f]{16,64}$")
 _HMAC = re.compile(r"^[0-9a-f]{64}$")
 _OPERATOR = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 _FIELDS = {"v", "kind", "mission", "operator", "issued_ms", "nonce", "hmac"}
+_START_FIELDS = _FIELDS | {"start_ms"}
 
 
 class CommandRejected(Exception):
@@ -83,6 +91,8 @@ class OperatorCommand:
     """The command's unique nonce."""
     received_unix_s: float
     """When the verifier accepted it (its ``now_s``)."""
+    start_unix_s: float | None = None
+    """``start`` only: when the agents begin the formation, Unix seconds."""
 
 
 def load_secret(env: Mapping[str, str] | None = None) -> bytes:
@@ -124,16 +134,27 @@ def sign_command(
     now_s: float,
     operator: str = "operator",
     nonce: str | None = None,
+    start_unix_s: float | None = None,
 ) -> bytes:
     """Build a signed command message (JSON bytes) for ``.../cmd``. Commands apply to the whole swarm.
 
+    Args:
+        start_unix_s: for ``start`` (required there, refused elsewhere): when the formation begins, Unix
+            seconds, between ``now_s`` and ``MAX_START_AHEAD_S`` after it.
+
     Raises:
-        MissionError: an unknown kind or a bad operator name.
+        MissionError: an unknown kind, a bad operator name, or a missing or misplaced start time.
     """
     if kind not in COMMAND_KINDS:
         raise MissionError(f"unknown command {kind!r}", hint=f"use one of {', '.join(COMMAND_KINDS)}")
     if not _OPERATOR.match(operator):
         raise MissionError(f"--operator {operator!r} must be 1-64 of A-Z a-z 0-9 _ . -")
+    if (kind == "start") != (start_unix_s is not None):
+        raise MissionError(f"a start time goes with `start` only, and `start` needs one (command {kind!r})",
+                           hint="swarmctl mqtt-command start --start-in SECONDS")
+    if start_unix_s is not None and not 0.0 <= start_unix_s - now_s <= MAX_START_AHEAD_S:
+        raise MissionError(f"the start time is {start_unix_s - now_s:.1f} s from now; it must be 0 to "
+                           f"{MAX_START_AHEAD_S:g} s ahead", hint="--start-in SECONDS")
     fields: dict[str, Any] = {
         "v": SCHEMA_VERSION,
         "kind": kind,
@@ -142,6 +163,8 @@ def sign_command(
         "issued_ms": int(round(now_s * 1000)),
         "nonce": nonce if nonce is not None else secrets.token_hex(16),
     }
+    if start_unix_s is not None:
+        fields["start_ms"] = int(round(start_unix_s * 1000))
     fields["hmac"] = _mac(secret, fields)
     return json.dumps(fields, sort_keys=True).encode()
 
@@ -225,6 +248,7 @@ class CommandVerifier:
             issued_unix_s=fields["issued_ms"] / 1000.0,
             nonce=fields["nonce"],
             received_unix_s=now_s,
+            start_unix_s=fields["start_ms"] / 1000.0 if "start_ms" in fields else None,
         )
 
     def _forget_before(self, cutoff_ms: int) -> None:
@@ -237,10 +261,11 @@ class CommandVerifier:
         def bad(detail: str, reason: str = "malformed") -> CommandRejected:
             return CommandRejected(reason, detail, nonce=nonce, kind=kind)
 
-        missing = _FIELDS - set(fields)
+        want = _START_FIELDS if fields.get("kind") == "start" else _FIELDS
+        missing = want - set(fields)
         if missing:
             raise bad(f"missing field(s) {sorted(missing)}")
-        extra = set(fields) - _FIELDS
+        extra = set(fields) - want
         if extra:
             raise bad(f"unknown field(s) {sorted(extra)}")
         if fields["v"] != SCHEMA_VERSION or isinstance(fields["v"], bool):
@@ -258,6 +283,11 @@ class CommandVerifier:
             raise bad("nonce must be 16-64 lower-case hex digits")
         if not isinstance(fields["hmac"], str) or not _HMAC.match(fields["hmac"]):
             raise bad("hmac must be 64 lower-case hex digits")
+        if "start_ms" in fields:
+            st = fields["start_ms"]
+            if not isinstance(st, int) or isinstance(st, bool) or not 0 <= st - t <= MAX_START_AHEAD_S * 1000:
+                raise bad(f"start_ms must be an integer (Unix milliseconds) from issued_ms to "
+                          f"{MAX_START_AHEAD_S:g} s after it")
 
 
 def ack_payload(mission: str, *, accepted: bool, reason: str, nonce: str | None, kind: str | None) -> bytes:

@@ -818,12 +818,13 @@ def example_acl(
     monitor_user: str = "monitor",
 ) -> str:
     """A mosquitto ACL file for the topic layout: the vehicle side publishes telemetry and reads commands,
-    the operator publishes commands and reads everything, the monitor only reads. The tests' broker uses it."""
+    the operator publishes commands and reads everything, the monitor only reads. The vehicle side also reads
+    drone states: onboard agents (``swarmctl agent``) see their peers there. The tests' broker uses it."""
     base = f"{prefix}/swarm/+"
     return (
         f"# swarmctl topic ACL (docs/mqtt.md)\n"
         f"user {vehicle_user}\n"
-        f"topic write {base}/drone/+/state\n"
+        f"topic readwrite {base}/drone/+/state\n"
         f"topic write {base}/swarm\n"
         f"topic write {base}/training\n"
         f"topic write {base}/status\n"

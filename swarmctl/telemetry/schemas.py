@@ -142,8 +142,8 @@ STATUS_SCHEMA: dict[str, Any] = {
     "additionalProperties": False,
 }
 
-COMMAND_KINDS = ("hold", "resume", "land", "rtl", "abort")
-"""Operator commands, in the order the docs list them."""
+COMMAND_KINDS = ("start", "hold", "resume", "land", "rtl", "abort")
+"""Operator commands, in the order the docs list them (``start`` is for onboard agents, ``swarmctl agent``)."""
 
 COMMAND_SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
@@ -158,6 +158,8 @@ COMMAND_SCHEMA: dict[str, Any] = {
         "operator": {"type": "string", "pattern": "^[A-Za-z0-9_.-]{1,64}$"},
         "issued_ms": {"type": "integer", "minimum": 0, "description": "When it was signed, Unix milliseconds."},
         "nonce": {"type": "string", "pattern": "^[0-9a-f]{16,64}$", "description": "Random, never reused."},
+        "start_ms": {"type": "integer", "minimum": 0, "description": "start only (and required there): when the "
+                     "agents begin the formation, Unix milliseconds, at most an hour after issued_ms."},
         "hmac": {"type": "string", "pattern": "^[0-9a-f]{64}$"},
     },
     "required": ["v", "kind", "mission", "operator", "issued_ms", "nonce", "hmac"],

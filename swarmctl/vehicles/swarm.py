@@ -321,7 +321,8 @@ class Swarm:
         """Transit altitude per drone: the mission altitude plus one layer per drone, layers at least the
         safety distance (and 2 m) apart, so horizontal transits never cross within it."""
         spacing = max(2.0, self.mission.safety.min_separation_m + 1.0)
-        return self.altitude_m + spacing * np.arange(self.num_drones, dtype=np.float64)
+        # By mission index (each link's drone_id), so an onboard agent's swarm of one flies its own layer.
+        return self.altitude_m + spacing * np.asarray([link.drone_id for link in self.links], dtype=np.float64)
 
     async def fly_to(self, starts_m: np.ndarray, timeout_s: float = 90.0) -> None:
         """Fly every drone to ``starts_m`` at the mission altitude: climb (vertical only) to its own layer,

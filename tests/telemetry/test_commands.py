@@ -35,11 +35,13 @@ def _reject(v: CommandVerifier, payload: bytes | str, now_s: float = NOW_S) -> s
 
 @pytest.mark.parametrize("kind", COMMAND_KINDS)
 def test_signed_command_is_accepted(kind: str) -> None:
-    payload = sign_command(kind, "tri", SECRET, now_s=NOW_S, operator="alice")
+    start = NOW_S + 20.0 if kind == "start" else None  # a start carries the formation's start time
+    payload = sign_command(kind, "tri", SECRET, now_s=NOW_S, operator="alice", start_unix_s=start)
     jsonschema.validate(json.loads(payload), COMMAND_SCHEMA)
     cmd = _verifier().verify(payload, now_s=NOW_S + 1.0)
     assert (cmd.kind, cmd.mission, cmd.operator) == (kind, "tri", "alice")
     assert cmd.issued_unix_s == NOW_S and cmd.received_unix_s == NOW_S + 1.0
+    assert cmd.start_unix_s == start
 
 
 def test_without_the_secret_is_refused() -> None:
@@ -175,3 +177,34 @@ def test_any_changed_field_is_refused(field: str, value) -> None:
     fields[field] = value
     with pytest.raises(CommandRejected):
         _verifier().verify(json.dumps(fields), now_s=NOW_S)
+
+
+def test_start_carries_a_signed_start_time() -> None:
+    payload = sign_command("start", "tri", SECRET, now_s=NOW_S, start_unix_s=NOW_S + 30.0)
+    fields = json.loads(payload)
+    assert fields["start_ms"] == int((NOW_S + 30.0) * 1000)
+    fields["start_ms"] += 1000  # a moved start time breaks the signature
+    assert _reject(_verifier(), json.dumps(fields)) == "bad-signature"
+
+
+def test_start_replayed_stale_or_without_a_time_is_refused() -> None:
+    v = _verifier(window_s=5.0)
+    payload = sign_command("start", "tri", SECRET, now_s=NOW_S, start_unix_s=NOW_S + 10.0)
+    assert v.verify(payload, now_s=NOW_S).start_unix_s == NOW_S + 10.0
+    assert _reject(v, payload, now_s=NOW_S + 1.0) == "replayed"
+    old = sign_command("start", "tri", SECRET, now_s=NOW_S - 6.0, start_unix_s=NOW_S + 10.0)
+    assert _reject(v, old) == "stale"
+    # a start without its time, or another command with one, is malformed even when correctly signed
+    from swarmctl.telemetry.commands import _mac
+
+    for kind, extra in (("start", {}), ("hold", {"start_ms": int(NOW_S * 1000)})):
+        fields = {k: val for k, val in json.loads(sign_command("hold", "tri", SECRET, now_s=NOW_S)).items()
+                  if k != "hmac"}
+        fields.update(kind=kind, nonce=("cd" if kind == "start" else "ef") * 16, **extra)
+        fields["hmac"] = _mac(SECRET, fields)
+        assert _reject(v, json.dumps(fields)) == "malformed"
+    # a start time before the command, or too far ahead, is refused by the signer and the verifier
+    with pytest.raises(MissionError):
+        sign_command("start", "tri", SECRET, now_s=NOW_S, start_unix_s=NOW_S - 1.0)
+    with pytest.raises(MissionError):
+        sign_command("hold", "tri", SECRET, now_s=NOW_S, start_unix_s=NOW_S + 1.0)
