@@ -16,8 +16,8 @@ What differs:
   land after ``hold_grace_s``), and a peer whose state is older than ``safety.telemetry_timeout_s`` is stale
   telemetry (the same);
 - it sends only its own command (its row of the monitor's verdict);
-- it publishes its own state at twice the control rate (``publish_states``), and the summary adds the peers'
-  ages at the moment the policy used them.
+- it publishes its own state on every new autopilot sample, and at least at twice the control rate
+  (``publish_states``); the summary adds the peers' ages at the moment the policy used them.
 """
 
 from __future__ import annotations
@@ -165,7 +165,7 @@ class AgentFlight(Flight):
 
     # ------------------------------------------------------------------------------------- publishing
     def _publish_drone_states(self, snap: SwarmSnapshot, alt: np.ndarray, ages: np.ndarray) -> None:
-        return None  # the pump publishes this drone's state at twice the control rate
+        return None  # the pump (publish_states) publishes this drone's state
 
     def publish_own_state(self) -> None:
         own, alt = self.swarm.state()
@@ -180,10 +180,18 @@ class AgentFlight(Flight):
         })
 
     async def publish_states(self) -> None:
-        period_wall_s = self.clock.wall_s(float(self.mission.control_period_s)) / 2.0
+        """This drone's state as soon as its autopilot sent a new sample (polled at an eighth of a control
+        period), and at least every half period: a peer's state is then at most one telemetry interval plus the
+        transport old when it is used."""
+        period_wall_s = self.clock.wall_s(float(self.mission.control_period_s))
+        last_stamp, last_sent = math.nan, -math.inf
         while True:
-            self.publish_own_state()
-            await asyncio.sleep(period_wall_s)
+            stamp = self.swarm.links[0].snapshot().stamp_s
+            now = time.monotonic()
+            if stamp != last_stamp or now - last_sent >= period_wall_s / 2.0:
+                self.publish_own_state()
+                last_stamp, last_sent = stamp, now
+            await asyncio.sleep(period_wall_s / 8.0)
 
     # ------------------------------------------------------------------------------------- phases
     def _drain(self) -> tuple[list[Any], list[str]]:

@@ -90,7 +90,10 @@ async def _agent_async(mission_path: Path, drone_id: int, connect: str, policy: 
         peers = PeerListener(cfg, m.name, drone_id)
         peer_task = asyncio.create_task(peers.run(), name="swarmctl-peers")
         try:
-            async with operator_commands(cfg, m) as operator:
+            def listening() -> None:
+                print(f"uav_{drone_id}: listening for operator commands", file=sys.stderr, flush=True)
+
+            async with operator_commands(cfg, m, on_subscribed=listening) as operator:
                 console.print(f"uav_{drone_id}: waiting for `swarmctl mqtt-command start --mission {m.name}`")
                 return await fly_agent(swarm, pol, opts, log, sink, operator, peers,
                                        header={"backend": eps.source, "connect": connect})
@@ -174,9 +177,12 @@ def agent_command(
     console = Console(highlight=False, soft_wrap=True, stderr=False)
     opts = AgentOptions(hold_s=hold_s, end=end.value, max_steps=max_steps,
                         start_timeout_s=start_timeout_s or None)
-    # Own state at twice the control rate (vehicle time), so a peer's state is at most half a period old plus
-    # the transport when it is used.
-    rate_hz = max(m.telemetry.rate_hz, 2.0 * speedup / float(m.control_period_s)) * 1.05
+    # Own state on every autopilot sample and at least at twice the control rate (vehicle time): the sink's rate
+    # limit must let both through (in wall Hz).
+    from swarmctl.vehicles.mavsdk_link import POSITION_RATE_HZ
+
+    rate_hz = 1.2 * speedup * max(2.0 / float(m.control_period_s), POSITION_RATE_HZ)
+    rate_hz = max(m.telemetry.rate_hz, rate_hz)
     sink = open_sink_from_options(mqtt, mission=m, role=f"agent-{drone_id}", ca=mqtt_ca, cert=mqtt_cert,
                                   key=mqtt_key, rate_hz=rate_hz)
     try:

@@ -893,7 +893,9 @@ class SurrogateCopter:
                         s.guided_pos_enu_m = here.copy()
                 cmd_en = self._hold_cmd(s.guided_pos_enu_m)
             elif s.guided_kind == "vel":
-                if now_s - s.guided_vel_at_s > self.params.get("GUID_TIMEOUT"):
+                # ArduCopter's ModeGuided::velaccel_control_run (mode_guided.cpp, 4.7.0-dev): a velocity target
+                # older than get_timeout_ms() = MAX(GUID_TIMEOUT, 0.1) s is zeroed, the copter stays in GUIDED.
+                if now_s - s.guided_vel_at_s > max(self.params.get("GUID_TIMEOUT"), 0.1):
                     s.guided_kind = "brake"
                     log.info("velocity target older than GUID_TIMEOUT: braking to a hover")
                 else:
