@@ -280,6 +280,7 @@ class AgentFlight(Flight):
             else:
                 self.phase = "ready"
                 self._hold_keys.clear()
+                self._warm_up(snap)
                 peers = self.peers.latest()
                 ready = all(j in peers and peers[j].phase in READY_PHASES for j in range(self.n) if j != self.drone_id)
                 if ready and self.aopts.clock_unix_s() >= start:
@@ -291,6 +292,15 @@ class AgentFlight(Flight):
                     self.log.event(self.t(), "waiting", "start time passed; waiting for peers to reach their starts")
             await asyncio.sleep(self.clock.wall_s(period))
 
+
+    def _warm_up(self, snap: SwarmSnapshot) -> None:
+        """Run the policy once on what the drone sees while it waits (nothing is sent): its first real step is
+        then not its first call (a cold first call took 38 ms, against well under 1 ms after, in the agent
+        tests), so every agent's first control step stays on time when they all begin together."""
+        try:
+            self.policy.act(np.nan_to_num(snap.pos_m), np.nan_to_num(snap.vel_m_s))
+        except Exception:  # noqa: BLE001 - a policy that raises is the control loop's to report, with its traceback
+            pass
 
     async def land(self) -> None:
         self.phase = "landing"

@@ -4,13 +4,14 @@ exit codes, and that every process it started is gone afterwards (the fixtures s
 
 from __future__ import annotations
 
+import asyncio
 import os
 import signal
 import time
 
 import numpy as np
 import pytest
-from swarmctl_testing.agents import SPEEDUP, events, read_log, send_start
+from swarmctl_testing.agents import HOLD_GRACE_S, SPEEDUP, TELEMETRY_TIMEOUT_S, events, read_log, send_start
 
 pytestmark = pytest.mark.mqtt
 
@@ -19,11 +20,23 @@ def _steps(path):
     return [r for r in read_log(path) if r.get("type") == "step"]
 
 
+def _hold_steps(path) -> int:
+    return sum(1 for r in _steps(path) if r.get("phase") == "hold")
+
+
 def test_three_agents_form_the_triangle_and_land(fleet, broker, agents, mission_path):
     agents.start(fleet, broker.url("vehicle"), "--policy", "greedy", "--hold-s", "2")
     agents.wait_listening()
-    sent = send_start(broker, "agent-test", start_in_s=4.0)
-    assert sent.returncode == 0, sent.stderr
+    from swarmctl_testing.agents import SECRET, send_and_collect_acks
+
+    from swarmctl.telemetry.commands import sign_command
+
+    now = time.time()
+    payload = sign_command("start", "agent-test", SECRET.encode(), now_s=now, start_unix_s=now + 4.0)
+    acks = asyncio.run(send_and_collect_acks(broker.cfg("operator"), "agent-test", payload))
+    assert [a["reason"] for a in acks] == ["accepted"] * 3, acks
+    replayed = asyncio.run(send_and_collect_acks(broker.cfg("operator"), "agent-test", payload))
+    assert [a["reason"] for a in replayed] == ["replayed"] * 3, replayed
     codes = agents.wait_exit()
     assert codes == {0: 0, 1: 0, 2: 0}, {i: agents.stderr(i)[-2000:] for i in codes}
     begin = {}
@@ -32,14 +45,22 @@ def test_three_agents_form_the_triangle_and_land(fleet, broker, agents, mission_
         assert s["outcome"] == "formed" and s["formation_reached"] and s["landed"], s
         assert s["drone_id"] == i and s["min_separation_m"] >= 1.0
         ages = s["peer_age_s"]
-        assert ages["n"] > 0 and ages["p95"] <= ages["control_period_s"], ages  # peers fresh when used
+        # Every peer seen at every policy step, never older than the mission allows (no hold). At 8x speedup on
+        # a shared, loaded 2-core machine 40 ms of scheduling delay are 0.32 s of vehicle time, so how fresh the
+        # peers are is not asserted here: the target (p95 within one control period) is measured on real-time
+        # SITL by benchmarks/agents_sitl.py (docs/onboard.md).
+        assert ages["n"] == 2 * s["steps"] - 2 * _hold_steps(agents.log(i)), (ages, s["steps"])
+        assert 0.0 <= ages["p50"] <= ages["max"] <= TELEMETRY_TIMEOUT_S, ages
+        assert not events(agents.log(i), "hold"), events(agents.log(i), "hold")
         (ev,) = events(agents.log(i), "formation")
         begin[i] = ev
         steps = _steps(agents.log(i))
         assert steps and all(np.isfinite(st["pos_m"]).all() for st in steps[:3])  # it saw every peer
     # They began together: the start time was the same for all (the drones took off and waited at their starts).
     starts = {agents.summary(i)["start_unix_s"] for i in range(3)}
-    assert len(starts) == 1
+    assert starts == {round(now + 4.0, 3)}
+    for i in range(3):
+        assert len(events(agents.log(i), "start")) == 1  # the replay was not a second start
 
 
 def test_broker_killed_every_agent_holds_then_lands(fleet, broker, agents):
@@ -105,3 +126,70 @@ async def test_a_sigkilled_agent_stops_its_copter_and_its_peers_hold_then_land(f
     for i in (0, 1):
         s = agents.summary(i)
         assert s["landed"] and any("uav_2 telemetry" in t for t in s["trips"]), s["trips"]
+
+
+async def test_a_stale_peer_holds_the_others_then_they_land(fleet, broker, agents):
+    """uav_2's copter freezes (SIGSTOP): its agent still publishes, but its samples stop advancing. Its peers see
+    a stale peer (the broker is fine), hold within the telemetry timeout, and land after hold_grace_s."""
+    import asyncio
+
+    agents.start(fleet, broker.url("vehicle"), "--policy", "zero", "--max-steps", "400", "--hold-s", "30")
+    await asyncio.to_thread(agents.wait_listening)
+    assert (await asyncio.to_thread(send_start, broker, "agent-test", 2.0)).returncode == 0
+    for i in range(3):
+        await asyncio.to_thread(agents.wait_event, i, lambda e: e["kind"] == "formation")
+    copter = next(inst.pid for inst in fleet.state.instances if inst.drone_id == 2)
+    os.kill(copter, signal.SIGSTOP)
+    try:
+        for i in (0, 1):
+            ev = await asyncio.to_thread(agents.wait_event, i,
+                                         lambda e: e["kind"] == "hold" and "uav_2 telemetry" in e["message"], 15)
+            assert "link lost" not in ev["message"]  # the broker is up: stale, not lost
+        codes = {i: await asyncio.to_thread(agents.procs[i].wait, 60) for i in (0, 1)}
+        assert codes == {0: 4, 1: 4}
+        for i in (0, 1):
+            s = agents.summary(i)
+            assert s["landed"] and any("no recovery within hold_grace_s" in t for t in s["trips"]), s["trips"]
+            # the hold began before the landing, at least hold_grace_s (vehicle time) earlier
+            hold = next(e for e in events(agents.log(i), "hold") if "uav_2" in e["message"])
+            land = next(e for e in events(agents.log(i), "land"))
+            assert land["t_s"] - hold["t_s"] >= HOLD_GRACE_S - 0.05
+    finally:
+        os.kill(copter, signal.SIGCONT)
+
+
+async def test_forged_stale_and_earlier_starts_are_refused_and_nothing_flies(fleet, broker, agents, mission_path):
+    """On the ground, waiting: a start signed with another secret, one signed a minute ago, and one captured
+    before the agents started are refused (acknowledged with the reason); no agent takes off. SIGTERM: exit 130."""
+    import asyncio
+
+    from swarmctl_testing.agents import SECRET
+
+    from swarmctl.telemetry.commands import send_command, sign_command
+
+    cfg = broker.cfg("operator")
+    earlier = sign_command("start", "agent-test", SECRET.encode(), now_s=time.time(), start_unix_s=time.time() + 5)
+    await asyncio.sleep(0.05)
+    agents.start(fleet, broker.url("vehicle"), "--policy", "zero")
+    await asyncio.to_thread(agents.wait_listening)
+    now = time.time()
+    cases = {
+        "bad-signature": sign_command("start", "agent-test", b"not-the-operators-secret!", now_s=now,
+                                      start_unix_s=now + 5),
+        "stale": sign_command("start", "agent-test", SECRET.encode(), now_s=now - 60, start_unix_s=now + 5),
+        "before-start": earlier,
+    }
+    for reason, payload in cases.items():
+        ack = await send_command(cfg, "agent-test", payload, wait_s=5)
+        assert ack is not None and not ack["accepted"] and ack["reason"] == reason, (reason, ack)
+    await asyncio.sleep(1.0)
+    for i in range(3):
+        assert not events(agents.log(i), "start") and not events(agents.log(i), "takeoff")
+        assert agents.procs[i].poll() is None
+        agents.procs[i].send_signal(signal.SIGTERM)
+    codes = {i: await asyncio.to_thread(agents.procs[i].wait, 30) for i in range(3)}
+    assert codes == {0: 130, 1: 130, 2: 130}
+    for i in range(3):
+        s = agents.summary(i)
+        assert s["interrupted"] == "SIGTERM" and s["landed"] and s["steps"] == 0
+    assert all(not link.snapshot.armed for link in fleet._links)

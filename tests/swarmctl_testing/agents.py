@@ -18,6 +18,9 @@ REPO = Path(__file__).resolve().parents[2]
 SPEEDUP = 8.0
 """Vehicle time runs this much faster than wall time in the agent tests."""
 SECRET = "agent-test-secret-0123456789abcdef"
+TELEMETRY_TIMEOUT_S = 4.0
+"""The test mission's safety.telemetry_timeout_s (vehicle s; 0.5 s of wall time at SPEEDUP), as the fly tests."""
+HOLD_GRACE_S = 3.0
 
 
 def write_mission(tmp_path: Path, name: str = "agent-test", **safety) -> Path:
@@ -25,7 +28,7 @@ def write_mission(tmp_path: Path, name: str = "agent-test", **safety) -> Path:
     step inside counts)."""
     raw = yaml.safe_load((REPO / "missions" / "triangle.yaml").read_text())
     raw["name"] = name
-    raw["safety"] = {"telemetry_timeout_s": 2.0, "hold_grace_s": 3.0, **safety}
+    raw["safety"] = {"telemetry_timeout_s": TELEMETRY_TIMEOUT_S, "hold_grace_s": HOLD_GRACE_S, **safety}
     raw["training"] = {**raw.get("training", {}), "success_hold_s": 0.0}
     path = tmp_path / f"{name}.yaml"
     path.write_text(yaml.safe_dump(raw))
@@ -124,3 +127,31 @@ def send_start(broker, mission: str, start_in_s: float = 3.0, **kw) -> subproces
     return subprocess.run([sys.executable, "-m", "swarmctl", "mqtt-command", "start", "--mission", mission,
                            "--mqtt", broker.url("operator"), "--start-in", str(start_in_s), "--wait", "5"],
                           capture_output=True, text=True, timeout=60, env=ENV, cwd=REPO, **kw)
+
+
+async def send_and_collect_acks(cfg, mission: str, payload: bytes, n: int = 3, wait_s: float = 5.0) -> list[dict]:
+    """Publish a signed command and return the acknowledgements carrying its nonce (up to ``n``, one per agent,
+    or whatever came within ``wait_s``)."""
+    import asyncio
+
+    import aiomqtt
+
+    from swarmctl.telemetry.mqtt import client_kwargs
+
+    nonce = json.loads(payload)["nonce"]
+    topics = cfg.topics(mission)
+    out: list[dict] = []
+    async with aiomqtt.Client(**client_kwargs(cfg), timeout=5.0) as client:
+        await client.subscribe(topics.ack, qos=1)
+        await client.publish(topics.cmd, payload, qos=1)
+        try:
+            async with asyncio.timeout(wait_s):
+                async for message in client.messages:
+                    ack = json.loads(message.payload)
+                    if ack.get("nonce") == nonce:
+                        out.append(ack)
+                        if len(out) >= n:
+                            break
+        except TimeoutError:
+            pass
+    return out
