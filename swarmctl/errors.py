@@ -30,6 +30,10 @@ class MissionError(SwarmctlError):
     exit_code = 2
 
 
+class MissingDependency(MissionError):
+    """A command needs an optional extra that is not installed (e.g. torch: ``pip install "swarmctl[train]"``)."""
+
+
 class CheckpointError(MissionError):
     """A corrupt checkpoint, or one that does not fit the mission."""
 

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any, ParamSpec, TypeVar
 
 import typer
 
-from swarmctl.errors import SwarmctlError
+from swarmctl.errors import MissingDependency, SwarmctlError
 
 if TYPE_CHECKING:
     import asyncio
@@ -36,9 +36,31 @@ def reports_user_errors(fn: Callable[P, R]) -> Callable[P, R]:
         except SwarmctlError as err:
             print(format_error(err), file=sys.stderr)
             raise typer.Exit(err.exit_code) from None
+        except ModuleNotFoundError as err:
+            missing = missing_extra(err)
+            if missing is None:
+                raise  # not an optional dependency: a bug, with its traceback
+            print(format_error(missing), file=sys.stderr)
+            raise typer.Exit(missing.exit_code) from None
 
     wrapper.__doc__ = reflow_help(fn.__doc__)
     return wrapper
+
+
+EXTRAS = {"torch": "train", "ray": "sweep", "tensorboard": "sweep"}
+"""Optional top-level packages and the extra that installs each (pyproject.toml)."""
+
+
+def missing_extra(err: ModuleNotFoundError) -> MissingDependency | None:
+    """The user error for an optional package that is not installed (torch: ``swarmctl[train]``), else None."""
+    top = (err.name or "").split(".")[0]
+    extra = EXTRAS.get(top)
+    if extra is None:
+        return None
+    return MissingDependency(
+        f"this command needs {top}, which is not installed (a torch-free install runs agent, fly, sitl-*, monitor "
+        "and numpy policies only)" if top == "torch" else f"this command needs {top}, which is not installed",
+        hint=f'pip install "swarmctl[{extra}]"')
 
 
 def reflow_help(doc: str | None) -> str | None:
