@@ -290,7 +290,10 @@ class AgentFlight(Flight):
                 if not ready and self.aopts.clock_unix_s() >= start and not announced:
                     announced = True
                     self.log.event(self.t(), "waiting", "start time passed; waiting for peers to reach their starts")
-            await asyncio.sleep(self.clock.wall_s(period))
+            # Wake at the start time itself, not up to a period after it: the agents begin within their clocks'
+            # agreement of each other.
+            delay_s, to_start_s = self.clock.wall_s(period), start - self.aopts.clock_unix_s()
+            await asyncio.sleep(min(delay_s, to_start_s) if to_start_s > 0 else delay_s)
 
 
     def _warm_up(self, snap: SwarmSnapshot) -> None:
