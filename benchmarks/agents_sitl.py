@@ -95,13 +95,65 @@ class Agents:
 
     def summary(self, i: int) -> dict:
         lines = [ln for ln in (self.workdir / f"uav_{i}.out").read_text().splitlines() if ln.strip()]
-        return json.loads(lines[-1]) if lines else {}
+        try:
+            return json.loads(lines[-1]) if lines else {}
+        except json.JSONDecodeError:  # a SIGKILLed agent prints no summary
+            return {}
 
     def kill_all(self) -> None:
         for p in self.procs.values():
             if p.poll() is None:
                 os.killpg(p.pid, signal.SIGKILL)
                 p.wait(10)
+
+
+class VehicleWatch:
+    """Follows one SITL instance on its status port with pymavlink (heartbeats: mode, armed; GLOBAL_POSITION_INT at
+    10 Hz, asked for on that link: the horizontal speed), in a thread; samples are (monotonic s, mode number,
+    armed, speed m/s or None)."""
+
+    def __init__(self, port: int, sysid: int) -> None:
+        import threading
+
+        os.environ.setdefault("MAVLINK20", "1")
+        from pymavlink import mavutil
+
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250, source_component=191)
+        self.sysid = sysid
+        self.samples: list[tuple[float, int | None, bool | None, float | None]] = []
+        self.texts: list[tuple[float, str]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega as mav
+
+        mode: int | None = None
+        armed: bool | None = None
+        asked = False
+        while not self._stop.is_set():
+            m = self.conn.recv_match(blocking=True, timeout=0.1)
+            if m is None or m.get_srcSystem() != self.sysid:
+                continue
+            now = time.monotonic()
+            kind = m.get_type()
+            if kind == "HEARTBEAT":
+                mode, armed = int(m.custom_mode), bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+                self.samples.append((now, mode, armed, None))
+                if not asked:
+                    asked = True
+                    self.conn.mav.command_long_send(self.sysid, 1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                    mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 100_000, 0, 0, 0, 0, 0)
+            elif kind == "GLOBAL_POSITION_INT":
+                self.samples.append((now, mode, armed, math.hypot(m.vx, m.vy) / 100.0))
+            elif kind == "STATUSTEXT":
+                self.texts.append((now, str(m.text)))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        self.conn.close()
 
 
 def send_start(mission_name: str, mqtt: str, start_in_s: float) -> None:
@@ -123,8 +175,6 @@ def peer_ages(agents: Agents) -> np.ndarray:
 
 async def run_scenario(name: str, args: argparse.Namespace, mission: Path, mission_name: str, period_s: float,
                        workdir: Path) -> dict:
-    from swarmctl.sitl.probe import StatusLink
-
     wd = workdir / name
     wd.mkdir(parents=True)
     swarm = Swarm(mission, wd / "sitl", args.speedup, args.binary, 3, free_base_port(3), random.randrange(10, 60))
@@ -134,14 +184,13 @@ async def run_scenario(name: str, args: argparse.Namespace, mission: Path, missi
     swarm.up()
     agents = Agents(mission, swarm, mqtt, wd, args.policy, args.speedup, args.hold_s)
     result: dict = {"scenario": name}
-    status_link: StatusLink | None = None
+    watch: VehicleWatch | None = None
     try:
         agents.wait_listening()
         send_start(mission_name, mqtt, args.start_in_s)
         cpu0: dict[int, tuple[float, float]] = {}
         cpu1: dict[int, tuple[float, float]] = {}
         t_fault: float | None = None
-        victim_watch: list[tuple[float, str | None, bool, tuple]] = []
         while any(p.poll() is None for p in agents.procs.values()):
             agents.poll()
             now = time.monotonic()
@@ -159,18 +208,18 @@ async def run_scenario(name: str, args: argparse.Namespace, mission: Path, missi
                     t_fault = time.monotonic()
                     broker.kill()
                 else:
-                    status_link = await StatusLink.open(swarm.status_ports()[2], "uav_2")
-                    await asyncio.sleep(0.3)  # its first samples
+                    watch = VehicleWatch(swarm.status_ports()[2], 3)
+                    await asyncio.sleep(1.5)  # its first heartbeat, and the 10 Hz position stream
                     t_fault = time.monotonic()
                     os.killpg(agents.procs[2].pid, signal.SIGKILL)
-            if status_link is not None and t_fault is not None:
-                s = status_link.snapshot
-                victim_watch.append((now - t_fault, s.mode, s.armed, (s.lat_deg, s.lon_deg)))
-                if not s.armed and now - t_fault > 1.0:
-                    status_link.close()
-                    status_link = None
+            if watch is not None and t_fault is not None and any(
+                    t > t_fault and armed is False for t, _, armed, _ in watch.samples):
+                watch.close()
             await asyncio.sleep(0.02)
         agents.poll()
+        while watch is not None and t_fault is not None and time.monotonic() - t_fault < 90 and not any(
+                t > t_fault and armed is False for t, _, armed, _ in watch.samples):
+            await asyncio.sleep(0.1)  # the victim lands on its own, after its peers may have
         result["exit_codes"] = {i: p.returncode for i, p in agents.procs.items()}
         sums = {i: agents.summary(i) for i in agents.procs}
         result["outcomes"] = {i: s.get("outcome") for i, s in sums.items()}
@@ -195,10 +244,11 @@ async def run_scenario(name: str, args: argparse.Namespace, mission: Path, missi
                 i: _rel(agents.first(i, lambda o: o["kind"] == "land", t_fault), t_fault) for i in peers}
             result["trips"] = {i: sums[i].get("trips", [])[:3] for i in peers}
         if name == "sigkill":
-            result["victim"] = _victim_times(victim_watch)
+            assert watch is not None and t_fault is not None
+            result["victim"] = _victim_times(watch, t_fault)
     finally:
-        if status_link is not None:
-            status_link.close()
+        if watch is not None:
+            watch.close()
         agents.kill_all()
         swarm.down()
         broker.stop()
@@ -209,26 +259,24 @@ def _rel(t: float | None, t0: float) -> float | None:
     return None if t is None else round(t - t0, 3)
 
 
-def _victim_times(watch: list[tuple[float, str | None, bool, tuple]]) -> dict:
-    """From the victim's status samples: when it stopped (speed < 0.2 m/s from its positions), when it switched to
-    LAND (the GCS failsafe), when it disarmed."""
-    out: dict = {"stopped_s": None, "land_mode_s": None, "disarmed_s": None, "modes": []}
-    prev = None
-    for t, mode, armed, (lat, lon) in watch:
-        if mode and (not out["modes"] or out["modes"][-1][1] != mode):
-            out["modes"].append((round(t, 3), mode))
-        if prev is not None and lat is not None and prev[1] is not None and t > prev[0]:
-            dn = (lat - prev[1]) * 111_320.0
-            de = (lon - prev[2]) * 111_320.0 * math.cos(math.radians(lat))
-            if out["stopped_s"] is None and t > 0 and math.hypot(dn, de) / (t - prev[0]) < 0.2 and t - prev[0] > 0.15:
-                out["stopped_s"] = round(t, 3)
-        if lat is not None and (prev is None or t - prev[0] >= 0.2):
-            prev = (t, lat, lon)
-        if out["land_mode_s"] is None and mode == "LAND":
-            out["land_mode_s"] = round(t, 3)
-        if out["disarmed_s"] is None and t > 0 and not armed:
-            out["disarmed_s"] = round(t, 3)
-    return out
+def _victim_times(watch: VehicleWatch, t_fault: float) -> dict:
+    """From the victim's samples after the kill: its speed then, when it was stopped (below 0.2 m/s), when it
+    switched mode (GUIDED 4 -> LAND 9: the GCS failsafe) and when it disarmed; "GCS Failsafe" from its texts."""
+    after = [(round(t - t_fault, 3), mode, armed, v) for t, mode, armed, v in watch.samples if t >= t_fault]
+    speeds = [(t, v) for t, _, _, v in after if v is not None]
+    modes: list[tuple[float, int | None]] = []
+    for t, mode, _, _ in after:
+        if mode is not None and (not modes or modes[-1][1] != mode):
+            modes.append((t, mode))
+    return {
+        "speed_at_kill_m_s": speeds[0][1] if speeds else None,
+        "stopped_s": next((t for t, v in speeds if v < 0.2), None),
+        "modes": modes,
+        "land_mode_s": next((t for t, m in modes if m == 9), None),
+        "disarmed_s": next((t for t, _, armed, _ in after if armed is False), None),
+        "gcs_failsafe_text_s": next((round(t - t_fault, 3) for t, txt in watch.texts
+                                     if t >= t_fault and "GCS Failsafe" in txt), None),
+    }
 
 
 def main() -> None:
