@@ -146,18 +146,17 @@ def agent_command(
 
     from swarmctl.agent.runtime import AgentOptions
     from swarmctl.mission import load_mission
-    from swarmctl.mission.models import MAX_HOLD_S, MAX_STEPS
+    from swarmctl.mission.models import MAX_COORD_M, MAX_HOLD_S, MAX_STEPS
 
     m = load_mission(mission)
     check_number("--hold-s", hold_s, ge=0, le=MAX_HOLD_S)
     check_number("--max-steps", max_steps, ge=1, le=MAX_STEPS)
     check_number("--speedup", speedup, gt=0, le=100)
     check_number("--start-timeout-s", start_timeout_s, ge=0, le=7 * 86_400)
+    check_number("--start-tolerance-m", start_tolerance_m, ge=0, le=MAX_COORD_M)
     check_number("--connect-timeout-s", connect_timeout_s, gt=0, le=MAX_WAIT_S)
     check_number("--ready-timeout-s", ready_timeout_s, gt=0, le=MAX_WAIT_S)
-    if not 0 <= drone_id < m.n_drones:
-        raise MissionError(f"--drone-id {drone_id} is not a drone of mission {m.name!r} (0 to {m.n_drones - 1})",
-                           hint="each drone runs its own agent with its index in the mission's drones list")
+    check_number("--drone-id", drone_id, ge=0, le=m.n_drones - 1)  # its index in the mission's drones
     if print_systemd_unit:
         typer.echo(systemd_unit(_unit_argv(sys.argv[1:]), mission=m.name, drone_id=drone_id,
                                 user=getpass.getuser(), workdir=str(Path.cwd())), nl=False)

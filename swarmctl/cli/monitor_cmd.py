@@ -216,6 +216,10 @@ def mqtt_command(
     from swarmctl.telemetry.commands import load_secret, send_command, sign_command
 
     check_number("--wait", wait_s, ge=0, le=MAX_WAIT_S)
+    if start_in_s is not None:
+        from swarmctl.telemetry.commands import MAX_START_AHEAD_S
+
+        check_number("--start-in", start_in_s, ge=0, le=MAX_START_AHEAD_S)
     name = _mission_name(mission) if mission else None
     if not name:
         raise MissionError("--mission is required", hint="give the mission name or its file")
@@ -226,10 +230,6 @@ def mqtt_command(
                            "the starts (docs/onboard.md)")
     if kind != "start" and start_in_s is not None:
         raise MissionError(f"--start-in goes with start only, not {kind}")
-    if start_in_s is not None:
-        from swarmctl.telemetry.commands import MAX_START_AHEAD_S
-
-        check_number("--start-in", start_in_s, ge=0, le=MAX_START_AHEAD_S)
     now = time.time()
     payload = sign_command(kind, name, secret, now_s=now, operator=operator,
                            start_unix_s=None if start_in_s is None else now + start_in_s)

@@ -29,7 +29,8 @@ def mission(tmp_path: Path) -> Path:
 
 
 @pytest.mark.parametrize(("args", "env_drop", "words"), [
-    (["--drone-id", "3", "--connect", "udpin://0.0.0.0:1", "--mqtt", "mqtt://127.0.0.1:1/x"], None, "--drone-id 3"),
+    (["--drone-id", "3", "--connect", "udpin://0.0.0.0:1", "--mqtt", "mqtt://127.0.0.1:1/x"], None,
+     "--drone-id must be <= 2, got 3"),
     (["--drone-id", "0", "--connect", "udpin://0.0.0.0:1"], None, "needs a broker"),
     (["--drone-id", "0", "--connect", "udpin://0.0.0.0:1", "--mqtt", "mqtt://127.0.0.1:1/x"], "SWARMCTL_CMD_SECRET",
      "SWARMCTL_CMD_SECRET is not set"),

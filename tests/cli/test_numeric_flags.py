@@ -90,6 +90,8 @@ def _required_args(path: list[str]) -> list[str]:
     """Values for a command's required arguments: the triangle for a mission or log file, hold for a command."""
     if path == ["mqtt-command"]:
         return ["hold"]
+    if path == ["agent"]:
+        return [str(TRIANGLE), "--drone-id", "0", "--connect", "udpin://127.0.0.1:9"]
     if path in (["sim"], ["train"], ["eval"], ["sitl-up"], ["sitl-identify"], ["fly"], ["mission", "validate"]):
         return [str(TRIANGLE)]
     return []
