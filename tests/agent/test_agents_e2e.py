@@ -37,6 +37,17 @@ def test_three_agents_form_the_triangle_and_land(fleet, broker, agents, mission_
     assert [a["reason"] for a in acks] == ["accepted"] * 3, acks
     replayed = asyncio.run(send_and_collect_acks(broker.cfg("operator"), "agent-test", payload))
     assert [a["reason"] for a in replayed] == ["replayed"] * 3, replayed
+    # `swarmctl monitor` shows every agent (they publish fly's per-drone schema)
+    import subprocess
+    import sys
+
+    from swarmctl_testing.agents import ENV, REPO
+
+    mon = subprocess.run([sys.executable, "-m", "swarmctl", "monitor", "--mqtt", broker.url("monitor"), "--mission",
+                          "agent-test", "--plain", "--duration", "2"], capture_output=True, text=True, timeout=60,
+                         env=ENV, cwd=REPO)
+    assert mon.returncode == 0, mon.stderr
+    assert all(f"uav_{i}" in mon.stdout for i in range(3)), mon.stdout
     codes = agents.wait_exit()
     assert codes == {0: 0, 1: 0, 2: 0}, {i: agents.stderr(i)[-2000:] for i in codes}
     begin = {}
