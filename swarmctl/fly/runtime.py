@@ -117,7 +117,7 @@ async def preflight(swarm: Swarm, start_tolerance_m: float = 2.0, max_guid_timeo
 
     async def params(link: VehicleLink) -> dict[str, float | None]:
         names = ["MAV_SYSID", "SYSID_THISMAV", "MAV_GCS_SYSID", "SYSID_MYGCS", "GUID_TIMEOUT", "FENCE_ENABLE",
-                 "FS_GCS_ENABLE"]
+                 "FS_GCS_ENABLE", *(["FS_GCS_TIMEOUT"] if require_gcs_failsafe else [])]
         # One at a time per vehicle: concurrent reads on one system came back with wrong values (mavsdk 4.1
         # against the surrogate: MAV_SYSID read as 0), so only different vehicles are read in parallel.
         return {n: await link.get_param(n) for n in names}
@@ -165,6 +165,10 @@ async def preflight(swarm: Swarm, start_tolerance_m: float = 2.0, max_guid_timeo
         else:
             rows.append(CheckRow(name, "FS_GCS_ENABLE", f"{fs:g}",
                                  "ok" if fs else ("fail" if require_gcs_failsafe else "warn")))
+        if require_gcs_failsafe:  # how long the autopilot flies on after the agent died (vehicle seconds)
+            ft = p["FS_GCS_TIMEOUT"]
+            rows.append(CheckRow(name, "FS_GCS_TIMEOUT", "missing: this firmware has none" if ft is None
+                                 else f"{ft:g} s", "warn" if ft is None else "ok"))
     return Preflight(rows, families)
 
 
