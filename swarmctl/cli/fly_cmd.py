@@ -17,7 +17,6 @@ from swarmctl.cli.options import MAX_WAIT_S, CheckpointOption, check_number, pol
 from swarmctl.errors import SwarmctlError
 
 if TYPE_CHECKING:
-    import numpy as np
     from rich.console import Console
 
     from swarmctl.fly.runtime import FlightResult, FlyOptions, Preflight
@@ -75,7 +74,7 @@ async def _fly_async(
     import asyncio
 
     from swarmctl.cli.options import one_policy
-    from swarmctl.fly.runtime import LoadedPolicy, fly, preflight
+    from swarmctl.fly.runtime import fly, preflight
     from swarmctl.mission import load_mission
     from swarmctl.pipeline.policy import resolve_policy
     from swarmctl.telemetry.flightlog import FlightLog
@@ -87,12 +86,7 @@ async def _fly_async(
     resolved = resolve_policy(spec, m)
     for note in resolved.notes:
         console.print(f"[yellow]note:[/] {note}")
-    def act(pos: np.ndarray, vel: np.ndarray, last_cmd: np.ndarray | None = None) -> np.ndarray:
-        return resolved.act(pos[None], vel[None], None if last_cmd is None else last_cmd[None])[0]
-
-    pol = LoadedPolicy(act, resolved.label,
-                       resolved.numpy_policy.observation_mode if resolved.numpy_policy is not None else None,
-                       last_command=m.observation_last_command)
+    pol = resolved.for_flight()
     eps = endpoints(m, run_dir, mission_path=mission_path)
     for note in eps.notes:
         console.print(f"[dim]{note}[/]")

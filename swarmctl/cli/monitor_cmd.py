@@ -19,7 +19,7 @@ if TYPE_CHECKING:
     from swarmctl.telemetry.mqtt import MqttConfig
     from swarmctl.telemetry.watch import MissionView, SwarmView
 
-CommandKind = Literal["hold", "resume", "land", "rtl", "abort"]
+CommandKind = Literal["start", "hold", "resume", "land", "rtl", "abort"]
 """The operator commands (``swarmctl.telemetry.commands``)."""
 
 MqttRequired = Annotated[
@@ -259,10 +259,14 @@ def _serve_web(mqtt: str | None, mission: str | None, duration_s: float, port: i
 @reports_user_errors
 def mqtt_command(
     mission: Annotated[str, typer.Argument(help="The mission: its file, or its name.", show_default=False)],
-    kind: Annotated[CommandKind, typer.Argument(help="The command.", show_default=False)],
+    kind: Annotated[CommandKind, typer.Argument(help="The command (start: onboard agents).", show_default=False)],
     mqtt: MqttRequired = None,
     operator: Annotated[str, typer.Option(help="Operator name recorded in the command.")] = "operator",
     wait_s: Annotated[float, typer.Option("--wait-s", help="Seconds to wait for the acknowledgement (0: don't).")] = 5.0,
+    start_in_s: Annotated[float | None, typer.Option("--start-in-s", help="start only: the agents begin the "
+                                                     "formation this many seconds after signing (wall clock; "
+                                                     "time to take off and reach the starts).",
+                                                     show_default=False)] = None,
     mqtt_ca: MqttCaOption = None,
     mqtt_cert: MqttCertOption = None,
     mqtt_key: MqttKeyOption = None,
@@ -273,12 +277,23 @@ def mqtt_command(
     from swarmctl.telemetry.commands import load_secret, send_command, sign_command
 
     check_number("--wait-s", wait_s, ge=0, le=MAX_WAIT_S)
+    if start_in_s is not None:
+        from swarmctl.telemetry.commands import MAX_START_AHEAD_S
+
+        check_number("--start-in-s", start_in_s, ge=0, le=MAX_START_AHEAD_S)
     name = _mission_name(mission) if mission else None
     if not name:
         raise MissionError("no mission given", hint="swarmctl mqtt-command MISSION KIND: the mission file or its name")
     cfg = _require_config(mqtt, mqtt_ca, mqtt_cert, mqtt_key)
     secret = load_secret()
-    payload = sign_command(kind, name, secret, now_s=time.time(), operator=operator)
+    if kind == "start" and start_in_s is None:
+        raise MissionError("start needs --start-in-s SECONDS", hint="e.g. --start-in-s 30: time to take off and reach "
+                           "the starts (docs/onboard.md)")
+    if kind != "start" and start_in_s is not None:
+        raise MissionError(f"--start-in-s goes with start only, not {kind}")
+    now = time.time()
+    payload = sign_command(kind, name, secret, now_s=now, operator=operator,
+                           start_unix_s=None if start_in_s is None else now + start_in_s)
     nonce = json.loads(payload)["nonce"]
     ack = asyncio.run(send_command(cfg, name, payload, wait_s=wait_s))
     if wait_s <= 0:

@@ -31,6 +31,7 @@ from swarmctl.fly.policy import NumpyPolicy
 from swarmctl.learn.evaluate import Controller
 
 if TYPE_CHECKING:
+    from swarmctl.fly.runtime import LoadedPolicy
     from swarmctl.mission import Mission
 
 PolicyKind = Literal["greedy", "zero", "npz", "checkpoint"]
@@ -93,6 +94,18 @@ class ResolvedPolicy:
 
         obs, _ = observe_mission(self.mission, pos_m, vel_m_s, last_cmd)
         return np.asarray(self.controller(obs, pos_m, vel_m_s), dtype=np.float64)
+
+    def for_flight(self) -> LoadedPolicy:
+        """This policy for one swarm's control loop (``fly``, ``agent``): actions for (A, 2) states, and the last
+        commands sent where the mission observes them."""
+        from swarmctl.fly.runtime import LoadedPolicy
+
+        def act(pos: np.ndarray, vel: np.ndarray, last_cmd: np.ndarray | None = None) -> np.ndarray:
+            return self.act(pos[None], vel[None], None if last_cmd is None else last_cmd[None])[0]
+
+        return LoadedPolicy(act, self.label,
+                            self.numpy_policy.observation_mode if self.numpy_policy is not None else None,
+                            last_command=self.mission.observation_last_command)
 
     def learner_state(self) -> dict[str, Any]:
         """The checkpoint's full learner state (actors, critics, optimizers) for ``train --init``.

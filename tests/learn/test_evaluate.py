@@ -186,12 +186,13 @@ def test_a_policy_that_turns_nan_mid_episode_is_a_plain_error_not_a_metric() -> 
 def test_the_rollout_feeds_a_last_command_policy_what_was_sent():
     """observation_last_command: every step's observation carries the commands sent the step before (zeros
     first), after the flight's clamp and shields, normalized as actions."""
+    from swarmctl_testing.missions import tiny_mission
+
     from swarmctl.envs.surrogate import SurrogateWorld
     from swarmctl.learn.evaluate import rollout
     from swarmctl.safety.rules import SafetyParams
     from swarmctl.safety.shielded import ShieldedWorld
     from swarmctl.sim.dynamics import DynamicsParams
-    from swarmctl_testing.missions import tiny_mission
 
     m = tiny_mission(observation_last_command=True)
     world = ShieldedWorld(SurrogateWorld(DynamicsParams.as_flown(m), 2, 3), SafetyParams.from_mission(m))
