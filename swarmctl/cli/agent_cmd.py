@@ -114,8 +114,8 @@ def agent_command(
     mqtt: MqttUrlOption = None,
     policy: Annotated[str, typer.Option("--policy", help="The actor: a policy .npz (swarmctl export) or "
                                         "greedy.")] = "greedy",
-    speedup: Annotated[float, typer.Option("--speedup", help="SITL only: the simulation's speedup (vehicle "
-                                           "seconds per wall second); 1 on real drones.")] = 1.0,
+    speedup: Annotated[float, typer.Option("--speedup", help="SITL only: vehicle time per wall time (SITL "
+                                           "--speedup); 1 on real drones.")] = 1.0,
     hold_s: Annotated[float, typer.Option("--hold-s", help="Hold the formation this long (vehicle seconds).")] = 10.0,
     end: Annotated[EndAction, typer.Option("--end", help="How the flight ends: land where it is, or RTL.")] = EndAction.land,
     max_steps: Annotated[int, typer.Option("--max-steps", help="Control periods allowed to reach the formation.")] = 200,

@@ -293,7 +293,7 @@ class Flight:
         """takeoff, transit, control, hold, land, landed: published with every swarm status."""
         self.step: int | None = None
         """Control steps run so far (None before the policy starts)."""
-        self._last_sent_m_s = np.zeros((swarm.num_drones, 2))  # what the monitor let through last step
+        self._last_sent_m_s = np.zeros((self.mission.n_drones, 2))  # every drone's, as the monitor let it through
         self._hold_broken = False
         self._hold_keys: set[tuple[str, tuple[int, ...]]] = set()
         self.stalls = StallTracker(1, self.mission.n_drones)

@@ -80,7 +80,8 @@ def test_the_agent_imports_no_torch():
         "from swarmctl.pipeline.policy import resolve_policy\n"
         f"m = load_mission({str(REPO / 'missions' / 'triangle.yaml')!r})\n"
         "resolve_policy('greedy', m)\n"
-        f"resolve_policy({str(REPO / 'tests' / 'fly' / 'data' / 'triangle_policy.npz')!r}, m)\n"
+        "paper = m.model_copy(update={'observation_last_command': False})  # the fixture policy's layout\n"
+        f"resolve_policy({str(REPO / 'tests' / 'fly' / 'data' / 'triangle_policy.npz')!r}, paper)\n"
         "assert 'torch' not in sys.modules, sorted(k for k in sys.modules if k.startswith('torch'))[:5]\n"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO)

@@ -86,7 +86,7 @@ class _Layers:
         return [10.0, 12.0, 14.0]
 
 
-def test_a_policy_is_named_once_in_the_plan_and_the_sim_table() -> None:
+def test_a_policy_is_named_once_in_the_plan_and_the_sim_table(tmp_path: Path) -> None:
     """`fly`'s plan read "policy policy tests/fly/data/triangle_policy.npz", and so did `sim`'s table title."""
     from rich.console import Console
 
@@ -95,11 +95,14 @@ def test_a_policy_is_named_once_in_the_plan_and_the_sim_table() -> None:
     from swarmctl.mission import load_mission
     from swarmctl.pipeline.policy import resolve_policy
 
-    m = load_mission(TRIANGLE)
+    m = load_mission(TRIANGLE).model_copy(update={"observation_last_command": False})  # the fixture's layout
     console = Console(record=True, width=300)
     render_plan(m, _Layers(), resolve_policy(POLICY_NPZ, m).label, FlyOptions(), console)  # type: ignore[arg-type]
     plan = console.export_text()
     assert f"plan: 3 drones flying policy {POLICY_NPZ}," in plan and "policy policy" not in plan
-    r = CliRunner().invoke(app, ["sim", str(TRIANGLE), "--policy", str(POLICY_NPZ)], env=PIPED)
+    paper = tmp_path / "triangle.yaml"  # the fixture policy's layout: the triangle without the last commands
+    paper.write_text(Path(TRIANGLE).read_text().replace("observation_last_command: true",
+                                                       "observation_last_command: false"))
+    r = CliRunner().invoke(app, ["sim", str(paper), "--policy", str(POLICY_NPZ)], env=PIPED)
     assert r.exit_code == 0, r.output
     assert f"triangle: policy {POLICY_NPZ}, 3 drones" in r.output and "policy policy" not in r.output

@@ -112,7 +112,7 @@ def test_mqtt_command_user_errors() -> None:
     base = ["mqtt-command", "--mqtt", "mqtt://127.0.0.1:1/p"]
     env = {"SWARMCTL_CMD_SECRET": "x" * 20, "SWARMCTL_MQTT_URL": "", "COLUMNS": "200"}
     r = runner.invoke(app, [*base, "tri", "explode"], env=env)
-    assert r.exit_code == 2 and "'explode' is not one of 'hold', 'resume', 'land', 'rtl', 'abort'" in r.output
+    assert r.exit_code == 2 and "'explode' is not one of 'start', 'hold', 'resume', 'land', 'rtl', 'abort'" in r.output
     r = runner.invoke(app, [*base, "tri", "hlod"], env=env)
     assert r.exit_code == 2 and "did you mean `hold`?" in r.output
     r = runner.invoke(app, [*base, "hold"], env=env)
