@@ -272,13 +272,7 @@ class AgentFlight(Flight):
                 return False
             if verdict.action == Action.HOLD:
                 self.phase = "hold"
-                if verdict.trips:
-                    for trip in verdict.trips:
-                        key = (trip.monitor, trip.drone_ids)
-                        if key not in self._hold_keys:
-                            self._hold_keys.add(key)
-                            self.result.trips.append(f"{trip.monitor}: {trip.reason}")
-                            self.log.event(self.t(), "hold", f"{trip.monitor}: {trip.reason}")
+                self._note_hold_trips(verdict)
                 await self._hold()
             else:
                 self.phase = "ready"

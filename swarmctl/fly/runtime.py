@@ -440,6 +440,16 @@ class Flight:
         why). A ground flight starts at once."""
         return True
 
+    def _note_hold_trips(self, verdict: Verdict) -> None:
+        """One summary line (result and log) per (monitor, drones) while a hold lasts; every step's numbers are
+        in the log's step records."""
+        for trip in verdict.trips:
+            key = (trip.monitor, trip.drone_ids)
+            if key not in self._hold_keys:
+                self._hold_keys.add(key)
+                self.result.trips.append(f"{trip.monitor}: {trip.reason}")
+                self.log.event(self.t(), "hold", f"{trip.monitor}: {trip.reason}")
+
     def _end_by_verdict(self, verdict: Verdict) -> None:
         reasons = verdict.reasons
         self.result.trips.extend(reasons)
@@ -529,14 +539,8 @@ class Flight:
                                            horizon_s, policy_fault=fault)
             if verdict.action == Action.FLY and counts_as_intervention([t.monitor for t in verdict.trips]):
                 self.result.shield_interventions += 1  # geofence or separation; a speed clamp alone is not one
-            elif verdict.action == Action.HOLD and verdict.trips:
-                # One summary line per (monitor, drones) while the hold lasts; every step's numbers are in the log.
-                for trip in verdict.trips:
-                    key = (trip.monitor, trip.drone_ids)
-                    if key not in self._hold_keys:
-                        self._hold_keys.add(key)
-                        self.result.trips.append(f"{trip.monitor}: {trip.reason}")
-                        self.log.event(self.t(), "hold", f"{trip.monitor}: {trip.reason}")
+            elif verdict.action == Action.HOLD:
+                self._note_hold_trips(verdict)
             if verdict.action == Action.FLY:
                 self._hold_keys.clear()
             self._follow_stalls(snap, proposed, verdict, active=not holding)

@@ -56,15 +56,16 @@ def test_unknown_mode_is_rejected():
         obs_dim("global", 3)
 
 
-@given(
-    st.integers(1, 4).flatmap(
-        lambda a: st.tuples(
-            arrays(np.float64, st.tuples(st.integers(1, 3), st.just(a), st.just(2)), elements=st.floats(-20, 20)),
-            arrays(np.float64, (a, 2), elements=st.floats(-20, 20)),
-        )
-    ),
-    st.sampled_from(["joint", "local", "relative"]),
+POS_TARGETS = st.integers(1, 4).flatmap(
+    lambda a: st.tuples(
+        arrays(np.float64, st.tuples(st.integers(1, 3), st.just(a), st.just(2)), elements=st.floats(-20, 20)),
+        arrays(np.float64, (a, 2), elements=st.floats(-20, 20)),
+    )
 )
+"""Positions (E, A, 2) and targets (A, 2) for 1-4 drones in 1-3 envs."""
+
+
+@given(POS_TARGETS, st.sampled_from(["joint", "local", "relative"]))
 def test_fast_observe_equals_the_building_blocks(pos_targets, mode):
     pos, targets = pos_targets
     vel = pos[..., ::-1] * 0.1
@@ -102,15 +103,7 @@ def _reference_with_commands(obs, joint, cmd, mode):
     return np.array(out_obs), np.array(out_joint)
 
 
-@given(
-    st.integers(1, 4).flatmap(
-        lambda a: st.tuples(
-            arrays(np.float64, st.tuples(st.integers(1, 3), st.just(a), st.just(2)), elements=st.floats(-20, 20)),
-            arrays(np.float64, (a, 2), elements=st.floats(-20, 20)),
-        )
-    ),
-    st.sampled_from(["joint", "local", "relative"]),
-)
+@given(POS_TARGETS, st.sampled_from(["joint", "local", "relative"]))
 def test_last_commands_follow_the_documented_layout(pos_targets, mode):
     from swarmctl.sim.observations import joint_obs_dim, with_last_command
 
