@@ -137,7 +137,9 @@ def sitl_up(
     check_number("--instance-base", instance_base, ge=0, le=MAX_INSTANCE_BASE)
     check_number("--boot-delay-s", boot_delay_s, ge=0, le=MAX_WAIT_S)
     if surrogate and binary is not None:
-        raise MissionError("--surrogate and --binary exclude each other", hint="pick one")
+        raise MissionError("--surrogate and --binary exclude each other",
+                           hint=f"`swarmctl sitl-up {mission} --surrogate` (stand-in copters) or "
+                           f"`swarmctl sitl-up {mission} --binary {binary}` (real ArduCopter)")
     m = load_mission(mission)
     rd = _run_dir(run_dir)
     err_console = Console(stderr=True, width=max(120, Console(stderr=True).width))

@@ -174,6 +174,7 @@ def test_down_without_a_swarm_is_a_no_op(tmp_path: Path) -> None:
 def test_bad_flags_exit_2(tmp_path: Path) -> None:
     r = runner.invoke(app, ["sitl-up", str(TRIANGLE), "--surrogate", "--binary", "/bin/true", "--run-dir", str(tmp_path)])
     assert r.exit_code == 2 and "--surrogate and --binary exclude each other" in r.stderr
+    assert f"`swarmctl sitl-up {TRIANGLE} --surrogate`" in " ".join(r.stderr.split())  # the command to run instead
     r = runner.invoke(app, ["sitl-up", str(TRIANGLE), "--surrogate", "--gcs", "tcp://x:1", "--run-dir", str(tmp_path)])
     assert r.exit_code == 2 and "--gcs 'tcp://x:1' is not a UDP address" in r.stderr
     r = runner.invoke(app, ["sitl-up", str(tmp_path / "nope.yaml"), "--surrogate", "--run-dir", str(tmp_path)])
