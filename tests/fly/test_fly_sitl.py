@@ -30,7 +30,8 @@ pytestmark = [
 async def start_real_fleet(tmp_path: Path):  # (Mission, Path, SitlFleet)
     """The runtime tests fly a fixed first-wave policy file and greedy: the formation counts at the first step
     inside (the paper's rule), as in tests/fly/conftest.py."""
-    return await flying.start_real_fleet(tmp_path, 5.0, success_hold_s=0.0)
+    # the fixed policy file has the paper's layout: the triangle without the last commands
+    return await flying.start_real_fleet(tmp_path, 5.0, success_hold_s=0.0, observation_last_command=False)
 
 
 def fly(mission_path: Path, run_dir: Path, log: Path, *args: str) -> dict:

@@ -161,11 +161,12 @@ async def close_fleet_checked(fleet) -> None:
     assert not alive, f"surrogate copters left running: {alive}"
 
 
-async def start_real_fleet(tmp_path: Path, speedup: float = 5.0,
-                           success_hold_s: float | None = None):  # (Mission, Path, SitlFleet)
+async def start_real_fleet(tmp_path: Path, speedup: float = 5.0, success_hold_s: float | None = None,
+                           observation_last_command: bool | None = None):  # (Mission, Path, SitlFleet)
     """The triangle with a looser telemetry timeout (real SITL on a small shared machine), on 3 real copters
     ($SWARMCTL_SITL_BINARY) at ``speedup``, on free ports and a random instance base, entered.
-    ``success_hold_s`` overrides the mission's formation hold (None: as shipped)."""
+    ``success_hold_s`` overrides the mission's formation hold, ``observation_last_command`` its observation
+    layout (None: as shipped)."""
     import random
 
     import yaml
@@ -178,6 +179,8 @@ async def start_real_fleet(tmp_path: Path, speedup: float = 5.0,
     raw["safety"] = {"telemetry_timeout_s": 3.0, "hold_grace_s": 3.0}
     if success_hold_s is not None:
         raw["training"] = {**raw.get("training", {}), "success_hold_s": success_hold_s}
+    if observation_last_command is not None:
+        raw["observation_last_command"] = observation_last_command
     mission_path = tmp_path / "triangle-sitl.yaml"
     mission_path.write_text(yaml.safe_dump(raw))
     mission = load_mission(mission_path)
