@@ -38,6 +38,10 @@ class FlightRecordLike(Protocol):
     def targets_m(self) -> np.ndarray: ...
     @property
     def starts_m(self) -> np.ndarray: ...
+    @property
+    def formation(self) -> np.ndarray: ...
+    @property
+    def formation_targets_m(self) -> list[np.ndarray]: ...
 
 
 def plot_trajectories(
@@ -50,8 +54,12 @@ def plot_trajectories(
     *,
     bounds_m: tuple[float, float, float, float] | None = None,
     agent_names: list[str] | None = None,
+    earlier_targets_m: list[np.ndarray] | None = None,
 ) -> Path:
     """Draw each drone's path from its start to its target, with the success radius around every target.
+
+    With ``earlier_targets_m`` (a formation sequence's formations before the last, (A, 2) each) their targets are
+    drawn too, one marker per formation (``PHASE_MARKERS``), in each drone's colour.
 
     Args:
         path: output image file (the format follows the suffix, e.g. ``.png``, ``.svg``).
@@ -76,12 +84,34 @@ def plot_trajectories(
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
     _draw_trajectories(ax, pos_m, starts_m, targets_m, threshold_m, bounds_m, agent_names)
+    _draw_phase_targets(ax, earlier_targets_m or [])
     ax.legend(loc="best", fontsize=8)
     if title:
         ax.set_title(title)
     out = Path(path)
     fig.savefig(out)
     return out
+
+
+PHASE_MARKERS = ("+", "1", "*", "P", "D", "v", "^", "<", ">", "h")
+"""Markers of a formation sequence's targets, formation 0 first (the last formation's are crosses)."""
+PHASE_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:olive", "tab:cyan")
+"""Background bands of a formation sequence's phases over time, formation 0 first."""
+
+
+def _draw_phase_targets(ax: Axes, targets_m: list[np.ndarray], first: int = 0) -> None:
+    """Each earlier formation's targets (``first``, ``first`` + 1, ...), one marker per formation, with a legend
+    entry each.
+
+    Shapes:
+        targets_m[k]: (A, 2).
+    """
+    for k, tg in enumerate(targets_m):
+        tg = np.asarray(tg, dtype=np.float64)
+        marker = PHASE_MARKERS[(first + k) % len(PHASE_MARKERS)]
+        for i in range(tg.shape[0]):
+            ax.plot(*tg[i], marker, color=f"C{i % 10}", ms=9, mew=1.5)
+        ax.plot([], [], marker, color="k", ms=9, mew=1.5, label=f"formation {first + k} targets")
 
 
 def _draw_trajectories(
@@ -128,7 +158,7 @@ def plot_episode_panels(
     pos_m: list[np.ndarray],
     starts_m: list[np.ndarray],
     captions: list[str],
-    targets_m: np.ndarray,
+    targets_m: np.ndarray | list[np.ndarray],
     threshold_m: float,
     title: str = "",
     *,
@@ -140,7 +170,8 @@ def plot_episode_panels(
     Args:
         path: output image file.
         pos_m: each episode's positions over time; starts_m: each episode's starts; captions: each panel's title.
-        targets_m, threshold_m, bounds_m, agent_names: as ``plot_trajectories``.
+        targets_m: the targets, or each episode's (a formation sequence's last formation, assigned in flight).
+        threshold_m, bounds_m, agent_names: as ``plot_trajectories``.
         title: the figure's title.
 
     Shapes:
@@ -158,8 +189,9 @@ def plot_episode_panels(
     fig = Figure(figsize=(5.2 * cols, 5.2 * rows + 0.6), dpi=100, layout="constrained")
     FigureCanvasAgg(fig)
     axes = [fig.add_subplot(rows, cols, k + 1) for k in range(len(pos_m))]
-    for ax, pos, starts, caption in zip(axes, pos_m, starts_m, captions, strict=True):
-        _draw_trajectories(ax, pos, starts, targets_m, threshold_m, bounds_m, agent_names)
+    per_panel = targets_m if isinstance(targets_m, list) else [targets_m] * len(pos_m)
+    for ax, pos, starts, caption, tg in zip(axes, pos_m, starts_m, captions, per_panel, strict=True):
+        _draw_trajectories(ax, pos, starts, tg, threshold_m, bounds_m, agent_names)
         ax.set_title(caption, fontsize=10)
     if axes:
         handles, labels = axes[0].get_legend_handles_labels()
@@ -174,7 +206,9 @@ def plot_episode_panels(
 def plot_flightlog(path: str | Path, record: FlightRecordLike, title: str = "") -> Path:
     """Draw a flight log (``swarmctl.telemetry.flightlog.read_flightlog``): the trajectories in the mission
     frame, the formation error (RMS distance to the targets) over time, and the minimum pairwise separation
-    over time against the safety minimum; steps where the safety monitor held or shielded are shaded.
+    over time against the safety minimum; steps where the safety monitor held or shielded are shaded. A formation
+    sequence gets a coloured band per formation on both time panels, and each formation's targets (one marker
+    each, ``PHASE_MARKERS``; the last formation's are crosses) on the trajectories.
 
     Shapes:
         record.pos_m: (T, A, 2); record.t_s, record.formation_error_m, record.min_separation_m: (T,).
@@ -221,6 +255,8 @@ def flightlog_figure(record: FlightRecordLike, title: str = "") -> Figure:
             ax.plot(*targets[i], "x", color=c, ms=10, mew=2)
             if threshold_m > 0:
                 ax.add_patch(Circle(tuple(targets[i]), threshold_m, fill=False, edgecolor=c, linestyle="--", lw=1))
+    phase_targets = record.formation_targets_m
+    _draw_phase_targets(ax, phase_targets[:-1])
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x east (m)")
     ax.set_ylabel("y north (m)")
@@ -228,7 +264,16 @@ def flightlog_figure(record: FlightRecordLike, title: str = "") -> Figure:
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=7)
 
+    formation = np.asarray(record.formation, dtype=np.int64)
+    sequence = len(phase_targets) > 1 and formation.size == t.size and t.size > 0
+
     def shade(axis: Axes) -> None:
+        if sequence:  # one band per formation: where each starts and ends
+            edges = np.flatnonzero(np.diff(formation)) + 1
+            for lo, hi in zip(np.r_[0, edges], np.r_[edges, t.size], strict=True):
+                k = int(formation[lo])
+                axis.axvspan(t[lo], t[min(hi, t.size - 1)], color=PHASE_COLORS[k % len(PHASE_COLORS)], alpha=0.10,
+                             lw=0, label=f"formation {k}")
         for k, action in enumerate(record.actions):
             if action != "FLY" and k + 1 < len(t):
                 axis.axvspan(t[k], t[k + 1], color="tab:red", alpha=0.15, lw=0)

@@ -31,12 +31,13 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from swarmctl.errors import FlightAborted
+from swarmctl.errors import FlightAborted, MissionError
 from swarmctl.fly.runtime import Flight, FlightResult, FlyOptions, LoadedPolicy, run_flight
 from swarmctl.safety.rules import OPERATOR_KINDS, Action, SwarmSnapshot, evaluate, shield_horizon_s
 from swarmctl.telemetry.sink import TelemetrySink
 
 if TYPE_CHECKING:
+    from swarmctl.mission import Mission
     from swarmctl.telemetry.flightlog import FlightLog
     from swarmctl.telemetry.peers import PeerState
     from swarmctl.vehicles.swarm import Swarm
@@ -107,6 +108,21 @@ class _DroneStateOnly:
         return None
 
 
+def check_agent_mission(mission: Mission) -> None:
+    """Refuse what the onboard agents cannot fly yet: a formation sequence. Each agent would decide on its own,
+    from its own view of its peers, when a formation is reached and which slot of the next one is whose; two
+    agents that disagree would fly to the same slot.
+
+    Raises:
+        MissionError: the mission lists ``formations``.
+    """
+    if mission.is_sequence:
+        raise MissionError(
+            f"mission {mission.name!r} lists {len(mission.phases)} formations (formations:); the onboard agent flies "
+            "one formation only: each agent would reassign the slots on its own view of its peers",
+            hint="fly the sequence from the ground (swarmctl fly), or give the agents a mission with one formation:")
+
+
 class AgentFlight(Flight):
     """One drone's flight; ``fly_agent`` is the entry point."""
 
@@ -114,6 +130,7 @@ class AgentFlight(Flight):
                  sink: TelemetrySink, operator: asyncio.Queue | None, peers: PeerSource) -> None:
         if len(swarm.links) != 1:
             raise ValueError(f"an agent flies one drone, its swarm has {len(swarm.links)} links")
+        check_agent_mission(swarm.mission)
         super().__init__(swarm, policy, opts, log, _DroneStateOnly(sink), operator)
         self.aopts = opts
         self.drone_id = swarm.links[0].drone_id

@@ -143,11 +143,12 @@ def agent_command(
 
     from rich.console import Console
 
-    from swarmctl.agent.runtime import AgentOptions
+    from swarmctl.agent.runtime import AgentOptions, check_agent_mission
     from swarmctl.mission import load_mission
     from swarmctl.mission.models import MAX_COORD_M, MAX_HOLD_S, MAX_STEPS
 
     m = load_mission(mission)
+    check_agent_mission(m)
     check_number("--hold-s", hold_s, ge=0, le=MAX_HOLD_S)
     check_number("--max-steps", max_steps, ge=1, le=MAX_STEPS)
     check_number("--speedup", speedup, gt=0, le=100)

@@ -24,7 +24,9 @@ def sim(
         float | None, typer.Option("--threshold-m", help="Success radius, m (default: the last stage's).")
     ] = None,
 ) -> None:
-    """Run one surrogate episode of a policy (default: the greedy baseline); print the outcome, optionally plot it."""
+    """Run one surrogate episode of a policy (default: the greedy baseline); print the outcome, optionally plot it.
+
+    A mission with a formation sequence flies all of it; the plot marks each formation's targets."""
     _run(mission, policy, plot, seed, starts, threshold_m)
 
 
@@ -63,6 +65,10 @@ def _run(mission_path: Path, policy: str, plot: Path | None, seed: int | None,
     summary.add_row("steps", f"{rec.steps} x {rec.control_period_s:g} s = {elapsed_s:.1f} s")
     summary.add_row("time to formation", f"{elapsed_s:.1f} s" if rec.success else "not reached")
     summary.add_row("success radius", f"{rec.threshold_m:g} m")
+    if m.is_sequence:
+        reached = len(rec.phase_changes_s) + int(rec.success)
+        at = ", ".join(f"{t:.1f} s" for t in rec.phase_changes_s) or "none"
+        summary.add_row("formations", f"{reached} of {len(m.phases)} reached (changes at {at})")
     summary.add_row("min separation", f"{rec.min_separation_m:.2f} m (collision at {m.reward.s2_m:g} m)")
     console.print(summary)
 
@@ -75,7 +81,7 @@ def _run(mission_path: Path, policy: str, plot: Path | None, seed: int | None,
         drones.add_row(
             f"uav_{i}",
             _xy(rec.pos_m[0, i]),
-            _xy(m.targets_m[i]),
+            _xy(rec.phase_targets_m[-1][i]),
             _xy(final[i]),
             f"{rec.final_dist_m[i]:.2f}",
             "yes" if rec.final_dist_m[i] < rec.threshold_m else "no",
@@ -88,9 +94,10 @@ def _run(mission_path: Path, policy: str, plot: Path | None, seed: int | None,
 
         a = m.arena
         plot_trajectories(
-            plot, rec.pos_m, rec.pos_m[0], m.targets_m, rec.threshold_m,
+            plot, rec.pos_m, rec.pos_m[0], rec.phase_targets_m[-1], rec.threshold_m,
             title=f"{m.name}: {pol.label}, {rec.outcome} after {elapsed_s:.1f} s",
             bounds_m=(a.x_min_m, a.x_max_m, a.y_min_m, a.y_max_m),
+            earlier_targets_m=rec.phase_targets_m[:-1],
         )
         console.print(f"plot written to {plot}")
 

@@ -210,6 +210,7 @@ class FormationEnv:
         self._one = np.array(1, dtype=np.int64)  # 0-d constants: numpy converts Python scalars on every call
         self._threshold_m = 0.0
         self.set_threshold(mission.final_threshold_m if threshold_m is None else threshold_m)
+        self._success_counts: np.ndarray | None = None  # None: a success ends the episode in every env
 
     # -- configuration -------------------------------------------------------------------------------------
     @property
@@ -226,6 +227,18 @@ class FormationEnv:
         self._targets_m = t
         self._prev_dist = np.ascontiguousarray(distances_to_targets(self.world.pos_m, t).T)
         self._prev_near = self._prev_dist < self._near_r
+
+    def set_success_counts(self, counts: np.ndarray | None) -> None:
+        """Which envs a success ends ((E,) bool; None: all, the default). A formation sequence
+        (``swarmctl.mission.sequence``) lets only its last formation end an episode."""
+        self._success_counts = None if counts is None else np.broadcast_to(np.asarray(counts, dtype=bool),
+                                                                           (self.num_envs,)).copy()
+
+    def observation(self) -> np.ndarray:
+        """The current observation toward the current targets (after ``set_targets``), (E, A, obs_dim)."""
+        if self._joint is None:
+            raise RuntimeError("FormationEnv.observation() called before reset()")
+        return self._observe()
 
     @property
     def threshold_m(self) -> float:
@@ -295,6 +308,8 @@ class FormationEnv:
             np.add(held, self._one, out=held)
             held[~r.success] = 0
             success = held >= self.hold_steps
+        if self._success_counts is not None:
+            success = success & self._success_counts
         terminated = np.logical_or(r.crashed, success)
         if self.terminate_on_exit:
             np.logical_or(terminated, oob, out=terminated)

@@ -41,9 +41,11 @@ import numpy as np
 from swarmctl.errors import (
     FlightAborted,
     Interrupted,
+    MissionError,
     SwarmctlError,
     VehicleError,
 )
+from swarmctl.mission.sequence import FormationSequence
 from swarmctl.safety.deadlock import StallTracker, shielded_drones
 from swarmctl.safety.rules import (
     OPERATOR_KINDS,
@@ -84,6 +86,9 @@ class LoadedPolicy:
     last_command: bool = False
     """The policy also takes the last commands sent (``mission.observation_last_command``): ``act(pos, vel,
     last_cmd)`` with ``last_cmd`` (A, 2) normalized as actions, what the safety monitor let through."""
+    takes_targets: bool = False
+    """The policy takes the current targets, ``act(..., targets_m=(A, 2))`` (``ResolvedPolicy.for_flight``'s do), so
+    it can fly a formation sequence; one without flies the mission's first formation only."""
 
 
 # --------------------------------------------------------------------------------------------------- preflight
@@ -278,8 +283,14 @@ class Flight:
         self.params = SafetyParams.from_mission(self.mission)
         self.state = MonitorState()
         self.result = FlightResult(log=str(log.path))
-        self.targets = np.asarray(self.mission.targets_m, dtype=np.float64)
         self.threshold_m = float(self.mission.final_threshold_m)
+        self.sequence = FormationSequence.for_mission(self.mission)
+        """The formation being flown and its targets (``swarmctl.mission.sequence``): one, or a sequence."""
+        if self.mission.is_sequence and not policy.takes_targets:
+            raise MissionError(
+                f"mission {self.mission.name!r} flies {self.sequence.num_phases} formations, but policy "
+                f"{policy.label} cannot be given new targets",
+                hint="load the policy with swarmctl.pipeline.policy.resolve_policy(...).for_flight()")
         self.t0 = self.clock.now_s()
         wd_s = opts.watchdog_timeout_wall_s
         if wd_s is None:
@@ -301,6 +312,16 @@ class Flight:
 
     def t(self) -> float:
         return self.clock.now_s() - self.t0
+
+    @property
+    def targets(self) -> np.ndarray:
+        """Every drone's current target, (A, 2): the formation being flown (``self.sequence``)."""
+        return self.sequence.targets_m[0]
+
+    @property
+    def formation(self) -> int:
+        """Index of the formation being flown (0 for a single formation)."""
+        return int(self.sequence.phase[0])
 
     def _watchdog_hold(self) -> None:
         errors = self.swarm.emergency_hold_blocking()
@@ -343,7 +364,7 @@ class Flight:
         self.log.step(
             t_s=self.t(), step=step, phase=phase, pos_m=snap.pos_m, vel_m_s=snap.vel_m_s, alt_m=alt,
             proposed_m_s=proposed, cmd_m_s=verdict.cmd_m_s, verdict=verdict.to_json(), dist_m=dist,
-            formation_error_m=err, min_separation_m=sep, telemetry_age_s=ages,
+            formation_error_m=err, min_separation_m=sep, telemetry_age_s=ages, formation=self.formation,
         )
         self.result.trajectory_m.append(snap.pos_m.copy())
         self._publish_drone_states(snap, alt, ages)
@@ -362,7 +383,7 @@ class Flight:
                                       "link_age_s": ages[i]})
 
     def _flight_fields(self) -> dict[str, Any]:
-        return {"phase": self.phase, "step": self.step, "flight_id": self.flight_id}
+        return {"phase": self.phase, "step": self.step, "flight_id": self.flight_id, "formation": self.formation}
 
     async def publish_states(self) -> None:
         """Drone states through the whole flight (takeoff, transit, landing too), at the mission's telemetry rate;
@@ -481,12 +502,12 @@ class Flight:
         # What the policy sees is finite (a missing sample reads as zero), so a NaN out of it is its own.
         pos, vel = np.nan_to_num(snap.pos_m), np.nan_to_num(snap.vel_m_s)
         c0 = time.perf_counter()
+        args: tuple[np.ndarray, ...] = (pos, vel)
+        if self.policy.last_command:
+            args = (pos, vel, self._last_sent_m_s / self.mission.dynamics.max_speed_m_s)
+        kwargs = {"targets_m": self.targets.copy()} if self.policy.takes_targets else {}
         try:
-            if self.policy.last_command:
-                actions = np.asarray(self.policy.act(pos, vel, self._last_sent_m_s / self.mission.dynamics.max_speed_m_s),
-                                     dtype=np.float64)
-            else:
-                actions = np.asarray(self.policy.act(pos, vel), dtype=np.float64)
+            actions = np.asarray(self.policy.act(*args, **kwargs), dtype=np.float64)
         except Exception as err:  # a policy is user code; whatever it raises, the monitor lands
             self.log.event(self.t(), "error", f"policy raised at step {step}", traceback=traceback.format_exc())
             return zeros, f"{self.policy.label} raised {type(err).__name__} at step {step}: {str(err)[:200]}"
@@ -512,9 +533,8 @@ class Flight:
         t_policy0 = self.clock.now_s()
         next_s = t_policy0
         held_since: float | None = None
-        need = self.mission.formation_hold_steps  # steps in a row inside the threshold (training's rule)
-        streak = 0
         streak_t0_s = t_policy0
+        final_hold_s = max(self.opts.hold_s, self.mission.phase_hold_s[-1])
         last_step_s = period
         prev_now: float | None = None
         for step in itertools.count():
@@ -561,19 +581,33 @@ class Flight:
                 await self._apply(verdict)
                 if holding:  # a monitor hold (zero velocity) replaced the position hold
                     self._hold_broken = True
-            inside = not holding and worst < self.threshold_m and verdict.action == Action.FLY
-            if inside and streak == 0:
+            # The formation rule (training's: inside the threshold for formation_hold_steps in a row, counted only
+            # on steps the monitor let fly) and the sequence's changes are the sequence's (mission/sequence.py).
+            seq = self.sequence
+            change = seq.update(snap.pos_m[None], now, np.array([not holding and verdict.action == Action.FLY]))
+            if seq.streak[0] == 1:
                 streak_t0_s = now
-            streak = streak + 1 if inside else 0
-            if inside and streak >= need:
+            if change.reached[0] and seq.complete[0]:
                 self.result.formation_reached = True
                 self.result.time_to_formation_s = round(streak_t0_s - t_policy0, 3)
                 self.log.event(self.t(), "formed", f"every drone within {self.threshold_m:g} m of its target; "
-                               f"holding that position {self.opts.hold_s:g} s")
+                               f"holding that position {final_hold_s:g} s", formation=self.formation)
                 held_since = self.clock.now_s()
                 self.phase = "hold"
                 await self._hold_at(np.nan_to_num(snap.pos_m))
-            if holding and held_since is not None and self.clock.now_s() - held_since >= self.opts.hold_s:
+            elif change.reached[0] and not change.advanced[0]:  # a formation of the sequence, not the last
+                self.log.event(self.t(), "formation reached",
+                               f"formation {self.formation} reached; holding it {self.mission.phase_hold_s[self.formation]:g} s",
+                               formation=self.formation)
+                held_since = self.clock.now_s()
+                self.phase = "hold"
+                await self._hold_at(np.nan_to_num(snap.pos_m))
+            if change.advanced[0]:
+                self._change_formation()
+                held_since, self._hold_broken = None, False
+                self.phase = "control"
+            if (seq.complete[0] and holding and held_since is not None
+                    and self.clock.now_s() - held_since >= final_hold_s):
                 self.result.outcome = "formed"
                 return
             if not holding and step + 1 >= self.opts.max_steps:
@@ -585,6 +619,13 @@ class Flight:
                 self.log.event(self.t(), "overrun", f"control step {step} overran by {self.clock.now_s() - next_s:.3f} s")
                 next_s = self.clock.now_s()
             await self._wait_until(next_s)
+
+    def _change_formation(self) -> None:
+        """Log (and, through the swarm status, publish) that the sequence moved on: the new formation and the
+        targets assigned to each drone from where it was."""
+        k = self.formation
+        self.log.event(self.t(), "formation", f"formation {k} of {self.sequence.num_phases}: new targets "
+                       f"({self.mission.phase_fields[k]})", formation=k, targets_m=self.targets)
 
     def _follow_stalls(self, snap: SwarmSnapshot, proposed: np.ndarray, verdict: Verdict, *, active: bool) -> None:
         """Feed the deadlock rule (``swarmctl.safety.deadlock``): which drones the shields acted on this period."""
@@ -688,7 +729,7 @@ async def run_flight(flight: Flight, header: dict[str, Any] | None = None) -> Fl
         targets_m=m.targets_m, threshold_m=m.final_threshold_m, min_separation_m=m.safety.min_separation_m,
         control_period_s=m.control_period_s, altitude_m=m.altitude_m, policy=flight.policy.label,
         speedup=swarm.clock.speedup, started_utc=datetime.now(UTC).isoformat(timespec="seconds"),
-        geofence=m.geofence.as_array(), flight_id=flight.flight_id, **(header or {}),
+        geofence=m.geofence.as_array(), flight_id=flight.flight_id, formations=len(m.phases), **(header or {}),
     )
     loop = asyncio.get_running_loop()
     flight.watchdog.start()

@@ -45,8 +45,10 @@ if TYPE_CHECKING:
     from swarmctl.mission import Mission
     from swarmctl.safety.deadlock import Stalls, StallTracker
 
-Controller = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
-"""``controller(obs (E, A, D), pos_m (E, A, 2), vel_m_s (E, A, 2)) -> actions (E, A, 2)`` in [-1, 1]."""
+Controller = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+"""``controller(obs (E, A, D), pos_m (E, A, 2), vel_m_s (E, A, 2), targets_m (E, A, 2)) -> actions (E, A, 2)`` in
+[-1, 1]. ``targets_m`` are the current targets (a formation sequence changes them in flight,
+``swarmctl.mission.sequence``); ``obs`` is built toward them, so a learned policy needs only ``obs``."""
 
 JSON_KEYS = (
     "episodes",
@@ -94,12 +96,13 @@ def overshoot(pos_m: np.ndarray, starts_m: np.ndarray, targets_m: np.ndarray) ->
     """How far each drone goes past its target along its approach direction, max over time (>= 0).
 
     Shapes:
-        pos_m: (N, T, A, 2); starts_m: (N, A, 2) or (A, 2); targets_m: (A, 2). Returns (N, A).
+        pos_m: (N, T, A, 2); starts_m: (N, A, 2) or (A, 2); targets_m: (A, 2) or (N, A, 2). Returns (N, A).
     """
     approach = targets_m - starts_m
     norm = np.linalg.norm(approach, axis=-1, keepdims=True)
     u = approach / np.maximum(norm, 1e-9)
-    past = np.einsum("ntak,nak->nta", pos_m - targets_m, np.broadcast_to(u, (pos_m.shape[0], *u.shape[-2:])))
+    per_step = targets_m[:, None] if targets_m.ndim == 3 else targets_m
+    past = np.einsum("ntak,nak->nta", pos_m - per_step, np.broadcast_to(u, (pos_m.shape[0], *u.shape[-2:])))
     return np.maximum(past.max(axis=1), 0.0)
 
 
@@ -158,24 +161,32 @@ def episode_metrics(
     control_period_s: float,
     bounds_min_m: tuple[float, float],
     bounds_max_m: tuple[float, float],
+    last_phase: np.ndarray | None = None,
 ) -> EpisodeMetrics:
     """Every metric of the module docstring, per episode.
+
+    For a formation sequence (``targets_m`` per step, and ``last_phase``) success and time to formation are those
+    of the last formation: only steps in which it is the current one count; overshoot is measured toward the last
+    formation's targets.
 
     Args:
         pos_m: positions, the first step being the start (T >= 1 steps recorded).
         starts_m: each episode's start positions.
-        targets_m: the targets.
+        targets_m: the targets, fixed or per step.
+        last_phase: per step, whether the last formation of a sequence is the current one (None: always).
         threshold_m: success radius; s2_m: collision distance; min_separation_m: near-miss distance.
         control_period_s: seconds per recorded step.
         bounds_min_m, bounds_max_m: the arena corners.
 
     Shapes:
-        pos_m: (N, T, A, 2); starts_m: (N, A, 2); targets_m: (A, 2).
+        pos_m: (N, T, A, 2); starts_m: (N, A, 2); targets_m: (A, 2) or (N, T, A, 2); last_phase: (N, T) bool.
     """
     pos_m = np.asarray(pos_m, dtype=np.float64)
     targets_m = np.asarray(targets_m, dtype=np.float64)
     dist = distances_to_targets(pos_m, targets_m)
-    first = first_formation_step(dist, threshold_m)
+    first = first_formation_step(dist if last_phase is None else np.where(last_phase[..., None], dist, np.inf),
+                                 threshold_m)
+    final_targets = targets_m[:, -1] if targets_m.ndim == 4 else targets_m
     success = first >= 0
     sep = pairwise_min_distance(pos_m).min(axis=-1)
     collision = sep <= s2_m
@@ -188,7 +199,7 @@ def episode_metrics(
         collision=collision,
         near_miss=(sep < min_separation_m) & ~collision,
         boundary_exit=outside(pos_m, bounds_min_m, bounds_max_m),
-        overshoot_m=overshoot(pos_m, np.asarray(starts_m, dtype=np.float64), targets_m).max(axis=-1),
+        overshoot_m=overshoot(pos_m, np.asarray(starts_m, dtype=np.float64), final_targets).max(axis=-1),
         path_length_m=path_length(pos_m).mean(axis=-1),
     )
 
@@ -257,6 +268,31 @@ class Rollouts:
     starts_m: np.ndarray
     shield_interventions: np.ndarray | None = None
     stalls: Stalls | None = None
+    phases: PhaseTrace | None = None
+    """Each step's formation phase and targets (``rollout``'s ``trace``), or None: the mission's one formation."""
+
+
+@dataclass
+class PhaseTrace:
+    """Each recorded step's formation phase and targets (``swarmctl.mission.sequence``), for metrics that follow
+    a formation sequence.
+
+    Shapes:
+        phase: (N, T + 1) int; targets_m: (N, T + 1, A, 2).
+    """
+
+    phase: np.ndarray
+    targets_m: np.ndarray
+
+    @classmethod
+    def empty(cls, episodes: int, steps: int, drones: int) -> PhaseTrace:
+        """Room for ``episodes`` episodes of ``steps`` control periods (the start included)."""
+        return cls(np.zeros((episodes, steps + 1), dtype=np.int64), np.zeros((episodes, steps + 1, drones, 2)))
+
+    @staticmethod
+    def concat(traces: list[PhaseTrace]) -> PhaseTrace:
+        """The traces of consecutive batches as one."""
+        return PhaseTrace(np.concatenate([t.phase for t in traces]), np.concatenate([t.targets_m for t in traces]))
 
 
 HOLD_GAIN_1_S = 1.0
@@ -274,8 +310,13 @@ def rollout(
     hold_after_formation: bool = True,
     threshold_m: float | None = None,
     stalls: StallTracker | None = None,
+    trace: PhaseTrace | None = None,
 ) -> np.ndarray:
     """Fly one batch of episodes on any ``World`` (surrogate or live), recording positions.
+
+    The targets are a ``swarmctl.mission.sequence.FormationSequence``'s (the mission's one formation, or its
+    sequence: each formation reached, held for its ``hold_s``, then the next one assigned from where the drones
+    are); ``trace`` (``PhaseTrace.empty(E, steps, A)``) records each step's phase and targets.
 
     Every env of ``world`` is reset to its row of ``starts_m``, then ``steps`` control periods are flown. With
     ``hold_after_formation`` an env's drones hold where they are once the formation is reached, as
@@ -291,6 +332,7 @@ def rollout(
     Shapes:
         starts_m: (E, A, 2) with E = world.num_envs. Returns (E, steps + 1, A, 2).
     """
+    from swarmctl.mission.sequence import FormationSequence
     from swarmctl.safety.deadlock import ReportsShields
     from swarmctl.sim.dynamics import clip_norm
     from swarmctl.sim.observations import observe_mission
@@ -301,27 +343,27 @@ def rollout(
         if not isinstance(world, ReportsShields):
             raise TypeError(f"stalls need a world that reports its shields, not {type(world).__name__}")
         reporter = world
-    tg = np.broadcast_to(np.asarray(mission.targets_m, dtype=np.float64), (e, a, 2))
     vmax = float(mission.dynamics.max_speed_m_s)
     thr = float(mission.final_threshold_m if threshold_m is None else threshold_m)
+    seq = FormationSequence.for_mission(mission, e, thr)
+    period_s = float(mission.control_period_s)
     out = np.empty((e, steps + 1, a, 2))
     world.reset(np.ones(e, dtype=bool), starts_m)
     out[:, 0] = world.pos_m
+    if trace is not None:
+        trace.phase[:, 0], trace.targets_m[:, 0] = seq.phase, seq.targets_m
     formed = np.zeros(e, dtype=bool)
-    streak = np.zeros(e, dtype=np.int64)
     hold_at = np.zeros((e, a, 2))
     last_cmd = np.zeros((e, a, 2))  # normalized, as actions: nothing sent before the first step
-    need = mission.formation_hold_steps
     for t in range(steps):
         pos, vel = world.pos_m, world.vel_m_s
+        change = seq.update(pos, t * period_s)
         if hold_after_formation:
-            inside = (np.linalg.norm(pos - tg, axis=-1) < thr).all(axis=-1)
-            streak = np.where(inside, streak + 1, 0)
-            new = (streak >= need) & ~formed
-            hold_at[new] = pos[new]
-            formed |= new
-        obs, _ = observe_mission(mission, pos, vel, last_cmd)
-        raw = np.asarray(controller(obs, pos, vel), dtype=np.float64)
+            hold_at[change.reached] = pos[change.reached]
+            formed = seq.reached
+        tg = seq.targets_m
+        obs, _ = observe_mission(mission, pos, vel, last_cmd, tg)
+        raw = np.asarray(controller(obs, pos, vel, tg), dtype=np.float64)
         if not np.isfinite(raw).all():
             # Never fly (or score) a NaN: on the surrogate it would poison the metrics, and on a live swarm the
             # speed clamp would quietly turn it into a zero command. The live world lands in its own cleanup.
@@ -339,6 +381,8 @@ def rollout(
         # its policy (observation_last_command).
         last_cmd = getattr(world, "last_command_m_s", cmd) / vmax
         out[:, t + 1] = world.pos_m
+        if trace is not None:
+            trace.phase[:, t + 1], trace.targets_m[:, t + 1] = seq.phase, seq.targets_m
         if stalls is not None and reporter is not None:
             err = np.sqrt((np.linalg.norm(world.pos_m - tg, axis=-1) ** 2).mean(axis=-1))
             stalls.update(reporter.separation_now, reporter.geofence_now, err, active)
@@ -399,6 +443,7 @@ def rollout_surrogate(
     out = np.empty((episodes, steps + 1, mission.n_drones, 2))
     counts = np.zeros(episodes, dtype=np.int64)
     stalls: list[Stalls] = []
+    traces: list[PhaseTrace] = []
     for lo in range(0, episodes, batch):
         hi = min(episodes, lo + batch)
         world: World = SurrogateWorld(params, hi - lo, mission.n_drones)
@@ -406,14 +451,19 @@ def rollout_surrogate(
         if shield:
             world = ShieldedWorld(world, safety)
             tracker = StallTracker(hi - lo, mission.n_drones)
+        trace = PhaseTrace.empty(hi - lo, steps, mission.n_drones) if mission.is_sequence else None
         out[lo:hi] = rollout(mission, world, controller, all_starts[lo:hi], steps,
-                             hold_after_formation=hold_after_formation, threshold_m=threshold_m, stalls=tracker)
+                             hold_after_formation=hold_after_formation, threshold_m=threshold_m, stalls=tracker,
+                             trace=trace)
+        if trace is not None:
+            traces.append(trace)
         if isinstance(world, ShieldedWorld):
             counts[lo:hi] = world.interventions
         if tracker is not None:
             stalls.append(tracker.longest())
     return Rollouts(pos_m=out, starts_m=all_starts, shield_interventions=counts if shield else None,
-                    stalls=Stalls.concat(stalls) if stalls else None)
+                    stalls=Stalls.concat(stalls) if stalls else None,
+                    phases=PhaseTrace.concat(traces) if traces else None)
 
 
 def evaluate_rollouts(
@@ -425,10 +475,12 @@ def evaluate_rollouts(
     """``episode_metrics`` with the mission's distances and arena, as an ``EvalReport``."""
     thr = float(mission.final_threshold_m if threshold_m is None else threshold_m)
     a = mission.arena
+    ph = rollouts.phases
     m = episode_metrics(
         rollouts.pos_m,
         rollouts.starts_m,
-        np.asarray(mission.targets_m),
+        np.asarray(mission.targets_m) if ph is None else ph.targets_m,
+        last_phase=None if ph is None else ph.phase == len(mission.phases) - 1,
         threshold_m=thr,
         s2_m=mission.reward.s2_m,
         min_separation_m=mission.safety.min_separation_m,

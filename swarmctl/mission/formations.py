@@ -25,7 +25,7 @@ class FormationShape(Protocol):
 
     @property
     def shape(self) -> str | None:
-        """triangle, line, circle or grid, or None with explicit targets."""
+        """triangle, line, circle, grid or v, or None with explicit targets."""
 
     @property
     def circumradius_m(self) -> float | None:
@@ -37,7 +37,7 @@ class FormationShape(Protocol):
 
     @property
     def spacing_m(self) -> float | None:
-        """line/grid: distance between neighbouring slots, metres."""
+        """line/grid/v: distance between neighbouring slots, metres."""
 
     @property
     def columns(self) -> int | None:
@@ -90,6 +90,23 @@ def grid_slots(n: int, spacing_m: float, columns: int | None) -> np.ndarray:
     return np.stack([x, y], axis=-1)
 
 
+def v_slots(n: int, spacing_m: float) -> np.ndarray:
+    """n slots on a V about the origin: slot 0 at the apex (due south of the rest), then one slot per arm in
+    turn (odd slots on the west arm, even on the east), ``spacing_m`` apart along each arm, the arms 90 degrees
+    apart (each 45 degrees off north). Centred on the slots' mean.
+
+    Shapes:
+        Returns (n, 2).
+    """
+    k = np.arange(n)
+    rank = (k + 1) // 2  # 0 at the apex, then 1, 1, 2, 2, ... along the arms
+    side = np.where(k % 2 == 1, -1.0, 1.0)
+    step = spacing_m / math.sqrt(2.0)
+    xy = np.stack([side * rank * step, rank * step], axis=-1)
+    xy[0] = 0.0
+    return xy - xy.mean(axis=0)
+
+
 def shape_slots(spec: FormationShape, n: int) -> np.ndarray:
     """The formation's slots in the mission frame, before assignment.
 
@@ -111,6 +128,9 @@ def shape_slots(spec: FormationShape, n: int) -> np.ndarray:
     elif spec.shape == "grid":
         assert spec.spacing_m is not None
         base = grid_slots(n, spec.spacing_m, spec.columns)
+    elif spec.shape == "v":
+        assert spec.spacing_m is not None
+        base = v_slots(n, spec.spacing_m)
     else:  # pragma: no cover - the model validator rules this out
         raise ValueError(f"unknown shape {spec.shape!r}")
     th = math.radians(spec.rotation_deg)

@@ -106,6 +106,11 @@ ObservationMode = Literal["joint", "local", "relative"]
 StartMode = Literal["fixed", "jitter", "random"]
 
 
+ADDED_AT_DEFAULT = ("formations",)
+"""Top-level mission fields added after fingerprints were first recorded; ``Mission.fingerprint`` leaves each out
+while it is None, so the runs and policies of every earlier mission keep their fingerprint."""
+
+
 class Frozen(BaseModel):
     """Base for every mission model: immutable, unknown keys are errors, every float finite, docstrings become
     descriptions."""
@@ -139,14 +144,16 @@ class FormationSpec(Frozen):
 
     targets_m: list[Vec2] | None = None
     """Explicit target points [x, y] (mission frame, metres), one per drone. Excludes ``shape``."""
-    shape: Literal["triangle", "line", "circle", "grid"] | None = None
-    """A generated shape instead of ``targets_m``: triangle (3 drones), line, circle (regular polygon), grid."""
+    shape: Literal["triangle", "line", "circle", "grid", "v"] | None = None
+    """A generated shape instead of ``targets_m``: triangle (3 drones), line, circle (regular polygon), grid, or
+    v (slot 0 at the apex, due south of the others at rotation 0, then one slot per arm in turn, the arms 90 deg
+    apart)."""
     circumradius_m: Real | None = Field(default=None, gt=0, le=MAX_COORD_M)
     """triangle/circle: distance from the centre to every slot, metres."""
     side_m: Real | None = Field(default=None, gt=0, le=MAX_COORD_M)
     """triangle/circle: side length of the regular polygon, metres (alternative to ``circumradius_m``)."""
     spacing_m: Real | None = Field(default=None, gt=0, le=MAX_COORD_M)
-    """line/grid: distance between neighbouring slots, metres."""
+    """line/grid/v: distance between neighbouring slots (along an arm for a v), metres."""
     columns: Count | None = Field(default=None, ge=1, le=MAX_DRONES)
     """grid: number of columns (default: ceil(sqrt(n)))."""
     center_m: Vec2 = (0.0, 0.0)
@@ -165,9 +172,23 @@ class FormationSpec(Frozen):
         if self.shape in ("triangle", "circle"):
             if (self.circumradius_m is None) == (self.side_m is None):
                 raise ValueError(f"shape {self.shape!r} needs exactly one of circumradius_m or side_m")
-        if self.shape in ("line", "grid") and self.spacing_m is None:
+        if self.shape in ("line", "grid", "v") and self.spacing_m is None:
             raise ValueError(f"shape {self.shape!r} needs spacing_m")
         return self
+
+
+class FormationPhase(FormationSpec):
+    """One formation of a sequence (``formations:``): a formation, and how long to hold it once reached."""
+
+    hold_s: Real = Field(default=0.0, ge=0, le=MAX_HOLD_S)
+    """Once this formation is reached (the mission's success rule: every drone within the final threshold for
+    ``training.success_hold_s``), the drones hold their positions this long before the next formation's targets
+    are given, seconds of vehicle time. The last formation ends the flight as a single ``formation:`` does: ``fly``
+    holds it ``max(hold_s, --hold-s)`` and lands."""
+    assignment: Literal["fixed", "optimal"] = "optimal"
+    """How drones get this formation's slots when it starts: ``optimal`` (the default here: minimum total distance
+    from where the drones are at that moment, Hungarian algorithm) or ``fixed`` (drone i gets slot i). The first
+    formation is assigned from the mission's starts, as a single ``formation:`` is."""
 
 
 class Bounds(Frozen):
@@ -458,8 +479,12 @@ class Mission(Frozen):
     """One policy step, seconds of vehicle time (the paper: 0.3 s)."""
     drones: list[DroneSpec] = Field(min_length=1, max_length=MAX_DRONES)
     """The drones, one entry each; drone i has MAVLink sysid i+1 and agent name uav_i."""
-    formation: FormationSpec
-    """The target formation."""
+    formation: FormationSpec | None = None
+    """The target formation. Exactly one of ``formation`` and ``formations``."""
+    formations: list[FormationPhase] | None = Field(default=None, min_length=1, max_length=MAX_STAGES)
+    """Formations flown one after the other (docs/flying.md, "Formation sequences"): each is reached, held for its
+    ``hold_s``, and the next one's slots are then assigned from where the drones are. Exactly one of
+    ``formation`` and ``formations``."""
     arena: ArenaSpec = Field(default_factory=ArenaSpec)
     """The allowed area (boundary penalty, default geofence)."""
     dynamics: DynamicsSpec = Field(default_factory=DynamicsSpec)
@@ -486,36 +511,66 @@ class Mission(Frozen):
     @model_validator(mode="after")
     def _cross_checks(self) -> Mission:
         n = len(self.drones)
-        f = self.formation
-        if f.targets_m is not None and len(f.targets_m) != n:
-            raise ValueError(f"formation.targets_m has {len(f.targets_m)} points but there are {n} drones")
-        if f.shape == "triangle" and n != 3:
-            raise ValueError(f"formation.shape 'triangle' needs 3 drones, the mission has {n}")
+        if (self.formation is None) == (self.formations is None):
+            raise ValueError("give exactly one of formation (one formation) or formations (a sequence of them)")
         for i, d in enumerate(self.drones):
             if not self.arena.contains(d.start_m):
                 raise ValueError(f"drones[{i}].start_m {list(d.start_m)} is outside the arena")
-        targets = resolve_targets(f, np.asarray([d.start_m for d in self.drones], dtype=np.float64))
+        starts = np.asarray([d.start_m for d in self.drones], dtype=np.float64)
+        for name, f in zip(self.phase_fields, self.phases, strict=True):
+            self._check_formation(name, f, n, starts)
+        if n > 1:
+            s = np.linalg.norm(starts[:, None] - starts[None], axis=-1)
+            s[np.diag_indices(n)] = np.inf
+            if s.min() <= self.reward.s2_m:
+                i, j = map(int, np.unravel_index(np.argmin(s), s.shape))
+                raise ValueError(f"drones[{i}] and drones[{j}] start {s.min():.3f} m apart, inside reward.s2_m")
+        return self
+
+    def _check_formation(self, name: str, f: FormationSpec, n: int, starts: np.ndarray) -> None:
+        """One formation's slots fit the swarm: one per drone, inside the arena, farther apart than s2."""
+        if f.targets_m is not None and len(f.targets_m) != n:
+            raise ValueError(f"{name}.targets_m has {len(f.targets_m)} points but there are {n} drones")
+        if f.shape == "triangle" and n != 3:
+            raise ValueError(f"{name}.shape 'triangle' needs 3 drones, the mission has {n}")
+        targets = resolve_targets(f, starts)
         for i, t in enumerate(targets):
             if not self.arena.contains((float(t[0]), float(t[1]))):
-                raise ValueError(f"formation target {i} {t.round(3).tolist()} is outside the arena")
+                raise ValueError(f"{name} target {i} {t.round(3).tolist()} is outside the arena")
         if n > 1:
             d = np.linalg.norm(targets[:, None] - targets[None], axis=-1)
             d[np.diag_indices(n)] = np.inf
             if d.min() <= self.reward.s2_m:
                 i, j = map(int, np.unravel_index(np.argmin(d), d.shape))
                 raise ValueError(
-                    f"formation slots {i} and {j} are {d.min():.3f} m apart, not farther than "
+                    f"{name} slots {i} and {j} are {d.min():.3f} m apart, not farther than "
                     f"reward.s2_m={self.reward.s2_m} (the collision distance)"
                 )
-            s = np.linalg.norm(
-                np.asarray([d.start_m for d in self.drones])[:, None] - np.asarray([d.start_m for d in self.drones])[None],
-                axis=-1,
-            )
-            s[np.diag_indices(n)] = np.inf
-            if s.min() <= self.reward.s2_m:
-                i, j = map(int, np.unravel_index(np.argmin(s), s.shape))
-                raise ValueError(f"drones[{i}] and drones[{j}] start {s.min():.3f} m apart, inside reward.s2_m")
-        return self
+
+    @property
+    def phases(self) -> tuple[FormationSpec, ...]:
+        """The formations in flying order: ``formations``, or the one ``formation``."""
+        if self.formations is not None:
+            return tuple(self.formations)
+        assert self.formation is not None  # the validator: exactly one of the two
+        return (self.formation,)
+
+    @property
+    def phase_fields(self) -> tuple[str, ...]:
+        """Each phase's field path in the mission file (``formation``, or ``formations[k]``), for messages."""
+        if self.formations is None:
+            return ("formation",)
+        return tuple(f"formations[{k}]" for k in range(len(self.formations)))
+
+    @property
+    def phase_hold_s(self) -> tuple[float, ...]:
+        """Each phase's hold once reached, seconds (0 for a single ``formation``)."""
+        return tuple(float(getattr(f, "hold_s", 0.0)) for f in self.phases)
+
+    @property
+    def is_sequence(self) -> bool:
+        """Whether the mission flies more than one formation."""
+        return len(self.phases) > 1
 
     @property
     def n_drones(self) -> int:
@@ -536,8 +591,9 @@ class Mission(Frozen):
 
     @cached_property
     def targets_m(self) -> np.ndarray:
-        """Target of each drone after slot assignment, float64, shape (A, 2)."""
-        a = resolve_targets(self.formation, self.starts_m)
+        """Target of each drone after slot assignment (the first formation's, from the starts), float64, shape
+        (A, 2)."""
+        a = resolve_targets(self.phases[0], self.starts_m)
         a.setflags(write=False)
         return a
 
@@ -561,5 +617,8 @@ class Mission(Frozen):
         """SHA-256 (hex, 16 chars) of the whole resolved mission, defaults included. Runs and checkpoints
         record it; compatibility checks use the observation layout, not this."""
         payload = self.model_dump(mode="json")
+        for key in ADDED_AT_DEFAULT:  # fields added later: at their default, a mission's fingerprint stays what it was
+            if payload.get(key) is None:
+                payload.pop(key, None)
         blob = json.dumps(payload, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]

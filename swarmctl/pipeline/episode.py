@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import itertools
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -48,6 +49,12 @@ class SimEpisode:
     episode_return: np.ndarray
     threshold_m: float
     control_period_s: float
+    phase: np.ndarray | None = None
+    """Each recorded step's formation index, (T + 1,) (``swarmctl.mission.sequence``)."""
+    phase_targets_m: list[np.ndarray] = field(default_factory=list)
+    """Each formation's targets as assigned in this episode, (A, 2) each (the ones reached so far and the current)."""
+    phase_changes_s: list[float] = field(default_factory=list)
+    """When each formation after the first was given, seconds of episode time."""
 
     @property
     def outcome(self) -> str:
@@ -63,17 +70,45 @@ class SimEpisode:
 
 def run_episode(mission: Mission, policy: ResolvedPolicy, *, seed: int | None, starts: str | None,
                 threshold_m: float | None) -> SimEpisode:
-    """Run one surrogate episode (E = 1) of ``policy`` and record it."""
+    """Run one surrogate episode (E = 1) of ``policy`` and record it.
+
+    A formation sequence is flown as ``eval`` and ``fly`` fly it (``swarmctl.mission.sequence``): once a formation
+    is reached the drones hold their positions for its ``hold_s`` (the position hold ``eval`` flies), then the
+    next one's targets are given; only the last formation's success ends the episode."""
     from swarmctl.envs import FormationEnv
+    from swarmctl.learn.evaluate import HOLD_GAIN_1_S
+    from swarmctl.mission.sequence import FormationSequence
+    from swarmctl.sim.dynamics import clip_norm
 
     env = FormationEnv(mission, num_envs=1, threshold_m=threshold_m, starts=starts, seed=seed)
+    seq = FormationSequence.for_mission(mission, 1, env.threshold_m)
+    if mission.is_sequence:
+        env.set_success_counts(seq.phase == seq.last_phase)
     obs, info = env.reset()
     path = [info["pos_m"][0]]
+    phases = [0]
+    phase_targets = [seq.targets_m[0].copy()]
+    changes: list[float] = []
+    hold_at = np.zeros((1, mission.n_drones, 2))
     min_sep = float(info["min_separation_m"][0])
-    while True:
-        actions = policy.controller(obs, env.world.pos_m, env.world.vel_m_s)
+    vmax = float(mission.dynamics.max_speed_m_s)
+    for t in itertools.count():
+        pos, vel = env.world.pos_m, env.world.vel_m_s
+        change = seq.update(pos, t * env.control_period_s)
+        hold_at[change.reached] = pos[change.reached]
+        if change.advanced.any():
+            env.set_targets(seq.targets_m)
+            env.set_success_counts(seq.phase == seq.last_phase)
+            obs = env.observation()
+            changes.append(round(t * env.control_period_s, 6))
+            phase_targets.append(seq.targets_m[0].copy())
+        if seq.reached[0] and not seq.complete[0]:  # holding a formation of the sequence before the next one
+            actions = clip_norm(HOLD_GAIN_1_S * (hold_at - pos), vmax) / vmax
+        else:
+            actions = policy.controller(obs, pos, vel, seq.targets_m)
         obs, _, terminated, truncated, info = env.step(actions)  # the env clips to [-1, 1]
         path.append(info["pos_m"][0])
+        phases.append(int(seq.phase[0]))
         min_sep = min(min_sep, float(info["min_separation_m"][0]))
         if terminated[0] or truncated[0]:
             break
@@ -89,4 +124,7 @@ def run_episode(mission: Mission, policy: ResolvedPolicy, *, seed: int | None, s
         episode_return=info["episode_return"][0].copy(),
         threshold_m=env.threshold_m,
         control_period_s=env.control_period_s,
+        phase=np.asarray(phases, dtype=np.int64),
+        phase_targets_m=phase_targets,
+        phase_changes_s=changes,
     )

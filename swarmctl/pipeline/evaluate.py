@@ -32,6 +32,7 @@ import numpy as np
 from swarmctl.errors import Interrupted, MissionError
 from swarmctl.learn.evaluate import (
     EvalReport,
+    PhaseTrace,
     Rollouts,
     eval_starts,
     evaluate_rollouts,
@@ -116,19 +117,32 @@ class SimGap:
         }
 
 
-def sim_gap(mission: Mission, sur_pos_m: np.ndarray, live_pos_m: np.ndarray) -> SimGap:
-    """Compare two sets of trajectories of the same episodes.
+def formation_distances(mission: Mission, pos_m: np.ndarray, phases: PhaseTrace | None = None) -> np.ndarray:
+    """Each drone's distance to its target at each step, for the success rule: toward the mission's formation, or
+    along a sequence (``phases``) toward the current targets, and inf in every step before the last formation.
+
+    Shapes:
+        pos_m: (N, T + 1, A, 2). Returns (N, T + 1, A).
+    """
+    if phases is None:
+        return distances_to_targets(pos_m, np.asarray(mission.targets_m))
+    last = (phases.phase == len(mission.phases) - 1)[..., None]
+    return np.where(last, distances_to_targets(pos_m, phases.targets_m), np.inf)
+
+
+def sim_gap(mission: Mission, sur_pos_m: np.ndarray, live_pos_m: np.ndarray,
+            sur_phases: PhaseTrace | None = None, live_phases: PhaseTrace | None = None) -> SimGap:
+    """Compare two sets of trajectories of the same episodes (with their phases, for a formation sequence).
 
     Shapes:
         sur_pos_m, live_pos_m: (N, T + 1, A, 2), same N, T, A.
     """
     diff = np.linalg.norm(live_pos_m - sur_pos_m, axis=-1)  # (N, T+1, A)
     rms = np.sqrt(np.mean(diff**2, axis=1))
-    targets = np.asarray(mission.targets_m)
     thr = float(mission.final_threshold_m)
     out = []
-    for pos in (sur_pos_m, live_pos_m):
-        first = first_formation_step(distances_to_targets(pos, targets), thr)
+    for pos, phases in ((sur_pos_m, sur_phases), (live_pos_m, live_phases)):
+        first = first_formation_step(formation_distances(mission, pos, phases), thr)
         ok = first >= 0
         out.append((ok, np.where(ok, first * mission.control_period_s, np.nan)))
     return SimGap(rms, out[0][0], out[1][0], out[0][1], out[1][1])
@@ -274,8 +288,10 @@ class EvalResult:
         path.parent.mkdir(parents=True, exist_ok=True)
         a = mission.arena
         picks = worst_episodes(self.report, worst)
+        ph = self.rollouts.phases  # a sequence: each episode's last targets (assigned in flight)
+        targets = mission.targets_m if ph is None else [ph.targets_m[k, -1] for k in picks]
         plot_episode_panels(path, [self.rollouts.pos_m[k] for k in picks], [self.rollouts.starts_m[k] for k in picks],
-                            [episode_caption(self.report, k) for k in picks], mission.targets_m,
+                            [episode_caption(self.report, k) for k in picks], targets,
                             self.report.threshold_m, title=title, bounds_m=(a.x_min_m, a.x_max_m, a.y_min_m, a.y_max_m))
         return path
 
@@ -350,6 +366,7 @@ def evaluate_live(
                         f"starts {opts.starts}, seed {opts.seed}"))
     world = LiveWorld(mission, endpoints, on_step=live_step_publisher(mission, sink))
     live_pos = np.empty_like(sur.pos_m)
+    traces: list[PhaseTrace] = []
     shielded = np.zeros(opts.episodes, dtype=np.int64)
     stalls: list[Stalls] = []
     landed: list[bool] = []
@@ -360,12 +377,15 @@ def evaluate_live(
             world.episode = k
             before = world.shield_interventions
             tracker = StallTracker(1, mission.n_drones)
+            trace = PhaseTrace.empty(1, steps, mission.n_drones) if mission.is_sequence else None
             live_pos[k] = rollout(mission, world, policy.controller, starts_m[k][None], steps,
-                                  hold_after_formation=hold, stalls=tracker)[0]
+                                  hold_after_formation=hold, stalls=tracker, trace=trace)[0]
+            if trace is not None:
+                traces.append(trace)
             shielded[k] = world.shield_interventions - before
             stalls.append(tracker.longest())
             world.hold()
-            dist = distances_to_targets(live_pos[k][None], np.asarray(mission.targets_m))
+            dist = formation_distances(mission, live_pos[k][None], trace)
             successes += int(first_formation_step(dist, thr)[0] >= 0)
             emit(on_event, EvalProgress(k + 1, opts.episodes, successes, thr, "sitl"))
     except KeyboardInterrupt:
@@ -377,9 +397,11 @@ def evaluate_live(
     context = {"mission": mission.name, "policy": policy.label, "starts": opts.starts, "seed": opts.seed,
                "backend": endpoints.source, "speedup": endpoints.speedup, "landed": landed,
                "shield_interventions": world.shield_interventions, "monitor_trips": world.trips}
-    live = Rollouts(live_pos, starts_m, shielded, Stalls.concat(stalls) if len(stalls) == opts.episodes else None)
+    live_phases = PhaseTrace.concat(traces) if traces else None
+    live = Rollouts(live_pos, starts_m, shielded, Stalls.concat(stalls) if len(stalls) == opts.episodes else None,
+                    live_phases)
     report = evaluate_rollouts(mission, live, context=context)
-    gap = sim_gap(mission, sur.pos_m, live_pos)
+    gap = sim_gap(mission, sur.pos_m, live_pos, sur.phases, live_phases)
     result = EvalResult(report, live, endpoints.source, gap, extra={"sim_gap_rms_m": float(gap.traj_rms_m.mean())},
                         verdict=judge(mission, report, live, safety=True))
     emit(on_event, EvalProgress(report.episodes, opts.episodes, int(report.metrics.success.sum()),

@@ -83,29 +83,35 @@ class ResolvedPolicy:
     checkpoint_path: Path | None = None
     notes: list[str] = field(default_factory=list)
 
-    def act(self, pos_m: np.ndarray, vel_m_s: np.ndarray, last_cmd: np.ndarray | None = None) -> np.ndarray:
-        """Actions from state (the observation is built from the mission's targets and layout) and, for a mission
-        with ``observation_last_command``, the last commands sent (normalized as actions; None: none sent yet).
+    def act(self, pos_m: np.ndarray, vel_m_s: np.ndarray, last_cmd: np.ndarray | None = None,
+            targets_m: np.ndarray | None = None) -> np.ndarray:
+        """Actions from state (the observation is built toward ``targets_m``, default the mission's first
+        formation, in the mission's layout) and, for a mission with ``observation_last_command``, the last commands
+        sent (normalized as actions; None: none sent yet).
 
         Shapes:
-            pos_m, vel_m_s, last_cmd: (E, A, 2). Returns (E, A, 2).
+            pos_m, vel_m_s, last_cmd: (E, A, 2); targets_m: (A, 2) or (E, A, 2). Returns (E, A, 2).
         """
         from swarmctl.sim.observations import observe_mission
 
-        obs, _ = observe_mission(self.mission, pos_m, vel_m_s, last_cmd)
-        return np.asarray(self.controller(obs, pos_m, vel_m_s), dtype=np.float64)
+        tg = np.broadcast_to(np.asarray(self.mission.targets_m if targets_m is None else targets_m,
+                                        dtype=np.float64), pos_m.shape)
+        obs, _ = observe_mission(self.mission, pos_m, vel_m_s, last_cmd, tg)
+        return np.asarray(self.controller(obs, pos_m, vel_m_s, tg), dtype=np.float64)
 
     def for_flight(self) -> LoadedPolicy:
         """This policy for one swarm's control loop (``fly``, ``agent``): actions for (A, 2) states, and the last
         commands sent where the mission observes them."""
         from swarmctl.fly.runtime import LoadedPolicy
 
-        def act(pos: np.ndarray, vel: np.ndarray, last_cmd: np.ndarray | None = None) -> np.ndarray:
-            return self.act(pos[None], vel[None], None if last_cmd is None else last_cmd[None])[0]
+        def act(pos: np.ndarray, vel: np.ndarray, last_cmd: np.ndarray | None = None, *,
+                targets_m: np.ndarray | None = None) -> np.ndarray:
+            return self.act(pos[None], vel[None], None if last_cmd is None else last_cmd[None],
+                            None if targets_m is None else np.asarray(targets_m)[None])[0]
 
         return LoadedPolicy(act, self.label,
                             self.numpy_policy.observation_mode if self.numpy_policy is not None else None,
-                            last_command=self.mission.observation_last_command)
+                            last_command=self.mission.observation_last_command, takes_targets=True)
 
     def learner_state(self) -> dict[str, Any]:
         """The checkpoint's full learner state (actors, critics, optimizers) for ``train --init``.
@@ -144,15 +150,14 @@ def greedy_controller(mission: Mission) -> Controller:
     from swarmctl.sim.greedy import GreedyParams, greedy_actions
 
     params = GreedyParams.from_mission(mission)
-    targets = np.asarray(mission.targets_m, dtype=np.float64)
 
-    def act(obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
-        return greedy_actions(pos_m, vel_m_s, targets, params)
+    def act(obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray, targets_m: np.ndarray) -> np.ndarray:
+        return greedy_actions(pos_m, vel_m_s, targets_m, params)
 
     return act
 
 
-def zero_controller(obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
+def zero_controller(obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray, targets_m: np.ndarray) -> np.ndarray:
     """Zero velocity for every drone: the swarm hovers where it is."""
     return np.zeros_like(pos_m)
 
@@ -160,7 +165,7 @@ def zero_controller(obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray) -> 
 def policy_controller(policy: Any) -> Controller:
     """Anything with ``act(obs) -> actions`` (``NumpyPolicy``, ``MADDPG``) as a ``Controller``."""
 
-    def act(obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
+    def act(obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray, targets_m: np.ndarray) -> np.ndarray:
         return np.asarray(policy.act(obs))
 
     return act

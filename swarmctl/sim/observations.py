@@ -205,15 +205,20 @@ def _complex(xy: np.ndarray) -> np.ndarray:
 
 
 def observe_mission(
-    mission: Mission, pos_m: np.ndarray, vel_m_s: np.ndarray, last_cmd: np.ndarray | None = None
+    mission: Mission, pos_m: np.ndarray, vel_m_s: np.ndarray, last_cmd: np.ndarray | None = None,
+    targets_m: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``observe`` in ``mission``'s layout toward its targets, with the last commands where the mission asks for
-    them (``observation_last_command``; None: no command sent yet, zeros). What every backend's policy sees.
+    """``observe`` in ``mission``'s layout toward ``targets_m`` (default: the mission's first formation), with the
+    last commands where the mission asks for them (``observation_last_command``; None: no command sent yet,
+    zeros). What every backend's policy sees; a formation sequence passes its current targets
+    (``swarmctl.mission.sequence``).
 
     Shapes:
-        pos_m, vel_m_s, last_cmd: (E, A, 2). Returns obs (E, A, obs_dim) and joint (E, joint_obs_dim).
+        pos_m, vel_m_s, last_cmd: (E, A, 2); targets_m: (A, 2) or (E, A, 2). Returns obs (E, A, obs_dim) and joint
+        (E, joint_obs_dim).
     """
-    targets = np.broadcast_to(np.asarray(mission.targets_m, dtype=np.float64), pos_m.shape)
+    tg = mission.targets_m if targets_m is None else targets_m
+    targets = np.broadcast_to(np.asarray(tg, dtype=np.float64), pos_m.shape)
     obs, joint = observe(pos_m, vel_m_s, targets, mission.observation)
     if mission.observation_last_command:
         cmd = np.zeros(pos_m.shape) if last_cmd is None else np.asarray(last_cmd, dtype=np.float64)

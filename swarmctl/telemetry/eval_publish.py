@@ -34,13 +34,13 @@ if TYPE_CHECKING:
 
 class StepController(Protocol):
     """What ``SurrogateEvalPublisher.wrap`` takes and returns: one batched policy step, ``(obs (E, A, D),
-    pos_m (E, A, 2), vel_m_s (E, A, 2)) -> actions (E, A, 2)``.
+    pos_m (E, A, 2), vel_m_s (E, A, 2), targets_m (E, A, 2)) -> actions (E, A, 2)``.
 
     The same call as ``swarmctl.learn.evaluate.Controller``, declared here because telemetry sits below learn
     and may not import it.
     """
 
-    def __call__(self, obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray, /) -> np.ndarray:
+    def __call__(self, obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray, targets_m: np.ndarray, /) -> np.ndarray:
         """Actions in [-1, 1] for every env and drone."""
 
 
@@ -109,11 +109,12 @@ class SurrogateEvalPublisher:
     def wrap(self, controller: StepController) -> StepController:
         """``controller``, publishing episode 0's state before each of its steps."""
 
-        def act(obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
+        def act(obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray, targets_m: np.ndarray) -> np.ndarray:
             if self.calls < self.steps:
+                self.targets_m = np.asarray(targets_m[0], dtype=np.float64)
                 self.publish(self.calls, pos_m[0], vel_m_s[0])
             self.calls += 1
-            return controller(obs, pos_m, vel_m_s)
+            return controller(obs, pos_m, vel_m_s, targets_m)
 
         return act
 

@@ -7,8 +7,11 @@ Line kinds (``"type"``):
 - ``step``: one control period: ``t_s`` (vehicle time since the policy started), ``pos_m`` / ``vel_m_s``
   (A, 2) mission frame, ``alt_m`` (A,), ``proposed_m_s`` (the policy's commands), ``cmd_m_s`` (what was
   sent after the safety monitor), ``verdict`` (action, trips with reasons), ``dist_m`` (A,) to the targets,
-  ``formation_error_m`` (RMS of ``dist_m``), ``min_separation_m``, ``telemetry_age_s`` (A,).
-- ``event``: takeoff, starts reached, formation reached, trips that ended the flight, land, errors.
+  ``formation_error_m`` (RMS of ``dist_m``), ``min_separation_m``, ``telemetry_age_s`` (A,), ``formation`` (the
+  index of the formation being flown: 0 unless the mission lists a sequence).
+- ``event``: takeoff, starts reached, formation reached, trips that ended the flight, land, errors. A formation
+  sequence adds ``formation reached`` (one before the last) and ``formation`` (a change: ``formation``, the new
+  ``targets_m`` (A, 2), at ``t_s``).
 - ``summary``: the same object the CLI prints as its last line.
 
 Every line is flushed when written, so a flight that dies still leaves a readable log. ``read_flightlog``
@@ -108,10 +111,26 @@ class FlightRecord:
     actions: list[str]
     events: list[dict[str, Any]] = field(default_factory=list)
     summary: dict[str, Any] | None = None
+    formation: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """Each step's formation index, (T,) (0 throughout for a single formation)."""
 
     @property
     def targets_m(self) -> np.ndarray:
-        return np.asarray(self.header.get("targets_m", []), dtype=np.float64)
+        """The targets of the last formation the flight was given, (A, 2) (the header's for a single formation)."""
+        return self.formation_targets_m[-1]
+
+    @property
+    def formation_targets_m(self) -> list[np.ndarray]:
+        """Each formation's targets in the order flown: the header's, then every ``formation`` event's, (A, 2) each."""
+        out = [np.asarray(self.header.get("targets_m", []), dtype=np.float64)]
+        out += [np.asarray(e["targets_m"], dtype=np.float64) for e in self.events
+                if e.get("kind") == "formation" and e.get("targets_m") is not None]
+        return out
+
+    @property
+    def formation_changes_s(self) -> list[float]:
+        """When each formation after the first was given, vehicle seconds since the flight started (``t_s``)."""
+        return [float(e["t_s"]) for e in self.events if e.get("kind") == "formation" and e.get("t_s") is not None]
 
     @property
     def starts_m(self) -> np.ndarray:
@@ -176,4 +195,5 @@ def read_flightlog(path: str | Path) -> FlightRecord:
         actions=[s.get("verdict", {}).get("action", "?") for s in steps],
         events=events,
         summary=summary,
+        formation=np.asarray([int(s.get("formation") or 0) for s in steps], dtype=np.int64),
     )

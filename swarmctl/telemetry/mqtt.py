@@ -395,6 +395,7 @@ SWARM_FIELDS: dict[str, Callable[[Any], Any]] = {
     "min_separation_m": _num,
     "phase": _str,
     "step": _int,
+    "formation": _int,
     "flight_id": _str,
     "verdict": _verdict,
 }

@@ -91,6 +91,12 @@ SWARM_STATUS_SCHEMA: dict[str, Any] = _message_schema(
             "minimum": 0,
             "description": "Control steps run so far in this flight (null before the policy starts).",
         },
+        "formation": {
+            "type": ["integer", "null"],
+            "minimum": 0,
+            "description": "Index of the formation being flown, 0-based: a mission's formations (a sequence) are "
+                           "flown one after the other; 0 for a single formation (null: not a flight).",
+        },
         "flight_id": {
             "type": ["string", "null"],
             "description": "One id per flight: a monitor drops what it kept of a flight when a new id appears.",

@@ -56,6 +56,25 @@ async def test_fly_triangle_on_real_arducopter_sitl(tmp_path: Path) -> None:
         await fleet.close()
 
 
+async def test_fly_a_formation_sequence_on_real_arducopter_sitl(tmp_path: Path) -> None:
+    """missions/sequence3.yaml (triangle -> line -> V) with one ``fly`` on three real copters: every formation
+    reached, each change logged, no pair below the minimum separation."""
+    import numpy as np
+
+    mission, mission_path, fleet = await flying.start_real_fleet(tmp_path, 5.0, mission="sequence3")
+    try:
+        log = tmp_path / "flight.jsonl"
+        summary = fly(mission_path, fleet.run_dir, log, "--policy", "greedy", "--hold-s", "2", "--max-steps", "400")
+        assert summary["outcome"] == "formed" and summary["landed"]
+        rec = read_flightlog(log)
+        assert [e["formation"] for e in rec.events if e["kind"] == "formation"] == [1, 2]
+        assert [e["formation"] for e in rec.events if e["kind"] == "formation reached"] == [0, 1]
+        assert set(rec.formation.tolist()) == {0, 1, 2}
+        assert np.nanmin(rec.min_separation_m) >= mission.safety.min_separation_m
+    finally:
+        await fleet.close()
+
+
 async def test_two_flights_in_a_row_on_real_arducopter_sitl(tmp_path: Path) -> None:
     """The second flight arms from the LAND the first ended in (mavsdk 4.1's bare ``arm()`` went through BRAKE
     there and ArduCopter 4.7.0-dev refused)."""

@@ -16,7 +16,7 @@ from swarmctl.vehicles.swarm import endpoints
 def test_a_live_head_on_pair_is_a_deadlock_and_no_go(fleet, mission_path):
     m = load_mission(mission_path)
 
-    def head_on(obs, pos, vel):  # noqa: ARG001  uav_0 (0, 0) south, uav_1 (0, -3) north, uav_2 stays
+    def head_on(obs, pos, vel, targets):  # noqa: ARG001  uav_0 (0, 0) south, uav_1 (0, -3) north, uav_2 stays
         a = np.zeros(pos.shape)
         a[:, 0, 1] = -1.0
         a[:, 1, 1] = 1.0

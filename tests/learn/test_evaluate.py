@@ -114,14 +114,14 @@ def test_surrogate_rollout_holds_after_the_formation_by_default() -> None:
     greedy = greedy_controller(m)
     formed = {"mask": None}
 
-    def greedy_then_east(obs, pos, vel):  # greedy until formed, then east at full speed forever
+    def greedy_then_east(obs, pos, vel, targets):  # greedy until formed, then east at full speed forever
         d = np.linalg.norm(pos - m.targets_m, axis=-1).max(axis=-1)
         if formed["mask"] is None:
             formed["mask"] = np.zeros(pos.shape[0], dtype=bool)
         formed["mask"] |= d < 1.0
         east = np.zeros(pos.shape)
         east[..., 0] = 1.0
-        return np.where(formed["mask"][:, None, None], east, greedy(obs, pos, vel))
+        return np.where(formed["mask"][:, None, None], east, greedy(obs, pos, vel, targets))
 
     # shield=False: this is about holding; the fence shield would stop the eastward flight (next test)
     held = rollout_surrogate(m, greedy_then_east, 3, starts="jitter", seed=0, shield=False)
@@ -145,7 +145,7 @@ def test_the_surrogate_evaluation_flies_through_the_flight_shields() -> None:
                            "formation": {"targets_m": [[0.0, -5.0], [5.0, 3.0]]},
                            "training": {"max_steps_per_episode": 80}})
 
-    def east(obs, pos, vel):
+    def east(obs, pos, vel, targets):  # noqa: ARG001
         out = np.zeros(pos.shape)
         out[..., 0] = 1.0
         return out
@@ -171,9 +171,9 @@ def test_a_policy_that_turns_nan_mid_episode_is_a_plain_error_not_a_metric() -> 
     greedy = greedy_controller(m)
     calls = {"n": 0}
 
-    def nan_at_step_4(obs, pos, vel):
+    def nan_at_step_4(obs, pos, vel, targets):
         calls["n"] += 1
-        out = greedy(obs, pos, vel)
+        out = greedy(obs, pos, vel, targets)
         if calls["n"] == 5:
             out = out.copy()
             out[0, 1, 0] = np.nan
@@ -201,7 +201,7 @@ def test_the_rollout_feeds_a_last_command_policy_what_was_sent():
     asked = np.zeros((2, 3, 2))
     asked[:, 0], asked[:, 1] = (0.0, -1.0), (0.0, 1.0)  # uav_0 and uav_1 head-on: the shield must act
 
-    def at_each_other(obs, pos, vel):  # noqa: ARG001
+    def at_each_other(obs, pos, vel, targets):  # noqa: ARG001
         fed = obs[:, 0, 12:].reshape(2, 3, 2)  # the joint layout: every agent sees every command
         want = world.last_command_m_s / vmax if checked["steps"] else np.zeros((2, 3, 2))
         np.testing.assert_allclose(fed, want, atol=1e-12)

@@ -47,7 +47,7 @@ def test_a_key_like_nothing_gets_no_guess() -> None:
 def test_a_mistyped_choice_names_the_choice_it_meant() -> None:
     text = _error({**BASE, "formation": {"shape": "triangel", "circumradius_m": 5},
                    "training": {"starts": "jiter"}})
-    assert "formation.shape: Input should be 'triangle', 'line', 'circle' or 'grid', got 'triangel' " \
+    assert "formation.shape: Input should be 'triangle', 'line', 'circle', 'grid' or 'v', got 'triangel' " \
            "(did you mean `triangle`?)" in text
     assert "training.starts: Input should be 'fixed', 'jitter' or 'random', got 'jiter' (did you mean `jitter`?)" \
         in text

@@ -265,7 +265,7 @@ def simulate_finitely(m: Mission, steps: int) -> None:
     obs, info = env.reset()
     assert np.isfinite(obs).all() and np.isfinite(info["pos_m"]).all()
     for _ in range(steps):
-        obs, rewards, _, _, info = env.step(controller(obs, env.world.pos_m, env.world.vel_m_s))
+        obs, rewards, _, _, info = env.step(controller(obs, env.world.pos_m, env.world.vel_m_s, env.targets_m))
         for name, arr in (("obs", obs), ("rewards", rewards), ("pos_m", env.world.pos_m),
                           ("vel_m_s", env.world.vel_m_s), ("dist_m", info["dist_m"]),
                           ("reward_terms", info["reward_terms"]), ("min_separation_m", info["min_separation_m"])):

@@ -75,9 +75,7 @@ def test_the_verdict_travels_in_the_json() -> None:
 
 
 def _straight(mission):
-    targets = np.asarray(mission.targets_m)
-
-    def controller(obs, pos, vel):  # noqa: ARG001
+    def controller(obs, pos, vel, targets):  # noqa: ARG001  straight at the current targets
         return np.clip(targets - pos, -1.0, 1.0)
 
     return ResolvedPolicy("zero", "straight", controller, mission)

@@ -162,11 +162,12 @@ async def close_fleet_checked(fleet) -> None:
 
 
 async def start_real_fleet(tmp_path: Path, speedup: float = 5.0, success_hold_s: float | None = None,
-                           observation_last_command: bool | None = None):  # (Mission, Path, SitlFleet)
-    """The triangle with a looser telemetry timeout (real SITL on a small shared machine), on 3 real copters
-    ($SWARMCTL_SITL_BINARY) at ``speedup``, on free ports and a random instance base, entered.
-    ``success_hold_s`` overrides the mission's formation hold, ``observation_last_command`` its observation
-    layout (None: as shipped)."""
+                           observation_last_command: bool | None = None,
+                           mission: str = "triangle"):  # (Mission, Path, SitlFleet)
+    """The triangle (or another shipped 3-drone ``mission``) with a looser telemetry timeout (real SITL on a small
+    shared machine), on 3 real copters ($SWARMCTL_SITL_BINARY) at ``speedup``, on free ports and a random instance
+    base, entered. ``success_hold_s`` overrides the mission's formation hold, ``observation_last_command`` its
+    observation layout (None: as shipped)."""
     import random
 
     import yaml
@@ -175,17 +176,17 @@ async def start_real_fleet(tmp_path: Path, speedup: float = 5.0, success_hold_s:
     from swarmctl.sitl.launcher import SitlFleet
 
     repo = Path(__file__).resolve().parents[2]
-    raw = yaml.safe_load((repo / "missions" / "triangle.yaml").read_text())
+    raw = yaml.safe_load((repo / "missions" / f"{mission}.yaml").read_text())
     raw["safety"] = {"telemetry_timeout_s": 3.0, "hold_grace_s": 3.0}
     if success_hold_s is not None:
         raw["training"] = {**raw.get("training", {}), "success_hold_s": success_hold_s}
     if observation_last_command is not None:
         raw["observation_last_command"] = observation_last_command
-    mission_path = tmp_path / "triangle-sitl.yaml"
+    mission_path = tmp_path / f"{mission}-sitl.yaml"
     mission_path.write_text(yaml.safe_dump(raw))
-    mission = load_mission(mission_path)
-    fleet = SitlFleet(mission, run_dir=tmp_path / "sitl", surrogate=False, speedup=speedup, timeout_s=240,
+    loaded = load_mission(mission_path)
+    fleet = SitlFleet(loaded, run_dir=tmp_path / "sitl", surrogate=False, speedup=speedup, timeout_s=240,
                       mission_path=mission_path, flight_base_port=None, instance_base=random.randrange(10, 60))
     await fleet.__aenter__()
     assert fleet is not None and fleet.state is not None
-    return mission, mission_path, fleet
+    return loaded, mission_path, fleet

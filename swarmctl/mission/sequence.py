@@ -1,0 +1,153 @@
+"""Formation sequences: which formation E swarms are flying, and each drone's current target.
+
+This is the one place a flight's "current targets" live. ``swarmctl sim``, the evaluation rollout (surrogate and
+live, ``swarmctl.learn.evaluate.rollout``) and the flight runtime (``swarmctl.fly.runtime.Flight``) each keep one
+``FormationSequence`` and ask it every control period; none of them sequences formations on its own.
+
+The rule (docs/flying.md, "Formation sequences"): a phase's formation is *reached* by the mission's success rule
+(every drone within ``threshold_m`` of its target for ``hold_steps`` control periods in a row). Once reached, the
+drones hold for the phase's ``hold_s``; then the next phase starts and its slots are assigned from where the
+drones are at that moment (Hungarian, ``assign_slots``) unless the phase says ``assignment: fixed``. The last
+phase never advances: once it is reached the sequence is ``complete`` and the flight ends as a single formation's
+does. A mission with one ``formation:`` is a sequence of one phase.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from swarmctl.mission.formations import FormationShape, assign_slots, shape_slots
+
+if TYPE_CHECKING:
+    from swarmctl.mission.models import Mission
+
+
+@dataclass(frozen=True)
+class SequenceStep:
+    """What one ``FormationSequence.update`` changed, per env.
+
+    Shapes:
+        reached, advanced: (E,) bool.
+    """
+
+    reached: np.ndarray
+    """Envs whose current formation was reached at this update (before any advance it caused)."""
+    advanced: np.ndarray
+    """Envs that moved on to their next formation at this update (their ``targets_m`` changed)."""
+
+
+class FormationSequence:
+    """The formation phase and the targets of E swarms of A drones.
+
+    Args:
+        phases: the formations in flying order (``Mission.phases``).
+        hold_s: each phase's hold once reached, seconds (``Mission.phase_hold_s``).
+        first_targets_m: phase 0's targets (``Mission.targets_m``: assigned from the mission's starts).
+        threshold_m: the success radius.
+        hold_steps: control periods in a row inside ``threshold_m`` for a formation to count as reached.
+        num_envs: E.
+
+    Shapes:
+        first_targets_m: (A, 2) or (E, A, 2). ``targets_m``: (E, A, 2); ``phase``: (E,) int.
+    """
+
+    def __init__(self, phases: Sequence[FormationShape], hold_s: Sequence[float], first_targets_m: np.ndarray, *,
+                 threshold_m: float, hold_steps: int, num_envs: int = 1) -> None:
+        if len(phases) != len(hold_s) or not phases:
+            raise ValueError(f"need one hold time per phase, got {len(phases)} phases and {len(hold_s)} holds")
+        first = np.asarray(first_targets_m, dtype=np.float64)
+        self.num_envs = int(num_envs)
+        self.num_drones = int(first.shape[-2])
+        self.phases = tuple(phases)
+        self.hold_s = np.asarray(hold_s, dtype=np.float64)
+        self.threshold_m = float(threshold_m)
+        self.hold_steps = max(1, int(hold_steps))
+        self._first = np.broadcast_to(first, (self.num_envs, self.num_drones, 2)).copy()
+        self.targets_m = self._first.copy()
+        self.phase = np.zeros(self.num_envs, dtype=np.int64)
+        self.streak = np.zeros(self.num_envs, dtype=np.int64)
+        self.reached_at_s = np.full(self.num_envs, np.nan)
+
+    @classmethod
+    def for_mission(cls, mission: Mission, num_envs: int = 1, threshold_m: float | None = None) -> FormationSequence:
+        """The mission's formations (one or a sequence) with its success rule."""
+        return cls(mission.phases, mission.phase_hold_s, np.asarray(mission.targets_m, dtype=np.float64),
+                   threshold_m=float(mission.final_threshold_m if threshold_m is None else threshold_m),
+                   hold_steps=mission.formation_hold_steps, num_envs=num_envs)
+
+    @property
+    def num_phases(self) -> int:
+        """Number of formations in the sequence."""
+        return len(self.phases)
+
+    @property
+    def last_phase(self) -> int:
+        """Index of the last formation."""
+        return len(self.phases) - 1
+
+    @property
+    def reached(self) -> np.ndarray:
+        """Envs whose current formation has been reached (and which are holding it), (E,) bool."""
+        return ~np.isnan(self.reached_at_s)
+
+    @property
+    def complete(self) -> np.ndarray:
+        """Envs that reached their last formation, (E,) bool."""
+        return self.reached & (self.phase == self.last_phase)
+
+    def reset(self, mask: np.ndarray | None = None) -> None:
+        """Start the sequence over (phase 0, its first targets) in the envs of ``mask`` (default: all)."""
+        m = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        self.phase[m] = 0
+        self.streak[m] = 0
+        self.reached_at_s[m] = np.nan
+        self.targets_m[m] = self._first[m]
+
+    def slots_for(self, phase: int, pos_m: np.ndarray) -> np.ndarray:
+        """Phase ``phase``'s targets for drones at ``pos_m``: its slots, assigned optimally from ``pos_m`` unless
+        the phase's assignment is ``fixed``.
+
+        Shapes:
+            pos_m: (A, 2). Returns (A, 2).
+        """
+        spec = self.phases[phase]
+        slots = shape_slots(spec, self.num_drones)
+        if spec.assignment == "fixed":
+            return slots.copy()
+        return assign_slots(np.nan_to_num(np.asarray(pos_m, dtype=np.float64)), slots)
+
+    def update(self, pos_m: np.ndarray, now_s: float, counts: np.ndarray | None = None) -> SequenceStep:
+        """One control period: count the success streak, mark formations reached, and move the envs whose hold is
+        over to their next formation (new targets from ``pos_m``).
+
+        Args:
+            pos_m: where the drones are now (a NaN position is never inside).
+            now_s: the time now, seconds (vehicle time; any clock that ``hold_s`` is measured in).
+            counts: envs whose step may count toward the streak (default: all); e.g. ``fly`` counts only steps
+                the safety monitor let fly.
+
+        Shapes:
+            pos_m: (E, A, 2); counts: (E,) bool.
+        """
+        pos = np.asarray(pos_m, dtype=np.float64)
+        with np.errstate(invalid="ignore"):
+            inside = (np.linalg.norm(pos - self.targets_m, axis=-1) < self.threshold_m).all(axis=-1)
+        if counts is not None:
+            inside &= np.asarray(counts, dtype=bool)
+        fresh = ~self.reached
+        self.streak = np.where(inside & fresh, self.streak + 1, 0)
+        reached = fresh & (self.streak >= self.hold_steps)
+        self.reached_at_s[reached] = now_s
+        with np.errstate(invalid="ignore"):
+            held = now_s - self.reached_at_s >= self.hold_s[self.phase] - 1e-9
+        advanced = self.reached & held & (self.phase < self.last_phase)
+        for e in np.flatnonzero(advanced):  # a loop over the envs that change formation now, never over drones
+            self.phase[e] += 1
+            self.targets_m[e] = self.slots_for(int(self.phase[e]), pos[e])
+        self.reached_at_s[advanced] = np.nan
+        self.streak[advanced] = 0
+        return SequenceStep(reached=reached, advanced=advanced)
