@@ -109,7 +109,8 @@ class _DroneStateOnly:
 
 
 def check_agent_mission(mission: Mission) -> None:
-    """Refuse what the onboard agents cannot fly yet: a formation sequence. Each agent would decide on its own,
+    """Refuse what the onboard agents cannot fly yet: a formation sequence, or re-forming after a lost drone
+    (``safety.on_drone_lost: reform``). Each agent would decide on its own,
     from its own view of its peers, when a formation is reached and which slot of the next one is whose; two
     agents that disagree would fly to the same slot.
 
@@ -121,6 +122,11 @@ def check_agent_mission(mission: Mission) -> None:
             f"mission {mission.name!r} lists {len(mission.phases)} formations (formations:); the onboard agent flies "
             "one formation only: each agent would reassign the slots on its own view of its peers",
             hint="fly the sequence from the ground (swarmctl fly), or give the agents a mission with one formation:")
+    if mission.safety.on_drone_lost == "reform":
+        raise MissionError(
+            f"mission {mission.name!r} says safety.on_drone_lost: reform; the onboard agent cannot re-form: each agent "
+            "would drop a peer and reassign the slots on its own view of the swarm",
+            hint="set safety.on_drone_lost: land for the agents, or fly from the ground (swarmctl fly)")
 
 
 class AgentFlight(Flight):

@@ -74,7 +74,7 @@ async def _fly_async(
     import asyncio
 
     from swarmctl.cli.options import one_policy
-    from swarmctl.fly.runtime import fly, preflight
+    from swarmctl.fly.runtime import check_reform_policy, fly, preflight
     from swarmctl.mission import load_mission
     from swarmctl.pipeline.policy import resolve_policy
     from swarmctl.telemetry.flightlog import FlightLog
@@ -87,6 +87,7 @@ async def _fly_async(
     for note in resolved.notes:
         console.print(f"[yellow]note:[/] {note}")
     pol = resolved.for_flight()
+    check_reform_policy(m, pol)  # safety.on_drone_lost: reform needs a policy for any number of drones
     eps = endpoints(m, run_dir, mission_path=mission_path)
     for note in eps.notes:
         console.print(f"[dim]{note}[/]")

@@ -25,6 +25,8 @@ def validate(mission: MissionFile) -> None:
 
     m = load_mission(mission)
     targets = ", ".join(f"({x:g}, {y:g})" for x, y in m.targets_m.round(3).tolist())
+    if m.is_sequence:  # the later formations are assigned in flight, from where the drones are
+        targets += f", then {len(m.phases) - 1} more formations ({' -> '.join(str(p.shape or 'targets_m') for p in m.phases)})"
     typer.echo(
         f"ok  {m.name}: {m.n_drones} drones, targets {targets}, observation {m.observation}, "
         f"stages {m.curriculum.thresholds_m} m, fingerprint {m.fingerprint()}"
@@ -39,7 +41,8 @@ def show(mission: MissionFile) -> None:
 
     m = load_mission(mission)
     typer.echo(dump_mission(m), nl=False)
-    typer.echo("# resolved targets (drone i -> target i), mission frame metres:")
+    typer.echo("# resolved targets (drone i -> target i), mission frame metres"
+               + (" (the first formation; the later ones are assigned in flight):" if m.is_sequence else ":"))
     for i, (x, y) in enumerate(m.targets_m.tolist()):
         typer.echo(f"#   uav_{i}: [{x:.3f}, {y:.3f}]")
 

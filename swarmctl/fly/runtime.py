@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import itertools
 import math
 import signal
@@ -64,6 +65,7 @@ from swarmctl.telemetry.sink import NullSink, TelemetrySink
 from swarmctl.vehicles.swarm import Swarm, rms
 
 if TYPE_CHECKING:
+    from swarmctl.mission import Mission
     from swarmctl.safety.rules import SwarmSnapshot, Verdict
     from swarmctl.vehicles.link import VehicleLink
 
@@ -89,6 +91,22 @@ class LoadedPolicy:
     takes_targets: bool = False
     """The policy takes the current targets, ``act(..., targets_m=(A, 2))`` (``ResolvedPolicy.for_flight``'s do), so
     it can fly a formation sequence; one without flies the mission's first formation only."""
+    any_count: bool = False
+    """The policy flies any number of drones (greedy), so it can re-form without a lost drone
+    (``safety.on_drone_lost: reform``); a fixed-size joint MLP cannot."""
+
+
+def check_reform_policy(mission: Mission, policy: LoadedPolicy) -> None:
+    """Refuse ``safety.on_drone_lost: reform`` with a policy that cannot fly fewer drones than it was built for.
+
+    Raises:
+        MissionError: the mission asks to re-form and the policy is a fixed-size one (a trained joint MLP).
+    """
+    if mission.safety.on_drone_lost == "reform" and not policy.any_count:
+        raise MissionError(
+            f"mission {mission.name!r} says safety.on_drone_lost: reform, but {policy.label} is built for exactly "
+            f"{mission.n_drones} drones and cannot fly the {mission.n_drones - 1} left after losing one",
+            hint="fly --policy greedy (it flies any number of drones), or set safety.on_drone_lost: land")
 
 
 # --------------------------------------------------------------------------------------------------- preflight
@@ -233,6 +251,8 @@ class FlightResult:
     interrupted: str | None = None
     policy_ms_per_step: dict[str, float] = field(default_factory=dict)
     trajectory_m: list = field(default_factory=list)
+    lost_drones: list[int] = field(default_factory=list)
+    """Drones dropped in flight (``safety.on_drone_lost: reform``); the others re-formed without them."""
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -252,6 +272,7 @@ class FlightResult:
             "error": None if self.error is None else str(self.error),
             "exit_code": self.exit_code,
             "policy_ms_per_step": self.policy_ms_per_step,
+            "lost_drones": self.lost_drones,
         }
 
     @property
@@ -291,6 +312,12 @@ class Flight:
                 f"mission {self.mission.name!r} flies {self.sequence.num_phases} formations, but policy "
                 f"{policy.label} cannot be given new targets",
                 hint="load the policy with swarmctl.pipeline.policy.resolve_policy(...).for_flight()")
+        check_reform_policy(self.mission, policy)
+        if self.mission.is_sequence or self.mission.safety.on_drone_lost == "reform":
+            import scipy.optimize  # noqa: F401  the assignment's (about 1 s): now, not mid-flight under the watchdog
+        self.dropped: list[int] = []
+        """Drones dropped from the formation (``safety.on_drone_lost: reform``): landing, never commanded again."""
+        self._drop_tasks: list[asyncio.Future] = []
         self.t0 = self.clock.now_s()
         wd_s = opts.watchdog_timeout_wall_s
         if wd_s is None:
@@ -430,18 +457,51 @@ class Flight:
     async def _apply(self, verdict: Verdict) -> None:
         if verdict.action == Action.FLY:
             self._last_sent_m_s = np.array(verdict.cmd_m_s, dtype=np.float64)
-            await self.swarm.send_velocities(verdict.cmd_m_s[self.own_ids])
+            await self.swarm.send_velocities(verdict.cmd_m_s[self.own_ids], skip=self.dropped)
         elif verdict.action == Action.HOLD:
             self._last_sent_m_s = np.zeros_like(self._last_sent_m_s)
             await self._hold()
 
     async def _hold(self) -> None:
-        """Zero velocity on every drone this flight commands."""
-        await self.swarm.hold_all()
+        """Zero velocity on every drone this flight commands (but a dropped one, landing)."""
+        await self.swarm.hold_all(skip=self.dropped)
 
     async def _hold_at(self, xy_m: np.ndarray) -> None:
         """Position targets at ``xy_m`` (every drone of the mission, (A, 2)) for the drones this flight commands."""
-        await self.swarm.hold_at(xy_m[self.own_ids])
+        await self.swarm.hold_at(xy_m[self.own_ids], skip=self.dropped)
+
+    async def _reform(self, verdict: Verdict, snap: SwarmSnapshot) -> None:
+        """The monitor dropped a lost drone (``safety.on_drone_lost: reform``): land it (a drone that does not
+        answer is left to its own failsafe), and give the others the formation for the drones left, clear of its
+        fall zone. No room for them: the flight ends (every drone lands)."""
+        r = float(self.mission.safety.fall_zone_m)
+        for i, centre in zip(verdict.dropped, self.state.fall_zones_m, strict=False):
+            self.dropped.append(i)
+            self.result.lost_drones.append(i)
+            # In the background: a dead drone's LAND waits for its timeout, and the control loop must not.
+            task = asyncio.ensure_future(self.swarm.land_one(i))
+            task.add_done_callback(functools.partial(self._landed_one, i))
+            self._drop_tasks.append(task)
+            self.log.event(self.t(), "reform", f"uav_{i} lost: landing it (if it does not answer, its own failsafe "
+                           f"decides); the other {self.mission.n_drones - len(self.dropped)} re-form, its fall zone "
+                           f"({centre[0]:.2f}, {centre[1]:.2f}) r {r:g} m kept clear",
+                           drone=i, fall_zone_m=[centre[0], centre[1], r])
+            if not self.sequence.reform(0, i, np.nan_to_num(snap.pos_m), np.asarray(centre), r):
+                raise FlightAborted(
+                    f"uav_{i} lost, and formation {self.formation} has no room for the other drones clear of its "
+                    f"{r:g} m fall zone: landing all",
+                    hint="a smaller safety.fall_zone_m, or a formation with spare room, lets the others re-form")
+            self._change_formation(f"re-formed without uav_{i}")
+        self.result.formation_reached = False
+        self.result.time_to_formation_s = None
+
+    def _landed_one(self, i: int, task: asyncio.Future) -> None:
+        """Log how a dropped drone's LAND went (``_reform``'s background task)."""
+        errors = [] if task.cancelled() or task.exception() is not None else task.result()
+        if task.cancelled() or task.exception() is not None:
+            errors = [f"LAND not sent: {'cancelled' if task.cancelled() else task.exception()}"]
+        self.log.event(self.t(), "land", f"uav_{i} (lost): " + ("; ".join(errors) if errors else "LAND accepted"),
+                       drone=i, errors=errors)
 
     async def to_starts(self) -> None:
         """Take off and fly to the mission's starts (layered)."""
@@ -501,6 +561,9 @@ class Flight:
         zeros = np.zeros((a, 2))
         # What the policy sees is finite (a missing sample reads as zero), so a NaN out of it is its own.
         pos, vel = np.nan_to_num(snap.pos_m), np.nan_to_num(snap.vel_m_s)
+        if self.dropped:  # a dropped drone: at rest where it was lost (an obstacle; its own command is never sent)
+            pos[self.dropped] = np.asarray(self.state.fall_zones_m, dtype=np.float64)
+            vel[self.dropped] = 0.0
         c0 = time.perf_counter()
         args: tuple[np.ndarray, ...] = (pos, vel)
         if self.policy.last_command:
@@ -563,6 +626,9 @@ class Flight:
                 self._note_hold_trips(verdict)
             if verdict.action == Action.FLY:
                 self._hold_keys.clear()
+            if verdict.dropped:
+                await self._reform(verdict, snap)
+                held_since, self._hold_broken, holding = None, False, False
             self._follow_stalls(snap, proposed, verdict, active=not holding)
             worst = self._record(step, "hold" if holding else "policy", snap, alt, proposed, verdict)
             self.result.steps = step + 1
@@ -620,12 +686,13 @@ class Flight:
                 next_s = self.clock.now_s()
             await self._wait_until(next_s)
 
-    def _change_formation(self) -> None:
-        """Log (and, through the swarm status, publish) that the sequence moved on: the new formation and the
-        targets assigned to each drone from where it was."""
+    def _change_formation(self, why: str = "") -> None:
+        """Log (and, through the swarm status, publish) that the targets changed: the sequence moved on (or the
+        formation was re-formed without a lost drone), and the targets assigned to each drone from where it was."""
         k = self.formation
         self.log.event(self.t(), "formation", f"formation {k} of {self.sequence.num_phases}: new targets "
-                       f"({self.mission.phase_fields[k]})", formation=k, targets_m=self.targets)
+                       f"({self.mission.phase_fields[k]}{', ' + why if why else ''})", formation=k,
+                       targets_m=self.targets)
 
     def _follow_stalls(self, snap: SwarmSnapshot, proposed: np.ndarray, verdict: Verdict, *, active: bool) -> None:
         """Feed the deadlock rule (``swarmctl.safety.deadlock``): which drones the shields acted on this period."""
@@ -660,6 +727,9 @@ class Flight:
         """Land (or RTL) every drone and wait for them (runs in ``finally``; never raises)."""
         self.watchdog.disarm()
         swarm = self.swarm
+        for task in self._drop_tasks:  # a dropped drone's own LAND, still waiting on a drone that does not answer
+            with contextlib.suppress(Exception, asyncio.CancelledError):
+                await asyncio.wait_for(asyncio.shield(task), timeout=self.clock.wall_s(self.opts.land_timeout_s))
         self._enter("land")
         what = "rtl" if self.opts.end == "rtl" else "land"
         self.log.event(self.t(), what, f"{what} all")
@@ -684,7 +754,8 @@ class Flight:
             # A drone nobody can confirm on the ground is never a success, whatever the formation did.
             live = swarm.responsive()
             reasons = [f"uav_{i}: not confirmed landed ("
-                       + ("still reporting, not down" if live[i] else "link lost or telemetry stale") + ")"
+                       + ("still reporting, not down" if live[i] else "link lost or telemetry stale")
+                       + ("; lost in flight, the others re-formed without it" if i in self.dropped else "") + ")"
                        for i in lost]
             self.result.trips.extend(r for r in reasons if r not in self.result.trips)
             for r in reasons:
@@ -801,7 +872,10 @@ async def run_flight(flight: Flight, header: dict[str, Any] | None = None) -> Fl
         flight.result.policy_ms_per_step = {"mean": round(float(a.mean()), 4), "p95": round(float(np.percentile(a, 95)), 4),
                                             "max": round(float(a.max()), 4)}
     if flight.result.error is not None and not isinstance(flight.result.error, (FlightAborted, Interrupted)):
-        if isinstance(flight.result.error, VehicleError):
+        # A drone dropped by reform that nobody can confirm down keeps the exit code 3 (VehicleError), but the
+        # others' formation was still flown: the outcome says so.
+        reformed = flight.result.formation_reached and bool(flight.dropped) and flight.result.outcome == "formed"
+        if isinstance(flight.result.error, VehicleError) and not reformed:
             flight.result.outcome = "failed"
     log.summary(flight.result.summary())
     log.close()

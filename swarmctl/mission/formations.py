@@ -153,6 +153,45 @@ def assign_slots(starts_m: np.ndarray, slots_m: np.ndarray) -> np.ndarray:
     return out
 
 
+def clear_slots(spec: FormationShape, n_full: int, pos_m: np.ndarray, keep_out_m: np.ndarray,
+                radius_m: float) -> np.ndarray | None:
+    """Targets for the ``len(pos_m)`` drones left of a formation of ``n_full``, none within ``radius_m`` of a
+    ``keep_out_m`` point (a lost drone's fall zone), or None when the formation has no such room.
+
+    In order: a generated shape for the drones left (the same shape, size and centre for n - 1), if none of its
+    slots is in a fall zone; else (explicit ``targets_m``, or a shape that would cross a fall zone) the
+    formation's own ``n_full`` slots outside every fall zone, of which the drones take the ones nearest in total
+    (Hungarian on the rectangular cost). Assignment is always optimal here: the drones are mid-flight.
+
+    Shapes:
+        pos_m: (n, 2); keep_out_m: (Z, 2). Returns (n, 2) or None.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    n = pos_m.shape[0]
+    pos = np.nan_to_num(np.asarray(pos_m, dtype=np.float64))
+    zones = np.asarray(keep_out_m, dtype=np.float64).reshape(-1, 2)
+
+    def clear(slots: np.ndarray) -> np.ndarray:
+        if not zones.size:
+            return np.ones(slots.shape[0], dtype=bool)
+        return np.asarray((np.linalg.norm(slots[:, None] - zones[None], axis=-1) > radius_m).all(axis=-1))
+
+    if spec.targets_m is None and n >= 1:
+        own = shape_slots(spec, n)
+        if clear(own).all():
+            return assign_slots(pos, own)
+    full = shape_slots(spec, n_full)
+    free = full[clear(full)]
+    if free.shape[0] < n:
+        return None
+    cost = np.linalg.norm(pos[:, None, :] - free[None, :, :], axis=-1)
+    rows, cols = linear_sum_assignment(cost)
+    out = np.empty((n, 2))
+    out[rows] = free[cols]
+    return out
+
+
 def resolve_targets(spec: FormationShape, starts_m: np.ndarray) -> np.ndarray:
     """Each drone's target: the shape's slots, assigned fixed or optimally.
 

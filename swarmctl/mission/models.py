@@ -106,9 +106,14 @@ ObservationMode = Literal["joint", "local", "relative"]
 StartMode = Literal["fixed", "jitter", "random"]
 
 
-ADDED_AT_DEFAULT = ("formations",)
-"""Top-level mission fields added after fingerprints were first recorded; ``Mission.fingerprint`` leaves each out
-while it is None, so the runs and policies of every earlier mission keep their fingerprint."""
+ADDED_AT_DEFAULT: tuple[tuple[str, object], ...] = (
+    ("formations", None),
+    ("safety.on_drone_lost", "land"),
+    ("safety.fall_zone_m", 2.0),
+)
+"""Mission fields (dotted paths) added after fingerprints were first recorded, with their defaults;
+``Mission.fingerprint`` leaves each out while it has its default, so the runs and policies of every earlier mission
+keep their fingerprint."""
 
 
 class Frozen(BaseModel):
@@ -442,6 +447,16 @@ class SafetySpec(Frozen):
     """Telemetry older than this (any drone) makes all drones hold, seconds."""
     hold_grace_s: Real = Field(default=5.0, ge=0, le=MAX_GRACE_S)
     """After a hold caused by stale telemetry or a lost link, land after this many seconds, seconds."""
+    on_drone_lost: Literal["land", "reform"] = "land"
+    """What ``fly`` does when one drone stays lost (stale telemetry or a lost link, that drone only) for
+    ``hold_grace_s``: ``land`` every drone (they all held meanwhile), or ``reform``: land that drone (or leave it
+    to its own failsafe if it does not answer) and re-form the formation with the others, keeping its fall zone
+    clear (docs/safety.md, "Losing a drone"). A second loss, or two at once, lands every drone either way. Only
+    policies that fly any number of drones (greedy) can ``reform``; ``fly`` refuses the others before it
+    connects."""
+    fall_zone_m: Real = Field(default=2.0, gt=0, le=MAX_SEPARATION_M)
+    """``on_drone_lost: reform``: radius of the circle about the lost drone's last known position that stays
+    clear: no target inside it, and the shield keeps every other drone out of it, metres."""
 
 
 class TelemetrySpec(Frozen):
@@ -617,8 +632,12 @@ class Mission(Frozen):
         """SHA-256 (hex, 16 chars) of the whole resolved mission, defaults included. Runs and checkpoints
         record it; compatibility checks use the observation layout, not this."""
         payload = self.model_dump(mode="json")
-        for key in ADDED_AT_DEFAULT:  # fields added later: at their default, a mission's fingerprint stays what it was
-            if payload.get(key) is None:
-                payload.pop(key, None)
+        for path, default in ADDED_AT_DEFAULT:  # added later: at their default the fingerprint stays what it was
+            *parents, key = path.split(".")
+            section = payload
+            for name in parents:
+                section = section.get(name) or {}
+            if key in section and section[key] == default:
+                del section[key]
         blob = json.dumps(payload, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]

@@ -10,6 +10,9 @@ drones hold for the phase's ``hold_s``; then the next phase starts and its slots
 drones are at that moment (Hungarian, ``assign_slots``) unless the phase says ``assignment: fixed``. The last
 phase never advances: once it is reached the sequence is ``complete`` and the flight ends as a single formation's
 does. A mission with one ``formation:`` is a sequence of one phase.
+
+After a lost drone (``safety.on_drone_lost: reform``) ``reform`` drops it: the others get the current formation
+for the drones left, clear of its fall zone (``formations.clear_slots``), and so does every later phase.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from swarmctl.mission.formations import FormationShape, assign_slots, shape_slots
+from swarmctl.mission.formations import FormationShape, assign_slots, clear_slots, shape_slots
 
 if TYPE_CHECKING:
     from swarmctl.mission.models import Mission
@@ -71,6 +74,11 @@ class FormationSequence:
         self.phase = np.zeros(self.num_envs, dtype=np.int64)
         self.streak = np.zeros(self.num_envs, dtype=np.int64)
         self.reached_at_s = np.full(self.num_envs, np.nan)
+        self.active = np.ones((self.num_envs, self.num_drones), dtype=bool)
+        """Drones still in the formation (``reform`` drops a lost one), (E, A) bool."""
+        self.keep_out_m: list[list[np.ndarray]] = [[] for _ in range(self.num_envs)]
+        """Per env, the fall zones' centres every later target keeps clear of (``reform``)."""
+        self.keep_out_radius_m = 0.0
 
     @classmethod
     def for_mission(cls, mission: Mission, num_envs: int = 1, threshold_m: float | None = None) -> FormationSequence:
@@ -106,15 +114,29 @@ class FormationSequence:
         self.streak[m] = 0
         self.reached_at_s[m] = np.nan
         self.targets_m[m] = self._first[m]
+        self.active[m] = True
+        for e in np.flatnonzero(m):
+            self.keep_out_m[e] = []
 
-    def slots_for(self, phase: int, pos_m: np.ndarray) -> np.ndarray:
+    def slots_for(self, phase: int, pos_m: np.ndarray, env: int = 0) -> np.ndarray | None:
         """Phase ``phase``'s targets for drones at ``pos_m``: its slots, assigned optimally from ``pos_m`` unless
-        the phase's assignment is ``fixed``.
+        the phase's assignment is ``fixed``. After a ``reform`` the drones left get slots clear of the fall zones
+        (``clear_slots``), and a dropped drone keeps its target (its fall zone's centre); None when the phase
+        has no room for them.
 
         Shapes:
-            pos_m: (A, 2). Returns (A, 2).
+            pos_m: (A, 2). Returns (A, 2) or None.
         """
         spec = self.phases[phase]
+        act = self.active[env]
+        if not act.all():
+            out = self.targets_m[env].copy()
+            slots = clear_slots(spec, self.num_drones, np.asarray(pos_m)[act], np.asarray(self.keep_out_m[env]),
+                                self.keep_out_radius_m)
+            if slots is None:
+                return None
+            out[act] = slots
+            return out
         slots = shape_slots(spec, self.num_drones)
         if spec.assignment == "fixed":
             return slots.copy()
@@ -135,7 +157,8 @@ class FormationSequence:
         """
         pos = np.asarray(pos_m, dtype=np.float64)
         with np.errstate(invalid="ignore"):
-            inside = (np.linalg.norm(pos - self.targets_m, axis=-1) < self.threshold_m).all(axis=-1)
+            near = np.linalg.norm(pos - self.targets_m, axis=-1) < self.threshold_m
+        inside = (near | ~self.active).all(axis=-1)  # a dropped drone (``reform``) no longer counts
         if counts is not None:
             inside &= np.asarray(counts, dtype=bool)
         fresh = ~self.reached
@@ -146,8 +169,34 @@ class FormationSequence:
             held = now_s - self.reached_at_s >= self.hold_s[self.phase] - 1e-9
         advanced = self.reached & held & (self.phase < self.last_phase)
         for e in np.flatnonzero(advanced):  # a loop over the envs that change formation now, never over drones
+            nxt = self.slots_for(int(self.phase[e]) + 1, pos[e], int(e))
+            if nxt is None:  # no room for the drones left beside the fall zones: stay (the flight decides)
+                advanced[e] = False
+                continue
             self.phase[e] += 1
-            self.targets_m[e] = self.slots_for(int(self.phase[e]), pos[e])
+            self.targets_m[e] = nxt
         self.reached_at_s[advanced] = np.nan
         self.streak[advanced] = 0
         return SequenceStep(reached=reached, advanced=advanced)
+
+    def reform(self, env: int, lost: int, pos_m: np.ndarray, fall_center_m: np.ndarray, fall_zone_m: float) -> bool:
+        """Drop drone ``lost`` from env ``env``'s formation and give the others the current formation's slots for
+        the drones left, clear of its fall zone (``fall_center_m``, radius ``fall_zone_m``) and of earlier ones;
+        the formation counts from scratch. False (nothing changed) when there is no such room.
+
+        Shapes:
+            pos_m: (A, 2); fall_center_m: (2,).
+        """
+        before = (self.active[env].copy(), list(self.keep_out_m[env]), self.keep_out_radius_m)
+        self.active[env, lost] = False
+        self.keep_out_m[env].append(np.asarray(fall_center_m, dtype=np.float64).copy())
+        self.keep_out_radius_m = max(self.keep_out_radius_m, float(fall_zone_m))
+        tg = self.slots_for(int(self.phase[env]), pos_m, env)
+        if tg is None or not self.active[env].any():
+            self.active[env], self.keep_out_m[env], self.keep_out_radius_m = before
+            return False
+        tg[lost] = fall_center_m  # the dropped drone's row: where it was lost (never counted again)
+        self.targets_m[env] = tg
+        self.reached_at_s[env] = np.nan
+        self.streak[env] = 0
+        return True

@@ -100,8 +100,9 @@ class ResolvedPolicy:
         return np.asarray(self.controller(obs, pos_m, vel_m_s, tg), dtype=np.float64)
 
     def for_flight(self) -> LoadedPolicy:
-        """This policy for one swarm's control loop (``fly``, ``agent``): actions for (A, 2) states, and the last
-        commands sent where the mission observes them."""
+        """This policy for one swarm's control loop (``fly``, ``agent``): actions for (A, 2) states, the current
+        targets, and the last commands sent where the mission observes them. The built-in policies fly any number
+        of drones (``any_count``: ``safety.on_drone_lost: reform``); a trained joint MLP only its own."""
         from swarmctl.fly.runtime import LoadedPolicy
 
         def act(pos: np.ndarray, vel: np.ndarray, last_cmd: np.ndarray | None = None, *,
@@ -111,7 +112,8 @@ class ResolvedPolicy:
 
         return LoadedPolicy(act, self.label,
                             self.numpy_policy.observation_mode if self.numpy_policy is not None else None,
-                            last_command=self.mission.observation_last_command, takes_targets=True)
+                            last_command=self.mission.observation_last_command, takes_targets=True,
+                            any_count=self.kind in BUILTIN)
 
     def learner_state(self) -> dict[str, Any]:
         """The checkpoint's full learner state (actors, critics, optimizers) for ``train --init``.

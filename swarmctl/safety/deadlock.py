@@ -47,7 +47,7 @@ def shielded_drones(verdict: Verdict, proposed_m_s: np.ndarray, max_speed_m_s: f
     if verdict.action != Action.FLY:
         return sep, fence
     for trip in verdict.trips:
-        if trip.monitor == "separation":
+        if trip.monitor in ("separation", "fall zone"):  # a fall zone is a fixed obstacle: separation's kind
             sep[list(trip.drone_ids)] = True
         elif trip.monitor == "geofence":
             fence[list(trip.drone_ids)] = True

@@ -13,7 +13,9 @@ The monitors, in the order ``evaluate`` applies them (docs/safety.md has the tab
 0. a policy fault (the policy raised, or proposed non-finite or misshaped actions; the runtime reports it)
    -> all land, and the flight ends: a broken policy's commands are never sent;
 1. operator commands (hold / resume / land / rtl / abort);
-2. lost link and stale telemetry -> all hold, then land after ``hold_grace_s``;
+2. lost link and stale telemetry -> all hold, then land after ``hold_grace_s``; with ``on_drone_lost: reform``
+   and one drone lost, after ``hold_grace_s`` that drone is dropped (``Verdict.dropped``: the runtime lands it
+   and re-forms the others) and from then on its fall zone is a fixed obstacle (``fall_zone_shield``);
 3. geofence breach (a drone outside the fence) -> all land;
 4. speed clamp: every command is clipped to ``max_speed_m_s``;
 5. geofence shield: a command that would leave the fence within one control period loses its outward part;
@@ -81,6 +83,8 @@ class Verdict:
     trips: tuple[Trip, ...] = ()
     aborted: bool = False
     """The flight is ending because of a monitor or an operator abort (the CLI exits 4)."""
+    dropped: tuple[int, ...] = ()
+    """Drones dropped from the formation this period (``on_drone_lost: reform``): land them, re-form the rest."""
 
     @property
     def reasons(self) -> list[str]:
@@ -116,6 +120,10 @@ class SafetyParams:
     command_latency_s: float = 0.3
     """Vehicle seconds a new setpoint may take to reach a copter, during which it still flies the last one
     (MAVLink over a radio or serial link; at SITL speedup a few wall milliseconds become tenths of a second)."""
+    on_drone_lost: str = "land"
+    """``land`` (all land after ``hold_grace_s``) or ``reform`` (one lost drone is dropped, the rest fly on)."""
+    fall_zone_m: float = 2.0
+    """Radius of a dropped drone's fall zone, kept clear by ``fall_zone_shield``, metres."""
 
     @classmethod
     def from_mission(cls, mission: Mission) -> SafetyParams:
@@ -131,6 +139,8 @@ class SafetyParams:
             hold_grace_s=s.hold_grace_s,
             max_accel_m_s2=mission.dynamics.max_accel_m_s2,
             time_constant_s=mission.dynamics.time_constant_s,
+            on_drone_lost=s.on_drone_lost,
+            fall_zone_m=s.fall_zone_m,
         )
 
 
@@ -147,6 +157,10 @@ class MonitorState:
     latched_trips: tuple[Trip, ...] = field(default_factory=tuple)
     last_cmd_m_s: np.ndarray | None = None
     """The commands sent last period (zeros while holding): the vehicles still track them."""
+    dropped: tuple[int, ...] = ()
+    """Drones dropped from the formation (``on_drone_lost: reform``): no longer monitored or commanded."""
+    fall_zones_m: tuple[tuple[float, float], ...] = ()
+    """Each dropped drone's last known position [x, y], the centre of its fall zone (same order as ``dropped``)."""
 
 
 @dataclass(frozen=True)
@@ -356,6 +370,44 @@ def geofence_shield(
     return cmd, trips
 
 
+def fall_zone_shield(
+    pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray, zones_m: np.ndarray, p: SafetyParams,
+    horizon_s: float | None = None, skip: np.ndarray | None = None,
+) -> tuple[np.ndarray, tuple[Trip, ...]]:
+    """Keep every drone out of the fall zones (``zones_m``, radius ``fall_zone_m``): fixed obstacles. A drone whose
+    command would bring it, within ``horizon_s`` (and its braking distance), inside a zone loses the part of the
+    command that points at the zone's centre; moving away or around is always allowed. Vectorized over drones and
+    zones; ``skip`` drones (the dropped ones) are left alone.
+
+    Shapes:
+        pos_m, vel_m_s, cmd_m_s: (A, 2); zones_m: (Z, 2); skip: (A,) bool. Returns (A, 2) and the trips.
+    """
+    cmd = np.array(cmd_m_s, dtype=np.float64, copy=True)
+    zones = np.asarray(zones_m, dtype=np.float64).reshape(-1, 2)
+    if not zones.size:
+        return cmd, ()
+    horizon_s = p.control_period_s if horizon_s is None else max(horizon_s, p.control_period_s)
+    r0 = np.asarray(pos_m, dtype=np.float64)[:, None, :] - zones[None, :, :]  # (A, Z, 2) from each centre
+    dist = np.sqrt(np.einsum("azi,azi->az", r0, r0))
+    out = r0 / np.maximum(dist, 1e-9)[..., None]  # outward unit vectors
+    vel = np.asarray(vel_m_s, dtype=np.float64)
+    closing = np.maximum(0.0, np.maximum(-np.einsum("azi,ai->az", out, vel), -np.einsum("azi,ai->az", out, cmd)))
+    brake = closing * (p.command_latency_s + p.time_constant_s) + closing**2 / (2.0 * p.max_accel_m_s2)
+    ahead = segment_min_distance(r0, np.broadcast_to(cmd[:, None, :], r0.shape), horizon_s)
+    inward = np.einsum("azi,ai->az", out, cmd) < 0
+    hit = inward & (ahead < p.fall_zone_m + brake)
+    if skip is not None:
+        hit &= ~np.asarray(skip, dtype=bool)[:, None]
+    trips = []
+    for i, z in zip(*np.nonzero(hit), strict=True):  # only the drones the shield acts on, to name them
+        radial = float(np.dot(cmd[i], out[i, z]))
+        if radial < 0:
+            cmd[i] -= radial * out[i, z]
+        trips.append(Trip("fall zone", f"uav_{i} {dist[i, z]:.2f} m from fall zone {z} "
+                          f"({zones[z, 0]:.2f}, {zones[z, 1]:.2f}), radius {p.fall_zone_m:g} m: kept out", (int(i),)))
+    return cmd, tuple(trips)
+
+
 def fence_breaches(pos_m: np.ndarray, p: SafetyParams) -> np.ndarray:
     """Which drones are outside the geofence now.
 
@@ -442,11 +494,13 @@ def evaluate(
         else:
             raise ValueError(f"unknown operator command {kind!r}; expected one of {OPERATOR_KINDS}")
 
-    # 2. lost link / stale telemetry
+    # 2. lost link / stale telemetry (a drone dropped by ``reform`` is no longer watched)
     trips: list[Trip] = []
+    gone = np.zeros(a, dtype=bool)
+    gone[list(state.dropped)] = True
     age_s = now_s - np.asarray(snapshot.stamp_s, dtype=np.float64)
-    lost = ~np.asarray(snapshot.connected, dtype=bool)
-    stale = ~(age_s <= p.telemetry_timeout_s)  # NaN stamps count as stale
+    lost = ~np.asarray(snapshot.connected, dtype=bool) & ~gone
+    stale = ~(age_s <= p.telemetry_timeout_s) & ~gone  # NaN stamps count as stale
     for i in np.flatnonzero(lost):
         trips.append(Trip("link", f"uav_{i} link lost", (int(i),), Action.HOLD))
     for i in np.flatnonzero(stale & ~lost):
@@ -457,6 +511,18 @@ def evaluate(
         since = state.hold_since_s if state.hold_since_s is not None else now_s
         state = replace(state, hold_since_s=since)
         if now_s - since >= p.hold_grace_s:
+            bad = np.flatnonzero(lost | stale)
+            centre = np.asarray(snapshot.pos_m, dtype=np.float64)[bad[0]] if bad.size else np.full(2, np.nan)
+            if (p.on_drone_lost == "reform" and bad.size == 1 and not state.dropped and a > 1
+                    and np.isfinite(centre).all()):
+                k = int(bad[0])
+                trips.append(Trip(trips[0].monitor, f"uav_{k} not back within hold_grace_s={p.hold_grace_s:g} s: "
+                                  f"landing it, the other {a - 1} re-form; its fall zone ({centre[0]:.2f}, "
+                                  f"{centre[1]:.2f}) r {p.fall_zone_m:g} m stays clear", (k,), Action.LAND))
+                state = replace(state, hold_since_s=None, dropped=(k,),
+                                fall_zones_m=((float(centre[0]), float(centre[1])),),
+                                last_cmd_m_s=np.zeros((a, 2)))
+                return Verdict(Action.HOLD, np.zeros((a, 2)), tuple(trips), False, dropped=(k,)), state
             trips.append(
                 Trip("telemetry" if not lost.any() else "link",
                      f"no recovery within hold_grace_s={p.hold_grace_s:g} s: landing all", (), Action.LAND)
@@ -466,7 +532,7 @@ def evaluate(
     state = replace(state, hold_since_s=None)
 
     # 3. geofence breach: a drone is outside the fence now
-    breach = fence_breaches(np.asarray(snapshot.pos_m, dtype=np.float64), p)
+    breach = fence_breaches(np.asarray(snapshot.pos_m, dtype=np.float64), p) & ~gone
     if breach.any():
         bt = tuple(
             Trip("geofence", f"uav_{i} at ({snapshot.pos_m[i][0]:.2f}, {snapshot.pos_m[i][1]:.2f}) is outside the fence: "
@@ -489,10 +555,22 @@ def evaluate(
     # Where the drones are now, not where their (up to telemetry_timeout_s old) samples say they were.
     pos = np.asarray(snapshot.pos_m, dtype=np.float64) + vel * np.clip(age_s, 0.0, p.telemetry_timeout_s)[:, None]
     last = state.last_cmd_m_s if state.last_cmd_m_s is not None and state.last_cmd_m_s.shape == (a, 2) else None
+    if gone.any():  # a dropped drone: never commanded, and a fixed obstacle where it was lost
+        cmd[gone] = 0.0
+        pos[gone] = np.asarray(state.fall_zones_m, dtype=np.float64)
+        vel = vel.copy()
+        vel[gone] = 0.0
+        if last is not None:
+            last = last.copy()
+            last[gone] = 0.0
     cmd, gt = geofence_shield(pos, cmd, p, horizon_s, vel)
     trips.extend(gt)
+    if state.fall_zones_m:
+        cmd, ft = fall_zone_shield(pos, vel, cmd, np.asarray(state.fall_zones_m), p, horizon_s, gone)
+        trips.extend(ft)
     cmd, st = separation_shield(pos, vel, cmd, p, horizon_s, last)
     trips.extend(st)
+    cmd[gone] = 0.0
     # The shields only ever shrink commands, but re-clamp so the bound holds by construction.
     cmd = clamp_speed(cmd, p.max_speed_m_s)
     return Verdict(Action.FLY, cmd, tuple(trips)), replace(state, last_cmd_m_s=cmd.copy())

@@ -30,7 +30,7 @@ from swarmctl.safety.rules import (
 )
 from swarmctl.sim.rewards import pairwise_distances
 
-SHIELD_MONITORS = ("geofence", "separation")
+SHIELD_MONITORS = ("geofence", "separation", "fall zone")
 """The monitors whose trips count as shield interventions."""
 
 

@@ -240,31 +240,45 @@ class Swarm:
                 with contextlib.suppress(asyncio.CancelledError, Exception):  # the abort is what matters
                     await task
 
-    async def send_velocities(self, cmd_m_s: np.ndarray, alt_target_m: float | None = None) -> None:
-        """Horizontal velocity per drone (mission frame) with an altitude hold at ``alt_target_m``."""
+    async def send_velocities(self, cmd_m_s: np.ndarray, alt_target_m: float | None = None,
+                              skip: Iterable[int] = ()) -> None:
+        """Horizontal velocity per drone (mission frame) with an altitude hold at ``alt_target_m``; nothing to
+        the links in ``skip`` (a drone dropped from the formation, landing)."""
         state, alt = self.state()
         target = self.altitude_m if alt_target_m is None else alt_target_m
         coros = []
+        skipped = set(skip)
         for i, link in enumerate(self.links):
+            if i in skipped:
+                continue
             err_m = (alt[i] - target) if np.isfinite(alt[i]) else 0.0
             vd = float(np.clip(ALT_GAIN_PER_S * err_m, -MAX_CLIMB_M_S, MAX_CLIMB_M_S))  # above target: descend
             v = mission_vel_to_vehicle_ned(np.array([cmd_m_s[i, 0], cmd_m_s[i, 1], 0.0]), self.mission.origin, self._origin(i))
             coros.append(link.set_velocity_ned(float(v[0]), float(v[1]), vd))
         await self._all("velocity setpoints", coros)
 
-    async def hold_at(self, xy_m: np.ndarray, alt_m: float | None = None) -> None:
+    async def hold_at(self, xy_m: np.ndarray, alt_m: float | None = None, skip: Iterable[int] = ()) -> None:
         """Position targets at ``xy_m`` (mission frame) and the mission altitude, without waiting: holds a
         formation in place (a zero velocity only brakes, and the copters drift; position targets do not time
-        out either)."""
+        out either). Nothing to the links in ``skip``."""
         alt = self.altitude_m if alt_m is None else alt_m
         coros = []
+        skipped = set(skip)
         for i, link in enumerate(self.links):
+            if i in skipped:
+                continue
             ned = mission_to_vehicle_ned(np.array([xy_m[i, 0], xy_m[i, 1], alt]), self.mission.origin, self._origin(i))
             coros.append(link.goto_ned(float(ned[0]), float(ned[1]), float(ned[2])))
         await self._all("hold position", coros)
 
-    async def hold_all(self) -> None:
-        await self._all("hold", [link.hold() for link in self.links])
+    async def hold_all(self, skip: Iterable[int] = ()) -> None:
+        skipped = set(skip)
+        await self._all("hold", [link.hold() for i, link in enumerate(self.links) if i not in skipped])
+
+    async def land_one(self, i: int) -> list[str]:
+        """Command LAND on link ``i`` only (a drone dropped from the formation); the errors, not raised."""
+        t = self._end_timeouts_s()[i]
+        return await self._best_effort([self.links[i].land(timeout_s=t)])
 
     def responsive(self) -> np.ndarray:
         """Per drone: connected and its telemetry no older than ``safety.telemetry_timeout_s`` (A,) bool."""

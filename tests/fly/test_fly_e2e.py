@@ -259,3 +259,56 @@ async def test_fly_holds_only_after_the_formation_held_for_success_hold_s(tmp_pa
         run += 1
     assert run >= 10, f"held for only {run} steps before 'formed'"
     assert not before[: -run].all() if len(before) > run else True
+
+
+def test_killed_vehicle_with_reform_the_others_reform_clear_of_its_fall_zone_exit_3(fleet, tmp_path):
+    """safety.on_drone_lost: reform. uav_1 is SIGKILLed early in the control loop: the others hold for
+    hold_grace_s, then re-form on two of the triangle's slots clear of its fall zone and reach them without ever
+    entering it; the flight exits 3 only because uav_1 cannot be confirmed down. (The default, land, is
+    test_killed_vehicle_others_hold_then_land_exit_4.)"""
+    import yaml
+
+    from swarmctl.mission import load_mission
+
+    raw = yaml.safe_load(Path(fleet.mission_path).read_text())
+    raw["safety"] = {**raw["safety"], "on_drone_lost": "reform", "fall_zone_m": 1.5}
+    path = tmp_path / "reform.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    m = load_mission(path)
+    log = tmp_path / "flight.jsonl"
+    proc = subprocess.Popen(fly_argv(path, fleet.run_dir, log, "--policy", "greedy", "--hold-s", "2"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=ENV)
+    try:
+        wait_for_log(log, lambda o: o.get("type") == "step" and o.get("step", 0) >= 3, proc=proc)
+        os.kill(fleet.state.instances[1].pid, signal.SIGKILL)
+        out, err = communicate(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 3, err[-3000:]
+    summary = last_json(out)
+    assert summary["outcome"] == "formed" and summary["formation_reached"], summary
+    assert summary["lost_drones"] == [1] and summary["landed_per_drone"] == [True, False, True]
+    assert "uav_1: not confirmed landed" in summary["error"] and "re-formed without it" in summary["error"]
+    rec = read_flightlog(log)
+    reform = next(e for e in rec.events if e["kind"] == "reform")
+    cx, cy, r = reform["fall_zone_m"]
+    assert r == 1.5 and reform["drone"] == 1
+    change = next(e for e in rec.events if e["kind"] == "formation" and e["t_s"] >= reform["t_s"])
+    targets = np.asarray(change["targets_m"])
+    others = [0, 2]
+    # two of the mission's three slots, none inside the fall zone
+    slots = np.asarray(m.targets_m)
+    assert all(np.min(np.linalg.norm(slots - targets[i], axis=-1)) < 1e-9 for i in others)
+    assert np.linalg.norm(targets[others] - [cx, cy], axis=-1).min() > r
+    # from the reform on, no other drone ever inside the fall zone, and the pair kept its separation
+    after = rec.t_s >= reform["t_s"]
+    d_zone = np.linalg.norm(rec.pos_m[after][:, others] - [cx, cy], axis=-1)
+    assert d_zone.min() >= r, d_zone.min()
+    pair = np.linalg.norm(rec.pos_m[after][:, 0] - rec.pos_m[after][:, 2], axis=-1)
+    assert pair.min() >= m.safety.min_separation_m
+    # and they reached their new slots
+    formed = next(e for e in rec.events if e["kind"] == "formed")
+    at = int(np.searchsorted(rec.t_s, formed["t_s"]))
+    assert np.linalg.norm(rec.pos_m[at - 1][others] - targets[others], axis=-1).max() < m.final_threshold_m

@@ -82,3 +82,30 @@ def test_the_onboard_agent_refuses_a_sequence_before_connecting(tmp_path):
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert "lists 3 formations" in proc.stderr and "fly the sequence from the ground" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def _reform_mission(tmp_path: Path) -> Path:
+    raw = yaml.safe_load((REPO / "missions" / "triangle.yaml").read_text())
+    raw["observation_last_command"] = False  # the layout of tests/fly/data/triangle_policy.npz
+    raw["safety"] = {"on_drone_lost": "reform"}
+    path = tmp_path / "reform.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
+
+def test_fly_refuses_reform_with_a_fixed_size_policy_before_connecting(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "swarmctl", "fly", str(_reform_mission(tmp_path)), "--yes", "--run-dir",
+         str(tmp_path / "nowhere"), "--policy", str(Path(__file__).parent / "data" / "triangle_policy.npz")],
+        capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "is built for exactly 3 drones and cannot fly the 2 left" in proc.stderr
+    assert "fly --policy greedy" in proc.stderr and "Traceback" not in proc.stderr
+    assert "swarm:" not in proc.stdout  # it never looked for the swarm
+
+
+def test_the_onboard_agent_refuses_reform(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "swarmctl", "agent", str(_reform_mission(tmp_path)), "--drone-id", "0", "--connect",
+         "udpin://127.0.0.1:9"], capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert proc.returncode == 2 and "the onboard agent cannot re-form" in proc.stderr, proc.stderr
