@@ -22,7 +22,7 @@ from __future__ import annotations
 import asyncio
 import threading
 from collections.abc import Callable, Coroutine
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
@@ -85,7 +85,9 @@ class LiveWorld:
             self._stop_loop()
             raise
         self.clock = self.swarm.clock
-        self.params = SafetyParams.from_mission(mission)
+        # A lost drone lands everyone here, whatever safety.on_drone_lost says: re-forming is the flight
+        # runtime's (``fly``); an evaluation episode has no formation to go on with.
+        self.params = replace(SafetyParams.from_mission(mission), on_drone_lost="land")
         self.period_s = float(mission.control_period_s)
         self._state = MonitorState()
         self._pos = np.zeros((1, mission.n_drones, 2))
