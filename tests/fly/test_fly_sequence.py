@@ -109,3 +109,39 @@ def test_the_onboard_agent_refuses_reform(tmp_path):
         [sys.executable, "-m", "swarmctl", "agent", str(_reform_mission(tmp_path)), "--drone-id", "0", "--connect",
          "udpin://127.0.0.1:9"], capture_output=True, text=True, timeout=60, cwd=REPO)
     assert proc.returncode == 2 and "the onboard agent cannot re-form" in proc.stderr, proc.stderr
+
+
+class _StatusSink:
+    """A telemetry sink that keeps every swarm status (``swarmctl.telemetry.sink.TelemetrySink``)."""
+
+    def __init__(self) -> None:
+        self.swarm: list[dict] = []
+
+    def drone_state(self, drone_id: int, state: dict) -> None:
+        return None
+
+    def swarm_status(self, status: dict) -> None:
+        self.swarm.append(dict(status))
+
+    def training_progress(self, progress: dict) -> None:
+        return None
+
+    def close(self) -> None:
+        return None
+
+
+@pytest.mark.slow  # ~25 s: a whole sequence flight in-process
+async def test_the_swarm_status_carries_the_formation_index(fleet, mission_path, tmp_path):
+    from swarmctl.fly.runtime import FlyOptions, fly
+    from swarmctl.pipeline.policy import resolve_policy
+    from swarmctl.telemetry.flightlog import FlightLog
+    from swarmctl.vehicles.swarm import endpoints, open_swarm
+
+    m = load_mission(mission_path)
+    sink = _StatusSink()
+    async with open_swarm(m, endpoints(m, fleet.run_dir)) as swarm:
+        result = await fly(swarm, resolve_policy("greedy", m).for_flight(), FlyOptions(hold_s=1.0, max_steps=300),
+                           FlightLog(tmp_path / "flight.jsonl"), sink=sink)
+    assert result.outcome == "formed", result.summary()
+    seen = [s["formation"] for s in sink.swarm]
+    assert all(isinstance(k, int) for k in seen) and seen == sorted(seen) and {0, 1, 2} <= set(seen)
