@@ -145,3 +145,23 @@ async def test_the_swarm_status_carries_the_formation_index(fleet, mission_path,
     assert result.outcome == "formed", result.summary()
     seen = [s["formation"] for s in sink.swarm]
     assert all(isinstance(k, int) for k in seen) and seen == sorted(seen) and {0, 1, 2} <= set(seen)
+
+
+@pytest.mark.slow  # ~30 s: a whole sequence episode on the live fleet, then on the surrogate
+def test_eval_backend_sitl_flies_the_sequence_and_scores_its_last_formation(fleet, mission_path, tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from swarmctl.cli.app import app
+
+    out_json = tmp_path / "eval.json"
+    res = CliRunner().invoke(app, ["eval", str(mission_path), "--policy", "greedy", "--backend", "sitl", "--run-dir",
+                                   str(fleet.run_dir), "--episodes", "1", "--starts", "fixed", "--json", str(out_json)])
+    assert res.exit_code == 0, res.output
+    data = json.loads(out_json.read_text())
+    assert data["success_rate"] == 1.0 and data["landed"] == [True, True, True]
+    g = data["sim_gap"]
+    assert g["success_rate_surrogate"] == 1.0 and g["success_rate_live"] == 1.0
+    # success is the last formation's: it takes both changes and holds (3 s each) to get there
+    assert data["time_to_formation_s"] > 6.0
