@@ -108,10 +108,11 @@ def check_env(make_env: Callable[[], FormationEnv], num_steps: int = 300, seed: 
         _shape("info['reward_terms']", info["reward_terms"], (num_envs, num_agents, len(env.term_names)))
         _require(np.allclose(info["reward_terms"].sum(axis=-1), rew, rtol=0, atol=1e-9),
                  f"step {t}: rewards differ from the sum of their terms")
-        _require(np.array_equal(term, info["crashed"] | info["success"] |
+        success_ends = info["success"] & env.success_truncates  # a success that is a truncation, not terminal
+        _require(np.array_equal(term, info["crashed"] | (info["success"] & ~success_ends) |
                                 (info["out_of_bounds"] & env.terminate_on_exit)),
                  f"step {t}: terminated must be crash | success (| out of bounds if terminate_on_exit)")
-        truncated_want = ~term & (steps_before + 1 >= env.max_steps)
+        truncated_want = ~term & ((steps_before + 1 >= env.max_steps) | success_ends)
         _require(np.array_equal(trunc, truncated_want),
                  f"step {t}: truncated {trunc.tolist()} but the time limit says {truncated_want.tolist()}")
         speed = np.linalg.norm(info["vel_m_s"], axis=-1)

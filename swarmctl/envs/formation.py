@@ -6,8 +6,9 @@ Semantics (docs/surrogate.md):
 - rewards are ``swarmctl.sim.rewards.compute_rewards`` (the paper's six terms), observations
   ``swarmctl.sim.observations`` (layout ``mission.observation``), both from the world's state.
 - ``terminated``: a crash (some pair at or within s2), a success (every drone within the stage's d_done at
-  once), or, if ``arena.terminate_on_exit``, a drone outside the arena. ``truncated``: the time limit
-  ``training.max_steps_per_episode`` reached without termination. Never both.
+  once, for ``training.success_hold_s``), or, if ``arena.terminate_on_exit``, a drone outside the arena.
+  ``truncated``: the time limit ``training.max_steps_per_episode`` reached without termination, or, with
+  ``training.success_truncates``, a success (then not a termination). Never both.
 - envs that ended are reset inside ``step``: the returned obs is the new episode's first obs and
   ``info["final_obs"]`` / ``info["final_joint_obs"]`` hold the ended episode's last obs (equal to obs for envs
   that did not end), so a learner can bootstrap truncated episodes correctly.
@@ -33,6 +34,7 @@ from swarmctl.sim.rewards import (
     distances_to_targets,
     near_radius,
     pairwise_distances,
+    settle_reward,
 )
 
 if TYPE_CHECKING:
@@ -167,7 +169,10 @@ class FormationEnv:
         self._resumable_world = _as_resumable(world)
         self.num_envs = world.num_envs
         self.reward_params = RewardParams.from_mission(mission)
-        self._c_settle = float(mission.reward.c_settle)
+        rs = mission.reward
+        self._settle = {"c_settle": float(rs.c_settle), "c_precision": float(rs.c_precision),
+                        "c_arrival": float(rs.c_arrival)}
+        self._settle_on = any(c > 0 for c in self._settle.values())
         self.max_speed_m_s = float(mission.dynamics.max_speed_m_s)
         self.max_steps = int(mission.training.max_steps_per_episode)
         self.control_period_s = float(mission.control_period_s)
@@ -178,6 +183,7 @@ class FormationEnv:
         self.action_dim = 2
         self.term_names = TERM_NAMES
         self.terminate_on_exit = bool(mission.arena.terminate_on_exit)
+        self.success_truncates = bool(mission.training.success_truncates)
         self.start_mode = starts if starts is not None else mission.training.starts
         if self.start_mode not in START_MODES:
             raise MissionError(f"unknown start mode {self.start_mode!r}", hint=f"use one of {', '.join(START_MODES)}")
@@ -280,8 +286,8 @@ class FormationEnv:
 
         r = self._rewards(pos, self._targets_m, self._prev_dist.T, self._prev_near.T, self._threshold_m)
         total = r.total
-        if self._c_settle > 0:  # the settle term: -c_settle * speed inside d_done
-            total = total - self._c_settle * np.hypot(vel[..., 0], vel[..., 1]) * r.inside
+        if self._settle_on:  # swarmctl's settle / precision / arrival terms inside d_done (off: the paper)
+            total = total + settle_reward(r.dist_m, self._prev_dist.T, vel, self._threshold_m, **self._settle)
         # No copy: the kernel only reads these, and _reset_envs copies before it writes (info shares them).
         self._prev_dist = r.dist_m.T
         self._prev_near = r.near.T
@@ -295,10 +301,14 @@ class FormationEnv:
             np.add(held, self._one, out=held)
             held[~r.success] = 0
             success = held >= self.hold_steps
-        terminated = np.logical_or(r.crashed, success)
+        if self.success_truncates:  # a success ends the episode, as a time limit does: not a terminal state
+            terminated = r.crashed.copy()
+            truncated = np.logical_or(np.greater_equal(steps, self._max_steps), success)
+        else:
+            terminated = np.logical_or(r.crashed, success)
+            truncated = np.greater_equal(steps, self._max_steps)
         if self.terminate_on_exit:
             np.logical_or(terminated, oob, out=terminated)
-        truncated = np.greater_equal(steps, self._max_steps)
         ended = np.logical_or(terminated, truncated)
         np.logical_xor(ended, terminated, out=truncated)  # truncated and not terminated
 

@@ -300,6 +300,13 @@ class RewardSpec(Frozen):
     c_settle: Real = Field(default=0.0, ge=0, le=MAX_REWARD)
     """Settle term (swarmctl's addition; 0, the paper, turns it off): reward -c_settle * speed (m/s) per step
     while a drone is within the stage's d_done, so arriving slowly and staying put pays."""
+    c_precision: Real = Field(default=0.0, ge=0, le=MAX_REWARD)
+    """Precision term (swarmctl's addition; 0, the paper, turns it off): reward -c_precision * distance to the
+    target (metres) per step while a drone is within the stage's d_done, so the done bonus pays more at the
+    target than at the radius's edge and an overshoot inside the radius costs something."""
+    c_arrival: Real = Field(default=0.0, ge=0, le=MAX_REWARD)
+    """Arrival term (swarmctl's addition; 0, the paper, turns it off): reward -c_arrival * speed (m/s) on the
+    step a drone enters the stage's d_done, so arriving slowly pays."""
 
     @model_validator(mode="after")
     def _distances(self) -> RewardSpec:
@@ -390,6 +397,11 @@ class TrainingSpec(Frozen):
     """A training episode succeeds (and ends) once every drone has been within the stage's threshold for this
     long without a break, seconds of vehicle time. 0 (the paper): at the first step they all are. A hold time
     teaches the policy to arrive and stay, not to fly through the formation."""
+    success_truncates: Flag = False
+    """A success ends a training episode as the time limit does, not as a terminal state: the learner
+    bootstraps through the formation's last state, so the formation is worth what holding it would earn
+    (swarmctl's addition; false, the paper: a success is terminal, worth nothing after it, so with a done bonus
+    per step inside the radius, completing the hold forfeits the bonuses that breaking it would keep)."""
     seed: Count = Field(default=0, ge=0, le=MAX_SEED)
     """Seed for networks, noise, starts and sampling."""
     num_envs: Count = Field(default=8, ge=1, le=MAX_ENVS)

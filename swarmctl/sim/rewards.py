@@ -163,6 +163,40 @@ def distances_to_targets(pos_m: np.ndarray, targets_m: np.ndarray) -> np.ndarray
     return np.abs(as_complex(pos_m - targets_m))
 
 
+def settle_reward(
+    dist_m: np.ndarray,
+    prev_dist_m: np.ndarray,
+    vel_m_s: np.ndarray,
+    threshold_m: float,
+    *,
+    c_settle: float,
+    c_precision: float,
+    c_arrival: float,
+) -> np.ndarray:
+    """swarmctl's additions to the paper's reward inside the success radius (all 0, the paper, by default).
+
+    For drone i with distance ``d_i`` to its target and speed ``|v_i|`` after the step:
+    ``-(c_settle * |v_i| + c_precision * d_i)`` while ``d_i < d_done`` (settle and precision), and
+    ``-c_arrival * |v_i|`` on the step it enters (``d_i < d_done <= prev d_i``).
+
+    Args:
+        dist_m: each drone's distance to its target after the step, metres.
+        prev_dist_m: the same before the step.
+        vel_m_s: each drone's velocity after the step.
+        threshold_m: the curriculum stage's success radius d_done, metres.
+        c_settle, c_precision, c_arrival: the coefficients (``RewardSpec``).
+
+    Shapes:
+        dist_m, prev_dist_m: (E, A); vel_m_s: (E, A, 2). Returns (E, A).
+    """
+    inside = dist_m < threshold_m
+    speed = np.hypot(vel_m_s[..., 0], vel_m_s[..., 1])
+    out: np.ndarray = -(c_settle * speed + c_precision * dist_m) * inside
+    if c_arrival:
+        out = out - c_arrival * speed * (inside & ~(prev_dist_m < threshold_m))
+    return out
+
+
 def near_radius(p: RewardParams, threshold_m: float) -> float:
     """The near zone's radius: ``p.near_radius_m``, or the stage's d_done when it is None."""
     return threshold_m if p.near_radius_m is None else p.near_radius_m

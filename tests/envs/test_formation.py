@@ -15,7 +15,7 @@ from swarmctl.errors import MissionError
 from swarmctl.mission import load_mission, mission_from_dict
 from swarmctl.sim.dynamics import DynamicsParams
 from swarmctl.sim.observations import observe
-from swarmctl.sim.rewards import pairwise_distances
+from swarmctl.sim.rewards import pairwise_distances, settle_reward
 
 ROOT = Path(__file__).resolve().parents[2]
 MISSIONS = sorted((ROOT / "missions").glob("*.yaml"))
@@ -341,3 +341,45 @@ def test_the_last_command_is_the_clipped_action_and_zero_at_an_episode_start():
 def test_without_the_field_the_observation_is_the_papers():
     env = FormationEnv(mission(), num_envs=1)
     assert env.obs_dim == 12 and env.joint_obs_dim == 12 and not env.last_command
+
+
+def test_settle_precision_and_arrival_terms_are_off_by_default():
+    spec = mission().reward
+    assert (spec.c_settle, spec.c_precision, spec.c_arrival) == (0.0, 0.0, 0.0)
+    # off, the reward is the paper's six terms; on, it adds exactly settle_reward's terms
+    off = FormationEnv(mission(), num_envs=4, seed=3)
+    on = FormationEnv(mission(reward={"c_settle": 2.0, "c_precision": 5.0, "c_arrival": 3.0}), num_envs=4, seed=3)
+    off.reset(), on.reset()
+    rng = np.random.default_rng(0)
+    added = 0.0
+    for _ in range(40):  # toward the targets, with noise: the drones enter d_done, move inside it, some leave
+        toward = np.clip(off.targets_m - off.world.pos_m, -1, 1)
+        actions = toward + rng.uniform(-0.8, 0.8, (4, 3, 2))
+        prev_dist = np.ascontiguousarray(off._prev_dist.T)
+        _, r_off, *_, i_off = off.step(actions)
+        _, r_on, *_, i_on = on.step(actions)
+        assert np.allclose(r_off, i_off["reward_terms"].sum(axis=-1))
+        assert np.array_equal(i_off["pos_m"], i_on["pos_m"])
+        extra = settle_reward(i_on["dist_m"], prev_dist, i_on["vel_m_s"], on.threshold_m, c_settle=2.0,
+                              c_precision=5.0, c_arrival=3.0)
+        np.testing.assert_allclose(r_on, r_off + extra, rtol=1e-12, atol=1e-12)
+        added += float(np.abs(extra).sum())
+    assert added > 0  # the terms did fire: the drones came within d_done
+
+
+def test_success_truncates_ends_a_success_as_a_truncation_and_is_off_by_default():
+    starts = [{"start_m": [0.0, -4.8]}, {"start_m": [-4.2, 2.4]}, {"start_m": [4.3, 2.6]}]
+    assert mission().training.success_truncates is False
+    for truncates in (False, True):
+        env = FormationEnv(mission(drones=starts, training={"success_truncates": truncates}))
+        env.reset()
+        _, _, term, trunc, info = env.step(np.zeros((1, 3, 2)))
+        assert info["success"][0] and info["ended"][0]
+        assert (term[0], trunc[0]) == (not truncates, truncates)
+
+
+def test_contract_holds_when_a_success_truncates():
+    # a 6 m radius: random actions succeed often, and crashes still terminate
+    m = mission(training={"max_steps_per_episode": 30, "success_truncates": True},
+                curriculum={"stages": [{"threshold_m": 6.0}]})
+    check_env(lambda: FormationEnv(m, num_envs=8, starts="jitter", seed=3), num_steps=80)

@@ -11,7 +11,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from swarmctl.sim.rewards import TERM_NAMES, RewardParams, compute_rewards, pairwise_distances
+from swarmctl.sim.rewards import TERM_NAMES, RewardParams, compute_rewards, pairwise_distances, settle_reward
 
 P = RewardParams(
     c1=0.1, c2=2.0, s1_m=1.5, s2_m=0.5, r_crash=50.0, r_done=20.0, r_bound=5.0, near_radius_m=None,
@@ -197,3 +197,43 @@ def test_batched_rewards_equal_each_env_alone(pos, data):
         one_env = compute_rewards(pos[k : k + 1], targets, prev_dist[k : k + 1], prev_near[k : k + 1], 1.0, P)
         assert np.array_equal(one_env.terms[0], r.terms[k])
         assert np.array_equal(one_env.min_separation_m[0], r.min_separation_m[k])
+
+
+def settle_reference(dist, prev_dist, vel, d_done, c_settle, c_precision, c_arrival):
+    """swarmctl's settle, precision and arrival terms written plainly, one drone at a time."""
+    out = np.zeros(dist.shape)
+    for e in range(dist.shape[0]):
+        for i in range(dist.shape[1]):
+            speed = math.hypot(*vel[e, i])
+            if dist[e, i] < d_done:
+                out[e, i] -= c_settle * speed + c_precision * dist[e, i]
+                if not prev_dist[e, i] < d_done:
+                    out[e, i] -= c_arrival * speed
+    return out
+
+
+@given(
+    arrays(np.float64, st.tuples(st.integers(1, 4), st.integers(1, 5)), elements=st.floats(0, 4)),
+    st.floats(0.2, 3),
+    st.tuples(*[st.sampled_from([0.0, 0.5, 7.0]) for _ in range(3)]),
+    st.data(),
+)
+def test_settle_reward_equals_the_plain_reference(dist, d_done, coefs, data):
+    prev_dist = data.draw(arrays(np.float64, dist.shape, elements=st.floats(0, 4)))
+    vel = data.draw(arrays(np.float64, dist.shape + (2,), elements=st.floats(-3, 3)))
+    c_settle, c_precision, c_arrival = coefs
+    got = settle_reward(dist, prev_dist, vel, d_done, c_settle=c_settle, c_precision=c_precision,
+                        c_arrival=c_arrival)
+    want = settle_reference(dist, prev_dist, vel, d_done, c_settle, c_precision, c_arrival)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_precision_pays_more_at_the_target_and_arrival_charges_only_the_entering_step():
+    vel = np.array([[[1.0, 0.0], [1.0, 0.0], [1.0, 0.0]]])
+    dist = np.array([[0.1, 0.8, 1.5]])  # inside, inside, outside a 1 m radius
+    kw = {"c_settle": 0.0, "c_arrival": 0.0}
+    precision = settle_reward(dist, dist, vel, 1.0, c_precision=10.0, **kw)[0]
+    assert precision[0] > precision[1] and precision[0] < 0 and precision[2] == 0
+    entering = settle_reward(dist, np.array([[2.0, 0.9, 2.0]]), vel, 1.0, c_settle=0.0, c_precision=0.0,
+                             c_arrival=3.0)[0]
+    assert entering.tolist() == [-3.0, 0.0, 0.0]  # entered, was already inside, still outside
