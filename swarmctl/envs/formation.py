@@ -171,8 +171,9 @@ class FormationEnv:
         self.reward_params = RewardParams.from_mission(mission)
         rs = mission.reward
         self._settle = {"c_settle": float(rs.c_settle), "c_precision": float(rs.c_precision),
-                        "c_arrival": float(rs.c_arrival)}
+                        "c_arrival": float(rs.c_arrival), "c_command": float(rs.c_command)}
         self._settle_on = any(c > 0 for c in self._settle.values())
+        self._settle_radius_m = None if rs.settle_radius_m is None else float(rs.settle_radius_m)
         self.max_speed_m_s = float(mission.dynamics.max_speed_m_s)
         self.max_steps = int(mission.training.max_steps_per_episode)
         self.control_period_s = float(mission.control_period_s)
@@ -275,6 +276,7 @@ class FormationEnv:
         np.maximum(actions, self._lo, out=cmd)
         np.minimum(cmd, self._hi, out=cmd)
         applied = cmd.copy() if self.last_command else None
+        clipped = cmd.copy() if self._settle["c_command"] else None  # the normalized action, for c_command
         np.multiply(cmd, self._vmax, out=cmd)
         world = self.world
         world.step(cmd)
@@ -287,7 +289,9 @@ class FormationEnv:
         r = self._rewards(pos, self._targets_m, self._prev_dist.T, self._prev_near.T, self._threshold_m)
         total = r.total
         if self._settle_on:  # swarmctl's settle / precision / arrival terms inside d_done (off: the paper)
-            total = total + settle_reward(r.dist_m, self._prev_dist.T, vel, self._threshold_m, **self._settle)
+            radius = self._threshold_m if self._settle_radius_m is None else self._settle_radius_m
+            total = total + settle_reward(r.dist_m, self._prev_dist.T, vel, radius, actions=clipped,
+                                          **self._settle)
         # No copy: the kernel only reads these, and _reset_envs copies before it writes (info shares them).
         self._prev_dist = r.dist_m.T
         self._prev_near = r.near.T

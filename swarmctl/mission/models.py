@@ -307,6 +307,14 @@ class RewardSpec(Frozen):
     c_arrival: Real = Field(default=0.0, ge=0, le=MAX_REWARD)
     """Arrival term (swarmctl's addition; 0, the paper, turns it off): reward -c_arrival * speed (m/s) on the
     step a drone enters the stage's d_done, so arriving slowly pays."""
+    settle_radius_m: Real | None = Field(default=None, gt=0, le=MAX_COORD_M)
+    """Radius inside which the settle, precision, arrival and command terms apply, metres (swarmctl's addition);
+    None means the stage's d_done. A fixed radius (the last stage's) keeps the early, wide stages' terms
+    from outweighing the done bonus (with d_done 3 m, ``c_precision`` 10 costs up to 30 per step)."""
+    c_command: Real = Field(default=0.0, ge=0, le=MAX_REWARD)
+    """Command term (swarmctl's addition; 0, the paper, turns it off): reward -c_command * |a|^2 per step while
+    a drone is within the stage's d_done, ``a`` its normalized action (in [-1, 1] per axis; 1 is
+    ``dynamics.max_speed_m_s``), so commanding a stop inside the radius pays, not full-speed corrections."""
 
     @model_validator(mode="after")
     def _distances(self) -> RewardSpec:

@@ -172,26 +172,34 @@ def settle_reward(
     c_settle: float,
     c_precision: float,
     c_arrival: float,
+    actions: np.ndarray | None = None,
+    c_command: float = 0.0,
 ) -> np.ndarray:
     """swarmctl's additions to the paper's reward inside the success radius (all 0, the paper, by default).
 
-    For drone i with distance ``d_i`` to its target and speed ``|v_i|`` after the step:
-    ``-(c_settle * |v_i| + c_precision * d_i)`` while ``d_i < d_done`` (settle and precision), and
-    ``-c_arrival * |v_i|`` on the step it enters (``d_i < d_done <= prev d_i``).
+    For drone i with distance ``d_i`` to its target and speed ``|v_i|`` after the step, and ``a_i`` the step's
+    normalized action: ``-(c_settle * |v_i| + c_precision * d_i + c_command * |a_i|^2)`` while ``d_i < d_done``
+    (settle, precision, command), and ``-c_arrival * |v_i|`` on the step it enters (``d_i < d_done <= prev d_i``).
 
     Args:
         dist_m: each drone's distance to its target after the step, metres.
         prev_dist_m: the same before the step.
         vel_m_s: each drone's velocity after the step.
         threshold_m: the curriculum stage's success radius d_done, metres.
-        c_settle, c_precision, c_arrival: the coefficients (``RewardSpec``).
+        c_settle, c_precision, c_arrival, c_command: the coefficients (``RewardSpec``).
+        actions: the step's clipped normalized actions (needed when ``c_command`` is not 0).
 
     Shapes:
-        dist_m, prev_dist_m: (E, A); vel_m_s: (E, A, 2). Returns (E, A).
+        dist_m, prev_dist_m: (E, A); vel_m_s, actions: (E, A, 2). Returns (E, A).
     """
     inside = dist_m < threshold_m
     speed = np.hypot(vel_m_s[..., 0], vel_m_s[..., 1])
-    out: np.ndarray = -(c_settle * speed + c_precision * dist_m) * inside
+    cost = c_settle * speed + c_precision * dist_m
+    if c_command:
+        if actions is None:
+            raise ValueError("c_command needs the step's actions")
+        cost = cost + c_command * (actions[..., 0] ** 2 + actions[..., 1] ** 2)
+    out: np.ndarray = -cost * inside
     if c_arrival:
         out = out - c_arrival * speed * (inside & ~(prev_dist_m < threshold_m))
     return out

@@ -343,13 +343,17 @@ def test_without_the_field_the_observation_is_the_papers():
     assert env.obs_dim == 12 and env.joint_obs_dim == 12 and not env.last_command
 
 
-def test_settle_precision_and_arrival_terms_are_off_by_default():
+@pytest.mark.parametrize("settle_radius_m", [None, 2.5])
+def test_settle_precision_arrival_and_command_terms_are_off_by_default(settle_radius_m):
     spec = mission().reward
-    assert (spec.c_settle, spec.c_precision, spec.c_arrival) == (0.0, 0.0, 0.0)
+    assert (spec.c_settle, spec.c_precision, spec.c_arrival, spec.c_command) == (0.0, 0.0, 0.0, 0.0)
+    assert spec.settle_radius_m is None
     # off, the reward is the paper's six terms; on, it adds exactly settle_reward's terms
+    coefs = {"c_settle": 2.0, "c_precision": 5.0, "c_arrival": 3.0, "c_command": 4.0}
     off = FormationEnv(mission(), num_envs=4, seed=3)
-    on = FormationEnv(mission(reward={"c_settle": 2.0, "c_precision": 5.0, "c_arrival": 3.0}), num_envs=4, seed=3)
+    on = FormationEnv(mission(reward={**coefs, "settle_radius_m": settle_radius_m}), num_envs=4, seed=3)
     off.reset(), on.reset()
+    radius = on.threshold_m if settle_radius_m is None else settle_radius_m
     rng = np.random.default_rng(0)
     added = 0.0
     for _ in range(40):  # toward the targets, with noise: the drones enter d_done, move inside it, some leave
@@ -360,11 +364,11 @@ def test_settle_precision_and_arrival_terms_are_off_by_default():
         _, r_on, *_, i_on = on.step(actions)
         assert np.allclose(r_off, i_off["reward_terms"].sum(axis=-1))
         assert np.array_equal(i_off["pos_m"], i_on["pos_m"])
-        extra = settle_reward(i_on["dist_m"], prev_dist, i_on["vel_m_s"], on.threshold_m, c_settle=2.0,
-                              c_precision=5.0, c_arrival=3.0)
+        extra = settle_reward(i_on["dist_m"], prev_dist, i_on["vel_m_s"], radius, actions=np.clip(actions, -1, 1),
+                              **coefs)
         np.testing.assert_allclose(r_on, r_off + extra, rtol=1e-12, atol=1e-12)
         added += float(np.abs(extra).sum())
-    assert added > 0  # the terms did fire: the drones came within d_done
+    assert added > 0  # the terms did fire: the drones came within the radius
 
 
 def test_success_truncates_ends_a_success_as_a_truncation_and_is_off_by_default():

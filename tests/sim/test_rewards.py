@@ -199,14 +199,15 @@ def test_batched_rewards_equal_each_env_alone(pos, data):
         assert np.array_equal(one_env.min_separation_m[0], r.min_separation_m[k])
 
 
-def settle_reference(dist, prev_dist, vel, d_done, c_settle, c_precision, c_arrival):
-    """swarmctl's settle, precision and arrival terms written plainly, one drone at a time."""
+def settle_reference(dist, prev_dist, vel, d_done, c_settle, c_precision, c_arrival, actions, c_command):
+    """swarmctl's settle, precision, arrival and command terms written plainly, one drone at a time."""
     out = np.zeros(dist.shape)
     for e in range(dist.shape[0]):
         for i in range(dist.shape[1]):
             speed = math.hypot(*vel[e, i])
             if dist[e, i] < d_done:
                 out[e, i] -= c_settle * speed + c_precision * dist[e, i]
+                out[e, i] -= c_command * (actions[e, i, 0] ** 2 + actions[e, i, 1] ** 2)
                 if not prev_dist[e, i] < d_done:
                     out[e, i] -= c_arrival * speed
     return out
@@ -215,16 +216,17 @@ def settle_reference(dist, prev_dist, vel, d_done, c_settle, c_precision, c_arri
 @given(
     arrays(np.float64, st.tuples(st.integers(1, 4), st.integers(1, 5)), elements=st.floats(0, 4)),
     st.floats(0.2, 3),
-    st.tuples(*[st.sampled_from([0.0, 0.5, 7.0]) for _ in range(3)]),
+    st.tuples(*[st.sampled_from([0.0, 0.5, 7.0]) for _ in range(4)]),
     st.data(),
 )
 def test_settle_reward_equals_the_plain_reference(dist, d_done, coefs, data):
     prev_dist = data.draw(arrays(np.float64, dist.shape, elements=st.floats(0, 4)))
     vel = data.draw(arrays(np.float64, dist.shape + (2,), elements=st.floats(-3, 3)))
-    c_settle, c_precision, c_arrival = coefs
+    actions = data.draw(arrays(np.float64, dist.shape + (2,), elements=st.floats(-1, 1)))
+    c_settle, c_precision, c_arrival, c_command = coefs
     got = settle_reward(dist, prev_dist, vel, d_done, c_settle=c_settle, c_precision=c_precision,
-                        c_arrival=c_arrival)
-    want = settle_reference(dist, prev_dist, vel, d_done, c_settle, c_precision, c_arrival)
+                        c_arrival=c_arrival, actions=actions, c_command=c_command)
+    want = settle_reference(dist, prev_dist, vel, d_done, c_settle, c_precision, c_arrival, actions, c_command)
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
 
 
@@ -237,3 +239,9 @@ def test_precision_pays_more_at_the_target_and_arrival_charges_only_the_entering
     entering = settle_reward(dist, np.array([[2.0, 0.9, 2.0]]), vel, 1.0, c_settle=0.0, c_precision=0.0,
                              c_arrival=3.0)[0]
     assert entering.tolist() == [-3.0, 0.0, 0.0]  # entered, was already inside, still outside
+
+
+def test_the_command_term_needs_the_actions():
+    z = np.zeros((1, 1))
+    with pytest.raises(ValueError, match="actions"):
+        settle_reward(z, z, np.zeros((1, 1, 2)), 1.0, c_settle=0.0, c_precision=0.0, c_arrival=0.0, c_command=1.0)
