@@ -4,8 +4,8 @@ Stage j > 1 starts from stage j-1's networks (actors, critics, targets; the trai
 also saves them at every stage end). Each stage first runs ``warmup_episodes`` episodes with exploration noise
 and no network updates, filling the (cleared) replay buffer with transitions whose rewards use the new
 threshold. A stage ends when the success rate over the last ``success_window`` episodes reaches
-``promote_success_rate`` (converged), or after ``max_episodes`` episodes (not converged). Warm-up episodes count
-towards both. ``--no-curriculum`` is one stage at the final threshold (the paper's ablation) with the whole
+``promote_success_rate`` (converged, but not before ``min_episodes``, default 0), or after ``max_episodes``
+episodes (not converged). Warm-up episodes count towards all three. ``--no-curriculum`` is one stage at the final threshold (the paper's ablation) with the whole
 curriculum's episode budget.
 """
 
@@ -30,6 +30,8 @@ class Stage:
     success_window: int
     promote_success_rate: float
     warmup_episodes: int
+    min_episodes: int = 0
+    """The stage may not converge before this many episodes (``StageSpec.min_episodes``)."""
 
 
 def plan_stages(mission: Mission, curriculum: bool = True, max_episodes: int | None = None,
@@ -55,6 +57,7 @@ def plan_stages(mission: Mission, curriculum: bool = True, max_episodes: int | N
                 success_window=s.success_window,
                 promote_success_rate=s.promote_success_rate,
                 warmup_episodes=warmup,
+                min_episodes=s.min_episodes,
             )
             for i, s in enumerate(specs)
         ]
@@ -69,6 +72,7 @@ def plan_stages(mission: Mission, curriculum: bool = True, max_episodes: int | N
                 success_window=last.success_window,
                 promote_success_rate=last.promote_success_rate,
                 warmup_episodes=warmup,
+                min_episodes=last.min_episodes,
             )
         ]
     return stages
@@ -140,7 +144,7 @@ class StageTracker:
             raise RuntimeError("episode recorded after the stage ended")
         self.episodes += 1
         self.window.append(bool(success))
-        if not self.criterion_met or self.episodes < self.next_check:
+        if not self.criterion_met or self.episodes < max(self.next_check, self.stage.min_episodes):
             return
         if check is not None:
             rate = float(check())

@@ -335,6 +335,10 @@ class StageSpec(Frozen):
     promote_success_rate: Real = Field(default=0.9, gt=0, le=1)
     """Promote when the success rate over the window reaches this. The last stage's is also the mission's bar for
     a GO from ``swarmctl eval`` (docs/training.md)."""
+    min_episodes: Count = Field(default=0, ge=0, le=MAX_EPISODES)
+    """Episodes the stage runs at least before it may end as converged (swarmctl's addition; 0, the paper: it
+    ends as soon as the promotion rule holds); at ``max_episodes`` it ends anyway. On the last stage, it keeps training
+    once the formation is reached, so that what only pays after arriving (settling) is learnt too."""
 
 
 class CurriculumSpec(Frozen):

@@ -203,3 +203,20 @@ def test_init_learner_state_starts_from_those_networks_and_fine_tune_options_app
     assert tr.schedule.sigma(0) == tr.schedule.sigma(500) == 0.07
     assert tr.learning_starts == tiny.training.batch_size  # never below one batch
     assert tr.policy_check is False and fresh.policy_check is True
+
+
+def test_a_stage_does_not_converge_before_its_min_episodes():
+    m = tiny_mission(curriculum={"stages": [{"threshold_m": 2.0}, {"threshold_m": 1.0, "min_episodes": 7}]})
+    assert [s.min_episodes for s in plan_stages(m)] == [0, 7]  # off by default: the paper's rule
+    assert plan_stages(m, curriculum=False)[0].min_episodes == 7
+    eager = StageTracker(Stage(0, 3.0, max_episodes=20, success_window=2, promote_success_rate=1.0,
+                               warmup_episodes=0))
+    patient = StageTracker(Stage(0, 3.0, max_episodes=20, success_window=2, promote_success_rate=1.0,
+                                 warmup_episodes=0, min_episodes=5))
+    for _ in range(4):
+        if not eager.done:
+            eager.record(True)
+        patient.record(True)
+    assert eager.converged_at == 2 and not patient.done
+    patient.record(True)
+    assert patient.converged_at == 5
