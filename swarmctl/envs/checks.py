@@ -106,8 +106,9 @@ def check_env(make_env: Callable[[], FormationEnv], num_steps: int = 300, seed: 
         ended = term | trunc
         _require(np.array_equal(info["ended"], ended), f"step {t}: info['ended'] != terminated | truncated")
         _shape("info['reward_terms']", info["reward_terms"], (num_envs, num_agents, len(env.term_names)))
-        _require(np.allclose(info["reward_terms"].sum(axis=-1), rew, rtol=0, atol=1e-9),
-                 f"step {t}: rewards differ from the sum of their terms")
+        _require(np.allclose(info["reward_terms"].sum(axis=-1) + info.get("settle_reward", 0.0), rew, rtol=0,
+                             atol=1e-9),
+                 f"step {t}: rewards differ from the sum of their terms (and info['settle_reward'])")
         success_ends = info["success"] & env.success_truncates  # a success that is a truncation, not terminal
         _require(np.array_equal(term, info["crashed"] | (info["success"] & ~success_ends) |
                                 (info["out_of_bounds"] & env.terminate_on_exit)),

@@ -290,8 +290,8 @@ class FormationEnv:
         total = r.total
         if self._settle_on:  # swarmctl's settle / precision / arrival terms inside d_done (off: the paper)
             radius = self._threshold_m if self._settle_radius_m is None else self._settle_radius_m
-            total = total + settle_reward(r.dist_m, self._prev_dist.T, vel, radius, actions=clipped,
-                                          **self._settle)
+            settle = settle_reward(r.dist_m, self._prev_dist.T, vel, radius, actions=clipped, **self._settle)
+            total = total + settle
         # No copy: the kernel only reads these, and _reset_envs copies before it writes (info shares them).
         self._prev_dist = r.dist_m.T
         self._prev_near = r.near.T
@@ -328,6 +328,8 @@ class FormationEnv:
             "reward_terms": r.terms,
             "ended": ended,
         }
+        if self._settle_on:  # the reward is the terms' sum plus these (E, A)
+            info["settle_reward"] = settle
         obs, self._joint = observe(pos, vel, self._targets_m, self.observation_mode, r.delta)
         if self.obs_noise_m > 0 or self.obs_noise_m_s > 0:
             obs, self._joint = self._noisy(obs, self._joint)

@@ -387,3 +387,10 @@ def test_contract_holds_when_a_success_truncates():
     m = mission(training={"max_steps_per_episode": 30, "success_truncates": True},
                 curriculum={"stages": [{"threshold_m": 6.0}]})
     check_env(lambda: FormationEnv(m, num_envs=8, starts="jitter", seed=3), num_steps=80)
+
+
+def test_contract_holds_with_the_settle_terms_on():
+    m = mission(training={"max_steps_per_episode": 30},
+                reward={"c_settle": 1.0, "c_precision": 2.0, "c_arrival": 1.0, "c_command": 3.0},
+                curriculum={"stages": [{"threshold_m": 6.0}]})
+    check_env(lambda: FormationEnv(m, num_envs=8, starts="jitter", seed=3), num_steps=40)
