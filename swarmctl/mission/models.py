@@ -110,6 +110,12 @@ ADDED_AT_DEFAULT: tuple[tuple[str, object], ...] = (
     ("formations", None),
     ("safety.on_drone_lost", "land"),
     ("safety.fall_zone_m", 2.0),
+    ("reward.c_precision", 0.0),
+    ("reward.c_arrival", 0.0),
+    ("reward.settle_radius_m", None),
+    ("reward.c_command", 0.0),
+    ("training.success_truncates", False),
+    ("curriculum.stages[].min_episodes", 0),
 )
 """Mission fields (dotted paths) added after fingerprints were first recorded, with their defaults;
 ``Mission.fingerprint`` leaves each out while it has its default, so the runs and policies of every earlier mission
@@ -326,6 +332,21 @@ class RewardSpec(Frozen):
     c_settle: Real = Field(default=0.0, ge=0, le=MAX_REWARD)
     """Settle term (swarmctl's addition; 0, the paper, turns it off): reward -c_settle * speed (m/s) per step
     while a drone is within the stage's d_done, so arriving slowly and staying put pays."""
+    c_precision: Real = Field(default=0.0, ge=0, le=MAX_REWARD)
+    """Precision term (swarmctl's addition; 0, the paper, turns it off): reward -c_precision * distance to the
+    target (metres) per step while a drone is within the stage's d_done, so the done bonus pays more at the
+    target than at the radius's edge and an overshoot inside the radius costs something."""
+    c_arrival: Real = Field(default=0.0, ge=0, le=MAX_REWARD)
+    """Arrival term (swarmctl's addition; 0, the paper, turns it off): reward -c_arrival * speed (m/s) on the
+    step a drone enters the stage's d_done, so arriving slowly pays."""
+    settle_radius_m: Real | None = Field(default=None, gt=0, le=MAX_COORD_M)
+    """Radius inside which the settle, precision, arrival and command terms apply, metres (swarmctl's addition);
+    None means the stage's d_done. A fixed radius (the last stage's) keeps the early, wide stages' terms
+    from outweighing the done bonus (with d_done 3 m, ``c_precision`` 10 costs up to 30 per step)."""
+    c_command: Real = Field(default=0.0, ge=0, le=MAX_REWARD)
+    """Command term (swarmctl's addition; 0, the paper, turns it off): reward -c_command * |a|^2 per step while
+    a drone is within the stage's d_done, ``a`` its normalized action (in [-1, 1] per axis; 1 is
+    ``dynamics.max_speed_m_s``), so commanding a stop inside the radius pays, not full-speed corrections."""
 
     @model_validator(mode="after")
     def _distances(self) -> RewardSpec:
@@ -346,6 +367,10 @@ class StageSpec(Frozen):
     promote_success_rate: Real = Field(default=0.9, gt=0, le=1)
     """Promote when the success rate over the window reaches this. The last stage's is also the mission's bar for
     a GO from ``swarmctl eval`` (docs/training.md)."""
+    min_episodes: Count = Field(default=0, ge=0, le=MAX_EPISODES)
+    """Episodes the stage runs at least before it may end as converged (swarmctl's addition; 0, the paper: it
+    ends as soon as the promotion rule holds); at ``max_episodes`` it ends anyway. On the last stage, it keeps training
+    once the formation is reached, so that what only pays after arriving (settling) is learnt too."""
 
 
 class CurriculumSpec(Frozen):
@@ -416,6 +441,11 @@ class TrainingSpec(Frozen):
     """A training episode succeeds (and ends) once every drone has been within the stage's threshold for this
     long without a break, seconds of vehicle time. 0 (the paper): at the first step they all are. A hold time
     teaches the policy to arrive and stay, not to fly through the formation."""
+    success_truncates: Flag = False
+    """A success ends a training episode as the time limit does, not as a terminal state: the learner
+    bootstraps through the formation's last state, so the formation is worth what holding it would earn
+    (swarmctl's addition; false, the paper: a success is terminal, worth nothing after it, so with a done bonus
+    per step inside the radius, completing the hold forfeits the bonuses that breaking it would keep)."""
     seed: Count = Field(default=0, ge=0, le=MAX_SEED)
     """Seed for networks, noise, starts and sampling."""
     num_envs: Count = Field(default=8, ge=1, le=MAX_ENVS)
@@ -634,10 +664,15 @@ class Mission(Frozen):
         payload = self.model_dump(mode="json")
         for path, default in ADDED_AT_DEFAULT:  # added later: at their default the fingerprint stays what it was
             *parents, key = path.split(".")
-            section = payload
-            for name in parents:
-                section = section.get(name) or {}
-            if key in section and section[key] == default:
-                del section[key]
+            sections: list[dict] = [payload]
+            for name in parents:  # "stages[]" is every element of the list "stages"
+                items = [sec.get(name.removesuffix("[]")) for sec in sections]
+                if name.endswith("[]"):
+                    sections = [el for item in items if isinstance(item, list) for el in item if isinstance(el, dict)]
+                else:
+                    sections = [item for item in items if isinstance(item, dict)]
+            for section in sections:
+                if key in section and section[key] == default:
+                    del section[key]
         blob = json.dumps(payload, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]

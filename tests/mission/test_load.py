@@ -148,3 +148,14 @@ def test_dump_and_load_round_trip(gamma: float, period: float, obs: str, dx: flo
     assert again == m
     np.testing.assert_array_equal(again.targets_m, m.targets_m)
     assert again.fingerprint() == m.fingerprint()
+
+
+def test_fields_added_later_leave_the_recorded_fingerprints_alone() -> None:
+    # The triangle's fingerprint as runs and checkpoints recorded it before the sequence, reform and settle fields
+    # existed: fields added at their default must not change it (Mission.fingerprint, ADDED_AT_DEFAULT).
+    m = load_mission(Path(__file__).resolve().parents[2] / "missions" / "triangle.yaml")
+    assert m.fingerprint() == "cb72bf698377620e"
+    # a field in a list element (curriculum.stages[].min_episodes) counts once it leaves its default
+    stages = [s.model_copy(update={"min_episodes": 5}) for s in m.curriculum.stages]
+    changed = m.model_copy(update={"curriculum": m.curriculum.model_copy(update={"stages": stages})})
+    assert changed.fingerprint() != m.fingerprint()
