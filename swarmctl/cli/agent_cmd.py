@@ -112,8 +112,8 @@ def agent_command(
                                          "serial:///dev/ttyAMA0:921600, udpin://0.0.0.0:14540, ...",
                                          show_default=False)],
     mqtt: MqttUrlOption = None,
-    policy: Annotated[str, typer.Option("--policy", help="The actor: a policy .npz (swarmctl export) or "
-                                        "greedy.")] = "greedy",
+    policy: Annotated[str, typer.Option("--policy", help="The actor: a policy .npz (swarmctl export), "
+                                        "greedy or orca.")] = "greedy",
     speedup: Annotated[float, typer.Option("--speedup", help="SITL only: vehicle time per wall time (SITL "
                                            "--speedup); 1 on real drones.")] = 1.0,
     hold_s: Annotated[float, typer.Option("--hold-s", help="Hold the formation this long (vehicle seconds).")] = 10.0,

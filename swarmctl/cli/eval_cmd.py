@@ -99,7 +99,7 @@ def eval_cmd(
     from swarmctl.pipeline.episode import eval_seed, eval_starts
     from swarmctl.pipeline.evaluate import EvalOptions, evaluate_live, evaluate_surrogate
     from swarmctl.pipeline.events import fan_out, publish_events
-    from swarmctl.pipeline.policy import resolve_policy
+    from swarmctl.pipeline.policy import BUILTIN, resolve_policy
     from swarmctl.pipeline.train import setup_torch
     from swarmctl.telemetry.sink import NullSink
 
@@ -117,7 +117,7 @@ def eval_cmd(
     if backend == "sitl" and compare is not None:
         raise MissionError("--compare runs on the surrogate only (it would fly every episode twice)",
                            hint=f"swarmctl eval {mission} --policy {spec} --compare {compare}")
-    if spec not in ("greedy", "zero") or compare not in (None, "greedy", "zero"):
+    if spec not in BUILTIN or (compare is not None and compare not in BUILTIN):
         setup_torch()
     pol = resolve_policy(spec, m)  # before any link opens: a bad policy never touches a vehicle
     other = resolve_policy(compare, m) if compare is not None else None

@@ -8,7 +8,7 @@ from typing import Annotated, Literal
 
 import typer
 
-POLICY_SPEC_HELP = "greedy, zero, a policy .npz, a .pt checkpoint, or a run directory (its final.pt)"
+POLICY_SPEC_HELP = "greedy, orca, zero, a policy .npz, a .pt checkpoint, or a run directory (its final.pt)"
 
 MissionFile = Annotated[Path, typer.Argument(help="Mission YAML file.", show_default=False)]
 

@@ -16,7 +16,8 @@ from swarmctl.errors import MissionError
 @reports_user_errors
 def sim(
     mission: MissionFile,
-    policy: Annotated[str, policy_option("greedy: P-control + APF repulsion; zero: hover.")] = "greedy",
+    policy: Annotated[str, policy_option("greedy: P-control + APF repulsion; orca: reciprocal velocity obstacles; "
+                                                   "zero: hover.")] = "greedy",
     plot: Annotated[Path | None, typer.Option(help="Write a trajectory plot here (PNG, SVG, PDF).")] = None,
     seed: SeedOption = None,
     starts: StartsOption = None,
@@ -36,7 +37,7 @@ def _run(mission_path: Path, policy: str, plot: Path | None, seed: int | None,
     from swarmctl.mission import load_mission
     from swarmctl.mission.models import MAX_COORD_M, MAX_SEED
     from swarmctl.pipeline.episode import eval_seed, eval_starts, run_episode
-    from swarmctl.pipeline.policy import resolve_policy
+    from swarmctl.pipeline.policy import BUILTIN, resolve_policy
 
     check_number("--seed", seed, ge=0, le=MAX_SEED)
     check_number("--threshold-m", threshold_m, gt=0, le=MAX_COORD_M)
@@ -44,7 +45,7 @@ def _run(mission_path: Path, policy: str, plot: Path | None, seed: int | None,
     if plot is not None and not plot.parent.exists():
         raise MissionError(f"cannot write the plot {str(plot)!r}: folder {str(plot.parent)!r} does not exist",
                            hint="create the folder or pick another --plot path")
-    if policy not in ("greedy", "zero"):
+    if policy not in BUILTIN:
         from swarmctl.pipeline.train import setup_torch
 
         setup_torch()

@@ -604,7 +604,7 @@ class Flight:
         self.result.deadlock = stalls.describe(0, period)
         self.log.event(self.t(), "deadlock", self.result.deadlock)
         check = self.eval_command or f"swarmctl eval MISSION --policy {self.policy.label}"
-        if self.policy.label == "greedy":
+        if self.policy.label in ("greedy", "orca"):
             todo = "move the mission's starts or targets so that no pair has to pass head-on"
         else:
             todo = (f"`{check} --compare greedy` compares the baseline (its swirl steers around a head-on pair) "

@@ -293,7 +293,7 @@ def evaluate_surrogate(
     With a telemetry ``sink``, the first episode's drone states are published while it runs
     (``swarmctl.telemetry.eval_publish``), and progress and result go out as events.
     """
-    context: dict[str, Any] = {"mission": mission.name, "policy": policy.kind if policy.kind in ("greedy", "zero")
+    context: dict[str, Any] = {"mission": mission.name, "policy": policy.kind if policy.kind in ("greedy", "orca", "zero")
                                else "maddpg", "starts": opts.starts, "seed": opts.seed,
                                "after_formation": opts.after_formation}
     if policy.checkpoint_path is not None:

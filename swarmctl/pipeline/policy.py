@@ -1,4 +1,5 @@
-"""One policy spec for every command: ``greedy``, ``zero``, a ``.npz``, a ``.pt`` checkpoint, or a run directory.
+"""One policy spec for every command: ``greedy``, ``orca``, ``zero``, a ``.npz``, a ``.pt`` checkpoint, or a run
+directory.
 
 ``resolve_policy(spec, mission)`` is the only place a policy is loaded. ``sim``, ``eval``, ``fly``,
 ``train --init`` and ``export`` all call it, so a spec means the same thing everywhere:
@@ -6,6 +7,7 @@
 | spec | what flies | needs torch |
 |---|---|---|
 | ``greedy`` | the classical baseline (``swarmctl.sim.greedy``) | no |
+| ``orca`` | the second classical baseline, reciprocal velocity obstacles (``swarmctl.sim.orca``) | no |
 | ``zero`` | zero velocity: every drone hovers | no |
 | ``FILE.npz`` | a torch-free ``NumpyPolicy`` (``swarmctl export``) | no |
 | ``FILE.pt`` | a checkpoint's online actors | yes |
@@ -34,9 +36,10 @@ if TYPE_CHECKING:
     from swarmctl.fly.runtime import LoadedPolicy
     from swarmctl.mission import Mission
 
-PolicyKind = Literal["greedy", "zero", "npz", "checkpoint"]
-BUILTIN = ("greedy", "zero")
-SPEC_HELP = "greedy, zero, a policy .npz, a .pt checkpoint, or a run directory"
+PolicyKind = Literal["greedy", "orca", "zero", "npz", "checkpoint"]
+BUILTIN = ("greedy", "orca", "zero")
+"""The built-in policies: no file, no torch."""
+SPEC_HELP = "greedy, orca, zero, a policy .npz, a .pt checkpoint, or a run directory"
 
 
 # What an exported policy records about its checkpoint (``NumpyPolicy.metadata``).
@@ -64,8 +67,8 @@ class ResolvedPolicy:
     """A policy spec, resolved against a mission.
 
     Attributes:
-        kind: ``greedy``, ``zero``, ``npz`` or ``checkpoint``.
-        label: what logs and tables call it (``greedy``, ``checkpoint runs/x/final.pt``, ...).
+        kind: ``greedy``, ``orca``, ``zero``, ``npz`` or ``checkpoint``.
+        label: what logs and tables call it (``greedy``, ``orca``, ``checkpoint runs/x/final.pt``, ...).
         controller: batched actions from observations and state (see ``Controller``).
         numpy_policy: the torch-free actors (``npz`` and ``checkpoint``), else None.
         checkpoint_path: the ``.pt`` behind a ``checkpoint`` spec, else None.
@@ -111,7 +114,7 @@ class ResolvedPolicy:
         """The checkpoint's full learner state (actors, critics, optimizers) for ``train --init``.
 
         Raises:
-            MissionError: the spec is not a checkpoint (greedy, zero or a ``.npz`` hold no critics).
+            MissionError: the spec is not a checkpoint (greedy, orca, zero or a ``.npz`` hold no critics).
             CheckpointError: the networks do not fit the mission.
         """
         if self.checkpoint_path is None:
@@ -148,6 +151,19 @@ def greedy_controller(mission: Mission) -> Controller:
 
     def act(obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
         return greedy_actions(pos_m, vel_m_s, targets, params)
+
+    return act
+
+
+def orca_controller(mission: Mission) -> Controller:
+    """The ORCA baseline (reciprocal velocity obstacles, ``swarmctl.sim.orca``) as a ``Controller``."""
+    from swarmctl.sim.orca import OrcaParams, orca_actions
+
+    params = OrcaParams.from_mission(mission)
+    targets = np.asarray(mission.targets_m, dtype=np.float64)
+
+    def act(obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
+        return orca_actions(pos_m, vel_m_s, targets, params)
 
     return act
 
@@ -283,6 +299,8 @@ def resolve_policy(spec: str | Path, mission: Mission) -> ResolvedPolicy:
     text = str(spec)
     if text == "greedy":
         return ResolvedPolicy("greedy", "greedy", greedy_controller(mission), mission)
+    if text == "orca":
+        return ResolvedPolicy("orca", "orca", orca_controller(mission), mission)
     if text == "zero":
         return ResolvedPolicy("zero", "zero", zero_controller, mission)
     kind, label, pol, checkpoint, notes = _load(_existing_path(spec), mission)
@@ -314,7 +332,7 @@ def export_policy(spec: str | Path, out: str | Path, mission: Mission | None = N
     With a ``mission``, the policy is checked against it first.
 
     Raises:
-        MissionError: a built-in policy (greedy, zero) has no actors to export; a missing path.
+        MissionError: a built-in policy (greedy, orca, zero) has no actors to export; a missing path.
         CheckpointError: a corrupt checkpoint, or one that does not fit ``mission``.
     """
     if str(spec) in BUILTIN:

@@ -110,7 +110,7 @@ class EvalSpec(_Frozen):
     """``run: eval``: evaluate one policy per trial, on the surrogate or on a swarm of its own."""
 
     policy: str = "greedy"
-    """greedy, zero, a policy .npz, a .pt checkpoint or a run directory (relative to the sweep file)."""
+    """greedy, orca, zero, a policy .npz, a .pt checkpoint or a run directory (relative to the sweep file)."""
     backend: Literal["surrogate", "sitl"] = "sitl"
     """sitl: each trial launches its own swarm (own instance base and ports) and stops it at the end."""
     episodes: Annotated[int, Strict(), Field(ge=1)] = 4
@@ -197,8 +197,10 @@ class Sweep:
 
     @property
     def policy_spec(self) -> str:
+        from swarmctl.pipeline.policy import BUILTIN
+
         pol = self.spec.eval.policy
-        return pol if pol in ("greedy", "zero") else str(self.resolve(pol))
+        return pol if pol in BUILTIN else str(self.resolve(pol))
 
     @property
     def binary(self) -> Path | None:
@@ -247,8 +249,10 @@ def load_sweep(path: str | Path) -> Sweep:
 
 def _policy_identity(path: Path, spec: SweepFile) -> str:
     """The policy spec, and the SHA-256 of its file (a run directory's ``final.pt``): part of each trial's id."""
+    from swarmctl.pipeline.policy import BUILTIN
+
     pol = spec.eval.policy
-    if pol in ("greedy", "zero"):
+    if pol in BUILTIN:
         return pol
     rel = Path(pol).expanduser()
     f = rel if rel.is_absolute() else path.parent / rel
