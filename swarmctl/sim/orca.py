@@ -27,7 +27,10 @@ Every function here is vectorized over all E·A agents. The incremental LP itera
 each iteration is one set of array operations over every agent of every env that still needs it.
 
 The preferred velocity is greedy's attraction: ``sat(-kp * (p_i - t_i))``, toward the target, capped at the
-max speed and slowing linearly inside ``max_speed / kp`` metres of it.
+max speed and slowing linearly inside ``max_speed / kp`` metres of it, turned ``swirl_deg`` clockwise (every
+drone keeps to its right, so a crowd circulates; without it jittered antipodal swaps stall in the centre more
+often). That turn, and building the half-planes at positions predicted ``lookahead_s`` ahead, are swarmctl's
+additions for a velocity loop that lags; ``swirl_deg=0, lookahead_s=0`` is the paper's ORCA.
 """
 
 from __future__ import annotations
@@ -57,7 +60,7 @@ class OrcaParams:
     """r, each drone's radius: a pair keeps ``2 r`` apart (see ``from_mission``), metres."""
     time_step_s: float
     """The control period: the horizon of the collision case (drones already closer than 2 r), seconds."""
-    time_horizon_s: float = 2.0
+    time_horizon_s: float = 1.0
     """tau: velocities are kept collision-free for this long against every neighbour, seconds."""
     neighbor_dist_m: float = math.inf
     """Only drones closer than this are neighbours (RVO2's neighborDist; default: every drone), metres."""
@@ -66,14 +69,17 @@ class OrcaParams:
     velocity loop lags and the command is delayed, which ORCA's model, velocities that change at once, omits)."""
     kp_per_s: float = 1.0
     """Preferred velocity: ``kp * distance`` toward the target, capped at max speed (greedy's attraction), 1/s."""
+    swirl_deg: float = 20.0
+    """The preferred velocity is turned this far clockwise, degrees: every drone keeps a little to its right, so
+    a crowd circulates instead of meeting face to face and stalling (ORCA's symmetric deadlock)."""
 
     @classmethod
     def from_mission(cls, mission: Mission, **overrides: float) -> OrcaParams:
         """ORCA for a mission.
 
-        The radius is ``r = radius_factor * safety.min_separation_m / 2`` with ``radius_factor = 1.3``
-        (override ``radius_m`` to change it): ORCA keeps ``2 r = 1.3 * min_separation_m`` between centres under
-        its own model (velocities change at once), and the 30 % margin absorbs the velocity loop's lag and
+        The radius is ``r = RADIUS_FACTOR * safety.min_separation_m / 2`` with ``RADIUS_FACTOR = 1.5``
+        (override ``radius_m`` to change it): ORCA keeps ``2 r = 1.5 * min_separation_m`` between centres under
+        its own model (velocities change at once), and the 50 % margin absorbs the velocity loop's lag and
         the command delay, which ORCA does not model. The LP's speed disc is ``min(dynamics.max_speed_m_s,
         safety.max_speed_m_s)``, where the flight's clamp would cut a command anyway.
         """
@@ -87,7 +93,7 @@ class OrcaParams:
         return cls(**values)
 
 
-RADIUS_FACTOR = 1.3
+RADIUS_FACTOR = 1.5
 """``OrcaParams.from_mission``: r = RADIUS_FACTOR * safety.min_separation_m / 2."""
 
 
@@ -98,6 +104,9 @@ def preferred_velocities(pos_m: np.ndarray, targets_m: np.ndarray, params: OrcaP
         pos_m: (E, A, 2); targets_m: (A, 2) or (E, A, 2). Returns (E, A, 2), m/s.
     """
     v = -params.kp_per_s * (np.asarray(pos_m, dtype=np.float64) - targets_m)
+    if params.swirl_deg:
+        c, s = math.cos(math.radians(params.swirl_deg)), math.sin(math.radians(params.swirl_deg))
+        v = np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], axis=-1)
     speed = np.linalg.norm(v, axis=-1, keepdims=True)
     return v * (params.max_speed_m_s / np.maximum(speed, params.max_speed_m_s))
 

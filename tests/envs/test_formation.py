@@ -18,7 +18,7 @@ from swarmctl.sim.observations import observe
 from swarmctl.sim.rewards import pairwise_distances
 
 ROOT = Path(__file__).resolve().parents[2]
-MISSIONS = sorted((ROOT / "missions").glob("*.yaml"))
+MISSIONS = sorted((ROOT / "missions").rglob("*.yaml"))  # missions/hard/ too
 TRIANGLE = load_mission(ROOT / "missions" / "triangle.yaml")
 
 
@@ -35,9 +35,11 @@ def mission(**overrides):
 
 def test_shipped_missions_exist():
     assert len(MISSIONS) >= 5
+    assert {"swap4", "swap6", "swap8", "swap12", "cross8", "shuffle12"} <= {
+        p.stem for p in MISSIONS if p.parent.name == "hard"}
 
 
-@pytest.mark.parametrize("path", MISSIONS, ids=[p.stem for p in MISSIONS])
+@pytest.mark.parametrize("path", MISSIONS, ids=[str(p.relative_to(ROOT / "missions")) for p in MISSIONS])
 def test_every_shipped_mission_loads_and_runs_ten_steps(path):
     m = load_mission(path)
     env = FormationEnv(m, num_envs=2)

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from swarmctl.errors import MissionError
 from swarmctl.mission import dump_mission, load_mission, mission_from_dict
 
-MISSIONS = sorted(Path(__file__).resolve().parents[2].joinpath("missions").glob("*.yaml"))
+MISSIONS = sorted(Path(__file__).resolve().parents[2].joinpath("missions").rglob("*.yaml"))  # missions/hard/ too
 
 BASE = {
     "name": "t",

@@ -249,7 +249,7 @@ def test_every_number_field_is_strict_and_bounded_on_both_sides() -> None:
 
 
 def test_every_shipped_and_test_mission_still_loads() -> None:
-    for p in [*sorted((ROOT / "missions").glob("*.yaml")), ROOT / "tests" / "learn" / "tiny_mission.yaml"]:
+    for p in [*sorted((ROOT / "missions").rglob("*.yaml")), ROOT / "tests" / "learn" / "tiny_mission.yaml"]:
         load_mission(p)
 
 

@@ -18,7 +18,7 @@ from swarmctl.pipeline.policy import resolve_policy
 from swarmctl.sim.orca import OrcaParams, orca_actions, orca_lines, preferred_velocities, solve_velocities
 
 OP = OrcaParams(max_speed_m_s=2.0, action_scale_m_s=2.0, radius_m=0.65, time_step_s=0.3, time_horizon_s=2.0,
-                lookahead_s=0.0)
+                lookahead_s=0.0, swirl_deg=0.0)
 
 
 @st.composite
@@ -39,7 +39,7 @@ def swarms(draw: st.DrawFn) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def test_vectorized_orca_equals_the_plain_rvo2_port(swarm, neighbor_dist, radius, tau):
     pos, vel, targets = swarm
     p = OrcaParams(max_speed_m_s=2.0, action_scale_m_s=2.0, radius_m=radius, time_step_s=0.3, time_horizon_s=tau,
-                   neighbor_dist_m=neighbor_dist, lookahead_s=0.0)
+                   neighbor_dist_m=neighbor_dist, lookahead_s=0.0, swirl_deg=0.0)
     point, direction, active = orca_lines(pos, vel, p)
     pref = preferred_velocities(pos, targets, p)
     got, feasible = solve_velocities(point, direction, active, pref, p.max_speed_m_s)
@@ -81,6 +81,12 @@ def test_the_half_plane_takes_half_the_velocity_change():
     assert math.isclose(abs(math.atan2(rel[1], rel[0])), leg_angle, abs_tol=1e-9)
 
 
+def test_the_swirl_turns_the_preferred_velocity_clockwise():
+    p = OrcaParams(max_speed_m_s=2.0, action_scale_m_s=2.0, radius_m=0.65, time_step_s=0.3, swirl_deg=90.0)
+    np.testing.assert_allclose(preferred_velocities(np.array([[[-5.0, 0.0]]]), np.zeros((1, 2)), p)[0, 0],
+                               [0.0, -2.0], atol=1e-12)  # east, turned to the south
+
+
 def test_alone_it_flies_greedys_preferred_velocity():
     a = orca_actions(np.array([[[3.0, 4.0]]]), np.zeros((1, 1, 2)), np.zeros((1, 2)), OP)
     np.testing.assert_allclose(a[0, 0], [-0.6, -0.8])  # saturated: unit speed toward the target
@@ -91,7 +97,7 @@ def test_alone_it_flies_greedys_preferred_velocity():
 def test_radius_comes_from_the_min_separation():
     m = load_mission("missions/triangle.yaml")
     p = OrcaParams.from_mission(m)
-    assert p.radius_m == pytest.approx(1.3 * m.safety.min_separation_m / 2)
+    assert p.radius_m == pytest.approx(1.5 * m.safety.min_separation_m / 2)
     assert p.time_step_s == m.control_period_s
     assert p.max_speed_m_s == min(m.dynamics.max_speed_m_s, m.safety.max_speed_m_s)
 
@@ -101,6 +107,9 @@ def test_radius_comes_from_the_min_separation():
 IDEAL = {"model": "lag", "time_constant_s": 0.005, "delay_s": 0.0, "max_accel_m_s2": 20.0, "max_speed_m_s": 0.5}
 """The surrogate as close to ORCA's model (velocities change at once) as it goes: no delay, a 5 ms lag, and at
 20 m/s^2 a full 1 m/s reversal takes 0.05 s of the 0.3 s step."""
+PAPER = {"lookahead_s": 0.0, "swirl_deg": 0.0, "time_horizon_s": 2.0}
+"""The paper's ORCA: half-planes at the current positions, the preferred velocity straight at the target (and a 2 s
+horizon: with the default 1 s, 12 drones pass 4 % inside 2 r on this velocity loop)."""
 
 
 def antipodal(n: int, radius_m: float, dynamics: dict | None = None) -> dict:
@@ -137,7 +146,7 @@ def fly(data: dict, num_envs: int, **overrides: float) -> tuple[np.ndarray, np.n
 def test_two_drones_head_on_swap_without_collision():
     data = {"name": "swap", "drones": [{"start_m": [-4.0, 0.0]}, {"start_m": [4.0, 0.0]}],
             "formation": {"targets_m": [[4.0, 0.0], [-4.0, 0.0]]}, "training": {"start_jitter_m": 0.2}}
-    ok, sep, two_r = fly({**data, "dynamics": IDEAL, "training": {"max_steps_per_episode": 200}}, 4, lookahead_s=0.0)
+    ok, sep, two_r = fly({**data, "dynamics": IDEAL, "training": {"max_steps_per_episode": 200}}, 4, **PAPER)
     assert ok.all()
     assert (sep >= 0.99 * two_r).all(), sep
     # with the default (lagging, delayed) velocity loop too, above the mission's min separation
@@ -146,12 +155,22 @@ def test_two_drones_head_on_swap_without_collision():
     assert ok.all() and (sep >= m.safety.min_separation_m).all(), sep
 
 
-@pytest.mark.parametrize("n", [8, pytest.param(12, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("n", [8, 12])
 def test_antipodal_circle_swaps_keeping_two_radii_apart(n):
-    ok, sep, two_r = fly(antipodal(n, 6.0, IDEAL), 4, lookahead_s=0.0)
+    ok, sep, two_r = fly(antipodal(n, 6.0, IDEAL), 4, **PAPER)
     assert ok.all()
     # 2 % below 2 r at most: the residual of the surrogate's 0.05 s velocity ramp
     assert (sep >= 0.98 * two_r).all(), sep
+
+
+@pytest.mark.parametrize("name", ["swap4", "cross8"])
+def test_with_its_defaults_it_flies_a_hard_mission_without_a_near_miss(name):
+    # the lagging, delayed default velocity loop, no safety monitor: ORCA's own avoidance
+    from swarmctl.pipeline.evaluate import EvalOptions, evaluate_surrogate
+
+    m = load_mission(f"missions/hard/{name}.yaml")
+    s = evaluate_surrogate(m, resolve_policy("orca", m), EvalOptions(episodes=16, seed=3, safety=False)).report.summary()
+    assert s["success_rate"] == 1.0 and s["collisions"] == 0 and s["near_misses"] == 0, s
 
 
 def test_orca_resolves_as_a_policy_spec():
