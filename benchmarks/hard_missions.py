@@ -1,0 +1,115 @@
+"""The hard missions: greedy, ORCA and any other policy on every ``missions/hard/`` mission, from the same starts.
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/hard_missions.py [--episodes 200] [--policy SPEC ...]
+        [--missions FILE ...] [--starts jitter] [--seed S] [--safety] [--table] [--out FILE.jsonl]
+
+For each mission (default: every ``missions/hard/*.yaml``) and each policy spec (default ``greedy`` and
+``orca``; ``--policy`` replaces them and is repeatable: ``--policy greedy --policy orca --policy runs/x``) it
+runs ``swarmctl.pipeline.evaluate.evaluate_surrogate`` -- the code behind ``swarmctl eval`` -- with the same
+starts for every policy (``--starts``, ``--seed``; default seed: the mission's ``training.seed + 1000``, as
+``eval``), and prints one JSON line:
+
+    {"benchmark": "hard_missions", "mission": "hard-swap8", "policy": "orca", "episodes": N, "safety": false,
+     "starts": "jitter", "seed": S, "success_rate": x, "collisions": n, "near_misses": n,
+     "near_miss_rate": x, "below_min_separation_rate": x, "min_separation_m": x, "time_to_formation_s": x,
+     "deadlocks": n | null, "wall_s": x}
+
+``near_misses`` / ``near_miss_rate`` are episodes whose closest pair passed below ``safety.min_separation_m``
+without colliding (``eval``'s near-miss); ``below_min_separation_rate`` counts collisions too.
+``min_separation_m`` is the closest pair over all episodes; ``time_to_formation_s`` the mean over the
+successful episodes (null when none succeeded). By default the raw policy flies (its own avoidance; no
+safety monitor); ``--safety`` puts the flight's monitor in the loop as ``fly`` does (slow: the shields'
+deadlocks run every such episode to its time limit). ``--table`` ends with a markdown table of the lines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+HARD = ROOT / "missions" / "hard"
+ORDER = ("swap4", "swap6", "swap8", "swap12", "cross8", "shuffle12")
+"""The table's order; any other file in missions/hard/ comes after them."""
+
+
+def measure(mission_path: Path, spec: str, episodes: int, starts: str, seed: int | None,
+            safety: bool) -> dict[str, Any]:
+    """One mission x policy: its JSON line."""
+    from swarmctl.mission import load_mission
+    from swarmctl.pipeline.episode import eval_seed
+    from swarmctl.pipeline.evaluate import EvalOptions, evaluate_surrogate
+    from swarmctl.pipeline.policy import resolve_policy
+
+    m = load_mission(mission_path)
+    opts = EvalOptions(episodes=episodes, starts=starts, seed=eval_seed(m) if seed is None else seed, safety=safety)
+    t0 = time.perf_counter()
+    s = evaluate_surrogate(m, resolve_policy(spec, m), opts).report.summary()
+    n = int(s["episodes"])
+    return {
+        "benchmark": "hard_missions", "mission": m.name, "file": str(mission_path), "policy": spec,
+        "episodes": n, "safety": safety, "starts": opts.starts, "seed": opts.seed,
+        "success_rate": s["success_rate"], "collisions": s["collisions"], "near_misses": s["near_misses"],
+        "near_miss_rate": s["near_misses"] / n, "below_min_separation_rate": (s["near_misses"] + s["collisions"]) / n,
+        "min_separation_m": s["min_separation_m"], "min_separation_limit_m": float(m.safety.min_separation_m),
+        "time_to_formation_s": s["time_to_formation_s"], "deadlocks": s["deadlocks"],
+        "wall_s": round(time.perf_counter() - t0, 2),
+    }
+
+
+def table(lines: list[dict[str, Any]]) -> str:
+    """The lines as the markdown table docs/results.md quotes."""
+    out = ["| mission | policy | success | collision episodes | near-miss episodes | below min separation (either) "
+           "| min separation | time to formation |",
+           "|---|---|---|---|---|---|---|---|"]
+    for x in lines:
+        t = "-" if x["time_to_formation_s"] is None else f"{x['time_to_formation_s']:.1f} s"
+        out.append(f"| {x['mission']} | {x['policy']} | {100 * x['success_rate']:.1f} % | "
+                   f"{100 * x['collisions'] / x['episodes']:.1f} % | {100 * x['near_miss_rate']:.1f} % | "
+                   f"{100 * x['below_min_separation_rate']:.1f} % | {x['min_separation_m']:.2f} m | {t} |")
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
+    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--policy", action="append", default=None,
+                    help="a policy spec (greedy, orca, zero, .npz, .pt, run directory); repeatable "
+                         "(default: greedy and orca)")
+    ap.add_argument("--missions", nargs="+", type=Path, default=None, help="default: missions/hard/*.yaml")
+    ap.add_argument("--starts", default="jitter", choices=("fixed", "jitter", "random"))
+    ap.add_argument("--seed", type=int, default=None, help="default: each mission's training.seed + 1000")
+    ap.add_argument("--safety", action="store_true", help="fly the flight's safety monitor in the loop")
+    ap.add_argument("--table", action="store_true", help="end with a markdown table")
+    ap.add_argument("--out", type=Path, default=None, help="also append the JSON lines to this file")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    policies = args.policy or ["greedy", "orca"]
+    if any(p not in ("greedy", "orca", "zero") for p in policies):
+        from swarmctl.pipeline.train import setup_torch
+
+        setup_torch()
+    missions = args.missions or sorted(HARD.glob("*.yaml"), key=lambda p: (
+        ORDER.index(p.stem) if p.stem in ORDER else len(ORDER), p.name))
+    lines = []
+    for path in missions:
+        for spec in policies:
+            x = measure(path, spec, args.episodes, args.starts, args.seed, args.safety)
+            lines.append(x)
+            text = json.dumps(x)
+            print(text, flush=True)
+            if args.out is not None:
+                with args.out.open("a") as f:
+                    f.write(text + "\n")
+    if args.table:
+        print(table(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
