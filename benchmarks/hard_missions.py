@@ -19,7 +19,9 @@ without colliding (``eval``'s near-miss); ``below_min_separation_rate`` counts c
 ``min_separation_m`` is the closest pair over all episodes; ``time_to_formation_s`` the mean over the
 successful episodes (null when none succeeded). By default the raw policy flies (its own avoidance; no
 safety monitor); ``--safety`` puts the flight's monitor in the loop as ``fly`` does (slow: the shields'
-deadlocks run every such episode to its time limit). ``--table`` ends with a markdown table of the lines.
+deadlocks run every such episode to its time limit; ``deadlocks`` counts them, null without the monitor).
+``--table`` ends with a markdown table of the lines; ``--table-from FILE`` prints the table of an earlier
+``--out FILE`` without running anything.
 """
 
 from __future__ import annotations
@@ -65,13 +67,14 @@ def measure(mission_path: Path, spec: str, episodes: int, starts: str, seed: int
 def table(lines: list[dict[str, Any]]) -> str:
     """The lines as the markdown table docs/results.md quotes."""
     out = ["| mission | policy | success | collision episodes | near-miss episodes | below min separation (either) "
-           "| min separation | time to formation |",
-           "|---|---|---|---|---|---|---|---|"]
+           "| min separation | time to formation | deadlock episodes |",
+           "|---|---|---|---|---|---|---|---|---|"]
     for x in lines:
         t = "-" if x["time_to_formation_s"] is None else f"{x['time_to_formation_s']:.1f} s"
         out.append(f"| {x['mission']} | {x['policy']} | {100 * x['success_rate']:.1f} % | "
                    f"{100 * x['collisions'] / x['episodes']:.1f} % | {100 * x['near_miss_rate']:.1f} % | "
-                   f"{100 * x['below_min_separation_rate']:.1f} % | {x['min_separation_m']:.2f} m | {t} |")
+                   f"{100 * x['below_min_separation_rate']:.1f} % | {x['min_separation_m']:.2f} m | {t} | "
+                   f"{'-' if x['deadlocks'] is None else x['deadlocks']} |")
     return "\n".join(out)
 
 
@@ -87,7 +90,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--safety", action="store_true", help="fly the flight's safety monitor in the loop")
     ap.add_argument("--table", action="store_true", help="end with a markdown table")
     ap.add_argument("--out", type=Path, default=None, help="also append the JSON lines to this file")
+    ap.add_argument("--table-from", type=Path, default=None,
+                    help="run nothing: print the markdown table of the JSON lines in this file (an earlier --out)")
     args = ap.parse_args(argv)
+    if args.table_from is not None:
+        print(table([json.loads(x) for x in args.table_from.read_text().splitlines() if x.strip()]))
+        return 0
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     policies = args.policy or ["greedy", "orca"]
     if any(p not in ("greedy", "orca", "zero") for p in policies):

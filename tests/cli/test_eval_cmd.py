@@ -158,3 +158,15 @@ def test_no_safety_and_compare_are_refused_on_a_live_swarm(tmp_path):
                                   "--run-dir", str(tmp_path / "none"), *extra])
         assert res.exit_code == 2, res.output
         assert "surrogate only" in _flat(res.output) and "Traceback" not in res.output
+
+
+def test_eval_compares_orca_with_greedy_from_the_same_starts(tmp_path):
+    out = tmp_path / "m.json"
+    swap4 = Path(__file__).resolve().parents[2] / "missions" / "hard" / "swap4.yaml"
+    result = runner.invoke(app, ["eval", str(swap4), "--policy", "orca",
+                                 "--compare", "greedy", "--episodes", "3", "--no-safety", "--json", str(out),
+                                 "--plot", str(tmp_path / "p.png")], env={"COLUMNS": "200"})
+    assert result.exit_code in (0, 1), result.output  # 1: a NO-GO verdict for orca
+    assert "orca" in result.output and "greedy" in result.output and "verdict for greedy" in result.output
+    d = json.loads(out.read_text())
+    assert d["policy"] == "orca" and d["compare"]["policy"] == "greedy" and d["compare"]["seed"] == d["seed"]

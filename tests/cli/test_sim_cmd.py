@@ -26,6 +26,12 @@ def test_greedy_on_the_triangle_succeeds_and_plots(tmp_path):
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_orca_swaps_the_hard_four_drone_mission():
+    result = runner.invoke(app, ["sim", str(ROOT / "missions" / "hard" / "swap4.yaml"), "--policy", "orca"])
+    assert result.exit_code == 0, result.output
+    assert "hard-swap4: orca, 4 drones" in result.output and "success" in result.output
+
+
 def test_zero_policy_hits_the_time_limit():
     result = runner.invoke(app, ["sim", TRIANGLE, "--policy", "zero", "--starts", "random", "--seed", "3"])
     assert result.exit_code == 0, result.output

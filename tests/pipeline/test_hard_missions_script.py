@@ -33,6 +33,16 @@ def test_one_line_per_mission_and_policy_from_the_same_starts():
     assert len(table) == 4 and table[1].startswith("| hard-swap4 | orca |")
 
 
+def test_table_from_an_earlier_out_file(tmp_path):
+    jsonl = tmp_path / "lines.jsonl"
+    run("--episodes", "2", "--missions", "missions/hard/swap4.yaml", "--policy", "zero", "--out", str(jsonl))
+    x = json.loads(jsonl.read_text())
+    assert x["success_rate"] == 0.0 and x["time_to_formation_s"] is None  # zero hovers at the starts
+    rows = [r for r in run("--table-from", str(jsonl)) if r.startswith("| hard-")]
+    assert rows == ["| hard-swap4 | zero | 0.0 % | 0.0 % | 0.0 % | 0.0 % | "
+                    f"{x['min_separation_m']:.2f} m | - | - |"]
+
+
 def test_default_runs_every_hard_mission_in_order():
     out = run("--episodes", "1", "--policy", "zero")
     names = [json.loads(x)["mission"] for x in out]

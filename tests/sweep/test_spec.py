@@ -158,3 +158,12 @@ def test_a_changed_budget_base_mission_or_policy_gives_new_trial_ids(tmp_path):
     first = _policy_identity(tmp_path / "s.yaml", spec)
     (run / "final.pt").write_bytes(b"two")
     assert _policy_identity(tmp_path / "s.yaml", spec) != first and first.startswith("run sha256:")
+
+
+@pytest.mark.parametrize("builtin", ["greedy", "orca", "zero"])
+def test_an_eval_sweep_takes_the_built_in_policies_by_name(tmp_path, builtin):
+    from swarmctl.sweep.spec import _policy_identity
+
+    sweep = load_sweep(write_sweep(tmp_path, run="eval", eval={"policy": builtin, "backend": "surrogate"}))
+    assert sweep.policy_spec == builtin  # a name, not a path beside the sweep file
+    assert _policy_identity(sweep.path, sweep.spec) == builtin
