@@ -40,6 +40,12 @@ ORDER = ("swap4", "swap6", "swap8", "swap12", "cross8", "shuffle12")
 """The table's order; any other file in missions/hard/ comes after them."""
 
 
+def _shown(path: Path) -> str:
+    """A mission path as the lines record it: relative to the repository when it is inside it."""
+    p = path.resolve()
+    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(path)
+
+
 def measure(mission_path: Path, spec: str, episodes: int, starts: str, seed: int | None,
             safety: bool) -> dict[str, Any]:
     """One mission x policy: its JSON line."""
@@ -54,7 +60,7 @@ def measure(mission_path: Path, spec: str, episodes: int, starts: str, seed: int
     s = evaluate_surrogate(m, resolve_policy(spec, m), opts).report.summary()
     n = int(s["episodes"])
     return {
-        "benchmark": "hard_missions", "mission": m.name, "file": str(mission_path), "policy": spec,
+        "benchmark": "hard_missions", "mission": m.name, "file": _shown(mission_path), "policy": spec,
         "episodes": n, "safety": safety, "starts": opts.starts, "seed": opts.seed,
         "success_rate": s["success_rate"], "collisions": s["collisions"], "near_misses": s["near_misses"],
         "near_miss_rate": s["near_misses"] / n, "below_min_separation_rate": (s["near_misses"] + s["collisions"]) / n,
