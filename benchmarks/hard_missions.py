@@ -79,7 +79,7 @@ def table(lines: list[dict[str, Any]]) -> str:
         t = "-" if x["time_to_formation_s"] is None else f"{x['time_to_formation_s']:.1f} s"
         out.append(f"| {x['mission']} | {x['policy']} | {100 * x['success_rate']:.1f} % | "
                    f"{100 * x['collisions'] / x['episodes']:.1f} % | {100 * x['near_miss_rate']:.1f} % | "
-                   f"{100 * x['below_min_separation_rate']:.1f} % | {x['min_separation_m']:.2f} m | {t} | "
+                   f"{100 * x['below_min_separation_rate']:.1f} % | {x['min_separation_m']:.3f} m | {t} | "
                    f"{'-' if x['deadlocks'] is None else x['deadlocks']} |")
     return "\n".join(out)
 

@@ -40,7 +40,7 @@ def test_table_from_an_earlier_out_file(tmp_path):
     assert x["success_rate"] == 0.0 and x["time_to_formation_s"] is None  # zero hovers at the starts
     rows = [r for r in run("--table-from", str(jsonl)) if r.startswith("| hard-")]
     assert rows == ["| hard-swap4 | zero | 0.0 % | 0.0 % | 0.0 % | 0.0 % | "
-                    f"{x['min_separation_m']:.2f} m | - | - |"]
+                    f"{x['min_separation_m']:.3f} m | - | - |"]
 
 
 def test_default_runs_every_hard_mission_in_order():
