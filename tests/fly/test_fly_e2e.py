@@ -101,6 +101,21 @@ def test_triangle_forms_with_the_exported_policy_and_lands(fleet, mission_path, 
     assert out.stat().st_size > 10_000
 
 
+def test_orca_flies_the_triangle_and_lands(fleet, mission_path, tmp_path):
+    # the ORCA baseline as a built-in spec: the same preflight, monitor and log as any policy
+    log = tmp_path / "flight.jsonl"
+    proc = subprocess.run(fly_argv(mission_path, fleet.run_dir, log, "--policy", "orca", "--hold-s", "2"),
+                          capture_output=True, text=True, timeout=120, cwd=REPO, env=ENV)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = last_json(proc.stdout)
+    assert summary["outcome"] == "formed" and summary["landed_per_drone"] == [True, True, True]
+    assert "drones flying orca" in proc.stdout
+    rec = read_flightlog(log)
+    assert rec.min_separation_m.min() >= rec.header["min_separation_m"]
+    dist = np.linalg.norm(rec.pos_m - rec.targets_m[None], axis=-1)
+    assert (dist.max(axis=1) < rec.header["threshold_m"]).any()
+
+
 def test_policy_blowing_up_mid_flight_lands_all_prints_summary_exit_4(fleet, mission_path, tmp_path):
     # Finite weights, so the file loads and the preflight passes; once a drone flies faster than ~1.1 m/s its
     # actions overflow to NaN. The safety monitor lands on the first NaN; nothing of it is sent.
