@@ -79,7 +79,7 @@ def test_the_agent_imports_no_torch():
         "from swarmctl.mission import load_mission\n"
         "from swarmctl.pipeline.policy import resolve_policy\n"
         f"m = load_mission({str(REPO / 'missions' / 'triangle.yaml')!r})\n"
-        "resolve_policy('greedy', m)\n"
+        "resolve_policy('greedy', m), resolve_policy('orca', m).act(m.starts_m[None], 0 * m.starts_m[None])\n"
         "paper = m.model_copy(update={'observation_last_command': False})  # the fixture policy's layout\n"
         f"resolve_policy({str(REPO / 'tests' / 'fly' / 'data' / 'triangle_policy.npz')!r}, paper)\n"
         "assert 'torch' not in sys.modules, sorted(k for k in sys.modules if k.startswith('torch'))[:5]\n"
