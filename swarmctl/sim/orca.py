@@ -2,8 +2,8 @@
 
 Written from J. van den Berg, S. J. Guy, M. Lin and D. Manocha, "Reciprocal n-Body Collision Avoidance"
 (ISRR 2011), and following the reference implementation RVO2 (``Agent::computeNewVelocity`` and its
-``linearProgram1/2/3``) step for step; ``tests/sim/test_orca.py`` holds a plain per-agent port of RVO2 that
-this module must equal.
+``linearProgram1/2/3``) step for step; ``tests/swarmctl_testing/rvo2_reference.py`` is a plain per-agent port
+of RVO2 that this module must equal (``tests/sim/test_orca.py``).
 
 For drone i and each neighbour j (every other drone closer than ``neighbor_dist_m``, nearest first), with the
 relative position ``p = p_j - p_i``, the relative velocity ``v = v_i - v_j``, the combined radius ``R = 2 r``
@@ -18,7 +18,7 @@ and the time horizon ``tau``:
   instead of tau: the velocity that resolves the overlap within one step.
 
 The new velocity is the point of the intersection of all half-planes and the max-speed disc closest to the
-preferred velocity (a 2-D linear program, solved incrementally in random-free RVO2 order). When no velocity
+preferred velocity (a 2-D linear program, solved incrementally in RVO2's order: nearest neighbour first). When no velocity
 satisfies every half-plane, the 3-D linear program picks the velocity that minimises the largest violation
 (RVO2's ``linearProgram3``).
 
@@ -28,8 +28,8 @@ each iteration is one set of array operations over every agent of every env that
 
 The preferred velocity is greedy's attraction: ``sat(-kp * (p_i - t_i))``, toward the target, capped at the
 max speed and slowing linearly inside ``max_speed / kp`` metres of it, turned ``swirl_deg`` clockwise (every
-drone keeps to its right, so a crowd circulates; without it jittered antipodal swaps stall in the centre more
-often). That turn, and building the half-planes at positions predicted ``lookahead_s`` ahead, are swarmctl's
+drone keeps to its right, so a crowd circulates; in the sweep docs/surrogate.md describes it raised the
+success rate of the jittered antipodal swaps). That turn, and building the half-planes at positions predicted ``lookahead_s`` ahead, are swarmctl's
 additions for a velocity loop that lags; ``swirl_deg=0, lookahead_s=0`` is the paper's ORCA.
 """
 
