@@ -15,7 +15,14 @@ from collections.abc import Callable
 import numpy as np
 
 from swarmctl.envs.formation import FormationEnv
-from swarmctl.sim.observations import actor_obs, drone_features, joint_obs, with_last_command
+from swarmctl.sim.observations import (
+    actor_obs,
+    drone_features,
+    joint_obs,
+    neighbour_index,
+    neighbour_joint,
+    with_last_command,
+)
 
 INFO_KEYS = ("success", "crashed", "out_of_bounds", "min_separation_m", "dist_m", "pos_m", "vel_m_s",
              "reward_terms", "ended", "final_obs", "final_joint_obs")
@@ -42,8 +49,11 @@ def _check_obs_matches_world(env: FormationEnv, obs: np.ndarray, where: str, las
     of the step, zeros for envs that (re)started."""
     pos, vel = env.world.pos_m, env.world.vel_m_s
     feats = drone_features(pos, vel, env.targets_m)
-    want = actor_obs(feats, env.observation_mode, pos, vel)
-    want_joint = joint_obs(feats)
+    want = actor_obs(feats, env.observation_mode, pos, vel, neighbours=env.neighbours)
+    if env.observation_mode == "neighbours":
+        want_joint = neighbour_joint(want, neighbour_index(pos, env.neighbours))
+    else:
+        want_joint = joint_obs(feats)
     if env.last_command:
         want, want_joint = with_last_command(want, want_joint, last_cmd, env.observation_mode)
     noise = max(env.obs_noise_m, env.obs_noise_m_s)
@@ -127,8 +137,12 @@ def check_env(make_env: Callable[[], FormationEnv], num_steps: int = 300, seed: 
         _check_obs_matches_world(env, obs, f"step {t}", sent)
         if env.last_command:  # an ended episode's last observation carries the step's commands, not zeros
             want_cmd = np.clip(actions[t], -1.0, 1.0).reshape(num_envs, -1)
-            _require(np.array_equal(info["final_joint_obs"][:, -2 * num_agents:], want_cmd),
-                     f"step {t}: final_joint_obs lacks the step's commands")
+            if env.observation_mode == "neighbours":  # the own command follows the slots in every actor's row
+                start = 4 + 5 * env.neighbours
+                got = info["final_obs"][..., start:start + 2].reshape(num_envs, -1)
+            else:
+                got = info["final_joint_obs"][:, -2 * num_agents:]
+            _require(np.array_equal(got, want_cmd), f"step {t}: final_joint_obs lacks the step's commands")
         steps_now = env.episode_steps
         _require(np.array_equal(steps_now[ended], np.zeros(int(ended.sum()))),
                  f"step {t}: ended envs must restart at step 0, got {steps_now[ended].tolist()}")

@@ -25,7 +25,14 @@ from swarmctl.envs.surrogate import SurrogateWorld
 from swarmctl.envs.world import ResumableWorld, World
 from swarmctl.errors import MissionError
 from swarmctl.sim.dynamics import DynamicsParams
-from swarmctl.sim.observations import joint_obs_dim, obs_dim, observe, with_last_command
+from swarmctl.sim.observations import (
+    joint_neighbour_index,
+    joint_obs_dim,
+    neighbour_joint,
+    obs_dim,
+    observe,
+    with_last_command,
+)
 from swarmctl.sim.rewards import (
     TERM_NAMES,
     RewardKernel,
@@ -173,8 +180,10 @@ class FormationEnv:
         self.control_period_s = float(mission.control_period_s)
         self.observation_mode = mission.observation
         self.last_command = bool(mission.observation_last_command)
-        self.obs_dim = obs_dim(self.observation_mode, self.num_agents, self.last_command)
-        self.joint_obs_dim = joint_obs_dim(self.num_agents, self.last_command)
+        self.neighbours = int(mission.observation_neighbours)
+        self.obs_dim = obs_dim(self.observation_mode, self.num_agents, self.last_command, self.neighbours)
+        self.joint_obs_dim = joint_obs_dim(self.num_agents, self.last_command, self.observation_mode,
+                                           self.neighbours)
         self.action_dim = 2
         self.term_names = TERM_NAMES
         self.terminate_on_exit = bool(mission.arena.terminate_on_exit)
@@ -314,7 +323,7 @@ class FormationEnv:
             "reward_terms": r.terms,
             "ended": ended,
         }
-        obs, self._joint = observe(pos, vel, self._targets_m, self.observation_mode, r.delta)
+        obs, self._joint = observe(pos, vel, self._targets_m, self.observation_mode, r.delta, self.neighbours)
         if self.obs_noise_m > 0 or self.obs_noise_m_s > 0:
             obs, self._joint = self._noisy(obs, self._joint)
         if applied is not None:
@@ -331,7 +340,8 @@ class FormationEnv:
             else:  # only the ended envs' rows change
                 idx = np.flatnonzero(ended)
                 pos, vel = world.pos_m, world.vel_m_s  # re-read: a World may return new arrays after reset
-                new_obs, new_joint = observe(pos[idx], vel[idx], self.targets_m[idx], self.observation_mode)
+                new_obs, new_joint = observe(pos[idx], vel[idx], self.targets_m[idx], self.observation_mode,
+                                              neighbours=self.neighbours)
                 if self.obs_noise_m > 0 or self.obs_noise_m_s > 0:
                     new_obs, new_joint = self._noisy(new_obs, new_joint)
                 if applied is not None:  # a new episode starts with no command sent
@@ -350,7 +360,7 @@ class FormationEnv:
         return obs, total, terminated, truncated, info
 
     def joint_obs(self) -> np.ndarray:
-        """The current joint observation (the critic's x), (E, 4A)."""
+        """The current joint observation (the critic's x), (E, joint_obs_dim)."""
         if self._joint is None:
             raise RuntimeError("FormationEnv.joint_obs() called before reset()")
         return self._joint
@@ -428,7 +438,8 @@ class FormationEnv:
 
     # -- internals -----------------------------------------------------------------------------------------
     def _observe(self) -> np.ndarray:
-        obs, self._joint = observe(self.world.pos_m, self.world.vel_m_s, self.targets_m, self.observation_mode)
+        obs, self._joint = observe(self.world.pos_m, self.world.vel_m_s, self.targets_m, self.observation_mode,
+                                   neighbours=self.neighbours)
         if self.obs_noise_m > 0 or self.obs_noise_m_s > 0:
             obs, self._joint = self._noisy(obs, self._joint)
         if self.last_command:
@@ -440,6 +451,10 @@ class FormationEnv:
         e, a = obs.shape[0], self.num_agents
         scale = np.array([self.obs_noise_m, self.obs_noise_m, self.obs_noise_m_s, self.obs_noise_m_s])
         noise = self._noise_rng.standard_normal((e, a, 4)) * scale  # (E, A, [dx, dy, vx, vy])
+        if self.observation_mode == "neighbours":  # own features noisy; the critic vector is rebuilt from them
+            obs = obs.copy()
+            obs[..., :4] += noise
+            return obs, neighbour_joint(obs, joint_neighbour_index(joint, a, self.neighbours))
         joint = joint + noise.reshape(e, 4 * a)
         if self.observation_mode == "joint":
             return np.broadcast_to(joint[:, None, :], obs.shape).copy(), joint

@@ -94,6 +94,30 @@ class MADDPGConfig:
         )
 
 
+def mission_networks(mission: Mission, cfg: MADDPGConfig, seed: int) -> tuple[AgentNetwork, AgentNetwork] | None:
+    """The networks ``training.network`` asks for: None for ``mlp`` (``MADDPG``'s default stacked MLPs), else
+    the shared deep-sets actor and pooled critic (``swarmctl.learn.deepsets``), initialised from ``seed``."""
+    t = mission.training
+    if t.network == "mlp":
+        return None
+    from swarmctl.learn.deepsets import SharedDeepSetsActor, SharedPooledCritic
+
+    gen = torch.Generator().manual_seed(seed)
+    k, last = mission.observation_neighbours, mission.observation_last_command
+    actor = SharedDeepSetsActor(k, last, t.phi_hidden, cfg.actor_hidden, gen)
+    critic = SharedPooledCritic(k, last, t.phi_hidden, cfg.critic_hidden, gen)
+    return actor, critic
+
+
+def learner_for_mission(mission: Mission, obs_dim: int, joint_obs_dim: int, seed: int = 0) -> MADDPG:
+    """The learner a mission trains: its ``training`` numbers and the networks ``training.network`` names."""
+    cfg = MADDPGConfig.from_mission(mission, obs_dim, joint_obs_dim)
+    nets = mission_networks(mission, cfg, seed)
+    if nets is None:
+        return MADDPG(cfg, seed=seed)
+    return MADDPG(cfg, seed=seed, actor=nets[0], critic=nets[1])
+
+
 def _fused_adam_available() -> bool:
     """Whether this torch has the CPU fused Adam kernel (torch >= 2.4) and it agrees with the plain formula."""
     fn = getattr(torch, "_fused_adam_", None)
@@ -384,14 +408,27 @@ class MADDPG:
 
     def _bind_autograd(self) -> None:
         """The autograd actor step's constant masks, and the parameter lists ``backward`` is restricted to."""
-        a, j, k = self.cfg.num_agents, self.cfg.joint_obs_dim, self.cfg.act_dim
-        # Critic i's input with agent i's own action swapped for mu_i, as ``keep * [x, a] + mu_i @ place_i``:
-        # out of place, so autograd sees mu_i's columns and nothing of the buffer's a_i.
-        self._own_action_place = torch.zeros(a, k, j + a * k, dtype=torch.float32)
-        for i in range(a):
-            self._own_action_place[i, :, j + i * k : j + (i + 1) * k] = torch.eye(k)
-        self._keep_others = 1.0 - self._own_action_place.sum(dim=1, keepdim=True)  # (A, 1, J + A*k)
+        self._masks: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
+        self._own_action_place, self._keep_others = self._own_action_masks(self.cfg.num_agents,
+                                                                           self.cfg.joint_obs_dim)
         self._actor_param_list = list(self.actor_net.parameters())
+
+    def _own_action_masks(self, a: int, j: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(place (A, k, J + A k), keep (A, 1, J + A k))`` for A agents and a critic vector of J values.
+
+        Critic i's input with agent i's own action swapped for mu_i, as ``keep * [x, a] + mu_i @ place_i``:
+        out of place, so autograd sees mu_i's columns and nothing of the buffer's a_i. Made once per (A, J), so
+        networks that fit any A (``swarmctl.learn.deepsets``) can learn from batches of any drone count.
+        """
+        got = self._masks.get((a, j))
+        if got is None:
+            k = self.cfg.act_dim
+            place = torch.zeros(a, k, j + a * k, dtype=torch.float32)
+            for i in range(a):
+                place[i, :, j + i * k : j + (i + 1) * k] = torch.eye(k)
+            got = (place, 1.0 - place.sum(dim=1, keepdim=True))
+            self._masks[(a, j)] = got
+        return got
 
     # ---------------------------------------------------------------- acting
     def act(self, obs: np.ndarray) -> np.ndarray:
@@ -446,6 +483,9 @@ class MADDPG:
             raise ValueError(
                 f"batch of {b} transitions, the learner was built for batch_size={self.cfg.batch_size}"
             )
+        if batch.layout.num_agents != self.cfg.num_agents and self.fast_path:
+            raise ValueError(f"batch of {batch.layout.num_agents} drones, the stacked networks are for "
+                             f"{self.cfg.num_agents}")
         y = self.target_values(batch)
         if self.fast_path:
             losses = self._update_fast(batch, y, with_losses)
@@ -498,7 +538,8 @@ class MADDPG:
         Each backward is of the *sum* of the per-agent losses (each agent's networks see only their own loss),
         and the losses returned are their mean, as on the hand-written path.
         """
-        a = self.cfg.num_agents
+        a = batch.layout.num_agents
+        place, keep = self._own_action_masks(a, batch.layout.joint_obs_dim)
         actor_opt, critic_opt = self.actor_opt, self.critic_opt
         assert isinstance(actor_opt, ModuleAdam) and isinstance(critic_opt, ModuleAdam)  # autograd path: __init__
         # Critic step.
@@ -510,7 +551,7 @@ class MADDPG:
 
         # Actor step through the updated critics: agent i's own action from its actor, the others' from the buffer.
         z = self.actor_net(batch.obs)  # (A, B, 2), before the tanh
-        pi_input = torch.baddbmm(batch.critic_input * self._keep_others, torch.tanh(z), self._own_action_place)
+        pi_input = torch.baddbmm(batch.critic_input * keep, torch.tanh(z), place)
         actor_loss = self.critic_net(pi_input).mean(dim=(1, 2)).sum().neg()
         if self.cfg.actor_preact_l2:
             actor_loss = actor_loss + self.cfg.actor_preact_l2 * z.square().mean(dim=(1, 2)).sum()

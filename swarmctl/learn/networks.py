@@ -229,8 +229,12 @@ class AgentNetwork(Protocol):
 
     In practice an ``nn.Module`` (the learner deep-copies it for the target network). Its ``parameters()``
     are all it trains, soft-updates and checkpoints (module buffers such as BatchNorm statistics are not), and
-    agent i's output must depend on agent i's input rows only: the learner minimises the sum of the per-agent
-    losses, which is each agent's own loss only if no parameter is shared between agents.
+    agent i's output must depend on agent i's input rows only. The learner minimises the sum of the per-agent
+    losses. With no parameter shared between agents (``StackedMLPNet``) that is each agent's own loss for its
+    own weights; with weights shared by every agent (``swarmctl.learn.deepsets``) its gradient is the sum of the
+    agents' gradients, which is the right gradient for the shared weights (each agent's actor loss still
+    reaches the actor only through that agent's own action: the others' come from the buffer).
+    A network whose shapes do not depend on A may be given batches of any drone count (the autograd path).
 
     - Actor: ``obs (A, B, obs_dim) -> z (A, B, act_dim)``, the action *before* the tanh. The learner applies
       the tanh (actions in [-1, 1]) itself, because its regulariser penalises ``z``.

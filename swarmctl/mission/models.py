@@ -77,6 +77,7 @@ MAX_TRANSITIONS = 10_000_000
 MAX_WIDTH = 4_096
 """Width of a hidden layer."""
 MAX_LAYERS = 16
+MAX_NEIGHBOURS = 32
 """Hidden layers per network."""
 MAX_SEED = 2**32 - 1
 """Seeds are 0..2^32-1 (numpy's SeedSequence refuses negative ones)."""
@@ -102,7 +103,8 @@ Delay = Annotated[float, Strict(), Ge(0), Le(MAX_DELAY_S)]
 """A command delay, seconds (a randomize range's end)."""
 Width = Annotated[int, Strict(), Ge(1), Le(MAX_WIDTH)]
 """A hidden layer's width."""
-ObservationMode = Literal["joint", "local", "relative"]
+ObservationMode = Literal["joint", "local", "relative", "neighbours"]
+NetworkKind = Literal["mlp", "deepsets"]
 StartMode = Literal["fixed", "jitter", "random"]
 
 
@@ -382,6 +384,15 @@ class TrainingSpec(Frozen):
     """Actor hidden layer widths (the paper: [obs, 64, 32, 16, 2])."""
     critic_hidden: list[Width] = Field(default_factory=lambda: [64, 32, 32], min_length=1, max_length=MAX_LAYERS)
     """Critic hidden layer widths (the paper: [joint obs + joint action, 64, 32, 32, 1])."""
+    network: NetworkKind = "mlp"
+    """``mlp``: one MLP per drone (the paper; actors ``[obs, *actor_hidden, 2]``, critics ``[joint obs + joint
+    action, *critic_hidden, 1]``), tied to the drone count. ``deepsets``: one actor shared by every drone and one
+    shared critic, both pooling over the neighbour slots (``phi_hidden``, then ``actor_hidden`` / ``critic_hidden``
+    on [own, pooled]); their size does not depend on the drone count, so the policy flies any N. Needs
+    ``observation: neighbours``."""
+    phi_hidden: list[Width] = Field(default_factory=lambda: [64, 64], min_length=1, max_length=MAX_LAYERS)
+    """``deepsets`` only: the per-neighbour encoder's layer widths (ReLU after each); its last width is pooled
+    by a masked mean and a masked max."""
     noise: NoiseSpec = Field(default_factory=NoiseSpec)
     """Exploration noise."""
     max_steps_per_episode: Count = Field(default=100, ge=1, le=MAX_STEPS)
@@ -473,7 +484,12 @@ class Mission(Frozen):
     observation: ObservationMode = "joint"
     """What each actor sees: ``joint`` (all drones' [dx, dy, vx, vy], the paper), ``local`` (own 4-D only;
     such a drone cannot see the others, so it cannot learn avoidance), or ``relative`` (own 4-D plus the
-    other drones' relative positions and velocities)."""
+    other drones' relative positions and velocities), or ``neighbours`` (own 4-D plus the
+    ``observation_neighbours`` nearest drones' relative positions and velocities, nearest first, with a valid
+    flag per slot: a size that does not depend on the drone count; swarmctl's addition)."""
+    observation_neighbours: Count = Field(default=6, ge=1, le=MAX_NEIGHBOURS)
+    """Neighbour slots K of the ``neighbours`` observation (unused by the other modes). With fewer than K other
+    drones the empty slots are zeros with a valid flag of 0."""
     observation_last_command: Flag = False
     """swarmctl's addition (false: the paper's observation): each actor also sees the last velocity command sent
     to the drones it observes (normalized as actions), the command still in flight behind the autopilot's delay,
@@ -515,6 +531,9 @@ class Mission(Frozen):
             if s.min() <= self.reward.s2_m:
                 i, j = map(int, np.unravel_index(np.argmin(s), s.shape))
                 raise ValueError(f"drones[{i}] and drones[{j}] start {s.min():.3f} m apart, inside reward.s2_m")
+        if self.training.network == "deepsets" and self.observation != "neighbours":
+            raise ValueError(f"training.network 'deepsets' needs observation: neighbours, the mission has "
+                             f"{self.observation!r}")
         return self
 
     @property

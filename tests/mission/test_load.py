@@ -101,7 +101,7 @@ def test_three_bad_fields_are_all_listed_with_paths(tmp_path: Path) -> None:
         ({"formation": {"shape": "grid"}}, "needs spacing_m"),
         ({"reward": {"s1_m": 0.4, "s2_m": 0.5}}, "need s2_m < s1_m"),
         ({"arena": {"x_min_m": 5, "x_max_m": -5}}, "need x_min_m < x_max_m"),
-        ({"observation": "global"}, "observation: Input should be 'joint', 'local' or 'relative'"),
+        ({"observation": "global"}, "observation: Input should be 'joint', 'local', 'relative' or 'neighbours'"),
         ({"drones": [{"start_m": [0, 0]}, {"start_m": [0, 0.1]}, {"start_m": [0, 3]}]}, r"drones\[0\] and drones\[1\] start 0\.100 m apart"),
     ],
 )
