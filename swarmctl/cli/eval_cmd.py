@@ -210,6 +210,13 @@ def export_cmd(
     base = spec if spec.is_dir() else spec.parent
     dst = out if out is not None else base / "policy.npz"
     path, pol = export_policy(spec, dst, load_mission(mission) if mission is not None else None)
+    if pol.metadata.get("network") == "deepsets":
+        typer.echo(
+            f"wrote {path}: one shared actor for any drone count (trained on {pol.num_drones}), "
+            f"'{pol.observation_mode}' observations ({pol.obs_dim}), phi {pol.metadata.get('actor_phi_sizes')}, "
+            f"rho {pol.metadata.get('actor_sizes')}, action scale {pol.max_speed_m_s:g} m/s"
+        )
+        return
     typer.echo(
         f"wrote {path}: {pol.num_drones} actors, '{pol.observation_mode}' observations ({pol.obs_dim}), "
         f"layers {pol.metadata.get('actor_sizes')}, action scale {pol.max_speed_m_s:g} m/s"

@@ -34,6 +34,8 @@ POLICY_FORMAT = "swarmctl-numpy-policy"
 POLICY_VERSION = 1
 ACT_DIM = 2
 """Actions per drone: a horizontal velocity (east, north), normalized to [-1, 1]."""
+NETWORKS = ("mlp", "deepsets")
+"""``mlp``: one MLP per drone, tied to the drone count; ``deepsets``: one shared actor for any drone count."""
 REEXPORT_HINT = "re-export it from its checkpoint: swarmctl export --checkpoint runs/NAME/final.pt --out policy.npz"
 
 
@@ -68,7 +70,12 @@ def check_policy_metadata(meta: object, source: str) -> None:
     if not isinstance(last, bool):
         raise CheckpointError(f"policy {source}: metadata 'observation_last_command' is {last!r}, not true or "
                               "false", hint=REEXPORT_HINT)
-    want = obs_dim(mode, int(a), last)
+    k = meta.get("observation_neighbours", 0)
+    if mode == "neighbours" and (not _is_int(k) or not 1 <= int(k) <= 32):
+        raise CheckpointError(f"policy {source}: metadata 'observation_neighbours' is {k!r}, not a neighbour "
+                              "count from 1 to 32", hint=REEXPORT_HINT)
+    k = int(k) if mode == "neighbours" else 0
+    want = obs_dim(mode, int(a), last, k)
     if int(d) != want:
         with_cmd = " with the last commands" if last else ""
         raise CheckpointError(
@@ -81,9 +88,17 @@ def check_policy_metadata(meta: object, source: str) -> None:
     if "act_dim" in meta and meta["act_dim"] != ACT_DIM:
         raise CheckpointError(f"policy {source}: metadata 'act_dim' is {meta['act_dim']!r}, swarmctl flies "
                               f"{ACT_DIM} actions per drone", hint=REEXPORT_HINT)
-    if "joint_obs_dim" in meta and meta["joint_obs_dim"] != joint_obs_dim(int(a), last):
+    joint = joint_obs_dim(int(a), last, mode, k)
+    if "joint_obs_dim" in meta and meta["joint_obs_dim"] != joint:
         raise CheckpointError(f"policy {source}: metadata 'joint_obs_dim' is {meta['joint_obs_dim']!r}, "
-                              f"{a} drones give {joint_obs_dim(int(a), last)}", hint=REEXPORT_HINT)
+                              f"{a} drones give {joint}", hint=REEXPORT_HINT)
+    network = meta.get("network", "mlp")
+    if network not in NETWORKS:
+        raise CheckpointError(f"policy {source}: metadata 'network' is {network!r}, not one of "
+                              f"{', '.join(NETWORKS)}", hint=REEXPORT_HINT)
+    if network == "deepsets" and mode != "neighbours":
+        raise CheckpointError(f"policy {source}: a 'deepsets' network reads 'neighbours' observations, the "
+                              f"metadata says {mode!r}", hint=REEXPORT_HINT)
 
 
 def check_policy_arrays(layers: list[tuple[np.ndarray, np.ndarray]], meta: dict[str, Any], source: str) -> None:
@@ -196,6 +211,8 @@ class NumpyPolicy:
                         f"(format {meta.get('format')!r}, version {meta.get('version')!r})",
                         hint=hint,
                     )
+                if meta.get("network") == "deepsets":
+                    return DeepSetsPolicy._from_npz(z, meta, str(path))
                 n = meta.get("num_layers")
                 if not _is_int(n) or int(n) < 1:
                     raise CheckpointError(f"policy {path}: metadata 'num_layers' is {n!r}, not a positive integer",
@@ -270,14 +287,19 @@ class NumpyPolicy:
 
     def check_mission(self, mission: Mission) -> None:
         """``CheckpointError`` (exit 2) if this policy cannot fly ``mission`` (drone count, observation layout)."""
-        from swarmctl.sim.observations import obs_dim
-
         if mission.n_drones != self.num_drones:
             raise CheckpointError(
                 f"policy was trained for {self.num_drones} drones, mission {mission.name!r} has {mission.n_drones}",
                 hint="use a policy exported from a checkpoint trained on this mission",
             )
-        want = obs_dim(mission.observation, mission.n_drones, mission.observation_last_command)
+        self._check_layout(mission)
+
+    def _check_layout(self, mission: Mission) -> None:
+        """``CheckpointError`` unless ``mission`` gives this policy's observation layout (mode, commands, size)."""
+        from swarmctl.sim.observations import obs_dim
+
+        want = obs_dim(mission.observation, mission.n_drones, mission.observation_last_command,
+                       mission.observation_neighbours)
         if (mission.observation != self.observation_mode or mission.observation_last_command != self.last_command
                 or want != self.obs_dim):
             def layout(mode: str, last: bool) -> str:
@@ -289,3 +311,138 @@ class NumpyPolicy:
                 f"{layout(mission.observation, mission.observation_last_command)} of size {want}",
                 hint="set the mission's `observation:` and `observation_last_command:` to the policy's, or retrain",
             )
+
+
+def _check_chain(layers: list[tuple[np.ndarray, np.ndarray]], first: int, last: int, name: str,
+                 source: str) -> list[int]:
+    """``CheckpointError`` unless ``layers`` (``w (in, out)``, ``b (out,)``) run from ``first`` to ``last``
+    values with floating, finite weights; returns the widths."""
+    if not layers:
+        raise CheckpointError(f"policy {source} has no '{name}' layers", hint=REEXPORT_HINT)
+    sizes = [first]
+    for i, (w, b) in enumerate(layers):
+        for key, arr, ndim in ((f"{name}_w{i}", w, 2), (f"{name}_b{i}", b, 1)):
+            if not isinstance(arr, np.ndarray) or arr.dtype.kind != "f" or arr.ndim != ndim:
+                what = (type(arr).__name__ if not isinstance(arr, np.ndarray)
+                        else f"dtype {arr.dtype} and shape {arr.shape}")
+                want = "(in, out)" if ndim == 2 else "(out,)"
+                raise CheckpointError(f"policy {source}: '{key}' has {what}, expected floating weights of shape "
+                                      f"{want} (one set shared by every drone)", hint=REEXPORT_HINT)
+            if not np.isfinite(arr).all():
+                raise CheckpointError(f"policy {source}: '{key}' holds non-finite values; such a policy would fly "
+                                      "NaN or infinite commands",
+                                      hint="the training diverged or the file was damaged; retrain")
+        if w.shape[0] != sizes[-1] or b.shape[0] != w.shape[1]:
+            raise CheckpointError(f"policy {source}: '{name}_w{i}' {w.shape} / '{name}_b{i}' {b.shape} do not "
+                                  f"continue the chain from {sizes[-1]} values", hint=REEXPORT_HINT)
+        sizes.append(int(w.shape[1]))
+    if last and sizes[-1] != last:
+        raise CheckpointError(f"policy {source}: the '{name}' layers give {sizes[-1]} outputs, not {last}",
+                              hint=REEXPORT_HINT)
+    return sizes
+
+
+class DeepSetsPolicy(NumpyPolicy):
+    """The shared deep-sets actor (``swarmctl.learn.deepsets``) in numpy: one set of weights for every drone.
+
+    The ``.npz`` holds ``phi_w{l}`` ``(in, out)``, ``phi_b{l}`` ``(out,)`` (the slot encoder, ReLU after every
+    layer) and ``rho_w{l}``, ``rho_b{l}`` (the head, ReLU between layers, tanh out), with metadata
+    ``network: deepsets``, ``num_phi_layers``, ``num_rho_layers`` and the ``neighbours`` layout
+    (``observation_neighbours``). ``num_drones`` records what it was trained on; it flies any drone count.
+
+    Shapes:
+        act(obs (E, A, obs_dim)) -> (E, A, 2) in [-1, 1], any A.
+    """
+
+    def __init__(self, phi: list[tuple[np.ndarray, np.ndarray]], rho: list[tuple[np.ndarray, np.ndarray]],
+                 metadata: dict[str, Any], source: str = "policy") -> None:
+        """Check the layers whole and keep them (``CheckpointError`` if they or the metadata do not fit)."""
+        from swarmctl.sim.observations import neighbour_columns
+
+        check_policy_metadata(metadata, source)
+        if metadata.get("network") != "deepsets":
+            raise CheckpointError(f"policy {source}: metadata 'network' is {metadata.get('network')!r}, a shared "
+                                  "actor's is 'deepsets'", hint=REEXPORT_HINT)
+        k = int(metadata["observation_neighbours"])
+        last = bool(metadata.get("observation_last_command", False))
+        own, slots = neighbour_columns(k, last)
+        phi_sizes = _check_chain(phi, int(slots.shape[1]) - 1, 0, "phi", source)
+        _check_chain(rho, int(own.shape[0]) + 2 * phi_sizes[-1], ACT_DIM, "rho", source)
+        self.layers = []
+        self.phi = [(np.ascontiguousarray(w, np.float32), np.ascontiguousarray(b, np.float32)) for w, b in phi]
+        self.rho = [(np.ascontiguousarray(w, np.float32), np.ascontiguousarray(b, np.float32)) for w, b in rho]
+        self._own, self._slots, self._valid = own, slots[:, :-1], slots[:, -1]
+        self.metadata = dict(metadata)
+        self.observation_mode = metadata["observation_mode"]
+        self.num_drones = int(metadata["num_drones"])
+        self.obs_dim = int(metadata["obs_dim"])
+        self.last_command = last
+        self.neighbours = k
+        self.max_speed_m_s = float(metadata["max_speed_m_s"])
+
+    @classmethod
+    def _from_npz(cls, z: Any, meta: dict[str, Any], source: str) -> DeepSetsPolicy:
+        counts = []
+        for key in ("num_phi_layers", "num_rho_layers"):
+            n = meta.get(key)
+            if not _is_int(n) or int(n) < 1:
+                raise CheckpointError(f"policy {source}: metadata '{key}' is {n!r}, not a positive integer",
+                                      hint=REEXPORT_HINT)
+            counts.append(int(n))
+        names = {"metadata", *(f"{part}_{k}{i}" for part, n in zip(("phi", "rho"), counts, strict=True)
+                               for i in range(n) for k in "wb")}
+        missing, extra = sorted(names - set(z.files)), sorted(set(z.files) - names)
+        if missing or extra:
+            raise CheckpointError(f"policy {source}: " + ("lacks " + ", ".join(missing) if missing else "")
+                                  + ("; " if missing and extra else "")
+                                  + ("has arrays it does not name: " + ", ".join(extra) if extra else ""),
+                                  hint=REEXPORT_HINT)
+        phi = [(z[f"phi_w{i}"], z[f"phi_b{i}"]) for i in range(counts[0])]
+        rho = [(z[f"rho_w{i}"], z[f"rho_b{i}"]) for i in range(counts[1])]
+        return cls(phi, rho, meta, source)
+
+    def save(self, path: str | Path) -> Path:
+        """Write the ``.npz`` (see the class docstring)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = {**self.metadata, "format": POLICY_FORMAT, "version": POLICY_VERSION, "network": "deepsets",
+                "num_phi_layers": len(self.phi), "num_rho_layers": len(self.rho)}
+        meta.pop("num_layers", None)
+        arrays: dict[str, np.ndarray] = {"metadata": np.array(json.dumps(meta, sort_keys=True))}
+        for part, layers in (("phi", self.phi), ("rho", self.rho)):
+            for i, (w, b) in enumerate(layers):
+                arrays[f"{part}_w{i}"] = w
+                arrays[f"{part}_b{i}"] = b
+        with open(path, "wb") as f:
+            np.savez(f, **arrays)  # type: ignore[arg-type]
+        return path
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic actions for every drone, any number of them (see ``NumpyPolicy.act``).
+
+        Shapes:
+            obs: (E, A, obs_dim) or (A, obs_dim). Returns the same leading shape with 2 actions.
+        """
+        x = np.asarray(obs, dtype=np.float32)
+        if x.ndim not in (2, 3) or x.shape[-1] != self.obs_dim:
+            raise ValueError(f"obs shape {x.shape} does not fit (E, A, {self.obs_dim}) or (A, {self.obs_dim})")
+        k = self.neighbours
+        with np.errstate(over="ignore", invalid="ignore"):
+            h = x[..., self._slots.reshape(-1)].reshape(*x.shape[:-1], k, self._slots.shape[1])
+            for w, b in self.phi:
+                h = np.maximum(h @ w + b, 0.0)
+            valid = x[..., self._valid][..., None]  # (..., K, 1)
+            h = h * valid
+            mean = h.sum(axis=-2) / np.maximum(valid.sum(axis=-2), 1.0)
+            g = np.concatenate([x[..., self._own], mean, h.max(axis=-2)], axis=-1)
+            last = len(self.rho) - 1
+            for i, (w, b) in enumerate(self.rho):
+                g = g @ w + b
+                if i < last:
+                    np.maximum(g, 0.0, out=g)
+            return np.tanh(g)
+
+    def check_mission(self, mission: Mission) -> None:
+        """``CheckpointError`` (exit 2) unless ``mission`` gives this policy's observation layout; any drone
+        count flies."""
+        self._check_layout(mission)

@@ -50,14 +50,20 @@ def layout_of(mission: Mission) -> dict[str, Any]:
 
     a = mission.n_drones
     last = mission.observation_last_command
-    return {
-        "observation_mode": mission.observation,
+    mode, k = mission.observation, mission.observation_neighbours
+    lay: dict[str, Any] = {
+        "observation_mode": mode,
         "observation_last_command": last,
         "num_drones": a,
-        "obs_dim": obs_dim(mission.observation, a, last),
-        "joint_obs_dim": joint_obs_dim(a, last),
+        "obs_dim": obs_dim(mode, a, last, k),
+        "joint_obs_dim": joint_obs_dim(a, last, mode, k),
         "act_dim": 2,
     }
+    if mode == "neighbours":
+        lay["observation_neighbours"] = k
+    if mission.training.network != "mlp":
+        lay["network"] = mission.training.network
+    return lay
 
 
 def build_checkpoint(
@@ -72,8 +78,14 @@ def build_checkpoint(
     finished: bool,
     trainer_state: dict | None = None,
     provenance: dict[str, str] | None = None,
+    phi_sizes: dict[str, tuple[int, ...]] | None = None,
 ) -> dict[str, Any]:
-    """Assemble the checkpoint dict (see the module docstring)."""
+    """Assemble the checkpoint dict (see the module docstring).
+
+    For a ``deepsets`` network ``actor_sizes``/``critic_sizes`` are the heads' (rho's) widths and ``phi_sizes``
+    gives the slot encoders' as ``{"actor": ..., "critic": ...}`` (recorded as ``actor_phi_sizes`` and
+    ``critic_phi_sizes``).
+    """
     ckpt: dict[str, Any] = {
         "format": FORMAT,
         "version": VERSION,
@@ -90,6 +102,9 @@ def build_checkpoint(
         "finished": bool(finished),
         "learner": learner_state,
     }
+    if phi_sizes is not None:
+        ckpt["actor_phi_sizes"] = list(phi_sizes["actor"])
+        ckpt["critic_phi_sizes"] = list(phi_sizes["critic"])
     if trainer_state is not None:
         ckpt["trainer"] = trainer_state
     if provenance:
@@ -232,13 +247,19 @@ def check_checkpoint(ckpt: dict[str, Any], path: str | Path = "checkpoint") -> N
         raise CheckpointError(f"checkpoint {path}: 'observation_last_command' is {last!r}, not true or false",
                               hint=_BAD_WEIGHTS_HINT)
     with_cmd = " with the last commands" if last else ""
-    if d != obs_dim(mode, a, last):
+    k = _positive_int(ckpt, "observation_neighbours", path) if mode == "neighbours" else 0
+    if d != obs_dim(mode, a, last, k):
         raise CheckpointError(f"checkpoint {path}: 'obs_dim' is {d}, but '{mode}' observations{with_cmd} of {a} "
-                              f"drones have size {obs_dim(mode, a, last)}", hint=_BAD_WEIGHTS_HINT)
-    joint = ckpt.get("joint_obs_dim", joint_obs_dim(a, last))
-    if joint != joint_obs_dim(a, last):
+                              f"drones have size {obs_dim(mode, a, last, k)}", hint=_BAD_WEIGHTS_HINT)
+    want_joint = joint_obs_dim(a, last, mode, k)
+    joint = ckpt.get("joint_obs_dim", want_joint)
+    if joint != want_joint:
         raise CheckpointError(f"checkpoint {path}: 'joint_obs_dim' is {joint!r}, {a} drones give "
-                              f"{joint_obs_dim(a, last)}", hint=_BAD_WEIGHTS_HINT)
+                              f"{want_joint}", hint=_BAD_WEIGHTS_HINT)
+    network = ckpt.get("network", "mlp")
+    if network not in ("mlp", "deepsets") or (network == "deepsets" and mode != "neighbours"):
+        raise CheckpointError(f"checkpoint {path}: 'network' is {network!r} with '{mode}' observations; swarmctl "
+                              "knows 'mlp', and 'deepsets' on 'neighbours' observations", hint=_BAD_WEIGHTS_HINT)
     act = ckpt.get("act_dim", 2)
     if act != 2:
         raise CheckpointError(f"checkpoint {path}: 'act_dim' is {act!r}, swarmctl flies 2 actions per drone",
@@ -247,14 +268,17 @@ def check_checkpoint(ckpt: dict[str, Any], path: str | Path = "checkpoint") -> N
     if isinstance(speed, bool) or not isinstance(speed, int | float) or not math.isfinite(speed) or speed <= 0:
         raise CheckpointError(f"checkpoint {path}: 'max_speed_m_s' is {speed!r}, not a positive finite number",
                               hint=_BAD_WEIGHTS_HINT)
-    actor = _chain(ckpt, "actor_sizes", d, 2, path)
     learner = ckpt["learner"]
     if not isinstance(learner, dict):
         raise CheckpointError(f"checkpoint {path}: 'learner' is a {type(learner).__name__}, not the learner's "
                               "state", hint=_BAD_WEIGHTS_HINT)
-    n_actor = actor_spec(a, d, actor[1:-1], 2).num_params
-    shapes: dict[str, int | None] = {"actor_params": n_actor, "actor_target": n_actor}
-    if "critic_sizes" in ckpt:
+    if network == "deepsets":
+        shapes = _deepsets_shapes(ckpt, k, last, path)
+    else:
+        actor = _chain(ckpt, "actor_sizes", d, 2, path)
+        n_actor = actor_spec(a, d, actor[1:-1], 2).num_params
+        shapes = {"actor_params": n_actor, "actor_target": n_actor}
+    if "critic_sizes" in ckpt and network == "mlp":
         critic = _chain(ckpt, "critic_sizes", joint + 2 * a, 1, path)
         n_critic = critic_spec(a, joint, critic[1:-1], 2).num_params
         shapes |= {"critic_params": n_critic, "critic_target": n_critic}
@@ -277,6 +301,39 @@ def check_checkpoint(ckpt: dict[str, Any], path: str | Path = "checkpoint") -> N
                 _check_tensor(t, key, None, path)
 
 
+def deepsets_networks(ckpt: dict[str, Any]) -> tuple[Any, Any]:
+    """The (actor, critic) ``swarmctl.learn.deepsets`` modules a ``deepsets`` checkpoint's sizes describe (zero
+    weights; load ``learner`` into them)."""
+    from swarmctl.learn.deepsets import SharedDeepSetsActor, SharedPooledCritic
+
+    k, last = int(ckpt["observation_neighbours"]), bool(ckpt.get("observation_last_command", False))
+    actor = SharedDeepSetsActor(k, last, ckpt["actor_phi_sizes"][1:], ckpt["actor_sizes"][1:-1])
+    critic = SharedPooledCritic(k, last, ckpt["critic_phi_sizes"][1:], ckpt["critic_sizes"][1:-1])
+    return actor, critic
+
+
+def _deepsets_shapes(ckpt: dict[str, Any], k: int, last: bool, path: Path) -> dict[str, int | None]:
+    """The learner tensors' lengths a ``deepsets`` checkpoint's recorded widths give (``CheckpointError`` if the
+    widths do not chain)."""
+    from swarmctl.learn.deepsets import ACT_DIM
+    from swarmctl.learn.networks import num_parameters
+    from swarmctl.sim.observations import neighbour_columns
+
+    own, slots = neighbour_columns(k, last)
+    own_dim, slot_dim = int(own.shape[0]), int(slots.shape[1]) - 1
+    for key in ("actor_phi_sizes", "critic_phi_sizes", "critic_sizes"):
+        if key not in ckpt:
+            raise CheckpointError(f"checkpoint {path} lacks '{key}' (a deepsets network records it)",
+                                  hint=_BAD_WEIGHTS_HINT)
+    aphi = _chain(ckpt, "actor_phi_sizes", slot_dim, ckpt["actor_phi_sizes"][-1], path)
+    cphi = _chain(ckpt, "critic_phi_sizes", slot_dim + ACT_DIM, ckpt["critic_phi_sizes"][-1], path)
+    _chain(ckpt, "actor_sizes", own_dim + 2 * aphi[-1], ACT_DIM, path)
+    _chain(ckpt, "critic_sizes", own_dim + ACT_DIM + 2 * cphi[-1], 1, path)
+    actor, critic = deepsets_networks(ckpt)
+    na, nc = num_parameters(actor), num_parameters(critic)
+    return {"actor_params": na, "actor_target": na, "critic_params": nc, "critic_target": nc}
+
+
 def check_compatible(ckpt: dict[str, Any], mission: Mission, path: str | Path = "checkpoint") -> list[str]:
     """Raise ``CheckpointError`` if the checkpoint cannot drive ``mission``; return notes on softer differences.
 
@@ -284,7 +341,8 @@ def check_compatible(ckpt: dict[str, Any], mission: Mission, path: str | Path = 
     rewards, ... changed) or action scale.
     """
     want = layout_of(mission)
-    if ckpt["num_drones"] != want["num_drones"]:
+    shared = ckpt.get("network", "mlp") == "deepsets"  # one shared actor: it flies any drone count
+    if ckpt["num_drones"] != want["num_drones"] and not shared:
         raise CheckpointError(
             f"checkpoint {path} was trained for {ckpt['num_drones']} drones, mission {mission.name!r} has "
             f"{want['num_drones']}",

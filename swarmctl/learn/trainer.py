@@ -49,7 +49,7 @@ from swarmctl.envs.formation import FormationEnv
 from swarmctl.envs.world import World
 from swarmctl.learn.buffer import ReplayBuffer
 from swarmctl.learn.curriculum import Stage, StageOutcome, StageTracker, plan_stages
-from swarmctl.learn.maddpg import MADDPG, ExplorationNoise, MADDPGConfig, NoiseSchedule, noisy_actions
+from swarmctl.learn.maddpg import ExplorationNoise, NoiseSchedule, learner_for_mission, noisy_actions
 
 if TYPE_CHECKING:
     from swarmctl.mission import Mission
@@ -201,8 +201,8 @@ class Trainer:
         )
         self.num_envs = self.env.num_envs
         a = mission.n_drones
-        self.cfg = MADDPGConfig.from_mission(mission, self.env.obs_dim, self.env.joint_obs_dim)
-        self.learner = MADDPG(self.cfg, seed=self.seed)
+        self.learner = learner_for_mission(mission, self.env.obs_dim, self.env.joint_obs_dim, seed=self.seed)
+        self.cfg = self.learner.cfg
         if init_learner_state is not None:
             self.learner.load_state_dict(init_learner_state)
         self.policy_check = policy_check

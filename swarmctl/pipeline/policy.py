@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from swarmctl.errors import CheckpointError, MissionError
-from swarmctl.fly.policy import NumpyPolicy
+from swarmctl.fly.policy import DeepSetsPolicy, NumpyPolicy
 from swarmctl.learn.evaluate import Controller
 
 if TYPE_CHECKING:
@@ -45,6 +45,8 @@ METADATA_KEYS = (
     "mission_fingerprint",
     "observation_mode",
     "observation_last_command",
+    "observation_neighbours",
+    "network",
     "num_drones",
     "obs_dim",
     "joint_obs_dim",
@@ -120,15 +122,13 @@ class ResolvedPolicy:
                 hint="a .npz or a built-in policy holds no critics to fine-tune; pass runs/NAME",
             )
         from swarmctl.learn.checkpoint import layout_of, load_checkpoint
-        from swarmctl.learn.maddpg import MADDPG, MADDPGConfig
+        from swarmctl.learn.maddpg import learner_for_mission
 
         path = self.checkpoint_path
         ckpt = load_checkpoint(path)
         lay = layout_of(self.mission)
         try:
-            MADDPG(MADDPGConfig.from_mission(self.mission, lay["obs_dim"], lay["joint_obs_dim"])).load_state_dict(
-                ckpt["learner"]
-            )
+            learner_for_mission(self.mission, lay["obs_dim"], lay["joint_obs_dim"]).load_state_dict(ckpt["learner"])
         except (ValueError, KeyError, TypeError, RuntimeError) as err:
             raise CheckpointError(
                 f"cannot start from {path}: its networks (actor {ckpt.get('actor_sizes')}, critic "
@@ -189,6 +189,8 @@ def policy_from_checkpoint(ckpt: dict[str, Any], source: str = "checkpoint",
     """
     from swarmctl.learn.networks import actor_spec
 
+    if ckpt.get("network") == "deepsets":
+        return _deepsets_policy(ckpt, source, source_sha256)
     sizes = tuple(int(s) for s in ckpt["actor_sizes"])
     spec = actor_spec(int(ckpt["num_drones"]), sizes[0], sizes[1:-1], sizes[-1])
     flat = ckpt["learner"].get("actor_params") if isinstance(ckpt["learner"], dict) else None
@@ -203,6 +205,27 @@ def policy_from_checkpoint(ckpt: dict[str, Any], source: str = "checkpoint",
     if source_sha256 is not None:
         meta["checkpoint_sha256"] = source_sha256
     return NumpyPolicy(layers, meta, source)
+
+
+def _deepsets_policy(ckpt: dict[str, Any], source: str, source_sha256: str | None) -> NumpyPolicy:
+    """A ``deepsets`` checkpoint's shared actor as a torch-free ``DeepSetsPolicy``."""
+    import torch
+
+    from swarmctl.learn.checkpoint import deepsets_networks
+    from swarmctl.learn.deepsets import linear_layers
+
+    actor, _ = deepsets_networks(ckpt)
+    # the flat buffer is ``parameters()`` in order (swarmctl.learn.networks.bind_to_flat_)
+    torch.nn.utils.vector_to_parameters(ckpt["learner"]["actor_params"].float(), actor.parameters())
+
+    def arrays(seq: torch.nn.Sequential) -> list[tuple[np.ndarray, np.ndarray]]:
+        return [(lin.weight.detach().numpy().T.copy(), lin.bias.detach().numpy().copy()) for lin in linear_layers(seq)]
+
+    meta = {k: ckpt[k] for k in (*METADATA_KEYS, "network", "observation_neighbours", "actor_phi_sizes")
+            if k in ckpt}
+    if source_sha256 is not None:
+        meta["checkpoint_sha256"] = source_sha256
+    return DeepSetsPolicy(arrays(actor.phi), arrays(actor.rho), meta, source)
 
 
 def _checkpoint_policy(path: Path, mission: Mission | None) -> tuple[NumpyPolicy, list[str]]:

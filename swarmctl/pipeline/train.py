@@ -213,14 +213,13 @@ class _RunFiles:
         from swarmctl.learn.checkpoint import build_checkpoint
 
         st = tr.stages[min(tr.stage_index, len(tr.stages) - 1)]
-        actor, critic = tr.learner.actor, tr.learner.critic
-        # the Trainer builds MADDPG's default StackedMLPNet networks, whose stacked shapes are always known
-        assert actor is not None and critic is not None
+        actor_sizes, critic_sizes, phi_sizes = network_sizes(tr.learner)
         return build_checkpoint(
             self.mission,
             tr.learner.state_dict(),
-            actor.sizes,
-            critic.sizes,
+            actor_sizes,
+            critic_sizes,
+            phi_sizes=phi_sizes,
             stage_index=tr.stage_index,
             threshold_m=st.threshold_m,
             num_stages=len(tr.stages),
@@ -477,3 +476,16 @@ def fine_tune(mission: Mission, init: Path, run_dir: Path, endpoints: Endpoints,
     """
     opts = TrainOptions(backend="sitl", init=init, episodes=episodes, **options)
     return train_mission(mission, run_dir, opts, endpoints=endpoints, on_event=on_event, should_stop=should_stop)
+
+
+def network_sizes(learner: Any) -> tuple[tuple[int, ...], tuple[int, ...], dict[str, tuple[int, ...]] | None]:
+    """A learner's recorded widths: (actor, critic, None) for the stacked MLPs; for the shared deep-sets
+    networks the heads' (rho) widths and ``{"actor": phi, "critic": phi}`` (``build_checkpoint``)."""
+    from swarmctl.learn.deepsets import SharedDeepSetsActor, SharedPooledCritic
+
+    actor, critic = learner.actor_net, learner.critic_net
+    if isinstance(actor, SharedDeepSetsActor) and isinstance(critic, SharedPooledCritic):
+        return actor.rho_sizes, critic.rho_sizes, {"actor": actor.phi_sizes, "critic": critic.phi_sizes}
+    # the Trainer builds MADDPG's default StackedMLPNet networks otherwise, whose stacked shapes are known
+    assert learner.actor is not None and learner.critic is not None
+    return learner.actor.sizes, learner.critic.sizes, None
