@@ -456,6 +456,54 @@ class TelemetrySpec(Frozen):
         return self
 
 
+TaskShape = Literal["circle", "line", "grid", "v", "random"]
+TaskStarts = Literal["random", "rows", "line"]
+TASK_SHAPES: tuple[TaskShape, ...] = ("circle", "line", "grid", "v", "random")
+TASK_STARTS: tuple[TaskStarts, ...] = ("random", "rows")
+
+
+class TaskSpec(Frozen):
+    """A family of formation tasks (swarmctl's addition): every training episode round draws one.
+
+    A drawn task has ``drones`` drones (uniform over the list), a ``shapes`` shape (uniform), a slot spacing
+    uniform in ``spacing_m``, a rotation uniform in ``rotation_deg``, a start layout uniform over ``starts``,
+    and its slots assigned by ``assignment``; it is centred on the arena's centre. See docs/training.md.
+    """
+
+    drones: list[Annotated[int, Strict(), Ge(2), Le(MAX_DRONES)]] = Field(min_length=1, max_length=64)
+    """Drone counts to draw from (uniformly), e.g. ``[3, 4, 5, 6, 8]``."""
+    shapes: list[TaskShape] = Field(default_factory=lambda: list(TASK_SHAPES), min_length=1, max_length=5)
+    """Shapes to draw from (uniformly): ``circle`` (regular polygon, side = spacing), ``line``, ``grid``
+    (row-major, ceil(sqrt(n)) columns), ``v`` (two arms at +-``v_angle_deg`` from the apex, opening north),
+    ``random`` (points in a disc, pairwise at least the spacing apart)."""
+    spacing_m: tuple[Real, Real] = Field(default=(2.5, 4.0))
+    """Range [low, high] of the distance between neighbouring slots, metres (drawn uniformly)."""
+    rotation_deg: tuple[Real, Real] = Field(default=(0.0, 360.0))
+    """Range [low, high] of the shape's counter-clockwise rotation, degrees (drawn uniformly)."""
+    v_angle_deg: Real = Field(default=35.0, gt=0, lt=90)
+    """``v``: each arm's angle from the V's axis, degrees."""
+    starts: list[TaskStarts] = Field(default_factory=lambda: list(TASK_STARTS), min_length=1, max_length=3)
+    """Start layouts to draw from (uniformly): ``random`` (uniform in ``start_box_m`` about the centre, pairwise
+    at least ``start_spacing_m`` apart), ``rows`` (two rows, ``start_spacing_m`` apart, in random order),
+    ``line`` (one row)."""
+    start_box_m: Real = Field(default=16.0, gt=0, le=2 * MAX_COORD_M)
+    """``random`` starts: the side of the square they are drawn in, metres, centred on the arena's centre."""
+    start_spacing_m: Real = Field(default=2.5, gt=0, le=MAX_COORD_M)
+    """The least distance between two starts, metres (and the row spacing of ``rows`` and ``line``)."""
+    assignment: Literal["fixed", "optimal"] = "optimal"
+    """How drones get slots: ``optimal`` (minimum total start-to-slot distance, Hungarian) or ``fixed``."""
+
+    @model_validator(mode="after")
+    def _ranges(self) -> TaskSpec:
+        for name in ("spacing_m", "rotation_deg"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ValueError(f"{name} is [{lo}, {hi}]: the low end is above the high end")
+        if self.spacing_m[0] <= 0:
+            raise ValueError(f"spacing_m must be > 0 m, got {list(self.spacing_m)}")
+        return self
+
+
 class Mission(Frozen):
     """A formation mission: the swarm, where it must go, and how to train and fly it."""
 
@@ -494,6 +542,10 @@ class Mission(Frozen):
     """swarmctl's addition (false: the paper's observation): each actor also sees the last velocity command sent
     to the drones it observes (normalized as actions), the command still in flight behind the autopilot's delay,
     and the critic sees every drone's. ``fly`` feeds the command it last sent, after the safety monitor."""
+    task: TaskSpec | None = None
+    """A task family to train over instead of this one formation (swarmctl's addition; see ``TaskSpec``): every
+    training round draws a drone count, shape, size, rotation and start layout. ``drones`` and ``formation``
+    stay the mission's own task (what ``eval``, ``sim`` and ``fly`` use). Needs ``training.network: deepsets``."""
     safety: SafetySpec = Field(default_factory=SafetySpec)
     """Flight safety limits."""
     telemetry: TelemetrySpec = Field(default_factory=TelemetrySpec)
@@ -531,6 +583,8 @@ class Mission(Frozen):
             if s.min() <= self.reward.s2_m:
                 i, j = map(int, np.unravel_index(np.argmin(s), s.shape))
                 raise ValueError(f"drones[{i}] and drones[{j}] start {s.min():.3f} m apart, inside reward.s2_m")
+        if self.task is not None and self.training.network != "deepsets":
+            raise ValueError("a task: family needs training.network: deepsets (one policy for every drone count)")
         if self.training.network == "deepsets" and self.observation != "neighbours":
             raise ValueError(f"training.network 'deepsets' needs observation: neighbours, the mission has "
                              f"{self.observation!r}")

@@ -391,7 +391,15 @@ def train_mission(
                                 f"{endpoints.speedup:g}); every command goes through the safety monitor"))
             world = LiveWorld(mission, endpoints, on_step=live_step_publisher(mission, sink))
         t = mission.training
-        trainer = Trainer(
+        trainer_cls = Trainer
+        if mission.task is not None:  # a task family: one drawn task per round (swarmctl.learn.generalist)
+            if live:
+                raise MissionError(f"mission {mission.name!r} has a task: family, which trains on the surrogate only",
+                                   hint="drop --backend sitl, or fine-tune with a mission without task:")
+            from swarmctl.learn.generalist import GeneralistTrainer
+
+            trainer_cls = GeneralistTrainer
+        trainer = trainer_cls(
             mission, seed=opts.seed, curriculum=curriculum, max_episodes=episodes, on_episode=on_episode,
             on_stage_end=on_stage_end, on_step_end=on_step_end, world=world, init_learner_state=init_state,
             sigma=t.noise.sigma_end if live else None, learning_starts=t.batch_size if live else None,
