@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from swarmctl_testing.missions import tiny_mission
@@ -56,3 +58,22 @@ def test_a_task_family_needs_the_shared_networks():
 
     with pytest.raises(MissionError, match="needs training.network: deepsets"):
         tiny_mission(task=TASK)
+
+
+EVAL_MISSIONS = sorted((Path(__file__).resolve().parents[2] / "missions" / "generalist_eval").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", EVAL_MISSIONS, ids=[p.stem for p in EVAL_MISSIONS])
+def test_every_generalist_eval_mission_loads_and_runs_ten_steps_in_the_generalists_layout(path):
+    from swarmctl.envs.formation import FormationEnv
+    from swarmctl.mission import load_mission
+
+    gen = load_mission(path.parents[1] / "generalist.yaml")
+    m = load_mission(path)
+    assert (m.observation, m.observation_neighbours, m.observation_last_command) == (
+        gen.observation, gen.observation_neighbours, gen.observation_last_command)
+    env = FormationEnv(m, num_envs=2, starts="jitter", seed=0)
+    obs, _ = env.reset(seed=0)
+    for _ in range(10):
+        obs, *_ = env.step(np.zeros((2, m.n_drones, 2)))
+    assert obs.shape == (2, m.n_drones, env.obs_dim) and np.isfinite(obs).all()

@@ -1,0 +1,18 @@
+# Generalist evaluation (held out: the grid shape and a 4.5 m spacing (training: 2.5-3.5 m)); docs/results.md.
+name: gen-grid6_wide
+drones:
+  - start_m: [-1.5, -2.5]
+  - start_m: [-1.5, 0.0]
+  - start_m: [-1.5, 2.5]
+  - start_m: [1.5, -2.5]
+  - start_m: [1.5, 0.0]
+  - start_m: [1.5, 2.5]
+formation: {shape: grid, spacing_m: 4.5, assignment: optimal}
+arena: {x_min_m: -15.0, x_max_m: 15.0, y_min_m: -15.0, y_max_m: 15.0}
+observation: neighbours
+observation_neighbours: 4
+observation_last_command: true
+training: {network: deepsets, starts: jitter, success_hold_s: 1.5, max_steps_per_episode: 120}
+curriculum:
+  stages:
+    - {threshold_m: 1.0}

@@ -1,0 +1,21 @@
+# Generalist evaluation (held out: N = 9 and the grid shape (not in training)); docs/results.md.
+name: gen-grid9
+drones:
+  - start_m: [-1.5, -5.0]
+  - start_m: [-1.5, -2.5]
+  - start_m: [-1.5, 0.0]
+  - start_m: [-1.5, 2.5]
+  - start_m: [-1.5, 5.0]
+  - start_m: [1.5, -5.0]
+  - start_m: [1.5, -2.5]
+  - start_m: [1.5, 0.0]
+  - start_m: [1.5, 2.5]
+formation: {shape: grid, spacing_m: 3.0, assignment: optimal}
+arena: {x_min_m: -15.0, x_max_m: 15.0, y_min_m: -15.0, y_max_m: 15.0}
+observation: neighbours
+observation_neighbours: 4
+observation_last_command: true
+training: {network: deepsets, starts: jitter, success_hold_s: 1.5, max_steps_per_episode: 120}
+curriculum:
+  stages:
+    - {threshold_m: 1.0}
