@@ -43,12 +43,18 @@ def main() -> None:
     ap.add_argument(
         "--policy", help="a policy.npz from swarmctl export (default: paper-sized random weights)"
     )
+    ap.add_argument("--drones", type=int, help="drones per swarm, for a shared (deepsets) policy that flies any "
+                    "count (default: the policy's own)")
     ap.add_argument("--steps", type=int, default=20000)
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     pol = NumpyPolicy.load(args.policy) if args.policy else _paper_policy()
+    shared = pol.metadata.get("network") == "deepsets"
+    if args.drones is not None and not shared and args.drones != pol.num_drones:
+        ap.error(f"--drones {args.drones}: this policy is one MLP per drone, for {pol.num_drones} drones")
+    n = pol.num_drones if args.drones is None else args.drones
     for e in (1, 8):
-        obs = np.random.default_rng(1).normal(size=(e, pol.num_drones, pol.obs_dim)).astype(np.float32)
+        obs = np.random.default_rng(1).normal(size=(e, n, pol.obs_dim)).astype(np.float32)
         for _ in range(200):
             pol.act(obs)
         per_step = []
@@ -63,8 +69,9 @@ def main() -> None:
                     "benchmark": "policy_latency",
                     "impl": "numpy",
                     "swarms": e,
-                    "drones": pol.num_drones,
+                    "drones": n,
                     "actor": pol.metadata.get("actor_sizes"),
+                    "network": pol.metadata.get("network", "mlp"),
                     "us_per_step": round(min(per_step), 2),
                     "us_per_step_all": [round(v, 2) for v in per_step],
                     "numpy": np.__version__,
