@@ -98,3 +98,26 @@ def test_an_env_in_neighbours_mode_passes_the_contract():
         m = square.model_copy(update={"observation": "neighbours", "observation_neighbours": 2,
                                       "observation_last_command": last})
         check_env(lambda m=m: FormationEnv(m, num_envs=4, starts="random", seed=0), num_steps=120)
+
+
+def test_telemetry_noise_reaches_the_own_features_and_the_critic_vector_alike():
+    """With obs noise the own features are noisy, the slots stay exact differences, and the critic vector is
+    the noisy actor observations followed by the neighbour indices."""
+    from swarmctl.envs.formation import FormationEnv
+    from swarmctl.mission import load_mission
+
+    tri = load_mission(Path(__file__).resolve().parents[2] / "missions" / "triangle.yaml")
+    assert tri.dynamics.randomize.obs_noise_m > 0
+    m = tri.model_copy(update={"observation": "neighbours", "observation_neighbours": 2})
+    env = FormationEnv(m, num_envs=3, starts="random", seed=0)
+    obs, _ = env.reset(seed=1)
+    obs, *_ = env.step(np.zeros((3, 3, 2)))
+    pos, vel = env.world.pos_m, env.world.vel_m_s
+    exact, exact_joint = observe(pos, vel, env.targets_m, "neighbours", neighbours=2)
+    exact, exact_joint = with_last_command(exact, exact_joint, np.zeros((3, 3, 2)), "neighbours")
+    assert not np.array_equal(obs[..., :4], exact[..., :4])
+    assert np.abs(obs[..., :4] - exact[..., :4]).max() < 8 * 0.05
+    np.testing.assert_array_equal(obs[..., 4:], exact[..., 4:])
+    joint = env.joint_obs()
+    np.testing.assert_array_equal(joint[:, : 3 * env.obs_dim], obs.reshape(3, -1))
+    np.testing.assert_array_equal(joint[:, 3 * env.obs_dim :], exact_joint[:, 3 * env.obs_dim :])
