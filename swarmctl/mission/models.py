@@ -492,6 +492,9 @@ class TaskSpec(Frozen):
     """The least distance between two starts, metres (and the row spacing of ``rows`` and ``line``)."""
     assignment: Literal["fixed", "optimal"] = "optimal"
     """How drones get slots: ``optimal`` (minimum total start-to-slot distance, Hungarian) or ``fixed``."""
+    fixed_fraction: Real = Field(default=0.0, ge=0, le=1)
+    """With ``assignment: optimal``: the share of tasks drawn with a random fixed assignment instead (drones in
+    random order to the slots, so paths may cross, as in the paper's triangle). 0: every task optimal."""
 
     @model_validator(mode="after")
     def _ranges(self) -> TaskSpec:

@@ -34,6 +34,7 @@ class Task:
     start_layout: str
     starts_m: np.ndarray
     targets_m: np.ndarray
+    assignment: str = "optimal"
 
 
 def v_slots(n: int, spacing_m: float, half_angle_deg: float) -> np.ndarray:
@@ -145,8 +146,9 @@ class TaskSampler:
         layout = str(s.starts[int(rng.integers(len(s.starts)))])
         slots = _rotate(shape_points(shape, n, spacing, s, rng), rotation) + self.center_m
         starts = start_points(layout, n, s, rng) + self.center_m
-        targets = assign_slots(starts, slots) if s.assignment == "optimal" else slots
-        return Task(n, shape, spacing, rotation, layout, starts, targets)
+        optimal = s.assignment == "optimal" and not (s.fixed_fraction > 0 and rng.random() < s.fixed_fraction)
+        targets = assign_slots(starts, slots) if optimal else slots
+        return Task(n, shape, spacing, rotation, layout, starts, targets, "optimal" if optimal else "fixed")
 
 
 def task_mission(mission: Mission, task: Task) -> Mission:

@@ -79,11 +79,21 @@ def test_geometry_follows_the_spacing_and_the_assignment_is_optimal(seed):
     assert _nearest(t.starts_m).min() >= SPEC.start_spacing_m - 1e-9
     if t.start_layout == "random":
         assert (np.abs(t.starts_m - (1.0, -2.0)) <= SPEC.start_box_m / 2).all()
+    assert t.assignment == "optimal"
     if t.num_drones <= 5:  # Hungarian: no permutation of the slots has a smaller total distance
         total = np.linalg.norm(t.starts_m - t.targets_m, axis=1).sum()
         best = min(np.linalg.norm(t.starts_m - t.targets_m[list(p)], axis=1).sum()
                    for p in itertools.permutations(range(t.num_drones)))
         assert total <= best + 1e-9
+
+
+def test_a_fixed_fraction_of_tasks_keeps_the_shape_order():
+    spec = SPEC.model_copy(update={"fixed_fraction": 0.3})
+    n = 1000
+    tasks = _draws(spec, n, seed=4)
+    fixed = [t for t in tasks if t.assignment == "fixed"]
+    assert abs(len(fixed) - 0.3 * n) <= 5 * math.sqrt(n * 0.3 * 0.7)
+    assert all(t.assignment == "optimal" for t in _draws(SPEC, 200, seed=5))
 
 
 def test_a_drawn_task_is_a_mission_with_those_drones_and_targets():
