@@ -458,6 +458,10 @@ class TelemetrySpec(Frozen):
 
 TaskShape = Literal["circle", "line", "grid", "v", "random"]
 TaskStarts = Literal["random", "rows", "line"]
+TaskSpacing = Annotated[float, Strict(), Gt(0), Le(MAX_COORD_M)]
+"""A task's neighbour spacing, metres (a range's end)."""
+TaskRotation = Annotated[float, Strict(), Ge(-360), Le(360)]
+"""A task's rotation, degrees (a range's end)."""
 TASK_SHAPES: tuple[TaskShape, ...] = ("circle", "line", "grid", "v", "random")
 TASK_STARTS: tuple[TaskStarts, ...] = ("random", "rows")
 
@@ -476,9 +480,9 @@ class TaskSpec(Frozen):
     """Shapes to draw from (uniformly): ``circle`` (regular polygon, side = spacing), ``line``, ``grid``
     (row-major, ceil(sqrt(n)) columns), ``v`` (two arms at +-``v_angle_deg`` from the apex, opening north),
     ``random`` (points in a disc, pairwise at least the spacing apart)."""
-    spacing_m: tuple[Real, Real] = Field(default=(2.5, 4.0))
+    spacing_m: tuple[TaskSpacing, TaskSpacing] = Field(default=(2.5, 4.0))
     """Range [low, high] of the distance between neighbouring slots, metres (drawn uniformly)."""
-    rotation_deg: tuple[Real, Real] = Field(default=(0.0, 360.0))
+    rotation_deg: tuple[TaskRotation, TaskRotation] = Field(default=(0.0, 360.0))
     """Range [low, high] of the shape's counter-clockwise rotation, degrees (drawn uniformly)."""
     v_angle_deg: Real = Field(default=35.0, gt=0, lt=90)
     """``v``: each arm's angle from the V's axis, degrees."""
@@ -502,8 +506,6 @@ class TaskSpec(Frozen):
             lo, hi = getattr(self, name)
             if lo > hi:
                 raise ValueError(f"{name} is [{lo}, {hi}]: the low end is above the high end")
-        if self.spacing_m[0] <= 0:
-            raise ValueError(f"spacing_m must be > 0 m, got {list(self.spacing_m)}")
         return self
 
 
