@@ -13,6 +13,11 @@ array has the shape of the layer chain (``w0`` takes ``obs_dim`` inputs, each la
 gives, the last gives 2 actions, every array has one row per drone), a floating dtype, and only finite values.
 A file with arrays the format does not name is refused too. Every refusal is a ``CheckpointError`` naming the
 file and the key.
+
+A shared actor (``network: deepsets`` in the metadata, ``swarmctl.learn.deepsets``) is stored as one set of
+weights for every drone instead, ``phi_w{l}``/``phi_b{l}`` and ``rho_w{l}``/``rho_b{l}``, and loads as a
+``DeepSetsPolicy``: it reads the ``neighbours`` observation and flies any drone count, so ``check_mission``
+checks its layout only.
 """
 
 from __future__ import annotations
