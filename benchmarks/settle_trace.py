@@ -36,8 +36,8 @@ def main() -> None:
     pol = resolve_policy(args.policy, m)
     sent: list[np.ndarray] = []  # the actor's normalized commands, one (A, 2) per control period
 
-    def recorded(obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
-        act = np.asarray(pol.controller(obs, pos_m, vel_m_s))
+    def recorded(obs: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray, targets_m: np.ndarray) -> np.ndarray:
+        act = np.asarray(pol.controller(obs, pos_m, vel_m_s, targets_m))
         sent.append(np.clip(act[0], -1.0, 1.0))
         return act
 

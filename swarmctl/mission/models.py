@@ -77,6 +77,7 @@ MAX_TRANSITIONS = 10_000_000
 MAX_WIDTH = 4_096
 """Width of a hidden layer."""
 MAX_LAYERS = 16
+MAX_NEIGHBOURS = 32
 """Hidden layers per network."""
 MAX_SEED = 2**32 - 1
 """Seeds are 0..2^32-1 (numpy's SeedSequence refuses negative ones)."""
@@ -102,7 +103,8 @@ Delay = Annotated[float, Strict(), Ge(0), Le(MAX_DELAY_S)]
 """A command delay, seconds (a randomize range's end)."""
 Width = Annotated[int, Strict(), Ge(1), Le(MAX_WIDTH)]
 """A hidden layer's width."""
-ObservationMode = Literal["joint", "local", "relative"]
+ObservationMode = Literal["joint", "local", "relative", "neighbours"]
+NetworkKind = Literal["mlp", "deepsets"]
 StartMode = Literal["fixed", "jitter", "random"]
 
 
@@ -116,6 +118,10 @@ ADDED_AT_DEFAULT: tuple[tuple[str, object], ...] = (
     ("reward.c_command", 0.0),
     ("training.success_truncates", False),
     ("curriculum.stages[].min_episodes", 0),
+    ("observation_neighbours", 6),
+    ("training.network", "mlp"),
+    ("training.phi_hidden", [64, 64]),
+    ("task", None),
 )
 """Mission fields (dotted paths) added after fingerprints were first recorded, with their defaults;
 ``Mission.fingerprint`` leaves each out while it has its default, so the runs and policies of every earlier mission
@@ -433,6 +439,15 @@ class TrainingSpec(Frozen):
     """Actor hidden layer widths (the paper: [obs, 64, 32, 16, 2])."""
     critic_hidden: list[Width] = Field(default_factory=lambda: [64, 32, 32], min_length=1, max_length=MAX_LAYERS)
     """Critic hidden layer widths (the paper: [joint obs + joint action, 64, 32, 32, 1])."""
+    network: NetworkKind = "mlp"
+    """``mlp``: one MLP per drone (the paper; actors ``[obs, *actor_hidden, 2]``, critics ``[joint obs + joint
+    action, *critic_hidden, 1]``), tied to the drone count. ``deepsets``: one actor shared by every drone and one
+    shared critic, both pooling over the neighbour slots (``phi_hidden``, then ``actor_hidden`` / ``critic_hidden``
+    on [own, pooled]); their size does not depend on the drone count, so the policy flies any N. Needs
+    ``observation: neighbours``."""
+    phi_hidden: list[Width] = Field(default_factory=lambda: [64, 64], min_length=1, max_length=MAX_LAYERS)
+    """``deepsets`` only: the per-neighbour encoder's layer widths (ReLU after each); its last width is pooled
+    by a masked mean and a masked max."""
     noise: NoiseSpec = Field(default_factory=NoiseSpec)
     """Exploration noise."""
     max_steps_per_episode: Count = Field(default=100, ge=1, le=MAX_STEPS)
@@ -511,6 +526,59 @@ class TelemetrySpec(Frozen):
         return self
 
 
+TaskShape = Literal["circle", "line", "grid", "v", "random"]
+TaskStarts = Literal["random", "rows", "line"]
+TaskSpacing = Annotated[float, Strict(), Gt(0), Le(MAX_COORD_M)]
+"""A task's neighbour spacing, metres (a range's end)."""
+TaskRotation = Annotated[float, Strict(), Ge(-360), Le(360)]
+"""A task's rotation, degrees (a range's end)."""
+TASK_SHAPES: tuple[TaskShape, ...] = ("circle", "line", "grid", "v", "random")
+TASK_STARTS: tuple[TaskStarts, ...] = ("random", "rows")
+
+
+class TaskSpec(Frozen):
+    """A family of formation tasks (swarmctl's addition): every training episode round draws one.
+
+    A drawn task has ``drones`` drones (uniform over the list), a ``shapes`` shape (uniform), a slot spacing
+    uniform in ``spacing_m``, a rotation uniform in ``rotation_deg``, a start layout uniform over ``starts``,
+    and its slots assigned by ``assignment``; it is centred on the arena's centre. See docs/training.md.
+    """
+
+    drones: list[Annotated[int, Strict(), Ge(2), Le(MAX_DRONES)]] = Field(min_length=1, max_length=64)
+    """Drone counts to draw from (uniformly), e.g. ``[3, 4, 5, 6, 8]``."""
+    shapes: list[TaskShape] = Field(default_factory=lambda: list(TASK_SHAPES), min_length=1, max_length=5)
+    """Shapes to draw from (uniformly): ``circle`` (regular polygon, side = spacing), ``line``, ``grid``
+    (row-major, ceil(sqrt(n)) columns), ``v`` (two arms at +-``v_angle_deg`` from the apex, opening north),
+    ``random`` (points in a disc, pairwise at least the spacing apart)."""
+    spacing_m: tuple[TaskSpacing, TaskSpacing] = Field(default=(2.5, 4.0))
+    """Range [low, high] of the distance between neighbouring slots, metres (drawn uniformly)."""
+    rotation_deg: tuple[TaskRotation, TaskRotation] = Field(default=(0.0, 360.0))
+    """Range [low, high] of the shape's counter-clockwise rotation, degrees (drawn uniformly)."""
+    v_angle_deg: Real = Field(default=35.0, gt=0, lt=90)
+    """``v``: each arm's angle from the V's axis, degrees."""
+    starts: list[TaskStarts] = Field(default_factory=lambda: list(TASK_STARTS), min_length=1, max_length=3)
+    """Start layouts to draw from (uniformly): ``random`` (uniform in ``start_box_m`` about the centre, pairwise
+    at least ``start_spacing_m`` apart), ``rows`` (two rows, ``start_spacing_m`` apart, in random order),
+    ``line`` (one row)."""
+    start_box_m: Real = Field(default=16.0, gt=0, le=2 * MAX_COORD_M)
+    """``random`` starts: the side of the square they are drawn in, metres, centred on the arena's centre."""
+    start_spacing_m: Real = Field(default=2.5, gt=0, le=MAX_COORD_M)
+    """The least distance between two starts, metres (and the row spacing of ``rows`` and ``line``)."""
+    assignment: Literal["fixed", "optimal"] = "optimal"
+    """How drones get slots: ``optimal`` (minimum total start-to-slot distance, Hungarian) or ``fixed``."""
+    fixed_fraction: Real = Field(default=0.0, ge=0, le=1)
+    """With ``assignment: optimal``: the share of tasks drawn with a random fixed assignment instead (drones in
+    random order to the slots, so paths may cross, as in the paper's triangle). 0: every task optimal."""
+
+    @model_validator(mode="after")
+    def _ranges(self) -> TaskSpec:
+        for name in ("spacing_m", "rotation_deg"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ValueError(f"{name} is [{lo}, {hi}]: the low end is above the high end")
+        return self
+
+
 class Mission(Frozen):
     """A formation mission: the swarm, where it must go, and how to train and fly it."""
 
@@ -543,11 +611,20 @@ class Mission(Frozen):
     observation: ObservationMode = "joint"
     """What each actor sees: ``joint`` (all drones' [dx, dy, vx, vy], the paper), ``local`` (own 4-D only;
     such a drone cannot see the others, so it cannot learn avoidance), or ``relative`` (own 4-D plus the
-    other drones' relative positions and velocities)."""
+    other drones' relative positions and velocities), or ``neighbours`` (own 4-D plus the
+    ``observation_neighbours`` nearest drones' relative positions and velocities, nearest first, with a valid
+    flag per slot: a size that does not depend on the drone count; swarmctl's addition)."""
+    observation_neighbours: Count = Field(default=6, ge=1, le=MAX_NEIGHBOURS)
+    """Neighbour slots K of the ``neighbours`` observation (unused by the other modes). With fewer than K other
+    drones the empty slots are zeros with a valid flag of 0."""
     observation_last_command: Flag = False
     """swarmctl's addition (false: the paper's observation): each actor also sees the last velocity command sent
     to the drones it observes (normalized as actions), the command still in flight behind the autopilot's delay,
     and the critic sees every drone's. ``fly`` feeds the command it last sent, after the safety monitor."""
+    task: TaskSpec | None = None
+    """A task family to train over instead of this one formation (swarmctl's addition; see ``TaskSpec``): every
+    training round draws a drone count, shape, size, rotation and start layout. ``drones`` and ``formation``
+    stay the mission's own task (what ``eval``, ``sim`` and ``fly`` use). Needs ``training.network: deepsets``."""
     safety: SafetySpec = Field(default_factory=SafetySpec)
     """Flight safety limits."""
     telemetry: TelemetrySpec = Field(default_factory=TelemetrySpec)
@@ -570,6 +647,11 @@ class Mission(Frozen):
             if s.min() <= self.reward.s2_m:
                 i, j = map(int, np.unravel_index(np.argmin(s), s.shape))
                 raise ValueError(f"drones[{i}] and drones[{j}] start {s.min():.3f} m apart, inside reward.s2_m")
+        if self.task is not None and self.training.network != "deepsets":
+            raise ValueError("a task: family needs training.network: deepsets (one policy for every drone count)")
+        if self.training.network == "deepsets" and self.observation != "neighbours":
+            raise ValueError(f"training.network 'deepsets' needs observation: neighbours, the mission has "
+                             f"{self.observation!r}")
         return self
 
     def _check_formation(self, name: str, f: FormationSpec, n: int, starts: np.ndarray) -> None:

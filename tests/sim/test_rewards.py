@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -78,6 +78,12 @@ def test_equals_the_plain_reference(pos, d_done, own_near_radius, data):
     # the variant also has asymmetric progress constants
     variant = {"near_radius_m": 2.5, "progress_improving": 0.07, "progress_worsening": -0.02}
     p = RewardParams(**{**{f: getattr(P, f) for f in P.__slots__}, **(variant if own_near_radius else {})})
+    # A distance within rounding of a threshold or of the previous distance may classify either way (the
+    # reference's math.hypot and the code's complex abs differ in the last bit): keep clear of such ties.
+    dist_m = np.hypot(*(pos - targets).transpose(2, 0, 1))
+    radius = p.near_radius_m if p.near_radius_m is not None else d_done
+    assume(np.all(np.abs(dist_m - prev_dist) > 1e-9) and np.all(np.abs(dist_m - d_done) > 1e-9)
+           and np.all(np.abs(dist_m - radius) > 1e-9))
     r = compute_rewards(pos, targets, prev_dist, prev_near, d_done, p)
     want = reference(pos, targets, prev_dist, prev_near, d_done, p)
     np.testing.assert_allclose(r.terms, want, rtol=0, atol=1e-9)
