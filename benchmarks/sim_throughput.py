@@ -17,7 +17,12 @@ obs, masked reset to the fixed starts) written in torch with ``torch.set_num_thr
 the numpy env on the same actions before it is timed. swarmctl uses numpy because it measured faster
 (docs/performance.md).
 
-Usage: python benchmarks/sim_throughput.py [--mission missions/triangle.yaml] [--repeats 5] [--torch]
+``--drones N`` times an N-drone mission built here instead (``circle_mission``): the ``--mission`` file's
+dynamics, reward, training and observation settings, with N drones started on a 3 m grid and flying out to a
+circle whose neighbouring slots are at least 3 m apart (optimal assignment), in an arena 6 m beyond it. Every
+line carries ``"num_drones"``, with or without ``--drones``.
+
+Usage: python benchmarks/sim_throughput.py [--mission missions/triangle.yaml] [--drones N] [--repeats 5] [--torch]
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ from typing import TYPE_CHECKING  # noqa: E402
 if TYPE_CHECKING:
     from swarmctl.mission import Mission
 import json  # noqa: E402
+import math  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -239,9 +245,37 @@ def check_torch_port(mission: Mission) -> None:
             raise SystemExit(f"torch port diverges from the numpy env at step {k}; not timing it")
 
 
+CIRCLE_SPACING_M = 3.0
+"""Start-grid spacing and the least distance between neighbouring circle slots of ``circle_mission``."""
+
+
+def circle_mission(base: Mission, num_drones: int) -> Mission:
+    """``base`` with ``num_drones`` drones: starts on a row-major grid ``CIRCLE_SPACING_M`` apart about the
+    origin, targets on a circle about the origin (radius at least 5 m, neighbouring slots at least
+    ``CIRCLE_SPACING_M`` apart, optimal assignment), and an arena (the geofence) 6 m beyond the circle."""
+    from swarmctl.mission.formations import grid_slots
+    from swarmctl.mission.load import mission_from_dict
+
+    n = num_drones
+    radius_m = 5.0 if n < 2 else max(5.0, CIRCLE_SPACING_M / (2 * math.sin(math.pi / n)))
+    half_m = float(math.ceil(radius_m + 6.0))
+    starts = grid_slots(n, CIRCLE_SPACING_M, None)
+    data = base.model_dump(mode="json")
+    data.update(
+        name=f"circle{n}",
+        drones=[{"start_m": [float(x), float(y)]} for x, y in starts],
+        formation={"shape": "circle", "circumradius_m": radius_m, "assignment": "optimal"},
+        arena={**data["arena"], "x_min_m": -half_m, "x_max_m": half_m, "y_min_m": -half_m, "y_max_m": half_m},
+    )
+    data["safety"] = {**data["safety"], "geofence": None}
+    return mission_from_dict(data, source=f"circle_mission({n})")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--mission", default=str(ROOT / "missions" / "triangle.yaml"))
+    ap.add_argument("--drones", type=int, default=None, metavar="N",
+                    help="time an N-drone circle mission built from --mission (default: --mission as it is)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--scale", type=float, default=1.0, help="multiply the step counts (e.g. 0.01 for a smoke run)")
     ap.add_argument("--torch", action="store_true", help="also time the torch port of the lag model (backend comparison)")
@@ -253,6 +287,10 @@ def main(argv: list[str] | None = None) -> int:
     from swarmctl.mission import load_mission
 
     m = load_mission(args.mission)
+    if args.drones is not None:
+        if args.drones < 1:
+            ap.error("--drones must be at least 1")
+        m = circle_mission(m, args.drones)
     if args.model != "mission":
         m = with_model(m, args.model)
     steps = {e: max(10, int(n * args.scale)) for e, n in STEPS.items()}

@@ -29,6 +29,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -191,64 +192,238 @@ def segment_min_distance(r0: np.ndarray, w: np.ndarray, horizon_s: float) -> np.
     return np.sqrt(np.einsum("...i,...i->...", closest, closest))
 
 
-def _pair_required_m(
-    pos_m: np.ndarray, vel_m_s: np.ndarray, i: int, j: int, p: SafetyParams, last_cmd_m_s: np.ndarray | None = None
-) -> float:
-    """min_separation plus the distance the pair needs to brake from its worst-case closing speed.
+@lru_cache(maxsize=64)
+def pair_index(num_drones: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every unordered pair of ``num_drones`` drones once, in lexicographic order ((0, 1), (0, 2), ..., (1, 2), ...),
+    and the pairs each drone is in (read-only, cached).
 
-    A copter tracks the last command it got until the new one arrives (command latency, and the velocity
-    loop's lag), so each drone's velocity is taken as the worse, for this pair, of its measured velocity and
-    the command it was last sent."""
-    r = pos_m[i] - pos_m[j]
-    d = float(np.hypot(*r))
-    n = r / d if d > 1e-9 else np.zeros(2)
-    cand_i = [vel_m_s[i]] if last_cmd_m_s is None else [vel_m_s[i], last_cmd_m_s[i]]
-    cand_j = [vel_m_s[j]] if last_cmd_m_s is None else [vel_m_s[j], last_cmd_m_s[j]]
-    closing_m_s = max(0.0, max(-float(np.dot(u, n)) for u in cand_i) + max(float(np.dot(u, n)) for u in cand_j))
-    # Without this margin a head-on pair at 2 m/s each ends up ~0.85 m apart with min_separation_m = 1 (see the
-    # closed-loop tests in tests/fly/test_safety.py).
-    return p.min_separation_m + _brake_m(closing_m_s, p)
+    Shapes:
+        Returns pair_i, pair_j: (P,) with P = A(A-1)/2, pair_i < pair_j; pairs_of: (A, A-1), the indices into P of
+        drone i's pairs, in the order of the other drone.
+    """
+    a = num_drones
+    pair_i, pair_j = (np.asarray(x, dtype=np.intp) for x in np.triu_indices(a, k=1))
+    table = np.zeros((a, a), dtype=np.intp)
+    table[pair_i, pair_j] = np.arange(pair_i.size)
+    table[pair_j, pair_i] = np.arange(pair_i.size)
+    pairs_of = table[~np.eye(a, dtype=bool)].reshape(a, max(a - 1, 0))
+    for arr in (pair_i, pair_j, pairs_of):
+        arr.setflags(write=False)
+    return pair_i, pair_j, pairs_of
 
 
-def _brake_m(closing_m_s: float, p: SafetyParams) -> float:
+def _brake_m(closing_m_s: np.ndarray | float, p: SafetyParams) -> np.ndarray | float:
     """Distance a pair closing at ``closing_m_s`` covers before it has stopped: the stop command may take
     ``command_latency_s`` to arrive, the velocity loop lags (about closing * tau), then decelerates at most at
-    max_accel (closing^2 / 2a; one drone's worth, although both brake)."""
+    max_accel (closing^2 / 2a; one drone's worth, although both brake). Elementwise."""
     return closing_m_s * (p.command_latency_s + p.time_constant_s) + closing_m_s**2 / (2.0 * p.max_accel_m_s2)
 
 
-def _pair_violates(r0: np.ndarray, w: np.ndarray, required_m: float, horizon_s: float, p: SafetyParams) -> bool:
-    """The pair is closing in (``r0 . w < 0``) and is, or during the horizon comes, closer than it could still
-    stop from: ``required_m`` (min separation plus braking from the velocities it already has), raised to
-    min separation plus braking from the commanded closing speed ``-w . r0/|r0|``.
+def _dot2(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``u . v`` over the last axis of length 2. Shapes: u, v: (..., 2). Returns (...)."""
+    return u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1]
+
+
+def _pairs_required_m(
+    r0: np.ndarray, dist_m: np.ndarray, vel_m_s: np.ndarray, last_cmd_m_s: np.ndarray | None,
+    pair_i: np.ndarray, pair_j: np.ndarray, p: SafetyParams,
+) -> np.ndarray:
+    """min_separation plus the distance each pair needs to brake from its worst-case closing speed.
+
+    A copter tracks the last command it got until the new one arrives (command latency, and the velocity
+    loop's lag), so each drone's velocity is taken as the worse, for this pair, of its measured velocity and
+    the command it was last sent. A non-finite velocity does not lower the closing speed below zero.
+
+    Shapes:
+        r0: (E, P, 2) pos_i - pos_j; dist_m: (E, P); vel_m_s, last_cmd_m_s: (E, A, 2). Returns (E, P).
+    """
+    apart = dist_m > 1e-9
+    n = np.where(apart[..., None], r0 / np.where(apart, dist_m, 1.0)[..., None], 0.0)
+    toward_j = -_dot2(vel_m_s[:, pair_i], n)  # drone i's speed toward j
+    toward_i = _dot2(vel_m_s[:, pair_j], n)
+    if last_cmd_m_s is not None:
+        toward_j = np.maximum(toward_j, -_dot2(last_cmd_m_s[:, pair_i], n))
+        toward_i = np.maximum(toward_i, _dot2(last_cmd_m_s[:, pair_j], n))
+    # Without this margin a head-on pair at 2 m/s each ends up ~0.85 m apart with min_separation_m = 1 (see the
+    # closed-loop tests in tests/fly/test_safety.py).
+    return p.min_separation_m + np.asarray(_brake_m(np.fmax(0.0, toward_j + toward_i), p))
+
+
+def _pairs_violate(r0: np.ndarray, w: np.ndarray, required_m: np.ndarray, horizon_s: float,
+                   p: SafetyParams) -> np.ndarray:
+    """Which pairs are closing in (``r0 . w < 0``) and are, or during the horizon come, closer than they could
+    still stop from: ``required_m`` (min separation plus braking from the velocities they already have), raised
+    to min separation plus braking from the commanded closing speed ``-w . r0/|r0|``.
 
     A pair that is not closing in never violates, so moving apart (or sideways) is always allowed. The
     closing test is an exact sign, with no tolerance: a tolerance on distances made the rule non-monotone at
-    the boundary (found by the property test)."""
-    dot = float(r0[0] * w[0] + r0[1] * w[1])
-    if not dot < 0.0:
-        return False
-    d_now = float(np.hypot(*r0))
-    closing_cmd = -dot / max(d_now, 1e-12)
-    req = max(required_m, p.min_separation_m + _brake_m(closing_cmd, p))
-    if d_now < req:
-        return True
-    return float(segment_min_distance(r0, w, horizon_s)) < req
+    the boundary (found by the property test).
+
+    Shapes:
+        r0 (relative position), w (relative command): (..., 2); required_m: (...). Returns (...) bool.
+    """
+    dot = _dot2(r0, w)
+    d_now = np.hypot(r0[..., 0], r0[..., 1])
+    req = np.maximum(required_m, p.min_separation_m + _brake_m(-dot / np.maximum(d_now, 1e-12), p))
+    return (dot < 0.0) & ((d_now < req) | (segment_min_distance(r0, w, horizon_s) < req))
 
 
-def _pair_scale(r0: np.ndarray, w: np.ndarray, required_m: float, horizon_s: float, p: SafetyParams) -> float:
-    """Largest s in [0, 1] such that the pair moving at ``s * w`` does not violate (bisection; violation is
-    monotone in s: a larger s only lengthens the same path and raises the commanded closing speed)."""
-    if not _pair_violates(r0, w, required_m, horizon_s, p):
-        return 1.0
-    lo, hi = 0.0, 1.0
-    for _ in range(30):
-        mid = 0.5 * (lo + hi)
-        if _pair_violates(r0, w * mid, required_m, horizon_s, p):
-            hi = mid
-        else:
-            lo = mid
-    return lo
+def _pairs_scale(r0: np.ndarray, w: np.ndarray, required_m: np.ndarray, horizon_s: float,
+                 p: SafetyParams) -> np.ndarray:
+    """Largest s in [0, 1] such that each pair moving at ``s * w`` does not violate (bisection, 30 halvings, on
+    the violating pairs at once; violation is monotone in s: a larger s only lengthens the same path and raises
+    the commanded closing speed).
+
+    Shapes:
+        r0, w: (..., 2); required_m: (...). Returns (...).
+    """
+    scale = np.ones(required_m.shape)
+    bad = _pairs_violate(r0, w, required_m, horizon_s, p)
+    if bad.any():
+        r0_b, w_b, req_b = r0[bad], w[bad], required_m[bad]
+        lo, hi = np.zeros(req_b.shape), np.ones(req_b.shape)
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            still = _pairs_violate(r0_b, w_b * mid[:, None], req_b, horizon_s, p)
+            hi = np.where(still, mid, hi)
+            lo = np.where(still, lo, mid)
+        scale[bad] = lo
+    return scale
+
+
+def stop_violating_pairs(cmd_m_s: np.ndarray, r0: np.ndarray, required_m: np.ndarray, horizon_s: float,
+                         p: SafetyParams) -> np.ndarray:
+    """The separation shield's final check, in place on ``cmd_m_s``: sweep the pairs in order and stop (zero both
+    commands of) every pair that still violates, the commands it stops counting for the pairs after it; repeat
+    the sweep until one stops nothing. Stopping one drone can make another pair (one that was following it)
+    violate, hence the repeats; every stop zeroes at least one more drone, so this ends.
+
+    That is a loop over the pairs in order; here it runs as "the next violating pair after the last stopped one"
+    on every env at once: one array evaluation of all pairs per stop, at most A + 1 per sweep.
+
+    Shapes:
+        cmd_m_s: (E, A, 2), changed in place; r0: (E, P, 2) pos_i - pos_j in ``pair_index`` order; required_m:
+        (E, P). Returns which pairs were stopped, (E, P) bool.
+    """
+    e, a = cmd_m_s.shape[0], cmd_m_s.shape[1]
+    pair_i, pair_j, _ = pair_index(a)
+    n_pairs = pair_i.size
+    stopped = np.zeros((e, n_pairs), dtype=bool)
+    start = np.zeros(e, dtype=np.intp)  # where each env's sweep goes on
+    changed = np.zeros(e, dtype=bool)  # whether its current sweep stopped a pair
+    order = np.arange(n_pairs)
+    rows = np.arange(e) if n_pairs else np.arange(0)
+    while rows.size:
+        c = cmd_m_s[rows]
+        bad = _pairs_violate(r0[rows], c[:, pair_i] - c[:, pair_j], required_m[rows], horizon_s, p)
+        bad &= order >= start[rows][:, None]
+        found = bad.any(axis=-1)
+        q = bad.argmax(axis=-1)[found]
+        hit = rows[found]
+        cmd_m_s[hit, pair_i[q]] = 0.0
+        cmd_m_s[hit, pair_j[q]] = 0.0
+        stopped[hit, q] = True
+        changed[hit] = True
+        start[hit] = q + 1
+        swept = rows[~found]  # at the end of a sweep: sweep again if it stopped anything, else done
+        again = swept[changed[swept]]
+        start[again] = 0
+        changed[again] = False
+        rows = np.concatenate([hit, again])
+    return stopped
+
+
+@dataclass(frozen=True)
+class SeparationShielded:
+    """What ``separation_shield_batch`` did to E envs' commands.
+
+    Shapes:
+        cmd_m_s: (E, A, 2) the shielded commands; dist_m, required_m, scale: (E, P) per pair (``pair_index``
+        order): its distance now, the distance it needs, the smallest factor any pass slowed it to (1: never);
+        stopped: (E, P) bool, stopped by the final check.
+    """
+
+    cmd_m_s: np.ndarray
+    dist_m: np.ndarray
+    required_m: np.ndarray
+    scale: np.ndarray
+    stopped: np.ndarray
+    horizon_s: float
+
+    @property
+    def acted(self) -> np.ndarray:
+        """Pairs the shield slowed or stopped, (E, P) bool."""
+        return (self.scale < 1.0) | self.stopped
+
+    def drones(self) -> np.ndarray:
+        """Drones in a pair the shield acted on, (E, A) bool."""
+        e, a = self.cmd_m_s.shape[:2]
+        if a < 2:
+            return np.zeros((e, a), dtype=bool)
+        return np.asarray(self.acted[:, pair_index(a)[2]].any(axis=-1))
+
+    def trips(self, k: int = 0) -> tuple[Trip, ...]:
+        """Env ``k``'s separation trips: each slowed pair in pair order, then each pair only the final check
+        stopped."""
+        a = self.cmd_m_s.shape[1]
+        pair_i, pair_j, _ = pair_index(a)
+        scale, stopped = self.scale[k], self.stopped[k]
+        out = []
+        for q in np.flatnonzero(scale < 1.0):
+            i, j, s = int(pair_i[q]), int(pair_j[q]), float(scale[q])
+            what = "stopped" if stopped[q] or s <= 1e-6 else f"slowed to {s:.2f}x"
+            out.append(Trip("separation", f"uav_{i}-uav_{j} {float(self.dist_m[k, q]):.2f} m apart, predicted inside "
+                            f"{float(self.required_m[k, q]):.2f} m within {self.horizon_s:.2f} s: {what}", (i, j)))
+        for q in np.flatnonzero(stopped & ~(scale < 1.0)):
+            i, j = int(pair_i[q]), int(pair_j[q])
+            out.append(Trip("separation", f"uav_{i}-uav_{j} stopped (final check)", (i, j)))
+        return tuple(out)
+
+
+def separation_shield_batch(
+    pos_m: np.ndarray,
+    vel_m_s: np.ndarray,
+    cmd_m_s: np.ndarray,
+    p: SafetyParams,
+    horizon_s: float | None = None,
+    last_cmd_m_s: np.ndarray | None = None,
+) -> SeparationShielded:
+    """``separation_shield`` for E envs at once, as array code over envs and pairs (the rule is there).
+
+    The passes evaluate every pair of every env in one array expression each (the bisection halves all
+    violating pairs at once); the final check is ``stop_violating_pairs``.
+
+    Shapes:
+        pos_m, vel_m_s, cmd_m_s, last_cmd_m_s: (E, A, 2).
+    """
+    pos = np.asarray(pos_m, dtype=np.float64)
+    vel = np.asarray(vel_m_s, dtype=np.float64)
+    last = None if last_cmd_m_s is None else np.asarray(last_cmd_m_s, dtype=np.float64)
+    e, a = pos.shape[0], pos.shape[1]
+    cmd = np.array(cmd_m_s, dtype=np.float64, copy=True)
+    horizon_s = p.control_period_s if horizon_s is None else max(horizon_s, p.control_period_s)
+    pair_i, pair_j, pairs_of = pair_index(a)
+    n_pairs = pair_i.size
+    r0 = pos[:, pair_i] - pos[:, pair_j]  # (E, P, 2)
+    dist = np.hypot(r0[..., 0], r0[..., 1])
+    required = _pairs_required_m(r0, dist, vel, last, pair_i, pair_j, p)
+    worst = np.ones((e, n_pairs))
+    if n_pairs == 0:
+        return SeparationShielded(cmd, dist, required, worst, np.zeros((e, 0), dtype=bool), horizon_s)
+    # Up to three passes: every pair against the same commands, each drone slowed by its worst pair's factor.
+    rows = np.arange(e)
+    for _ in range(3):
+        c = cmd[rows]
+        s = _pairs_scale(r0[rows], c[:, pair_i] - c[:, pair_j], required[rows], horizon_s, p)
+        worst[rows] = np.minimum(worst[rows], s)
+        scale = s[:, pairs_of].min(axis=-1)  # (R, A)
+        slowing = (scale < 1.0).any(axis=-1)
+        rows, scale = rows[slowing], scale[slowing]
+        if rows.size == 0:
+            break
+        cmd[rows] *= scale[..., None]
+    stopped = stop_violating_pairs(cmd, r0, required, horizon_s, p)
+    return SeparationShielded(cmd, dist, required, worst, stopped, horizon_s)
 
 
 def separation_shield(
@@ -269,54 +444,45 @@ def separation_shield(
     is how long the commands will be in force; the runtime passes the longer of the period and the time its
     last step really took, so a late control loop is predicted as late.
 
+    Array code over all pairs (``separation_shield_batch`` with E = 1); tests/safety/test_vectorized.py checks
+    it against the per-pair loop it replaced.
+
     Shapes:
         pos_m, vel_m_s, cmd_m_s: (A, 2). Returns the shielded commands (A, 2) and the trips.
     """
-    a = pos_m.shape[0]
-    cmd = np.array(cmd_m_s, dtype=np.float64, copy=True)
+    res = separation_shield_batch(
+        np.asarray(pos_m, dtype=np.float64)[None], np.asarray(vel_m_s, dtype=np.float64)[None],
+        np.asarray(cmd_m_s, dtype=np.float64)[None], p, horizon_s,
+        None if last_cmd_m_s is None else np.asarray(last_cmd_m_s, dtype=np.float64)[None],
+    )
+    return res.cmd_m_s[0], res.trips(0)
+
+
+def geofence_shield_batch(
+    pos_m: np.ndarray, cmd_m_s: np.ndarray, p: SafetyParams, horizon_s: float | None = None,
+    vel_m_s: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``geofence_shield``'s commands, and which drones it removed an outward part of, for any leading axes
+    (E envs at once); no trips.
+
+    Shapes:
+        pos_m, cmd_m_s, vel_m_s: (..., A, 2). Returns the shielded commands (..., A, 2) and (..., A) bool.
+    """
+    lo = np.asarray(p.fence_min_m) + p.fence_margin_m
+    hi = np.asarray(p.fence_max_m) - p.fence_margin_m
     horizon_s = p.control_period_s if horizon_s is None else max(horizon_s, p.control_period_s)
-    required = {
-        (i, j): _pair_required_m(pos_m, vel_m_s, i, j, p, last_cmd_m_s) for i in range(a) for j in range(i + 1, a)
-    }
-    trips: list[Trip] = []
-    slowed: dict[tuple[int, int], float] = {}
-    for _ in range(3):
-        scale = np.ones(a)
-        for (i, j), req in required.items():
-            s = _pair_scale(pos_m[i] - pos_m[j], cmd[i] - cmd[j], req, horizon_s, p)
-            if s < 1.0:
-                scale[i] = min(scale[i], s)
-                scale[j] = min(scale[j], s)
-                slowed[(i, j)] = min(slowed.get((i, j), 1.0), s)
-        if np.all(scale >= 1.0):
-            break
-        cmd *= scale[:, None]
-    # Stopping one drone can make another pair (one that was following it) violate, so repeat to a fixed
-    # point; every pass zeroes at least one more drone, so this ends within A passes.
-    stopped: set[tuple[int, int]] = set()
-    changed = True
-    while changed:
-        changed = False
-        for (i, j), req in required.items():
-            if _pair_violates(pos_m[i] - pos_m[j], cmd[i] - cmd[j], req, horizon_s, p):
-                cmd[i] = 0.0
-                cmd[j] = 0.0
-                stopped.add((i, j))
-                changed = True
-    for (i, j), s in sorted(slowed.items()):
-        d = float(np.hypot(*(pos_m[i] - pos_m[j])))
-        what = "stopped" if (i, j) in stopped or s <= 1e-6 else f"slowed to {s:.2f}x"
-        trips.append(
-            Trip(
-                "separation",
-                f"uav_{i}-uav_{j} {d:.2f} m apart, predicted inside {required[(i, j)]:.2f} m within "
-                f"{horizon_s:.2f} s: {what}",
-                (i, j),
-            )
-        )
-    for i, j in sorted(stopped - set(slowed)):
-        trips.append(Trip("separation", f"uav_{i}-uav_{j} stopped (final check)", (i, j)))
-    return cmd, tuple(trips)
+    vel = np.zeros_like(cmd_m_s) if vel_m_s is None else np.nan_to_num(np.asarray(vel_m_s, dtype=np.float64))
+    lag_s = p.command_latency_s + p.time_constant_s
+    v_up = np.maximum(np.maximum(cmd_m_s, vel), 0.0)  # outward speeds toward the high and the low side
+    v_dn = np.maximum(np.maximum(-cmd_m_s, -vel), 0.0)
+    brake_up = v_up * lag_s + v_up**2 / (2.0 * p.max_accel_m_s2)
+    brake_dn = v_dn * lag_s + v_dn**2 / (2.0 * p.max_accel_m_s2)
+    pred = pos_m + cmd_m_s * horizon_s
+    cmd = np.array(cmd_m_s, dtype=np.float64, copy=True)
+    out_lo = (pred - brake_dn < lo) & (cmd < 0)
+    out_hi = (pred + brake_up > hi) & (cmd > 0)
+    cmd[out_lo | out_hi] = 0.0
+    return cmd, (out_lo | out_hi).any(axis=-1)
 
 
 def geofence_shield(
@@ -335,23 +501,10 @@ def geofence_shield(
     Shapes:
         pos_m, cmd_m_s, vel_m_s: (A, 2). Returns the shielded commands (A, 2) and the trips.
     """
-    lo = np.asarray(p.fence_min_m) + p.fence_margin_m
-    hi = np.asarray(p.fence_max_m) - p.fence_margin_m
-    horizon_s = p.control_period_s if horizon_s is None else max(horizon_s, p.control_period_s)
-    vel = np.zeros_like(cmd_m_s) if vel_m_s is None else np.nan_to_num(np.asarray(vel_m_s, dtype=np.float64))
-    lag_s = p.command_latency_s + p.time_constant_s
-    v_up = np.maximum(np.maximum(cmd_m_s, vel), 0.0)  # outward speeds toward the high and the low side
-    v_dn = np.maximum(np.maximum(-cmd_m_s, -vel), 0.0)
-    brake_up = v_up * lag_s + v_up**2 / (2.0 * p.max_accel_m_s2)
-    brake_dn = v_dn * lag_s + v_dn**2 / (2.0 * p.max_accel_m_s2)
-    pred = pos_m + cmd_m_s * horizon_s
-    cmd = np.array(cmd_m_s, dtype=np.float64, copy=True)
-    out_lo = (pred - brake_dn < lo) & (cmd < 0)
-    out_hi = (pred + brake_up > hi) & (cmd > 0)
-    cmd[out_lo | out_hi] = 0.0
+    cmd, outward = geofence_shield_batch(pos_m, cmd_m_s, p, horizon_s, vel_m_s)
     trips = tuple(
         Trip("geofence", f"uav_{i} would leave the fence (margin {p.fence_margin_m:g} m): outward command removed", (int(i),))
-        for i in np.flatnonzero((out_lo | out_hi).any(axis=-1))
+        for i in np.flatnonzero(outward)
     )
     return cmd, trips
 

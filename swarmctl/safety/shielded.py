@@ -10,9 +10,10 @@ A **shield intervention** is one control period of one env in which the geofence
 changed a command (a speed clamp alone is not one: it is the action's scale, not a safety event). The live
 world counts the same thing (``LiveWorld.shield_interventions``).
 
-The shields run per env, in Python (the separation shield bisects per pair). A vectorized pre-check skips
-every env whose drones are all far from each other and from the fence, which is nearly every step of a
-formation flight, so the cost is paid only where a shield could act.
+The shields run as array code over every env and every pair at once (``geofence_shield_batch``,
+``separation_shield_batch``; tests/safety/test_vectorized.py checks them against the per-env, per-pair loops they
+replaced). A pre-check skips every env whose drones are all far from each other and from the fence, which is
+nearly every step of a small formation's flight, so the cost is paid only where a shield could act.
 """
 
 from __future__ import annotations
@@ -22,24 +23,15 @@ import numpy as np
 from swarmctl.envs.world import World
 from swarmctl.safety.rules import (
     SafetyParams,
-    Trip,
     clamp_speed,
-    geofence_shield,
-    separation_shield,
+    geofence_shield_batch,
+    separation_shield_batch,
     shield_horizon_s,
 )
 from swarmctl.sim.rewards import pairwise_distances
 
 SHIELD_MONITORS = ("geofence", "separation")
 """The monitors whose trips count as shield interventions."""
-
-
-def _named(trips: tuple[Trip, ...], num_drones: int) -> np.ndarray:
-    """The drones any of ``trips`` names, (A,) bool."""
-    out = np.zeros(num_drones, dtype=bool)
-    for trip in trips:
-        out[list(trip.drone_ids)] = True
-    return out
 
 
 def counts_as_intervention(monitors: list[str] | tuple[str, ...]) -> bool:
@@ -127,15 +119,17 @@ class ShieldedWorld:
         cmd[...] = clamp_speed(flat, p.max_speed_m_s).reshape(e, a, 2)
         self.separation_now[...] = False
         self.geofence_now[...] = False
-        for i in np.flatnonzero(self._near(pos)):
-            c0, gt = geofence_shield(pos[i], cmd[i], p, self.horizon_s, vel[i])
-            c, st = separation_shield(pos[i], vel[i], c0, p, self.horizon_s, self._last_cmd[i])
-            if gt or st:
-                self.interventions[i] += 1
-                self.total_interventions += 1
-                # The drones a trip names whose command it really changed (a pair's other drone may be at rest).
-                self.geofence_now[i] = _named(gt, a) & (np.abs(c0 - cmd[i]) > 1e-9).any(axis=-1)
-                self.separation_now[i] = _named(st, a) & (np.abs(c - c0) > 1e-9).any(axis=-1)
-            cmd[i] = clamp_speed(c, p.max_speed_m_s)
+        near = np.flatnonzero(self._near(pos))
+        if near.size:
+            asked = cmd[near]
+            c0, outward = geofence_shield_batch(pos[near], asked, p, self.horizon_s, vel[near])
+            sep = separation_shield_batch(pos[near], vel[near], c0, p, self.horizon_s, self._last_cmd[near])
+            hit = outward.any(axis=-1) | sep.acted.any(axis=-1)
+            self.interventions[near[hit]] += 1
+            self.total_interventions += int(hit.sum())
+            # The drones a shield named whose command it really changed (a pair's other drone may be at rest).
+            self.geofence_now[near[hit]] = (outward & (np.abs(c0 - asked) > 1e-9).any(axis=-1))[hit]
+            self.separation_now[near[hit]] = (sep.drones() & (np.abs(sep.cmd_m_s - c0) > 1e-9).any(axis=-1))[hit]
+            cmd[near] = clamp_speed(sep.cmd_m_s, p.max_speed_m_s)
         self._last_cmd[...] = cmd
         self.world.step(cmd)
