@@ -178,6 +178,11 @@ def clamp_speed(cmd_m_s: np.ndarray, max_speed_m_s: float) -> np.ndarray:
     return clip_norm(cmd, max_speed_m_s)
 
 
+def _dot2(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``u . v`` over the last axis of length 2. Shapes: u, v: (..., 2). Returns (...)."""
+    return u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1]
+
+
 def segment_min_distance(r0: np.ndarray, w: np.ndarray, horizon_s: float) -> np.ndarray:
     """Smallest ``|r0 + w t|`` over ``t`` in [0, horizon_s] (closest approach of a pair moving at constant
     relative velocity ``w`` from relative position ``r0``).
@@ -185,11 +190,11 @@ def segment_min_distance(r0: np.ndarray, w: np.ndarray, horizon_s: float) -> np.
     Shapes:
         r0, w: (..., 2). Returns (...).
     """
-    ww = np.einsum("...i,...i->...", w, w)
-    t = np.where(ww > 1e-18, -np.einsum("...i,...i->...", r0, w) / np.maximum(ww, 1e-18), 0.0)
+    ww = _dot2(w, w)
+    t = np.where(ww > 1e-18, -_dot2(r0, w) / np.maximum(ww, 1e-18), 0.0)
     t = np.clip(t, 0.0, horizon_s)
     closest = r0 + w * t[..., None]
-    return np.sqrt(np.einsum("...i,...i->...", closest, closest))
+    return np.sqrt(_dot2(closest, closest))
 
 
 @lru_cache(maxsize=64)
@@ -217,11 +222,6 @@ def _brake_m(closing_m_s: np.ndarray | float, p: SafetyParams) -> np.ndarray | f
     ``command_latency_s`` to arrive, the velocity loop lags (about closing * tau), then decelerates at most at
     max_accel (closing^2 / 2a; one drone's worth, although both brake). Elementwise."""
     return closing_m_s * (p.command_latency_s + p.time_constant_s) + closing_m_s**2 / (2.0 * p.max_accel_m_s2)
-
-
-def _dot2(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``u . v`` over the last axis of length 2. Shapes: u, v: (..., 2). Returns (...)."""
-    return u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1]
 
 
 def _pairs_required_m(
@@ -292,7 +292,7 @@ def _pairs_scale(r0: np.ndarray, w: np.ndarray, required_m: np.ndarray, horizon_
 
 
 def stop_violating_pairs(cmd_m_s: np.ndarray, r0: np.ndarray, required_m: np.ndarray, horizon_s: float,
-                         p: SafetyParams) -> np.ndarray:
+                         p: SafetyParams, envs: np.ndarray | None = None) -> np.ndarray:
     """The separation shield's final check, in place on ``cmd_m_s``: sweep the pairs in order and stop (zero both
     commands of) every pair that still violates, the commands it stops counting for the pairs after it; repeat
     the sweep until one stops nothing. Stopping one drone can make another pair (one that was following it)
@@ -303,7 +303,7 @@ def stop_violating_pairs(cmd_m_s: np.ndarray, r0: np.ndarray, required_m: np.nda
 
     Shapes:
         cmd_m_s: (E, A, 2), changed in place; r0: (E, P, 2) pos_i - pos_j in ``pair_index`` order; required_m:
-        (E, P). Returns which pairs were stopped, (E, P) bool.
+        (E, P); envs: the envs to check (indices; default all). Returns which pairs were stopped, (E, P) bool.
     """
     e, a = cmd_m_s.shape[0], cmd_m_s.shape[1]
     pair_i, pair_j, _ = pair_index(a)
@@ -312,7 +312,9 @@ def stop_violating_pairs(cmd_m_s: np.ndarray, r0: np.ndarray, required_m: np.nda
     start = np.zeros(e, dtype=np.intp)  # where each env's sweep goes on
     changed = np.zeros(e, dtype=bool)  # whether its current sweep stopped a pair
     order = np.arange(n_pairs)
-    rows = np.arange(e) if n_pairs else np.arange(0)
+    rows = np.arange(e) if envs is None else np.asarray(envs, dtype=np.intp)
+    if n_pairs == 0:
+        rows = rows[:0]
     while rows.size:
         c = cmd_m_s[rows]
         bad = _pairs_violate(r0[rows], c[:, pair_i] - c[:, pair_j], required_m[rows], horizon_s, p)
@@ -412,6 +414,7 @@ def separation_shield_batch(
         return SeparationShielded(cmd, dist, required, worst, np.zeros((e, 0), dtype=bool), horizon_s)
     # Up to three passes: every pair against the same commands, each drone slowed by its worst pair's factor.
     rows = np.arange(e)
+    slowed = np.zeros(e, dtype=bool)
     for _ in range(3):
         c = cmd[rows]
         s = _pairs_scale(r0[rows], c[:, pair_i] - c[:, pair_j], required[rows], horizon_s, p)
@@ -421,8 +424,10 @@ def separation_shield_batch(
         rows, scale = rows[slowing], scale[slowing]
         if rows.size == 0:
             break
+        slowed[rows] = True
         cmd[rows] *= scale[..., None]
-    stopped = stop_violating_pairs(cmd, r0, required, horizon_s, p)
+    # An env the first pass did not slow has no violating pair under these very commands: nothing to stop.
+    stopped = stop_violating_pairs(cmd, r0, required, horizon_s, p, np.flatnonzero(slowed))
     return SeparationShielded(cmd, dist, required, worst, stopped, horizon_s)
 
 

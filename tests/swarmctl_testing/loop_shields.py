@@ -6,7 +6,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from swarmctl.safety.rules import SafetyParams, Trip, clamp_speed, geofence_shield, segment_min_distance
+from swarmctl.safety.rules import SafetyParams, Trip, clamp_speed, geofence_shield
+
+
+def segment_min_distance(r0: np.ndarray, w: np.ndarray, horizon_s: float) -> np.ndarray:
+    ww = np.einsum("...i,...i->...", w, w)
+    t = np.where(ww > 1e-18, -np.einsum("...i,...i->...", r0, w) / np.maximum(ww, 1e-18), 0.0)
+    t = np.clip(t, 0.0, horizon_s)
+    closest = r0 + w * t[..., None]
+    return np.sqrt(np.einsum("...i,...i->...", closest, closest))
 
 
 def _brake_m(closing_m_s: float, p: SafetyParams) -> float:
