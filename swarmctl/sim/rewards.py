@@ -130,16 +130,26 @@ def ordered_sum(x: np.ndarray, axis: int) -> np.ndarray:
 
     numpy's ``add.reduce`` adds fewer than 8 elements sequentially, but from 8 on it sums pairwise when
     the reduced axis ends up innermost, which happens when the other axes are small (E = 1): a batched step
-    would then round differently from each env alone. Longer axes are summed in chunks of 7, in order.
+    would then round differently from each env alone. Longer axes are summed in chunks of 7: the axis is
+    zero-padded to a multiple of 7 and split into (chunks, 7), each chunk summed in order, then the chunk sums
+    in order (recursively, past 7 chunks), all in array code (no Python loop over the chunks). Up to 56 terms
+    (A = 57 drones' APF sums) that is the same order as adding chunk by chunk.
     (``add.accumulate`` is sequential too, but 20x slower over a non-inner axis at E = 1024.)
+
+    Shapes:
+        x: any; returns x's shape without ``axis``.
     """
     n = x.shape[axis]
     if n < 8:
         return np.add.reduce(x, axis=axis)
-    total = np.add.reduce(np.take(x, range(0, 7), axis=axis), axis=axis)
-    for start in range(7, n, 7):
-        total += np.add.reduce(np.take(x, range(start, min(start + 7, n)), axis=axis), axis=axis)
-    return total
+    axis = axis % x.ndim
+    chunks = -(-n // 7)
+    if chunks * 7 != n:
+        pad = [(0, 0)] * x.ndim
+        pad[axis] = (0, chunks * 7 - n)
+        x = np.pad(x, pad)  # adding +0.0 leaves every partial sum as it was
+    parts = x.reshape(x.shape[:axis] + (chunks, 7) + x.shape[axis + 1:])
+    return ordered_sum(np.add.reduce(parts, axis=axis + 1), axis)
 
 
 def pairwise_distances(pos_m: np.ndarray) -> np.ndarray:
