@@ -20,7 +20,8 @@ without colliding (``eval``'s near-miss); ``below_min_separation_rate`` counts c
 successful episodes (null when none succeeded). By default the raw policy flies (its own avoidance; no
 safety monitor); ``--safety`` puts the flight's monitor in the loop as ``fly`` does (slow: the shields'
 deadlocks run every such episode to its time limit; ``deadlocks`` counts them, null without the monitor).
-``--table`` ends with a markdown table of the lines; ``--table-from FILE`` prints the table of an earlier
+A shared (deepsets) policy, which reads the ``neighbours`` layout, flies each mission in its own observation layout
+(the same drones, formation and safety). ``--table`` ends with a markdown table of the lines; ``--table-from FILE`` prints the table of an earlier
 ``--out FILE`` without running anything.
 """
 
@@ -46,6 +47,29 @@ def _shown(path: Path) -> str:
     return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(path)
 
 
+def _in_policy_layout(m: Any, spec: str) -> Any:
+    """``m`` as a shared (deepsets) policy sees it: the same drones, formation and safety, in the policy's
+    observation layout (the hard missions are written in the paper's joint layout, which such a policy does not
+    read). Any other policy: ``m`` unchanged."""
+    from swarmctl.fly.policy import NumpyPolicy
+    from swarmctl.pipeline.policy import BUILTIN
+
+    if spec in BUILTIN:
+        return m
+    path = Path(spec) / "policy.npz" if Path(spec).is_dir() else Path(spec)
+    if path.suffix != ".npz" or not path.is_file():
+        return m
+    meta = NumpyPolicy.load(path).metadata
+    if meta.get("network") != "deepsets":
+        return m
+    return m.model_copy(update={
+        "observation": meta["observation_mode"],
+        "observation_last_command": bool(meta.get("observation_last_command", False)),
+        "observation_neighbours": int(meta["observation_neighbours"]),
+        "training": m.training.model_copy(update={"network": "deepsets"}),
+    })
+
+
 def measure(mission_path: Path, spec: str, episodes: int, starts: str, seed: int | None,
             safety: bool) -> dict[str, Any]:
     """One mission x policy: its JSON line."""
@@ -54,7 +78,7 @@ def measure(mission_path: Path, spec: str, episodes: int, starts: str, seed: int
     from swarmctl.pipeline.evaluate import EvalOptions, evaluate_surrogate
     from swarmctl.pipeline.policy import resolve_policy
 
-    m = load_mission(mission_path)
+    m = _in_policy_layout(load_mission(mission_path), spec)
     opts = EvalOptions(episodes=episodes, starts=starts, seed=eval_seed(m) if seed is None else seed, safety=safety)
     t0 = time.perf_counter()
     s = evaluate_surrogate(m, resolve_policy(spec, m), opts).report.summary()
