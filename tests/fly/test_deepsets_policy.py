@@ -115,3 +115,23 @@ def test_a_damaged_shared_policy_is_refused_naming_the_array(tmp_path) -> None:
     np.savez(bad, **arrays)
     with pytest.raises(CheckpointError, match="phi_b0"):
         NumpyPolicy.load(bad)
+
+
+def test_the_hard_missions_benchmark_flies_a_shared_policy_in_its_own_layout(tmp_path) -> None:
+    # The hard missions are written in the paper's joint layout; benchmarks/hard_missions.py flies a shared policy
+    # on them in the policy's own (neighbours) layout rather than refusing it (docs/results.md, "Hard missions").
+    import json
+    import subprocess
+    import sys
+
+    from swarmctl.pipeline.policy import export_policy
+
+    _trained_checkpoint(tmp_path, tiny_mission(**SHARED), updates=2)
+    npz, _ = export_policy(tmp_path, tmp_path / "policy.npz")
+    root = MISSIONS.parent
+    out = subprocess.run([sys.executable, str(root / "benchmarks" / "hard_missions.py"), "--episodes", "2",
+                          "--missions", "missions/hard/swap4.yaml", "--policy", str(npz)],
+                         capture_output=True, text=True, timeout=120, cwd=root)
+    assert out.returncode == 0, out.stderr[-2000:]
+    (line,) = [json.loads(x) for x in out.stdout.splitlines() if x.startswith("{")]
+    assert line["mission"] == "hard-swap4" and line["policy"] == str(npz) and line["episodes"] == 2
