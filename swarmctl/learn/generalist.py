@@ -121,15 +121,7 @@ class GeneralistTrainer(Trainer):
                 ep_crash |= info["crashed"]
                 np.minimum(ep_minsep, info["min_separation_m"], out=ep_minsep)
                 if not self.tracker.in_warmup and len(buf) >= self.learning_starts:
-                    self.update_credit += self.updates_per_step
-                    k = int(self.update_credit)
-                    self.update_credit -= k
-                    for u in range(k):
-                        losses = learner.update(buf.sample_into(batch, self.sample_gen), with_losses=u == k - 1)
-                        if losses is not None:
-                            self.last_losses = (float(losses[0]), float(losses[1]))
-                    self.updates += k
-                    self.stage_updates += k
+                    self._update_from(buf, batch)
                 now = time.perf_counter()
                 self.wall_s += now - t_prev
                 self.stage_wall_s += now - t_prev
@@ -138,29 +130,9 @@ class GeneralistTrainer(Trainer):
                     updates_per_s = (self.updates - rate_n0) / (now - rate_t0)
                     rate_t0, rate_n0 = now, self.updates
                 ended = info["ended"]
-                for i in np.flatnonzero(ended):
-                    if self.tracker.done:
-                        break
-                    self.tracker.record(bool(info["success"][i]),
-                                        check=self._policy_check if self.policy_check else None)
-                    self.episodes += 1
-                    rec = EpisodeRecord(
-                        episode=self.episodes, stage=self.stage_index, threshold_m=stage.threshold_m,
-                        stage_episode=self.tracker.episodes,
-                        warmup=self.tracker.episodes <= stage.warmup_episodes,
-                        reward=float(ep_return[i].mean()), success=bool(info["success"][i]), length=int(ep_len[i]),
-                        crashed=bool(ep_crash[i]), min_separation_m=float(ep_minsep[i]),
-                        success_rate=self.tracker.success_rate, sigma=sigma, updates=self.updates,
-                        updates_per_s=updates_per_s, critic_loss=self.last_losses[0],
-                        actor_loss=self.last_losses[1], wall_s=self.wall_s,
-                    )
-                    records.append(rec)
-                    self._report(rec)
+                self._record_ended(ended, info["success"], ep_return, ep_len, ep_crash, ep_minsep, sigma,
+                                   updates_per_s, records)
                 ended_once |= ended
-                ep_return[ended] = 0.0
-                ep_len[ended] = 0
-                ep_crash[ended] = False
-                ep_minsep[ended] = np.inf
                 noise.reset(ended)
                 if self.tracker.done:
                     self._end_stage()

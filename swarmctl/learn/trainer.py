@@ -47,7 +47,7 @@ import torch
 
 from swarmctl.envs.formation import FormationEnv
 from swarmctl.envs.world import World
-from swarmctl.learn.buffer import ReplayBuffer
+from swarmctl.learn.buffer import Batch, ReplayBuffer
 from swarmctl.learn.curriculum import Stage, StageOutcome, StageTracker, plan_stages
 from swarmctl.learn.maddpg import ExplorationNoise, NoiseSchedule, learner_for_mission, noisy_actions
 
@@ -279,6 +279,62 @@ class Trainer:
         return InFlight(obs, np.zeros((e, a)), np.zeros(e, dtype=np.int64), np.zeros(e, dtype=bool),
                         np.full(e, np.inf))
 
+    def _update_from(self, buf: ReplayBuffer, batch: Batch) -> None:
+        """The learner updates one env step has earned (``updates_per_step``, fractions carried over), each on a
+        minibatch sampled from ``buf`` into ``batch``; the losses of the last one are kept."""
+        self.update_credit += self.updates_per_step
+        n = int(self.update_credit)
+        self.update_credit -= n
+        for k in range(n):
+            losses = self.learner.update(buf.sample_into(batch, self.sample_gen), with_losses=k == n - 1)
+            if losses is not None:
+                self.last_losses = (float(losses[0]), float(losses[1]))
+        self.updates += n
+        self.stage_updates += n
+
+    def _record_ended(self, ended: np.ndarray, success: np.ndarray, ep_return: np.ndarray, ep_len: np.ndarray,
+                      ep_crash: np.ndarray, ep_minsep: np.ndarray, sigma: float, updates_per_s: float,
+                      records: list[EpisodeRecord]) -> None:
+        """Record the episodes that ended this step with the stage's tracker (in env order, none after the stage
+        is done: the rest are dropped), report each, and zero those envs' episode accumulators.
+
+        Shapes:
+            ended, success, ep_len, ep_crash, ep_minsep: (E,); ep_return: (E, A).
+        """
+        stage = self.stage
+        # the loop runs while not finished, and the stage ends only after these records (_end_stage)
+        assert stage is not None
+        for i in np.flatnonzero(ended):
+            if self.tracker.done:
+                break  # the stage ended on an earlier env of this step: drop the rest
+            self.tracker.record(bool(success[i]), check=self._policy_check if self.policy_check else None)
+            self.episodes += 1
+            rec = EpisodeRecord(
+                episode=self.episodes,
+                stage=self.stage_index,
+                threshold_m=stage.threshold_m,
+                stage_episode=self.tracker.episodes,
+                warmup=self.tracker.episodes <= stage.warmup_episodes,
+                reward=float(ep_return[i].mean()),
+                success=bool(success[i]),
+                length=int(ep_len[i]),
+                crashed=bool(ep_crash[i]),
+                min_separation_m=float(ep_minsep[i]),
+                success_rate=self.tracker.success_rate,
+                sigma=sigma,
+                updates=self.updates,
+                updates_per_s=updates_per_s,
+                critic_loss=self.last_losses[0],
+                actor_loss=self.last_losses[1],
+                wall_s=self.wall_s,
+            )
+            records.append(rec)
+            self._report(rec)
+        ep_return[ended] = 0.0
+        ep_len[ended] = 0
+        ep_crash[ended] = False
+        ep_minsep[ended] = np.inf
+
     def _run(self, should_stop: Callable[[], bool] | None, max_wall_s: float | None) -> TrainResult:
         records: list[EpisodeRecord] = []
         if self.finished:
@@ -318,15 +374,7 @@ class Trainer:
             np.minimum(ep_minsep, info["min_separation_m"], out=ep_minsep)
 
             if not tracker.in_warmup and len(buf) >= self.learning_starts:
-                self.update_credit += self.updates_per_step
-                n = int(self.update_credit)
-                self.update_credit -= n
-                for k in range(n):
-                    losses = learner.update(buf.sample_into(batch, self.sample_gen), with_losses=k == n - 1)
-                    if losses is not None:
-                        self.last_losses = (float(losses[0]), float(losses[1]))
-                self.updates += n
-                self.stage_updates += n
+                self._update_from(buf, batch)
 
             now = time.perf_counter()
             self.wall_s += now - t_prev
@@ -338,39 +386,8 @@ class Trainer:
 
             ended = info["ended"]
             if ended.any():
-                stage = self.stage
-                # the loop runs while not finished, and the stage ends only below (_end_stage), after these records
-                assert stage is not None
-                for i in np.flatnonzero(ended):
-                    if self.tracker.done:
-                        break  # the stage ended on an earlier env of this step: drop the rest
-                    self.tracker.record(bool(info["success"][i]), check=self._policy_check if self.policy_check else None)
-                    self.episodes += 1
-                    rec = EpisodeRecord(
-                        episode=self.episodes,
-                        stage=self.stage_index,
-                        threshold_m=stage.threshold_m,
-                        stage_episode=self.tracker.episodes,
-                        warmup=self.tracker.episodes <= stage.warmup_episodes,
-                        reward=float(ep_return[i].mean()),
-                        success=bool(info["success"][i]),
-                        length=int(ep_len[i]),
-                        crashed=bool(ep_crash[i]),
-                        min_separation_m=float(ep_minsep[i]),
-                        success_rate=self.tracker.success_rate,
-                        sigma=sigma,
-                        updates=self.updates,
-                        updates_per_s=updates_per_s,
-                        critic_loss=self.last_losses[0],
-                        actor_loss=self.last_losses[1],
-                        wall_s=self.wall_s,
-                    )
-                    records.append(rec)
-                    self._report(rec)
-                ep_return[ended] = 0.0
-                ep_len[ended] = 0
-                ep_crash[ended] = False
-                ep_minsep[ended] = np.inf
+                self._record_ended(ended, info["success"], ep_return, ep_len, ep_crash, ep_minsep, sigma,
+                                   updates_per_s, records)
                 self.noise.reset(ended)
                 if self.tracker.done:
                     self._end_stage()
