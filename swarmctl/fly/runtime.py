@@ -497,9 +497,10 @@ class Flight:
 
     def _landed_one(self, i: int, task: asyncio.Future) -> None:
         """Log how a dropped drone's LAND went (``_reform``'s background task)."""
-        errors = [] if task.cancelled() or task.exception() is not None else task.result()
         if task.cancelled() or task.exception() is not None:
             errors = [f"LAND not sent: {'cancelled' if task.cancelled() else task.exception()}"]
+        else:
+            errors = task.result()
         self.log.event(self.t(), "land", f"uav_{i} (lost): " + ("; ".join(errors) if errors else "LAND accepted"),
                        drone=i, errors=errors)
 
