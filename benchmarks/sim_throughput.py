@@ -22,7 +22,14 @@ dynamics, reward, training and observation settings, with N drones started on a 
 circle whose neighbouring slots are at least 3 m apart (optimal assignment), in an arena 6 m beyond it. Every
 line carries ``"num_drones"``, with or without ``--drones``.
 
+``--shielded`` times the batched env as ``training.shielded`` trains on it (``swarmctl.learn.worlds.training_env``:
+every command through the flight's clamp and shields, ``ShieldedWorld``); every line carries ``"shielded"`` (the
+parallel view is never shielded). With random actions the drones meet far more often than a trained policy's do,
+so the shields act on more steps than in training: an upper bound on their cost. ``--envs`` picks the batch sizes
+(default 1 64 1024 8192; training runs 8).
+
 Usage: python benchmarks/sim_throughput.py [--mission missions/triangle.yaml] [--drones N] [--repeats 5] [--torch]
+    [--shielded] [--envs E ...]
 """
 
 from __future__ import annotations
@@ -281,9 +288,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--torch", action="store_true", help="also time the torch port of the lag model (backend comparison)")
     ap.add_argument("--model", choices=("mission", "guided", "lag"), default="mission",
                     help="the dynamics model to time (default: the mission's)")
+    ap.add_argument("--shielded", action="store_true",
+                    help="time the batched env through the flight's clamp and shields (training.shielded)")
+    ap.add_argument("--envs", type=int, nargs="+", default=list(BATCHED_E), metavar="E",
+                    help="batch sizes to time (default: %(default)s)")
     args = ap.parse_args(argv)
 
     from swarmctl.envs import FormationEnv
+    from swarmctl.learn.worlds import training_env
     from swarmctl.mission import load_mission
 
     m = load_mission(args.mission)
@@ -293,14 +305,24 @@ def main(argv: list[str] | None = None) -> int:
         m = circle_mission(m, args.drones)
     if args.model != "mission":
         m = with_model(m, args.model)
-    steps = {e: max(10, int(n * args.scale)) for e, n in STEPS.items()}
+    def steps_for(e: int) -> int:  # the listed sizes' counts; others about 1e6 / E env steps (20k at most)
+        return max(10, int(STEPS.get(e, min(20_000, 1_000_000 // e)) * args.scale))
+
+    steps = {e: steps_for(e) for e in {1, *args.envs}}
     common = {"mission": m.name, "num_drones": m.n_drones, "model": m.dynamics.model,
               "delay_s": m.dynamics.delay_s, "substeps": m.dynamics.substeps}
+    batched_m = m
+    if args.shielded:
+        batched_m = m.model_copy(update={"training": m.training.model_copy(update={"shielded": True})})
 
-    emit("parallel", 1, time_parallel(m, steps[1], args.repeats), backend="numpy", **common)
-    for e in BATCHED_E:
-        rates = time_batched(lambda n: FormationEnv(m, num_envs=n, seed=0), e, steps[e], args.repeats, m.n_drones)
-        emit("batched", e, rates, backend="numpy", **common)
+    def make(n: int) -> FormationEnv:
+        return training_env(batched_m, n, threshold_m=batched_m.final_threshold_m,
+                            starts=batched_m.training.starts, seed=0)
+
+    emit("parallel", 1, time_parallel(m, steps[1], args.repeats), backend="numpy", shielded=False, **common)
+    for e in args.envs:
+        rates = time_batched(make, e, steps[e], args.repeats, m.n_drones)
+        emit("batched", e, rates, backend="numpy", shielded=args.shielded, **common)
     if args.torch:
         import torch
 
@@ -309,9 +331,9 @@ def main(argv: list[str] | None = None) -> int:
         check_torch_port(lag)
         common_lag = {**common, "model": "lag", "delay_s": 0.0, "note": "the paper's env on the lag model"}
         with torch.inference_mode():
-            for e in BATCHED_E:
+            for e in args.envs:
                 rates = time_batched(lambda n: TorchFormationStep(lag, n), e, steps[e], args.repeats, m.n_drones)
-                emit("batched", e, rates, backend="torch", **common_lag)
+                emit("batched", e, rates, backend="torch", shielded=False, **common_lag)
     return 0
 
 

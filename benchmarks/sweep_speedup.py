@@ -36,6 +36,8 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=None, help="max episodes per stage (default: the mission's)")
     ap.add_argument("--eval-episodes", type=int, default=None, help="final evaluation episodes (default: 200, a sweep's)")
     ap.add_argument("--trials", type=int, default=6)
+    ap.add_argument("--cpus-per-trial", type=float, default=None,
+                    help="what each sweep trial reserves (the sweep file's eval.cpus_per_trial; default 1)")
     ap.add_argument("--out", type=Path, default=Path("runs/sweep_speedup"))
     args = ap.parse_args()
     shutil.rmtree(args.out, ignore_errors=True)
@@ -46,6 +48,7 @@ def main() -> None:
         "seeds": list(range(args.trials)),
         "train": {"episodes": args.episodes,
                   **({} if args.eval_episodes is None else {"eval_episodes": args.eval_episodes})},
+        **({} if args.cpus_per_trial is None else {"eval": {"cpus_per_trial": args.cpus_per_trial}}),
     }))
     sweep = load_sweep(sweep_file)
     load_before = os.getloadavg()
@@ -60,6 +63,7 @@ def main() -> None:
     sequential_s = time.perf_counter() - t0
 
     t0 = time.perf_counter()
+    sweep_t0_wall = time.time()
     res = run_sweep(sweep, args.out / "sweep")
     sweep_s = time.perf_counter() - t0
     assert len(res.ran) == len(sweep.trials) and not res.failed, res.failed
@@ -69,10 +73,14 @@ def main() -> None:
 
     print(json.dumps({
         "trials": len(sweep.trials), "episodes_per_stage": args.episodes, "eval_episodes": sweep.spec.train.eval_episodes,
-        "cpus": os.cpu_count(), "sequential_s": round(sequential_s, 1), "sweep_s": round(sweep_s, 1),
+        "cpus": os.cpu_count(), "cpus_per_trial": sweep.cpus_per_trial, "sequential_s": round(sequential_s, 1), "sweep_s": round(sweep_s, 1),
         "ratio": round(sweep_s / sequential_s, 3), "target": 0.6,
         "trials_span_s": round(span_s, 1), "ray_overhead_s": round(sweep_s - span_s, 1),
         "trial_s_sequential": [round(x, 1) for x in seq_trial_s], "trial_s_sweep": [round(r["wall_s"], 1) for r in recs],
+        # The schedule: each trial's worker and its start and end, in seconds from the sweep call's start.
+        "schedule": [{"trial": r["trial"], "worker_pid": r["node"]["pid"],
+                      "start_s": round(r["started_at"] - sweep_t0_wall, 2),
+                      "end_s": round(r["started_at"] + r["wall_s"] - sweep_t0_wall, 2)} for r in recs],
         "loadavg_before": [round(x, 2) for x in load_before],
         "loadavg_after": [round(x, 2) for x in os.getloadavg()],
     }), flush=True)

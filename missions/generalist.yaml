@@ -30,14 +30,31 @@ training:
   actor_hidden: [64, 32]
   critic_hidden: [64, 64]
   starts: jitter
-  success_hold_s: 1.5
+  # A training episode succeeds once every drone has stayed within the threshold for 3 s, as on the triangle: with
+  # 1.5 s the policy reached the slots but kept moving inside them on ArduCopter SITL (docs/results.md).
+  success_hold_s: 3.0
   max_steps_per_episode: 120
   num_envs: 8
   updates_per_step: 2.0
   batch_size: 64
   buffer_size: 20000
+# The triangle's domain randomization (docs/surrogate.md): each episode draws its acceleration, time constant and
+# delay, and the telemetry is noisy, so the policy does not lean on one exact copter.
+dynamics:
+  randomize:
+    max_accel_m_s2: [2.0, 3.0]
+    time_constant_s: [0.35, 0.6]
+    delay_s: [0.1, 0.35]
+    obs_noise_m: 0.05
+    obs_noise_m_s: 0.05
 curriculum:
   stages:
     - {threshold_m: 3.0, max_episodes: 300}
     - {threshold_m: 1.5, max_episodes: 400}
     - {threshold_m: 1.0, max_episodes: 500}
+safety:
+  # swarmctl's addition: a drone the separation shield has held for 2 s (safety.breaker_stall_s) turns right, or
+  # the way it and its neighbour already lean, round that neighbour; the shields still judge every turn. Without
+  # it, a policy that pushes two drones at each other gets them held apart until the episode ends (a deadlock).
+  # See docs/safety.md, "The deadlock breaker".
+  deadlock_breaker: right_hand

@@ -19,3 +19,9 @@ training: {network: deepsets, starts: jitter, success_hold_s: 1.5, max_steps_per
 curriculum:
   stages:
     - {threshold_m: 1.0}
+safety:
+  # swarmctl's addition: a drone the separation shield has held for 2 s (safety.breaker_stall_s) turns right, or
+  # the way it and its neighbour already lean, round that neighbour; the shields still judge every turn. Without
+  # it, a policy that pushes two drones at each other gets them held apart until the episode ends (a deadlock).
+  # See docs/safety.md, "The deadlock breaker".
+  deadlock_breaker: right_hand

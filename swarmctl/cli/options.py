@@ -17,7 +17,8 @@ Backend = Literal["surrogate", "sitl"]
 Starts = Literal["fixed", "jitter", "random"]
 """Start modes (``swarmctl.envs.formation.sample_starts``; docs/surrogate.md)."""
 STARTS_HELP = ("fixed (the mission's starts), jitter (each +-training.start_jitter_m) or random (anywhere in the "
-               "arena); default: the mission's training.starts")
+               "arena, each episode's first formation assigned from its own starts); default: the mission's "
+               "training.starts")
 SEED_HELP = "Seed of the start positions (default: training.seed + 1000, as train's final evaluation)"
 
 StartsOption = Annotated[Starts | None, typer.Option("--starts", help=f"Start positions: {STARTS_HELP}.",

@@ -27,7 +27,8 @@ def sim(
 ) -> None:
     """Run one surrogate episode of a policy (default: the greedy baseline); print the outcome, optionally plot it.
 
-    A mission with a formation sequence flies all of it; the plot marks each formation's targets."""
+    A mission with a formation sequence flies all of it; the plot marks each formation's targets. It flies the
+    training world: with training.shielded, through the flight's speed clamp and shields."""
     _run(mission, policy, plot, seed, starts, threshold_m)
 
 

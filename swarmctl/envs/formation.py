@@ -6,25 +6,30 @@ Semantics (docs/surrogate.md):
 - rewards are ``swarmctl.sim.rewards.compute_rewards`` (the paper's six terms), observations
   ``swarmctl.sim.observations`` (layout ``mission.observation``), both from the world's state.
 - ``terminated``: a crash (some pair at or within s2), a success (every drone within the stage's d_done at
-  once, for ``training.success_hold_s``), or, if ``arena.terminate_on_exit``, a drone outside the arena.
+  once, for ``training.success_hold_s``: the streak of ``swarmctl.mission.streak.SuccessStreak``, the counter eval
+  and ``fly`` use too), or, if ``arena.terminate_on_exit``, a drone outside the arena.
   ``truncated``: the time limit ``training.max_steps_per_episode`` reached without termination, or, with
   ``training.success_truncates``, a success (then not a termination). Never both.
 - envs that ended are reset inside ``step``: the returned obs is the new episode's first obs and
   ``info["final_obs"]`` / ``info["final_joint_obs"]`` hold the ended episode's last obs (equal to obs for envs
   that did not end), so a learner can bootstrap truncated episodes correctly.
+- with ``reward.c_shield`` (needs a world that reports its shields: ``training.shielded``) each drone whose command
+  a shield changed in the step also gets ``-c_shield`` (``swarmctl.sim.rewards.shield_penalty``;
+  ``info["shield_reward"]``).
 - with ``mission.observation_last_command`` every observation also carries each drone's last command (the
   clipped action of the step before; zeros at an episode's start): ``swarmctl.sim.observations.with_last_command``.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from swarmctl.envs.surrogate import SurrogateWorld
-from swarmctl.envs.world import ResumableWorld, World
+from swarmctl.envs.world import World, as_resumable
 from swarmctl.errors import MissionError
+from swarmctl.mission.streak import SuccessStreak
 from swarmctl.sim.dynamics import DynamicsParams
 from swarmctl.sim.observations import (
     joint_neighbour_index,
@@ -42,6 +47,7 @@ from swarmctl.sim.rewards import (
     near_radius,
     pairwise_distances,
     settle_reward,
+    shield_penalty,
 )
 
 if TYPE_CHECKING:
@@ -123,13 +129,14 @@ def sample_starts(
     )
 
 
-def _as_resumable(world: World) -> ResumableWorld | None:
-    """``world`` if its class has ``state_dict`` and ``load_state_dict`` (looked up on the class: an ``isinstance``
-    against a runtime protocol would read every property of a live world, on Python 3.11), else None."""
-    cls = type(world)
-    if callable(getattr(cls, "state_dict", None)) and callable(getattr(cls, "load_state_dict", None)):
-        return cast(ResumableWorld, world)
-    return None
+def surrogate_world(mission: Mission, num_envs: int, seed: int) -> SurrogateWorld:
+    """The world a ``FormationEnv`` builds when it is given none: the vectorized surrogate with the mission's
+    dynamics as flown, and its domain randomization (``dynamics.randomize``, drawn from ``[seed, 7]``) where it is
+    on. A trainer that wraps the training world (``training.shielded``) wraps this one, so the two differ only by
+    the wrapper."""
+    randomize = mission.dynamics.randomize
+    return SurrogateWorld(DynamicsParams.as_flown(mission), num_envs, mission.n_drones,
+                          randomize=randomize if randomize.active else None, rng=np.random.default_rng([seed, 7]))
 
 
 class FormationEnv:
@@ -163,9 +170,7 @@ class FormationEnv:
         self.seed = mission.training.seed if seed is None else seed
         randomize = mission.dynamics.randomize
         if world is None:
-            world = SurrogateWorld(DynamicsParams.as_flown(mission), num_envs or 1, self.num_agents,
-                                   randomize=randomize if randomize.active else None,
-                                   rng=np.random.default_rng([self.seed, 7]))
+            world = surrogate_world(mission, num_envs or 1, self.seed)
         elif num_envs is not None and num_envs != world.num_envs:
             raise ValueError(f"num_envs={num_envs} but the world has {world.num_envs} envs")
         if world.num_drones != self.num_agents:
@@ -173,7 +178,7 @@ class FormationEnv:
                 f"the world has {world.num_drones} drones but mission {mission.name!r} has {self.num_agents}"
             )
         self.world = world
-        self._resumable_world = _as_resumable(world)
+        self._resumable_world = as_resumable(world)
         self.num_envs = world.num_envs
         self.reward_params = RewardParams.from_mission(mission)
         rs = mission.reward
@@ -181,6 +186,13 @@ class FormationEnv:
                         "c_arrival": float(rs.c_arrival), "c_command": float(rs.c_command)}
         self._settle_on = any(c > 0 for c in self._settle.values())
         self._settle_radius_m = None if rs.settle_radius_m is None else float(rs.settle_radius_m)
+        self._c_shield = float(rs.c_shield)
+        if self._c_shield > 0 and not all(hasattr(world, k) for k in ("separation_now", "geofence_now")):
+            raise MissionError(
+                f"reward.c_shield {self._c_shield:g} needs a world that reports its shields, not a "
+                f"{type(world).__name__}",
+                hint="set training.shielded: true (the trainer then wraps its world in the flight's shields)",
+            )
         self.max_speed_m_s = float(mission.dynamics.max_speed_m_s)
         self.max_steps = int(mission.training.max_steps_per_episode)
         self.control_period_s = float(mission.control_period_s)
@@ -204,7 +216,7 @@ class FormationEnv:
         self._targets_m.setflags(write=False)
         self.rng = np.random.default_rng(self.seed)
         self.hold_steps = mission.formation_hold_steps
-        self._in_formation = np.zeros(self.num_envs, dtype=np.int64)
+        self._streak = SuccessStreak(self.num_envs, self.hold_steps)  # the success rule's counter
         self.obs_noise_m = float(randomize.obs_noise_m)
         self.obs_noise_m_s = float(randomize.obs_noise_m_s)
         self._noise_rng = np.random.default_rng([self.seed, 11])
@@ -314,6 +326,10 @@ class FormationEnv:
             radius = self._threshold_m if self._settle_radius_m is None else self._settle_radius_m
             settle = settle_reward(r.dist_m, self._prev_dist.T, vel, radius, actions=clipped, **self._settle)
             total = total + settle
+        if self._c_shield > 0:  # swarmctl's shield term: each drone a shield overrode this step (off: the paper)
+            shield = shield_penalty(world.separation_now, world.geofence_now,  # type: ignore[attr-defined]
+                                    self._c_shield)
+            total = total + shield
         # No copy: the kernel only reads these, and _reset_envs copies before it writes (info shares them).
         self._prev_dist = r.dist_m.T
         self._prev_near = r.near.T
@@ -321,12 +337,7 @@ class FormationEnv:
         np.add(steps, self._one, out=steps)
         np.add(self._return, total, out=self._return)
         oob = r.any_out_of_bounds
-        success = r.success
-        if self.hold_steps > 1:  # success once the formation has held for hold_steps steps in a row
-            held = self._in_formation
-            np.add(held, self._one, out=held)
-            held[~r.success] = 0
-            success = held >= self.hold_steps
+        success = self._streak.update(r.success)  # once in formation for hold_steps steps in a row
         if self._success_counts is not None:
             success = success & self._success_counts
         if self.success_truncates:  # a success ends the episode, as a time limit does: not a terminal state
@@ -354,6 +365,8 @@ class FormationEnv:
         }
         if self._settle_on:  # the reward is the terms' sum plus these (E, A)
             info["settle_reward"] = settle
+        if self._c_shield > 0:  # and these (E, A)
+            info["shield_reward"] = shield
         obs, self._joint = observe(pos, vel, self._targets_m, self.observation_mode, r.delta, self.neighbours)
         if self.obs_noise_m > 0 or self.obs_noise_m_s > 0:
             obs, self._joint = self._noisy(obs, self._joint)
@@ -424,7 +437,7 @@ class FormationEnv:
         if self._resumable_world is not None:
             state.update({
                 "world": self._resumable_world.state_dict(),
-                "in_formation": self._in_formation.copy(),
+                "in_formation": self._streak.count.copy(),
                 "prev_dist": self._prev_dist.copy(),
                 "prev_near": self._prev_near.copy(),
                 "steps": self._steps.copy(),
@@ -459,7 +472,7 @@ class FormationEnv:
         # Fresh contiguous arrays where step() replaces them anyway, in place where it updates them in place.
         self._prev_dist = np.array(state["prev_dist"], dtype=np.float64)
         self._prev_near = np.array(state["prev_near"], dtype=bool)
-        self._in_formation[...] = np.asarray(state["in_formation"])
+        self._streak.count[...] = np.asarray(state["in_formation"])
         self._steps[...] = np.asarray(state["steps"])
         self._return[...] = np.asarray(state["return"])
         joint = state["joint"]
@@ -512,7 +525,7 @@ class FormationEnv:
             starts = np.zeros((self.num_envs, self.num_agents, 2))
             starts[mask] = new
         self.world.reset(mask, starts)
-        self._in_formation[mask] = 0
+        self._streak.reset(mask)
         self._last_cmd[mask] = 0.0
         pos = self.world.pos_m
         if n == self.num_envs:

@@ -6,7 +6,7 @@ policy trained on one world runs on the others and a reward is never written twi
 
 from __future__ import annotations
 
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, cast, runtime_checkable
 
 import numpy as np
 
@@ -59,3 +59,14 @@ class ResumableWorld(World, Protocol):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore ``state_dict()``."""
         ...
+
+
+def as_resumable(world: World) -> ResumableWorld | None:
+    """``world`` if its class has ``state_dict`` and ``load_state_dict`` (looked up on the class: an ``isinstance``
+    against a runtime protocol would read every property of a live world, on Python 3.11) and it does not say
+    ``resumable = False`` (a wrapper such as ``ShieldedWorld`` says whether what it wraps can be saved), else None."""
+    cls = type(world)
+    if callable(getattr(cls, "state_dict", None)) and callable(getattr(cls, "load_state_dict", None)) \
+            and getattr(world, "resumable", True):
+        return cast(ResumableWorld, world)
+    return None

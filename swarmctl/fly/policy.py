@@ -26,7 +26,7 @@ import json
 import math
 import zipfile
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TypeGuard
+from typing import TYPE_CHECKING, Any, ClassVar, TypeGuard
 
 import numpy as np
 
@@ -172,6 +172,10 @@ class NumpyPolicy:
     Shapes:
         act(obs (E, A, obs_dim)) -> (E, A, 2) in [-1, 1].
     """
+
+    flies_any_count: ClassVar[bool] = False
+    """Whether the actors fly any number of drones (so ``safety.on_drone_lost: reform`` can fly the N - 1 left):
+    a joint MLP has one actor per drone it was trained for, so it flies exactly ``num_drones``."""
 
     def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]], metadata: dict[str, Any],
                  source: str = "policy") -> None:
@@ -358,6 +362,9 @@ class DeepSetsPolicy(NumpyPolicy):
     Shapes:
         act(obs (E, A, obs_dim)) -> (E, A, 2) in [-1, 1], any A.
     """
+
+    flies_any_count: ClassVar[bool] = True
+    """One shared actor over a fixed number of neighbour slots: any drone count flies (``reform`` included)."""
 
     def __init__(self, phi: list[tuple[np.ndarray, np.ndarray]], rho: list[tuple[np.ndarray, np.ndarray]],
                  metadata: dict[str, Any], source: str = "policy") -> None:

@@ -92,8 +92,11 @@ class LoadedPolicy:
     """The policy takes the current targets, ``act(..., targets_m=(A, 2))`` (``ResolvedPolicy.for_flight``'s do), so
     it can fly a formation sequence; one without flies the mission's first formation only."""
     any_count: bool = False
-    """The policy flies any number of drones (greedy), so it can re-form without a lost drone
-    (``safety.on_drone_lost: reform``); a fixed-size joint MLP cannot."""
+    """The policy flies any number of drones (the built-in controllers, the shared deep-sets actor), so it can
+    re-form without a lost drone (``safety.on_drone_lost: reform``); a fixed-size joint MLP cannot."""
+    classical: bool = False
+    """The policy is a classical built-in controller (greedy, orca): its avoidance is designed, not trained, so a
+    deadlock it flies into is the mission's geometry (move the starts or targets), not a policy to train further."""
 
 
 def check_reform_policy(mission: Mission, policy: LoadedPolicy) -> None:
@@ -106,7 +109,8 @@ def check_reform_policy(mission: Mission, policy: LoadedPolicy) -> None:
         raise MissionError(
             f"mission {mission.name!r} says safety.on_drone_lost: reform, but {policy.label} is built for exactly "
             f"{mission.n_drones} drones and cannot fly the {mission.n_drones - 1} left after losing one",
-            hint="fly --policy greedy (it flies any number of drones), or set safety.on_drone_lost: land")
+            hint="fly a policy that flies any number of drones (greedy, orca, or a shared one trained with "
+                 "training.network: deepsets), or set safety.on_drone_lost: land")
 
 
 # --------------------------------------------------------------------------------------------------- preflight
@@ -713,11 +717,14 @@ class Flight:
         self.result.deadlock = stalls.describe(0, period)
         self.log.event(self.t(), "deadlock", self.result.deadlock)
         check = self.eval_command or f"swarmctl eval MISSION --policy {self.policy.label}"
-        if self.policy.label in ("greedy", "orca"):
+        if self.policy.classical:
             todo = "move the mission's starts or targets so that no pair has to pass head-on"
         else:
             todo = (f"`{check} --compare greedy` compares the baseline (its swirl steers around a head-on pair) "
                     "from the same starts; fly --policy greedy, or train the policy further until eval says GO")
+        if self.mission.safety.deadlock_breaker == "off":
+            todo += ("; or set safety.deadlock_breaker: right_hand in the mission, so the monitor turns a held pair "
+                     "round each other (docs/safety.md, \"The deadlock breaker\")")
         return SwarmctlError(
             f"{what}: {self.result.deadlock}, a deadlock, not a slow policy",
             hint=f"raising --max-steps will not help. `{check}` flies the same safety monitor on the surrogate "

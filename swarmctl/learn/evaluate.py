@@ -269,7 +269,8 @@ class Rollouts:
     shield_interventions: np.ndarray | None = None
     stalls: Stalls | None = None
     phases: PhaseTrace | None = None
-    """Each step's formation phase and targets (``rollout``'s ``trace``), or None: the mission's one formation."""
+    """Each step's formation phase and targets (``rollout``'s ``trace``: a sequence, or random starts with their own
+    assignment, ``records_phases``), or None: the mission's one formation, its ``targets_m``."""
 
 
 @dataclass
@@ -311,12 +312,16 @@ def rollout(
     threshold_m: float | None = None,
     stalls: StallTracker | None = None,
     trace: PhaseTrace | None = None,
+    assign_from_starts: bool = False,
+    on_targets: Callable[[np.ndarray], None] | None = None,
 ) -> np.ndarray:
     """Fly one batch of episodes on any ``World`` (surrogate or live), recording positions.
 
     The targets are a ``swarmctl.mission.sequence.FormationSequence``'s (the mission's one formation, or its
     sequence: each formation reached, held for its ``hold_s``, then the next one assigned from where the drones
-    are); ``trace`` (``PhaseTrace.empty(E, steps, A)``) records each step's phase and targets.
+    are); ``trace`` (``PhaseTrace.empty(E, steps, A)``) records each step's phase and targets. The first
+    formation's targets are the mission's (``targets_m``, assigned from its starts), or, with
+    ``assign_from_starts``, each episode's own, assigned from its row of ``starts_m`` (``assigns_from_starts``).
 
     Every env of ``world`` is reset to its row of ``starts_m``, then ``steps`` control periods are flown. With
     ``hold_after_formation`` an env's drones hold where they are once the formation is reached, as
@@ -329,8 +334,11 @@ def rollout(
     ``world`` must then report which drones its shields acted on (``swarmctl.safety.deadlock.ReportsShields``,
     e.g. a ``ShieldedWorld``).
 
+    ``on_targets`` is called each control period, just before the world steps, with the targets the drones fly
+    toward in it (e.g. so a live world's telemetry publishes the current formation of a sequence).
+
     Shapes:
-        starts_m: (E, A, 2) with E = world.num_envs. Returns (E, steps + 1, A, 2).
+        starts_m: (E, A, 2) with E = world.num_envs. Returns (E, steps + 1, A, 2); on_targets gets (E, A, 2).
     """
     from swarmctl.mission.sequence import FormationSequence
     from swarmctl.safety.deadlock import ReportsShields
@@ -345,7 +353,7 @@ def rollout(
         reporter = world
     vmax = float(mission.dynamics.max_speed_m_s)
     thr = float(mission.final_threshold_m if threshold_m is None else threshold_m)
-    seq = FormationSequence.for_mission(mission, e, thr)
+    seq = FormationSequence.for_mission(mission, e, thr, starts_m if assign_from_starts else None)
     period_s = float(mission.control_period_s)
     out = np.empty((e, steps + 1, a, 2))
     world.reset(np.ones(e, dtype=bool), starts_m)
@@ -376,6 +384,8 @@ def rollout(
         if formed.any():  # the position hold fly uses (GUIDED position target), as velocity commands
             cmd[formed] = clip_norm(HOLD_GAIN_1_S * (hold_at[formed] - pos[formed]), vmax)
         active = ~(formed | (np.linalg.norm(pos - tg, axis=-1) < thr).all(axis=-1))
+        if on_targets is not None:
+            on_targets(tg)
         world.step(cmd)
         # What the drones were really sent (a shielded world's clamp and shields included), as the flight feeds
         # its policy (observation_last_command).
@@ -387,6 +397,20 @@ def rollout(
             err = np.sqrt((np.linalg.norm(world.pos_m - tg, axis=-1) ** 2).mean(axis=-1))
             stalls.update(reporter.separation_now, reporter.geofence_now, err, active)
     return out
+
+
+def assigns_from_starts(starts: str) -> bool:
+    """Whether episodes from ``starts`` get their first formation assigned from their own starts (its
+    ``assignment``: Hungarian for ``optimal``): ``random`` starts have nothing to do with the mission's, so the
+    assignment made from the mission's starts is no plan for them. ``fixed`` and ``jitter`` (the mission's starts,
+    perturbed) keep the mission's ``targets_m``."""
+    return starts == "random"
+
+
+def records_phases(mission: Mission, starts: str) -> bool:
+    """Whether a rollout records each step's targets (``PhaseTrace``): for a formation sequence, and for episodes
+    whose first formation is assigned from their own starts (``assigns_from_starts``)."""
+    return mission.is_sequence or assigns_from_starts(starts)
 
 
 def eval_starts(mission: Mission, starts: str, episodes: int, seed: int) -> np.ndarray:
@@ -451,10 +475,10 @@ def rollout_surrogate(
         if shield:
             world = ShieldedWorld(world, safety)
             tracker = StallTracker(hi - lo, mission.n_drones)
-        trace = PhaseTrace.empty(hi - lo, steps, mission.n_drones) if mission.is_sequence else None
+        trace = PhaseTrace.empty(hi - lo, steps, mission.n_drones) if records_phases(mission, starts) else None
         out[lo:hi] = rollout(mission, world, controller, all_starts[lo:hi], steps,
                              hold_after_formation=hold_after_formation, threshold_m=threshold_m, stalls=tracker,
-                             trace=trace)
+                             trace=trace, assign_from_starts=assigns_from_starts(starts))
         if trace is not None:
             traces.append(trace)
         if isinstance(world, ShieldedWorld):

@@ -33,6 +33,7 @@ from swarmctl.envs.formation import FormationEnv
 from swarmctl.learn.buffer import Batch, ReplayBuffer
 from swarmctl.learn.maddpg import ExplorationNoise, noisy_actions
 from swarmctl.learn.trainer import EpisodeRecord, Trainer, TrainResult
+from swarmctl.learn.worlds import training_env
 from swarmctl.mission.tasks import Task, TaskSampler, task_mission
 
 if TYPE_CHECKING:
@@ -76,8 +77,8 @@ class GeneralistTrainer(Trainer):
                          "or collision distance; widen the arena or shrink task.spacing_m / task.start_box_m")
 
     def _env_for(self, mission: Mission, num_envs: int, threshold_m: float) -> FormationEnv:
-        return FormationEnv(mission, num_envs=num_envs, threshold_m=threshold_m,
-                            starts=self.mission.training.starts, seed=int(self.rng.integers(2**31 - 1)))
+        return training_env(mission, num_envs, threshold_m=threshold_m, starts=self.mission.training.starts,
+                            seed=int(self.rng.integers(2**31 - 1)))
 
     def _buffer_for(self, n: int, env: FormationEnv) -> tuple[ReplayBuffer, Batch]:
         if n not in self.buffers:

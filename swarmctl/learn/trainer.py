@@ -50,6 +50,7 @@ from swarmctl.envs.world import World
 from swarmctl.learn.buffer import Batch, ReplayBuffer
 from swarmctl.learn.curriculum import Stage, StageOutcome, StageTracker, plan_stages
 from swarmctl.learn.maddpg import ExplorationNoise, NoiseSchedule, learner_for_mission, noisy_actions
+from swarmctl.learn.worlds import training_env
 
 if TYPE_CHECKING:
     from swarmctl.mission import Mission
@@ -191,14 +192,12 @@ class Trainer:
         self.on_episode = on_episode
         self.on_stage_end = on_stage_end
         self.on_step_end = on_step_end
-        self.env = FormationEnv(
-            mission,
-            num_envs=None if world is not None else t.num_envs,
-            world=world,
-            threshold_m=self.stages[0].threshold_m,
-            starts=t.starts,
-            seed=self.seed,
-        )
+        if world is None:
+            self.env = training_env(mission, t.num_envs, threshold_m=self.stages[0].threshold_m, starts=t.starts,
+                                    seed=self.seed)
+        else:  # a live world already sends every command through the flight's monitor: never wrapped again
+            self.env = FormationEnv(mission, world=world, threshold_m=self.stages[0].threshold_m, starts=t.starts,
+                                    seed=self.seed)
         self.num_envs = self.env.num_envs
         a = mission.n_drones
         self.learner = learner_for_mission(mission, self.env.obs_dim, self.env.joint_obs_dim, seed=self.seed)
@@ -435,13 +434,8 @@ class Trainer:
         assert st is not None  # only the current stage's tracker calls this, while that stage runs
         n = st.success_window
         if self._check_env is None or self._check_env.num_envs != n:
-            self._check_env = FormationEnv(
-                self.mission,
-                num_envs=n,
-                threshold_m=st.threshold_m,
-                starts=self.mission.training.starts,
-                seed=self.seed,
-            )
+            self._check_env = training_env(self.mission, n, threshold_m=st.threshold_m,
+                                           starts=self.mission.training.starts, seed=self.seed)
         env = self._check_env
         env.set_threshold(st.threshold_m)
         obs, _ = env.reset(seed=int(self.rng.integers(2**31 - 1)))
@@ -568,7 +562,8 @@ class Trainer:
         self._check_env = None
         if "check_env" in state:
             check = _to_arrays(state["check_env"])
-            self._check_env = FormationEnv(self.mission, num_envs=int(check["num_envs"]),
+            self._check_env = training_env(self.mission, int(check["num_envs"]),
+                                           threshold_m=self.mission.final_threshold_m,
                                            starts=self.mission.training.starts, seed=self.seed)
             self._check_env.load_state_dict(check)
 

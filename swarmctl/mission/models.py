@@ -112,6 +112,9 @@ ADDED_AT_DEFAULT: tuple[tuple[str, object], ...] = (
     ("formations", None),
     ("safety.on_drone_lost", "land"),
     ("safety.fall_zone_m", 2.0),
+    ("safety.deadlock_breaker", "off"),
+    ("safety.breaker_stall_s", 2.0),
+    ("safety.breaker_speed_m_s", 1.0),
     ("reward.c_precision", 0.0),
     ("reward.c_arrival", 0.0),
     ("reward.settle_radius_m", None),
@@ -122,6 +125,8 @@ ADDED_AT_DEFAULT: tuple[tuple[str, object], ...] = (
     ("training.network", "mlp"),
     ("training.phi_hidden", [64, 64]),
     ("task", None),
+    ("training.shielded", False),
+    ("reward.c_shield", 0.0),
 )
 """Mission fields (dotted paths) added after fingerprints were first recorded, with their defaults;
 ``Mission.fingerprint`` leaves each out while it has its default, so the runs and policies of every earlier mission
@@ -353,6 +358,10 @@ class RewardSpec(Frozen):
     """Command term (swarmctl's addition; 0, the paper, turns it off): reward -c_command * |a|^2 per step while
     a drone is within the stage's d_done, ``a`` its normalized action (in [-1, 1] per axis; 1 is
     ``dynamics.max_speed_m_s``), so commanding a stop inside the radius pays, not full-speed corrections."""
+    c_shield: Real = Field(default=0.0, ge=0, le=MAX_REWARD)
+    """Shield term (swarmctl's addition; 0, the paper, turns it off): reward -c_shield per step for each drone whose
+    command the separation or geofence shield changed in that step, so the policy learns not to lean on the
+    shield. Needs ``training.shielded: true`` (only a shielded training world reports what its shields did)."""
 
     @model_validator(mode="after")
     def _distances(self) -> RewardSpec:
@@ -477,6 +486,12 @@ class TrainingSpec(Frozen):
     """Episode start positions: the mission's ``start_m`` (fixed), those plus uniform jitter, or random."""
     start_jitter_m: Real = Field(default=0.5, ge=0, le=MAX_JITTER_M)
     """Half-width of the uniform jitter added to each start, metres (``starts: jitter``)."""
+    shielded: Flag = False
+    """Train through the flight's speed clamp and shields (swarmctl's addition; false, the paper: training flies
+    the raw commands): every training and policy-check step's command goes through
+    ``swarmctl.safety.shielded.ShieldedWorld`` built from ``safety:``, exactly as ``swarmctl eval`` and ``fly``
+    send it, so the policy learns under the limits a flight imposes (docs/training.md, "Training through the
+    shields")."""
 
 
 class SafetySpec(Frozen):
@@ -497,11 +512,23 @@ class SafetySpec(Frozen):
     ``hold_grace_s``: ``land`` every drone (they all held meanwhile), or ``reform``: land that drone (or leave it
     to its own failsafe if it does not answer) and re-form the formation with the others, keeping its fall zone
     clear (docs/safety.md, "Losing a drone"). A second loss, or two at once, lands every drone either way. Only
-    policies that fly any number of drones (greedy) can ``reform``; ``fly`` refuses the others before it
+    policies that fly any number of drones (greedy, orca, zero, a shared deep-sets policy) can ``reform``; ``fly`` refuses the others before it
     connects."""
     fall_zone_m: Real = Field(default=2.0, gt=0, le=MAX_SEPARATION_M)
     """``on_drone_lost: reform``: radius of the circle about the lost drone's last known position that stays
     clear: no target inside it, and the shield keeps every other drone out of it, metres."""
+    deadlock_breaker: Literal["off", "right_hand"] = "off"
+    """What the monitor does about drones the separation shield keeps holding: ``off`` (they stay held, a deadlock)
+    or ``right_hand``: a drone the separation shield has held for ``breaker_stall_s`` turns round the neighbour
+    blocking it, to the right (every drone the same way, so a head-on pair passes left side to left side) unless the
+    pair already leans left, by the least turn that heads it away from its near neighbours (or, with none, waits).
+    The turn still goes through the geofence and separation shields (docs/safety.md, "The deadlock breaker")."""
+    breaker_stall_s: Real = Field(default=2.0, gt=0, le=MAX_GRACE_S)
+    """``deadlock_breaker``: how long the separation shield must have held a drone, without a break, before the
+    breaker turns it, seconds of vehicle time."""
+    breaker_speed_m_s: Real = Field(default=1.0, gt=0, le=MAX_SPEED_M_S)
+    """``deadlock_breaker``: the least speed of a turned command, m/s (a slower one is sped up to this; the speed
+    clamp still applies)."""
 
 
 class TelemetrySpec(Frozen):
@@ -647,6 +674,9 @@ class Mission(Frozen):
             if s.min() <= self.reward.s2_m:
                 i, j = map(int, np.unravel_index(np.argmin(s), s.shape))
                 raise ValueError(f"drones[{i}] and drones[{j}] start {s.min():.3f} m apart, inside reward.s2_m")
+        if self.reward.c_shield > 0 and not self.training.shielded:
+            raise ValueError(f"reward.c_shield {self.reward.c_shield:g} needs training.shielded: true (it penalizes "
+                             "the shields' interventions, which only a shielded training world has)")
         if self.task is not None and self.training.network != "deepsets":
             raise ValueError("a task: family needs training.network: deepsets (one policy for every drone count)")
         if self.training.network == "deepsets" and self.observation != "neighbours":

@@ -5,7 +5,8 @@ live, ``swarmctl.learn.evaluate.rollout``) and the flight runtime (``swarmctl.fl
 ``FormationSequence`` and ask it every control period; none of them sequences formations on its own.
 
 The rule (docs/flying.md, "Formation sequences"): a phase's formation is *reached* by the mission's success rule
-(every drone within ``threshold_m`` of its target for ``hold_steps`` control periods in a row). Once reached, the
+(every drone within ``threshold_m`` of its target for ``hold_steps`` control periods in a row, counted by
+``swarmctl.mission.streak.SuccessStreak``, the counter training's ``FormationEnv`` uses too). Once reached, the
 drones hold for the phase's ``hold_s``; then the next phase starts and its slots are assigned from where the
 drones are at that moment (Hungarian, ``assign_slots``) unless the phase says ``assignment: fixed``. The last
 phase never advances: once it is reached the sequence is ``complete`` and the flight ends as a single formation's
@@ -23,7 +24,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from swarmctl.mission.formations import FormationShape, assign_slots, clear_slots, shape_slots
+from swarmctl.mission.formations import (
+    FormationShape,
+    assign_slots,
+    clear_slots,
+    resolve_targets,
+    shape_slots,
+)
+from swarmctl.mission.streak import SuccessStreak
 
 if TYPE_CHECKING:
     from swarmctl.mission.models import Mission
@@ -72,7 +80,7 @@ class FormationSequence:
         self._first = np.broadcast_to(first, (self.num_envs, self.num_drones, 2)).copy()
         self.targets_m = self._first.copy()
         self.phase = np.zeros(self.num_envs, dtype=np.int64)
-        self.streak = np.zeros(self.num_envs, dtype=np.int64)
+        self._streak = SuccessStreak(self.num_envs, self.hold_steps)
         self.reached_at_s = np.full(self.num_envs, np.nan)
         self.active = np.ones((self.num_envs, self.num_drones), dtype=bool)
         """Drones still in the formation (``reform`` drops a lost one), (E, A) bool."""
@@ -81,9 +89,23 @@ class FormationSequence:
         self.keep_out_radius_m = 0.0
 
     @classmethod
-    def for_mission(cls, mission: Mission, num_envs: int = 1, threshold_m: float | None = None) -> FormationSequence:
-        """The mission's formations (one or a sequence) with its success rule."""
-        return cls(mission.phases, mission.phase_hold_s, np.asarray(mission.targets_m, dtype=np.float64),
+    def for_mission(cls, mission: Mission, num_envs: int = 1, threshold_m: float | None = None,
+                    starts_m: np.ndarray | None = None) -> FormationSequence:
+        """The mission's formations (one or a sequence) with its success rule.
+
+        Args:
+            starts_m: each env's own starts, to assign the first formation from (its ``assignment``: Hungarian
+                for ``optimal``, slot i for ``fixed``); None: the mission's ``targets_m``, assigned from its starts.
+
+        Shapes:
+            starts_m: (E, A, 2).
+        """
+        if starts_m is None:
+            first = np.asarray(mission.targets_m, dtype=np.float64)
+        else:
+            first = np.stack([resolve_targets(mission.phases[0], np.asarray(s, dtype=np.float64))
+                              for s in np.asarray(starts_m, dtype=np.float64)])
+        return cls(mission.phases, mission.phase_hold_s, first,
                    threshold_m=float(mission.final_threshold_m if threshold_m is None else threshold_m),
                    hold_steps=mission.formation_hold_steps, num_envs=num_envs)
 
@@ -96,6 +118,11 @@ class FormationSequence:
     def last_phase(self) -> int:
         """Index of the last formation."""
         return len(self.phases) - 1
+
+    @property
+    def streak(self) -> np.ndarray:
+        """Control periods in a row each env's current formation has been inside (0 once reached), (E,) int."""
+        return self._streak.count
 
     @property
     def reached(self) -> np.ndarray:
@@ -111,7 +138,7 @@ class FormationSequence:
         """Start the sequence over (phase 0, its first targets) in the envs of ``mask`` (default: all)."""
         m = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         self.phase[m] = 0
-        self.streak[m] = 0
+        self._streak.reset(m)
         self.reached_at_s[m] = np.nan
         self.targets_m[m] = self._first[m]
         self.active[m] = True
@@ -162,8 +189,7 @@ class FormationSequence:
         if counts is not None:
             inside &= np.asarray(counts, dtype=bool)
         fresh = ~self.reached
-        self.streak = np.where(inside & fresh, self.streak + 1, 0)
-        reached = fresh & (self.streak >= self.hold_steps)
+        reached = self._streak.update(inside & fresh)  # a reached formation counts no further
         self.reached_at_s[reached] = now_s
         with np.errstate(invalid="ignore"):
             held = now_s - self.reached_at_s >= self.hold_s[self.phase] - 1e-9
@@ -176,7 +202,7 @@ class FormationSequence:
             self.phase[e] += 1
             self.targets_m[e] = nxt
         self.reached_at_s[advanced] = np.nan
-        self.streak[advanced] = 0
+        self._streak.reset(advanced)
         return SequenceStep(reached=reached, advanced=advanced)
 
     def reform(self, env: int, lost: int, pos_m: np.ndarray, fall_center_m: np.ndarray, fall_zone_m: float) -> bool:
@@ -198,5 +224,5 @@ class FormationSequence:
         tg[lost] = fall_center_m  # the dropped drone's row: where it was lost (never counted again)
         self.targets_m[env] = tg
         self.reached_at_s[env] = np.nan
-        self.streak[env] = 0
+        self._streak.reset(np.arange(self.num_envs) == env)
         return True

@@ -74,17 +74,26 @@ def run_episode(mission: Mission, policy: ResolvedPolicy, *, seed: int | None, s
 
     A formation sequence is flown as ``eval`` and ``fly`` fly it (``swarmctl.mission.sequence``): once a formation
     is reached the drones hold their positions for its ``hold_s`` (the position hold ``eval`` flies), then the
-    next one's targets are given; only the last formation's success ends the episode."""
-    from swarmctl.envs import FormationEnv
-    from swarmctl.learn.evaluate import HOLD_GAIN_1_S
+    next one's targets are given; only the last formation's success ends the episode. It flies the training world
+    (``swarmctl.learn.worlds.training_env``): with ``training.shielded``, through the flight's clamp and shields."""
+    from swarmctl.learn.evaluate import HOLD_GAIN_1_S, assigns_from_starts
+    from swarmctl.learn.worlds import training_env
     from swarmctl.mission.sequence import FormationSequence
     from swarmctl.sim.dynamics import clip_norm
 
-    env = FormationEnv(mission, num_envs=1, threshold_m=threshold_m, starts=starts, seed=seed)
+    env = training_env(mission, 1, threshold_m=mission.final_threshold_m if threshold_m is None else threshold_m,
+                       starts=mission.training.starts if starts is None else starts,
+                       seed=mission.training.seed if seed is None else seed)
     seq = FormationSequence.for_mission(mission, 1, env.threshold_m)
     if mission.is_sequence:
         env.set_success_counts(seq.phase == seq.last_phase)
     obs, info = env.reset()
+    if assigns_from_starts(env.start_mode):  # random starts: the first formation assigned from this episode's own
+        seq = FormationSequence.for_mission(mission, 1, env.threshold_m, info["pos_m"])
+        if mission.is_sequence:
+            env.set_success_counts(seq.phase == seq.last_phase)
+        env.set_targets(seq.targets_m)
+        obs = env.observation()
     path = [info["pos_m"][0]]
     phases = [0]
     phase_targets = [seq.targets_m[0].copy()]

@@ -34,10 +34,12 @@ from swarmctl.learn.evaluate import (
     EvalReport,
     PhaseTrace,
     Rollouts,
+    assigns_from_starts,
     eval_starts,
     evaluate_rollouts,
     first_formation_step,
     outside,
+    records_phases,
     rollout,
     rollout_surrogate,
 )
@@ -213,7 +215,9 @@ def judge(mission: Mission, report: EvalReport, rollouts: Rollouts, *, safety: b
         k = int(np.argmax(m.stall_s)) if m.stall_s is not None else int(np.argmax(m.deadlock))
         reasons.append(f"deadlocks: in {_episodes(m.deadlock)} "
                        f"{rollouts.stalls.describe(k, float(mission.control_period_s))} (longest: episode {k}): "
-                       "a deadlock, not a slow policy")
+                       "a deadlock, not a slow policy"
+                       + ("" if mission.safety.deadlock_breaker != "off" else
+                          " (safety.deadlock_breaker: right_hand turns a held pair round each other; docs/safety.md)"))
     bar = success_bar(mission)
     rate = float(m.success.mean())
     if rate < bar:
@@ -288,7 +292,7 @@ class EvalResult:
         path.parent.mkdir(parents=True, exist_ok=True)
         a = mission.arena
         picks = worst_episodes(self.report, worst)
-        ph = self.rollouts.phases  # a sequence: each episode's last targets (assigned in flight)
+        ph = self.rollouts.phases  # each episode's last targets (a sequence's, or assigned from random starts)
         targets = mission.targets_m if ph is None else [ph.targets_m[k, -1] for k in picks]
         plot_episode_panels(path, [self.rollouts.pos_m[k] for k in picks], [self.rollouts.starts_m[k] for k in picks],
                             [episode_caption(self.report, k) for k in picks], targets,
@@ -364,7 +368,8 @@ def evaluate_live(
     emit(on_event, Note(f"live swarm: {len(endpoints.drones)} drones from {endpoints.source} (speedup "
                         f"{endpoints.speedup:g}); {opts.episodes} episode(s) of {steps} steps, flying {policy.label}, "
                         f"starts {opts.starts}, seed {opts.seed}"))
-    world = LiveWorld(mission, endpoints, on_step=live_step_publisher(mission, sink))
+    current = CurrentTargets(np.asarray(mission.targets_m, dtype=np.float64))
+    world = LiveWorld(mission, endpoints, on_step=live_step_publisher(mission, sink, current))
     live_pos = np.empty_like(sur.pos_m)
     traces: list[PhaseTrace] = []
     shielded = np.zeros(opts.episodes, dtype=np.int64)
@@ -377,9 +382,10 @@ def evaluate_live(
             world.episode = k
             before = world.shield_interventions
             tracker = StallTracker(1, mission.n_drones)
-            trace = PhaseTrace.empty(1, steps, mission.n_drones) if mission.is_sequence else None
+            trace = PhaseTrace.empty(1, steps, mission.n_drones) if records_phases(mission, opts.starts) else None
             live_pos[k] = rollout(mission, world, policy.controller, starts_m[k][None], steps,
-                                  hold_after_formation=hold, stalls=tracker, trace=trace)[0]
+                                  hold_after_formation=hold, stalls=tracker, trace=trace,
+                                  assign_from_starts=assigns_from_starts(opts.starts), on_targets=current.update)[0]
             if trace is not None:
                 traces.append(trace)
             shielded[k] = world.shield_interventions - before
@@ -409,14 +415,33 @@ def evaluate_live(
     return result
 
 
-def live_step_publisher(mission: Mission, sink: TelemetrySink | None) -> Callable[[LiveStep], None] | None:
-    """A live world's per-step drone states and swarm status on MQTT (None without a sink)."""
+@dataclass
+class CurrentTargets:
+    """The targets a live episode's drones fly toward in this control period: the mission's first formation
+    until ``rollout`` says otherwise (a sequence's next formation, or an episode's own assignment of random starts).
+
+    Shapes:
+        targets_m: (A, 2); update(targets_m (1, A, 2)).
+    """
+
+    targets_m: np.ndarray
+
+    def update(self, targets_m: np.ndarray) -> None:
+        self.targets_m = np.asarray(targets_m, dtype=np.float64)[0].copy()
+
+
+def live_step_publisher(mission: Mission, sink: TelemetrySink | None,
+                        current: CurrentTargets | None = None) -> Callable[[LiveStep], None] | None:
+    """A live world's per-step drone states and swarm status on MQTT (None without a sink); the formation error
+    is toward ``current``'s targets (default: the mission's first formation)."""
     if sink is None:
         return None
     from swarmctl.telemetry.eval_publish import publish_live_step
 
+    targets = current if current is not None else CurrentTargets(np.asarray(mission.targets_m, dtype=np.float64))
+
     def on_step(step: LiveStep) -> None:
-        publish_live_step(sink, step.links, step.snap, step.alt_m, mission.targets_m, step.verdict, step.now_s,
+        publish_live_step(sink, step.links, step.snap, step.alt_m, targets.targets_m, step.verdict, step.now_s,
                           step.episode_t_s, step.episode)
 
     return on_step

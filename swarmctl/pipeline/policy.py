@@ -75,6 +75,11 @@ class ResolvedPolicy:
         numpy_policy: the torch-free actors (``npz`` and ``checkpoint``), else None.
         checkpoint_path: the ``.pt`` behind a ``checkpoint`` spec, else None.
         notes: compatibility notes worth showing (e.g. a checkpoint from an earlier curriculum stage).
+        any_count: it flies any number of drones, so ``fly`` can re-form without a lost one
+            (``safety.on_drone_lost: reform``): the built-in controllers (array math over any A) and a policy file
+            whose actors say so (``NumpyPolicy.flies_any_count``: the shared deep-sets actor); a joint MLP does not.
+        classical: a classical built-in controller (greedy, orca), not a trained or hovering one; ``fly``'s
+            deadlock hint asks it (a deadlock a classical controller flies into is the mission's geometry).
 
     Shapes:
         act(pos_m (E, A, 2), vel_m_s (E, A, 2)) -> (E, A, 2) in [-1, 1].
@@ -87,6 +92,8 @@ class ResolvedPolicy:
     numpy_policy: NumpyPolicy | None = None
     checkpoint_path: Path | None = None
     notes: list[str] = field(default_factory=list)
+    any_count: bool = False
+    classical: bool = False
 
     def act(self, pos_m: np.ndarray, vel_m_s: np.ndarray, last_cmd: np.ndarray | None = None,
             targets_m: np.ndarray | None = None) -> np.ndarray:
@@ -106,8 +113,8 @@ class ResolvedPolicy:
 
     def for_flight(self) -> LoadedPolicy:
         """This policy for one swarm's control loop (``fly``, ``agent``): actions for (A, 2) states, the current
-        targets, and the last commands sent where the mission observes them. The built-in policies fly any number
-        of drones (``any_count``: ``safety.on_drone_lost: reform``); a trained joint MLP only its own."""
+        targets, and the last commands sent where the mission observes them. ``any_count`` says whether it may
+        re-form without a lost drone (``safety.on_drone_lost: reform``)."""
         from swarmctl.fly.runtime import LoadedPolicy
 
         def act(pos: np.ndarray, vel: np.ndarray, last_cmd: np.ndarray | None = None, *,
@@ -118,7 +125,7 @@ class ResolvedPolicy:
         return LoadedPolicy(act, self.label,
                             self.numpy_policy.observation_mode if self.numpy_policy is not None else None,
                             last_command=self.mission.observation_last_command, takes_targets=True,
-                            any_count=self.kind in BUILTIN)
+                            any_count=self.any_count, classical=self.classical)
 
     def learner_state(self) -> dict[str, Any]:
         """The checkpoint's full learner state (actors, critics, optimizers) for ``train --init``.
@@ -327,14 +334,16 @@ def resolve_policy(spec: str | Path, mission: Mission) -> ResolvedPolicy:
     """
     text = str(spec)
     if text == "greedy":
-        return ResolvedPolicy("greedy", "greedy", greedy_controller(mission), mission)
+        return ResolvedPolicy("greedy", "greedy", greedy_controller(mission), mission, any_count=True,
+                              classical=True)
     if text == "orca":
-        return ResolvedPolicy("orca", "orca", orca_controller(mission), mission)
+        return ResolvedPolicy("orca", "orca", orca_controller(mission), mission, any_count=True, classical=True)
     if text == "zero":
-        return ResolvedPolicy("zero", "zero", zero_controller, mission)
+        return ResolvedPolicy("zero", "zero", zero_controller, mission, any_count=True)
     kind, label, pol, checkpoint, notes = _load(_existing_path(spec), mission)
     pol.check_mission(mission)
-    resolved = ResolvedPolicy(kind, label, policy_controller(pol), mission, pol, checkpoint, notes)
+    resolved = ResolvedPolicy(kind, label, policy_controller(pol), mission, pol, checkpoint, notes,
+                              any_count=pol.flies_any_count)
     check_actions_at_starts(resolved)
     return resolved
 

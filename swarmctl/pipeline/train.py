@@ -465,7 +465,7 @@ def _final_eval(mission: Mission, pol: Any, opts: TrainOptions, seed: int, run_d
     from swarmctl.pipeline.policy import ResolvedPolicy
 
     resolved = ResolvedPolicy("checkpoint", f"checkpoint {final_path}", policy_controller(pol), mission, pol,
-                              final_path)
+                              final_path, any_count=pol.flies_any_count)
     starts = eval_starts(mission, opts.eval_starts)
     ev = evaluate_surrogate(mission, resolved, EvalOptions(opts.eval_episodes, starts, eval_seed(mission, seed)),
                             sink=sink, on_event=on_event)

@@ -34,7 +34,8 @@ DEADLOCK_PROGRESS_M = 0.1
 
 
 def shielded_drones(verdict: Verdict, proposed_m_s: np.ndarray, max_speed_m_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Which drones the separation and the geofence shield acted on in one monitor verdict: those a trip of
+    """Which drones the separation (or the deadlock breaker) and the geofence shield acted on in one monitor
+    verdict: those a trip of
     theirs names whose command it really changed (the proposal, clamped, against what was sent; a pair's
     other drone may be at rest). Nothing for a verdict that holds or lands.
 
@@ -47,7 +48,9 @@ def shielded_drones(verdict: Verdict, proposed_m_s: np.ndarray, max_speed_m_s: f
     if verdict.action != Action.FLY:
         return sep, fence
     for trip in verdict.trips:
-        if trip.monitor in ("separation", "fall zone"):  # a fall zone is a fixed obstacle: separation's kind
+        # A fall zone is a fixed obstacle: separation's kind. A breaker's action counts as a hold too, as in
+        # ShieldedWorld: a breaker that circles with no progress is still a deadlock.
+        if trip.monitor in ("separation", "fall zone", "deadlock breaker"):
             sep[list(trip.drone_ids)] = True
         elif trip.monitor == "geofence":
             fence[list(trip.drone_ids)] = True

@@ -18,6 +18,9 @@ The monitors, in the order ``evaluate`` applies them (docs/safety.md has the tab
    and re-forms the others) and from then on its fall zone is a fixed obstacle (``fall_zone_shield``);
 3. geofence breach (a drone outside the fence) -> all land;
 4. speed clamp: every command is clipped to ``max_speed_m_s``;
+4b. deadlock breaker (``safety.deadlock_breaker``, off by default): a drone the separation shield has held for
+   ``breaker_stall_s`` is turned right (or the way it and its blocker lean) round the drone blocking it, or made
+   to wait; only a proposal: the shields below judge it like any command (``deadlock_breaker_batch``);
 5. geofence shield: a command that would leave the fence within one control period loses its outward part;
 6. separation shield: a pair predicted to come within ``min_separation_m`` (plus a braking margin) during the
    next control period is slowed, or stopped;
@@ -63,7 +66,8 @@ class Trip:
     """One monitor firing: which monitor, why, and which drones (0-based ids)."""
 
     monitor: str
-    """``policy``, ``operator``, ``link``, ``telemetry``, ``geofence``, ``speed``, ``separation``, ``watchdog``."""
+    """``policy``, ``operator``, ``link``, ``telemetry``, ``geofence``, ``speed``, ``separation``, ``fall zone``,
+    ``deadlock breaker``, ``watchdog``."""
     reason: str
     """Plain words with the numbers, e.g. ``uav_1 telemetry 1.42 s old > 1.00 s``."""
     drone_ids: tuple[int, ...] = ()
@@ -125,6 +129,13 @@ class SafetyParams:
     """``land`` (all land after ``hold_grace_s``) or ``reform`` (one lost drone is dropped, the rest fly on)."""
     fall_zone_m: float = 2.0
     """Radius of a dropped drone's fall zone, kept clear by ``fall_zone_shield``, metres."""
+    deadlock_breaker: str = "off"
+    """``off`` or ``right_hand``: a drone the separation shield has held for ``breaker_stall_s`` turns round the
+    neighbour blocking it, to the right unless the pair leans left (``deadlock_breaker_batch``)."""
+    breaker_stall_s: float = 2.0
+    """How long the separation shield must hold a drone, without a break, before the breaker acts, seconds."""
+    breaker_speed_m_s: float = 1.0
+    """The least speed of a command the breaker turns, m/s."""
 
     @classmethod
     def from_mission(cls, mission: Mission) -> SafetyParams:
@@ -142,6 +153,9 @@ class SafetyParams:
             time_constant_s=mission.dynamics.time_constant_s,
             on_drone_lost=s.on_drone_lost,
             fall_zone_m=s.fall_zone_m,
+            deadlock_breaker=s.deadlock_breaker,
+            breaker_stall_s=s.breaker_stall_s,
+            breaker_speed_m_s=s.breaker_speed_m_s,
         )
 
 
@@ -162,6 +176,9 @@ class MonitorState:
     """Drones dropped from the formation (``on_drone_lost: reform``): no longer monitored or commanded."""
     fall_zones_m: tuple[tuple[float, float], ...] = ()
     """Each dropped drone's last known position [x, y], the centre of its fall zone (same order as ``dropped``)."""
+    held_steps: np.ndarray | None = None
+    """Per drone, how many control periods in a row the separation shield (or the deadlock breaker) has changed
+    its command, (A,) int (``next_held_steps``); None after a hold."""
 
 
 @dataclass(frozen=True)
@@ -477,6 +494,197 @@ def separation_shield(
     return res.cmd_m_s[0], res.trips(0)
 
 
+# ----------------------------------------------------------------------------------------------- deadlock breaker
+
+_BREAKER_TURNS_DEG = 15.0 * np.arange(1, 9)
+"""The breaker's candidate turns, degrees, smallest first."""
+BREAKER_LEAN_M_S = 0.2
+"""A pair leans left (and the breaker turns its drones left) when their commands across the line between them
+add up to more than this to the left, m/s; anything less, head-on included, turns right."""
+BREAKER_CLEAR_M = 1.0
+"""A turned command must not head toward any drone within its pair's required distance plus this, metres."""
+BREAKER_HELD_FRACTION = 0.5
+"""The separation shield *holds* a drone (for the breaker's stall count) when it cuts its command to at most this
+fraction of its speed: a drone it only slows a little is still getting somewhere."""
+
+
+def breaker_stall_steps(p: SafetyParams) -> int:
+    """Control periods the separation shield must hold a drone in a row before the breaker acts on it (at
+    least 1): ``breaker_stall_s`` rounded up to whole periods."""
+    return max(1, math.ceil(p.breaker_stall_s / p.control_period_s - 1e-9))
+
+
+def held_by_separation(named: np.ndarray, asked_m_s: np.ndarray, sent_m_s: np.ndarray) -> np.ndarray:
+    """Which drones the separation shield held this period: named in a pair it acted on, and cut to at most
+    ``BREAKER_HELD_FRACTION`` of the speed they were asked for (a drone at rest is never held).
+
+    Shapes:
+        named: (..., A) bool; asked_m_s (into the separation shield), sent_m_s (out of it): (..., A, 2).
+        Returns (..., A) bool.
+    """
+    asked = np.hypot(asked_m_s[..., 0], asked_m_s[..., 1])
+    sent = np.hypot(sent_m_s[..., 0], sent_m_s[..., 1])
+    return np.asarray(named, dtype=bool) & (asked > 1e-9) & (sent <= BREAKER_HELD_FRACTION * asked + 1e-12)
+
+
+def next_held_steps(held_steps: np.ndarray, held: np.ndarray) -> np.ndarray:
+    """The breaker's stall count after one control period: one more for each drone the separation shield (or the
+    breaker) changed the command of this period, zero for every other.
+
+    Shapes:
+        held_steps: (..., A) int; held: (..., A) bool. Returns (..., A) int.
+    """
+    return np.where(np.asarray(held, dtype=bool), np.asarray(held_steps, dtype=np.int64) + 1, 0)
+
+
+@dataclass(frozen=True)
+class BreakerProposal:
+    """What ``deadlock_breaker_batch`` proposes for E envs.
+
+    Shapes:
+        cmd_m_s: (E, A, 2) the commands, turned (or zero) for the drones it acted on; acted: (E, A) bool, the drones
+        it turned or told to wait; waits: (E, A) bool, those told to wait (zero); blocker: (E, A) int, the neighbour
+        each one goes round or waits for (-1: none);
+        dist_m: (E, A), its distance to that neighbour (nan: none).
+    """
+
+    cmd_m_s: np.ndarray
+    acted: np.ndarray
+    waits: np.ndarray
+    blocker: np.ndarray
+    dist_m: np.ndarray
+    asked_m_s: np.ndarray
+    """The commands it was given, (E, A, 2)."""
+
+    def trips(self, held_steps: np.ndarray, p: SafetyParams, k: int = 0) -> tuple[Trip, ...]:
+        """Env ``k``'s breaker trips, one per drone it acted on (``held_steps``: (E, A), the counts it acted on)."""
+        out = []
+        for i in np.flatnonzero(self.acted[k]):
+            j = int(self.blocker[k, i])
+            what = (f"no turn clear of its neighbours, waits for uav_{j}" if self.waits[k, i] else
+                    f"turned {_turn_words(self.cmd_m_s[k, i], self.asked_m_s[k, i])} round uav_{j}")
+            out.append(Trip("deadlock breaker", f"uav_{i} held {int(held_steps[k, i]) * p.control_period_s:.1f} s by "
+                            f"the separation shield, {float(self.dist_m[k, i]):.2f} m from uav_{j}: {what}", (int(i),)))
+        return tuple(out)
+
+
+def _turn_words(sent_m_s: np.ndarray, asked_m_s: np.ndarray) -> str:
+    """``right 45 deg`` / ``left 30 deg``: how far the breaker turned a command (from the one it was given)."""
+    cross = float(asked_m_s[0] * sent_m_s[1] - asked_m_s[1] * sent_m_s[0])
+    deg = math.degrees(math.atan2(abs(cross), float(asked_m_s[0] * sent_m_s[0] + asked_m_s[1] * sent_m_s[1])))
+    return f"{'left' if cross > 0 else 'right'} {deg:.0f} deg"
+
+
+def deadlock_breaker_batch(
+    pos_m: np.ndarray,
+    vel_m_s: np.ndarray,
+    cmd_m_s: np.ndarray,
+    held_steps: np.ndarray,
+    p: SafetyParams,
+    horizon_s: float | None = None,
+    last_cmd_m_s: np.ndarray | None = None,
+    active: np.ndarray | None = None,
+) -> BreakerProposal:
+    """The deadlock breaker (``safety.deadlock_breaker: right_hand``): a proposal, which the geofence and
+    separation shields then judge like any other command.
+
+    A drone acts when the separation shield has held it (``held_by_separation``) for ``breaker_stall_steps``
+    periods in a row (``held_steps``), and its own command still pushes it toward a neighbour in a pair the
+    separation shield would cut (``_pairs_violate`` on these commands). Its *blocker* is the nearest such
+    neighbour. Its command, at least ``breaker_speed_m_s`` fast (at most ``max_speed_m_s``), is turned by the
+    smallest of 15, 30, ... 120 degrees that heads it away from every drone near enough for the shield to weigh
+    the pair (its required distance plus ``BREAKER_CLEAR_M``). The turn is to the right, unless the drone and its
+    blocker clearly lean left (their commands across the line between them add up to more than
+    ``BREAKER_LEAN_M_S`` to the left: the same sum seen from either drone): every drone follows the one rule, so
+    both drones of a pair turn the same way about each other, a head-on pair passing left side to left side, and
+    their commands open the pair, which the shield does not cut. A drone with no clear turn that pushes toward a
+    near drone that turns now waits (a zero command); any other is left to the shield. The turned command keeps
+    the most of the drone's own progress that is clear, so once past, its own command is no longer cut and the
+    breaker lets go (its stall count, which the breaker's own actions keep up, starts again from zero).
+
+    Array code over envs, drones and candidate turns (the pairs once per env with a stalled drone);
+    tests/safety/test_breaker.py checks it against a loop over envs and drones. ``active`` (E, A) bool leaves the
+    other drones alone (a dropped drone). Off (``deadlock_breaker: off``), it returns the commands unchanged.
+
+    Shapes:
+        pos_m, vel_m_s, cmd_m_s, last_cmd_m_s: (E, A, 2); held_steps, active: (E, A).
+    """
+    pos = np.asarray(pos_m, dtype=np.float64)
+    asked = np.asarray(cmd_m_s, dtype=np.float64)
+    cmd = asked.copy()
+    e, a = pos.shape[0], pos.shape[1]
+    acted = np.zeros((e, a), dtype=bool)
+    waits = np.zeros((e, a), dtype=bool)
+    blocker = np.full((e, a), -1, dtype=np.intp)
+    dist_out = np.full((e, a), np.nan)
+    if p.deadlock_breaker == "off" or a < 2:
+        return BreakerProposal(cmd, acted, waits, blocker, dist_out, asked)
+    stalled = np.asarray(held_steps) >= breaker_stall_steps(p)
+    if active is not None:
+        stalled &= np.asarray(active, dtype=bool)
+    rows = np.flatnonzero(stalled.any(axis=-1))
+    if rows.size == 0:
+        return BreakerProposal(cmd, acted, waits, blocker, dist_out, asked)
+    horizon_s = p.control_period_s if horizon_s is None else max(horizon_s, p.control_period_s)
+    pair_i, pair_j, pairs_of = pair_index(a)
+    pr, c = pos[rows], cmd[rows]
+    vel = np.asarray(vel_m_s, dtype=np.float64)[rows]
+    last = None if last_cmd_m_s is None else np.asarray(last_cmd_m_s, dtype=np.float64)[rows]
+    r0 = pr[:, pair_i] - pr[:, pair_j]  # (R, P, 2)
+    dist = np.hypot(r0[..., 0], r0[..., 1])
+    required = _pairs_required_m(r0, dist, vel, last, pair_i, pair_j, p)
+    cut = _pairs_violate(r0, c[:, pair_i] - c[:, pair_j], required, horizon_s, p) & (dist > 1e-9)  # (R, P)
+    me = np.arange(a)[:, None]
+    other = np.where(pair_i[pairs_of] == me, pair_j[pairs_of], pair_i[pairs_of])  # (A, A-1)
+    to_other = pr[:, other] - pr[:, :, None]  # (R, A, A-1, 2) from each drone to each other drone
+    d_other = dist[:, pairs_of]  # (R, A, A-1)
+    pushes = _dot2(to_other, c[:, :, None, :]) > 0.0
+    cand = cut[:, pairs_of] & pushes
+    nearest = np.where(cand, d_other, np.inf).argmin(axis=-1)  # (R, A)
+    d = np.take_along_axis(d_other, nearest[..., None], axis=-1)[..., 0]
+    blocked = cand.any(axis=-1)
+    u = np.take_along_axis(to_other, nearest[..., None, None], axis=2)[:, :, 0] / np.where(blocked, d, 1.0)[..., None]
+    # Which way round: the way the drone and its blocker already lean, when they clearly lean (the sum of each
+    # one's command across the line between them, to its own right: the same number for both drones of the
+    # pair, so both turn the same way about each other); else to the right, the one convention for everybody
+    # (a head-on pair then passes left side to left side). A parked blocker leaves it to the drone's own lean.
+    right = np.stack([u[..., 1], -u[..., 0]], axis=-1)
+    c_blk = np.take_along_axis(c, np.take(other, nearest + (a - 1) * np.arange(a)[None, :])[..., None], axis=1)
+    lean = _dot2(c, right) - _dot2(c_blk, right)  # the blocker's own right is -right
+    way = np.where(lean < -BREAKER_LEAN_M_S, -1.0, 1.0)  # +1: turn right (clockwise)
+    # Candidates: the command, at least breaker_speed_m_s fast, turned that way by 15, 30, ... 120 degrees.
+    speed = np.hypot(c[..., 0], c[..., 1])
+    base = np.where((speed > 1e-9)[..., None], c / np.maximum(speed, 1e-9)[..., None], u)
+    base = base * np.minimum(np.maximum(speed, p.breaker_speed_m_s), p.max_speed_m_s)[..., None]
+    turns = np.deg2rad(_BREAKER_TURNS_DEG) * way[..., None]  # (R, A, K)
+    cos, sin = np.cos(turns), np.sin(turns)
+    cands = np.stack([base[..., None, 0] * cos + base[..., None, 1] * sin,
+                      -base[..., None, 0] * sin + base[..., None, 1] * cos], axis=-1)  # (R, A, K, 2)
+    # A candidate must head away from every drone close enough that the shield weighs the pair (its required
+    # distance plus BREAKER_CLEAR_M): at the minimum separation a pair whose commands only slide past each other
+    # still closes in while the two copters' lags differ (found by the closed-loop evaluation: 0.96 m with
+    # min_separation_m = 1, from a turn that slid past a third drone).
+    near = d_other < required[:, pairs_of] + BREAKER_CLEAR_M  # (R, A, A-1)
+    heads = _dot2(to_other[:, :, None, :, :], cands[:, :, :, None, :]) >= 0.0  # (R, A, K, A-1)
+    ok = ~(near[:, :, None, :] & heads).any(axis=-1)
+    clear = ok.any(axis=-1)
+    step = np.take_along_axis(cands, ok.argmax(axis=-1)[..., None, None], axis=2)[:, :, 0]
+    turns_now = stalled[rows] & blocked & clear
+    # A stalled drone with no clear turn that pushes toward a near drone that turns now waits (a zero command):
+    # the shield would let it push on as soon as the turning drone moves off, and if that one is then stopped by
+    # another pair, the pusher's lag carries it in (found by the closed-loop evaluation: 0.74 m). Any other is
+    # left to the shield (waiting there too cost more formations than it saved).
+    turning_near = near & np.take_along_axis(turns_now[:, None, :], other[None].repeat(len(rows), 0), axis=-1)
+    waits_now = stalled[rows] & blocked & ~clear & (turning_near & (_dot2(to_other, c[:, :, None, :]) > 0.0)).any(-1)
+    acts = turns_now | waits_now
+    cmd[rows] = np.where(turns_now[..., None], step, np.where(waits_now[..., None], 0.0, c))
+    acted[rows] = acts
+    waits[rows] = waits_now
+    blocker[rows] = np.where(acts, other[np.arange(a)[None, :], nearest], -1)
+    dist_out[rows] = np.where(acts, d, np.nan)
+    return BreakerProposal(cmd, acted, waits, blocker, dist_out, asked)
+
+
 def geofence_shield_batch(
     pos_m: np.ndarray, cmd_m_s: np.ndarray, p: SafetyParams, horizon_s: float | None = None,
     vel_m_s: np.ndarray | None = None,
@@ -679,14 +887,15 @@ def evaluate(
                                   f"{centre[1]:.2f}) r {p.fall_zone_m:g} m stays clear", (k,), Action.LAND))
                 state = replace(state, hold_since_s=None, dropped=(k,),
                                 fall_zones_m=((float(centre[0]), float(centre[1])),),
-                                last_cmd_m_s=np.zeros((a, 2)))
+                                last_cmd_m_s=np.zeros((a, 2)), held_steps=None)
                 return Verdict(Action.HOLD, np.zeros((a, 2)), tuple(trips), False, dropped=(k,)), state
             trips.append(
                 Trip("telemetry" if not lost.any() else "link",
                      f"no recovery within hold_grace_s={p.hold_grace_s:g} s: landing all", (), Action.LAND)
             )
             return _end(state, Action.LAND, tuple(trips), True, a)
-        return Verdict(Action.HOLD, np.zeros((a, 2)), tuple(trips), False), replace(state, last_cmd_m_s=np.zeros((a, 2)))
+        return (Verdict(Action.HOLD, np.zeros((a, 2)), tuple(trips), False),
+                replace(state, last_cmd_m_s=np.zeros((a, 2)), held_steps=None))
     state = replace(state, hold_since_s=None)
 
     # 3. geofence breach: a drone is outside the fence now
@@ -701,7 +910,7 @@ def evaluate(
 
     if state.operator_hold:
         return (Verdict(Action.HOLD, np.zeros((a, 2)), (Trip("operator", "hold", (), Action.HOLD),)),
-                replace(state, last_cmd_m_s=np.zeros((a, 2))))
+                replace(state, last_cmd_m_s=np.zeros((a, 2)), held_steps=None))
 
     # 4-7. shields
     proposed = np.asarray(cmd_m_s, dtype=np.float64)
@@ -721,17 +930,31 @@ def evaluate(
         if last is not None:
             last = last.copy()
             last[gone] = 0.0
+    held = state.held_steps
+    if held is None or held.shape != (a,):
+        held = np.zeros(a, np.int64)
+    # The breaker only proposes: its turns go through the geofence and separation shields like any command.
+    brk = deadlock_breaker_batch(pos[None], vel[None], cmd[None], held[None], p, horizon_s,
+                                 None if last is None else last[None], ~gone[None])
+    cmd = brk.cmd_m_s[0]
+    trips.extend(brk.trips(held[None], p))
     cmd, gt = geofence_shield(pos, cmd, p, horizon_s, vel)
     trips.extend(gt)
     if state.fall_zones_m:
         cmd, ft = fall_zone_shield(pos, vel, cmd, np.asarray(state.fall_zones_m), p, horizon_s, gone)
         trips.extend(ft)
-    cmd, st = separation_shield(pos, vel, cmd, p, horizon_s, last)
-    trips.extend(st)
+    asked = cmd
+    sep = separation_shield_batch(pos[None], vel[None], cmd[None], p, horizon_s,
+                                  None if last is None else last[None])
+    cmd = sep.cmd_m_s[0]
+    trips.extend(sep.trips(0))
+    # The breaker's stall count, as ShieldedWorld keeps it.
+    held_now = held_by_separation(sep.drones()[0], asked, cmd) | brk.acted[0]
     cmd[gone] = 0.0
     # The shields only ever shrink commands, but re-clamp so the bound holds by construction.
     cmd = clamp_speed(cmd, p.max_speed_m_s)
-    return Verdict(Action.FLY, cmd, tuple(trips)), replace(state, last_cmd_m_s=cmd.copy())
+    return Verdict(Action.FLY, cmd, tuple(trips)), replace(state, last_cmd_m_s=cmd.copy(),
+                                                           held_steps=next_held_steps(held, held_now & ~gone))
 
 
 WATCHDOG_PERIODS = 3

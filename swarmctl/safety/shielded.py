@@ -2,13 +2,14 @@
 
 ``swarmctl fly`` and the live world send only what ``swarmctl.safety.rules.evaluate`` allows: each command
 clamped to ``max_speed_m_s``, its outward part removed near the fence, pairs predicted too close slowed or
-stopped. ``ShieldedWorld`` applies the same three rules, in the same order and with the same code, to any
-world, the vectorized surrogate included, so a surrogate evaluation
-sees the limits a flight imposes, and counts shield interventions the way a live evaluation does.
+stopped, and (``safety.deadlock_breaker``) a drone the separation shield keeps holding turned round its blocker
+(or told to wait), which those shields then judge. ``ShieldedWorld`` applies the same rules, in the same order and
+with the same code, to any world, the vectorized surrogate included, so a surrogate evaluation sees the limits a
+flight imposes, and counts shield interventions the way a live evaluation does.
 
 A **shield intervention** is one control period of one env in which the geofence or the separation shield
-changed a command (a speed clamp alone is not one: it is the action's scale, not a safety event). The live
-world counts the same thing (``LiveWorld.shield_interventions``).
+changed a command, or the deadlock breaker acted (a speed clamp alone is not one: it is the action's scale, not a
+safety event). The live world counts the same thing (``LiveWorld.shield_interventions``).
 
 The shields run as array code over every env and every pair at once (``geofence_shield_batch``,
 ``separation_shield_batch``; tests/safety/test_vectorized.py checks them against the per-env, per-pair loops they
@@ -18,19 +19,24 @@ nearly every step of a small formation's flight, so the cost is paid only where 
 
 from __future__ import annotations
 
+from typing import Any, cast
+
 import numpy as np
 
-from swarmctl.envs.world import World
+from swarmctl.envs.world import ResumableWorld, World, as_resumable
 from swarmctl.safety.rules import (
     SafetyParams,
     clamp_speed,
+    deadlock_breaker_batch,
     geofence_shield_batch,
+    held_by_separation,
+    next_held_steps,
     separation_shield_batch,
     shield_horizon_s,
 )
 from swarmctl.sim.rewards import pairwise_distances
 
-SHIELD_MONITORS = ("geofence", "separation", "fall zone")
+SHIELD_MONITORS = ("geofence", "separation", "fall zone", "deadlock breaker")
 """The monitors whose trips count as shield interventions."""
 
 
@@ -46,7 +52,14 @@ class ShieldedWorld:
         interventions: shield interventions per env since the env's last reset, (E,) int.
         total_interventions: over the whole life of the world.
         separation_now, geofence_now: the drones whose command the separation (geofence) shield changed in the
-            last ``step``, (E, A) bool (what ``swarmctl.safety.deadlock.StallTracker`` follows).
+            last ``step``, (E, A) bool (what ``swarmctl.safety.deadlock.StallTracker`` follows); separation_now
+            also holds the drones the deadlock breaker acted on (a breaker that circles without progress
+            is still a deadlock).
+        breaker_now: the drones the deadlock breaker acted on in the last ``step``, (E, A) bool.
+        held_steps: per drone, control periods in a row the separation shield or the breaker changed its command,
+            (E, A) int (``swarmctl.safety.rules.next_held_steps``: what the breaker acts on).
+        resumable: whether ``state_dict`` can save this world (the wrapped world is a ``ResumableWorld``);
+            ``FormationEnv`` reads it, so a shielded training run resumes exactly (``training.shielded``).
 
     Shapes:
         pos_m, vel_m_s: (E, A, 2); reset(mask (E,), starts_m (E, A, 2)); step(cmd_m_s (E, A, 2)).
@@ -55,12 +68,15 @@ class ShieldedWorld:
     def __init__(self, world: World, params: SafetyParams) -> None:
         self.world = world
         self.params = params
+        self.resumable = as_resumable(world) is not None
         self.horizon_s = shield_horizon_s(params)
         e, a = world.num_envs, world.num_drones
         self.interventions = np.zeros(e, dtype=np.int64)
         self.total_interventions = 0
         self.separation_now = np.zeros((e, a), dtype=bool)
         self.geofence_now = np.zeros((e, a), dtype=bool)
+        self.breaker_now = np.zeros((e, a), dtype=bool)
+        self.held_steps = np.zeros((e, a), dtype=np.int64)
         self._last_cmd = np.zeros((e, a, 2))
         self._cmd = np.zeros((e, a, 2))
         # Drones closer than this (or this close to the fence) may be shielded within one period: min
@@ -100,7 +116,37 @@ class ShieldedWorld:
     def reset(self, mask: np.ndarray, starts_m: np.ndarray) -> None:
         self.world.reset(mask, starts_m)
         self.interventions[mask] = 0
+        self.held_steps[mask] = 0
         self._last_cmd[mask] = 0.0
+
+    def state_dict(self) -> dict[str, Any]:
+        """The wrapped world's state and the shields' own (the commands in flight, the counts); copies.
+        TypeError if the wrapped world cannot be saved (``resumable`` False)."""
+        if not self.resumable:
+            raise TypeError(f"a ShieldedWorld over a {type(self.world).__name__} cannot be saved")
+        return {
+            "world": cast(ResumableWorld, self.world).state_dict(),
+            "interventions": self.interventions.copy(),
+            "total_interventions": self.total_interventions,
+            "separation_now": self.separation_now.copy(),
+            "geofence_now": self.geofence_now.copy(),
+            "breaker_now": self.breaker_now.copy(),
+            "held_steps": self.held_steps.copy(),
+            "last_cmd": self._last_cmd.copy(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore ``state_dict()`` into a ShieldedWorld of the same shape and params."""
+        if not self.resumable:
+            raise TypeError(f"a ShieldedWorld over a {type(self.world).__name__} cannot be restored")
+        cast(ResumableWorld, self.world).load_state_dict(state["world"])
+        self.interventions[...] = np.asarray(state["interventions"])
+        self.total_interventions = int(state["total_interventions"])
+        self.separation_now[...] = np.asarray(state["separation_now"])
+        self.geofence_now[...] = np.asarray(state["geofence_now"])
+        self.breaker_now[...] = np.asarray(state["breaker_now"])
+        self.held_steps[...] = np.asarray(state["held_steps"])
+        self._last_cmd[...] = np.asarray(state["last_cmd"])
 
     def _near(self, pos: np.ndarray) -> np.ndarray:
         """Envs where a shield could act this period, (E,) bool."""
@@ -119,17 +165,27 @@ class ShieldedWorld:
         cmd[...] = clamp_speed(flat, p.max_speed_m_s).reshape(e, a, 2)
         self.separation_now[...] = False
         self.geofence_now[...] = False
+        self.breaker_now[...] = False
+        held = np.zeros_like(self.separation_now)
         near = np.flatnonzero(self._near(pos))
         if near.size:
-            asked = cmd[near]
+            # The breaker proposes (only where a stalled drone is: a stall needs a shield, so a near env); the
+            # geofence and separation shields judge its commands as any other.
+            brk = deadlock_breaker_batch(pos[near], vel[near], cmd[near], self.held_steps[near], p, self.horizon_s,
+                                         self._last_cmd[near])
+            asked = brk.cmd_m_s
             c0, outward = geofence_shield_batch(pos[near], asked, p, self.horizon_s, vel[near])
             sep = separation_shield_batch(pos[near], vel[near], c0, p, self.horizon_s, self._last_cmd[near])
-            hit = outward.any(axis=-1) | sep.acted.any(axis=-1)
+            sep_changed = sep.drones() & (np.abs(sep.cmd_m_s - c0) > 1e-9).any(axis=-1)
+            hit = outward.any(axis=-1) | sep.acted.any(axis=-1) | brk.acted.any(axis=-1)
             self.interventions[near[hit]] += 1
             self.total_interventions += int(hit.sum())
             # The drones a shield named whose command it really changed (a pair's other drone may be at rest).
             self.geofence_now[near[hit]] = (outward & (np.abs(c0 - asked) > 1e-9).any(axis=-1))[hit]
-            self.separation_now[near[hit]] = (sep.drones() & (np.abs(sep.cmd_m_s - c0) > 1e-9).any(axis=-1))[hit]
+            self.separation_now[near[hit]] = (sep_changed | brk.acted)[hit]
+            self.breaker_now[near] = brk.acted
+            held[near] = held_by_separation(sep.drones(), c0, sep.cmd_m_s) | brk.acted
             cmd[near] = clamp_speed(sep.cmd_m_s, p.max_speed_m_s)
+        self.held_steps[...] = next_held_steps(self.held_steps, held)
         self._last_cmd[...] = cmd
         self.world.step(cmd)

@@ -215,6 +215,17 @@ def settle_reward(
     return out
 
 
+def shield_penalty(separation: np.ndarray, geofence: np.ndarray, c_shield: float) -> np.ndarray:
+    """swarmctl's shield term (0, the paper, by default): ``-c_shield`` for each drone whose command the separation
+    or the geofence shield changed in the step (``swarmctl.safety.shielded.ShieldedWorld.separation_now`` and
+    ``geofence_now``), 0 for the others; one penalty per drone and step, whichever shields acted.
+
+    Shapes:
+        separation, geofence: (E, A) bool. Returns (E, A).
+    """
+    return -float(c_shield) * np.logical_or(separation, geofence)
+
+
 def near_radius(p: RewardParams, threshold_m: float) -> float:
     """The near zone's radius: ``p.near_radius_m``, or the stage's d_done when it is None."""
     return threshold_m if p.near_radius_m is None else p.near_radius_m

@@ -167,7 +167,7 @@ def _trial_remote(task: TrialTask) -> dict[str, Any]:
 
     ctx = ray.get_runtime_context()
     record = run_trial(task)
-    record["node"] = {"id": ctx.get_node_id(), "ip": ray.util.get_node_ip_address()}
+    record["node"] = {"id": ctx.get_node_id(), "ip": ray.util.get_node_ip_address(), "pid": os.getpid()}
     return record
 
 

@@ -26,7 +26,7 @@ def test_mission_validate_refuses_nonfinite_numbers_with_their_paths(tmp_path: P
     bad.write_text(TRIANGLE.read_text()
                    .replace("altitude_m: 5.0", "altitude_m: .inf")
                    .replace("[-4.33, 2.5]", "[.nan, 2.5]")
-                   .replace("curriculum:", "safety: {hold_grace_s: -.inf}\ncurriculum:"))
+                   .replace("\nsafety:\n", "\nsafety:\n  hold_grace_s: -.inf\n"))  # the triangle's own section
     r = runner.invoke(app, ["mission", "validate", str(bad)])
     assert r.exit_code == 2, r.output
     assert f"error: {bad}: 3 invalid fields" in r.stderr

@@ -79,3 +79,15 @@ def test_the_n_drone_circle_is_valid_and_well_spaced_up_to_fifty():
                 d = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(n) * 1e9
                 assert d.min() >= spacing_m - 1e-9
             assert (np.abs(pts) <= m.arena.x_max_m - 5.0).all()
+
+
+def test_shielded_times_the_training_env_through_the_shields():
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "sim_throughput.py"), "--scale", "0.002", "--repeats", "1",
+         "--shielded", "--envs", "8", "64"],
+        capture_output=True, text=True, timeout=120, check=True,
+    ).stdout
+    lines = [json.loads(line) for line in out.splitlines()]
+    assert [(x["api"], x["num_envs"], x["shielded"]) for x in lines] == [
+        ("parallel", 1, False), ("batched", 8, True), ("batched", 64, True)]
+    assert all(x["env_steps_per_s"] > 0 for x in lines)

@@ -18,6 +18,8 @@ from swarmctl_testing.policy_files import overflowing_npz
 
 from swarmctl.telemetry.flightlog import read_flightlog
 
+from .conftest import write_mission
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -276,31 +278,61 @@ async def test_fly_holds_only_after_the_formation_held_for_success_hold_s(tmp_pa
     assert not before[: -run].all() if len(before) > run else True
 
 
-def test_killed_vehicle_with_reform_the_others_reform_clear_of_its_fall_zone_exit_3(fleet, tmp_path):
-    """safety.on_drone_lost: reform. uav_1 is SIGKILLed early in the control loop: the others hold for
-    hold_grace_s, then re-form on two of the triangle's slots clear of its fall zone and reach them without ever
-    entering it; the flight exits 3 only because uav_1 cannot be confirmed down. (The default, land, is
-    test_killed_vehicle_others_hold_then_land_exit_4.)"""
+def _reform_mission(tmp_path: Path) -> Path:
+    """Two formations: uav_1 is lost while the first is held, at (0, 0); the second sends uav_0 from (0, -4) to
+    (0.5, 4), straight across uav_1's fall zone (radius 2.5 m, more than the separation shield keeps off a drone at
+    rest), so only the fall-zone shield keeps it out."""
     import yaml
 
-    from swarmctl.mission import load_mission
-
-    raw = yaml.safe_load(Path(fleet.mission_path).read_text())
-    raw["safety"] = {**raw["safety"], "on_drone_lost": "reform", "fall_zone_m": 1.5}
-    path = tmp_path / "reform.yaml"
+    raw = yaml.safe_load(write_mission(tmp_path, "fly-reform", on_drone_lost="reform", fall_zone_m=2.5).read_text())
+    raw["drones"] = [{"start_m": xy} for xy in ([0.0, -4.0], [0.0, 0.0], [6.0, 0.0])]
+    raw.pop("formation")
+    raw["formations"] = [
+        {"targets_m": [[0.0, -4.0], [0.0, 0.0], [6.0, 0.0]], "assignment": "fixed", "hold_s": 12.0},
+        {"targets_m": [[0.5, 4.0], [6.0, 4.0], [9.0, -8.0]], "hold_s": 0.0},
+    ]
+    path = tmp_path / "fly-reform.yaml"
     path.write_text(yaml.safe_dump(raw))
-    m = load_mission(path)
-    log = tmp_path / "flight.jsonl"
-    proc = subprocess.Popen(fly_argv(path, fleet.run_dir, log, "--policy", "greedy", "--hold-s", "2"),
+    return path
+
+
+def _fly_and_kill_uav_1(path: Path, run_dir: Path, log: Path, pid: int) -> tuple[subprocess.Popen, str, str]:
+    """``fly --policy greedy``; SIGKILL uav_1's copter (by PID) once the first formation is reached."""
+    proc = subprocess.Popen(fly_argv(path, run_dir, log, "--policy", "greedy", "--hold-s", "2", "--max-steps", "900"),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=ENV)
     try:
-        wait_for_log(log, lambda o: o.get("type") == "step" and o.get("step", 0) >= 3, proc=proc)
-        os.kill(fleet.state.instances[1].pid, signal.SIGKILL)
-        out, err = communicate(proc)
+        wait_for_log(log, lambda o: o.get("kind") == "formation reached", proc=proc)
+        os.kill(pid, signal.SIGKILL)
+        out, err = communicate(proc, 150.0)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+    return proc, out, err
+
+
+async def test_killed_vehicle_with_reform_the_others_reform_clear_of_its_fall_zone_exit_3(tmp_path):
+    """safety.on_drone_lost: reform. uav_1 is SIGKILLed while the first formation is held: the others hold for
+    hold_grace_s, then re-form without it and fly the second formation, whose way for uav_0 crosses uav_1's fall
+    zone, without ever entering it (without the fall-zone shield uav_0 flies through: this test fails); the flight
+    exits 3 only because uav_1 cannot be confirmed down. (The default, land, is
+    test_killed_vehicle_others_hold_then_land_exit_4.)"""
+    import asyncio
+
+    from swarmctl_testing import flying
+
+    from swarmctl.mission import load_mission
+    from swarmctl.safety.rules import segment_min_distance
+
+    path = _reform_mission(tmp_path)
+    m = load_mission(path)
+    log = tmp_path / "flight.jsonl"
+    fleet = await flying.start_surrogate_fleet(path, tmp_path / "sitl", 8.0)
+    try:
+        proc, out, err = await asyncio.to_thread(_fly_and_kill_uav_1, path, fleet.run_dir, log,
+                                                 fleet.state.instances[1].pid)
+    finally:
+        await flying.close_fleet_checked(fleet)
     assert proc.returncode == 3, err[-3000:]
     summary = last_json(out)
     assert summary["outcome"] == "formed" and summary["formation_reached"], summary
@@ -309,21 +341,25 @@ def test_killed_vehicle_with_reform_the_others_reform_clear_of_its_fall_zone_exi
     rec = read_flightlog(log)
     reform = next(e for e in rec.events if e["kind"] == "reform")
     cx, cy, r = reform["fall_zone_m"]
-    assert r == 1.5 and reform["drone"] == 1
-    change = next(e for e in rec.events if e["kind"] == "formation" and e["t_s"] >= reform["t_s"])
+    assert r == 2.5 and reform["drone"] == 1
+    assert np.hypot(cx, cy) < 0.5  # lost where it held its first slot
+    change = next(e for e in rec.events if e["kind"] == "formation" and e["t_s"] >= reform["t_s"]
+                  and e["formation"] == 1)
     targets = np.asarray(change["targets_m"])
     others = [0, 2]
-    # two of the mission's three slots, none inside the fall zone
-    slots = np.asarray(m.targets_m)
-    assert all(np.min(np.linalg.norm(slots - targets[i], axis=-1)) < 1e-9 for i in others)
-    assert np.linalg.norm(targets[others] - [cx, cy], axis=-1).min() > r
+    np.testing.assert_allclose(targets[others], [[0.5, 4.0], [6.0, 4.0]])  # clear of the zone, nearest in total
+    # The zone is on uav_0's way: the straight line from where it was to its new slot passes through it.
+    at_change = int(np.searchsorted(rec.t_s, change["t_s"]))
+    start = rec.pos_m[at_change][0]
+    assert np.linalg.norm(start - [cx, cy]) > r
+    assert segment_min_distance((start - [cx, cy])[None], (targets[0] - start)[None], 1.0)[0] < 0.5 * r
     # from the reform on, no other drone ever inside the fall zone, and the pair kept its separation
     after = rec.t_s >= reform["t_s"]
     d_zone = np.linalg.norm(rec.pos_m[after][:, others] - [cx, cy], axis=-1)
     assert d_zone.min() >= r, d_zone.min()
     pair = np.linalg.norm(rec.pos_m[after][:, 0] - rec.pos_m[after][:, 2], axis=-1)
     assert pair.min() >= m.safety.min_separation_m
-    # and they reached their new slots
+    # and they reached their new slots, past the zone
     formed = next(e for e in rec.events if e["kind"] == "formed")
     at = int(np.searchsorted(rec.t_s, formed["t_s"]))
     assert np.linalg.norm(rec.pos_m[at - 1][others] - targets[others], axis=-1).max() < m.final_threshold_m

@@ -100,7 +100,7 @@ def test_fly_refuses_reform_with_a_fixed_size_policy_before_connecting(tmp_path)
         capture_output=True, text=True, timeout=60, cwd=REPO)
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert "is built for exactly 3 drones and cannot fly the 2 left" in proc.stderr
-    assert "fly --policy greedy" in proc.stderr and "Traceback" not in proc.stderr
+    assert "greedy, orca, or a shared one" in proc.stderr and "Traceback" not in proc.stderr
     assert "swarm:" not in proc.stdout  # it never looked for the swarm
 
 

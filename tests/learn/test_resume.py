@@ -294,3 +294,43 @@ def test_episode_records_round_trip_through_metrics_rows(reference: Reference) -
         row = dict(zip(METRIC_FIELDS, (str(v) for v in rec.row()), strict=True))
         back = EpisodeRecord.from_row(row)
         assert _rows([back]) == _rows([rec]) and math.isnan(back.critic_loss) == math.isnan(rec.critic_loss)
+
+
+def test_a_shielded_run_resumes_exactly_too() -> None:
+    """``training.shielded``: the ShieldedWorld's state (the commands in flight the separation shield reads, its
+    counts) is saved with the surrogate's, so a stopped shielded run resumes as the uninterrupted one."""
+    from swarmctl.safety.shielded import ShieldedWorld
+
+    def mission() -> Mission:
+        m = resume_mission()
+        return m.model_copy(update={"training": m.training.model_copy(update={"shielded": True})})
+
+    want_records: list[EpisodeRecord] = []
+    shielding: list[int] = []  # steps in which the separation shield acted in some env
+
+    def record() -> None:
+        if want.env.world.separation_now.any():
+            shielding.append(want.env_steps // want.num_envs)
+
+    want = Trainer(mission(), seed=SEED, on_episode=want_records.append, on_step_end=record)
+    assert isinstance(want.env.world, ShieldedWorld) and want.env.resumable
+    assert want.run().finished
+    # Stop in the middle of a stretch of shielded steps: the next step's shield reads the commands in flight.
+    stop = next(k for k in shielding if k > 20 and k + 1 in shielding)
+    steps = [0]
+
+    def count() -> None:
+        steps[0] += 1
+
+    records: list[EpisodeRecord] = []
+    tr = Trainer(mission(), seed=SEED, on_episode=records.append, on_step_end=count)
+    tr.run(should_stop=lambda: steps[0] >= stop)
+    state = _saved(tr)
+    assert "in_flight" in state and "last_cmd" in state["env"]["world"]
+    tr = Trainer(mission(), seed=SEED, on_episode=records.append)
+    tr.load_state_dict(state)
+    tr.run()
+    assert want.env.world.total_interventions > 0
+    assert tr.env.world.total_interventions == want.env.world.total_interventions
+    assert _rows(records) == _rows(want_records)
+    assert torch.equal(tr.learner.params, want.learner.params)

@@ -153,9 +153,26 @@ def test_dump_and_load_round_trip(gamma: float, period: float, obs: str, dx: flo
 def test_fields_added_later_leave_the_recorded_fingerprints_alone() -> None:
     # The triangle's fingerprint as runs and checkpoints recorded it before the sequence, reform and settle fields
     # existed: fields added at their default must not change it (Mission.fingerprint, ADDED_AT_DEFAULT).
-    m = load_mission(Path(__file__).resolve().parents[2] / "missions" / "triangle.yaml")
+    m = load_mission(Path(__file__).resolve().parents[1] / "data" / "triangle_2026-12-18.yaml")
     assert m.fingerprint() == "cb72bf698377620e"
     # a field in a list element (curriculum.stages[].min_episodes) counts once it leaves its default
     stages = [s.model_copy(update={"min_episodes": 5}) for s in m.curriculum.stages]
     changed = m.model_copy(update={"curriculum": m.curriculum.model_copy(update={"stages": stages})})
     assert changed.fingerprint() != m.fingerprint()
+
+
+def test_training_through_the_shields_is_off_by_default_and_changes_the_fingerprint_only_when_on() -> None:
+    m = load_mission(Path(__file__).resolve().parents[1] / "data" / "triangle_2026-12-18.yaml")
+    assert m.training.shielded is False and m.reward.c_shield == 0.0
+    data = yaml.safe_load(dump_mission(m))
+    data["training"]["shielded"] = False
+    data["reward"]["c_shield"] = 0.0
+    assert mission_from_dict(data).fingerprint() == "cb72bf698377620e"  # written at their defaults: unchanged
+    data["training"]["shielded"] = True
+    shielded = mission_from_dict(data)
+    assert shielded.fingerprint() != m.fingerprint()
+    data["reward"]["c_shield"] = 1.0
+    assert mission_from_dict(data).fingerprint() not in (m.fingerprint(), shielded.fingerprint())
+    data["training"]["shielded"] = False
+    with pytest.raises(MissionError, match=r"reward.c_shield 1 needs training.shielded: true"):
+        mission_from_dict(data)

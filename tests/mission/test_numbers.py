@@ -296,7 +296,8 @@ def check_mutant(changes: dict[Path_, Any]) -> None:
             loc = ln.split(": ", 1)[0]
             # a field error is at a mutated path or a section holding one; a cross-field one names its fields
             assert any(m_loc == loc or m_loc.startswith((loc + ".", loc + "[")) for m_loc in mutated_locs) or (
-                loc == "(top level)" and any(k in ln for k in ("drones[", "formation", "reward.s2_m"))
+                loc == "(top level)" and (any(k in ln for k in ("drones[", "formation", "reward.s2_m"))
+                                          or any(m_loc in ln for m_loc in mutated_locs))
             ), (ln, mutated_locs)
         return
     try:

@@ -43,8 +43,9 @@ def test_nested_duplicate_keys_are_refused(tmp_path: Path) -> None:
 def test_merge_keys_may_be_overridden() -> None:
     # `<<: *anchor` then a key of the anchor is YAML's override, not a duplicate.
     text = TRIANGLE.replace("arena: {x_min_m: -10.0, x_max_m: 10.0, y_min_m: -10.0, y_max_m: 10.0}",
-                            "arena: &box {x_min_m: -10.0, x_max_m: 10.0, y_min_m: -10.0, y_max_m: 10.0}\n"
-                            "safety:\n  geofence:\n    <<: *box\n    x_max_m: 9.0")
+                            "arena: &box {x_min_m: -10.0, x_max_m: 10.0, y_min_m: -10.0, y_max_m: 10.0}")
+    assert "\nsafety:\n" in text  # the triangle's own safety section, after the arena: the anchor is defined
+    text = text.replace("\nsafety:\n", "\nsafety:\n  geofence:\n    <<: *box\n    x_max_m: 9.0\n")
     m = mission_from_yaml(text)
     assert m.safety.geofence is not None and (m.safety.geofence.x_min_m, m.safety.geofence.x_max_m) == (-10.0, 9.0)
 

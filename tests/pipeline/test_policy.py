@@ -127,3 +127,36 @@ def test_finite_weights_that_overflow_at_the_starts_are_refused(tmp_path: Path) 
     # the same file without that edit flies finite actions from rest (it blows up only in flight: tests/fly/)
     assert np.isfinite(resolve_policy(overflowing_npz(tmp_path / "ok.npz"), m).act(
         np.asarray(m.starts_m)[None], np.zeros((1, 3, 2)))).all()
+
+
+def test_a_policy_says_whether_it_flies_any_drone_count_for_reform(tmp_path: Path) -> None:
+    """``for_flight().any_count`` (what ``fly`` asks before it re-forms on a lost drone) comes from the policy: the
+    built-in controllers and a shared deep-sets file fly any count, a joint MLP file only its own."""
+    from swarmctl_testing.missions import tiny_mission
+    from swarmctl_testing.policy_files import TRIANGLE_POLICY
+    from swarmctl_testing.shared_policy import straight_to_target_npz
+
+    from swarmctl.fly.runtime import check_reform_policy
+
+    tri = load_mission(REPO / "missions" / "triangle.yaml").model_copy(update={"observation_last_command": False})
+    reform = tri.model_copy(update={"safety": tri.safety.model_copy(update={"on_drone_lost": "reform"})})
+    for spec in ("greedy", "orca", "zero"):
+        assert resolve_policy(spec, reform).for_flight().any_count, spec
+    joint = resolve_policy(TRIANGLE_POLICY, reform).for_flight()
+    assert not joint.any_count
+    with pytest.raises(MissionError, match="cannot fly the 2 left"):
+        check_reform_policy(reform, joint)
+    shared_m = tiny_mission(observation="neighbours", observation_neighbours=2, observation_last_command=False,
+                            safety={"on_drone_lost": "reform"})
+    shared = resolve_policy(straight_to_target_npz(shared_m, tmp_path / "shared.npz"), shared_m).for_flight()
+    assert shared.any_count
+    check_reform_policy(shared_m, shared)  # no error
+
+
+def test_only_greedy_and_orca_say_they_are_classical_controllers() -> None:
+    """``for_flight().classical`` (what ``fly``'s deadlock hint asks) is the policy's own word, not its label."""
+    from swarmctl_testing.policy_files import TRIANGLE_POLICY
+
+    tri = load_mission(REPO / "missions" / "triangle.yaml").model_copy(update={"observation_last_command": False})
+    assert [resolve_policy(s, tri).for_flight().classical for s in ("greedy", "orca", "zero")] == [True, True, False]
+    assert not resolve_policy(TRIANGLE_POLICY, tri).for_flight().classical

@@ -56,3 +56,54 @@ def test_a_policy_that_stops_after_the_first_formation_is_no_success():
                             EvalOptions(episodes=3, starts="jitter", seed=5))
     assert ev.report.summary()["success_rate"] == 0.0
     assert ev.rollouts.phases is not None and (ev.rollouts.phases.phase[:, -1] == 1).all()
+
+
+def test_the_rollout_tells_each_period_the_targets_flown_toward():
+    """``rollout(on_targets=...)`` gets, each control period before the world steps, the sequence's current
+    targets: what a live evaluation publishes as the formation error (``CurrentTargets``)."""
+    from swarmctl.envs.surrogate import SurrogateWorld
+    from swarmctl.learn.evaluate import PhaseTrace, eval_starts, rollout
+    from swarmctl.sim.dynamics import DynamicsParams
+
+    steps = 80
+    starts = eval_starts(SEQ, "jitter", 1, 7)
+    world = SurrogateWorld(DynamicsParams.as_flown(SEQ), 1, SEQ.n_drones)
+    seen: list[np.ndarray] = []
+    trace = PhaseTrace.empty(1, steps, SEQ.n_drones)
+    rollout(SEQ, world, greedy_controller(SEQ), starts, steps, trace=trace, on_targets=lambda t: seen.append(t.copy()))
+    assert len(seen) == steps
+    # the trace records after each step the targets that step flew toward
+    np.testing.assert_array_equal(np.stack(seen)[:, 0], trace.targets_m[0, 1:])
+    assert len({tuple(np.round(s[0].ravel(), 6)) for s in seen}) >= 2  # the formation changed within the flight
+
+
+def test_a_live_step_publishes_the_formation_error_toward_the_current_targets():
+    from types import SimpleNamespace
+
+    from swarmctl.pipeline.evaluate import CurrentTargets, live_step_publisher
+
+    class Sink:
+        def __init__(self) -> None:
+            self.swarm: list[dict] = []
+
+        def drone_state(self, drone_id: int, state: dict) -> None:
+            pass
+
+        def swarm_status(self, status: dict) -> None:
+            self.swarm.append(status)
+
+    sink = Sink()
+    first = np.asarray(SEQ.targets_m, dtype=np.float64)
+    current = CurrentTargets(first.copy())
+    on_step = live_step_publisher(SEQ, sink, current)  # type: ignore[arg-type]
+    assert on_step is not None
+    link = SimpleNamespace(snapshot=lambda: SimpleNamespace(flight_mode="GUIDED", armed=True, connected=True,
+                                                            battery_percent=90.0))
+    snap = SimpleNamespace(pos_m=first.copy(), vel_m_s=np.zeros_like(first), stamp_s=np.zeros(SEQ.n_drones))
+    step = SimpleNamespace(links=[link] * SEQ.n_drones, snap=snap, alt_m=np.full(SEQ.n_drones, 5.0),
+                           verdict=SimpleNamespace(to_json=lambda: "none"), now_s=0.0, episode_t_s=0.0, episode=0)
+    on_step(step)  # type: ignore[arg-type]
+    assert sink.swarm[-1]["formation_error_m"] == 0.0  # at the first formation
+    current.update((first + np.array([3.0, 4.0]))[None])  # the next formation: every target 5 m away
+    on_step(step)  # type: ignore[arg-type]
+    assert sink.swarm[-1]["formation_error_m"] == 5.0

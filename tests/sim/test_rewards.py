@@ -251,3 +251,16 @@ def test_the_command_term_needs_the_actions():
     z = np.zeros((1, 1))
     with pytest.raises(ValueError, match="actions"):
         settle_reward(z, z, np.zeros((1, 1, 2)), 1.0, c_settle=0.0, c_precision=0.0, c_arrival=0.0, c_command=1.0)
+
+
+@given(arrays(bool, st.tuples(st.integers(1, 5), st.integers(1, 6))), st.data(),
+       st.floats(0.0, 100.0, allow_nan=False))
+def test_the_shield_penalty_is_one_charge_per_overridden_drone(sep, data, c):
+    from swarmctl.sim.rewards import shield_penalty
+
+    geo = data.draw(arrays(bool, sep.shape))
+    out = shield_penalty(sep, geo, c)
+    assert out.shape == sep.shape
+    for e in range(sep.shape[0]):
+        for i in range(sep.shape[1]):
+            assert out[e, i] == (-c if (sep[e, i] or geo[e, i]) else 0.0)

@@ -151,3 +151,80 @@ def shield_envs_loop(
             sep_now[k] = named_s & (np.abs(c - c0) > 1e-9).any(axis=-1)
         out[k] = clamp_speed(c, p.max_speed_m_s)
     return out, hit, sep_now, fence_now
+
+
+def breaker_loop(pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray, held_steps: np.ndarray,
+                 p: SafetyParams, horizon_s: float, last_cmd_m_s: np.ndarray | None = None,
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The deadlock breaker (``swarmctl.safety.rules.deadlock_breaker_batch``) written as loops over envs, drones,
+    neighbours and candidate turns, from the rule in its docstring and docs/safety.md.
+
+    Shapes:
+        pos_m, vel_m_s, cmd_m_s, last_cmd_m_s: (E, A, 2); held_steps: (E, A). Returns the commands (E, A, 2), which
+        drones it acted on (E, A), which of them wait (E, A), and their blockers (E, A) (-1: none).
+    """
+    from swarmctl.safety.rules import BREAKER_CLEAR_M, BREAKER_LEAN_M_S, breaker_stall_steps
+
+    e, a = pos_m.shape[:2]
+    out = np.array(cmd_m_s, dtype=np.float64, copy=True)
+    acted = np.zeros((e, a), dtype=bool)
+    waits = np.zeros((e, a), dtype=bool)
+    blocker = np.full((e, a), -1)
+    if p.deadlock_breaker == "off":
+        return out, acted, waits, blocker
+    h = max(horizon_s, p.control_period_s)
+    for k in range(e):
+        pos, c = pos_m[k], cmd_m_s[k]
+        last = None if last_cmd_m_s is None else last_cmd_m_s[k]
+        turn: dict[int, np.ndarray] = {}
+        stuck: dict[int, int] = {}  # stalled and blocked, with no clear turn: drone -> blocker
+        near: dict[int, set[int]] = {}
+        for i in range(a):
+            if held_steps[k, i] < breaker_stall_steps(p):
+                continue
+            req, best, best_d = {}, -1, np.inf
+            for j in range(a):
+                if j == i:
+                    continue
+                lo, hi = min(i, j), max(i, j)
+                req[j] = _pair_required_m(pos, vel_m_s[k], lo, hi, p, last)
+                to_j = pos[j] - pos[i]
+                d = float(np.hypot(*to_j))
+                cut = d > 1e-9 and _pair_violates(pos[lo] - pos[hi], c[lo] - c[hi], req[j], h, p)
+                if cut and to_j[0] * c[i][0] + to_j[1] * c[i][1] > 0.0 and d < best_d:
+                    best, best_d = j, d
+            if best < 0:
+                continue
+            near[i] = {j for j in req if np.hypot(*(pos[j] - pos[i])) < req[j] + BREAKER_CLEAR_M}
+            u = (pos[best] - pos[i]) / best_d
+            right = np.array([u[1], -u[0]])
+            lean = (c[i][0] * right[0] + c[i][1] * right[1]) - (c[best][0] * right[0] + c[best][1] * right[1])
+            way = -1.0 if lean < -BREAKER_LEAN_M_S else 1.0
+            speed = float(np.hypot(*c[i]))
+            unit = c[i] / speed if speed > 1e-9 else u
+            base = unit * min(max(speed, p.breaker_speed_m_s), p.max_speed_m_s)
+            blocker[k, i] = best
+            stuck[i] = best
+            for deg in range(15, 121, 15):
+                t = np.deg2rad(deg) * way
+                cand = np.array([base[0] * np.cos(t) + base[1] * np.sin(t), -base[0] * np.sin(t) + base[1] * np.cos(t)])
+                heads_into_near = False
+                for j in near[i]:
+                    to_j = pos[j] - pos[i]
+                    if to_j[0] * cand[0] + to_j[1] * cand[1] >= 0.0:
+                        heads_into_near = True
+                if not heads_into_near:
+                    turn[i] = cand
+                    del stuck[i]
+                    break
+        for i, cand in turn.items():
+            out[k, i] = cand
+            acted[k, i] = True
+        for i in stuck:
+            to = [pos[j] - pos[i] for j in near[i] if j in turn]
+            if any(v[0] * c[i][0] + v[1] * c[i][1] > 0.0 for v in to):
+                out[k, i] = 0.0
+                acted[k, i] = waits[k, i] = True
+            else:
+                blocker[k, i] = -1
+    return out, acted, waits, blocker
