@@ -4,7 +4,10 @@ One ``MADDPG.update(batch)`` is, for all agents i at once:
 
 1. TD target with the target networks: ``y_i = r_i + gamma * (1 - terminated) * Q'_i(x', mu'_1(o'_1), ..,
    mu'_N(o'_N))``. ``terminated`` is true termination only (crash, success, boundary if the arena ends
-   episodes); a time-limit truncation is stored as 0 and bootstrapped through.
+   episodes); a time-limit truncation is stored as 0 and bootstrapped through. With ``target_noise_std`` > 0
+   (TD3's target policy smoothing) each ``mu'_j(o'_j)`` is replaced by
+   ``clip(mu'_j(o'_j) + clip(N(0, std^2), -c, c), -1, 1)``, the noise drawn from the learner's own generator
+   (part of ``state_dict``, so a resumed run draws the same).
 2. Critic step: minimise ``mean_B (Q_i(x, a_1..a_N) - y_i)^2`` over the stored joint action (Adam).
 3. Actor step, through the *updated* critic: minimise ``-mean_B Q_i(x, a_1..mu_i(o_i)..a_N)
    + actor_preact_l2 * mean(z_i^2)``, with agent i's action ``mu_i = tanh(z_i)`` from its actor and the other
@@ -53,6 +56,9 @@ from swarmctl.learn.networks import (
 if TYPE_CHECKING:
     from swarmctl.mission import Mission
 
+TARGET_NOISE_SEED_OFFSET = 0x5EED
+"""The target policy smoothing generator is seeded with the learner's seed plus this."""
+
 
 @dataclass(frozen=True)
 class MADDPGConfig:
@@ -74,6 +80,10 @@ class MADDPGConfig:
     adam_eps: float = 1e-8
     fast_path: bool | None = None
     """None: hand-written gradients when both networks are ``StackedMLPNet``; False: autograd; True: insist."""
+    target_noise_std: float = 0.0
+    """Target policy smoothing's noise standard deviation, normalized action units (0: off, the paper)."""
+    target_noise_clip: float = 0.5
+    """Its bound per action component."""
 
     @classmethod
     def from_mission(cls, mission: Mission, obs_dim: int, joint_obs_dim: int) -> MADDPGConfig:
@@ -91,6 +101,8 @@ class MADDPGConfig:
             tau=t.tau,
             batch_size=t.batch_size,
             actor_preact_l2=t.actor_preact_l2,
+            target_noise_std=t.target_noise_std,
+            target_noise_clip=t.target_noise_clip,
         )
 
 
@@ -308,6 +320,9 @@ class MADDPG:
         self.cfg = cfg
         a = cfg.num_agents
         gen = torch.Generator().manual_seed(seed)
+        # Target policy smoothing's noise: a generator of its own, so the networks' initialisation is the same
+        # with or without it, and its state travels in state_dict.
+        self._target_noise_gen = torch.Generator().manual_seed(seed + TARGET_NOISE_SEED_OFFSET)
         if actor is None:
             actor = StackedMLPNet(actor_spec(a, cfg.obs_dim, cfg.actor_hidden, cfg.act_dim), gen)
         if critic is None:
@@ -459,13 +474,30 @@ class MADDPG:
             assert self.actor is not None and self.critic is not None  # the fast path has both
             next_a, _ = self.actor.forward(self._actor_t, batch.next_obs, self._ws_actor_target)  # (A, B, 2)
             batch.next_actions_slot.copy_(next_a)
+            self._smooth_target_actions(batch.next_actions_slot)
             next_q, _ = self.critic.forward(self._critic_t, batch.next_critic_input, self._ws_critic_target)
         else:
             with torch.no_grad():
                 batch.next_actions_slot.copy_(torch.tanh(self.actor_target_net(batch.next_obs)))
+                self._smooth_target_actions(batch.next_actions_slot)
                 next_q = self.critic_target_net(batch.next_critic_input)
         # not_terminated = 1 - terminated: zero bootstrap through termination only, full through truncation.
         return torch.addcmul(batch.rewards, next_q, batch.not_terminated, value=self.cfg.gamma)
+
+    def _smooth_target_actions(self, next_actions: torch.Tensor) -> None:
+        """TD3's target policy smoothing, in place: add clipped Gaussian noise, then clip to the action box.
+
+        Nothing happens (and nothing is drawn) with ``target_noise_std`` 0.
+
+        Shapes:
+            next_actions: (A, B, act_dim), a view into the batch's critic input.
+        """
+        std = self.cfg.target_noise_std
+        if std <= 0.0:
+            return
+        noise = torch.randn(next_actions.shape, generator=self._target_noise_gen, dtype=next_actions.dtype)
+        c = self.cfg.target_noise_clip
+        next_actions.add_(noise.mul_(std).clamp_(-c, c)).clamp_(-1.0, 1.0)
 
     def update(self, batch: Batch, with_losses: bool = True) -> tuple[torch.Tensor, torch.Tensor] | None:
         """One full MADDPG update of every agent (critics, then actors through the updated critics, then targets).
@@ -574,6 +606,7 @@ class MADDPG:
             "critic_target": self.critic_target.clone(),
             "actor_opt": self.actor_opt.state_dict(),
             "critic_opt": self.critic_opt.state_dict(),
+            "target_noise_rng": self._target_noise_gen.get_state(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -587,6 +620,9 @@ class MADDPG:
             dst.copy_(src)
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
+        rng = state.get("target_noise_rng")  # absent in checkpoints from before target policy smoothing
+        if isinstance(rng, torch.Tensor):
+            self._target_noise_gen.set_state(rng)
 
 
 class NoiseSchedule:

@@ -127,6 +127,8 @@ ADDED_AT_DEFAULT: tuple[tuple[str, object], ...] = (
     ("task", None),
     ("training.shielded", False),
     ("reward.c_shield", 0.0),
+    ("training.target_noise_std", 0.0),
+    ("training.target_noise_clip", 0.5),
 )
 """Mission fields (dotted paths) added after fingerprints were first recorded, with their defaults;
 ``Mission.fingerprint`` leaves each out while it has its default, so the runs and policies of every earlier mission
@@ -480,6 +482,15 @@ class TrainingSpec(Frozen):
     actor_preact_l2: Real = Field(default=1e-3, ge=0, le=1000)
     """Actor regulariser: this times the mean squared pre-tanh output is added to each actor's loss (as in
     OpenAI's MADDPG code); it keeps the tanh out of saturation. 0 disables it. swarmctl's own default."""
+    target_noise_std: Real = Field(default=0.0, ge=0, le=1)
+    """Target policy smoothing (TD3, Fujimoto et al. 2018; swarmctl's addition, 0 = off, the paper): the TD
+    target's next actions are the target actors' plus Gaussian noise of this standard deviation (in normalized
+    action units), clipped to +-``target_noise_clip``, then to [-1, 1]. The critic then values a small region
+    of actions rather than one point, and the actors cannot exploit a narrow peak of it (docs/training.md,
+    "Target policy smoothing")."""
+    target_noise_clip: Real = Field(default=0.5, gt=0, le=2)
+    """Bound on each component of the target policy smoothing noise (TD3's 0.5); used only with
+    ``target_noise_std`` > 0."""
     learning_starts: Count = Field(default=256, ge=0, le=MAX_TRANSITIONS)
     """Transitions in the buffer before the first update."""
     starts: StartMode = "fixed"

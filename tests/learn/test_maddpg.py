@@ -250,3 +250,113 @@ def test_noise_schedule_and_kinds() -> None:
         ExplorationNoise("pink", (1, 1, 2), 0.1, np.random.default_rng(0))
     a = noisy_actions(np.full((2, 3, 2), 0.9), np.full((2, 3, 2), 0.5))
     assert np.all(a == 1.0)
+
+
+# ------------------------------------------------------------------------------- target policy smoothing (TD3)
+
+def _smoothing_cfg(**kw: float) -> MADDPGConfig:
+    return MADDPGConfig(num_agents=3, obs_dim=12, joint_obs_dim=12, **kw)  # type: ignore[arg-type]
+
+
+def test_target_smoothing_off_draws_nothing_and_changes_nothing() -> None:
+    """std 0 (the paper): the TD targets are exactly the unsmoothed ones and the generator is untouched."""
+    m = MADDPG(_smoothing_cfg(), seed=0)
+    buf = _filled(m.cfg)
+    slot = buf.new_batch(64)
+    buf.gather_into(slot, torch.arange(64))
+    before = m._target_noise_gen.get_state().clone()
+    y0 = m.target_values(slot).clone()
+    assert torch.equal(m._target_noise_gen.get_state(), before)
+    y1 = m.target_values(slot)
+    assert torch.equal(y0, y1)
+
+
+@pytest.mark.parametrize("std,clip", [(0.2, 0.5), (0.5, 0.1), (3.0, 2.0)])
+def test_target_smoothing_noise_is_clipped_and_actions_stay_in_the_box(std: float, clip: float) -> None:
+    """The smoothed next actions differ from the target actors' by at most ``clip`` per component, stay in
+    [-1, 1], and really are perturbed."""
+    plain = MADDPG(_smoothing_cfg(), seed=3)
+    noisy = MADDPG(_smoothing_cfg(target_noise_std=std, target_noise_clip=clip), seed=3)
+    torch.testing.assert_close(noisy.params, plain.params, rtol=0, atol=0)  # same networks with or without it
+    torch.testing.assert_close(noisy.targets, plain.targets, rtol=0, atol=0)
+    buf = _filled(plain.cfg, seed=1)
+    slot = buf.new_batch(64)
+    buf.gather_into(slot, torch.arange(64))
+    plain.target_values(slot)
+    a0 = slot.next_actions_slot.clone()
+    y = noisy.target_values(slot)
+    a1 = slot.next_actions_slot.clone()
+    diff = (a1 - a0).abs()
+    assert float(diff.max()) <= clip + 1e-6
+    assert float(diff.mean()) > 0.01
+    assert float(a1.abs().max()) <= 1.0
+    if std > clip:  # most draws hit the clip: the bound itself is reached
+        assert float(diff.max()) > 0.9 * min(clip, 1.0)
+    assert y.shape == (3, 64, 1)
+
+
+def test_target_smoothing_changes_the_td_target() -> None:
+    """The smoothed target is Q' at the noisy actions: recompute it from the slot's actions and the target nets."""
+    m = MADDPG(_smoothing_cfg(target_noise_std=0.3), seed=2)
+    buf = _filled(m.cfg, seed=2, term_rate=0.0)
+    slot = buf.new_batch(64)
+    buf.gather_into(slot, torch.arange(64))
+    y = m.target_values(slot)
+    assert m.critic is not None
+    q, _ = m.critic.forward(m.critic.views(m.critic_target), slot.next_critic_input)
+    torch.testing.assert_close(y, slot.rewards + m.cfg.gamma * q, rtol=1e-5, atol=1e-6)
+    plain = MADDPG(_smoothing_cfg(), seed=2)
+    assert float((plain.target_values(slot) - y).abs().max()) > 1e-4
+
+
+def test_target_smoothing_is_the_same_on_both_paths() -> None:
+    """The hand-written and autograd paths draw the same noise and make the same update."""
+    cfg = _smoothing_cfg(target_noise_std=0.2)
+    fast = MADDPG(cfg, seed=5)
+    auto = MADDPG(dataclasses.replace(cfg, fast_path=False), seed=5)
+    buf = _filled(cfg, seed=3)
+    gen = torch.Generator().manual_seed(4)
+    slot = buf.new_batch(cfg.batch_size)
+    for _ in range(5):
+        buf.sample_into(slot, gen)
+        (fc, _fa), (ac, _aa) = fast.update(slot), auto.update(slot)
+        torch.testing.assert_close(fc, ac, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(fast.params, auto.params, rtol=1e-5, atol=1e-6)
+
+
+def test_target_smoothing_resumes_identically() -> None:
+    """The noise generator's state is in state_dict: a restored learner draws the same noise next."""
+    cfg = _smoothing_cfg(target_noise_std=0.2)
+    a = MADDPG(cfg, seed=1)
+    buf = _filled(cfg)
+    slot = buf.new_batch(64)
+    for _ in range(3):
+        a.update(buf.sample_into(slot, torch.Generator().manual_seed(2)))
+    b = MADDPG(cfg, seed=99)
+    b.load_state_dict(a.state_dict())
+    idx = torch.arange(64) % len(buf)
+    for m in (a, b):
+        m.update(buf.gather_into(slot, idx))
+    assert torch.equal(a.params, b.params) and torch.equal(a.targets, b.targets)
+    c = MADDPG(cfg, seed=99)  # the same weights without the generator state: a different draw
+    state = a.state_dict()
+    b.load_state_dict(state)
+    c.load_state_dict({k: v for k, v in state.items() if k != "target_noise_rng"})
+    for m in (b, c):
+        m.update(buf.gather_into(slot, idx))
+    assert not torch.equal(b.params, c.params)
+
+
+def test_mission_fields_reach_the_learner(tiny) -> None:
+    """``training.target_noise_std`` / ``target_noise_clip`` set the learner's smoothing; out of range is refused."""
+    from swarmctl_testing.missions import tiny_mission
+
+    from swarmctl.errors import MissionError
+    from swarmctl.learn.maddpg import learner_for_mission
+
+    assert learner_for_mission(tiny, 12, 12).cfg.target_noise_std == 0.0  # the paper: off
+    m = tiny_mission(training={"target_noise_std": 0.2, "target_noise_clip": 0.4})
+    cfg = learner_for_mission(m, 4 * m.n_drones, 4 * m.n_drones).cfg
+    assert (cfg.target_noise_std, cfg.target_noise_clip) == (0.2, 0.4)
+    with pytest.raises(MissionError, match="target_noise_std"):
+        tiny_mission(training={"target_noise_std": -0.1})

@@ -176,3 +176,17 @@ def test_training_through_the_shields_is_off_by_default_and_changes_the_fingerpr
     data["training"]["shielded"] = False
     with pytest.raises(MissionError, match=r"reward.c_shield 1 needs training.shielded: true"):
         mission_from_dict(data)
+
+
+def test_target_policy_smoothing_is_off_by_default_and_changes_the_fingerprint_only_when_on() -> None:
+    m = load_mission(Path(__file__).resolve().parents[1] / "data" / "triangle_2026-12-18.yaml")
+    assert m.training.target_noise_std == 0.0 and m.training.target_noise_clip == 0.5
+    data = yaml.safe_load(dump_mission(m))
+    data["training"]["target_noise_std"] = 0.0
+    data["training"]["target_noise_clip"] = 0.5
+    assert mission_from_dict(data).fingerprint() == "cb72bf698377620e"  # written at their defaults: unchanged
+    data["training"]["target_noise_std"] = 0.2
+    smoothed = mission_from_dict(data)
+    assert smoothed.fingerprint() != m.fingerprint()
+    data["training"]["target_noise_clip"] = 0.3
+    assert mission_from_dict(data).fingerprint() not in (m.fingerprint(), smoothed.fingerprint())

@@ -58,6 +58,8 @@ def all_nan_checkpoint(mission: Any, path: Path) -> Path:
     def nan(value: Any) -> Any:
         if isinstance(value, dict):
             return {k: nan(v) for k, v in value.items()}
+        if not value.is_floating_point():  # the target smoothing generator's state: bytes, not weights
+            return value
         return torch.full_like(value, float("nan"))
 
     assert learner.actor is not None and learner.critic is not None
