@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from swarmctl.learn.evaluate import evaluate_rollouts, rollout_surrogate
+from swarmctl.learn.evaluate import EpisodeMetrics, evaluate_rollouts, rollout_surrogate
 from swarmctl.mission import load_mission
 from swarmctl.sim.greedy import GreedyParams, greedy_actions
 
@@ -42,6 +42,18 @@ def approach_brake(cmd_m_s: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray, 
     v_toward = np.maximum((vel_m_s * u).sum(-1, keepdims=True), 0.0)
     cap = np.sqrt(2.0 * accel_m_s2 * np.maximum(d - v_toward * lag_s, 0.0))
     return cmd_m_s + (np.minimum(toward, cap) - toward) * u
+
+
+def metric_fields(m: EpisodeMetrics) -> dict[str, float | None]:
+    """The evaluation's means, as both probes print them."""
+    return {
+        "success_rate": float(m.success.mean()),
+        "time_to_formation_s": round(float(np.nanmean(m.time_to_formation_s)), 3),
+        "overshoot_m": round(float(m.overshoot_m.mean()), 3),
+        "in_formation_at_end": float(m.in_formation_at_end.mean()),
+        "shield_interventions_per_episode": None if m.shield_interventions is None
+        else round(float(np.mean(m.shield_interventions)), 2),
+    }
 
 
 def main() -> None:
@@ -67,12 +79,7 @@ def main() -> None:
         m = evaluate_rollouts(mission, rollout_surrogate(mission, act, args.episodes, seed=0)).metrics
         print(json.dumps({
             "benchmark": "approach_brake", "kp_per_s": kp, "brake_accel_m_s2": accel, "brake_lag_s": lag,
-            "episodes": args.episodes, "success_rate": float(m.success.mean()),
-            "time_to_formation_s": round(float(np.nanmean(m.time_to_formation_s)), 3),
-            "overshoot_m": round(float(m.overshoot_m.mean()), 3),
-            "in_formation_at_end": float(m.in_formation_at_end.mean()),
-            "shield_interventions_per_episode": None if m.shield_interventions is None
-            else round(float(np.mean(m.shield_interventions)), 2),
+            "episodes": args.episodes, **metric_fields(m),
         }), flush=True)
 
 

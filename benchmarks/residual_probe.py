@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -34,6 +35,9 @@ from swarmctl.pipeline.train import TrainOptions, train_mission
 from swarmctl.sim.greedy import GreedyParams, greedy_actions
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from approach_brake import approach_brake, metric_fields  # noqa: E402
 
 
 def main() -> None:
@@ -66,7 +70,6 @@ def main() -> None:
         tgt = np.broadcast_to(tgt, pos.shape)
         d_vec = tgt - pos
         d = np.linalg.norm(d_vec, axis=-1, keepdims=True)
-        u = d_vec / np.maximum(d, 1e-9)
         if args.base == "greedy":
             base = greedy_actions(pos, vel, tgt, gp) * vmax
         else:
@@ -80,10 +83,7 @@ def main() -> None:
             speed = np.linalg.norm(cmd, axis=-1, keepdims=True)
             cmd = cmd * np.minimum(1.0, np.maximum(cap, 0.3) / np.maximum(speed, 1e-9))
         elif args.brake_accel > 0:
-            toward = (cmd * u).sum(-1, keepdims=True)
-            v_toward = np.maximum((vel * u).sum(-1, keepdims=True), 0.0)
-            cap = np.sqrt(2 * args.brake_accel * np.maximum(d - v_toward * args.brake_lag, 0.0))
-            cmd = cmd + (np.minimum(toward, cap) - toward) * u
+            cmd = approach_brake(cmd, pos, vel, tgt, args.brake_accel, args.brake_lag)
         return np.clip(cmd / vmax, -1.0, 1.0)
 
     step = formation.FormationEnv.step
@@ -112,12 +112,7 @@ def main() -> None:
         "benchmark": "residual_probe", "base": args.base, "scale": args.scale, "kp_per_s": args.kp,
         "brake_accel_m_s2": args.brake_accel, "brake_lag_s": args.brake_lag, "full_speed_brake": args.full_speed_brake,
         "residual_penalty": args.residual_penalty,
-        "seed": args.seed, "train_s": round(train_s, 1), "success_rate": float(m.success.mean()),
-        "time_to_formation_s": round(float(np.nanmean(m.time_to_formation_s)), 3),
-        "overshoot_m": round(float(m.overshoot_m.mean()), 3),
-        "in_formation_at_end": float(m.in_formation_at_end.mean()),
-        "shield_interventions_per_episode": None if m.shield_interventions is None
-            else round(float(np.mean(m.shield_interventions)), 2),
+        "seed": args.seed, "train_s": round(train_s, 1), **metric_fields(m),
     }), flush=True)
     if args.trace:
         for t in range(0, rollouts.pos_m.shape[1], 3):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 import pytest
@@ -200,18 +201,24 @@ def test_flat_adam_matches_torch_adam(fused: bool) -> None:
     assert mine.step_count == 50
 
 
-def test_state_dict_round_trip_continues_identically() -> None:
-    cfg = MADDPGConfig(num_agents=3, obs_dim=12, joint_obs_dim=12)
+def _trained_and_restored(cfg: MADDPGConfig, updates: int) -> tuple[MADDPG, MADDPG, ReplayBuffer, Any, torch.Tensor]:
+    """A learner after ``updates`` updates, a differently seeded one restored from its state_dict, the buffer, a
+    batch slot and the indices of the next batch: both have just made the same update on it."""
     a = MADDPG(cfg, seed=1)
     buf = _filled(cfg)
     slot = buf.new_batch(64)
-    for _ in range(5):
+    for _ in range(updates):
         a.update(buf.sample_into(slot, torch.Generator().manual_seed(2)))
     b = MADDPG(cfg, seed=99)
     b.load_state_dict(a.state_dict())
     idx = torch.arange(64) % len(buf)
     for m in (a, b):
         m.update(buf.gather_into(slot, idx))
+    return a, b, buf, slot, idx
+
+
+def test_state_dict_round_trip_continues_identically() -> None:
+    a, b, _buf, _slot, _idx = _trained_and_restored(MADDPGConfig(num_agents=3, obs_dim=12, joint_obs_dim=12), 5)
     assert torch.equal(a.params, b.params) and torch.equal(a.targets, b.targets)
     with pytest.raises(ValueError, match="actor_params has shape"):
         MADDPG(MADDPGConfig(num_agents=2, obs_dim=8, joint_obs_dim=8)).load_state_dict(a.state_dict())
@@ -327,16 +334,7 @@ def test_target_smoothing_is_the_same_on_both_paths() -> None:
 def test_target_smoothing_resumes_identically() -> None:
     """The noise generator's state is in state_dict: a restored learner draws the same noise next."""
     cfg = _smoothing_cfg(target_noise_std=0.2)
-    a = MADDPG(cfg, seed=1)
-    buf = _filled(cfg)
-    slot = buf.new_batch(64)
-    for _ in range(3):
-        a.update(buf.sample_into(slot, torch.Generator().manual_seed(2)))
-    b = MADDPG(cfg, seed=99)
-    b.load_state_dict(a.state_dict())
-    idx = torch.arange(64) % len(buf)
-    for m in (a, b):
-        m.update(buf.gather_into(slot, idx))
+    a, b, buf, slot, idx = _trained_and_restored(cfg, 3)
     assert torch.equal(a.params, b.params) and torch.equal(a.targets, b.targets)
     c = MADDPG(cfg, seed=99)  # the same weights without the generator state: a different draw
     state = a.state_dict()
