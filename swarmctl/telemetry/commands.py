@@ -44,6 +44,7 @@ from swarmctl.telemetry.mqtt import (
     connect_failure,
     describe_connect_error,
     is_refusal,
+    raise_if_cancelling,
 )
 from swarmctl.telemetry.schemas import COMMAND_KINDS, SCHEMA_VERSION
 
@@ -345,6 +346,7 @@ async def send_command(cfg: MqttConfig, mission: str, payload: bytes, *, wait_s:
                 pass
             return None
     except aiomqtt.MqttError as err:
+        raise_if_cancelling(err)
         raise connect_failure(err, cfg) from None
 
 
@@ -408,6 +410,7 @@ async def command_stream(
                         await _ack(client, topics.ack, verifier.mission, True, "accepted", cmd.nonce, cmd.kind)
                     yield cmd
         except aiomqtt.MqttError as err:
+            raise_if_cancelling(err)
             failures += 1
             text = describe_connect_error(err, cfg)
             if failures == 1 or is_refusal(err):

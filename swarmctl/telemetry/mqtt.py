@@ -301,6 +301,23 @@ def is_refusal(err: BaseException) -> bool:
     return isinstance(err, MqttConnectError)
 
 
+def raise_if_cancelling(err: BaseException) -> None:
+    """Re-raise the cancellation an ``MqttError`` stands in for, so a reconnect loop cannot swallow it.
+
+    When a task is cancelled inside ``async with aiomqtt.Client(...)``, the client's ``__aexit__`` waits for
+    the disconnect with its timeout, and if that runs out it raises ``MqttError("Operation timed out")`` in
+    place of the ``CancelledError`` (aiomqtt 2.5). A loop that catches ``MqttError`` to reconnect would then
+    reconnect and run on forever, and whoever cancelled it (the flight's cleanup, ``stop()``) would wait for
+    ever. Call this first in every such ``except aiomqtt.MqttError`` handler.
+
+    Raises:
+        asyncio.CancelledError: the current task has a cancellation pending (``Task.cancelling()``).
+    """
+    task = asyncio.current_task()
+    if task is not None and task.cancelling():
+        raise asyncio.CancelledError from err
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Message normalisation (runs in the caller's thread: cheap, never raises)
 
@@ -700,6 +717,7 @@ class MqttSink:
                         self._connected = False
                 return
             except aiomqtt.MqttError as err:
+                raise_if_cancelling(err)
                 text = describe_connect_error(err, self.cfg)
                 with self._lock:
                     was_connected = self._connected

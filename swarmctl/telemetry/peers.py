@@ -29,6 +29,7 @@ from swarmctl.telemetry.mqtt import (
     MqttConfig,
     client_kwargs,
     describe_connect_error,
+    raise_if_cancelling,
 )
 from swarmctl.telemetry.schemas import SCHEMA_VERSION
 
@@ -158,6 +159,7 @@ class PeerListener:
                         payload = message.payload if isinstance(message.payload, bytes | str) else b""
                         self.offer(payload)
             except aiomqtt.MqttError as err:
+                raise_if_cancelling(err)
                 self.last_error = describe_connect_error(err, self.cfg)
                 if self.connected:
                     self.disconnects += 1

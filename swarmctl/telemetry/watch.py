@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from swarmctl.telemetry.mqtt import MqttConfig, client_kwargs, connect_failure
+from swarmctl.telemetry.mqtt import MqttConfig, client_kwargs, connect_failure, raise_if_cancelling
 
 STALE_AFTER_S = 1.0
 """A drone state or swarm status older than this (seconds, by its ``stamp_unix_s``) is stale: at the default
@@ -261,6 +261,7 @@ async def watch_swarm(
                     if on_tick is not None:
                         on_tick(view)
         except aiomqtt.MqttError as err:
+            raise_if_cancelling(err)
             if not connected_once:
                 raise connect_failure(err, cfg) from None
             view.link_error = str(err)
