@@ -301,7 +301,7 @@ def is_refusal(err: BaseException) -> bool:
     return isinstance(err, MqttConnectError)
 
 
-def raise_if_cancelling(err: BaseException) -> None:
+def raise_if_cancelling(err: BaseException | None = None) -> None:
     """Re-raise the cancellation an ``MqttError`` stands in for, so a reconnect loop cannot swallow it.
 
     When a task is cancelled inside ``async with aiomqtt.Client(...)``, the client's ``__aexit__`` waits for
@@ -309,6 +309,12 @@ def raise_if_cancelling(err: BaseException) -> None:
     place of the ``CancelledError`` (aiomqtt 2.5). A loop that catches ``MqttError`` to reconnect would then
     reconnect and run on forever, and whoever cancelled it (the flight's cleanup, ``stop()``) would wait for
     ever. Call this first in every such ``except aiomqtt.MqttError`` handler.
+
+    Also call it (with no error) right after an await inside such a loop that may have swallowed a
+    cancellation: Python 3.11's ``asyncio.wait_for``, which aiomqtt's ``publish`` uses, returns the result
+    instead of raising when the awaited thing completes just as the task is cancelled (fixed in 3.12). The
+    command stream's acknowledgement is such an await: its broker's PUBACK can arrive in the same loop turn as
+    the cancellation, and the stream then went on waiting for the next command with the cancellation lost.
 
     Raises:
         asyncio.CancelledError: the current task has a cancellation pending (``Task.cancelling()``).

@@ -89,6 +89,10 @@ async def test_only_authentic_fresh_new_commands_are_yielded(broker: Broker, sub
             sign_command("land", "tri", SECRET, now_s=now, operator="bob"),
         )
         await acks.wait_for(lambda ms: len(ms) >= 8)
+        # The stream acknowledges a command before it yields it: the last ack can arrive first.
+        async with asyncio.timeout(5.0):
+            while len(listener.accepted) < 2:
+                await asyncio.sleep(0.02)
     finally:
         await listener.stop()
     assert [(c.kind, c.operator) for c in listener.accepted] == [("hold", "alice"), ("land", "bob")]
