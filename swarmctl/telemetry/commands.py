@@ -404,12 +404,10 @@ async def command_stream(
                         log.warning("commands: rejected a command on %s: %s", topics.cmd, rej)
                         if ack:
                             await _ack(client, topics.ack, verifier.mission, False, rej.reason, rej.nonce, rej.kind)
-                            raise_if_cancelling()  # Python 3.11's wait_for may have swallowed it (see there)
                         continue
                     log.info("commands: accepted %s from %s (nonce %s)", cmd.kind, cmd.operator, cmd.nonce)
                     if ack:
                         await _ack(client, topics.ack, verifier.mission, True, "accepted", cmd.nonce, cmd.kind)
-                        raise_if_cancelling()  # Python 3.11's wait_for may have swallowed it (see there)
                     yield cmd
         except aiomqtt.MqttError as err:
             raise_if_cancelling(err)
@@ -434,3 +432,4 @@ async def _ack(
         )
     except aiomqtt.MqttError as err:  # an ack is a courtesy: losing one must not stop the command stream
         log.warning("commands: could not acknowledge on %s: %s", topic, err)
+    raise_if_cancelling()  # Python 3.11's wait_for in publish may have swallowed a cancellation (see there)
