@@ -1,12 +1,13 @@
 """Probe (not a shipped feature): MADDPG trained as a residual over a classical controller, with a braking envelope.
 
-    .venv/bin/python benchmarks/residual_probe.py [--base p|greedy] [--scale 0.5] [--kp 2] [--brake-accel 1.5]
+    .venv/bin/python benchmarks/residual_probe.py [--base p|greedy|zero] [--scale 0.5] [--kp 2] [--brake-accel 1.5]
         [--brake-lag 0.5] [--full-speed-brake] [--residual-penalty C] [--stage3-min-episodes 400] [--seed 0] [--trace] [--out runs/residual_probe]
 
 Each drone's command is ``base + scale * max_speed * actor``, clipped to max speed, then braked:
 ``benchmarks/approach_brake.py``'s cap on the component toward the target (or, with ``--full-speed-brake``, on
 the whole speed, with a 0.3 m/s floor). ``--base p`` is P-control toward the drone's own target at ``--kp``
-(saturated), ``--base greedy`` the greedy baseline at that gain (its repulsion included). The mapping is applied
+(saturated), ``--base greedy`` the greedy baseline at that gain (its repulsion included), ``--base zero`` no base
+(with ``--scale 1``: the plain actor behind the brake). The mapping is applied
 inside the training environment (``FormationEnv.step`` is wrapped: the actor's output is the "action" the
 critic sees) and around the trained actor in the evaluation, so the policy trains and is scored with it.
 The triangle as shipped, stage 3 with ``min_episodes`` (the base succeeds at once, so the curriculum would
@@ -42,7 +43,7 @@ from approach_brake import approach_brake, metric_fields  # noqa: E402
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--base", choices=("p", "greedy"), default="p")
+    ap.add_argument("--base", choices=("p", "greedy", "zero"), default="p")
     ap.add_argument("--scale", type=float, default=0.5, help="the residual's authority, a fraction of max speed")
     ap.add_argument("--kp", type=float, default=2.0, help="the base's gain, 1/s")
     ap.add_argument("--brake-accel", type=float, default=1.5, help="m/s^2; 0: no brake")
@@ -72,6 +73,8 @@ def main() -> None:
         d = np.linalg.norm(d_vec, axis=-1, keepdims=True)
         if args.base == "greedy":
             base = greedy_actions(pos, vel, tgt, gp) * vmax
+        elif args.base == "zero":
+            base = np.zeros_like(d_vec)
         else:
             base = args.kp * d_vec
             base = base * (vmax / np.maximum(np.linalg.norm(base, axis=-1, keepdims=True), vmax))

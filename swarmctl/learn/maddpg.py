@@ -13,6 +13,9 @@ One ``MADDPG.update(batch)`` is, for all agents i at once:
    + actor_preact_l2 * mean(z_i^2)``, with agent i's action ``mu_i = tanh(z_i)`` from its actor and the other
    agents' actions from the buffer (Adam). Only actor i's weights move. The small penalty on the pre-tanh output
    ``z`` (as in OpenAI's MADDPG code) keeps the tanh out of saturation, where its gradient vanishes.
+   With ``caps_temporal`` / ``caps_spatial`` > 0 (CAPS, Mysore et al. 2021) the actor loss also gains
+   ``caps_temporal * mean_B |mu_i(o_i) - mu_i(o'_i)| + caps_spatial * mean_B |mu_i(o_i) - mu_i(o_i + eps)|``,
+   ``eps ~ N(0, caps_sigma^2)``; those terms run on the autograd path only.
 4. Soft target updates: ``theta' <- (1 - tau) theta' + tau theta``.
 
 Per agent this is exactly the update of a straightforward per-agent loop (``benchmarks/reference_maddpg.py``,
@@ -84,6 +87,17 @@ class MADDPGConfig:
     """Target policy smoothing's noise standard deviation, normalized action units (0: off, the paper)."""
     target_noise_clip: float = 0.5
     """Its bound per action component."""
+    caps_temporal: float = 0.0
+    """CAPS's temporal smoothness weight (0: off): ``+ caps_temporal * mean_B |mu_i(o_i) - mu_i(o'_i)|``."""
+    caps_spatial: float = 0.0
+    """CAPS's spatial smoothness weight (0: off): ``+ caps_spatial * mean_B |mu_i(o_i) - mu_i(o_i + eps)|``."""
+    caps_sigma: float = 0.1
+    """The spatial term's noise ``eps ~ N(0, caps_sigma^2)``, observation units."""
+
+    @property
+    def caps(self) -> bool:
+        """Whether either CAPS term is on (the update then takes the autograd path)."""
+        return self.caps_temporal > 0.0 or self.caps_spatial > 0.0
 
     @classmethod
     def from_mission(cls, mission: Mission, obs_dim: int, joint_obs_dim: int) -> MADDPGConfig:
@@ -103,6 +117,9 @@ class MADDPGConfig:
             actor_preact_l2=t.actor_preact_l2,
             target_noise_std=t.target_noise_std,
             target_noise_clip=t.target_noise_clip,
+            caps_temporal=t.caps_temporal,
+            caps_spatial=t.caps_spatial,
+            caps_sigma=t.caps_sigma,
         )
 
 
@@ -383,6 +400,10 @@ class MADDPG:
             and self.actor.tanh_output
             and not self.critic.tanh_output
         )
+        if self.cfg.caps:  # CAPS's terms have no hand-written gradient: autograd
+            if self.cfg.fast_path:
+                raise ValueError("fast_path=True has no CAPS terms (caps_temporal, caps_spatial): use fast_path None")
+            return False
         if self.cfg.fast_path and not mlp:
             raise ValueError(
                 "fast_path=True needs StackedMLPNet actors (tanh_output) and critics (linear output); "
@@ -587,11 +608,35 @@ class MADDPG:
         actor_loss = self.critic_net(pi_input).mean(dim=(1, 2)).sum().neg()
         if self.cfg.actor_preact_l2:
             actor_loss = actor_loss + self.cfg.actor_preact_l2 * z.square().mean(dim=(1, 2)).sum()
+        if self.cfg.caps:
+            actor_loss = actor_loss + self._caps_loss(torch.tanh(z), batch)
         actor_opt.zero_grad()
         # Only the actors' gradients: the critics were stepped already and must not see this loss.
         actor_loss.backward(inputs=self._actor_param_list)
         actor_opt.step()
         return critic_loss.detach() / a, actor_loss.detach() / a
+
+    def _caps_loss(self, mu: torch.Tensor, batch: Batch) -> torch.Tensor:
+        """CAPS (Mysore et al. 2021): the summed per-agent temporal and spatial smoothness terms of the actor loss.
+
+        The distances are Euclidean (CAPS's own choice: a squared distance would let small flips through), with
+        a tiny floor inside the root so its gradient is finite where two actions agree. The spatial noise comes
+        from the target-noise generator (saved in ``state_dict``).
+
+        Shapes:
+            mu: (A, B, 2) the actors' actions at ``batch.obs``. Returns a scalar.
+        """
+        loss = mu.new_zeros(())
+        if self.cfg.caps_temporal > 0.0:
+            mu_next = torch.tanh(self.actor_net(batch.next_obs))
+            dist = (mu - mu_next).square().sum(-1).add(1e-8).sqrt()
+            loss = loss + self.cfg.caps_temporal * dist.mean(dim=1).sum()
+        if self.cfg.caps_spatial > 0.0:
+            eps = torch.randn(batch.obs.shape, generator=self._target_noise_gen, dtype=batch.obs.dtype)
+            mu_near = torch.tanh(self.actor_net(batch.obs + eps.mul_(self.cfg.caps_sigma)))
+            dist = (mu - mu_near).square().sum(-1).add(1e-8).sqrt()
+            loss = loss + self.cfg.caps_spatial * dist.mean(dim=1).sum()
+        return loss
 
     # ---------------------------------------------------------------- state
     def state_dict(self) -> dict[str, object]:

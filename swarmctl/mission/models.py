@@ -129,6 +129,9 @@ ADDED_AT_DEFAULT: tuple[tuple[str, object], ...] = (
     ("reward.c_shield", 0.0),
     ("training.target_noise_std", 0.0),
     ("training.target_noise_clip", 0.5),
+    ("training.caps_temporal", 0.0),
+    ("training.caps_spatial", 0.0),
+    ("training.caps_sigma", 0.1),
 )
 """Mission fields (dotted paths) added after fingerprints were first recorded, with their defaults;
 ``Mission.fingerprint`` leaves each out while it has its default, so the runs and policies of every earlier mission
@@ -491,6 +494,18 @@ class TrainingSpec(Frozen):
     target_noise_clip: Real = Field(default=0.5, gt=0, le=2)
     """Bound on each component of the target policy smoothing noise (TD3's 0.5); used only with
     ``target_noise_std`` > 0."""
+    caps_temporal: Real = Field(default=0.0, ge=0, le=1000)
+    """CAPS's temporal smoothness (Mysore et al. 2021; swarmctl's addition, 0 = off, the paper): each actor's
+    loss gains this times the mean distance between its actions in consecutive observations,
+    ``|mu_i(o_i) - mu_i(o'_i)|``, so it cannot flip its command from one control period to the next
+    (docs/training.md, "Smooth actors")."""
+    caps_spatial: Real = Field(default=0.0, ge=0, le=1000)
+    """CAPS's spatial smoothness (0 = off): each actor's loss gains this times the mean distance between its
+    actions in an observation and in the same observation plus Gaussian noise of ``caps_sigma``, so similar
+    states get similar commands: no bang-bang switch across the target."""
+    caps_sigma: Real = Field(default=0.1, gt=0, le=10)
+    """The spatial term's observation noise, standard deviation in the observation's own units (metres, m/s,
+    normalized commands); used only with ``caps_spatial`` > 0."""
     learning_starts: Count = Field(default=256, ge=0, le=MAX_TRANSITIONS)
     """Transitions in the buffer before the first update."""
     starts: StartMode = "fixed"

@@ -358,3 +358,91 @@ def test_mission_fields_reach_the_learner(tiny) -> None:
     assert (cfg.target_noise_std, cfg.target_noise_clip) == (0.2, 0.4)
     with pytest.raises(MissionError, match="target_noise_std"):
         tiny_mission(training={"target_noise_std": -0.1})
+
+
+# ------------------------------------------------------------------------------------- CAPS smoothness terms
+
+def _caps_reference(m: MADDPG, obs: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
+    """sum_i mean_b |tanh(actor_i(obs_ib)) - tanh(actor_i(other_ib))|, one agent and one row at a time."""
+    total = torch.zeros(())
+    with torch.no_grad():
+        for i in range(m.cfg.num_agents):
+            per_row = []
+            for b in range(obs.shape[1]):
+                x = torch.stack([obs[:, b], other[:, b]], dim=1)  # (A, 2, D): the row and its partner
+                y = torch.tanh(m.actor_net(x))[i]
+                per_row.append(torch.sqrt(((y[0] - y[1]) ** 2).sum() + 1e-8))
+            total = total + torch.stack(per_row).mean()
+    return total
+
+
+def test_caps_takes_the_autograd_path_and_fast_path_true_is_refused() -> None:
+    assert MADDPG(_smoothing_cfg()).fast_path
+    assert not MADDPG(_smoothing_cfg(caps_temporal=1.0)).fast_path
+    assert not MADDPG(_smoothing_cfg(caps_spatial=1.0)).fast_path
+    with pytest.raises(ValueError, match="CAPS"):
+        MADDPG(dataclasses.replace(_smoothing_cfg(caps_temporal=1.0), fast_path=True))
+
+
+def test_caps_temporal_term_matches_a_per_agent_loop() -> None:
+    m = MADDPG(_smoothing_cfg(caps_temporal=2.5), seed=4)
+    buf = _filled(m.cfg, seed=5)
+    slot = buf.new_batch(64)
+    buf.gather_into(slot, torch.arange(64))
+    with torch.no_grad():
+        got = m._caps_loss(torch.tanh(m.actor_net(slot.obs)), slot)
+    torch.testing.assert_close(got, 2.5 * _caps_reference(m, slot.obs, slot.next_obs), rtol=1e-5, atol=1e-6)
+
+
+def test_caps_spatial_term_is_the_distance_to_noisy_observations() -> None:
+    """The spatial term is the loop's distance to the observations plus the draw the generator makes."""
+    m = MADDPG(_smoothing_cfg(caps_spatial=1.5, caps_sigma=0.3), seed=6)
+    buf = _filled(m.cfg, seed=6)
+    slot = buf.new_batch(64)
+    buf.gather_into(slot, torch.arange(64))
+    gen = torch.Generator()
+    gen.set_state(m._target_noise_gen.get_state())
+    noisy = slot.obs + 0.3 * torch.randn(slot.obs.shape, generator=gen, dtype=slot.obs.dtype)
+    with torch.no_grad():
+        got = m._caps_loss(torch.tanh(m.actor_net(slot.obs)), slot)
+    torch.testing.assert_close(got, 1.5 * _caps_reference(m, slot.obs, noisy), rtol=1e-5, atol=1e-6)
+
+
+def test_caps_temporal_term_makes_consecutive_actions_closer() -> None:
+    """The same updates with a strong temporal term leave the actors' actions at o and o' closer together."""
+    def mean_gap(cfg: MADDPGConfig) -> float:
+        m = MADDPG(cfg, seed=7)
+        buf = _filled(cfg, seed=7)
+        slot = buf.new_batch(64)
+        gen = torch.Generator().manual_seed(8)
+        for _ in range(60):
+            m.update(buf.sample_into(slot, gen))
+        buf.gather_into(slot, torch.arange(64))
+        with torch.no_grad():
+            return float(_caps_reference(m, slot.obs, slot.next_obs)) / cfg.num_agents
+
+    plain = mean_gap(_smoothing_cfg(fast_path=False))
+    smooth = mean_gap(_smoothing_cfg(caps_temporal=50.0))
+    assert smooth < 0.5 * plain, (smooth, plain)
+
+
+def test_caps_spatial_noise_resumes_identically() -> None:
+    cfg = _smoothing_cfg(caps_spatial=1.0, caps_temporal=1.0)
+    a, b, _buf, _slot, _idx = _trained_and_restored(cfg, 3)
+    assert torch.equal(a.params, b.params) and torch.equal(a.targets, b.targets)
+
+
+def test_caps_mission_fields_reach_the_learner(tiny) -> None:
+    from swarmctl_testing.missions import tiny_mission
+
+    from swarmctl.errors import MissionError
+    from swarmctl.learn.maddpg import learner_for_mission
+
+    cfg = learner_for_mission(tiny, 12, 12).cfg
+    assert (cfg.caps_temporal, cfg.caps_spatial, cfg.caps) == (0.0, 0.0, False)  # the paper: off
+    m = tiny_mission(training={"caps_temporal": 5.0, "caps_spatial": 2.0, "caps_sigma": 0.2})
+    cfg = learner_for_mission(m, 4 * m.n_drones, 4 * m.n_drones).cfg
+    assert (cfg.caps_temporal, cfg.caps_spatial, cfg.caps_sigma, cfg.caps) == (5.0, 2.0, 0.2, True)
+    for bad in ({"caps_temporal": -1.0}, {"caps_sigma": 0.0}):
+        with pytest.raises(MissionError, match="caps_"):
+            tiny_mission(training=bad)
