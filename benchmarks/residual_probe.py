@@ -49,6 +49,8 @@ def main() -> None:
     ap.add_argument("--brake-accel", type=float, default=1.5, help="m/s^2; 0: no brake")
     ap.add_argument("--brake-lag", type=float, default=0.5, help="s")
     ap.add_argument("--full-speed-brake", action="store_true")
+    ap.add_argument("--speed-per-m", type=float, default=0.0,
+                    help="K > 0: cap each command's speed at K times the drone's distance to its target (m/s per m)")
     ap.add_argument("--residual-penalty", type=float, default=0.0,
                     help="C: each drone's reward loses C * |actor output|^2 every step (the residual's size)")
     ap.add_argument("--stage3-min-episodes", type=int, default=400)
@@ -80,6 +82,9 @@ def main() -> None:
             base = base * (vmax / np.maximum(np.linalg.norm(base, axis=-1, keepdims=True), vmax))
         cmd = base + args.scale * vmax * np.clip(raw, -1.0, 1.0)
         cmd = cmd * (vmax / np.maximum(np.linalg.norm(cmd, axis=-1, keepdims=True), vmax))
+        if args.speed_per_m > 0:
+            speed = np.linalg.norm(cmd, axis=-1, keepdims=True)
+            cmd = cmd * np.minimum(1.0, args.speed_per_m * d / np.maximum(speed, 1e-9))
         if args.brake_accel > 0 and args.full_speed_brake:
             v = np.linalg.norm(vel, axis=-1, keepdims=True)
             cap = np.sqrt(2 * args.brake_accel * np.maximum(d - v * args.brake_lag, 0.0))
@@ -114,6 +119,7 @@ def main() -> None:
     print(json.dumps({
         "benchmark": "residual_probe", "base": args.base, "scale": args.scale, "kp_per_s": args.kp,
         "brake_accel_m_s2": args.brake_accel, "brake_lag_s": args.brake_lag, "full_speed_brake": args.full_speed_brake,
+        "speed_per_m": args.speed_per_m,
         "residual_penalty": args.residual_penalty,
         "seed": args.seed, "train_s": round(train_s, 1), **metric_fields(m),
     }), flush=True)
