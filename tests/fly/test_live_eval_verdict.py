@@ -19,8 +19,9 @@ from .conftest import write_mission
 @pytest.fixture
 def mission_path(tmp_path):
     """The test mission with the deadlock breaker off: with it on (the shipped triangle), the breaker turns the
-    pair round each other and the stall that follows, at the geofence, lasts about 9-10 s, so whether it counts
-    as a deadlock came down to the machine's load (CI failed on it once, 2026-12-25)."""
+    pair round each other, the policy pushes both on into the geofence, and that stall lasts close to
+    ``DEADLOCK_S``, so whether it counted as a deadlock came down to the machine's load (CI failed on it once,
+    2026-12-25)."""
     return write_mission(tmp_path, deadlock_breaker="off")
 
 
