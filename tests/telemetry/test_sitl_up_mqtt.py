@@ -85,14 +85,22 @@ def test_foreground_publishes_every_instance_until_ctrl_c(broker: Broker, paho_s
         def states(i: int) -> list[tuple[float, dict]]:
             return [(t, b) for t, topic, b in sub.snapshot() if topic.endswith(f"/drone/{i}/state")]
 
-        while time.monotonic() < ready_at + 10 and not all(len(states(i)) >= 4 for i in range(3)):
+        def stamped(i: int) -> int:
+            return sum(b["time_s"] is not None for _, b in states(i))
+
+        # A drone is published from its first heartbeat; until its link has heard a position, its state has no
+        # time (null, as the schema allows), which happens on a loaded machine (CI, 2026-12-25).
+        while time.monotonic() < ready_at + 10 and not all(stamped(i) >= 4 for i in range(3)):
             time.sleep(0.05)
         for i in range(3):
             got = states(i)
-            assert len(got) >= 4, f"uav_{i}: {len(got)} states in 10 s"
+            assert stamped(i) >= 4, f"uav_{i}: {stamped(i)} states with a time in 10 s"
             _check_state_at_start(got[-1][1], i)
             stamps = [b["time_s"] for _, b in got]
-            assert stamps == sorted(stamps) and stamps[-1] > stamps[0], stamps  # a live stream, not one sample
+            first = next(k for k, t in enumerate(stamps) if t is not None)
+            live = stamps[first:]
+            assert None not in live, stamps  # once it has a time, every later state has one
+            assert live == sorted(live) and live[-1] > live[0], stamps  # a live stream, not one sample
         # Paced by telemetry.rate_hz (5 Hz in triangle.yaml): not far more than 5 per second and drone.
         t0, t1 = states(0)[0][0], states(0)[-1][0]
         assert len(states(0)) <= 5 * (t1 - t0) + 3, (len(states(0)), t1 - t0)
