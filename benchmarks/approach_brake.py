@@ -25,6 +25,7 @@ import numpy as np
 
 from swarmctl.learn.evaluate import EpisodeMetrics, evaluate_rollouts, rollout_surrogate
 from swarmctl.mission import load_mission
+from swarmctl.mission.models import Mission
 from swarmctl.sim.greedy import GreedyParams, greedy_actions
 
 
@@ -42,6 +43,15 @@ def approach_brake(cmd_m_s: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray, 
     v_toward = np.maximum((vel_m_s * u).sum(-1, keepdims=True), 0.0)
     cap = np.sqrt(2.0 * accel_m_s2 * np.maximum(d - v_toward * lag_s, 0.0))
     return cmd_m_s + (np.minimum(toward, cap) - toward) * u
+
+
+def with_last_stage_min_episodes(mission: Mission, min_episodes: int) -> Mission:
+    """The mission with its last curriculum stage's ``min_episodes`` set (the probes' longer last stage)."""
+    stages = list(mission.curriculum.stages)
+    stages[-1] = stages[-1].model_copy(update={"min_episodes": min_episodes})
+    return Mission.model_validate({**mission.model_dump(),
+                                   "curriculum": {**mission.curriculum.model_dump(),
+                                                  "stages": [s.model_dump() for s in stages]}})
 
 
 def metric_fields(m: EpisodeMetrics) -> dict[str, float | None]:

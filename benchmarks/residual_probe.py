@@ -30,7 +30,6 @@ import numpy as np
 import swarmctl.envs.formation as formation
 from swarmctl.learn.evaluate import evaluate_rollouts, rollout_surrogate
 from swarmctl.mission import load_mission
-from swarmctl.mission.models import Mission
 from swarmctl.pipeline.policy import resolve_policy
 from swarmctl.pipeline.train import TrainOptions, train_mission
 from swarmctl.sim.greedy import GreedyParams, greedy_actions
@@ -38,7 +37,7 @@ from swarmctl.sim.greedy import GreedyParams, greedy_actions
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from approach_brake import approach_brake, metric_fields  # noqa: E402
+from approach_brake import approach_brake, metric_fields, with_last_stage_min_episodes  # noqa: E402
 
 
 def main() -> None:
@@ -61,11 +60,7 @@ def main() -> None:
     args = ap.parse_args()
 
     mission = load_mission(ROOT / "missions" / "triangle.yaml")
-    stages = list(mission.curriculum.stages)
-    stages[-1] = stages[-1].model_copy(update={"min_episodes": args.stage3_min_episodes})
-    mission = Mission.model_validate({**mission.model_dump(),
-                                      "curriculum": {**mission.curriculum.model_dump(),
-                                                     "stages": [s.model_dump() for s in stages]}})
+    mission = with_last_stage_min_episodes(mission, args.stage3_min_episodes)
     vmax = mission.dynamics.max_speed_m_s
     gp = GreedyParams.from_mission(mission, kp_per_s=args.kp)
 

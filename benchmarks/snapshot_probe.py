@@ -2,7 +2,7 @@
 validation score picks a snapshot that is better on held-out starts.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/snapshot_probe.py [--mission missions/triangle.yaml] [--seed 0]
-        [--min-episodes 400] [--every 40] [--val-episodes 100] [--test-episodes 200] [--out runs/snapshot_probe]
+        [--min-episodes 400] [--every 40] [--val-episodes 100] [--test-episodes 200]
 
 Trains the mission with ``swarmctl.learn.trainer.Trainer`` (as ``swarmctl train`` does), the last stage with
 ``min_episodes`` (so it keeps training after it first converges), and copies the actors' weights every ``--every``
@@ -24,13 +24,12 @@ import numpy as np
 from swarmctl.learn.evaluate import evaluate_rollouts, rollout_surrogate
 from swarmctl.learn.trainer import Trainer
 from swarmctl.mission import load_mission
-from swarmctl.mission.models import Mission
 from swarmctl.pipeline.train import setup_torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from approach_brake import metric_fields  # noqa: E402
+from approach_brake import metric_fields, with_last_stage_min_episodes  # noqa: E402
 
 
 def main() -> None:
@@ -45,12 +44,8 @@ def main() -> None:
 
     setup_torch()
     mission = load_mission(args.mission)
-    stages = list(mission.curriculum.stages)
-    stages[-1] = stages[-1].model_copy(update={"min_episodes": args.min_episodes})
-    mission = Mission.model_validate({**mission.model_dump(),
-                                      "curriculum": {**mission.curriculum.model_dump(),
-                                                     "stages": [s.model_dump() for s in stages]}})
-    last = len(stages) - 1
+    mission = with_last_stage_min_episodes(mission, args.min_episodes)
+    last = len(mission.curriculum.stages) - 1
     snaps: list[tuple[int, object]] = []
     ref: list[Trainer] = []
 
