@@ -604,12 +604,13 @@ class MADDPG:
 
         # Actor step through the updated critics: agent i's own action from its actor, the others' from the buffer.
         z = self.actor_net(batch.obs)  # (A, B, 2), before the tanh
-        pi_input = torch.baddbmm(batch.critic_input * keep, torch.tanh(z), place)
+        mu = torch.tanh(z)
+        pi_input = torch.baddbmm(batch.critic_input * keep, mu, place)
         actor_loss = self.critic_net(pi_input).mean(dim=(1, 2)).sum().neg()
         if self.cfg.actor_preact_l2:
             actor_loss = actor_loss + self.cfg.actor_preact_l2 * z.square().mean(dim=(1, 2)).sum()
         if self.cfg.caps:
-            actor_loss = actor_loss + self._caps_loss(torch.tanh(z), batch)
+            actor_loss = actor_loss + self._caps_loss(mu, batch)
         actor_opt.zero_grad()
         # Only the actors' gradients: the critics were stepped already and must not see this loss.
         actor_loss.backward(inputs=self._actor_param_list)
@@ -626,16 +627,15 @@ class MADDPG:
         Shapes:
             mu: (A, B, 2) the actors' actions at ``batch.obs``. Returns a scalar.
         """
+        def gap(obs: torch.Tensor) -> torch.Tensor:  # sum over agents of mean_B |mu_i(o_i) - mu_i(obs_i)|
+            return (mu - torch.tanh(self.actor_net(obs))).square().sum(-1).add(1e-8).sqrt().mean(dim=1).sum()
+
         loss = mu.new_zeros(())
         if self.cfg.caps_temporal > 0.0:
-            mu_next = torch.tanh(self.actor_net(batch.next_obs))
-            dist = (mu - mu_next).square().sum(-1).add(1e-8).sqrt()
-            loss = loss + self.cfg.caps_temporal * dist.mean(dim=1).sum()
+            loss = loss + self.cfg.caps_temporal * gap(batch.next_obs)
         if self.cfg.caps_spatial > 0.0:
             eps = torch.randn(batch.obs.shape, generator=self._target_noise_gen, dtype=batch.obs.dtype)
-            mu_near = torch.tanh(self.actor_net(batch.obs + eps.mul_(self.cfg.caps_sigma)))
-            dist = (mu - mu_near).square().sum(-1).add(1e-8).sqrt()
-            loss = loss + self.cfg.caps_spatial * dist.mean(dim=1).sum()
+            loss = loss + self.cfg.caps_spatial * gap(batch.obs + eps.mul_(self.cfg.caps_sigma))
         return loss
 
     # ---------------------------------------------------------------- state
