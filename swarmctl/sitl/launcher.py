@@ -82,6 +82,10 @@ DEFAULT_TIMEOUT_S = 120.0
 DEFAULT_SURROGATE_BOOT_DELAY_S = 20.0
 AUTO_PORT_TRIES = 20
 """``SitlFleet(flight_base_port=None)``: random port bases tried before giving up."""
+AUTO_PORT_RANGE = (20000, 32000)
+"""Where ``SitlFleet(flight_base_port=None)`` draws its base (flight ports base+i, status ports base+100+i): below
+Linux's default ephemeral range (``ip_local_port_range`` 32768-60999), so no socket's automatic source port can
+take a flight port between the check that it is free and the link that binds it (a CI run hit that once)."""
 # Shipped inside the package (so a non-editable install has it); the repo's sitl/swarm.parm links to it.
 SWARM_PARM = Path(__file__).resolve().parents[1] / "data" / "swarm.parm"
 
@@ -438,7 +442,7 @@ class SitlFleet:
 
     ``close()`` is idempotent; leaving the block (also by an exception or cancellation) closes.
 
-    ``flight_base_port=None`` picks free ports: a random base in 20000-59990 whose flight and status ports are
+    ``flight_base_port=None`` picks free ports: a random base in ``AUTO_PORT_RANGE`` whose flight and status ports are
     all free, tried up to ``AUTO_PORT_TRIES`` times (tests, and several swarms on one machine).
     """
 
@@ -550,7 +554,7 @@ class SitlFleet:
         pick = random.SystemRandom()
         for attempt in range(AUTO_PORT_TRIES if auto_ports else 1):
             if auto_ports:
-                self.flight_base_port, self.status_base_port = pick.randrange(20000, 60000 - 200, 10), None
+                self.flight_base_port, self.status_base_port = pick.randrange(*AUTO_PORT_RANGE, 10), None
             assert self.flight_base_port is not None  # picked just above when it was None
             self.plans = plan_fleet(
                 self.mission, self.run_dir, binary=binary_path, copter_defaults=copter_defaults,

@@ -281,7 +281,7 @@ def test_free_ports_are_picked_and_a_taken_base_is_retried(
         asyncio.run(go())
     assert len(bases) == 2 and bases[0] != bases[1]
     for p in fleet.plans:
-        assert 20000 <= p.flight_port < 60000 and p.status_port == p.flight_port + 100
+        assert 20000 <= p.flight_port < 32000 + 3 and p.status_port == p.flight_port + 100  # below 32768
     assert [p.flight_port for p in fleet.plans] == [bases[1] + i for i in range(3)]
 
 

@@ -14,9 +14,12 @@ from pathlib import Path
 
 
 def free_base_port(n: int = 3) -> int:
-    """A base port whose flight (base+i) and status (base+100+i) UDP ports are all free on 127.0.0.1."""
+    """A base port whose flight (base+i) and status (base+100+i) UDP ports are all free on 127.0.0.1, below the
+    kernel's ephemeral range (``swarmctl.sitl.launcher.AUTO_PORT_RANGE``)."""
+    from swarmctl.sitl.launcher import AUTO_PORT_RANGE
+
     for _ in range(200):
-        base = random.randrange(20000, 60000)
+        base = random.randrange(*AUTO_PORT_RANGE)
         socks = []
         try:
             for port in [*range(base, base + n), *range(base + 100, base + 100 + n)]:
