@@ -580,7 +580,7 @@ class TelemetrySpec(Frozen):
 
 
 TaskShape = Literal["circle", "line", "grid", "v", "random"]
-TaskStarts = Literal["random", "rows", "line"]
+TaskStarts = Literal["random", "rows", "line", "swap"]
 TaskSpacing = Annotated[float, Strict(), Gt(0), Le(MAX_COORD_M)]
 """A task's neighbour spacing, metres (a range's end)."""
 TaskRotation = Annotated[float, Strict(), Ge(-360), Le(360)]
@@ -609,10 +609,12 @@ class TaskSpec(Frozen):
     """Range [low, high] of the shape's counter-clockwise rotation, degrees (drawn uniformly)."""
     v_angle_deg: Real = Field(default=35.0, gt=0, lt=90)
     """``v``: each arm's angle from the V's axis, degrees."""
-    starts: list[TaskStarts] = Field(default_factory=lambda: list(TASK_STARTS), min_length=1, max_length=3)
+    starts: list[TaskStarts] = Field(default_factory=lambda: list(TASK_STARTS), min_length=1, max_length=4)
     """Start layouts to draw from (uniformly): ``random`` (uniform in ``start_box_m`` about the centre, pairwise
     at least ``start_spacing_m`` apart), ``rows`` (two rows, ``start_spacing_m`` apart, in random order),
-    ``line`` (one row)."""
+    ``line`` (one row), ``swap`` (each drone starts at its own slot mirrored through the slots' centre and keeps
+    that slot whatever ``assignment`` says, so every path crosses the centre: on a circle, the antipodal swap of
+    ``missions/hard/``)."""
     start_box_m: Real = Field(default=16.0, gt=0, le=2 * MAX_COORD_M)
     """``random`` starts: the side of the square they are drawn in, metres, centred on the arena's centre."""
     start_spacing_m: Real = Field(default=2.5, gt=0, le=MAX_COORD_M)

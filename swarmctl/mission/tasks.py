@@ -122,6 +122,16 @@ def start_points(layout: str, n: int, spec: TaskSpec, rng: np.random.Generator) 
     return pts[rng.permutation(n)]
 
 
+def swap_starts(slots_m: np.ndarray) -> np.ndarray:
+    """The ``swap`` start layout: each slot mirrored through the slots' centre (drone i starts opposite slot i).
+
+    Shapes:
+        slots_m: (n, 2). Returns (n, 2).
+    """
+    out: np.ndarray = 2.0 * slots_m.mean(axis=0) - slots_m
+    return out
+
+
 class TaskSampler:
     """Draws tasks from a ``TaskSpec`` (see the module docstring), from its own seeded generator.
 
@@ -145,8 +155,11 @@ class TaskSampler:
         rotation = float(rng.uniform(s.rotation_deg[0], s.rotation_deg[1]))
         layout = str(s.starts[int(rng.integers(len(s.starts)))])
         slots = _rotate(shape_points(shape, n, spacing, s, rng), rotation) + self.center_m
-        starts = start_points(layout, n, s, rng) + self.center_m
-        optimal = s.assignment == "optimal" and not (s.fixed_fraction > 0 and rng.random() < s.fixed_fraction)
+        if layout == "swap":  # each drone opposite its own slot, through the slots' centre; the slots stay fixed
+            starts, optimal = swap_starts(slots), False
+        else:
+            starts = start_points(layout, n, s, rng) + self.center_m
+            optimal = s.assignment == "optimal" and not (s.fixed_fraction > 0 and rng.random() < s.fixed_fraction)
         targets = assign_slots(starts, slots) if optimal else slots
         return Task(n, shape, spacing, rotation, layout, starts, targets, "optimal" if optimal else "fixed")
 

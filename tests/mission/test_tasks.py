@@ -96,6 +96,29 @@ def test_a_fixed_fraction_of_tasks_keeps_the_shape_order():
     assert all(t.assignment == "optimal" for t in _draws(SPEC, 200, seed=5))
 
 
+@given(st.integers(0, 2**31 - 1))
+@settings(max_examples=40, deadline=None)
+def test_swap_starts_mirror_the_slots_and_keep_their_assignment(seed):
+    spec = SPEC.model_copy(update={"starts": ["swap"]})
+    t = _draws(spec, 1, seed)[0]
+    assert t.start_layout == "swap" and t.assignment == "fixed"  # even though the spec says optimal
+    centre = t.targets_m.mean(axis=0)
+    # drone i starts at slot i mirrored through the slots' centre: its straight path runs through that centre
+    np.testing.assert_allclose(t.starts_m + t.targets_m, np.broadcast_to(2 * centre, t.starts_m.shape), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(t.starts_m - centre, axis=1),
+                               np.linalg.norm(t.targets_m - centre, axis=1), atol=1e-9)
+    if t.shape == "circle":  # the antipodal swap of missions/hard/: the same slots, every drone to the opposite one
+        np.testing.assert_allclose(np.sort(_nearest(t.starts_m)), np.sort(_nearest(t.targets_m)), atol=1e-9)
+
+
+def test_swap_is_drawn_as_often_as_the_other_layouts_and_leaves_their_draws_alone():
+    spec = SPEC.model_copy(update={"starts": ["random", "rows", "line", "swap"]})
+    n = 1500
+    tasks = _draws(spec, n, seed=6)
+    _uniform_ok(Counter(t.start_layout for t in tasks), spec.starts, n)
+    assert all(t.assignment == ("fixed" if t.start_layout == "swap" else "optimal") for t in tasks)
+
+
 def test_a_drawn_task_is_a_mission_with_those_drones_and_targets():
     from pathlib import Path
 
