@@ -2,15 +2,16 @@
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/deadlock_breaker.py --missions FILE ... --policy SPEC ...
         [--episodes 200] [--starts jitter] [--seed S] [--breaker-stall-s 2] [--breaker-speed-m-s 1]
-        [--out FILE.jsonl] [--table]
+        [--avoidance off|orca] [--out FILE.jsonl] [--table]
 
 For every mission and policy it runs ``swarmctl.pipeline.evaluate.evaluate_surrogate`` (the code behind
 ``swarmctl eval``, shields in the loop) twice from the same starts: on the mission as it is (its own
 ``safety.deadlock_breaker``, ``off`` in every shipped mission) and on a copy with ``deadlock_breaker: right_hand``
-(and the given stall time and least turned speed). It prints one JSON line per run:
+(and the given stall time and least turned speed). ``--avoidance orca`` sets ``safety.avoidance: orca`` in both runs
+(docs/safety.md, "Avoidance"). It prints one JSON line per run:
 
     {"benchmark": "deadlock_breaker", "mission": "triangle", "policy": "runs/triangle", "breaker": "off",
-     "episodes": 200, "starts": "jitter", "seed": S, "success_rate": x, "deadlocks": n, "collisions": n,
+     "avoidance": "off", "episodes": 200, "starts": "jitter", "seed": S, "success_rate": x, "deadlocks": n, "collisions": n,
      "near_misses": n, "min_separation_m": x, "time_to_formation_s": x, "shield_interventions_per_episode": x,
      "wall_s": x, "cpu_s": x}
 
@@ -33,7 +34,7 @@ from hard_missions import _in_policy_layout, _shown  # noqa: E402
 
 
 def measure(mission_path: Path, spec: str, breaker: str | None, episodes: int, starts: str, seed: int | None,
-            stall_s: float, speed_m_s: float) -> dict[str, Any]:
+            stall_s: float, speed_m_s: float, avoidance: str | None = None) -> dict[str, Any]:
     """One mission x policy x breaker setting (None: the mission's own): its JSON line."""
     from swarmctl.mission import load_mission
     from swarmctl.pipeline.episode import eval_seed
@@ -41,6 +42,8 @@ def measure(mission_path: Path, spec: str, breaker: str | None, episodes: int, s
     from swarmctl.pipeline.policy import resolve_policy
 
     m = _in_policy_layout(load_mission(mission_path), spec)
+    if avoidance is not None:
+        m = m.model_copy(update={"safety": m.safety.model_copy(update={"avoidance": avoidance})})
     if breaker is not None:
         m = m.model_copy(update={"safety": m.safety.model_copy(update={
             "deadlock_breaker": breaker, "breaker_stall_s": stall_s, "breaker_speed_m_s": speed_m_s})})
@@ -50,7 +53,8 @@ def measure(mission_path: Path, spec: str, breaker: str | None, episodes: int, s
     return {
         "benchmark": "deadlock_breaker", "mission": m.name, "file": _shown(mission_path), "policy": spec,
         "breaker": m.safety.deadlock_breaker, "breaker_stall_s": m.safety.breaker_stall_s,
-        "breaker_speed_m_s": m.safety.breaker_speed_m_s, "episodes": int(s["episodes"]), "starts": starts,
+        "breaker_speed_m_s": m.safety.breaker_speed_m_s, "avoidance": m.safety.avoidance,
+        "episodes": int(s["episodes"]), "starts": starts,
         "seed": opts.seed, "success_rate": s["success_rate"], "deadlocks": s["deadlocks"],
         "collisions": s["collisions"], "near_misses": s["near_misses"], "min_separation_m": s["min_separation_m"],
         "min_separation_limit_m": float(m.safety.min_separation_m), "time_to_formation_s": s["time_to_formation_s"],
@@ -81,6 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=None, help="default: each mission's training.seed + 1000")
     ap.add_argument("--breaker-stall-s", type=float, default=2.0)
     ap.add_argument("--breaker-speed-m-s", type=float, default=1.0)
+    ap.add_argument("--avoidance", choices=("off", "orca"), default=None,
+                    help="set safety.avoidance in every run (default: each mission's own)")
     ap.add_argument("--only-on", action="store_true", help="skip the run with the mission's own setting")
     ap.add_argument("--out", type=Path, default=None, help="also append the JSON lines to this file")
     ap.add_argument("--table", action="store_true", help="end with a markdown table")
@@ -95,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         for spec in args.policy:
             for breaker in ((None,) if not args.only_on else ()) + ("right_hand",):
                 x = measure(path, spec, breaker, args.episodes, args.starts, args.seed, args.breaker_stall_s,
-                            args.breaker_speed_m_s)
+                            args.breaker_speed_m_s, args.avoidance)
                 lines.append(x)
                 print(json.dumps(x), flush=True)
                 if args.out is not None:

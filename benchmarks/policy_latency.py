@@ -17,7 +17,8 @@ Prints one JSON line per measurement (``us_per_step``: the best of ``--repeats``
 - ``impl: greedy, path: control_step`` - the classical baseline through the same call.
 - ``impl: safety_monitor, path: control_step`` - the monitor ``fly`` runs on the proposal each period
   (``swarmctl.safety.rules.evaluate``: clamp, geofence and separation shields over all pairs), with the drones
-  at their starts (3 m apart) and random commands, so the shields have pairs to act on.
+  at their starts (3 m apart) and random commands, so the shields have pairs to act on; then the same with
+  ``safety.avoidance: orca`` (``"avoidance": "orca"`` in the line).
 """
 
 from __future__ import annotations
@@ -174,6 +175,13 @@ def run(args: argparse.Namespace) -> None:
          state="drones at their starts (3 m grid), random commands",
          action=verdict.action.name, trips=sorted({t.monitor for t in verdict.trips}),
          separation_trips=sum(t.monitor == "separation" for t in verdict.trips))
+    # the same with safety.avoidance: orca (ORCA's half-planes and LP for every drone before the breaker and shields)
+    from dataclasses import replace
+
+    orca = replace(params, avoidance="orca")
+    emit("safety_monitor", "control_step", 1, n,
+         *best_us(lambda: evaluate(state, snap, proposed, 0.0, orca), max(10, args.steps // 20), args.repeats),
+         state="drones at their starts (3 m grid), random commands", avoidance="orca")
 
 
 if __name__ == "__main__":

@@ -25,3 +25,7 @@ safety:
   # it, a policy that pushes two drones at each other gets them held apart until the episode ends (a deadlock).
   # See docs/safety.md, "The deadlock breaker".
   deadlock_breaker: right_hand
+  # swarmctl's addition: the monitor turns each command into the velocity ORCA (reciprocal velocity obstacles)
+  # keeps closest to it, before the breaker and the shields, so the drones give way to each other before the
+  # separation shield has to hold them. See docs/safety.md, "Avoidance".
+  avoidance: orca

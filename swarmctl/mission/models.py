@@ -113,6 +113,7 @@ ADDED_AT_DEFAULT: tuple[tuple[str, object], ...] = (
     ("safety.on_drone_lost", "land"),
     ("safety.fall_zone_m", 2.0),
     ("safety.deadlock_breaker", "off"),
+    ("safety.avoidance", "off"),
     ("safety.breaker_stall_s", 2.0),
     ("safety.breaker_speed_m_s", 1.0),
     ("reward.c_precision", 0.0),
@@ -555,6 +556,14 @@ class SafetySpec(Frozen):
     breaker_speed_m_s: Real = Field(default=1.0, gt=0, le=MAX_SPEED_M_S)
     """``deadlock_breaker``: the least speed of a turned command, m/s (a slower one is sped up to this; the speed
     clamp still applies)."""
+    avoidance: Literal["off", "orca"] = "off"
+    """swarmctl's addition (``off``: the commands go to the breaker and shields as the policy sent them). ``orca``:
+    after the speed clamp, each drone's command is replaced by the velocity that ORCA (reciprocal velocity
+    obstacles, ``swarmctl.sim.orca``, with the ``--policy orca`` baseline's radius, horizon and look-ahead) picks
+    closest to it from every drone's position and velocity, so a crowd's commands already give way to each
+    other; the breaker and the geofence and separation shields then judge them as any command. It runs in
+    ``fly``, the live world, the onboard agent and every shielded surrogate evaluation, and in training only with
+    ``training.shielded``. Its changes are not shield interventions (docs/safety.md, "Avoidance")."""
 
 
 class TelemetrySpec(Frozen):

@@ -18,6 +18,8 @@ The monitors, in the order ``evaluate`` applies them (docs/safety.md has the tab
    and re-forms the others) and from then on its fall zone is a fixed obstacle (``fall_zone_shield``);
 3. geofence breach (a drone outside the fence) -> all land;
 4. speed clamp: every command is clipped to ``max_speed_m_s``;
+4a. avoidance (``safety.avoidance``, off by default): ``orca`` replaces each command by the velocity ORCA picks
+   closest to it from every drone's position and velocity; a proposal, like the breaker (``avoidance_batch``);
 4b. deadlock breaker (``safety.deadlock_breaker``, off by default): a drone the separation shield has held for
    ``breaker_stall_s`` is turned right (or the way it and its blocker lean) round the drone blocking it, or made
    to wait; only a proposal: the shields below judge it like any command (``deadlock_breaker_batch``);
@@ -40,6 +42,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from swarmctl.sim.dynamics import clip_norm
+from swarmctl.sim.orca import RADIUS_FACTOR, OrcaParams, orca_filter
 
 if TYPE_CHECKING:
     from swarmctl.mission import Mission
@@ -136,6 +139,8 @@ class SafetyParams:
     """How long the separation shield must hold a drone, without a break, before the breaker acts, seconds."""
     breaker_speed_m_s: float = 1.0
     """The least speed of a command the breaker turns, m/s."""
+    avoidance: str = "off"
+    """``off`` or ``orca``: each command becomes the ORCA velocity closest to it (``avoidance_batch``)."""
 
     @classmethod
     def from_mission(cls, mission: Mission) -> SafetyParams:
@@ -156,6 +161,7 @@ class SafetyParams:
             deadlock_breaker=s.deadlock_breaker,
             breaker_stall_s=s.breaker_stall_s,
             breaker_speed_m_s=s.breaker_speed_m_s,
+            avoidance=s.avoidance,
         )
 
 
@@ -575,6 +581,45 @@ def _turn_words(sent_m_s: np.ndarray, asked_m_s: np.ndarray) -> str:
     return f"{'left' if cross > 0 else 'right'} {deg:.0f} deg"
 
 
+AVOIDANCE_SWIRL_DEG = 20.0
+"""``avoidance_batch``: how far a drone in an ORCA conflict turns its command clockwise before ORCA judges it
+(the ORCA baseline's ``swirl_deg``)."""
+
+
+@lru_cache(maxsize=16)
+def _orca_params(p: SafetyParams) -> OrcaParams:
+    return OrcaParams(max_speed_m_s=p.max_speed_m_s, action_scale_m_s=p.max_speed_m_s,
+                      radius_m=RADIUS_FACTOR * p.min_separation_m / 2.0, time_step_s=p.control_period_s)
+
+
+def avoidance_batch(pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray, p: SafetyParams) -> np.ndarray:
+    """``safety.avoidance``: with ``orca``, every drone's command replaced by the velocity ORCA picks closest to it
+    (``swarmctl.sim.orca.orca_filter``, the ORCA baseline's radius ``RADIUS_FACTOR * min_separation_m / 2``,
+    1 s horizon and 0.5 s look-ahead, within the speed limit), or, for a drone whose command ORCA had to change,
+    closest to that command turned ``AVOIDANCE_SWIRL_DEG`` clockwise; with ``off``, the commands unchanged.
+
+    A proposal only: the breaker and the shields judge what it returns like any command.
+
+    Shapes:
+        pos_m, vel_m_s, cmd_m_s: (E, A, 2). Returns (E, A, 2), m/s.
+    """
+    cmd = np.asarray(cmd_m_s, dtype=np.float64)
+    if p.avoidance == "off" or cmd.shape[-2] < 2:
+        return cmd
+    params = _orca_params(p)
+    out = orca_filter(cmd, pos_m, vel_m_s, params)
+    # A drone whose own command ORCA had to change is in a conflict: it takes that command turned
+    # AVOIDANCE_SWIRL_DEG clockwise as its preference instead (as the ORCA baseline's swirl, and the breaker's right
+    # hand: everyone keeps right), so a symmetric head-on pair, for which ORCA alone picks a standstill, passes.
+    conflict = np.linalg.norm(out - clip_norm(cmd, p.max_speed_m_s), axis=-1) > 1e-6
+    if conflict.any():
+        c, s = math.cos(math.radians(AVOIDANCE_SWIRL_DEG)), math.sin(math.radians(AVOIDANCE_SWIRL_DEG))
+        turned = np.stack([c * cmd[..., 0] + s * cmd[..., 1], -s * cmd[..., 0] + c * cmd[..., 1]], axis=-1)
+        out = np.where(conflict[..., None], orca_filter(turned, pos_m, vel_m_s, params), out)
+    # ORCA's LP stays in the speed disc up to rounding (more for coincident drones): clip so the bound is exact
+    return clip_norm(out, p.max_speed_m_s)
+
+
 def deadlock_breaker_batch(
     pos_m: np.ndarray,
     vel_m_s: np.ndarray,
@@ -930,6 +975,9 @@ def evaluate(
         if last is not None:
             last = last.copy()
             last[gone] = 0.0
+    if p.avoidance != "off":  # a proposal, as the breaker's: the shields below judge it
+        cmd = avoidance_batch(pos[None], vel[None], cmd[None], p)[0]
+        cmd[gone] = 0.0
     held = state.held_steps
     if held is None or held.shape != (a,):
         held = np.zeros(a, np.int64)

@@ -26,6 +26,7 @@ import numpy as np
 from swarmctl.envs.world import ResumableWorld, World, as_resumable
 from swarmctl.safety.rules import (
     SafetyParams,
+    avoidance_batch,
     clamp_speed,
     deadlock_breaker_batch,
     geofence_shield_batch,
@@ -163,6 +164,8 @@ class ShieldedWorld:
         cmd = self._cmd
         flat = np.asarray(cmd_m_s, dtype=np.float64).reshape(e * a, 2)
         cmd[...] = clamp_speed(flat, p.max_speed_m_s).reshape(e, a, 2)
+        if p.avoidance != "off":  # a proposal (safety.avoidance), judged by the breaker and shields below
+            cmd[...] = avoidance_batch(pos, vel, cmd, p)
         self.separation_now[...] = False
         self.geofence_now[...] = False
         self.breaker_now[...] = False

@@ -333,6 +333,27 @@ def solve_velocities(
     return out, ~bad.reshape(lead)
 
 
+def orca_filter(
+    pref_m_s: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray, params: OrcaParams
+) -> np.ndarray:
+    """The velocity ORCA picks closest to each drone's preferred velocity (capped at max speed first), m/s.
+
+    With greedy's attraction as the preference (``preferred_velocities``) this is the ORCA baseline
+    (``orca_velocities``); with a policy's command it is ``safety.avoidance: orca``.
+
+    Shapes:
+        pref_m_s, pos_m, vel_m_s: (E, A, 2). Returns (E, A, 2), each of norm <= max_speed_m_s.
+    """
+    pos = np.asarray(pos_m, dtype=np.float64)
+    vel = np.asarray(vel_m_s, dtype=np.float64)
+    pref = np.asarray(pref_m_s, dtype=np.float64)
+    speed = np.linalg.norm(pref, axis=-1, keepdims=True)
+    pref = pref * (params.max_speed_m_s / np.maximum(speed, params.max_speed_m_s))
+    point, direction, active = orca_lines(pos + params.lookahead_s * vel if params.lookahead_s else pos, vel, params)
+    v, _ = solve_velocities(point, direction, active, pref, params.max_speed_m_s)
+    return v
+
+
 def orca_velocities(
     pos_m: np.ndarray, vel_m_s: np.ndarray, targets_m: np.ndarray, params: OrcaParams
 ) -> np.ndarray:
@@ -342,12 +363,7 @@ def orca_velocities(
         pos_m, vel_m_s: (E, A, 2); targets_m: (A, 2) or (E, A, 2). Returns (E, A, 2), each of norm
         <= max_speed_m_s.
     """
-    pos = np.asarray(pos_m, dtype=np.float64)
-    vel = np.asarray(vel_m_s, dtype=np.float64)
-    point, direction, active = orca_lines(pos + params.lookahead_s * vel if params.lookahead_s else pos, vel, params)
-    pref = preferred_velocities(pos_m, targets_m, params)
-    v, _ = solve_velocities(point, direction, active, pref, params.max_speed_m_s)
-    return v
+    return orca_filter(preferred_velocities(pos_m, targets_m, params), pos_m, vel_m_s, params)
 
 
 def orca_actions(

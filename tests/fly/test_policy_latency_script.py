@@ -23,8 +23,9 @@ def test_times_the_paper_mlp_greedy_and_the_monitor_at_n_drones():
     lines = [json.loads(x) for x in run("--drones", "5").stdout.splitlines()]
     assert [(x["impl"], x["path"], x["swarms"]) for x in lines] == [
         ("numpy", "control_step", 1), ("numpy", "actor", 1), ("numpy", "actor", 8),
-        ("greedy", "control_step", 1), ("safety_monitor", "control_step", 1),
+        ("greedy", "control_step", 1), ("safety_monitor", "control_step", 1), ("safety_monitor", "control_step", 1),
     ]
+    assert "avoidance" not in lines[-2] and lines[-1]["avoidance"] == "orca"
     for x in lines:
         assert x["benchmark"] == "policy_latency" and x["drones"] == 5 and x["threads"] == 1
         assert x["us_per_step"] > 0 and x["cpu_us_per_step"] > 0
