@@ -14,7 +14,7 @@ import pytest
 import yaml
 from swarmctl_testing import flying
 
-from swarmctl.fly.runtime import FlyOptions, LoadedPolicy, fly
+from swarmctl.fly.runtime import FlightResult, FlyOptions, LoadedPolicy, fly
 from swarmctl.mission import load_mission
 from swarmctl.safety.deadlock import DEADLOCK_S
 from swarmctl.telemetry.flightlog import FlightLog, read_flightlog
@@ -27,8 +27,9 @@ SWAP_TARGETS_M = [[0.0, -3.5], [0.0, 0.5], [0.0, 3.0]]
 swap on the y axis. uav_2 stays at its start (0, 3)."""
 
 
-def _swap_mission(tmp_path: Path, breaker: str) -> Path:
-    path = write_mission(tmp_path, name=f"swap-{breaker}", deadlock_breaker=breaker)
+def swap_mission(tmp_path: Path, breaker: str, **safety: str) -> Path:
+    """The head-on swap mission with ``safety.deadlock_breaker: breaker`` and any other safety overrides."""
+    path = write_mission(tmp_path, name=f"swap-{breaker}", deadlock_breaker=breaker, **safety)
     raw = yaml.safe_load(path.read_text())
     raw["formation"] = {"targets_m": SWAP_TARGETS_M, "assignment": "fixed"}
     path.write_text(yaml.safe_dump(raw))
@@ -36,26 +37,33 @@ def _swap_mission(tmp_path: Path, breaker: str) -> Path:
     return path
 
 
-def _straight(pos, vel):  # noqa: ARG001
+def straight(pos, vel):  # noqa: ARG001
     """Every drone straight at its target, at full speed until the last metre, blind to the others."""
     to = np.asarray(SWAP_TARGETS_M) - np.nan_to_num(pos)
     return to / np.maximum(1.0, np.linalg.norm(to, axis=-1))[:, None]
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("breaker", ["off", "right_hand"])
-async def test_a_head_on_swap_deadlocks_without_the_breaker_and_forms_with_it(tmp_path, breaker):
-    mission_path = _swap_mission(tmp_path, breaker)
+async def fly_swap(mission_path: Path, tmp_path: Path) -> tuple[FlightResult, Path]:
+    """``fly`` the swap with ``straight`` on a surrogate-copter fleet for 1.6 deadlock times; the result and log."""
     m = load_mission(mission_path)
     steps = int(np.ceil(1.6 * DEADLOCK_S / m.control_period_s))
     log_path = tmp_path / "flight.jsonl"
     fleet = await flying.start_surrogate_fleet(mission_path, tmp_path / "sitl", SPEEDUP)
     try:
         async with open_swarm(m, endpoints(m, fleet.run_dir)) as swarm:
-            result = await fly(swarm, LoadedPolicy(_straight, "straight", classical=True),
+            result = await fly(swarm, LoadedPolicy(straight, "straight", classical=True),
                                FlyOptions(hold_s=0.0, max_steps=steps), FlightLog(log_path))
     finally:
         await flying.close_fleet_checked(fleet)
+    return result, log_path
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("breaker", ["off", "right_hand"])
+async def test_a_head_on_swap_deadlocks_without_the_breaker_and_forms_with_it(tmp_path, breaker):
+    mission_path = swap_mission(tmp_path, breaker)
+    m = load_mission(mission_path)
+    result, log_path = await fly_swap(mission_path, tmp_path)
     rec = read_flightlog(log_path)
     sep01 = np.linalg.norm(rec.pos_m[:, 0] - rec.pos_m[:, 1], axis=-1)
     # The shield held them apart either way (on a loaded machine the live loop lets them drift a few tens of

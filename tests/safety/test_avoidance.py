@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from swarmctl_testing.head_on import DIAMOND_SWAP, straight_line_npz
+from swarmctl_testing.still_world import StillWorld
 
 from swarmctl.mission import mission_from_dict
 from swarmctl.safety.rules import MonitorState, SafetyParams, SwarmSnapshot, avoidance_batch, evaluate
@@ -56,21 +57,6 @@ def test_far_apart_drones_keep_their_commands_and_a_head_on_pair_sidesteps():
     # each keeps to its right: uav_0 flies east (its right is south), uav_1 west (north); left side to left side
     assert out[0, 1] < -0.3 and out[1, 1] > 0.3
     assert out[0, 0] - out[1, 0] <= 1e-9  # and neither closes on the other
-
-
-class StillWorld:
-    """A World whose drones stay put; it records what it was sent."""
-
-    def __init__(self, pos_m: np.ndarray, vel_m_s: np.ndarray) -> None:
-        self.pos_m, self.vel_m_s = pos_m, vel_m_s
-        self.num_envs, self.num_drones = pos_m.shape[0], pos_m.shape[1]
-        self.sent: list[np.ndarray] = []
-
-    def reset(self, mask: np.ndarray, starts_m: np.ndarray) -> None:  # noqa: ARG002
-        pass
-
-    def step(self, cmd_m_s: np.ndarray) -> None:
-        self.sent.append(np.array(cmd_m_s, copy=True))
 
 
 @settings(max_examples=40, deadline=None)

@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from swarmctl_testing.head_on import DIAMOND_SWAP, straight_line_npz
 from swarmctl_testing.loop_shields import breaker_loop, segment_min_distance, shield_envs_loop
+from swarmctl_testing.still_world import StillWorld
 
 from swarmctl.mission import mission_from_dict
 from swarmctl.safety.deadlock import shielded_drones
@@ -159,8 +160,6 @@ def test_a_head_on_pair_deadlocks_without_the_breaker_and_passes_with_it_in_clos
 
 def test_the_shielded_world_breaks_like_the_loops():
     """A crowded world whose drones stay put: the world's breaker, shields and stall counts against the loops."""
-    from tests.safety.test_vectorized import StillWorld
-
     rng = np.random.default_rng(3)
     e, a = 6, 4
     pos = rng.uniform(-1.5, 1.5, (e, a, 2))

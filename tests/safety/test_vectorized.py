@@ -6,6 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from swarmctl_testing.loop_shields import final_check_loop, separation_shield_loop, shield_envs_loop
+from swarmctl_testing.still_world import StillWorld
 
 from swarmctl.safety.rules import (
     SafetyParams,
@@ -93,21 +94,6 @@ def test_the_final_check_matches_the_sequential_sweep(e, a, data):
             0.9, P)
         np.testing.assert_array_equal(got[k], want)
         assert {(int(pair_i[q]), int(pair_j[q])) for q in np.flatnonzero(stopped[k])} == want_stopped
-
-
-class StillWorld:
-    """A World whose drones stay where they are put and keep their velocities; it records what it was sent."""
-
-    def __init__(self, pos_m: np.ndarray, vel_m_s: np.ndarray) -> None:
-        self.pos_m, self.vel_m_s = pos_m, vel_m_s
-        self.num_envs, self.num_drones = pos_m.shape[0], pos_m.shape[1]
-        self.sent: list[np.ndarray] = []
-
-    def reset(self, mask: np.ndarray, starts_m: np.ndarray) -> None:  # noqa: ARG002
-        pass
-
-    def step(self, cmd_m_s: np.ndarray) -> None:
-        self.sent.append(np.array(cmd_m_s, copy=True))
 
 
 @settings(max_examples=60, deadline=None)
