@@ -42,7 +42,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from swarmctl.sim.dynamics import clip_norm
-from swarmctl.sim.orca import RADIUS_FACTOR, OrcaParams, orca_filter
+from swarmctl.sim.orca import RADIUS_FACTOR, OrcaParams, orca_filter, turn_clockwise
 
 if TYPE_CHECKING:
     from swarmctl.mission import Mission
@@ -613,9 +613,8 @@ def avoidance_batch(pos_m: np.ndarray, vel_m_s: np.ndarray, cmd_m_s: np.ndarray,
     # hand: everyone keeps right), so a symmetric head-on pair, for which ORCA alone picks a standstill, passes.
     conflict = np.linalg.norm(out - clip_norm(cmd, p.max_speed_m_s), axis=-1) > 1e-6
     if conflict.any():
-        c, s = math.cos(math.radians(AVOIDANCE_SWIRL_DEG)), math.sin(math.radians(AVOIDANCE_SWIRL_DEG))
-        turned = np.stack([c * cmd[..., 0] + s * cmd[..., 1], -s * cmd[..., 0] + c * cmd[..., 1]], axis=-1)
-        out = np.where(conflict[..., None], orca_filter(turned, pos_m, vel_m_s, params), out)
+        turned = orca_filter(turn_clockwise(cmd, AVOIDANCE_SWIRL_DEG), pos_m, vel_m_s, params)
+        out = np.where(conflict[..., None], turned, out)
     # ORCA's LP stays in the speed disc up to rounding (more for coincident drones): clip so the bound is exact
     return clip_norm(out, p.max_speed_m_s)
 

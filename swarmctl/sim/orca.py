@@ -97,6 +97,24 @@ RADIUS_FACTOR = 1.5
 """``OrcaParams.from_mission``: r = RADIUS_FACTOR * safety.min_separation_m / 2."""
 
 
+def turn_clockwise(v: np.ndarray, deg: float) -> np.ndarray:
+    """Each 2-vector turned ``deg`` degrees clockwise (the swirl: ORCA's preferred velocities, and
+    ``safety.avoidance``'s keep-right rule).
+
+    Shapes:
+        v: (..., 2). Returns the same shape.
+    """
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], axis=-1)
+
+
+def _cap_speed(v: np.ndarray, max_speed_m_s: float) -> np.ndarray:
+    """Each velocity scaled down to at most ``max_speed_m_s``."""
+    speed = np.linalg.norm(v, axis=-1, keepdims=True)
+    out: np.ndarray = v * (max_speed_m_s / np.maximum(speed, max_speed_m_s))
+    return out
+
+
 def preferred_velocities(pos_m: np.ndarray, targets_m: np.ndarray, params: OrcaParams) -> np.ndarray:
     """Toward each drone's target at ``kp * distance``, capped at max speed.
 
@@ -105,10 +123,8 @@ def preferred_velocities(pos_m: np.ndarray, targets_m: np.ndarray, params: OrcaP
     """
     v = -params.kp_per_s * (np.asarray(pos_m, dtype=np.float64) - targets_m)
     if params.swirl_deg:
-        c, s = math.cos(math.radians(params.swirl_deg)), math.sin(math.radians(params.swirl_deg))
-        v = np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], axis=-1)
-    speed = np.linalg.norm(v, axis=-1, keepdims=True)
-    return v * (params.max_speed_m_s / np.maximum(speed, params.max_speed_m_s))
+        v = turn_clockwise(v, params.swirl_deg)
+    return _cap_speed(v, params.max_speed_m_s)
 
 
 def orca_lines(
@@ -346,9 +362,7 @@ def orca_filter(
     """
     pos = np.asarray(pos_m, dtype=np.float64)
     vel = np.asarray(vel_m_s, dtype=np.float64)
-    pref = np.asarray(pref_m_s, dtype=np.float64)
-    speed = np.linalg.norm(pref, axis=-1, keepdims=True)
-    pref = pref * (params.max_speed_m_s / np.maximum(speed, params.max_speed_m_s))
+    pref = _cap_speed(np.asarray(pref_m_s, dtype=np.float64), params.max_speed_m_s)
     point, direction, active = orca_lines(pos + params.lookahead_s * vel if params.lookahead_s else pos, vel, params)
     v, _ = solve_velocities(point, direction, active, pref, params.max_speed_m_s)
     return v
