@@ -11,21 +11,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from swarmctl_testing.head_on import DIAMOND_SWAP, straight_line_npz
-from swarmctl_testing.still_world import StillWorld
+from swarmctl_testing.shield_fixtures import TEST_SAFETY, StillWorld, xy
 
 from swarmctl.mission import mission_from_dict
 from swarmctl.safety.rules import MonitorState, SafetyParams, SwarmSnapshot, avoidance_batch, evaluate
 from swarmctl.safety.shielded import ShieldedWorld
 from swarmctl.sim.orca import OrcaParams, orca_filter
 
-OFF = SafetyParams(max_speed_m_s=2.0, min_separation_m=1.0, control_period_s=0.3, fence_min_m=(-10.0, -10.0),
-                   fence_max_m=(10.0, 10.0), telemetry_timeout_s=1.0, hold_grace_s=5.0, max_accel_m_s2=3.0)
+OFF = TEST_SAFETY
 ON = replace(OFF, avoidance="orca")
-
-
-def xy(n: int, lo: float, hi: float) -> st.SearchStrategy[np.ndarray]:
-    return st.lists(st.tuples(st.floats(lo, hi), st.floats(lo, hi)), min_size=n, max_size=n).map(
-        lambda v: np.array(v, dtype=np.float64).reshape(n, 2))
 
 
 @settings(max_examples=60, deadline=None)

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from swarmctl_testing.head_on import DIAMOND_SWAP, straight_line_npz
 from swarmctl_testing.loop_shields import breaker_loop, segment_min_distance, shield_envs_loop
-from swarmctl_testing.still_world import StillWorld
+from swarmctl_testing.shield_fixtures import TEST_SAFETY, StillWorld, xy
 
 from swarmctl.mission import mission_from_dict
 from swarmctl.safety.deadlock import shielded_drones
@@ -32,14 +32,8 @@ from swarmctl.safety.rules import (
 from swarmctl.safety.shielded import ShieldedWorld, counts_as_intervention
 from swarmctl.sim.dynamics import DynamicsParams, step_dynamics
 
-OFF = SafetyParams(max_speed_m_s=2.0, min_separation_m=1.0, control_period_s=0.3, fence_min_m=(-10.0, -10.0),
-                   fence_max_m=(10.0, 10.0), telemetry_timeout_s=1.0, hold_grace_s=5.0, max_accel_m_s2=3.0)
+OFF = TEST_SAFETY
 ON = replace(OFF, deadlock_breaker="right_hand")
-
-
-def xy(n: int, lo: float, hi: float) -> st.SearchStrategy[np.ndarray]:
-    return st.lists(st.tuples(st.floats(lo, hi), st.floats(lo, hi)), min_size=n, max_size=n).map(
-        lambda v: np.array(v, dtype=np.float64).reshape(n, 2))
 
 
 def snap(pos: np.ndarray, vel: np.ndarray, now: float) -> SwarmSnapshot:

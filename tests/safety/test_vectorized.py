@@ -6,31 +6,16 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from swarmctl_testing.loop_shields import final_check_loop, separation_shield_loop, shield_envs_loop
-from swarmctl_testing.still_world import StillWorld
+from swarmctl_testing.shield_fixtures import TEST_SAFETY, StillWorld, xy
 
 from swarmctl.safety.rules import (
-    SafetyParams,
     clamp_speed,
     pair_index,
     separation_shield,
     stop_violating_pairs,
 )
 
-P = SafetyParams(
-    max_speed_m_s=2.0,
-    min_separation_m=1.0,
-    control_period_s=0.3,
-    fence_min_m=(-10.0, -10.0),
-    fence_max_m=(10.0, 10.0),
-    telemetry_timeout_s=1.0,
-    hold_grace_s=5.0,
-    max_accel_m_s2=3.0,
-)
-
-
-def xy(n: int, lo: float, hi: float) -> st.SearchStrategy[np.ndarray]:
-    return st.lists(st.tuples(st.floats(lo, hi), st.floats(lo, hi)), min_size=n, max_size=n).map(
-        lambda v: np.array(v, dtype=np.float64).reshape(n, 2))
+P = TEST_SAFETY
 
 
 def crowd(n: int, spread_m: float) -> st.SearchStrategy[np.ndarray]:
