@@ -26,23 +26,8 @@ import numpy as np
 from swarmctl.learn.evaluate import EpisodeMetrics, evaluate_rollouts, rollout_surrogate
 from swarmctl.mission import load_mission
 from swarmctl.mission.models import Mission
+from swarmctl.sim.brake import approach_brake
 from swarmctl.sim.greedy import GreedyParams, greedy_actions
-
-
-def approach_brake(cmd_m_s: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray, targets_m: np.ndarray,
-                   accel_m_s2: float, lag_s: float) -> np.ndarray:
-    """Cap each command's component toward its drone's target at the speed it could still stop from.
-
-    Shapes:
-        cmd_m_s, pos_m, vel_m_s, targets_m: (E, A, 2). Returns (E, A, 2).
-    """
-    d_vec = targets_m - pos_m
-    d = np.linalg.norm(d_vec, axis=-1, keepdims=True)
-    u = d_vec / np.maximum(d, 1e-9)
-    toward = (cmd_m_s * u).sum(-1, keepdims=True)
-    v_toward = np.maximum((vel_m_s * u).sum(-1, keepdims=True), 0.0)
-    cap = np.sqrt(2.0 * accel_m_s2 * np.maximum(d - v_toward * lag_s, 0.0))
-    return cmd_m_s + (np.minimum(toward, cap) - toward) * u
 
 
 def with_last_stage_min_episodes(mission: Mission, min_episodes: int) -> Mission:

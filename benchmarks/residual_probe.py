@@ -32,12 +32,13 @@ from swarmctl.learn.evaluate import evaluate_rollouts, rollout_surrogate
 from swarmctl.mission import load_mission
 from swarmctl.pipeline.policy import resolve_policy
 from swarmctl.pipeline.train import TrainOptions, train_mission
+from swarmctl.sim.brake import approach_brake
 from swarmctl.sim.greedy import GreedyParams, greedy_actions
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from approach_brake import approach_brake, metric_fields, with_last_stage_min_episodes  # noqa: E402
+from approach_brake import metric_fields, with_last_stage_min_episodes  # noqa: E402
 
 
 def main() -> None:

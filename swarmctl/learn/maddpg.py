@@ -15,7 +15,9 @@ One ``MADDPG.update(batch)`` is, for all agents i at once:
    ``z`` (as in OpenAI's MADDPG code) keeps the tanh out of saturation, where its gradient vanishes.
    With ``caps_temporal`` / ``caps_spatial`` > 0 (CAPS, Mysore et al. 2021) the actor loss also gains
    ``caps_temporal * mean_B |mu_i(o_i) - mu_i(o'_i)| + caps_spatial * mean_B |mu_i(o_i) - mu_i(o_i + eps)|``,
-   ``eps ~ N(0, caps_sigma^2)``; those terms run on the autograd path only.
+   ``eps ~ N(0, caps_sigma^2)``; those terms run on the autograd path only. With ``bc_weight`` > 0 (settling by
+   demonstration, ``swarmctl.learn.imitation``) it gains ``bc_weight * mean_B |Q_i| * mean_B w (mu_i - e_i)^2``,
+   ``e_i`` the braked P-controller's action and ``w`` 1 within ``bc_radius_m`` of the drone's target (both paths).
 4. Soft target updates: ``theta' <- (1 - tau) theta' + tau theta``.
 
 Per agent this is exactly the update of a straightforward per-agent loop (``benchmarks/reference_maddpg.py``,
@@ -45,6 +47,7 @@ import numpy as np
 import torch
 
 from swarmctl.learn.buffer import Batch
+from swarmctl.learn.imitation import DemoParams, demo_targets
 from swarmctl.learn.networks import (
     AgentNetwork,
     StackedMLP,
@@ -55,6 +58,7 @@ from swarmctl.learn.networks import (
     num_parameters,
     transposed,
 )
+from swarmctl.sim.observations import FEATURES_PER_DRONE
 
 if TYPE_CHECKING:
     from swarmctl.mission import Mission
@@ -93,6 +97,15 @@ class MADDPGConfig:
     """CAPS's spatial smoothness weight (0: off): ``+ caps_spatial * mean_B |mu_i(o_i) - mu_i(o_i + eps)|``."""
     caps_sigma: float = 0.1
     """The spatial term's noise ``eps ~ N(0, caps_sigma^2)``, observation units."""
+    bc_weight: float = 0.0
+    """Settling by demonstration's weight (0: off): ``+ bc_weight * mean_B |Q_i| * mean_B w (mu_i - e_i)^2``."""
+    demo: DemoParams | None = None
+    """The demonstrator and its radius (needed when ``bc_weight`` > 0)."""
+
+    @property
+    def bc(self) -> bool:
+        """Whether the demonstration term is on."""
+        return self.bc_weight > 0.0
 
     @property
     def caps(self) -> bool:
@@ -120,6 +133,15 @@ class MADDPGConfig:
             caps_temporal=t.caps_temporal,
             caps_spatial=t.caps_spatial,
             caps_sigma=t.caps_sigma,
+            bc_weight=t.bc_weight,
+            demo=DemoParams(
+                max_speed_m_s=float(mission.dynamics.max_speed_m_s),
+                kp_per_s=float(t.bc_kp_per_s),
+                accel_m_s2=float(t.bc_brake_accel_m_s2),
+                lag_s=float(t.bc_brake_lag_s),
+                radius_m=math.inf if t.bc_radius_m is None else float(t.bc_radius_m),
+                own_stride=FEATURES_PER_DRONE if mission.observation == "joint" else 0,
+            ),
         )
 
 
@@ -334,6 +356,8 @@ class MADDPG:
             actor, critic: networks meeting ``AgentNetwork``; default ``StackedMLPNet`` of ``actor_spec`` /
                 ``critic_spec``, initialised from ``seed`` (actors first, from one generator).
         """
+        if cfg.bc and cfg.demo is None:
+            raise ValueError("bc_weight > 0 needs a demonstrator: MADDPGConfig.demo (from_mission sets it)")
         self.cfg = cfg
         a = cfg.num_agents
         gen = torch.Generator().manual_seed(seed)
@@ -571,10 +595,23 @@ class MADDPG:
         self._pi_own_actions.copy_(mu)
         qa, qacts = critic.forward(self._critic_l, self._pi_input, self._ws_critic_pi)
         actor_loss = qa.mean().neg() if with_losses else None
+        bc_grad = None
+        if self.cfg.bc:
+            assert self.cfg.demo is not None  # __init__
+            target, w = demo_targets(batch.obs, self.cfg.demo)
+            scale = qa.abs().mean(dim=(1, 2), keepdim=True)  # (A, 1, 1), a constant of the loss
+            diff = mu - target
+            if actor_loss is not None:  # the per-agent terms' mean over agents, as the Q part
+                actor_loss = actor_loss + (self.cfg.bc_weight * scale.view(-1)
+                                           * (diff.square().sum(-1, keepdim=True) * w).mean(dim=(1, 2))).mean()
+            # d/d(mu) of bc_weight * scale_i * mean_B w |mu - e|^2, per agent
+            bc_grad = diff.mul_(w).mul_(scale * (2.0 * self.cfg.bc_weight / b))
         if actor_loss is not None and self.cfg.actor_preact_l2:  # (not None: with_losses)
             actor_loss = actor_loss + self.cfg.actor_preact_l2 * self._ws_actor.outs[-1].square().mean()
         grad_a = critic.backward(self._critic_wt, qacts, self._grad_q_actor, None, self._own_action_w_t)
         assert grad_a is not None  # backward returns the input gradient when given input_weight_t
+        if bc_grad is not None:
+            grad_a = grad_a + bc_grad
         grad_pre = torch.addcmul(grad_a, grad_a, mu.square(), value=-1.0)  # tanh' = 1 - mu^2
         if self._preact_coef:
             grad_pre.add_(self._ws_actor.outs[-1], alpha=self._preact_coef)
@@ -606,7 +643,10 @@ class MADDPG:
         z = self.actor_net(batch.obs)  # (A, B, 2), before the tanh
         mu = torch.tanh(z)
         pi_input = torch.baddbmm(batch.critic_input * keep, mu, place)
-        actor_loss = self.critic_net(pi_input).mean(dim=(1, 2)).sum().neg()
+        q_pi = self.critic_net(pi_input)  # (A, B, 1)
+        actor_loss = q_pi.mean(dim=(1, 2)).sum().neg()
+        if self.cfg.bc:
+            actor_loss = actor_loss + self._bc_loss(mu, q_pi, batch).sum()
         if self.cfg.actor_preact_l2:
             actor_loss = actor_loss + self.cfg.actor_preact_l2 * z.square().mean(dim=(1, 2)).sum()
         if self.cfg.caps:
@@ -616,6 +656,18 @@ class MADDPG:
         actor_loss.backward(inputs=self._actor_param_list)
         actor_opt.step()
         return critic_loss.detach() / a, actor_loss.detach() / a
+
+    def _bc_loss(self, mu: torch.Tensor, q_pi: torch.Tensor, batch: Batch) -> torch.Tensor:
+        """Settling by demonstration: each agent's ``bc_weight * mean_B |Q_i| * mean_B w (mu_i - e_i)^2``.
+
+        Shapes:
+            mu: (A, B, 2) the actors' actions; q_pi: (A, B, 1) the critics at them. Returns (A,).
+        """
+        assert self.cfg.demo is not None  # bc on: from_mission always sets it; a hand-made config must (__init__)
+        target, w = demo_targets(batch.obs, self.cfg.demo)
+        scale = q_pi.detach().abs().mean(dim=(1, 2))
+        gap = ((mu - target).square().sum(-1, keepdim=True) * w).mean(dim=(1, 2))
+        return self.cfg.bc_weight * scale * gap
 
     def _caps_loss(self, mu: torch.Tensor, batch: Batch) -> torch.Tensor:
         """CAPS (Mysore et al. 2021): the summed per-agent temporal and spatial smoothness terms of the actor loss.

@@ -133,6 +133,11 @@ ADDED_AT_DEFAULT: tuple[tuple[str, object], ...] = (
     ("training.caps_temporal", 0.0),
     ("training.caps_spatial", 0.0),
     ("training.caps_sigma", 0.1),
+    ("training.bc_weight", 0.0),
+    ("training.bc_radius_m", None),
+    ("training.bc_kp_per_s", 1.0),
+    ("training.bc_brake_accel_m_s2", 2.0),
+    ("training.bc_brake_lag_s", 0.5),
 )
 """Mission fields (dotted paths) added after fingerprints were first recorded, with their defaults;
 ``Mission.fingerprint`` leaves each out while it has its default, so the runs and policies of every earlier mission
@@ -507,6 +512,23 @@ class TrainingSpec(Frozen):
     caps_sigma: Real = Field(default=0.1, gt=0, le=10)
     """The spatial term's observation noise, standard deviation in the observation's own units (metres, m/s,
     normalized commands); used only with ``caps_spatial`` > 0."""
+    bc_weight: Real = Field(default=0.0, ge=0, le=1000)
+    """Settling by demonstration (swarmctl's addition, 0 = off, the paper): each actor's loss gains this times
+    the mean |Q| of its critic times the mean squared gap between its action and the braked P-controller's
+    (``swarmctl.sim.brake``: P-control toward the drone's own target, its approach capped at a speed it can
+    still stop from), on the samples whose drone is within ``bc_radius_m`` of its target. The |Q| scale is
+    TD3+BC's (Fujimoto and Gu 2021), so the weight means the same whatever the reward's size. The demonstrator
+    needs only the drone's own [dx, dy, vx, vy]; the learner still routes (and crosses) by its critic
+    (docs/training.md, "Settling by demonstration")."""
+    bc_radius_m: Real | None = Field(default=None, gt=0, le=MAX_COORD_M)
+    """The demonstration applies to samples whose drone is closer than this to its target, metres; None: to
+    every sample."""
+    bc_kp_per_s: Real = Field(default=1.0, gt=0, le=100)
+    """The demonstrator's P gain, 1/s (commanded speed = gain * distance, until max speed)."""
+    bc_brake_accel_m_s2: Real = Field(default=2.0, gt=0, le=100)
+    """The deceleration the demonstrator's approach brake plans with, m/s^2."""
+    bc_brake_lag_s: Real = Field(default=0.5, ge=0, le=10)
+    """The time the demonstrator's brake assumes the drone keeps going before it decelerates, seconds."""
     learning_starts: Count = Field(default=256, ge=0, le=MAX_TRANSITIONS)
     """Transitions in the buffer before the first update."""
     starts: StartMode = "fixed"

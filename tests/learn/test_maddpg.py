@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from swarmctl_testing.buffers import filled_buffer
 from swarmctl_testing.reference import reference_module
 
 from swarmctl.learn.buffer import ReplayBuffer
@@ -24,23 +25,7 @@ from swarmctl.learn.maddpg import (
 _reference_module = reference_module
 
 
-def _filled(cfg: MADDPGConfig, n: int = 400, seed: int = 0, term_rate: float = 0.2) -> ReplayBuffer:
-    rng = np.random.default_rng(seed)
-    a, j = cfg.num_agents, cfg.joint_obs_dim
-    shares = cfg.obs_dim == j
-    buf = ReplayBuffer(n, a, j, cfg.obs_dim, shares_joint_obs=shares)
-    obs = None if shares else rng.normal(size=(n, a, cfg.obs_dim))
-    nobs = None if shares else rng.normal(size=(n, a, cfg.obs_dim))
-    buf.add(
-        rng.normal(size=(n, j)),
-        rng.uniform(-1, 1, (n, a, 2)),
-        rng.normal(size=(n, a)),
-        rng.random(n) < term_rate,
-        rng.normal(size=(n, j)),
-        obs,
-        nobs,
-    )
-    return buf
+_filled = filled_buffer
 
 
 def _max_diff(xs, ys) -> float:
