@@ -21,6 +21,15 @@ training:
   # fly start holding) only once every drone has stayed within the threshold for 3 s, so the policy must
   # arrive and stay, not fly through (docs/training.md).
   success_hold_s: 3.0
+  # swarmctl's additions for arriving and stopping (docs/training.md, "Settling by demonstration"): training flies
+  # every command through the flight's clamp and shields, as eval and fly do; and within 2 m of its target each
+  # actor is also taught the braked P-controller's command (P-control toward its own target, its approach capped
+  # at a speed it can still stop from after 0.8 s), weighted 2 against its critic. Far from the target the policy
+  # is free: it learns to cross the other drones faster than greedy does.
+  shielded: true
+  bc_weight: 2.0
+  bc_radius_m: 2.0
+  bc_brake_lag_s: 0.8
 # swarmctl's addition: each actor also sees the last velocity command sent to every drone, the command still in
 # flight behind ArduCopter's delay. Without it a delayed copter's state is not Markov: the policy cannot tell what
 # it has already asked for, and it oscillates around its target (docs/training.md, "The last command").
@@ -39,7 +48,8 @@ curriculum:
   stages:
     - {threshold_m: 3.0}
     - {threshold_m: 2.0}
-    - {threshold_m: 1.0}
+    # the last stage runs at least 400 episodes, so the actors have the time to learn to settle
+    - {threshold_m: 1.0, min_episodes: 400}
 safety:
   # swarmctl's addition: a drone the separation shield has held for 2 s (safety.breaker_stall_s) turns right, or
   # the way it and its neighbour already lean, round that neighbour; the shields still judge every turn. Without

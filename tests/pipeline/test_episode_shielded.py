@@ -23,7 +23,7 @@ def test_a_shielded_mission_with_a_shield_penalty_simulates_through_the_shields(
     m = _variant(shielded=True)
     m = m.model_copy(update={"reward": m.reward.model_copy(update={"c_shield": 1.0})})
     rec = run_episode(m, resolve_policy("greedy", m), seed=0, starts="fixed", threshold_m=None)
-    plain = _variant()
+    plain = _variant(shielded=False)  # (the shipped triangle trains shielded since 2026-12-25)
     ref = run_episode(plain, resolve_policy("greedy", plain), seed=0, starts="fixed", threshold_m=None)
     assert rec.success and ref.success
     # The paper triangle's greedy flight is shielded (eval counts ~11 interventions an episode): the paths differ.
