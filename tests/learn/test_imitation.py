@@ -3,7 +3,6 @@ on both update paths, and that it really pulls the actors toward the demonstrato
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -12,11 +11,13 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
+from swarmctl_testing.buffers import both_paths_after, trained_on_random
 from swarmctl_testing.buffers import filled_buffer as _filled
 
 from swarmctl.learn.imitation import DemoParams, braked_p_actions_t, demo_targets, own_features
 from swarmctl.learn.maddpg import MADDPG, MADDPGConfig
 from swarmctl.sim.brake import BrakeParams, braked_p_actions
+
 
 def fl(lo: float, hi: float) -> st.SearchStrategy[float]:
     # no subnormals: this directory's tests flush them (conftest.py), and hypothesis then refuses to draw them
@@ -57,24 +58,15 @@ def _bc_cfg(weight: float, **kw: object) -> MADDPGConfig:
 
 
 def test_both_paths_make_the_same_update_with_the_term() -> None:
-    cfg = _bc_cfg(2.0)
-    fast = MADDPG(cfg, seed=5)
-    auto = MADDPG(dataclasses.replace(cfg, fast_path=False), seed=5)
+    fast, auto, results = both_paths_after(_bc_cfg(2.0), 8)
     assert fast.fast_path and not auto.fast_path
-    buf = _filled(cfg, seed=3)
-    gen = torch.Generator().manual_seed(4)
-    slot = buf.new_batch(cfg.batch_size)
-    for _ in range(8):
-        buf.sample_into(slot, gen)
-        (fc, fa), (ac, aa) = fast.update(slot), auto.update(slot)
+    for (fc, fa), (ac, aa) in results:
         torch.testing.assert_close(fc, ac, rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(fa, aa, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(fast.actor_grad, torch.cat([p.grad.reshape(-1) for p in auto.actor_net.parameters()]),
                                rtol=1e-4, atol=1e-6)
     torch.testing.assert_close(fast.params, auto.params, rtol=1e-5, atol=1e-6)
-    plain = MADDPG(_bc_cfg(0.0), seed=5)  # the term really changed the update
-    for _ in range(8):
-        plain.update(buf.sample_into(slot, gen))
+    plain, _, _ = both_paths_after(_bc_cfg(0.0), 8)  # the same minibatches without the term: other weights
     assert float((plain.actor_params - fast.actor_params).abs().max()) > 1e-4
 
 
@@ -99,13 +91,7 @@ def test_the_term_pulls_the_actors_to_the_demonstrator() -> None:
     """The same updates with a strong term leave the actors much nearer the demonstrator's actions."""
     def gap(weight: float) -> float:
         cfg = _bc_cfg(weight)
-        m = MADDPG(cfg, seed=7)
-        buf = _filled(cfg, seed=7)
-        slot = buf.new_batch(64)
-        gen = torch.Generator().manual_seed(8)
-        for _ in range(150):
-            m.update(buf.sample_into(slot, gen))
-        buf.gather_into(slot, torch.arange(64))
+        m, slot = trained_on_random(cfg, 150)
         target, w = demo_targets(slot.obs, cfg.demo)  # type: ignore[arg-type]
         with torch.no_grad():
             mu = torch.tanh(m.actor_net(slot.obs))

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from swarmctl_testing.buffers import filled_buffer
+from swarmctl_testing.buffers import both_paths_after, filled_buffer, trained_on_random
 from swarmctl_testing.reference import reference_module
 
 from swarmctl.learn.buffer import ReplayBuffer
@@ -303,15 +303,8 @@ def test_target_smoothing_changes_the_td_target() -> None:
 
 def test_target_smoothing_is_the_same_on_both_paths() -> None:
     """The hand-written and autograd paths draw the same noise and make the same update."""
-    cfg = _smoothing_cfg(target_noise_std=0.2)
-    fast = MADDPG(cfg, seed=5)
-    auto = MADDPG(dataclasses.replace(cfg, fast_path=False), seed=5)
-    buf = _filled(cfg, seed=3)
-    gen = torch.Generator().manual_seed(4)
-    slot = buf.new_batch(cfg.batch_size)
-    for _ in range(5):
-        buf.sample_into(slot, gen)
-        (fc, _fa), (ac, _aa) = fast.update(slot), auto.update(slot)
+    fast, auto, results = both_paths_after(_smoothing_cfg(target_noise_std=0.2), 5)
+    for (fc, _fa), (ac, _aa) in results:
         torch.testing.assert_close(fc, ac, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(fast.params, auto.params, rtol=1e-5, atol=1e-6)
 
@@ -396,13 +389,7 @@ def test_caps_spatial_term_is_the_distance_to_noisy_observations() -> None:
 def test_caps_temporal_term_makes_consecutive_actions_closer() -> None:
     """The same updates with a strong temporal term leave the actors' actions at o and o' closer together."""
     def mean_gap(cfg: MADDPGConfig) -> float:
-        m = MADDPG(cfg, seed=7)
-        buf = _filled(cfg, seed=7)
-        slot = buf.new_batch(64)
-        gen = torch.Generator().manual_seed(8)
-        for _ in range(60):
-            m.update(buf.sample_into(slot, gen))
-        buf.gather_into(slot, torch.arange(64))
+        m, slot = trained_on_random(cfg, 60)
         with torch.no_grad():
             return float(_caps_reference(m, slot.obs, slot.next_obs)) / cfg.num_agents
 
