@@ -5,6 +5,13 @@ actor's loss (TD3+BC's form, Fujimoto and Gu 2021): ``bc_weight * mean_B |Q_i| *
 ``e_i`` is the braked P-controller's action (``swarmctl.sim.brake``, the numpy reference these functions are
 tested against) from drone i's own ``[dx, dy, vx, vy]`` in its observation, and ``w`` is 1 on the samples whose
 drone is within ``bc_radius_m`` of its target, else 0.
+
+``training.bc_shield_weight`` (docs/training.md, "Learning the shields' corrections") adds a second demonstrator:
+on the samples where the flight's monitor changed drone i's command beyond its speed clamp (a separation or
+geofence shield, the deadlock breaker, avoidance) in a shielded training step, the target is the command it sent
+instead, read back from the next observation's last command (``observation_last_command``), with this weight.
+A policy that has learned it asks for what the shields would let through, so they no longer need to act. On
+those samples it replaces the braked P-controller's target.
 """
 
 from __future__ import annotations
@@ -30,6 +37,28 @@ class DemoParams:
     own_stride: int = 0
     """Where each agent's own features sit in its observation: at ``own_stride * i`` for agent i (the ``joint``
     layout: 4), or first for every agent (0: ``local``, ``relative``, ``neighbours``)."""
+    demo_weight: float = 1.0
+    """The braked P-controller's samples' weight, relative to the loss's own (``MADDPGConfig.bc_scale``): 1, or 0
+    where only the shields' corrections are demonstrated (``training.bc_weight`` 0)."""
+    shield_weight: float = 0.0
+    """The corrected samples' weight, relative to the loss's own: ``training.bc_shield_weight`` over it (0: off)."""
+    command_offset: int = -1
+    """Where each agent's own last command sits in its observation: at ``command_offset + command_stride * i``
+    (``swarmctl.sim.observations.own_command_column``); -1 where the observation has no commands."""
+    command_stride: int = 0
+    clamp_ratio: float = 1.0
+    """The monitor's speed clamp over ``max_speed_m_s``: a command that only the clamp shortened is no
+    correction."""
+    slowed_only: bool = True
+    """Demonstrate only the corrections that slowed a command along its own direction (the separation shield's
+    scaling), not a stop, a turn (the deadlock breaker, the geofence's projection, avoidance)."""
+    changed_tol: float = 1e-4
+    """A sent command further than this from the clamped action (normalized units, per axis) was corrected."""
+
+    @property
+    def shield(self) -> bool:
+        """Whether the shields' corrections are demonstrated."""
+        return self.shield_weight > 0
 
 
 def own_features(obs: torch.Tensor, own_stride: int) -> torch.Tensor:
@@ -65,13 +94,59 @@ def braked_p_actions_t(own: torch.Tensor, p: DemoParams) -> torch.Tensor:
     return (cmd / vmax).clamp(-1.0, 1.0)
 
 
-def demo_targets(obs: torch.Tensor, p: DemoParams) -> tuple[torch.Tensor, torch.Tensor]:
-    """The demonstrator's actions and each sample's weight (1 within ``radius_m`` of the drone's target).
+def own_commands(obs: torch.Tensor, p: DemoParams) -> torch.Tensor:
+    """Each agent's own last command out of its observations (normalized, as the actions).
 
     Shapes:
-        obs: (A, B, D). Returns actions (A, B, 2) and weights (A, B, 1).
+        obs: (A, B, D). Returns (A, B, 2).
+    """
+    a, b = obs.shape[0], obs.shape[1]
+    cols = p.command_offset + torch.arange(a)[:, None] * p.command_stride + torch.arange(2)[None, :]
+    return obs.gather(2, cols[:, None, :].expand(a, b, 2))
+
+
+def shield_corrections(actions: torch.Tensor, next_obs: torch.Tensor, p: DemoParams) -> tuple[torch.Tensor, torch.Tensor]:
+    """The commands the monitor really sent, and which of them it changed beyond its speed clamp.
+
+    Args:
+        actions: each agent's stored action (clipped to [-1, 1]), agent-major.
+        next_obs: the observations after the step, whose last command is what was sent.
+
+    Shapes:
+        actions: (A, B, 2); next_obs: (A, B, D). Returns the sent commands (A, B, 2) and the mask (A, B, 1) bool.
+    """
+    sent = own_commands(next_obs, p)
+    norm = actions.norm(dim=-1, keepdim=True)
+    clamped = actions * (p.clamp_ratio / norm.clamp_min(p.clamp_ratio))
+    changed = ((sent - clamped).abs() > p.changed_tol).any(dim=-1, keepdim=True)
+    if p.slowed_only:  # only a slow-down along the asked direction: sent = s * clamped with 0 < s < 1
+        sq = clamped.square().sum(-1, keepdim=True)
+        s = (sent * clamped).sum(-1, keepdim=True) / sq.clamp_min(1e-12)
+        along = ((sent - s * clamped).abs() <= p.changed_tol).all(dim=-1, keepdim=True)
+        changed = changed & along & (s > p.changed_tol)
+    return sent, changed
+
+
+def demo_targets(obs: torch.Tensor, p: DemoParams, next_obs: torch.Tensor | None = None,
+                 actions: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The demonstrators' actions and each sample's weight (relative to the loss's own weight).
+
+    The braked P-controller's, with weight ``demo_weight`` within ``radius_m`` of the drone's target; with
+    ``shield_weight`` > 0, on the samples the monitor corrected, the command it sent instead, with weight
+    ``shield_weight`` (``next_obs`` and ``actions`` are then needed).
+
+    Shapes:
+        obs, next_obs: (A, B, D); actions: (A, B, 2). Returns actions (A, B, 2) and weights (A, B, 1).
     """
     with torch.no_grad():
         own = own_features(obs, p.own_stride)
-        w = (own[..., 0:2].norm(dim=-1, keepdim=True) < p.radius_m).to(obs.dtype)
-        return braked_p_actions_t(own, p), w
+        near = own[..., 0:2].norm(dim=-1, keepdim=True) < p.radius_m
+        target = braked_p_actions_t(own, p)
+        if not p.shield:
+            w = near.to(obs.dtype)
+            return target, w if p.demo_weight == 1.0 else w * p.demo_weight
+        if next_obs is None or actions is None:
+            raise ValueError("demo_targets: the shields' corrections need next_obs and actions")
+        sent, changed = shield_corrections(actions, next_obs, p)
+        w = torch.where(changed, p.shield_weight, near.to(obs.dtype) * p.demo_weight)
+        return torch.where(changed, sent, target), w

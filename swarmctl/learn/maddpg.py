@@ -39,6 +39,7 @@ Two implementations of the same update:
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -58,7 +59,8 @@ from swarmctl.learn.networks import (
     num_parameters,
     transposed,
 )
-from swarmctl.sim.observations import FEATURES_PER_DRONE
+from swarmctl.safety.rules import SafetyParams
+from swarmctl.sim.observations import FEATURES_PER_DRONE, own_command_column
 
 if TYPE_CHECKING:
     from swarmctl.mission import Mission
@@ -99,13 +101,22 @@ class MADDPGConfig:
     """The spatial term's noise ``eps ~ N(0, caps_sigma^2)``, observation units."""
     bc_weight: float = 0.0
     """Settling by demonstration's weight (0: off): ``+ bc_weight * mean_B |Q_i| * mean_B w (mu_i - e_i)^2``."""
+    bc_shield_weight: float = 0.0
+    """The shields' corrections' weight (0: off): the same term on the samples a shield corrected, toward the
+    command it sent (``swarmctl.learn.imitation``; ``demo.shield_weight`` is this over ``bc_scale``)."""
     demo: DemoParams | None = None
-    """The demonstrator and its radius (needed when ``bc_weight`` > 0)."""
+    """The demonstrator and its radius (needed when ``bc_weight`` or ``bc_shield_weight`` > 0)."""
 
     @property
     def bc(self) -> bool:
         """Whether the demonstration term is on."""
-        return self.bc_weight > 0.0
+        return self.bc_scale > 0.0
+
+    @property
+    def bc_scale(self) -> float:
+        """The demonstration term's weight outside the per-sample ones: ``bc_weight``, or ``bc_shield_weight``
+        where only the shields' corrections are demonstrated."""
+        return self.bc_weight if self.bc_weight > 0.0 else self.bc_shield_weight
 
     @property
     def caps(self) -> bool:
@@ -134,15 +145,29 @@ class MADDPGConfig:
             caps_spatial=t.caps_spatial,
             caps_sigma=t.caps_sigma,
             bc_weight=t.bc_weight,
-            demo=DemoParams(
+            bc_shield_weight=t.bc_shield_weight,
+            demo=with_shield_demo(mission, DemoParams(
                 max_speed_m_s=float(mission.dynamics.max_speed_m_s),
                 kp_per_s=float(t.bc_kp_per_s),
                 accel_m_s2=float(t.bc_brake_accel_m_s2),
                 lag_s=float(t.bc_brake_lag_s),
                 radius_m=math.inf if t.bc_radius_m is None else float(t.bc_radius_m),
                 own_stride=FEATURES_PER_DRONE if mission.observation == "joint" else 0,
-            ),
+            )),
         )
+
+
+def with_shield_demo(mission: Mission, demo: DemoParams) -> DemoParams:
+    """``demo`` with the shields' corrections as ``training.bc_shield_weight`` sets them (unchanged when it is 0)."""
+    t = mission.training
+    if t.bc_shield_weight <= 0:
+        return demo
+    scale = t.bc_weight if t.bc_weight > 0 else t.bc_shield_weight
+    offset, stride = own_command_column(mission.observation, mission.n_drones, mission.observation_neighbours)
+    return dataclasses.replace(
+        demo, demo_weight=float(t.bc_weight / scale), shield_weight=float(t.bc_shield_weight / scale),
+        command_offset=offset, command_stride=stride, slowed_only=bool(t.bc_shield_slowdowns_only),
+        clamp_ratio=SafetyParams.from_mission(mission).max_speed_m_s / float(mission.dynamics.max_speed_m_s))
 
 
 def mission_networks(mission: Mission, cfg: MADDPGConfig, seed: int) -> tuple[AgentNetwork, AgentNetwork] | None:
@@ -358,6 +383,9 @@ class MADDPG:
         """
         if cfg.bc and cfg.demo is None:
             raise ValueError("bc_weight > 0 needs a demonstrator: MADDPGConfig.demo (from_mission sets it)")
+        if cfg.bc_shield_weight > 0 and (cfg.demo is None or not cfg.demo.shield or cfg.demo.command_offset < 0):
+            raise ValueError("bc_shield_weight > 0 needs MADDPGConfig.demo with shield_weight and the observation's "
+                             "command columns (from_mission sets them)")
         self.cfg = cfg
         a = cfg.num_agents
         gen = torch.Generator().manual_seed(seed)
@@ -598,14 +626,14 @@ class MADDPG:
         bc_grad = None
         if self.cfg.bc:
             assert self.cfg.demo is not None  # __init__
-            target, w = demo_targets(batch.obs, self.cfg.demo)
+            target, w = self._demo_targets(batch)
             scale = qa.abs().mean(dim=(1, 2), keepdim=True)  # (A, 1, 1), a constant of the loss
             diff = mu - target
             if actor_loss is not None:  # the per-agent terms' mean over agents, as the Q part
-                actor_loss = actor_loss + (self.cfg.bc_weight * scale.view(-1)
+                actor_loss = actor_loss + (self.cfg.bc_scale * scale.view(-1)
                                            * (diff.square().sum(-1, keepdim=True) * w).mean(dim=(1, 2))).mean()
-            # d/d(mu) of bc_weight * scale_i * mean_B w |mu - e|^2, per agent
-            bc_grad = diff.mul_(w).mul_(scale * (2.0 * self.cfg.bc_weight / b))
+            # d/d(mu) of bc_scale * scale_i * mean_B w |mu - e|^2, per agent
+            bc_grad = diff.mul_(w).mul_(scale * (2.0 * self.cfg.bc_scale / b))
         if actor_loss is not None and self.cfg.actor_preact_l2:  # (not None: with_losses)
             actor_loss = actor_loss + self.cfg.actor_preact_l2 * self._ws_actor.outs[-1].square().mean()
         grad_a = critic.backward(self._critic_wt, qacts, self._grad_q_actor, None, self._own_action_w_t)
@@ -663,11 +691,18 @@ class MADDPG:
         Shapes:
             mu: (A, B, 2) the actors' actions; q_pi: (A, B, 1) the critics at them. Returns (A,).
         """
-        assert self.cfg.demo is not None  # bc on: from_mission always sets it; a hand-made config must (__init__)
-        target, w = demo_targets(batch.obs, self.cfg.demo)
+        target, w = self._demo_targets(batch)
         scale = q_pi.detach().abs().mean(dim=(1, 2))
         gap = ((mu - target).square().sum(-1, keepdim=True) * w).mean(dim=(1, 2))
-        return self.cfg.bc_weight * scale * gap
+        return self.cfg.bc_scale * scale * gap
+
+    def _demo_targets(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """``demo_targets`` on a minibatch: the demonstrators' actions (A, B, 2) and relative weights (A, B, 1)."""
+        demo = self.cfg.demo
+        assert demo is not None  # bc on: from_mission always sets it; a hand-made config must (__init__)
+        if not demo.shield:
+            return demo_targets(batch.obs, demo)
+        return demo_targets(batch.obs, demo, batch.next_obs, batch.actions.transpose(0, 1))
 
     def _caps_loss(self, mu: torch.Tensor, batch: Batch) -> torch.Tensor:
         """CAPS (Mysore et al. 2021): the summed per-agent temporal and spatial smoothness terms of the actor loss.

@@ -138,6 +138,8 @@ ADDED_AT_DEFAULT: tuple[tuple[str, object], ...] = (
     ("training.bc_kp_per_s", 1.0),
     ("training.bc_brake_accel_m_s2", 2.0),
     ("training.bc_brake_lag_s", 0.5),
+    ("training.bc_shield_weight", 0.0),
+    ("training.bc_shield_slowdowns_only", True),
 )
 """Mission fields (dotted paths) added after fingerprints were first recorded, with their defaults;
 ``Mission.fingerprint`` leaves each out while it has its default, so the runs and policies of every earlier mission
@@ -529,6 +531,18 @@ class TrainingSpec(Frozen):
     """The deceleration the demonstrator's approach brake plans with, m/s^2."""
     bc_brake_lag_s: Real = Field(default=0.5, ge=0, le=10)
     """The time the demonstrator's brake assumes the drone keeps going before it decelerates, seconds."""
+    bc_shield_weight: Real = Field(default=0.0, ge=0, le=1000)
+    """Learning the shields' corrections (swarmctl's addition, 0 = off, the paper): on the training samples where
+    the flight's monitor changed a drone's command beyond its speed clamp (the separation or geofence shield, the
+    deadlock breaker, avoidance), the actor is pulled toward the command the monitor sent instead, with this
+    weight in the demonstration term's form (TD3+BC: times its critic's mean |Q|; on those samples it replaces
+    the braked P-controller's target). A policy that has learned it asks for what the shields let through, so
+    they need not act. Needs ``training.shielded: true`` and ``observation_last_command: true`` (the sent
+    command is read back from the next observation). docs/training.md, "Learning the shields' corrections"."""
+    bc_shield_slowdowns_only: Flag = True
+    """With ``bc_shield_weight``: demonstrate only the corrections that slowed a command along its own direction
+    (the separation shield's scaling); false: every correction, stops and turns (the deadlock breaker, the
+    geofence's projection) included."""
     learning_starts: Count = Field(default=256, ge=0, le=MAX_TRANSITIONS)
     """Transitions in the buffer before the first update."""
     starts: StartMode = "fixed"
@@ -736,6 +750,10 @@ class Mission(Frozen):
         if self.reward.c_shield > 0 and not self.training.shielded:
             raise ValueError(f"reward.c_shield {self.reward.c_shield:g} needs training.shielded: true (it penalizes "
                              "the shields' interventions, which only a shielded training world has)")
+        if self.training.bc_shield_weight > 0 and not (self.training.shielded and self.observation_last_command):
+            raise ValueError(f"training.bc_shield_weight {self.training.bc_shield_weight:g} needs training.shielded: "
+                             "true and observation_last_command: true (it learns from the commands the shields sent, "
+                             "read back from the next observation)")
         if self.task is not None and self.training.network != "deepsets":
             raise ValueError("a task: family needs training.network: deepsets (one policy for every drone count)")
         if self.training.network == "deepsets" and self.observation != "neighbours":

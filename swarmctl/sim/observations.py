@@ -66,6 +66,16 @@ def obs_dim(mode: str, num_drones: int, last_command: bool = False, neighbours: 
     raise ValueError(f"unknown observation mode {mode!r}; expected one of {OBSERVATION_MODES}")
 
 
+def own_command_column(mode: str, num_drones: int, neighbours: int = 0) -> tuple[int, int]:
+    """Where agent i's own last command starts in its observation (``observation_last_command``):
+    ``offset + stride * i`` (``joint``: all A commands in agent order; the other layouts: the own one first).
+
+    Returns (offset, stride).
+    """
+    offset = obs_dim(mode, num_drones, False, neighbours)
+    return offset, COMMAND_DIM if mode == "joint" else 0
+
+
 def joint_obs_dim(num_drones: int, last_command: bool = False, mode: str = "joint", neighbours: int = 0) -> int:
     """Length of the joint (critic) observation: 4A, plus 2A with the last commands; in ``neighbours`` mode
     ``A * (obs_dim + K)`` (every actor observation, then every drone's neighbour indices)."""

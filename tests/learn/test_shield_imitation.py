@@ -1,0 +1,175 @@
+"""Learning the shields' corrections (``training.bc_shield_weight``): the corrected samples are found where the
+monitor really changed a command, their target is the command it sent, and the term works on both update paths."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+from swarmctl_testing.buffers import both_paths_after, trained_on_random
+from swarmctl_testing.missions import tiny_mission
+
+from swarmctl.errors import MissionError
+from swarmctl.learn.imitation import (
+    DemoParams,
+    braked_p_actions_t,
+    demo_targets,
+    own_features,
+    shield_corrections,
+)
+from swarmctl.learn.maddpg import MADDPG, MADDPGConfig, learner_for_mission
+from swarmctl.learn.worlds import training_env
+from swarmctl.sim.observations import obs_dim
+
+# Three drones on a line, each pair 1.6 m apart: flown at each other the separation shield must act.
+CLOSE = {"drones": [{"start_m": [0.0, -1.6]}, {"start_m": [0.0, 0.0]}, {"start_m": [0.0, 1.6]}]}
+JOINT_SHIELD = DemoParams(max_speed_m_s=2.0, radius_m=3.0, own_stride=4, shield_weight=2.5, command_offset=12,
+                          command_stride=2, slowed_only=False)
+
+
+def _mission(**training: object):
+    return tiny_mission(**CLOSE, observation_last_command=True,
+                        training={"shielded": True, "bc_weight": 2.0, "bc_shield_weight": 5.0, **training})
+
+
+def test_a_command_the_clamp_alone_shortened_is_no_correction_and_slowdowns_are_told_apart() -> None:
+    p = dataclasses.replace(JOINT_SHIELD, clamp_ratio=0.8)
+    actions = torch.tensor([[[1.0, 1.0], [0.3, 0.0], [0.3, 0.0], [0.0, -1.0], [0.5, 0.5], [0.4, 0.0]]])  # (A=1, B=6)
+    # clamp only, untouched, slowed, clamp only, stopped, turned
+    sent = torch.tensor([[[0.8 / 2**0.5, 0.8 / 2**0.5], [0.3, 0.0], [0.15, 0.0], [0.0, -0.8], [0.0, 0.0], [0.3, -0.2]]])
+    next_obs = torch.zeros(1, 6, 14)
+    next_obs[..., 12:14] = sent
+    got, changed = shield_corrections(actions, next_obs, p)
+    assert torch.equal(got, sent)
+    assert changed.view(-1).tolist() == [False, False, True, False, True, True]
+    _, slowed = shield_corrections(actions, next_obs, dataclasses.replace(p, slowed_only=True))
+    assert slowed.view(-1).tolist() == [False, False, True, False, False, False]
+
+
+@settings(max_examples=40, deadline=None)
+@given(arrays(np.float64, (3, 6, 18), elements=st.floats(-3, 3, allow_subnormal=False)),
+       arrays(np.float64, (3, 6, 2), elements=st.floats(-1, 1, allow_subnormal=False)),
+       arrays(np.bool_, (3, 6)))
+def test_targets_are_the_sent_commands_where_corrected_and_the_demonstrator_elsewhere(
+        obs: np.ndarray, actions: np.ndarray, corrected: np.ndarray) -> None:
+    o, nxt, act = torch.from_numpy(obs), torch.from_numpy(obs.copy()), torch.from_numpy(actions)
+    clamped = actions / np.maximum(np.linalg.norm(actions, axis=-1, keepdims=True), 1.0)  # the clamp's own change
+    for i in range(3):  # agent i's own sent command, at 12 + 2i of the joint layout: clamped, or half of that
+        nxt[i, :, 12 + 2 * i:14 + 2 * i] = torch.from_numpy(clamped[i] * np.where(corrected[i], 0.5, 1.0)[:, None])
+    moved = corrected & (np.abs(clamped).max(-1) > JOINT_SHIELD.changed_tol * 2)  # halving a ~0 command moves nothing
+    target, w = demo_targets(o, JOINT_SHIELD, nxt, act)
+    demo = braked_p_actions_t(own_features(o, 4), JOINT_SHIELD)
+    near = (own_features(o, 4)[..., :2].norm(dim=-1) < 3.0).numpy()
+    for i in range(3):
+        for k in range(6):
+            if moved[i, k]:
+                torch.testing.assert_close(target[i, k], torch.from_numpy(0.5 * clamped[i, k]))
+                assert float(w[i, k]) == 2.5
+            elif not corrected[i, k]:
+                torch.testing.assert_close(target[i, k], demo[i, k])
+                assert float(w[i, k]) == float(near[i, k])
+    plain_t, plain_w = demo_targets(o, dataclasses.replace(JOINT_SHIELD, shield_weight=0.0))
+    assert torch.equal(plain_w, torch.from_numpy(near[..., None]).to(plain_w.dtype))  # off: the demonstration alone
+
+
+@pytest.mark.parametrize("mode", ["joint", "local", "relative"])
+def test_the_corrections_found_in_a_training_env_are_the_shields_own(mode: str) -> None:
+    """Through a real shielded training env: read back from the next observation, the corrected drones are the
+    ones the separation shield changed (ShieldedWorld.separation_now), whatever the layout."""
+    m = _mission() if mode == "joint" else tiny_mission(**CLOSE, observation=mode, observation_last_command=True,
+                                                          training={"shielded": True, "bc_shield_weight": 1.0})
+    demo = learner_for_mission(m, obs_dim(mode, 3, True), obs_dim("joint", 3, True)).cfg.demo
+    assert demo is not None and demo.shield and demo.slowed_only  # the default
+    demo = dataclasses.replace(demo, slowed_only=False)
+    env = training_env(m, 4, threshold_m=m.final_threshold_m, starts="jitter", seed=3)
+    env.reset()
+    rng = np.random.default_rng(0)
+    checked = acted = slowdowns = 0
+    for _ in range(12):
+        actions = np.clip(np.array([[0.0, 1.0], [0.0, 0.0], [0.0, -1.0]]) + rng.uniform(-0.6, 0.6, (4, 3, 2)), -1, 1)
+        next_obs, _, _, _, info = env.step(actions)
+        nxt = info.get("final_obs", next_obs)
+        sent, changed = shield_corrections(torch.from_numpy(actions).transpose(0, 1),
+                                           torch.from_numpy(np.asarray(nxt)).transpose(0, 1), demo)
+        truth = env.world.separation_now | env.world.geofence_now  # (E, A)
+        ratio = demo.clamp_ratio
+        clamped = actions * np.minimum(1.0, ratio / np.maximum(np.linalg.norm(actions, axis=-1, keepdims=True), 1e-12))
+        change = np.abs(env.world.last_command_m_s / m.dynamics.max_speed_m_s - clamped).max(-1)
+        clear = (change > 1e-3) | (change < 1e-6)  # away from the tolerance's edge
+        np.testing.assert_array_equal(changed[..., 0].T.numpy()[clear], truth[clear])
+        _, slowed = shield_corrections(torch.from_numpy(actions).transpose(0, 1),
+                                       torch.from_numpy(np.asarray(nxt)).transpose(0, 1),
+                                       dataclasses.replace(demo, slowed_only=True))
+        slowed_np = slowed[..., 0].T.numpy()
+        assert not (slowed_np & ~changed[..., 0].T.numpy()).any()  # a slow-down is a correction
+        s = (env.world.last_command_m_s / m.dynamics.max_speed_m_s * clamped).sum(-1) / np.maximum(
+            (clamped**2).sum(-1), 1e-12)
+        np.testing.assert_allclose((s[..., None] * clamped)[slowed_np],
+                                   (env.world.last_command_m_s / m.dynamics.max_speed_m_s)[slowed_np], atol=2e-4)
+        slowdowns += int(slowed_np.sum())
+        np.testing.assert_allclose(sent.transpose(0, 1).numpy(), env.world.last_command_m_s / m.dynamics.max_speed_m_s,
+                                   atol=1e-12)
+        checked += int(clear.sum())
+        acted += int(truth.sum())
+    assert acted > 0 and checked > 0 and slowdowns > 0, "the shields never acted: the test checks nothing"
+
+
+def _cfg(weight: float, shield: float) -> MADDPGConfig:
+    scale = weight if weight > 0 else shield
+    demo = dataclasses.replace(JOINT_SHIELD, demo_weight=weight / scale if scale else 1.0,
+                               shield_weight=shield / scale if scale else 0.0)
+    return MADDPGConfig(num_agents=3, obs_dim=18, joint_obs_dim=18, bc_weight=weight, bc_shield_weight=shield,
+                        demo=demo)
+
+
+@pytest.mark.parametrize(("weight", "shield"), [(2.0, 3.0), (0.0, 3.0)])
+def test_both_paths_make_the_same_update_with_the_corrections(weight: float, shield: float) -> None:
+    fast, auto, results = both_paths_after(_cfg(weight, shield), 8)
+    assert fast.fast_path and not auto.fast_path
+    for (fc, fa), (ac, aa) in results:
+        torch.testing.assert_close(fc, ac, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(fa, aa, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(fast.params, auto.params, rtol=1e-5, atol=1e-6)
+    demo_only, _, _ = both_paths_after(_cfg(weight or 1.0, 0.0), 8)
+    assert float((demo_only.actor_params - fast.actor_params).abs().max()) > 1e-4  # the corrections changed it
+
+
+def test_the_term_pulls_the_actors_to_the_sent_commands() -> None:
+    def gap(shield: float) -> float:
+        cfg = _cfg(0.0, shield) if shield else _cfg(0.0, 1e-9)
+        m, slot = trained_on_random(cfg, 150)
+        target, w = demo_targets(slot.obs, cfg.demo, slot.next_obs, slot.actions.transpose(0, 1))  # type: ignore[arg-type]
+        with torch.no_grad():
+            mu = torch.tanh(m.actor_net(slot.obs))
+        on = (w > 0).to(mu.dtype)
+        return float(((mu - target).square().sum(-1, keepdim=True) * on).sum() / on.sum())
+
+    plain, cloned = gap(0.0), gap(20.0)
+    assert cloned < 0.5 * plain, (cloned, plain)
+
+
+def test_mission_fields_reach_the_learner_and_bad_ones_are_refused() -> None:
+    m = _mission()
+    cfg = learner_for_mission(m, obs_dim("joint", 3, True), obs_dim("joint", 3, True)).cfg
+    assert cfg.bc and cfg.bc_scale == 2.0 and cfg.bc_shield_weight == 5.0
+    assert cfg.demo is not None
+    assert (cfg.demo.demo_weight, cfg.demo.shield_weight, cfg.demo.command_offset, cfg.demo.command_stride) == \
+        (1.0, 2.5, 12, 2)
+    assert cfg.demo.clamp_ratio == pytest.approx(min(m.safety.max_speed_m_s, m.dynamics.max_speed_m_s)
+                                                 / m.dynamics.max_speed_m_s)
+    alone = learner_for_mission(_mission(bc_weight=0.0), 18, 18).cfg
+    assert alone.bc_scale == 5.0 and alone.demo is not None and (alone.demo.demo_weight, alone.demo.shield_weight) == \
+        (0.0, 1.0)
+    assert learner_for_mission(tiny_mission(), 12, 12).cfg.demo.shield is False  # type: ignore[union-attr]
+    with pytest.raises(MissionError, match="bc_shield_weight"):
+        tiny_mission(observation_last_command=True, training={"bc_shield_weight": 1.0})  # not shielded
+    with pytest.raises(MissionError, match="observation_last_command"):
+        tiny_mission(training={"shielded": True, "bc_shield_weight": 1.0})
+    with pytest.raises(ValueError, match="bc_shield_weight"):
+        MADDPG(MADDPGConfig(num_agents=3, obs_dim=12, joint_obs_dim=12, bc_shield_weight=1.0,
+                            demo=DemoParams(2.0)))
