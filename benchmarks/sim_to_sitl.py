@@ -13,7 +13,8 @@ For each policy (the trained one, then ``greedy``) and each backend (``surrogate
      "shield_interventions_per_episode": x, "sim_gap_rms_m": x, ...}
 
 ``sim_gap_rms_m`` is the mean over episodes and drones of the RMS distance between the live and the surrogate
-trajectory of the same episode (null on the surrogate). The SITL lines also carry the swarm's speedup, the
+trajectory of the same episode (null on the surrogate), ``sim_gap_rms_m_stderr`` its standard error over episodes
+(each episode's mean over drones), to tell two gaps apart from the spread between episodes. The SITL lines also carry the swarm's speedup, the
 live evaluation's wall time, and ``min_separation_m`` and ``near_misses`` (pairs closer than
 ``safety.min_separation_m``). With ``--out DIR`` each line's full summary goes to ``DIR/POLICY-BACKEND.json``
 and a PNG of surrogate vs SITL trajectories of the first episodes to ``DIR/POLICY-sim-vs-sitl.png``.
@@ -37,6 +38,7 @@ def line(policy: str, backend: str, summary: dict[str, Any], **extra: Any) -> di
                            "episodes": summary["episodes"]}
     out.update({k: summary.get(k) for k in KEYS})
     out["sim_gap_rms_m"] = summary.get("sim_gap_rms_m")
+    out["sim_gap_rms_m_stderr"] = (summary.get("sim_gap") or {}).get("traj_rms_diff_m_stderr")
     out.update(min_separation_m=summary["min_separation_m"], near_misses=summary["near_misses"],
                collisions=summary["collisions"], **extra)
     return out

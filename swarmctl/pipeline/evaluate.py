@@ -108,8 +108,13 @@ class SimGap:
             x = x[np.isfinite(x)]
             return float(x.mean()) if x.size else None
 
+        per_episode = self.traj_rms_m.mean(axis=1)
+        n = per_episode.size
         return {
             "traj_rms_diff_m_mean": float(self.traj_rms_m.mean()),
+            # the mean's standard error over episodes (each episode's mean over drones), so that two gaps can be
+            # told apart from the noise between episodes; None with one episode
+            "traj_rms_diff_m_stderr": float(per_episode.std(ddof=1) / np.sqrt(n)) if n > 1 else None,
             "traj_rms_diff_m_max": float(self.traj_rms_m.max()),
             "traj_rms_diff_m_per_drone": [float(v) for v in self.traj_rms_m.mean(axis=0)],
             "success_rate_surrogate": float(self.success_surrogate.mean()),

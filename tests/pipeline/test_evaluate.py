@@ -30,6 +30,10 @@ def test_sim_gap_rms_success_and_time_to_formation():
     s = g.summary()
     assert s["traj_rms_diff_m_per_drone"] == pytest.approx([0.0, 0.5, 0.0])
     assert s["success_rate_live"] == 1.0
+    assert s["traj_rms_diff_m_stderr"] is None  # one episode: no spread to judge
+    two = sim_gap(m, np.concatenate([sur, sur]), np.concatenate([live, sur])).summary()
+    # per-episode means over drones 0.5/3 and 0: their standard deviation is 0.5/3 / sqrt(2), over sqrt(2) episodes
+    assert two["traj_rms_diff_m_stderr"] == pytest.approx(0.5 / 3 / 2)
 
 
 def test_random_starts_get_their_own_assignment_and_jitter_keeps_the_missions():
