@@ -30,8 +30,10 @@ def sitl_identify(
         "--run-dir", help="The sitl-up run directory of the swarm (default: the current swarm, else sitl-up's "
         "default).")] = None,
     speed_m_s: Annotated[float | None, typer.Option(
-        "--speed-m-s", help="Step speed, m/s; above the speed cap so the cap is measured "
-        "(default: 1.25 x the mission's dynamics.max_speed_m_s).")] = None,
+        "--speed-m-s", help="Step speed, m/s (default: the flight's speed clamp, the lower of safety.max_speed_m_s "
+        "and dynamics.max_speed_m_s: the fit covers what the monitor lets a drone fly, and a copter slower than "
+        "that shows its cap; faster steps fit a cap the flight never reaches and move the policy's action scale, "
+        "dynamics.max_speed_m_s).")] = None,
     step_s: Annotated[float, typer.Option("--step-s", help="How long each step is held, vehicle seconds.")] = 2.0,
     yes: Annotated[bool, typer.Option("--yes", "-y", help="Arm and fly without asking.")] = False,
     out: Annotated[Path | None, typer.Option(
@@ -100,7 +102,11 @@ def _fly(m: Mission, mission_path: Path, run_dir: Path | None, speed_m_s: float 
 
     from swarmctl.vehicles.step_response import plan_for_mission
 
-    speed = 1.25 * m.dynamics.max_speed_m_s if speed_m_s is None else speed_m_s
+    from swarmctl.safety.rules import SafetyParams
+
+    # The flight's clamp: above it the surrogate is never flown, and dynamics.max_speed_m_s is also the action
+    # scale, which a cap fitted from faster steps (only a lower bound: ArduCopter tracks them) would move.
+    speed = SafetyParams.from_mission(m).max_speed_m_s if speed_m_s is None else speed_m_s
     plan = plan_for_mission(m, speed, step_s)  # a plan that cannot fit the geofence fails before connecting
     eps, status_ports = _sitl_endpoints(m, mission_path, run_dir)
     for note in eps.notes:

@@ -121,7 +121,7 @@ def test_without_yes_a_no_arms_nothing(tmp_path: Path) -> None:
             os.killpg(p.pid, signal.SIGKILL)  # its own group (start_new_session): nothing else is in it
             p.wait()
     assert r.exit_code == 1, r.output
-    assert "arm and fly 3 drones?" in r.stdout and "12 steps of 2.1 s at up to 2.5 m/s" in r.stdout
+    assert "arm and fly 3 drones?" in r.stdout and "12 steps of 2.1 s at up to 2 m/s" in r.stdout  # the clamp
     assert "error: not confirmed: nothing armed" in r.stderr and "--yes" in r.stderr
 
 
