@@ -275,15 +275,18 @@ def test_real_arducopter_swarm_is_identified(tmp_path: Path) -> None:
         m = re.search(r"RMS velocity error (\d+\.\d+) -> (\d+\.\d+) m/s", r.stdout)
         assert m and float(m.group(2)) <= float(m.group(1)), r.stdout
         # Seen on ArduCopter 4.7.0-dev: GUIDED velocity targets are not capped at WPNAV_SPEED, so the default
-        # steps (1.25 x the mission's 2 m/s) never saturate and the speed cap can't be measured. The lag and the
-        # acceleration limit must be; the speed cap may only be reported as unmeasured, never as a fitted value
-        # below what the copter was seen to fly.
+        # steps (the flight's clamp, 2 m/s; 1.25 x that before) never saturate and the speed cap can't be
+        # measured. The lag and the acceleration limit must be; the speed cap may only be reported as unmeasured,
+        # never as a fitted value below what the copter was seen to fly (the step speed, within the 2 % that
+        # `excited` allows).
         for constant in ("max_accel_m_s2", "time_constant_s"):
             assert f"{constant} is not constrained" not in r.stdout, r.stdout
         got = fitted_block(r.stdout)
         assert 0.3 < got["max_accel_m_s2"] < 30 and got["time_constant_s"] < 3
         if "max_speed_m_s is not constrained" in r.stdout:
-            assert got["max_speed_m_s"] >= 2.5 - 0.05
+            step_m_s = float(re.search(r"at up to (\d+(?:\.\d+)?) m/s", r.stdout).group(1))  # type: ignore[union-attr]
+            assert step_m_s == 2.0  # the triangle's clamp, safety.max_speed_m_s
+            assert got["max_speed_m_s"] >= 0.98 * step_m_s
         else:
             assert 0.5 < got["max_speed_m_s"] < 4.0
     finally:
