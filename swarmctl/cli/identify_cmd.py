@@ -100,9 +100,8 @@ def _fly(m: Mission, mission_path: Path, run_dir: Path | None, speed_m_s: float 
          console: Console) -> tuple[list[StepRecord], str]:
     import asyncio
 
-    from swarmctl.vehicles.step_response import plan_for_mission
-
     from swarmctl.safety.rules import SafetyParams
+    from swarmctl.vehicles.step_response import plan_for_mission
 
     # The flight's clamp: above it the surrogate is never flown, and dynamics.max_speed_m_s is also the action
     # scale, which a cap fitted from faster steps (only a lower bound: ArduCopter tracks them) would move.
