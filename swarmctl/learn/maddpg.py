@@ -382,7 +382,8 @@ class MADDPG:
                 ``critic_spec``, initialised from ``seed`` (actors first, from one generator).
         """
         if cfg.bc and cfg.demo is None:
-            raise ValueError("bc_weight > 0 needs a demonstrator: MADDPGConfig.demo (from_mission sets it)")
+            raise ValueError("bc_weight or bc_shield_weight > 0 needs a demonstrator: MADDPGConfig.demo (from_mission "
+                             "sets it)")
         if cfg.bc_shield_weight > 0 and (cfg.demo is None or not cfg.demo.shield or cfg.demo.command_offset < 0):
             raise ValueError("bc_shield_weight > 0 needs MADDPGConfig.demo with shield_weight and the observation's "
                              "command columns (from_mission sets them)")
