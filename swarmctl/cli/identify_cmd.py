@@ -100,12 +100,9 @@ def _fly(m: Mission, mission_path: Path, run_dir: Path | None, speed_m_s: float 
          console: Console) -> tuple[list[StepRecord], str]:
     import asyncio
 
-    from swarmctl.safety.rules import SafetyParams
-    from swarmctl.vehicles.step_response import plan_for_mission
+    from swarmctl.vehicles.step_response import default_step_speed_m_s, plan_for_mission
 
-    # The flight's clamp: above it the surrogate is never flown, and dynamics.max_speed_m_s is also the action
-    # scale, which a cap fitted from faster steps (only a lower bound: ArduCopter tracks them) would move.
-    speed = SafetyParams.from_mission(m).max_speed_m_s if speed_m_s is None else speed_m_s
+    speed = default_step_speed_m_s(m) if speed_m_s is None else speed_m_s
     plan = plan_for_mission(m, speed, step_s)  # a plan that cannot fit the geofence fails before connecting
     eps, status_ports = _sitl_endpoints(m, mission_path, run_dir)
     for note in eps.notes:

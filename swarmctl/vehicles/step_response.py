@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any, Protocol, Self
 import numpy as np
 
 from swarmctl.errors import FlightAborted, MissionError, VehicleError
+from swarmctl.safety.rules import SafetyParams
 from swarmctl.sim.identify import StepRecord
 
 if TYPE_CHECKING:
@@ -100,6 +101,17 @@ def default_plan(speed_m_s: float, step_s: float, control_period_s: float, *, ea
             unit[axis] = sign * amp
             rows += [tuple(unit), tuple(-unit), (0.0, 0.0)]
     return StepPlan(np.asarray(rows, dtype=np.float64), float(step_s), float(control_period_s))
+
+
+def default_step_speed_m_s(mission: Mission) -> float:
+    """The step test's default speed: the flight's speed clamp (the lower of ``safety.max_speed_m_s`` and
+    ``dynamics.max_speed_m_s``).
+
+    Above it the surrogate is never flown, and ``dynamics.max_speed_m_s`` is also the policy's action scale: a
+    cap fitted from faster steps (only a lower bound, where ArduCopter tracks them) would move it. A copter that
+    cannot reach the clamp still shows its cap.
+    """
+    return SafetyParams.from_mission(mission).max_speed_m_s
 
 
 def plan_for_mission(mission: Mission, speed_m_s: float, step_s: float, starts_m: np.ndarray | None = None) -> StepPlan:
