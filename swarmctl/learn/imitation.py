@@ -6,7 +6,7 @@ actor's loss (TD3+BC's form, Fujimoto and Gu 2021): ``bc_weight * mean_B |Q_i| *
 tested against) from drone i's own ``[dx, dy, vx, vy]`` in its observation, and ``w`` is 1 on the samples whose
 drone is within ``bc_radius_m`` of its target, else 0.
 
-``training.bc_shield_weight`` (docs/training.md, "Learning the shields' corrections") adds a second demonstrator:
+``training.bc_shield_weight`` (docs/training.md, "The shield count") adds a second demonstrator:
 on the samples where the flight's monitor changed drone i's command beyond its speed clamp (a separation or
 geofence shield, the deadlock breaker, avoidance) in a shielded training step, the target is the command it sent
 instead, read back from the next observation's last command (``observation_last_command``), with this weight.
@@ -140,13 +140,11 @@ def demo_targets(obs: torch.Tensor, p: DemoParams, next_obs: torch.Tensor | None
     """
     with torch.no_grad():
         own = own_features(obs, p.own_stride)
-        near = own[..., 0:2].norm(dim=-1, keepdim=True) < p.radius_m
         target = braked_p_actions_t(own, p)
+        w = (own[..., 0:2].norm(dim=-1, keepdim=True) < p.radius_m).to(obs.dtype) * p.demo_weight
         if not p.shield:
-            w = near.to(obs.dtype)
-            return target, w if p.demo_weight == 1.0 else w * p.demo_weight
+            return target, w
         if next_obs is None or actions is None:
             raise ValueError("demo_targets: the shields' corrections need next_obs and actions")
         sent, changed = shield_corrections(actions, next_obs, p)
-        w = torch.where(changed, p.shield_weight, near.to(obs.dtype) * p.demo_weight)
-        return torch.where(changed, sent, target), w
+        return torch.where(changed, sent, target), torch.where(changed, p.shield_weight, w)

@@ -626,7 +626,6 @@ class MADDPG:
         actor_loss = qa.mean().neg() if with_losses else None
         bc_grad = None
         if self.cfg.bc:
-            assert self.cfg.demo is not None  # __init__
             target, w = self._demo_targets(batch)
             scale = qa.abs().mean(dim=(1, 2), keepdim=True)  # (A, 1, 1), a constant of the loss
             diff = mu - target

@@ -538,7 +538,7 @@ class TrainingSpec(Frozen):
     weight in the demonstration term's form (TD3+BC: times its critic's mean |Q|; on those samples it replaces
     the braked P-controller's target). A policy that has learned it asks for what the shields let through, so
     they need not act. Needs ``training.shielded: true`` and ``observation_last_command: true`` (the sent
-    command is read back from the next observation). docs/training.md, "Learning the shields' corrections"."""
+    command is read back from the next observation). docs/training.md, "The shield count"."""
     bc_shield_slowdowns_only: Flag = True
     """With ``bc_shield_weight``: demonstrate only the corrections that slowed a command along its own direction
     (the separation shield's scaling); false: every correction, stops and turns (the deadlock breaker, the
