@@ -3,7 +3,7 @@
 A row holds, in this order (``RowLayout`` gives the column slices)::
 
     x (J) | a_1..a_N (A*2) | r_1..r_N (A) | 1 - terminated (1) | x' (J) | scratch (A*2) |
-    o_1..o_N (A*D) | o'_1..o'_N (A*D)
+    o_1..o_N (A*D) | o'_1..o'_N (A*D) | extra (X)
 
 ``x`` is the joint observation (the critic's input), ``a`` the joint action taken, ``r`` the per-agent rewards.
 The termination flag is stored as its complement, the bootstrap mask, so the TD target is one fused op.
@@ -11,6 +11,9 @@ The termination flag is stored as its complement, the bootstrap mask, so the TD 
 columns after ``x'`` are where the learner writes the target actors' actions ``a'`` so that ``[x', a']`` is one
 slice too (they are zero in storage). In the paper's ``joint`` observation mode every actor sees ``x`` itself,
 so the actor observations are not stored twice (D = 0 columns) and the batch's actor inputs are views of ``x``.
+``extra`` holds whatever else a learner's loss needs per transition (X = 0 columns unless asked for:
+``training.bc_shield_target: policy`` stores the actors' noise-free actions and what the shields would have sent
+for them, ``swarmctl.learn.imitation``).
 
 Sampling writes into a ``Batch`` slot allocated once (``Batch.empty``): two ops per minibatch (``randint`` and
 ``index_select`` with ``out=``), and every field is a view made once.
@@ -33,6 +36,7 @@ class RowLayout:
     obs_dim: int
     act_dim: int
     shares_joint_obs: bool
+    extra_dim: int = 0
 
     @property
     def x(self) -> slice:
@@ -85,8 +89,13 @@ class RowLayout:
         return slice(s, s + (0 if self.shares_joint_obs else self.num_agents * self.obs_dim))
 
     @property
+    def extra(self) -> slice:
+        s = self.next_obs.stop
+        return slice(s, s + self.extra_dim)
+
+    @property
     def width(self) -> int:
-        return self.next_obs.stop
+        return self.extra.stop
 
 
 class Batch:
@@ -98,6 +107,7 @@ class Batch:
         next_x: (B, J). next_critic_input: ``[x', a']`` expanded, (A, B, J + 2A).
         next_actions_slot: (A, B, 2), where the learner writes the target actors' actions ``a'``.
         obs, next_obs: actor inputs (A, B, D) (expanded views of ``x``/``x'`` in joint mode).
+        extra: (B, X), the layout's extra columns.
     """
 
     def __init__(self, layout: RowLayout, batch_size: int) -> None:
@@ -124,6 +134,7 @@ class Batch:
             self.obs = r[:, layout.obs].view(b, a, d).transpose(0, 1)
             self.next_obs = r[:, layout.next_obs].view(b, a, d).transpose(0, 1)
         self.obs_t = self.obs.transpose(1, 2)
+        self.extra = r[:, layout.extra]
 
     @property
     def terminated(self) -> torch.Tensor:
@@ -142,6 +153,7 @@ class ReplayBuffer:
         obs_dim: int,
         shares_joint_obs: bool,
         act_dim: int = 2,
+        extra_dim: int = 0,
     ) -> None:
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
@@ -149,7 +161,7 @@ class ReplayBuffer:
             raise ValueError(
                 f"shares_joint_obs needs obs_dim == joint_obs_dim, got {obs_dim} != {joint_obs_dim}"
             )
-        self.layout = RowLayout(num_agents, joint_obs_dim, obs_dim, act_dim, shares_joint_obs)
+        self.layout = RowLayout(num_agents, joint_obs_dim, obs_dim, act_dim, shares_joint_obs, extra_dim)
         self.capacity = capacity
         self.data = torch.zeros(capacity, self.layout.width, dtype=torch.float32)
         self._np = (
@@ -170,17 +182,18 @@ class ReplayBuffer:
         next_joint_obs: np.ndarray,
         obs: np.ndarray | None = None,
         next_obs: np.ndarray | None = None,
+        extra: np.ndarray | None = None,
     ) -> None:
         """Append E transitions (oldest rows are overwritten once full).
 
         ``terminated`` is the true-termination flag only: a time-limit truncation is stored as not terminated,
         so the learner bootstraps through it. ``next_joint_obs`` of an episode that ended must be that episode's
         last observation (``info["final_joint_obs"]``), not the auto-reset one. ``obs``/``next_obs`` are needed
-        unless the layout shares the joint obs.
+        unless the layout shares the joint obs; ``extra`` when the layout has extra columns.
 
         Shapes:
             joint_obs, next_joint_obs: (E, J); actions: (E, A, 2); rewards: (E, A); terminated: (E,);
-            obs, next_obs: (E, A, D).
+            obs, next_obs: (E, A, D); extra: (E, X).
         """
         lay = self.layout
         e = joint_obs.shape[0]
@@ -195,6 +208,10 @@ class ReplayBuffer:
                 raise ValueError("this buffer stores per-actor observations: pass obs and next_obs")
             rows[:, lay.obs] = obs.reshape(e, -1)
             rows[:, lay.next_obs] = next_obs.reshape(e, -1)
+        if lay.extra_dim:
+            if extra is None:
+                raise ValueError(f"this buffer stores {lay.extra_dim} extra columns per transition: pass extra")
+            rows[:, lay.extra] = extra.reshape(e, lay.extra_dim)
         if e > self.capacity:  # only the newest `capacity` rows survive anyway
             rows = rows[-self.capacity :]
             e = self.capacity

@@ -11,7 +11,10 @@ on the samples where the flight's monitor changed drone i's command beyond its s
 geofence shield, the deadlock breaker, avoidance) in a shielded training step, the target is the command it sent
 instead, read back from the next observation's last command (``observation_last_command``), with this weight.
 A policy that has learned it asks for what the shields would let through, so they no longer need to act. On
-those samples it replaces the braked P-controller's target.
+those samples it replaces the braked P-controller's target. With ``training.bc_shield_target: policy`` the
+correction is instead the one the monitor would have made to the actors' own noise-free actions in that state,
+worked out as the step was collected and stored in the buffer's extra columns (``POLICY_EXTRA``); and
+``training.bc_shield_margin`` scales the taught command below the corrected one.
 """
 
 from __future__ import annotations
@@ -19,9 +22,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from swarmctl.sim.observations import FEATURES_PER_DRONE
+
+POLICY_EXTRA = 4
+"""Extra buffer columns per drone for ``bc_shield_target: policy``: the noise-free action (2), then what the
+monitor would have sent for it (2), both normalized as the actions."""
 
 
 @dataclass(frozen=True)
@@ -54,11 +62,21 @@ class DemoParams:
     scaling), not a stop, a turn (the deadlock breaker, the geofence's projection, avoidance)."""
     changed_tol: float = 1e-4
     """A sent command further than this from the clamped action (normalized units, per axis) was corrected."""
+    shield_target: str = "sent"
+    """``sent``: the command sent for the action taken (the next observation's); ``policy``: the one the monitor
+    would have sent for the noise-free action (the buffer's extra columns)."""
+    shield_margin: float = 1.0
+    """The taught command over the corrected one (``training.bc_shield_margin``)."""
 
     @property
     def shield(self) -> bool:
         """Whether the shields' corrections are demonstrated."""
         return self.shield_weight > 0
+
+    @property
+    def extra_dim_per_drone(self) -> int:
+        """The buffer's extra columns per drone these params need (``POLICY_EXTRA``, or 0)."""
+        return POLICY_EXTRA if self.shield and self.shield_target == "policy" else 0
 
 
 def own_features(obs: torch.Tensor, own_stride: int) -> torch.Tensor:
@@ -105,6 +123,23 @@ def own_commands(obs: torch.Tensor, p: DemoParams) -> torch.Tensor:
     return obs.gather(2, cols[:, None, :].expand(a, b, 2))
 
 
+def corrections(asked: torch.Tensor, sent: torch.Tensor, p: DemoParams) -> torch.Tensor:
+    """Which of the ``asked`` actions the monitor changed beyond its speed clamp in sending ``sent``.
+
+    Shapes:
+        asked, sent: (A, B, 2), normalized as the actions. Returns (A, B, 1) bool.
+    """
+    norm = asked.norm(dim=-1, keepdim=True)
+    clamped = asked * (p.clamp_ratio / norm.clamp_min(p.clamp_ratio))
+    changed = ((sent - clamped).abs() > p.changed_tol).any(dim=-1, keepdim=True)
+    if p.slowed_only:  # only a slow-down along the asked direction: sent = s * clamped with 0 < s < 1
+        sq = clamped.square().sum(-1, keepdim=True)
+        s = (sent * clamped).sum(-1, keepdim=True) / sq.clamp_min(1e-12)
+        along = ((sent - s * clamped).abs() <= p.changed_tol).all(dim=-1, keepdim=True)
+        changed = changed & along & (s > p.changed_tol)
+    return changed
+
+
 def shield_corrections(actions: torch.Tensor, next_obs: torch.Tensor, p: DemoParams) -> tuple[torch.Tensor, torch.Tensor]:
     """The commands the monitor really sent, and which of them it changed beyond its speed clamp.
 
@@ -116,27 +151,46 @@ def shield_corrections(actions: torch.Tensor, next_obs: torch.Tensor, p: DemoPar
         actions: (A, B, 2); next_obs: (A, B, D). Returns the sent commands (A, B, 2) and the mask (A, B, 1) bool.
     """
     sent = own_commands(next_obs, p)
-    norm = actions.norm(dim=-1, keepdim=True)
-    clamped = actions * (p.clamp_ratio / norm.clamp_min(p.clamp_ratio))
-    changed = ((sent - clamped).abs() > p.changed_tol).any(dim=-1, keepdim=True)
-    if p.slowed_only:  # only a slow-down along the asked direction: sent = s * clamped with 0 < s < 1
-        sq = clamped.square().sum(-1, keepdim=True)
-        s = (sent * clamped).sum(-1, keepdim=True) / sq.clamp_min(1e-12)
-        along = ((sent - s * clamped).abs() <= p.changed_tol).all(dim=-1, keepdim=True)
-        changed = changed & along & (s > p.changed_tol)
-    return sent, changed
+    return sent, corrections(actions, sent, p)
+
+
+def policy_extra(asked: np.ndarray, sent: np.ndarray) -> np.ndarray:
+    """The buffer's extra columns for ``bc_shield_target: policy``: per drone its noise-free action, then what the
+    monitor would have sent for it.
+
+    Shapes:
+        asked, sent: (E, A, 2), normalized as the actions. Returns (E, A * POLICY_EXTRA).
+    """
+    e = asked.shape[0]
+    return np.concatenate([asked, sent], axis=-1).reshape(e, -1)
+
+
+def policy_corrections(extra: torch.Tensor, p: DemoParams) -> tuple[torch.Tensor, torch.Tensor]:
+    """``policy_extra``'s columns on a minibatch: what the monitor would have sent for the noise-free actions,
+    and which of them it changed beyond its speed clamp.
+
+    Shapes:
+        extra: (B, A * POLICY_EXTRA). Returns the sent commands (A, B, 2) and the mask (A, B, 1) bool.
+    """
+    b = extra.shape[0]
+    cols = extra.reshape(b, -1, POLICY_EXTRA).transpose(0, 1)  # (A, B, 4)
+    asked, sent = cols[..., 0:2], cols[..., 2:4]
+    return sent, corrections(asked, sent, p)
 
 
 def demo_targets(obs: torch.Tensor, p: DemoParams, next_obs: torch.Tensor | None = None,
-                 actions: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                 actions: torch.Tensor | None = None,
+                 extra: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The demonstrators' actions and each sample's weight (relative to the loss's own weight).
 
     The braked P-controller's, with weight ``demo_weight`` within ``radius_m`` of the drone's target; with
-    ``shield_weight`` > 0, on the samples the monitor corrected, the command it sent instead, with weight
-    ``shield_weight`` (``next_obs`` and ``actions`` are then needed).
+    ``shield_weight`` > 0, on the samples the monitor corrected, ``shield_margin`` times the command it sent
+    instead, with weight ``shield_weight``: for the action taken (``shield_target`` ``sent``: ``next_obs`` and
+    ``actions`` are then needed) or for the noise-free one (``policy``: the buffer's ``extra`` columns).
 
     Shapes:
-        obs, next_obs: (A, B, D); actions: (A, B, 2). Returns actions (A, B, 2) and weights (A, B, 1).
+        obs, next_obs: (A, B, D); actions: (A, B, 2); extra: (B, A * POLICY_EXTRA). Returns actions (A, B, 2)
+        and weights (A, B, 1).
     """
     with torch.no_grad():
         own = own_features(obs, p.own_stride)
@@ -144,7 +198,12 @@ def demo_targets(obs: torch.Tensor, p: DemoParams, next_obs: torch.Tensor | None
         w = (own[..., 0:2].norm(dim=-1, keepdim=True) < p.radius_m).to(obs.dtype) * p.demo_weight
         if not p.shield:
             return target, w
-        if next_obs is None or actions is None:
-            raise ValueError("demo_targets: the shields' corrections need next_obs and actions")
-        sent, changed = shield_corrections(actions, next_obs, p)
-        return torch.where(changed, sent, target), torch.where(changed, p.shield_weight, w)
+        if p.shield_target == "policy":
+            if extra is None:
+                raise ValueError("demo_targets: bc_shield_target 'policy' needs the buffer's extra columns")
+            sent, changed = policy_corrections(extra, p)
+        else:
+            if next_obs is None or actions is None:
+                raise ValueError("demo_targets: the shields' corrections need next_obs and actions")
+            sent, changed = shield_corrections(actions, next_obs, p)
+        return torch.where(changed, sent * p.shield_margin, target), torch.where(changed, p.shield_weight, w)

@@ -167,6 +167,7 @@ def with_shield_demo(mission: Mission, demo: DemoParams) -> DemoParams:
     return dataclasses.replace(
         demo, demo_weight=float(t.bc_weight / scale), shield_weight=float(t.bc_shield_weight / scale),
         command_offset=offset, command_stride=stride, slowed_only=bool(t.bc_shield_slowdowns_only),
+        shield_target=str(t.bc_shield_target), shield_margin=float(t.bc_shield_margin),
         clamp_ratio=SafetyParams.from_mission(mission).max_speed_m_s / float(mission.dynamics.max_speed_m_s))
 
 
@@ -384,7 +385,8 @@ class MADDPG:
         if cfg.bc and cfg.demo is None:
             raise ValueError("bc_weight or bc_shield_weight > 0 needs a demonstrator: MADDPGConfig.demo (from_mission "
                              "sets it)")
-        if cfg.bc_shield_weight > 0 and (cfg.demo is None or not cfg.demo.shield or cfg.demo.command_offset < 0):
+        if cfg.bc_shield_weight > 0 and (cfg.demo is None or not cfg.demo.shield or (
+                cfg.demo.shield_target == "sent" and cfg.demo.command_offset < 0)):
             raise ValueError("bc_shield_weight > 0 needs MADDPGConfig.demo with shield_weight and the observation's "
                              "command columns (from_mission sets them)")
         self.cfg = cfg
@@ -702,6 +704,8 @@ class MADDPG:
         assert demo is not None  # bc on: from_mission always sets it; a hand-made config must (__init__)
         if not demo.shield:
             return demo_targets(batch.obs, demo)
+        if demo.shield_target == "policy":
+            return demo_targets(batch.obs, demo, extra=batch.extra)
         return demo_targets(batch.obs, demo, batch.next_obs, batch.actions.transpose(0, 1))
 
     def _caps_loss(self, mu: torch.Tensor, batch: Batch) -> torch.Tensor:

@@ -49,8 +49,10 @@ from swarmctl.envs.formation import FormationEnv
 from swarmctl.envs.world import World
 from swarmctl.learn.buffer import Batch, ReplayBuffer
 from swarmctl.learn.curriculum import Stage, StageOutcome, StageTracker, plan_stages
+from swarmctl.learn.imitation import policy_extra
 from swarmctl.learn.maddpg import ExplorationNoise, NoiseSchedule, learner_for_mission, noisy_actions
 from swarmctl.learn.worlds import training_env
+from swarmctl.safety.shielded import ShieldedWorld
 
 if TYPE_CHECKING:
     from swarmctl.mission import Mission
@@ -206,8 +208,17 @@ class Trainer:
             self.learner.load_state_dict(init_learner_state)
         self.policy_check = policy_check
         self.shares_joint_obs = mission.observation == "joint"
+        extra_per_drone = 0 if self.cfg.demo is None else self.cfg.demo.extra_dim_per_drone
+        # bc_shield_target 'policy': the shielded world is asked what it would send for the noise-free actions
+        self._preview: ShieldedWorld | None = None
+        if extra_per_drone:
+            if not isinstance(self.env.world, ShieldedWorld):
+                raise ValueError("training.bc_shield_target 'policy' trains on the shielded surrogate only "
+                                 "(training.shielded: true, no live world)")
+            self._preview = self.env.world
         self.buffer = ReplayBuffer(
-            t.buffer_size, a, self.env.joint_obs_dim, self.env.obs_dim, shares_joint_obs=self.shares_joint_obs
+            t.buffer_size, a, self.env.joint_obs_dim, self.env.obs_dim, shares_joint_obs=self.shares_joint_obs,
+            extra_dim=a * extra_per_drone,
         )
         self.batch = self.buffer.new_batch(t.batch_size)
         self.rng = np.random.default_rng(self.seed + 1)  # noise and env reset seeds
@@ -354,7 +365,12 @@ class Trainer:
             self._at_boundary = False
             tracker = self.tracker
             sigma = self.schedule.sigma(tracker.episodes)
-            actions = noisy_actions(learner.act(obs), self.noise.sample(sigma))
+            mu = learner.act(obs)
+            extra = None
+            if self._preview is not None:  # what the shields would send for the noise-free actions, normalized
+                vmax = env.max_speed_m_s
+                extra = policy_extra(mu, self._preview.preview(np.clip(mu, -1.0, 1.0) * vmax) / vmax)
+            actions = noisy_actions(mu, self.noise.sample(sigma))
             next_obs, rewards, terminated, truncated, info = env.step(actions)
             final_joint = info["final_joint_obs"]
             buf.add(
@@ -365,6 +381,7 @@ class Trainer:
                 final_joint,
                 None if self.shares_joint_obs else obs,
                 None if self.shares_joint_obs else info["final_obs"],
+                extra,
             )
             self.env_steps += e
             ep_return += rewards

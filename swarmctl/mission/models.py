@@ -140,6 +140,8 @@ ADDED_AT_DEFAULT: tuple[tuple[str, object], ...] = (
     ("training.bc_brake_lag_s", 0.5),
     ("training.bc_shield_weight", 0.0),
     ("training.bc_shield_slowdowns_only", True),
+    ("training.bc_shield_target", "sent"),
+    ("training.bc_shield_margin", 1.0),
 )
 """Mission fields (dotted paths) added after fingerprints were first recorded, with their defaults;
 ``Mission.fingerprint`` leaves each out while it has its default, so the runs and policies of every earlier mission
@@ -537,12 +539,22 @@ class TrainingSpec(Frozen):
     deadlock breaker, avoidance), the actor is pulled toward the command the monitor sent instead, with this
     weight in the demonstration term's form (TD3+BC: times its critic's mean |Q|; on those samples it replaces
     the braked P-controller's target). A policy that has learned it asks for what the shields let through, so
-    they need not act. Needs ``training.shielded: true`` and ``observation_last_command: true`` (the sent
-    command is read back from the next observation). docs/training.md, "The shield count"."""
+    they need not act. Needs ``training.shielded: true``, and with ``bc_shield_target: sent`` also
+    ``observation_last_command: true`` (the sent command is read back from the next observation).
+    docs/training.md, "The shield count"."""
     bc_shield_slowdowns_only: Flag = True
     """With ``bc_shield_weight``: demonstrate only the corrections that slowed a command along its own direction
     (the separation shield's scaling); false: every correction, stops and turns (the deadlock breaker, the
     geofence's projection) included."""
+    bc_shield_target: Literal["sent", "policy"] = "sent"
+    """With ``bc_shield_weight``, which correction is taught. ``sent``: the command the monitor sent for the
+    exploring (noisy) action the step took, read back from the next observation. ``policy``: what the monitor
+    would have sent for the actors' own noise-free actions in that state, worked out as the step is collected
+    (so a drone is not taught to slow down only because its neighbour's exploration noise pushed it closer);
+    it needs ``training.shielded`` only."""
+    bc_shield_margin: Real = Field(default=1.0, gt=0, le=1)
+    """With ``bc_shield_weight``: the taught command is this fraction of the corrected one (below 1 leaves a margin,
+    so that the flight's shield need not act on a policy that has learned it)."""
     learning_starts: Count = Field(default=256, ge=0, le=MAX_TRANSITIONS)
     """Transitions in the buffer before the first update."""
     starts: StartMode = "fixed"
@@ -750,7 +762,12 @@ class Mission(Frozen):
         if self.reward.c_shield > 0 and not self.training.shielded:
             raise ValueError(f"reward.c_shield {self.reward.c_shield:g} needs training.shielded: true (it penalizes "
                              "the shields' interventions, which only a shielded training world has)")
-        if self.training.bc_shield_weight > 0 and not (self.training.shielded and self.observation_last_command):
+        if (self.training.bc_shield_weight > 0 and self.training.bc_shield_target == "policy"
+                and not self.training.shielded):
+            raise ValueError(f"training.bc_shield_weight {self.training.bc_shield_weight:g} with bc_shield_target: "
+                             "policy needs training.shielded: true (it learns what the shields would send)")
+        if (self.training.bc_shield_weight > 0 and self.training.bc_shield_target == "sent"
+                and not (self.training.shielded and self.observation_last_command)):
             raise ValueError(f"training.bc_shield_weight {self.training.bc_shield_weight:g} needs training.shielded: "
                              "true and observation_last_command: true (it learns from the commands the shields sent, "
                              "read back from the next observation)")

@@ -156,39 +156,69 @@ class ShieldedWorld:
             return np.asarray(near_fence)
         return np.asarray(near_fence | (pairwise_distances(pos).min(axis=(1, 2)) < self._pair_radius_m))
 
-    def step(self, cmd_m_s: np.ndarray) -> None:
-        """Clamp every command, shield the envs that need it, count interventions, step the world."""
+    def _shield(self, cmd_m_s: np.ndarray, cmd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                                     np.ndarray, np.ndarray, np.ndarray]:
+        """The monitor's commands for ``cmd_m_s`` in this state, written into ``cmd`` (E, A, 2); changes no state.
+
+        Returns the near envs' indices (N,), which of them a shield acted in (N,) bool, and for those envs the
+        drones whose command the geofence changed, the drones the separation shield changed or the breaker
+        acted on, the breaker's drones and the drones held (each (N, A) bool).
+        """
         p = self.params
         pos, vel = self.world.pos_m, self.world.vel_m_s
         e, a = pos.shape[0], pos.shape[1]
-        cmd = self._cmd
         flat = np.asarray(cmd_m_s, dtype=np.float64).reshape(e * a, 2)
         cmd[...] = clamp_speed(flat, p.max_speed_m_s).reshape(e, a, 2)
         if p.avoidance != "off":  # a proposal (safety.avoidance), judged by the breaker and shields below
             cmd[...] = avoidance_batch(pos, vel, cmd, p)
+        near = np.flatnonzero(self._near(pos))
+        none = np.zeros((near.size, a), dtype=bool)
+        if not near.size:
+            return near, np.zeros(0, dtype=bool), none, none, none, none
+        # The breaker proposes (only where a stalled drone is: a stall needs a shield, so a near env); the
+        # geofence and separation shields judge its commands as any other.
+        brk = deadlock_breaker_batch(pos[near], vel[near], cmd[near], self.held_steps[near], p, self.horizon_s,
+                                     self._last_cmd[near])
+        asked = brk.cmd_m_s
+        c0, outward = geofence_shield_batch(pos[near], asked, p, self.horizon_s, vel[near])
+        sep = separation_shield_batch(pos[near], vel[near], c0, p, self.horizon_s, self._last_cmd[near])
+        sep_changed = sep.drones() & (np.abs(sep.cmd_m_s - c0) > 1e-9).any(axis=-1)
+        hit = outward.any(axis=-1) | sep.acted.any(axis=-1) | brk.acted.any(axis=-1)
+        # The drones a shield named whose command it really changed (a pair's other drone may be at rest).
+        geo = outward & (np.abs(c0 - asked) > 1e-9).any(axis=-1)
+        held = held_by_separation(sep.drones(), c0, sep.cmd_m_s) | brk.acted
+        cmd[near] = clamp_speed(sep.cmd_m_s, p.max_speed_m_s)
+        sep_or_brk = np.asarray(sep_changed | brk.acted)
+        return near, np.asarray(hit), np.asarray(geo), sep_or_brk, brk.acted, np.asarray(held)
+
+    def preview(self, cmd_m_s: np.ndarray) -> np.ndarray:
+        """What ``step(cmd_m_s)`` would send to the world now, without stepping or counting anything.
+
+        ``training.bc_shield_target: policy`` asks it for the actors' own noise-free commands as each training
+        step is collected (``swarmctl.learn.trainer``).
+
+        Shapes:
+            cmd_m_s: (E, A, 2). Returns (E, A, 2), metres per second.
+        """
+        out = np.zeros_like(self._cmd)
+        self._shield(cmd_m_s, out)
+        return out
+
+    def step(self, cmd_m_s: np.ndarray) -> None:
+        """Clamp every command, shield the envs that need it, count interventions, step the world."""
+        cmd = self._cmd
+        near, hit, geo, sep, brk, held_near = self._shield(cmd_m_s, cmd)
         self.separation_now[...] = False
         self.geofence_now[...] = False
         self.breaker_now[...] = False
         held = np.zeros_like(self.separation_now)
-        near = np.flatnonzero(self._near(pos))
         if near.size:
-            # The breaker proposes (only where a stalled drone is: a stall needs a shield, so a near env); the
-            # geofence and separation shields judge its commands as any other.
-            brk = deadlock_breaker_batch(pos[near], vel[near], cmd[near], self.held_steps[near], p, self.horizon_s,
-                                         self._last_cmd[near])
-            asked = brk.cmd_m_s
-            c0, outward = geofence_shield_batch(pos[near], asked, p, self.horizon_s, vel[near])
-            sep = separation_shield_batch(pos[near], vel[near], c0, p, self.horizon_s, self._last_cmd[near])
-            sep_changed = sep.drones() & (np.abs(sep.cmd_m_s - c0) > 1e-9).any(axis=-1)
-            hit = outward.any(axis=-1) | sep.acted.any(axis=-1) | brk.acted.any(axis=-1)
             self.interventions[near[hit]] += 1
             self.total_interventions += int(hit.sum())
-            # The drones a shield named whose command it really changed (a pair's other drone may be at rest).
-            self.geofence_now[near[hit]] = (outward & (np.abs(c0 - asked) > 1e-9).any(axis=-1))[hit]
-            self.separation_now[near[hit]] = (sep_changed | brk.acted)[hit]
-            self.breaker_now[near] = brk.acted
-            held[near] = held_by_separation(sep.drones(), c0, sep.cmd_m_s) | brk.acted
-            cmd[near] = clamp_speed(sep.cmd_m_s, p.max_speed_m_s)
+            self.geofence_now[near[hit]] = geo[hit]
+            self.separation_now[near[hit]] = sep[hit]
+            self.breaker_now[near] = brk
+            held[near] = held_near
         self.held_steps[...] = next_held_steps(self.held_steps, held)
         self._last_cmd[...] = cmd
         self.world.step(cmd)

@@ -50,6 +50,25 @@ def test_per_actor_observations_are_stored_when_not_joint() -> None:
     np.testing.assert_array_equal(batch.next_obs[1, :, 0].numpy(), batch.index.numpy() + 0.25)
 
 
+def test_extra_columns_are_stored_after_the_observations_and_sampled_with_their_row() -> None:
+    buf = ReplayBuffer(10, 2, 8, 4, shares_joint_obs=False, extra_dim=5)
+    assert buf.layout.extra == slice(buf.layout.next_obs.stop, buf.layout.next_obs.stop + 5)
+    assert buf.layout.width == buf.layout.next_obs.stop + 5
+    with pytest.raises(ValueError, match="extra"):
+        _fill(buf, 3, per_actor=True)
+    k = np.arange(3, dtype=np.float32)
+    x = np.repeat(k[:, None], 8, axis=1)
+    obs = np.repeat(x[:, None, :4], 2, 1)
+    extra = k[:, None] * 10.0 + np.arange(5, dtype=np.float32)[None, :]
+    buf.add(x, np.zeros((3, 2, 2)), np.zeros((3, 2)), np.zeros(3, dtype=bool), x, obs=obs, next_obs=obs, extra=extra)
+    batch = buf.sample(6, torch.Generator().manual_seed(2))
+    assert batch.extra.shape == (6, 5)
+    np.testing.assert_array_equal(batch.extra.numpy(), extra[batch.index.numpy()])
+    np.testing.assert_array_equal(batch.next_obs[1, :, 0].numpy(), batch.index.numpy())  # the row before is intact
+    plain = ReplayBuffer(10, 2, 8, 4, shares_joint_obs=False)
+    assert plain.layout.extra_dim == 0 and plain.new_batch(3).extra.shape == (3, 0)
+
+
 def test_circular_overwrite_keeps_newest_rows() -> None:
     buf = ReplayBuffer(8, 3, 12, 12, shares_joint_obs=True)
     _fill(buf, 5)

@@ -16,13 +16,18 @@ from swarmctl_testing.missions import tiny_mission
 
 from swarmctl.errors import MissionError
 from swarmctl.learn.imitation import (
+    POLICY_EXTRA,
     DemoParams,
     braked_p_actions_t,
+    corrections,
     demo_targets,
     own_features,
+    policy_corrections,
+    policy_extra,
     shield_corrections,
 )
 from swarmctl.learn.maddpg import MADDPG, MADDPGConfig, learner_for_mission
+from swarmctl.learn.trainer import Trainer
 from swarmctl.learn.worlds import training_env
 from swarmctl.sim.observations import obs_dim
 
@@ -173,3 +178,97 @@ def test_mission_fields_reach_the_learner_and_bad_ones_are_refused() -> None:
     with pytest.raises(ValueError, match="bc_shield_weight"):
         MADDPG(MADDPGConfig(num_agents=3, obs_dim=12, joint_obs_dim=12, bc_shield_weight=1.0,
                             demo=DemoParams(2.0)))
+
+
+# ------------------------------------------------------------------------------ bc_shield_target: policy
+
+
+def test_preview_is_what_step_sends_and_changes_nothing() -> None:
+    """``ShieldedWorld.preview`` gives the commands ``step`` then sends, and leaves the world, the counts and the
+    breaker's held steps as they were."""
+    m = _mission()
+    env = training_env(m, 6, threshold_m=m.final_threshold_m, starts="jitter", seed=5)
+    env.reset()
+    world = env.world
+    vmax = m.dynamics.max_speed_m_s
+    rng = np.random.default_rng(4)
+    changed = checked = 0
+    for _ in range(25):
+        actions = np.clip(np.array([[0.0, 1.0], [0.0, 0.0], [0.0, -1.0]]) + rng.uniform(-0.7, 0.7, (6, 3, 2)), -1, 1)
+        before = world.state_dict()
+        sent = world.preview(actions * vmax)
+        after = world.state_dict()
+        for key in ("interventions", "held_steps", "last_cmd", "separation_now"):
+            np.testing.assert_array_equal(after[key], before[key])
+        pos = world.pos_m.copy()
+        *_, info = env.step(actions)
+        going = ~info["ended"]  # an env whose episode ended was reset: its last command is zero again
+        np.testing.assert_array_equal(world.last_command_m_s[going], sent[going])
+        changed += int((np.abs(sent - actions * vmax) > 1e-6).any(-1)[going].sum())
+        checked += int(going.sum())
+        assert not np.array_equal(pos, world.pos_m)  # the step moved the world; the preview had not
+    assert changed > 0 and checked > 50, "the shields never acted: the test checks nothing"
+
+
+def test_policy_targets_are_the_margin_times_what_the_shields_send_where_they_slowed_the_noise_free_action() -> None:
+    p = dataclasses.replace(JOINT_SHIELD, shield_target="policy", shield_margin=0.9, slowed_only=True)
+    asked = np.array([[[0.6, 0.0], [0.0, 0.5], [0.5, 0.5]], [[0.2, 0.2], [1.0, 0.0], [0.0, -0.4]]])  # (E=2, A=3)
+    sent = asked.copy()
+    sent[0, 1] *= 0.4  # slowed
+    sent[1, 2] = [0.1, -0.1]  # turned: not a slow-down
+    extra = torch.from_numpy(policy_extra(asked, sent).astype(np.float32))  # float32, as the buffer stores it
+    assert extra.shape == (2, 3 * POLICY_EXTRA)
+    got_sent, mask = policy_corrections(extra, p)
+    np.testing.assert_array_equal(got_sent.transpose(0, 1).numpy(), sent.astype(np.float32))
+    assert mask[..., 0].t().tolist() == [[False, True, False], [False, False, False]]
+    every = corrections(torch.from_numpy(asked).transpose(0, 1), torch.from_numpy(sent).transpose(0, 1),
+                        dataclasses.replace(p, slowed_only=False))
+    assert every[..., 0].t().tolist() == [[False, True, False], [False, False, True]]
+    obs = torch.zeros(3, 2, 18)
+    target, w = demo_targets(obs, p, extra=extra)
+    torch.testing.assert_close(target[1, 0], torch.from_numpy(0.9 * sent[0, 1]).float())
+    assert float(w[1, 0]) == 2.5 and float(w[0, 0]) == 1.0  # elsewhere: the braked P-controller within its radius
+    torch.testing.assert_close(target[0, 0], braked_p_actions_t(own_features(obs, 4), p)[0, 0])
+    with pytest.raises(ValueError, match="extra"):
+        demo_targets(obs, p)
+
+
+def test_a_policy_target_training_stores_what_the_shields_would_send_for_the_noise_free_actions() -> None:
+    """Trained with no exploration noise, the action taken is the noise-free one, so the stored 'would send' must be
+    the command really sent (the next observation's last command); the run also makes real updates with it."""
+    m = tiny_mission(**CLOSE, observation_last_command=True,
+                     training={"shielded": True, "bc_weight": 2.0, "bc_shield_weight": 5.0, "learning_starts": 64,
+                               "bc_shield_target": "policy", "bc_shield_margin": 0.9, "buffer_size": 4096})
+    tr = Trainer(m, sigma=0.0, learning_starts=64, curriculum=False)  # one stage: the buffer is never cleared
+    assert tr.buffer.layout.extra_dim == 3 * POLICY_EXTRA
+    assert tr.learner.actor is not None
+    weight, bias = tr.learner.actor.views(tr.learner.actor_params)[-1]  # until the first update: fly at each other
+    weight.zero_()
+    bias.copy_(torch.tensor([[[0.0, 1.5]], [[0.0, 0.0]], [[0.0, -1.5]]]))
+    steps = {"n": 0}
+
+    def stop() -> bool:
+        steps["n"] += 1
+        return steps["n"] >= 40
+
+    tr.run(should_stop=stop)
+    assert tr.updates > 0 and len(tr.buffer) == tr.env_steps  # every step kept, before and after the updates
+    n = len(tr.buffer)
+    rows = tr.buffer.data[:n]
+    lay = tr.buffer.layout
+    extra = rows[:, lay.extra].view(n, 3, POLICY_EXTRA)
+    np.testing.assert_allclose(extra[..., 0:2].numpy(), rows[:, lay.actions].view(n, 3, 2).numpy(), atol=1e-6)
+    sent_cols = rows[:, lay.next_x][:, 12:18].view(n, 3, 2)  # joint layout: every drone's last command
+    np.testing.assert_allclose(extra[..., 2:4].numpy(), sent_cols.numpy(), atol=1e-5)
+    corrected = policy_corrections(rows[:, lay.extra], tr.cfg.demo)[1]  # type: ignore[arg-type]
+    assert bool(corrected.any()), "the shields never slowed the policy: the test checks nothing"
+
+
+def test_the_policy_target_needs_a_shielded_training_only() -> None:
+    m = tiny_mission(training={"shielded": True, "bc_shield_weight": 1.0, "bc_shield_target": "policy"})
+    demo = learner_for_mission(m, 12, 12).cfg.demo
+    assert demo is not None and demo.shield_target == "policy" and demo.extra_dim_per_drone == POLICY_EXTRA
+    with pytest.raises(MissionError, match="bc_shield_target: policy needs training.shielded"):
+        tiny_mission(training={"bc_shield_weight": 1.0, "bc_shield_target": "policy"})
+    with pytest.raises(MissionError, match="bc_shield_margin"):
+        tiny_mission(training={"shielded": True, "bc_shield_weight": 1.0, "bc_shield_margin": 0.0})
