@@ -14,7 +14,10 @@ A policy that has learned it asks for what the shields would let through, so the
 those samples it replaces the braked P-controller's target. With ``training.bc_shield_target: policy`` the
 correction is instead the one the monitor would have made to the actors' own noise-free actions in that state,
 worked out as the step was collected and stored in the buffer's extra columns (``POLICY_EXTRA``); and
-``training.bc_shield_margin`` scales the taught command below the corrected one.
+``training.bc_shield_margin`` scales the taught command below the corrected one. ``bc_shield_target: closing``
+takes the same corrections but teaches another command: the noise-free action with only its part toward the
+drone's nearest neighbour cut (by the shield's factor times the margin), its part across kept, so a drone the
+shield slowed learns to step aside rather than to wait.
 """
 
 from __future__ import annotations
@@ -27,9 +30,10 @@ import torch
 
 from swarmctl.sim.observations import FEATURES_PER_DRONE
 
-POLICY_EXTRA = 4
-"""Extra buffer columns per drone for ``bc_shield_target: policy``: the noise-free action (2), then what the
-monitor would have sent for it (2), both normalized as the actions."""
+POLICY_EXTRA = 6
+"""Extra buffer columns per drone for ``bc_shield_target`` ``policy`` and ``closing``: the noise-free action (2),
+what the monitor would have sent for it (2), both normalized as the actions, and the unit vector from the drone's
+nearest neighbour to it (2; zeros for a lone drone)."""
 
 
 @dataclass(frozen=True)
@@ -64,7 +68,8 @@ class DemoParams:
     """A sent command further than this from the clamped action (normalized units, per axis) was corrected."""
     shield_target: str = "sent"
     """``sent``: the command sent for the action taken (the next observation's); ``policy``: the one the monitor
-    would have sent for the noise-free action (the buffer's extra columns)."""
+    would have sent for the noise-free action (the buffer's extra columns); ``closing``: that action with only its
+    part toward the nearest neighbour cut."""
     shield_margin: float = 1.0
     """The taught command over the corrected one (``training.bc_shield_margin``)."""
 
@@ -76,7 +81,7 @@ class DemoParams:
     @property
     def extra_dim_per_drone(self) -> int:
         """The buffer's extra columns per drone these params need (``POLICY_EXTRA``, or 0)."""
-        return POLICY_EXTRA if self.shield and self.shield_target == "policy" else 0
+        return POLICY_EXTRA if self.shield and self.shield_target in ("policy", "closing") else 0
 
 
 def own_features(obs: torch.Tensor, own_stride: int) -> torch.Tensor:
@@ -154,28 +159,60 @@ def shield_corrections(actions: torch.Tensor, next_obs: torch.Tensor, p: DemoPar
     return sent, corrections(actions, sent, p)
 
 
-def policy_extra(asked: np.ndarray, sent: np.ndarray) -> np.ndarray:
-    """The buffer's extra columns for ``bc_shield_target: policy``: per drone its noise-free action, then what the
-    monitor would have sent for it.
+def away_from_nearest(pos_m: np.ndarray) -> np.ndarray:
+    """Each drone's unit vector from its nearest other drone to itself (zeros where it has none).
 
     Shapes:
-        asked, sent: (E, A, 2), normalized as the actions. Returns (E, A * POLICY_EXTRA).
+        pos_m: (E, A, 2). Returns (E, A, 2).
+    """
+    pos = np.asarray(pos_m, dtype=np.float64)
+    e, a = pos.shape[0], pos.shape[1]
+    if a < 2:
+        return np.zeros_like(pos)
+    diff = pos[:, :, None, :] - pos[:, None, :, :]  # (E, A, A, 2): i minus j
+    dist = np.hypot(diff[..., 0], diff[..., 1])
+    dist[:, np.arange(a), np.arange(a)] = np.inf
+    j = dist.argmin(axis=2)  # (E, A)
+    ei, ai = np.arange(e)[:, None], np.arange(a)[None, :]
+    d = dist[ei, ai, j][..., None]
+    return np.asarray(diff[ei, ai, j] / np.maximum(d, 1e-9))
+
+
+def policy_extra(asked: np.ndarray, sent: np.ndarray, away: np.ndarray) -> np.ndarray:
+    """The buffer's extra columns for ``bc_shield_target`` ``policy`` and ``closing``: per drone its noise-free
+    action, what the monitor would have sent for it, and the unit vector from its nearest neighbour to it.
+
+    Shapes:
+        asked, sent, away: (E, A, 2); asked and sent normalized as the actions. Returns (E, A * POLICY_EXTRA).
     """
     e = asked.shape[0]
-    return np.concatenate([asked, sent], axis=-1).reshape(e, -1)
+    return np.concatenate([asked, sent, away], axis=-1).reshape(e, -1)
 
 
 def policy_corrections(extra: torch.Tensor, p: DemoParams) -> tuple[torch.Tensor, torch.Tensor]:
-    """``policy_extra``'s columns on a minibatch: what the monitor would have sent for the noise-free actions,
-    and which of them it changed beyond its speed clamp.
+    """``policy_extra``'s columns on a minibatch: the command to teach where the monitor changed a noise-free
+    action beyond its speed clamp, and which ones it changed.
+
+    ``policy``: what the monitor would have sent, times ``shield_margin``. ``closing``: the clamped action with
+    its part toward the nearest neighbour (along minus ``away``) scaled by the shield's factor times the margin,
+    the rest kept; the factor is the sent command's length along the action over the action's (the separation
+    shield's slow-down), and only an approaching part is cut.
 
     Shapes:
-        extra: (B, A * POLICY_EXTRA). Returns the sent commands (A, B, 2) and the mask (A, B, 1) bool.
+        extra: (B, A * POLICY_EXTRA). Returns the targets (A, B, 2) and the mask (A, B, 1) bool.
     """
     b = extra.shape[0]
-    cols = extra.reshape(b, -1, POLICY_EXTRA).transpose(0, 1)  # (A, B, 4)
-    asked, sent = cols[..., 0:2], cols[..., 2:4]
-    return sent, corrections(asked, sent, p)
+    cols = extra.reshape(b, -1, POLICY_EXTRA).transpose(0, 1)  # (A, B, 6)
+    asked, sent, away = cols[..., 0:2], cols[..., 2:4], cols[..., 4:6]
+    changed = corrections(asked, sent, p)
+    if p.shield_target != "closing":
+        return sent * p.shield_margin, changed
+    norm = asked.norm(dim=-1, keepdim=True)
+    clamped = asked * (p.clamp_ratio / norm.clamp_min(p.clamp_ratio))
+    factor = ((sent * clamped).sum(-1, keepdim=True) / clamped.square().sum(-1, keepdim=True).clamp_min(1e-12))
+    factor = factor.clamp(0.0, 1.0)
+    toward = (clamped * away).sum(-1, keepdim=True).clamp_max(0.0)  # <= 0: the part flown at the neighbour
+    return clamped - (1.0 - p.shield_margin * factor) * toward * away, changed
 
 
 def demo_targets(obs: torch.Tensor, p: DemoParams, next_obs: torch.Tensor | None = None,
@@ -186,7 +223,8 @@ def demo_targets(obs: torch.Tensor, p: DemoParams, next_obs: torch.Tensor | None
     The braked P-controller's, with weight ``demo_weight`` within ``radius_m`` of the drone's target; with
     ``shield_weight`` > 0, on the samples the monitor corrected, ``shield_margin`` times the command it sent
     instead, with weight ``shield_weight``: for the action taken (``shield_target`` ``sent``: ``next_obs`` and
-    ``actions`` are then needed) or for the noise-free one (``policy``: the buffer's ``extra`` columns).
+    ``actions`` are then needed) or for the noise-free one (``policy``: the buffer's ``extra`` columns); or the
+    noise-free action with its approach to the nearest neighbour cut (``closing``, ``policy_corrections``).
 
     Shapes:
         obs, next_obs: (A, B, D); actions: (A, B, 2); extra: (B, A * POLICY_EXTRA). Returns actions (A, B, 2)
@@ -198,12 +236,13 @@ def demo_targets(obs: torch.Tensor, p: DemoParams, next_obs: torch.Tensor | None
         w = (own[..., 0:2].norm(dim=-1, keepdim=True) < p.radius_m).to(obs.dtype) * p.demo_weight
         if not p.shield:
             return target, w
-        if p.shield_target == "policy":
+        if p.shield_target in ("policy", "closing"):
             if extra is None:
-                raise ValueError("demo_targets: bc_shield_target 'policy' needs the buffer's extra columns")
-            sent, changed = policy_corrections(extra, p)
+                raise ValueError(f"demo_targets: bc_shield_target {p.shield_target!r} needs the buffer's extra columns")
+            taught, changed = policy_corrections(extra, p)
         else:
             if next_obs is None or actions is None:
                 raise ValueError("demo_targets: the shields' corrections need next_obs and actions")
             sent, changed = shield_corrections(actions, next_obs, p)
-        return torch.where(changed, sent * p.shield_margin, target), torch.where(changed, p.shield_weight, w)
+            taught = sent * p.shield_margin
+        return torch.where(changed, taught, target), torch.where(changed, p.shield_weight, w)

@@ -49,7 +49,7 @@ from swarmctl.envs.formation import FormationEnv
 from swarmctl.envs.world import World
 from swarmctl.learn.buffer import Batch, ReplayBuffer
 from swarmctl.learn.curriculum import Stage, StageOutcome, StageTracker, plan_stages
-from swarmctl.learn.imitation import policy_extra
+from swarmctl.learn.imitation import away_from_nearest, policy_extra
 from swarmctl.learn.maddpg import ExplorationNoise, NoiseSchedule, learner_for_mission, noisy_actions
 from swarmctl.learn.worlds import training_env
 from swarmctl.safety.shielded import ShieldedWorld
@@ -213,7 +213,8 @@ class Trainer:
         self._preview: ShieldedWorld | None = None
         if extra_per_drone:
             if not isinstance(self.env.world, ShieldedWorld):
-                raise ValueError("training.bc_shield_target 'policy' trains on the shielded surrogate only "
+                raise ValueError(f"training.bc_shield_target {self.cfg.demo.shield_target!r} trains on the shielded "
+                                 "surrogate only "
                                  "(training.shielded: true, no live world)")
             self._preview = self.env.world
         self.buffer = ReplayBuffer(
@@ -369,7 +370,8 @@ class Trainer:
             extra = None
             if self._preview is not None:  # what the shields would send for the noise-free actions, normalized
                 vmax = env.max_speed_m_s
-                extra = policy_extra(mu, self._preview.preview(np.clip(mu, -1.0, 1.0) * vmax) / vmax)
+                sent = self._preview.preview(np.clip(mu, -1.0, 1.0) * vmax) / vmax
+                extra = policy_extra(mu, sent, away_from_nearest(self._preview.pos_m))
             actions = noisy_actions(mu, self.noise.sample(sigma))
             next_obs, rewards, terminated, truncated, info = env.step(actions)
             final_joint = info["final_joint_obs"]

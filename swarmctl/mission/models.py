@@ -546,12 +546,15 @@ class TrainingSpec(Frozen):
     """With ``bc_shield_weight``: demonstrate only the corrections that slowed a command along its own direction
     (the separation shield's scaling); false: every correction, stops and turns (the deadlock breaker, the
     geofence's projection) included."""
-    bc_shield_target: Literal["sent", "policy"] = "sent"
+    bc_shield_target: Literal["sent", "policy", "closing"] = "sent"
     """With ``bc_shield_weight``, which correction is taught. ``sent``: the command the monitor sent for the
     exploring (noisy) action the step took, read back from the next observation. ``policy``: what the monitor
     would have sent for the actors' own noise-free actions in that state, worked out as the step is collected
     (so a drone is not taught to slow down only because its neighbour's exploration noise pushed it closer);
-    it needs ``training.shielded`` only."""
+    ``closing``: the same corrections, but the command taught is the noise-free action with only its part toward
+    the drone's nearest neighbour cut by the shield's factor (times ``bc_shield_margin``), its part across kept,
+    so a slowed drone learns to step aside rather than to wait. ``policy`` and ``closing`` need
+    ``training.shielded`` only."""
     bc_shield_margin: Real = Field(default=1.0, gt=0, le=1)
     """With ``bc_shield_weight``: the taught command is this fraction of the corrected one (below 1 leaves a margin,
     so that the flight's shield need not act on a policy that has learned it)."""
@@ -762,10 +765,11 @@ class Mission(Frozen):
         if self.reward.c_shield > 0 and not self.training.shielded:
             raise ValueError(f"reward.c_shield {self.reward.c_shield:g} needs training.shielded: true (it penalizes "
                              "the shields' interventions, which only a shielded training world has)")
-        if (self.training.bc_shield_weight > 0 and self.training.bc_shield_target == "policy"
+        if (self.training.bc_shield_weight > 0 and self.training.bc_shield_target != "sent"
                 and not self.training.shielded):
             raise ValueError(f"training.bc_shield_weight {self.training.bc_shield_weight:g} with bc_shield_target: "
-                             "policy needs training.shielded: true (it learns what the shields would send)")
+                             f"{self.training.bc_shield_target} needs training.shielded: true (it learns what the "
+                             "shields would send)")
         if (self.training.bc_shield_weight > 0 and self.training.bc_shield_target == "sent"
                 and not (self.training.shielded and self.observation_last_command)):
             raise ValueError(f"training.bc_shield_weight {self.training.bc_shield_weight:g} needs training.shielded: "

@@ -18,6 +18,7 @@ from swarmctl.errors import MissionError
 from swarmctl.learn.imitation import (
     POLICY_EXTRA,
     DemoParams,
+    away_from_nearest,
     braked_p_actions_t,
     corrections,
     demo_targets,
@@ -216,10 +217,11 @@ def test_policy_targets_are_the_margin_times_what_the_shields_send_where_they_sl
     sent = asked.copy()
     sent[0, 1] *= 0.4  # slowed
     sent[1, 2] = [0.1, -0.1]  # turned: not a slow-down
-    extra = torch.from_numpy(policy_extra(asked, sent).astype(np.float32))  # float32, as the buffer stores it
+    away = np.zeros_like(asked)
+    extra = torch.from_numpy(policy_extra(asked, sent, away).astype(np.float32))  # float32, as the buffer stores it
     assert extra.shape == (2, 3 * POLICY_EXTRA)
-    got_sent, mask = policy_corrections(extra, p)
-    np.testing.assert_array_equal(got_sent.transpose(0, 1).numpy(), sent.astype(np.float32))
+    taught, mask = policy_corrections(extra, p)
+    torch.testing.assert_close(taught.transpose(0, 1), torch.from_numpy(0.9 * sent).float())
     assert mask[..., 0].t().tolist() == [[False, True, False], [False, False, False]]
     every = corrections(torch.from_numpy(asked).transpose(0, 1), torch.from_numpy(sent).transpose(0, 1),
                         dataclasses.replace(p, slowed_only=False))
@@ -260,8 +262,42 @@ def test_a_policy_target_training_stores_what_the_shields_would_send_for_the_noi
     np.testing.assert_allclose(extra[..., 0:2].numpy(), rows[:, lay.actions].view(n, 3, 2).numpy(), atol=1e-6)
     sent_cols = rows[:, lay.next_x][:, 12:18].view(n, 3, 2)  # joint layout: every drone's last command
     np.testing.assert_allclose(extra[..., 2:4].numpy(), sent_cols.numpy(), atol=1e-5)
+    # the unit vector from the nearest neighbour: the line's middle drone is nearest to both ends
+    np.testing.assert_allclose(np.linalg.norm(extra[..., 4:6].numpy(), axis=-1), 1.0, atol=1e-5)
     corrected = policy_corrections(rows[:, lay.extra], tr.cfg.demo)[1]  # type: ignore[arg-type]
     assert bool(corrected.any()), "the shields never slowed the policy: the test checks nothing"
+
+
+def test_away_from_nearest_points_from_each_drones_nearest_neighbour() -> None:
+    pos = np.array([[[0.0, 0.0], [0.0, 1.0], [3.0, 1.0]], [[5.0, 5.0], [5.0, 5.0], [0.0, 0.0]]])
+    away = away_from_nearest(pos)
+    np.testing.assert_allclose(away[0], [[0.0, -1.0], [0.0, 1.0], [1.0, 0.0]])
+    assert np.isfinite(away).all()  # two drones on one spot: no direction, no NaN
+    np.testing.assert_array_equal(away_from_nearest(np.zeros((2, 1, 2))), np.zeros((2, 1, 2)))
+
+
+@settings(max_examples=60, deadline=None)
+@given(arrays(np.float64, (1, 4, 2), elements=st.floats(-1, 1, allow_subnormal=False)),
+       arrays(np.float64, (1, 4), elements=st.floats(0.05, 0.95, allow_subnormal=False)),
+       arrays(np.float64, (1, 4), elements=st.floats(0, 2 * np.pi, allow_subnormal=False)),
+       st.floats(0.5, 1.0, allow_subnormal=False))
+def test_a_closing_target_cuts_only_the_approach_and_keeps_the_part_across(
+        asked: np.ndarray, factor: np.ndarray, angle: np.ndarray, margin: float) -> None:
+    p = dataclasses.replace(JOINT_SHIELD, shield_target="closing", shield_margin=margin, slowed_only=True)
+    away = np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+    asked = asked / np.maximum(np.linalg.norm(asked, axis=-1, keepdims=True), 1.0)  # within the clamp
+    sent = asked * factor[..., None]
+    extra = torch.from_numpy(policy_extra(asked, sent, away))
+    taught, mask = policy_corrections(extra, p)
+    t = taught[:, 0].numpy()  # (A, 2)
+    a, u = asked[0], away[0]
+    n = np.stack([-u[:, 1], u[:, 0]], axis=-1)
+    np.testing.assert_allclose((t * n).sum(-1), (a * n).sum(-1), atol=1e-9)  # across: kept
+    along = (a * u).sum(-1)
+    want = np.where(along < 0, margin * factor[0] * along, along)  # an approach cut by factor x margin, else kept
+    np.testing.assert_allclose((t * u).sum(-1), want, atol=1e-9)
+    moving = np.abs(a).max(-1) > 1e-3
+    assert mask[:, 0, 0].numpy()[moving].all()  # every moving drone was slowed
 
 
 def test_the_policy_target_needs_a_shielded_training_only() -> None:
@@ -270,5 +306,9 @@ def test_the_policy_target_needs_a_shielded_training_only() -> None:
     assert demo is not None and demo.shield_target == "policy" and demo.extra_dim_per_drone == POLICY_EXTRA
     with pytest.raises(MissionError, match="bc_shield_target: policy needs training.shielded"):
         tiny_mission(training={"bc_shield_weight": 1.0, "bc_shield_target": "policy"})
+    closing = tiny_mission(training={"shielded": True, "bc_shield_weight": 1.0, "bc_shield_target": "closing"})
+    assert learner_for_mission(closing, 12, 12).cfg.demo.extra_dim_per_drone == POLICY_EXTRA  # type: ignore[union-attr]
+    with pytest.raises(MissionError, match="bc_shield_target: closing needs training.shielded"):
+        tiny_mission(training={"bc_shield_weight": 1.0, "bc_shield_target": "closing"})
     with pytest.raises(MissionError, match="bc_shield_margin"):
         tiny_mission(training={"shielded": True, "bc_shield_weight": 1.0, "bc_shield_margin": 0.0})
