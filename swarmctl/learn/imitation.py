@@ -30,10 +30,10 @@ import torch
 
 from swarmctl.sim.observations import FEATURES_PER_DRONE
 
-POLICY_EXTRA = 6
-"""Extra buffer columns per drone for ``bc_shield_target`` ``policy`` and ``closing``: the noise-free action (2),
-what the monitor would have sent for it (2), both normalized as the actions, and the unit vector from the drone's
-nearest neighbour to it (2; zeros for a lone drone)."""
+POLICY_EXTRA = 3
+"""Extra buffer columns per drone for ``bc_shield_target`` ``policy`` and ``closing``: the command to teach (2,
+normalized as the actions) and whether the monitor corrected the noise-free action at all (1: 1.0 or 0.0), worked
+out once as the step is collected (``policy_extra``) rather than at every update that samples it."""
 
 
 @dataclass(frozen=True)
@@ -178,20 +178,10 @@ def away_from_nearest(pos_m: np.ndarray) -> np.ndarray:
     return np.asarray(diff[ei, ai, j] / np.maximum(d, 1e-9))
 
 
-def policy_extra(asked: np.ndarray, sent: np.ndarray, away: np.ndarray) -> np.ndarray:
-    """The buffer's extra columns for ``bc_shield_target`` ``policy`` and ``closing``: per drone its noise-free
-    action, what the monitor would have sent for it, and the unit vector from its nearest neighbour to it.
-
-    Shapes:
-        asked, sent, away: (E, A, 2); asked and sent normalized as the actions. Returns (E, A * POLICY_EXTRA).
-    """
-    e = asked.shape[0]
-    return np.concatenate([asked, sent, away], axis=-1).reshape(e, -1)
-
-
-def policy_corrections(extra: torch.Tensor, p: DemoParams) -> tuple[torch.Tensor, torch.Tensor]:
-    """``policy_extra``'s columns on a minibatch: the command to teach where the monitor changed a noise-free
-    action beyond its speed clamp, and which ones it changed.
+def noise_free_demo(asked: torch.Tensor, sent: torch.Tensor, away: torch.Tensor,
+                    p: DemoParams) -> tuple[torch.Tensor, torch.Tensor]:
+    """The command to teach where the monitor changed a noise-free action beyond its speed clamp, and which ones
+    it changed (``corrections``).
 
     ``policy``: what the monitor would have sent, times ``shield_margin``. ``closing``: the clamped action with
     its part toward the nearest neighbour (along minus ``away``) scaled by the shield's factor times the margin,
@@ -199,11 +189,9 @@ def policy_corrections(extra: torch.Tensor, p: DemoParams) -> tuple[torch.Tensor
     shield's slow-down), and only an approaching part is cut.
 
     Shapes:
-        extra: (B, A * POLICY_EXTRA). Returns the targets (A, B, 2) and the mask (A, B, 1) bool.
+        asked, sent, away: (..., 2); asked and sent normalized as the actions, away a unit vector (or zeros).
+        Returns the commands (..., 2) and the mask (..., 1) bool.
     """
-    b = extra.shape[0]
-    cols = extra.reshape(b, -1, POLICY_EXTRA).transpose(0, 1)  # (A, B, 6)
-    asked, sent, away = cols[..., 0:2], cols[..., 2:4], cols[..., 4:6]
     changed = corrections(asked, sent, p)
     if p.shield_target != "closing":
         return sent * p.shield_margin, changed
@@ -213,6 +201,32 @@ def policy_corrections(extra: torch.Tensor, p: DemoParams) -> tuple[torch.Tensor
     factor = factor.clamp(0.0, 1.0)
     toward = (clamped * away).sum(-1, keepdim=True).clamp_max(0.0)  # <= 0: the part flown at the neighbour
     return clamped - (1.0 - p.shield_margin * factor) * toward * away, changed
+
+
+def policy_extra(asked: np.ndarray, sent: np.ndarray, away: np.ndarray, p: DemoParams) -> np.ndarray:
+    """The buffer's extra columns for ``bc_shield_target`` ``policy`` and ``closing`` (``POLICY_EXTRA``): per drone
+    ``noise_free_demo``'s command, then its mask as 1.0 or 0.0.
+
+    Shapes:
+        asked, sent, away: (E, A, 2); asked and sent normalized as the actions. Returns (E, A * POLICY_EXTRA).
+    """
+    with torch.no_grad():
+        taught, changed = noise_free_demo(torch.from_numpy(np.asarray(asked, dtype=np.float64)),
+                                          torch.from_numpy(np.asarray(sent, dtype=np.float64)),
+                                          torch.from_numpy(np.asarray(away, dtype=np.float64)), p)
+    e = asked.shape[0]
+    return np.concatenate([taught.numpy(), changed.numpy().astype(np.float64)], axis=-1).reshape(e, -1)
+
+
+def policy_corrections(extra: torch.Tensor, p: DemoParams) -> tuple[torch.Tensor, torch.Tensor]:
+    """``policy_extra``'s columns on a minibatch: the commands to teach and where to teach them.
+
+    Shapes:
+        extra: (B, A * POLICY_EXTRA). Returns the commands (A, B, 2) and the mask (A, B, 1) bool.
+    """
+    b = extra.shape[0]
+    cols = extra.reshape(b, -1, POLICY_EXTRA).transpose(0, 1)  # (A, B, 3)
+    return cols[..., 0:2], cols[..., 2:3] > 0.5
 
 
 def demo_targets(obs: torch.Tensor, p: DemoParams, next_obs: torch.Tensor | None = None,

@@ -124,9 +124,14 @@ class MADDPGConfig:
         return self.caps_temporal > 0.0 or self.caps_spatial > 0.0
 
     @classmethod
-    def from_mission(cls, mission: Mission, obs_dim: int, joint_obs_dim: int) -> MADDPGConfig:
-        """The mission's ``training`` section, for an observation layout of ``obs_dim`` per actor."""
+    def from_mission(cls, mission: Mission, obs_dim: int, joint_obs_dim: int,
+                     shield_preview: bool = True) -> MADDPGConfig:
+        """The mission's ``training`` section, for an observation layout of ``obs_dim`` per actor.
+
+        ``shield_preview`` False (a live world, which cannot say what it would have sent) turns the shields'
+        noise-free corrections (``bc_shield_target`` ``policy`` or ``closing``) off; the rest stays."""
         t = mission.training
+        shield_weight = t.bc_shield_weight if (shield_preview or t.bc_shield_target == "sent") else 0.0
         return cls(
             num_agents=mission.n_drones,
             obs_dim=obs_dim,
@@ -145,8 +150,8 @@ class MADDPGConfig:
             caps_spatial=t.caps_spatial,
             caps_sigma=t.caps_sigma,
             bc_weight=t.bc_weight,
-            bc_shield_weight=t.bc_shield_weight,
-            demo=with_shield_demo(mission, DemoParams(
+            bc_shield_weight=shield_weight,
+            demo=with_shield_demo(mission, shield_weight, DemoParams(
                 max_speed_m_s=float(mission.dynamics.max_speed_m_s),
                 kp_per_s=float(t.bc_kp_per_s),
                 accel_m_s2=float(t.bc_brake_accel_m_s2),
@@ -157,15 +162,16 @@ class MADDPGConfig:
         )
 
 
-def with_shield_demo(mission: Mission, demo: DemoParams) -> DemoParams:
-    """``demo`` with the shields' corrections as ``training.bc_shield_weight`` sets them (unchanged when it is 0)."""
+def with_shield_demo(mission: Mission, shield_weight: float, demo: DemoParams) -> DemoParams:
+    """``demo`` with the shields' corrections as ``training.bc_shield_*`` set them, at ``shield_weight`` (the
+    mission's ``bc_shield_weight``, or 0 where they are off; ``demo`` unchanged then)."""
     t = mission.training
-    if t.bc_shield_weight <= 0:
+    if shield_weight <= 0:
         return demo
-    scale = t.bc_weight if t.bc_weight > 0 else t.bc_shield_weight
+    scale = t.bc_weight if t.bc_weight > 0 else shield_weight
     offset, stride = own_command_column(mission.observation, mission.n_drones, mission.observation_neighbours)
     return dataclasses.replace(
-        demo, demo_weight=float(t.bc_weight / scale), shield_weight=float(t.bc_shield_weight / scale),
+        demo, demo_weight=float(t.bc_weight / scale), shield_weight=float(shield_weight / scale),
         command_offset=offset, command_stride=stride, slowed_only=bool(t.bc_shield_slowdowns_only),
         shield_target=str(t.bc_shield_target), shield_margin=float(t.bc_shield_margin),
         clamp_ratio=SafetyParams.from_mission(mission).max_speed_m_s / float(mission.dynamics.max_speed_m_s))
@@ -186,9 +192,11 @@ def mission_networks(mission: Mission, cfg: MADDPGConfig, seed: int) -> tuple[Ag
     return actor, critic
 
 
-def learner_for_mission(mission: Mission, obs_dim: int, joint_obs_dim: int, seed: int = 0) -> MADDPG:
-    """The learner a mission trains: its ``training`` numbers and the networks ``training.network`` names."""
-    cfg = MADDPGConfig.from_mission(mission, obs_dim, joint_obs_dim)
+def learner_for_mission(mission: Mission, obs_dim: int, joint_obs_dim: int, seed: int = 0,
+                        shield_preview: bool = True) -> MADDPG:
+    """The learner a mission trains: its ``training`` numbers and the networks ``training.network`` names
+    (``shield_preview``: ``MADDPGConfig.from_mission``)."""
+    cfg = MADDPGConfig.from_mission(mission, obs_dim, joint_obs_dim, shield_preview)
     nets = mission_networks(mission, cfg, seed)
     if nets is None:
         return MADDPG(cfg, seed=seed)

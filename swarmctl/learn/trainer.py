@@ -202,21 +202,25 @@ class Trainer:
                                     seed=self.seed)
         self.num_envs = self.env.num_envs
         a = mission.n_drones
-        self.learner = learner_for_mission(mission, self.env.obs_dim, self.env.joint_obs_dim, seed=self.seed)
+        # A live world cannot say what it would have sent: there the shields' noise-free corrections are off
+        # (MADDPGConfig.from_mission; swarmctl.pipeline.train says so to the user).
+        shield_preview = isinstance(self.env.world, ShieldedWorld)
+        self.learner = learner_for_mission(mission, self.env.obs_dim, self.env.joint_obs_dim, seed=self.seed,
+                                           shield_preview=shield_preview)
         self.cfg = self.learner.cfg
         if init_learner_state is not None:
             self.learner.load_state_dict(init_learner_state)
         self.policy_check = policy_check
         self.shares_joint_obs = mission.observation == "joint"
         extra_per_drone = 0 if self.cfg.demo is None else self.cfg.demo.extra_dim_per_drone
-        # bc_shield_target 'policy': the shielded world is asked what it would send for the noise-free actions
+        # bc_shield_target policy / closing: the shielded world is asked what it would send for the noise-free
+        # actions, as each step is collected
         self._preview: ShieldedWorld | None = None
         if extra_per_drone:
-            if not isinstance(self.env.world, ShieldedWorld):
-                raise ValueError(f"training.bc_shield_target {self.cfg.demo.shield_target!r} trains on the shielded "
-                                 "surrogate only "
-                                 "(training.shielded: true, no live world)")
+            assert isinstance(self.env.world, ShieldedWorld)  # shield_preview above: off for any other world
+            assert self.cfg.demo is not None  # extra_per_drone > 0 comes from it
             self._preview = self.env.world
+            self._demo = self.cfg.demo
         self.buffer = ReplayBuffer(
             t.buffer_size, a, self.env.joint_obs_dim, self.env.obs_dim, shares_joint_obs=self.shares_joint_obs,
             extra_dim=a * extra_per_drone,
@@ -371,7 +375,7 @@ class Trainer:
             if self._preview is not None:  # what the shields would send for the noise-free actions, normalized
                 vmax = env.max_speed_m_s
                 sent = self._preview.preview(np.clip(mu, -1.0, 1.0) * vmax) / vmax
-                extra = policy_extra(mu, sent, away_from_nearest(self._preview.pos_m))
+                extra = policy_extra(mu, sent, away_from_nearest(self._preview.pos_m), self._demo)
             actions = noisy_actions(mu, self.noise.sample(sigma))
             next_obs, rewards, terminated, truncated, info = env.step(actions)
             final_joint = info["final_joint_obs"]

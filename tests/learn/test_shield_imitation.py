@@ -22,6 +22,7 @@ from swarmctl.learn.imitation import (
     braked_p_actions_t,
     corrections,
     demo_targets,
+    noise_free_demo,
     own_features,
     policy_corrections,
     policy_extra,
@@ -218,7 +219,7 @@ def test_policy_targets_are_the_margin_times_what_the_shields_send_where_they_sl
     sent[0, 1] *= 0.4  # slowed
     sent[1, 2] = [0.1, -0.1]  # turned: not a slow-down
     away = np.zeros_like(asked)
-    extra = torch.from_numpy(policy_extra(asked, sent, away).astype(np.float32))  # float32, as the buffer stores it
+    extra = torch.from_numpy(policy_extra(asked, sent, away, p).astype(np.float32))  # float32, as the buffer has it
     assert extra.shape == (2, 3 * POLICY_EXTRA)
     taught, mask = policy_corrections(extra, p)
     torch.testing.assert_close(taught.transpose(0, 1), torch.from_numpy(0.9 * sent).float())
@@ -236,8 +237,10 @@ def test_policy_targets_are_the_margin_times_what_the_shields_send_where_they_sl
 
 
 def test_a_policy_target_training_stores_what_the_shields_would_send_for_the_noise_free_actions() -> None:
-    """Trained with no exploration noise, the action taken is the noise-free one, so the stored 'would send' must be
-    the command really sent (the next observation's last command); the run also makes real updates with it."""
+    """Trained with no exploration noise, the action taken is the noise-free one, so what the shields would have
+    sent is what they did send (the next observation's last command): the stored corrections are the ones found
+    between the stored actions and those commands, and the taught commands the margin times them. The run also
+    makes real updates with them."""
     m = tiny_mission(**CLOSE, observation_last_command=True,
                      training={"shielded": True, "bc_weight": 2.0, "bc_shield_weight": 5.0, "learning_starts": 64,
                                "bc_shield_target": "policy", "bc_shield_margin": 0.9, "buffer_size": 4096})
@@ -258,13 +261,14 @@ def test_a_policy_target_training_stores_what_the_shields_would_send_for_the_noi
     n = len(tr.buffer)
     rows = tr.buffer.data[:n]
     lay = tr.buffer.layout
-    extra = rows[:, lay.extra].view(n, 3, POLICY_EXTRA)
-    np.testing.assert_allclose(extra[..., 0:2].numpy(), rows[:, lay.actions].view(n, 3, 2).numpy(), atol=1e-6)
-    sent_cols = rows[:, lay.next_x][:, 12:18].view(n, 3, 2)  # joint layout: every drone's last command
-    np.testing.assert_allclose(extra[..., 2:4].numpy(), sent_cols.numpy(), atol=1e-5)
-    # the unit vector from the nearest neighbour: the line's middle drone is nearest to both ends
-    np.testing.assert_allclose(np.linalg.norm(extra[..., 4:6].numpy(), axis=-1), 1.0, atol=1e-5)
-    corrected = policy_corrections(rows[:, lay.extra], tr.cfg.demo)[1]  # type: ignore[arg-type]
+    taught, corrected = policy_corrections(rows[:, lay.extra], tr.cfg.demo)  # type: ignore[arg-type]
+    actions = rows[:, lay.actions].view(n, 3, 2).transpose(0, 1).double()  # the noise-free actions (sigma 0)
+    sent = rows[:, lay.next_x][:, 12:18].view(n, 3, 2).transpose(0, 1).double()  # joint: every last command
+    clear = ((sent - actions).abs().max(-1).values - tr.cfg.demo.changed_tol).abs() > 1e-5  # type: ignore[union-attr]
+    np.testing.assert_array_equal(corrected[..., 0][clear].numpy(),
+                                  corrections(actions, sent, tr.cfg.demo)[..., 0][clear].numpy())  # type: ignore[arg-type]
+    on = corrected[..., 0]
+    np.testing.assert_allclose(taught[on].numpy(), 0.9 * sent[on].numpy(), atol=1e-5)  # what the shields sent
     assert bool(corrected.any()), "the shields never slowed the policy: the test checks nothing"
 
 
@@ -287,9 +291,8 @@ def test_a_closing_target_cuts_only_the_approach_and_keeps_the_part_across(
     away = np.stack([np.cos(angle), np.sin(angle)], axis=-1)
     asked = asked / np.maximum(np.linalg.norm(asked, axis=-1, keepdims=True), 1.0)  # within the clamp
     sent = asked * factor[..., None]
-    extra = torch.from_numpy(policy_extra(asked, sent, away))
-    taught, mask = policy_corrections(extra, p)
-    t = taught[:, 0].numpy()  # (A, 2)
+    taught, mask = noise_free_demo(torch.from_numpy(asked), torch.from_numpy(sent), torch.from_numpy(away), p)
+    t = taught[0].numpy()  # (A, 2)
     a, u = asked[0], away[0]
     n = np.stack([-u[:, 1], u[:, 0]], axis=-1)
     np.testing.assert_allclose((t * n).sum(-1), (a * n).sum(-1), atol=1e-9)  # across: kept
@@ -297,7 +300,10 @@ def test_a_closing_target_cuts_only_the_approach_and_keeps_the_part_across(
     want = np.where(along < 0, margin * factor[0] * along, along)  # an approach cut by factor x margin, else kept
     np.testing.assert_allclose((t * u).sum(-1), want, atol=1e-9)
     moving = np.abs(a).max(-1) > 1e-3
-    assert mask[:, 0, 0].numpy()[moving].all()  # every moving drone was slowed
+    assert mask[0, :, 0].numpy()[moving].all()  # every moving drone was slowed
+    stored, stored_mask = policy_corrections(torch.from_numpy(policy_extra(asked, sent, away, p)), p)
+    torch.testing.assert_close(stored[:, 0], taught[0])  # the buffer's columns hold the same, agent-major
+    assert torch.equal(stored_mask[:, 0], mask[0])
 
 
 def test_the_policy_target_needs_a_shielded_training_only() -> None:
@@ -312,3 +318,25 @@ def test_the_policy_target_needs_a_shielded_training_only() -> None:
         tiny_mission(training={"bc_shield_weight": 1.0, "bc_shield_target": "closing"})
     with pytest.raises(MissionError, match="bc_shield_margin"):
         tiny_mission(training={"shielded": True, "bc_shield_weight": 1.0, "bc_shield_margin": 0.0})
+
+
+def test_on_a_world_that_cannot_preview_the_noise_free_corrections_are_off_and_the_rest_stays() -> None:
+    """A live world (here a bare surrogate world standing in for one) cannot say what it would have sent: the
+    trainer then turns the policy / closing term off, keeps the braked P-controller's, and trains."""
+    from swarmctl.envs.formation import surrogate_world
+
+    m = _mission(bc_shield_target="closing", bc_shield_margin=0.9)
+    tr = Trainer(m, world=surrogate_world(m, 4, 0), learning_starts=64)
+    assert tr.buffer.layout.extra_dim == 0
+    assert tr.cfg.bc_shield_weight == 0.0 and tr.cfg.bc_weight == 2.0
+    assert tr.cfg.demo is not None and not tr.cfg.demo.shield
+    steps = {"n": 0}
+
+    def stop() -> bool:
+        steps["n"] += 1
+        return steps["n"] >= 30
+
+    tr.run(should_stop=stop)
+    assert tr.updates > 0
+    shielded = Trainer(m, learning_starts=64)  # the same mission on its own shielded surrogate: the term is on
+    assert shielded.cfg.bc_shield_weight == 5.0 and shielded.buffer.layout.extra_dim == 3 * POLICY_EXTRA
