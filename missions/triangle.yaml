@@ -30,6 +30,13 @@ training:
   bc_weight: 2.0
   bc_radius_m: 2.0
   bc_brake_lag_s: 0.8
+  # swarmctl's addition for fewer shield interventions (docs/training.md, "The noise-free correction"): where the
+  # separation shield would have slowed an actor's own noise-free action, the actor is taught that action with
+  # only its approach to the nearest drone cut (to 0.9 times the shield's factor), its part across kept, weighted
+  # 5: it learns to step aside before the shield has to act, instead of waiting for the other drone to pass.
+  bc_shield_weight: 5.0
+  bc_shield_target: closing
+  bc_shield_margin: 0.9
 # swarmctl's addition: each actor also sees the last velocity command sent to every drone, the command still in
 # flight behind ArduCopter's delay. Without it a delayed copter's state is not Markov: the policy cannot tell what
 # it has already asked for, and it oscillates around its target (docs/training.md, "The last command").
