@@ -33,12 +33,15 @@ from swarmctl.pipeline.policy import resolve_policy
 
 def profile(mission_path: str, policy: str, episodes: int, seed: int, steps: int) -> dict:
     m = load_mission(mission_path)
+    need = f"{mission_path}: crossing_profile needs one formation with targets_m and fixed assignment"
+    if m.formation.targets_m is None or m.formation.assignment != "fixed":
+        raise SystemExit(need)  # before the evaluation, which is the run's cost
     res = evaluate_surrogate(m, resolve_policy(policy, m), EvalOptions(episodes=episodes, seed=seed))
+    if res.rollouts.phases is not None:
+        raise SystemExit(need)
     s = res.summary()
     dt = float(m.control_period_s)
     pos = np.asarray(res.rollouts.pos_m)  # (E, T, A, 2)
-    if res.rollouts.phases is not None or m.formation.targets_m is None or m.formation.assignment != "fixed":
-        raise SystemExit(f"{mission_path}: crossing_profile needs one formation with targets_m and fixed assignment")
     targets = np.asarray(m.formation.targets_m, dtype=np.float64)[None, None]  # (1, 1, A, 2)
     dist = np.linalg.norm(pos - targets, axis=-1)  # (E, T, A)
     within = dist < float(m.final_threshold_m)

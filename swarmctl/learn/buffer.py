@@ -12,8 +12,8 @@ columns after ``x'`` are where the learner writes the target actors' actions ``a
 slice too (they are zero in storage). In the paper's ``joint`` observation mode every actor sees ``x`` itself,
 so the actor observations are not stored twice (D = 0 columns) and the batch's actor inputs are views of ``x``.
 ``extra`` holds whatever else a learner's loss needs per transition (X = 0 columns unless asked for:
-``training.bc_shield_target: policy`` stores the actors' noise-free actions and what the shields would have sent
-for them, ``swarmctl.learn.imitation``).
+``training.bc_shield_target`` ``policy`` and ``closing`` store the command to teach and its mask, worked out from
+what the shields would have sent for the actors' noise-free actions, ``swarmctl.learn.imitation.policy_extra``).
 
 Sampling writes into a ``Batch`` slot allocated once (``Batch.empty``): two ops per minibatch (``randint`` and
 ``index_select`` with ``out=``), and every field is a view made once.

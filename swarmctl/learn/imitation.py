@@ -79,9 +79,15 @@ class DemoParams:
         return self.shield_weight > 0
 
     @property
+    def noise_free(self) -> bool:
+        """Whether the shields' corrections are of the noise-free actions (``policy``, ``closing``), read from the
+        buffer's extra columns rather than from the next observation."""
+        return self.shield and self.shield_target != "sent"
+
+    @property
     def extra_dim_per_drone(self) -> int:
         """The buffer's extra columns per drone these params need (``POLICY_EXTRA``, or 0)."""
-        return POLICY_EXTRA if self.shield and self.shield_target in ("policy", "closing") else 0
+        return POLICY_EXTRA if self.noise_free else 0
 
 
 def own_features(obs: torch.Tensor, own_stride: int) -> torch.Tensor:
@@ -128,18 +134,26 @@ def own_commands(obs: torch.Tensor, p: DemoParams) -> torch.Tensor:
     return obs.gather(2, cols[:, None, :].expand(a, b, 2))
 
 
+def _clamped(asked: torch.Tensor, p: DemoParams) -> torch.Tensor:
+    """The actions as the monitor's speed clamp leaves them (normalized units). Shapes: (..., 2) -> (..., 2)."""
+    return asked * (p.clamp_ratio / asked.norm(dim=-1, keepdim=True).clamp_min(p.clamp_ratio))
+
+
+def _along(sent: torch.Tensor, clamped: torch.Tensor) -> torch.Tensor:
+    """``sent``'s length along ``clamped`` over ``clamped``'s (a slow-down's factor). Shapes: (..., 2) -> (..., 1)."""
+    return (sent * clamped).sum(-1, keepdim=True) / clamped.square().sum(-1, keepdim=True).clamp_min(1e-12)
+
+
 def corrections(asked: torch.Tensor, sent: torch.Tensor, p: DemoParams) -> torch.Tensor:
     """Which of the ``asked`` actions the monitor changed beyond its speed clamp in sending ``sent``.
 
     Shapes:
         asked, sent: (A, B, 2), normalized as the actions. Returns (A, B, 1) bool.
     """
-    norm = asked.norm(dim=-1, keepdim=True)
-    clamped = asked * (p.clamp_ratio / norm.clamp_min(p.clamp_ratio))
+    clamped = _clamped(asked, p)
     changed = ((sent - clamped).abs() > p.changed_tol).any(dim=-1, keepdim=True)
     if p.slowed_only:  # only a slow-down along the asked direction: sent = s * clamped with 0 < s < 1
-        sq = clamped.square().sum(-1, keepdim=True)
-        s = (sent * clamped).sum(-1, keepdim=True) / sq.clamp_min(1e-12)
+        s = _along(sent, clamped)
         along = ((sent - s * clamped).abs() <= p.changed_tol).all(dim=-1, keepdim=True)
         changed = changed & along & (s > p.changed_tol)
     return changed
@@ -195,10 +209,8 @@ def noise_free_demo(asked: torch.Tensor, sent: torch.Tensor, away: torch.Tensor,
     changed = corrections(asked, sent, p)
     if p.shield_target != "closing":
         return sent * p.shield_margin, changed
-    norm = asked.norm(dim=-1, keepdim=True)
-    clamped = asked * (p.clamp_ratio / norm.clamp_min(p.clamp_ratio))
-    factor = ((sent * clamped).sum(-1, keepdim=True) / clamped.square().sum(-1, keepdim=True).clamp_min(1e-12))
-    factor = factor.clamp(0.0, 1.0)
+    clamped = _clamped(asked, p)
+    factor = _along(sent, clamped).clamp(0.0, 1.0)
     toward = (clamped * away).sum(-1, keepdim=True).clamp_max(0.0)  # <= 0: the part flown at the neighbour
     return clamped - (1.0 - p.shield_margin * factor) * toward * away, changed
 
@@ -250,7 +262,7 @@ def demo_targets(obs: torch.Tensor, p: DemoParams, next_obs: torch.Tensor | None
         w = (own[..., 0:2].norm(dim=-1, keepdim=True) < p.radius_m).to(obs.dtype) * p.demo_weight
         if not p.shield:
             return target, w
-        if p.shield_target in ("policy", "closing"):
+        if p.noise_free:
             if extra is None:
                 raise ValueError(f"demo_targets: bc_shield_target {p.shield_target!r} needs the buffer's extra columns")
             taught, changed = policy_corrections(extra, p)

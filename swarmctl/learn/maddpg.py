@@ -712,7 +712,7 @@ class MADDPG:
         assert demo is not None  # bc on: from_mission always sets it; a hand-made config must (__init__)
         if not demo.shield:
             return demo_targets(batch.obs, demo)
-        if demo.shield_target in ("policy", "closing"):
+        if demo.noise_free:
             return demo_targets(batch.obs, demo, extra=batch.extra)
         return demo_targets(batch.obs, demo, batch.next_obs, batch.actions.transpose(0, 1))
 

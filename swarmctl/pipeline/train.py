@@ -391,10 +391,6 @@ def train_mission(
                                 f"{endpoints.speedup:g}); every command goes through the safety monitor"))
             world = LiveWorld(mission, endpoints, on_step=live_step_publisher(mission, sink))
         t = mission.training
-        if live and t.bc_shield_weight > 0 and t.bc_shield_target != "sent":
-            emit(on_event, Note(f"training.bc_shield_target {t.bc_shield_target!r} is off on a live swarm (only the "
-                                "surrogate can say what the shields would have sent); the rest of the training "
-                                "section applies"))
         trainer_cls = Trainer
         if mission.task is not None:  # a task family: one drawn task per round (swarmctl.learn.generalist)
             if live:
@@ -410,6 +406,10 @@ def train_mission(
             policy_check=not live, warmup_episodes=warmup,
         )
         trainer_ref.append(trainer)
+        if trainer.cfg.bc_shield_weight < t.bc_shield_weight:  # the trainer turned the term off (a live world)
+            emit(on_event, Note(f"training.bc_shield_target {t.bc_shield_target!r} is off on a live swarm (only the "
+                                "surrogate can say what the shields would have sent); the rest of the training "
+                                "section applies"))
         if opts.resume:
             for key, value in _resume(trainer, mission, files, opts.backend).items():
                 provenance.setdefault(key, value)  # e.g. the init the run started from

@@ -194,8 +194,8 @@ class ShieldedWorld:
     def preview(self, cmd_m_s: np.ndarray) -> np.ndarray:
         """What ``step(cmd_m_s)`` would send to the world now, without stepping or counting anything.
 
-        ``training.bc_shield_target: policy`` asks it for the actors' own noise-free commands as each training
-        step is collected (``swarmctl.learn.trainer``).
+        ``training.bc_shield_target`` ``policy`` and ``closing`` ask it for the actors' own noise-free commands as
+        each training step is collected (``swarmctl.learn.trainer``).
 
         Shapes:
             cmd_m_s: (E, A, 2). Returns (E, A, 2), metres per second.
